@@ -1,0 +1,28 @@
+"""Floor plans: loading rasterised plans and ROS map_server maps into a metric three-state grid."""
+
+from floorplans.errors import (
+    ConfigError,
+    DataFormatError,
+    EstimationError,
+    EuclidSlamError,
+    FloorplanError,
+    OutputError,
+)
+from floorplans.floorplan import FREE, OCCUPIED, UNKNOWN, Floorplan
+from floorplans.loader import bundled_plans, load_floorplan, resolve_source
+
+__all__ = [
+    "FREE",
+    "OCCUPIED",
+    "UNKNOWN",
+    "ConfigError",
+    "DataFormatError",
+    "EstimationError",
+    "EuclidSlamError",
+    "Floorplan",
+    "FloorplanError",
+    "OutputError",
+    "bundled_plans",
+    "load_floorplan",
+    "resolve_source",
+]

@@ -1,0 +1,308 @@
+"""Reading floor plans: images (PNG, JPEG, BMP, TIFF, PGM) and ROS map_server YAML files.
+
+Thresholding follows ROS map_server (``map_server/src/image_loader.cpp``, documented on the
+ROS wiki page *map_server*): with ``negate: 0`` a pixel of value v (0..255) has occupancy
+probability p = (255 - v) / 255; p > occupied_thresh is occupied, p < free_thresh is free and
+anything between is unknown. Colour pixels use the mean of their channels.
+
+An image without YAML is classified as either
+
+- a *grey map* (the output of a SLAM system: it has a visible band of unknown grey), thresholded
+  with the map_server rule and its default thresholds (0.65, 0.196); or
+- a *drawing* (an architectural plan: thin dark or coloured strokes on white or transparent),
+  where every stroke is a wall and everything else is free.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from numpy.typing import NDArray
+from PIL import Image, UnidentifiedImageError
+
+from floorplans.errors import FloorplanError
+from floorplans.floorplan import FREE, OCCUPIED, UNKNOWN, Floorplan
+
+log = logging.getLogger(__name__)
+
+BUNDLED_DIR = Path(__file__).resolve().parent / "plans"
+DEFAULT_RESOLUTION = 0.05
+DEFAULT_MAX_CELLS = 10**8
+DEFAULT_OCCUPIED_THRESH = 0.65
+DEFAULT_FREE_THRESH = 0.196
+IMAGE_SUFFIXES = (".png", ".pgm", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pnm")
+YAML_SUFFIXES = (".yaml", ".yml")
+
+# Pillow guards against decompression bombs with its own pixel limit; we apply ours instead.
+Image.MAX_IMAGE_PIXELS = None
+
+
+def bundled_plans() -> list[str]:
+    """Names of the floor plans shipped with the package (``lab.png``, ...)."""
+    return sorted(p.name for p in BUNDLED_DIR.glob("*.png"))
+
+
+def resolve_source(source: str | Path) -> Path:
+    """Resolve a user's floor-plan argument to an existing file.
+
+    An existing path is returned as it is. A bare name that is not an existing path (``lab.png``,
+    ``lab``) resolves to a bundled plan.
+
+    Raises
+    ------
+    FloorplanError
+        When nothing matches.
+    """
+    path = Path(source).expanduser()
+    if path.exists():
+        if path.is_dir():
+            raise FloorplanError(f"{path}: is a folder, not a floor plan; pass a PNG, PGM or map_server YAML file")
+        return path
+    if path.parent == Path("."):
+        for candidate in (BUNDLED_DIR / path.name, BUNDLED_DIR / f"{path.name}.png"):
+            if candidate.is_file():
+                return candidate
+    hint = ", ".join(bundled_plans()) or "none"
+    raise FloorplanError(f"{source}: no such file; pass an image or map_server YAML path, or a bundled plan ({hint})")
+
+
+def load_floorplan(
+    source: str | Path,
+    resolution: float | None = None,
+    *,
+    max_cells: int = DEFAULT_MAX_CELLS,
+) -> Floorplan:
+    """Load a floor plan from an image or a ROS map_server YAML file.
+
+    Parameters
+    ----------
+    source
+        Path of a PNG/JPEG/BMP/TIFF/PGM image or a map_server YAML, or the name of a bundled plan
+        (``"lab.png"``). An image with a YAML of the same stem beside it uses that YAML.
+    resolution
+        Metres per pixel for an image without YAML (default 0.05). Ignored when a YAML gives it.
+    max_cells
+        Refuse plans with more cells than this, before decoding the image.
+
+    Returns
+    -------
+    Floorplan
+
+    Raises
+    ------
+    FloorplanError
+        For every unusable input, with a one-line message that names the file.
+    """
+    if resolution is not None:
+        _check_resolution(resolution, "the resolution argument")
+    if max_cells <= 0:
+        raise FloorplanError(f"max_cells must be positive, got {max_cells}")
+    path = resolve_source(source)
+    if path.suffix.lower() in YAML_SUFFIXES:
+        return _load_yaml(path, max_cells)
+    for suffix in YAML_SUFFIXES:
+        sibling = path.with_suffix(suffix)
+        if sibling.is_file():
+            meta = _read_yaml(sibling)
+            image = meta.get("image")
+            if image is not None and (sibling.parent / str(image)).resolve() == path.resolve():
+                return _load_yaml(sibling, max_cells)
+    pixels = _read_image(path, max_cells)
+    res = DEFAULT_RESOLUTION if resolution is None else float(resolution)
+    occupancy = _classify_plain_image(pixels, path)
+    return _finish(occupancy, res, (0.0, 0.0, 0.0), path)
+
+
+# ---------------------------------------------------------------------- YAML
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FloorplanError(f"{path}: cannot read the YAML file ({exc.__class__.__name__}); check the file") from None
+    try:
+        meta = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        where = getattr(exc, "problem_mark", None)
+        at = f" at line {where.line + 1}" if where is not None else ""
+        raise FloorplanError(f"{path}: the YAML does not parse{at}; fix its syntax") from None
+    if not isinstance(meta, dict):
+        raise FloorplanError(f"{path}: the YAML is not a mapping of keys; expected map_server keys such as image:")
+    return meta
+
+
+def _check_resolution(value: Any, where: str) -> float:
+    try:
+        res = float(value)
+    except (TypeError, ValueError):
+        raise FloorplanError(f"{where}: resolution must be a number of metres per cell, got {value!r}") from None
+    if not math.isfinite(res) or res <= 0:
+        raise FloorplanError(f"{where}: resolution must be a positive, finite number of metres, got {value!r}")
+    return res
+
+
+def _load_yaml(path: Path, max_cells: int) -> Floorplan:
+    meta = _read_yaml(path)
+    for key in ("image", "resolution", "origin"):
+        if key not in meta:
+            raise FloorplanError(
+                f"{path}: the YAML lacks the key '{key}'; map_server files need image, resolution, origin"
+            )
+    res = _check_resolution(meta["resolution"], str(path))
+    origin = meta["origin"]
+    try:
+        origin_t = tuple(float(v) for v in origin)
+    except (TypeError, ValueError):
+        raise FloorplanError(f"{path}: origin must be a list [x, y, yaw] of numbers, got {origin!r}") from None
+    if len(origin_t) == 2:
+        origin_t = (*origin_t, 0.0)
+    if len(origin_t) != 3 or not all(math.isfinite(v) for v in origin_t):
+        raise FloorplanError(f"{path}: origin must be a list [x, y, yaw] of finite numbers, got {origin!r}")
+    if origin_t[2] != 0.0:
+        log.warning("%s: origin yaw %g is ignored, as map_server does", path, origin_t[2])
+    thresholds = {}
+    for key, default in (("occupied_thresh", DEFAULT_OCCUPIED_THRESH), ("free_thresh", DEFAULT_FREE_THRESH)):
+        try:
+            value = float(meta.get(key, default))
+        except (TypeError, ValueError):
+            raise FloorplanError(f"{path}: {key} must be a number in [0, 1], got {meta.get(key)!r}") from None
+        if not 0.0 <= value <= 1.0:
+            raise FloorplanError(f"{path}: {key} must lie in [0, 1], got {value:g}")
+        thresholds[key] = value
+    if thresholds["free_thresh"] > thresholds["occupied_thresh"]:
+        raise FloorplanError(f"{path}: free_thresh must not exceed occupied_thresh")
+    negate = meta.get("negate", 0)
+    if negate not in (0, 1, True, False):
+        raise FloorplanError(f"{path}: negate must be 0 or 1, got {negate!r}")
+    mode = str(meta.get("mode", "trinary")).lower()
+    if mode not in ("trinary", "scale", "raw"):
+        raise FloorplanError(f"{path}: mode must be trinary, scale or raw, got {mode!r}")
+    image_path = Path(str(meta["image"])).expanduser()
+    if not image_path.is_absolute():
+        image_path = path.parent / image_path
+    if not image_path.is_file():
+        raise FloorplanError(
+            f"{path}: its image {image_path} is missing; put the image beside the YAML or fix 'image:'"
+        )
+    pixels = _read_image(image_path, max_cells)
+    occupancy = _threshold_map_server(
+        pixels, thresholds["occupied_thresh"], thresholds["free_thresh"], bool(negate), mode
+    )
+    return _finish(occupancy, res, origin_t, path)
+
+
+# ---------------------------------------------------------------------- images
+def _read_image(path: Path, max_cells: int) -> NDArray[np.float64]:
+    """Decode an image into ``(H, W, C)`` float64 values in [0, 1] (C = 1, 2, 3 or 4), top row first."""
+    try:
+        img = Image.open(path)
+    except UnidentifiedImageError:
+        raise FloorplanError(f"{path}: not an image Pillow can read; use PNG, PGM, JPEG, BMP or TIFF") from None
+    except OSError as exc:
+        raise FloorplanError(f"{path}: cannot open the image ({exc}); check the file") from None
+    with img:
+        w, h = img.size
+        if w == 0 or h == 0:
+            raise FloorplanError(f"{path}: the image has zero size ({w} x {h}); use a non-empty image")
+        if w * h > max_cells:
+            raise FloorplanError(
+                f"{path}: {w} x {h} = {w * h} cells exceeds the limit of {max_cells}; downsample the plan or raise the limit"
+            )
+        try:
+            img.load()
+        except (OSError, SyntaxError, ValueError) as exc:
+            raise FloorplanError(f"{path}: the image is corrupt or truncated ({exc}); re-export it") from None
+        mode = img.mode
+        if mode in ("1", "L", "LA", "RGB", "RGBA"):
+            arr = np.asarray(img, dtype=np.float64) / 255.0
+        elif mode == "P" or mode == "PA":
+            arr = np.asarray(img.convert("RGBA"), dtype=np.float64) / 255.0
+        elif mode.startswith("I;16"):
+            arr = np.asarray(img, dtype=np.float64) / 65535.0
+        elif mode == "I":
+            a = np.asarray(img, dtype=np.float64)
+            arr = a / (65535.0 if a.max(initial=0) > 255 else 255.0)
+        elif mode == "F":
+            arr = np.clip(np.asarray(img, dtype=np.float64), 0.0, 1.0)
+        else:
+            arr = np.asarray(img.convert("RGBA"), dtype=np.float64) / 255.0
+    if mode == "1":
+        arr = arr.astype(np.float64)
+    if arr.ndim == 2:
+        arr = arr[:, :, None]
+    return arr
+
+
+def _split_channels(
+    pixels: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64] | None, NDArray[np.float64]]:
+    """Return (grey value, alpha or None, colour saturation) from ``(H, W, C)`` pixels."""
+    c = pixels.shape[2]
+    if c in (2, 4):
+        alpha = pixels[:, :, -1]
+        colour = pixels[:, :, :-1]
+    else:
+        alpha = None
+        colour = pixels
+    grey = colour.mean(axis=2)
+    saturation = colour.max(axis=2) - colour.min(axis=2)
+    return grey, alpha, saturation
+
+
+def _threshold_map_server(
+    pixels: NDArray[np.float64], occupied_thresh: float, free_thresh: float, negate: bool, mode: str
+) -> NDArray[np.int8]:
+    grey, alpha, _ = _split_channels(pixels)
+    out = np.full(grey.shape, UNKNOWN, dtype=np.int8)
+    if mode == "raw":
+        value = np.rint(grey * 255.0)
+        out[value <= free_thresh * 100.0] = FREE
+        out[(value >= occupied_thresh * 100.0) & (value <= 100.0)] = OCCUPIED
+        return out
+    p = grey if negate else 1.0 - grey
+    out[p > occupied_thresh] = OCCUPIED
+    out[p < free_thresh] = FREE
+    if mode == "scale" and alpha is not None:
+        out[alpha < 1.0] = UNKNOWN
+    return out
+
+
+def _classify_plain_image(pixels: NDArray[np.float64], path: Path) -> NDArray[np.int8]:
+    grey, alpha, saturation = _split_channels(pixels)
+    transparent = alpha is not None and bool((alpha < 0.5).any())
+    coloured = bool((saturation > 0.25).mean() > 1e-4)
+    p = 1.0 - grey
+    unknown_band = float(((p > DEFAULT_FREE_THRESH) & (p <= DEFAULT_OCCUPIED_THRESH)).mean())
+    if not transparent and not coloured and unknown_band >= 0.02:
+        log.info("%s: read as a grey occupancy map (map_server thresholds)", path)
+        return _threshold_map_server(pixels, DEFAULT_OCCUPIED_THRESH, DEFAULT_FREE_THRESH, False, "trinary")
+    log.info("%s: read as a drawing (strokes are walls)", path)
+    opaque = np.ones_like(grey, dtype=bool) if alpha is None else alpha >= 0.5
+    # Background is the brightest common value; strokes are clearly darker or clearly coloured.
+    background = float(np.percentile(grey[opaque], 90)) if opaque.any() else 1.0
+    stroke = opaque & ((background - grey > 0.25) | (saturation > 0.25))
+    out = np.full(grey.shape, FREE, dtype=np.int8)
+    out[stroke] = OCCUPIED
+    return out
+
+
+def _finish(
+    occupancy_top_first: NDArray[np.int8], resolution: float, origin: tuple[float, ...], path: Path
+) -> Floorplan:
+    occupancy = np.ascontiguousarray(occupancy_top_first[::-1])
+    if not (occupancy == FREE).any():
+        raise FloorplanError(f"{path}: the plan has no free cells; check the thresholds or negate in its YAML")
+    if not (occupancy == OCCUPIED).any():
+        raise FloorplanError(f"{path}: the plan has no occupied cells (no walls); check the thresholds or negate")
+    name = path.stem
+    return Floorplan(
+        occupancy=occupancy,
+        resolution=float(resolution),
+        origin=(float(origin[0]), float(origin[1]), float(origin[2])),
+        name=name,
+        source=path.resolve(),
+    )

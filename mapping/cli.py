@@ -1,0 +1,111 @@
+"""The ``euclid-slam`` command line.
+
+Each subcommand lives in ``mapping.commands.<module>`` with two functions,
+``add_arguments(parser)`` and ``run(args) -> int``. Modules are imported only for the command
+that runs, so ``euclid-slam --help`` stays fast. Any :class:`~floorplans.errors.EuclidSlamError`
+becomes one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import logging
+import sys
+from collections.abc import Sequence
+
+from floorplans.errors import EuclidSlamError
+from mapping import __version__
+
+PROG = "euclid-slam"
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "map": ("mapping.commands.map_floorplan", "simulate a lidar run through a floor plan and map it"),
+    "compare": ("mapping.commands.compare_maps", "compare a constructed map with the true one"),
+    "simulate": ("mapping.commands.simulate", "simulate a lidar run through a floor plan and save it"),
+    "evaluate-gates": ("mapping.commands.evaluate_gates", "score every gate on the same simulated runs"),
+    "dataset": ("mapping.commands.dataset", "generate the paper's landmark benchmark datasets"),
+    "experiments": ("mapping.commands.run_experiments", "run the paper's four landmark experiments"),
+    "map-log": ("mapping.commands.map_log", "map a real lidar log (CARMEN or GMapping .gfs)"),
+    "relations": ("mapping.commands.relations_error", "score a trajectory with the Freiburg relations metric"),
+    "bench": ("mapping.commands.bench", "run the benchmark suite"),
+}
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are a single line (and exit code 2)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _available() -> dict[str, tuple[str, str]]:
+    out = {}
+    for name, (module, text) in COMMANDS.items():
+        if importlib.util.find_spec(module) is not None:
+            out[name] = (module, text)
+    return out
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """Build the top-level parser; only ``command``'s module is imported for its options."""
+    parser = OneLineParser(prog=PROG, description="2D lidar mapping in dynamic indoor spaces (UKF + Euclidean gate).")
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details to stderr")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
+    for name, (module, text) in _available().items():
+        p = sub.add_parser(name, help=text, description=text, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        if name == command:
+            importlib.import_module(module).add_arguments(p)
+            p.set_defaults(_module=module)
+    return parser
+
+
+def run_command(run, args: argparse.Namespace) -> int:
+    """Call ``run(args)``, turning project errors into one line and exit code 2."""
+    logging.basicConfig(
+        level=logging.INFO if getattr(args, "verbose", False) else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return int(run(args) or 0)
+    except EuclidSlamError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted; no partial output was left under a final name", file=sys.stderr)
+        return 130
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``euclid-slam`` console script."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(command)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    module = importlib.import_module(args._module)
+    return run_command(module.run, args)
+
+
+def script_main(module_name: str, argv: Sequence[str] | None = None) -> int:
+    """Entry point for ``scripts/<name>.py``: the same command with its own program name."""
+    module = importlib.import_module(module_name)
+    name = module_name.rsplit(".", 1)[-1] + ".py"
+    parser = OneLineParser(
+        prog=name,
+        description=module.__doc__.strip().splitlines()[0] if module.__doc__ else None,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details to stderr")
+    module.add_arguments(parser)
+    args = parser.parse_args(argv)
+    return run_command(module.run, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
