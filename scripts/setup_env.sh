@@ -32,6 +32,6 @@ want=$(cat pyproject.toml | sha256sum | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "setup: installing euclid-slam and its dependencies into .venv (first run takes a few minutes)"
   .venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip >/dev/null
-  .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test,dev]"
+  .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test,dev]" 2>&1 | grep -v -e "^WARNING: Location" -e "^$" || true
   echo "$want" > "$stamp"
 fi
