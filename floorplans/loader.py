@@ -20,6 +20,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import yaml
 from numpy.typing import NDArray
@@ -276,14 +277,17 @@ def _classify_plain_image(pixels: NDArray[np.float64], path: Path) -> NDArray[np
     transparent = alpha is not None and bool((alpha < 0.5).any())
     coloured = bool((saturation > 0.25).mean() > 1e-4)
     p = 1.0 - grey
-    unknown_band = float(((p > DEFAULT_FREE_THRESH) & (p <= DEFAULT_OCCUPIED_THRESH)).mean())
-    if not transparent and not coloured and unknown_band >= 0.02:
-        log.info("%s: read as a grey occupancy map (map_server thresholds)", path)
-        return _threshold_map_server(pixels, DEFAULT_OCCUPIED_THRESH, DEFAULT_FREE_THRESH, False, "trinary")
-    log.info("%s: read as a drawing (strokes are walls)", path)
+    # A grey map has broad areas of unknown grey; a drawing's mid-grey pixels are thin strokes
+    # and anti-aliasing, which a 5 x 5 erosion removes.
+    mid_grey = ((p > DEFAULT_FREE_THRESH) & (p <= DEFAULT_OCCUPIED_THRESH)).astype(np.uint8)
+    unknown_band = float(cv2.erode(mid_grey, np.ones((5, 5), np.uint8)).mean())
     opaque = np.ones_like(grey, dtype=bool) if alpha is None else alpha >= 0.5
     # Background is the brightest common value; strokes are clearly darker or clearly coloured.
     background = float(np.percentile(grey[opaque], 90)) if opaque.any() else 1.0
+    if (not transparent and not coloured and unknown_band >= 0.01) or (not transparent and background < 0.5):
+        log.info("%s: read as a grey occupancy map (map_server thresholds)", path)
+        return _threshold_map_server(pixels, DEFAULT_OCCUPIED_THRESH, DEFAULT_FREE_THRESH, False, "trinary")
+    log.info("%s: read as a drawing (strokes are walls)", path)
     stroke = opaque & ((background - grey > 0.25) | (saturation > 0.25))
     out = np.full(grey.shape, FREE, dtype=np.int8)
     out[stroke] = OCCUPIED
