@@ -185,7 +185,7 @@ def test_bundled_lab_has_one_connected_free_region_and_wide_doorways():
     import cv2
 
     wide = (plan.clearance >= 0.4).astype(np.uint8)
-    n, labels = cv2.connectedComponents(wide, connectivity=8)
+    _, labels = cv2.connectedComponents(wide, connectivity=8)
     room_centres = [(3.5, 12.0), (10.0, 12.5), (16.5, 12.5), (4.5, 2.5), (14.5, 2.0), (10.0, 7.5)]
     ids = {int(labels[tuple(plan.world_to_cell(p)[::-1])]) for p in room_centres}
     assert len(ids) == 1 and 0 not in ids
