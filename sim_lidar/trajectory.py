@@ -1,0 +1,610 @@
+"""The simulated robot's path: waypoints, a geodesic TSP tour, and a unicycle that drives it.
+
+Steps (:func:`plan_trajectory`):
+
+1. **Navigation grid** (:class:`NavigationGrid`): the cells of the plan's largest free region whose
+   clearance (``Floorplan.clearance``: metres to the nearest non-free cell, so unknown cells count
+   as blocked) is at least ``robot_radius + clearance_margin``; of those, the largest 8-connected
+   component. This is the configuration space of a disc robot, inflated by the margin.
+2. **Waypoints**: ``waypoints`` cells drawn by dart throwing (a random order of the grid's cells,
+   each kept when it lies at least the spacing from every waypoint kept so far), so they spread
+   over the whole free space. :class:`~floorplans.errors.ConfigError` when they do not fit.
+3. **Geodesic distances and paths**: Dijkstra's algorithm on the 8-connected grid graph (edge
+   length ``resolution`` or ``sqrt(2) resolution``) from every waypoint, with
+   ``scipy.sparse.csgraph.dijkstra`` (compiled code). This is A* with a zero heuristic: one search
+   per waypoint gives the distances to *all* other waypoints (the TSP matrix) and the predecessor
+   tree that yields every shortest path, where A* would need one search per pair.
+4. **Tour**: :func:`sim_lidar.tsp.tsp_tour` on the geodesic matrix.
+5. **Path**: each leg's cell path is shortcut (a vertex is dropped when the straight segment that
+   skips it stays on the grid, i.e. has line of sight on the inflated grid), densified, then the
+   closed path is smoothed by constrained Laplacian smoothing (a point moves towards the mean of
+   its neighbours only where it stays on the grid).
+6. **Driving**: a pure-pursuit controller (Coulter 1992) steers a unicycle along the path. The
+   speed target comes from a profile that respects ``omega_max`` (``v <= omega / kappa``), the
+   lateral acceleration ``a_max`` (``v <= sqrt(a / kappa)``) and braking distance (forward and
+   backward passes with ``a_max``), so the robot slows before sharp turns. Every command is then
+   clipped to ``|v| <= v_max``, ``|omega| <= omega_max``, ``|dv| <= a_max dt`` and
+   ``|domega| <= alpha_max dt``. The unicycle integrates as NOTES.md erratum 3 writes the
+   system model: ``x_k = x_{k-1} + v_k cos(theta_{k-1}) dt``, ``y_k = y_{k-1} + v_k sin(theta_{k-1}) dt``,
+   ``theta_k = theta_{k-1} + omega_k dt``.
+7. **Check**: every executed pose is verified against ``Floorplan.wall_clearance`` (a lower bound
+   half a cell diagonal below the cell-centre value); a pose closer to a wall than ``robot_radius``
+   raises :class:`~floorplans.errors.EstimationError`.
+
+References
+----------
+E. W. Dijkstra, "A note on two problems in connexion with graphs", Numerische Mathematik 1, 1959.
+R. C. Coulter, "Implementation of the pure pursuit path tracking algorithm", CMU-RI-TR-92-01, 1992.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from floorplans.errors import ConfigError, EstimationError
+from floorplans.floorplan import Floorplan
+from sim_lidar.tsp import tsp_tour
+
+log = logging.getLogger(__name__)
+
+_SQRT2 = math.sqrt(2.0)
+
+
+def _wrap(a: ArrayLike) -> NDArray[np.float64]:
+    return np.pi - np.mod(np.pi - np.asarray(a, dtype=np.float64), 2.0 * np.pi)
+
+
+# ---------------------------------------------------------------------- configuration
+@dataclass
+class TrajectoryConfig:
+    """Robot path and motion limits. Validation raises :class:`~floorplans.errors.ConfigError`."""
+
+    waypoints: int = 20  # number of waypoints of the closed tour, >= 2
+    robot_radius: float = 0.2  # m, radius of the disc robot
+    clearance_margin: float | None = (
+        None  # m, planning clearance beyond robot_radius; None = 0.08 + half a cell diagonal
+    )
+    waypoint_spacing: float | None = None  # m, minimum distance between waypoints; None = automatic
+    dt: float = 0.1  # s, control and scan period
+    v_max: float = 0.6  # m/s, top speed
+    omega_max: float = 1.2  # rad/s, top turn rate
+    a_max: float = 0.5  # m/s^2, linear (and lateral) acceleration limit
+    alpha_max: float = 2.0  # rad/s^2, angular acceleration limit
+    lookahead: float = 0.2  # m, pure-pursuit look-ahead distance at rest (grows with speed)
+    steps: int | None = None  # number of poses to simulate; None = until distance_m or one tour
+    distance_m: float | None = None  # m, stop after this much travel; None = one full closed tour
+
+    def __post_init__(self) -> None:
+        if isinstance(self.waypoints, bool) or not isinstance(self.waypoints, (int, np.integer)) or self.waypoints < 2:
+            raise ConfigError(f"TrajectoryConfig.waypoints must be an integer >= 2 (got {self.waypoints!r})")
+        self.waypoints = int(self.waypoints)
+        for name in ("robot_radius", "dt", "v_max", "omega_max", "a_max", "alpha_max", "lookahead"):
+            value = _number(self, name)
+            if value <= 0.0:
+                raise ConfigError(f"TrajectoryConfig.{name} must be > 0 (got {value!r})")
+        if self.clearance_margin is not None and _number(self, "clearance_margin") < 0.0:
+            raise ConfigError(f"TrajectoryConfig.clearance_margin must be >= 0 m (got {self.clearance_margin!r})")
+        if self.waypoint_spacing is not None and _number(self, "waypoint_spacing") <= 0.0:
+            raise ConfigError(
+                f"TrajectoryConfig.waypoint_spacing must be > 0 m or None (got {self.waypoint_spacing!r})"
+            )
+        if self.steps is not None:
+            if isinstance(self.steps, bool) or not isinstance(self.steps, (int, np.integer)) or self.steps < 1:
+                raise ConfigError(f"TrajectoryConfig.steps must be an integer >= 1 or None (got {self.steps!r})")
+            self.steps = int(self.steps)
+        if self.distance_m is not None and _number(self, "distance_m") <= 0.0:
+            raise ConfigError(f"TrajectoryConfig.distance_m must be > 0 m or None (got {self.distance_m!r})")
+
+
+def _number(cfg: object, name: str) -> float:
+    value = getattr(cfg, name)
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{type(cfg).__name__}.{name} must be a number (got {value!r})") from None
+    if not math.isfinite(value):
+        raise ConfigError(f"{type(cfg).__name__}.{name} must be finite (got {value!r})")
+    setattr(cfg, name, value)
+    return value
+
+
+# ---------------------------------------------------------------------- navigation grid
+class NavigationGrid:
+    """Cells a disc of a given clearance may occupy, as an 8-connected graph.
+
+    Parameters
+    ----------
+    plan
+        The floor plan.
+    min_clearance
+        Metres: a cell is navigable when it lies in the plan's largest free region and its
+        ``plan.clearance`` (distance to the nearest non-free cell, unknown counting as blocked) is
+        at least this. Of the navigable cells the largest 8-connected component is kept.
+    what
+        Names the user of the grid in error messages (``"the robot"``, ``"a mover"``).
+
+    Raises
+    ------
+    ConfigError
+        When no cell has that clearance.
+    """
+
+    def __init__(self, plan: Floorplan, min_clearance: float, what: str = "the robot") -> None:
+        self.plan = plan
+        self.resolution = float(plan.resolution)
+        self.min_clearance = float(min_clearance)
+        self._origin = np.asarray(plan.origin[:2], dtype=np.float64)
+        ok = plan.largest_free_region() & (plan.clearance >= self.min_clearance)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(ok.astype(np.uint8), connectivity=8)
+        if n <= 1:
+            raise ConfigError(
+                f"plan '{plan.name}' has no free cell with {self.min_clearance:.2f} m clearance for {what}; "
+                "use a smaller radius or margin"
+            )
+        biggest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        self.mask: NDArray[np.bool_] = labels == biggest  # (H, W), indexed [iy, ix]
+        iy, ix = np.nonzero(self.mask)
+        self.cells: NDArray[np.int64] = np.stack([ix, iy], axis=1).astype(np.int64)  # (N, 2) (ix, iy)
+        self.index = np.full(self.mask.shape, -1, dtype=np.int64)
+        self.index[iy, ix] = np.arange(iy.size)
+        self.points = plan.cell_to_world(self.cells)  # (N, 2) cell centres, metres
+        self.graph = self._build_graph()
+
+    @property
+    def size(self) -> int:
+        """Number of navigable cells."""
+        return int(self.cells.shape[0])
+
+    @property
+    def area(self) -> float:
+        """Navigable area in square metres."""
+        return self.size * self.resolution**2
+
+    def _build_graph(self):
+        h, w = self.mask.shape
+        rows, cols, weights = [], [], []
+        for dx, dy, length in ((1, 0, 1.0), (0, 1, 1.0), (1, 1, _SQRT2), (1, -1, _SQRT2)):
+            ys0, ys1 = (slice(0, h - dy), slice(dy, h)) if dy >= 0 else (slice(-dy, h), slice(0, h + dy))
+            xs0, xs1 = slice(0, w - dx), slice(dx, w)
+            both = self.mask[ys0, xs0] & self.mask[ys1, xs1]
+            a = self.index[ys0, xs0][both]
+            b = self.index[ys1, xs1][both]
+            rows.append(a)
+            cols.append(b)
+            weights.append(np.full(a.size, length * self.resolution))
+        r = np.concatenate(rows)
+        c = np.concatenate(cols)
+        wts = np.concatenate(weights)
+        return coo_matrix((wts, (r, c)), shape=(self.size, self.size)).tocsr()
+
+    def contains(self, xy: ArrayLike) -> NDArray[np.bool_]:
+        """Whether world points ``(N, 2)`` lie in navigable cells."""
+        ij = np.floor((np.asarray(xy, dtype=np.float64) - self._origin) / self.resolution).astype(np.int64)
+        h, w = self.mask.shape
+        inside = (ij[..., 0] >= 0) & (ij[..., 0] < w) & (ij[..., 1] >= 0) & (ij[..., 1] < h)
+        out = np.zeros(inside.shape, dtype=bool)
+        out[inside] = self.mask[ij[inside][..., 1], ij[inside][..., 0]]
+        return out
+
+    def node_of(self, xy: ArrayLike) -> NDArray[np.int64]:
+        """Graph node of the navigable cell nearest to each world point ``(N, 2)``."""
+        p = np.atleast_2d(np.asarray(xy, dtype=np.float64))
+        ij = np.floor((p - self._origin) / self.resolution).astype(np.int64)
+        h, w = self.mask.shape
+        out = np.full(p.shape[0], -1, dtype=np.int64)
+        inside = (ij[:, 0] >= 0) & (ij[:, 0] < w) & (ij[:, 1] >= 0) & (ij[:, 1] < h)
+        out[inside] = self.index[ij[inside, 1], ij[inside, 0]]
+        for k in np.flatnonzero(out < 0):
+            out[k] = int(np.argmin(np.sum((self.points - p[k]) ** 2, axis=1)))
+        return out
+
+    def shortest_paths(
+        self, sources: ArrayLike, limit: float = np.inf
+    ) -> tuple[NDArray[np.float64], NDArray[np.int32]]:
+        """Dijkstra from graph nodes ``sources`` (scipy's compiled implementation).
+
+        Returns
+        -------
+        dist
+            ``(S, N)`` geodesic distances in metres (inf beyond ``limit`` or unreachable).
+        pred
+            ``(S, N)`` predecessor of each node on its shortest path (-9999 for none).
+        """
+        dist, pred = dijkstra(
+            self.graph, directed=False, indices=np.asarray(sources), return_predecessors=True, limit=limit
+        )
+        return np.atleast_2d(dist), np.atleast_2d(pred)
+
+    def path_points(self, pred_row: NDArray[np.int32], source: int, target: int) -> NDArray[np.float64]:
+        """Cell-centre points ``(P, 2)`` of the shortest path from ``source`` to ``target``."""
+        nodes = [int(target)]
+        while nodes[-1] != source:
+            prev = int(pred_row[nodes[-1]])
+            if prev < 0:
+                raise EstimationError(f"no path between grid nodes {source} and {target}; the grid is not connected")
+            nodes.append(prev)
+        return self.points[np.array(nodes[::-1])]
+
+    def line_of_sight(self, p: ArrayLike, q: ArrayLike) -> bool:
+        """Whether the segment from ``p`` to ``q`` stays in navigable cells (sampled every quarter cell)."""
+        a = np.asarray(p, dtype=np.float64)
+        b = np.asarray(q, dtype=np.float64)
+        n = max(2, int(math.ceil(float(np.hypot(*(b - a))) / (0.25 * self.resolution))) + 1)
+        t = np.linspace(0.0, 1.0, n)[:, None]
+        return bool(self.contains(a + t * (b - a)).all())
+
+    def shortcut(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Drop vertices of a polyline while the skipping segment has line of sight (endpoints kept).
+
+        From each kept vertex the farthest visible vertex is found by doubling then bisection.
+        """
+        n = points.shape[0]
+        if n <= 2:
+            return points.copy()
+        keep = [0]
+        i = 0
+        while i < n - 1:
+            good, probe, bad = i + 1, 1, None
+            while good < n - 1:
+                j = min(good + probe, n - 1)
+                if self.line_of_sight(points[i], points[j]):
+                    good, probe = j, 2 * probe
+                else:
+                    bad = j
+                    break
+            if bad is not None:
+                lo, hi = good, bad
+                while hi - lo > 1:
+                    mid = (lo + hi) // 2
+                    if self.line_of_sight(points[i], points[mid]):
+                        lo = mid
+                    else:
+                        hi = mid
+                good = lo
+            keep.append(good)
+            i = good
+        return points[np.array(keep)]
+
+
+def densify(points: NDArray[np.float64], spacing: float) -> NDArray[np.float64]:
+    """Insert points along a polyline ``(P, 2)`` so that consecutive points are at most ``spacing`` apart."""
+    out = [points[:1]]
+    for a, b in zip(points[:-1], points[1:], strict=True):
+        n = max(1, int(math.ceil(float(np.hypot(*(b - a))) / spacing)))
+        t = np.arange(1, n + 1, dtype=np.float64)[:, None] / n
+        out.append(a + t * (b - a))
+    return np.concatenate(out, axis=0)
+
+
+def smooth_closed(grid: NavigationGrid, points: NDArray[np.float64], iterations: int = 150) -> NDArray[np.float64]:
+    """Constrained Laplacian smoothing of a closed polyline: each point moves half-way towards the mean
+    of its two neighbours, and only where the new position is navigable."""
+    p = points.copy()
+    for _ in range(iterations):
+        target = 0.5 * (np.roll(p, 1, axis=0) + np.roll(p, -1, axis=0))
+        q = p + 0.5 * (target - p)
+        ok = (
+            grid.contains(q)
+            & grid.contains(0.5 * (q + np.roll(p, 1, axis=0)))
+            & grid.contains(0.5 * (q + np.roll(p, -1, axis=0)))
+        )
+        p[ok] = q[ok]
+    return p
+
+
+def resample_closed(points: NDArray[np.float64], spacing: float) -> tuple[NDArray[np.float64], float]:
+    """Resample a closed polyline at (nearly) equal arc-length ``spacing``; returns the points and the length."""
+    loop = np.vstack([points, points[:1]])
+    seg = np.hypot(*np.diff(loop, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    length = float(s[-1])
+    n = max(8, int(round(length / spacing)))
+    t = np.arange(n) * (length / n)
+    out = np.stack([np.interp(t, s, loop[:, 0]), np.interp(t, s, loop[:, 1])], axis=1)
+    return out, length
+
+
+# ---------------------------------------------------------------------- waypoints
+def sample_waypoints(
+    grid: NavigationGrid, count: int, spacing: float | None, rng: np.random.Generator
+) -> NDArray[np.int64]:
+    """Draw ``count`` well-spread navigable cells (graph nodes) by dart throwing.
+
+    Parameters
+    ----------
+    grid
+        The robot's navigation grid.
+    count
+        Number of waypoints.
+    spacing
+        Minimum Euclidean distance between waypoints in metres; None tries
+        ``max(1, 0.8 sqrt(area / count))`` first, then 0.8 times that, and so on down to 1 m.
+    rng
+        Source of the random order of candidate cells.
+
+    Raises
+    ------
+    ConfigError
+        When ``count`` waypoints at that spacing do not fit.
+    """
+    order = rng.permutation(grid.size)
+    pts = grid.points[order]
+    if spacing is not None:
+        tries = [float(spacing)]
+    else:
+        tries = [max(1.0, 0.8 * math.sqrt(grid.area / count))]
+        while tries[-1] > 1.0:
+            tries.append(max(1.0, 0.8 * tries[-1]))
+    for s in tries:
+        chosen: list[int] = []
+        kept = np.empty((count, 2))
+        s2 = s * s
+        for k in range(pts.shape[0]):
+            if chosen and np.min(np.sum((kept[: len(chosen)] - pts[k]) ** 2, axis=1)) < s2:
+                continue
+            kept[len(chosen)] = pts[k]
+            chosen.append(k)
+            if len(chosen) == count:
+                return order[np.array(chosen)]
+    raise ConfigError(
+        f"TrajectoryConfig.waypoints={count}: only {len(chosen)} waypoints {tries[-1]:g} m apart fit in the "
+        f"{grid.area:.0f} m^2 of free space of plan '{grid.plan.name}'; ask for fewer waypoints or a smaller waypoint_spacing"
+    )
+
+
+# ---------------------------------------------------------------------- trajectory
+@dataclass
+class Trajectory:
+    """An executed robot run.
+
+    Attributes
+    ----------
+    times
+        ``(T,)`` seconds, ``k dt``.
+    poses
+        ``(T, 3)`` true poses ``(x, y, theta)``.
+    controls
+        ``(T, 2)`` ``(v, omega)`` in m/s and rad/s; row ``k`` is the command that moved pose
+        ``k - 1`` to pose ``k`` (row 0 is zero).
+    waypoints
+        ``(M, 2)`` waypoints in tour order.
+    distance
+        Metres travelled, ``sum(v dt)``.
+    path
+        ``(P, 2)`` the smoothed closed path that was followed.
+    min_wall_clearance
+        Smallest lower bound on the distance from a pose to a wall, metres.
+    """
+
+    times: NDArray[np.float64]
+    poses: NDArray[np.float64]
+    controls: NDArray[np.float64]
+    waypoints: NDArray[np.float64]
+    distance: float
+    path: NDArray[np.float64]
+    min_wall_clearance: float
+
+
+def wall_clearance_at(plan: Floorplan, xy: ArrayLike) -> NDArray[np.float64]:
+    """Lower bound of the distance (metres) from world points ``(N, 2)`` to the nearest occupied cell.
+
+    ``plan.wall_clearance`` is measured from cell centres; a point lies within half a cell diagonal
+    of its cell's centre, so that much is subtracted. Points outside the grid get 0.
+    """
+    p = np.atleast_2d(np.asarray(xy, dtype=np.float64))
+    ij = plan.world_to_cell(p)
+    inside = plan.in_bounds(ij)
+    out = np.zeros(p.shape[0])
+    out[inside] = plan.wall_clearance[ij[inside, 1], ij[inside, 0]] - 0.5 * _SQRT2 * plan.resolution
+    return out
+
+
+def planning_margin(plan: Floorplan, cfg: TrajectoryConfig) -> float:
+    """Clearance margin in metres: ``cfg.clearance_margin``, or 0.08 m of tracking allowance plus
+    half a cell diagonal (a pose lies that far from the cell centre its clearance is measured at)."""
+    if cfg.clearance_margin is not None:
+        return float(cfg.clearance_margin)
+    return 0.08 + 0.5 * _SQRT2 * plan.resolution
+
+
+def plan_tour(
+    plan: Floorplan, cfg: TrajectoryConfig, rng: np.random.Generator
+) -> tuple[NavigationGrid, NDArray[np.float64], NDArray[np.float64], float]:
+    """Waypoints, geodesic TSP tour and the smoothed closed path (steps 1-5 of the module docstring).
+
+    Returns
+    -------
+    grid
+        The robot's navigation grid.
+    waypoints
+        ``(M, 2)`` in tour order.
+    path
+        ``(P, 2)`` closed path resampled every 5 cm (the last point connects back to the first).
+    length
+        Path length in metres.
+    """
+    grid = NavigationGrid(plan, cfg.robot_radius + planning_margin(plan, cfg), "the robot")
+    nodes = sample_waypoints(grid, cfg.waypoints, cfg.waypoint_spacing, rng)
+    dist, pred = grid.shortest_paths(nodes)
+    D = dist[:, nodes]  # (M, M) geodesic distances between waypoints
+    order = tsp_tour(D)
+    nodes = nodes[order]
+    dist, pred = dist[order], pred[order]
+    legs = []
+    m = nodes.size
+    for i in range(m):
+        a, b = int(nodes[i]), int(nodes[(i + 1) % m])
+        cells = grid.path_points(pred[i], a, b)
+        cells[0] = grid.points[a]
+        legs.append(grid.shortcut(cells)[:-1])
+    polyline = np.concatenate(legs, axis=0)
+    dense = densify(np.vstack([polyline, polyline[:1]]), 0.5 * grid.resolution)[:-1]
+    smooth = smooth_closed(grid, dense)
+    path, length = resample_closed(smooth, 0.05)
+    log.info(
+        "plan '%s': %d waypoints, geodesic tour %.1f m, smoothed path %.1f m",
+        plan.name,
+        m,
+        float(D[order, np.roll(order, -1)].sum()),
+        length,
+    )
+    return grid, grid.points[nodes], path, length
+
+
+def _speed_profile(path: NDArray[np.float64], length: float, cfg: TrajectoryConfig) -> NDArray[np.float64]:
+    """Target speed at each path point of a closed path: curvature and braking limits."""
+    n = path.shape[0]
+    ds = length / n
+    heading = np.arctan2(*(np.roll(path, -1, axis=0) - path)[:, ::-1].T)
+    dtheta = np.abs(_wrap(heading - np.roll(heading, 1)))
+    # curvature over a window of +-0.15 m, so a single kink does not dominate
+    w = max(1, int(round(0.15 / ds)))
+    kernel = np.ones(2 * w + 1) / ((2 * w + 1) * ds)
+    kappa = np.convolve(np.concatenate([dtheta[-w:], dtheta, dtheta[:w]]), kernel, mode="valid")
+    # rate of change of curvature: omega changes by v^2 dkappa/ds, which alpha_max bounds
+    dkappa = np.abs(np.roll(kappa, -w) - np.roll(kappa, w)) / (2 * w * ds)
+    with np.errstate(divide="ignore"):
+        v = np.minimum.reduce(
+            [
+                np.full(n, cfg.v_max),
+                0.8 * cfg.omega_max / kappa,
+                np.sqrt(0.8 * cfg.a_max / kappa),
+                np.sqrt(0.5 * cfg.alpha_max / dkappa),
+            ]
+        )
+    # braking/acceleration passes (v_{i+1}^2 <= v_i^2 + 2 a ds) over three laps for periodicity
+    a = 0.8 * cfg.a_max
+    v3 = np.tile(v, 3)
+    for i in range(1, v3.size):
+        v3[i] = min(v3[i], math.sqrt(v3[i - 1] ** 2 + 2 * a * ds))
+    for i in range(v3.size - 2, -1, -1):
+        v3[i] = min(v3[i], math.sqrt(v3[i + 1] ** 2 + 2 * a * ds))
+    return v3[n : 2 * n]
+
+
+def drive(
+    plan: Floorplan, path: NDArray[np.float64], length: float, cfg: TrajectoryConfig, speed_scale: float = 1.0
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Follow a closed path with a pure-pursuit unicycle (step 6 of the module docstring).
+
+    Returns
+    -------
+    poses
+        ``(T, 3)``.
+    controls
+        ``(T, 2)`` ``(v, omega)``, row 0 zero.
+    """
+    n = path.shape[0]
+    ds = length / n
+    profile = _speed_profile(path, length, cfg) * speed_scale
+    dt = cfg.dt
+    tour_end = cfg.steps is None and cfg.distance_m is None
+    end_s = length if tour_end else np.inf
+    max_steps = (
+        cfg.steps if cfg.steps is not None else int(20 * max(length, cfg.distance_m or 0.0) / (cfg.v_max * dt)) + 2000
+    )
+    d0 = path[1] - path[0]
+    pose = np.array([path[0, 0], path[0, 1], math.atan2(d0[1], d0[0])])
+    poses = [pose.copy()]
+    controls = [np.zeros(2)]
+    v = omega = 0.0
+    s_near = 0.0
+    travelled = 0.0
+    window = np.arange(-4, int(1.0 / ds) + 1)
+    for _ in range(max_steps - 1 if cfg.steps is not None else max_steps):
+        # progress: nearest path point in a window ahead of the last one
+        i0 = int(round(s_near / ds))
+        idx = i0 + window
+        pts = path[idx % n]
+        d2 = np.sum((pts - pose[:2]) ** 2, axis=1)
+        k = int(np.argmin(d2))
+        e_lat = math.sqrt(float(d2[k]))  # m, distance from the path
+        s_near = max(s_near, float(idx[k]) * ds)
+        if tour_end and s_near >= end_s - 0.05 and v < 0.05:
+            break
+        if cfg.distance_m is not None and travelled >= cfg.distance_m:
+            break
+        look = cfg.lookahead + 0.2 * v
+        s_t = min(s_near + look, end_s)
+        i_t = int(round(s_t / ds))
+        target = path[i_t % n]
+        to = target - pose[:2]
+        alpha = float(_wrap(math.atan2(to[1], to[0]) - pose[2]))
+        dist_t = max(float(np.hypot(*to)), 1e-6)
+        v_ref = float(profile[i0 % n])
+        if tour_end:
+            v_ref = min(v_ref, math.sqrt(max(0.0, 2.0 * 0.8 * cfg.a_max * (end_s - s_near))))
+        # drive only roughly towards the target, and slow down when off the path
+        v_cmd = v_ref * max(0.0, 1.0 - abs(alpha) / (math.pi / 4)) * min(1.0, max(0.2, 1.0 - (e_lat - 0.03) / 0.1))
+        omega_cmd = 2.0 * max(v_cmd, 0.25) * math.sin(alpha) / dist_t
+        v_new = min(max(v_cmd, v - cfg.a_max * dt, 0.0), v + cfg.a_max * dt, cfg.v_max)
+        omega_new = min(
+            max(omega_cmd, omega - cfg.alpha_max * dt, -cfg.omega_max), omega + cfg.alpha_max * dt, cfg.omega_max
+        )
+        v, omega = v_new, omega_new
+        pose = np.array(
+            [
+                pose[0] + v * math.cos(pose[2]) * dt,
+                pose[1] + v * math.sin(pose[2]) * dt,
+                float(_wrap(pose[2] + omega * dt)),
+            ]
+        )
+        travelled += v * dt
+        poses.append(pose)
+        controls.append(np.array([v, omega]))
+    return np.array(poses), np.array(controls)
+
+
+def plan_trajectory(plan: Floorplan, cfg: TrajectoryConfig, rng: np.random.Generator) -> Trajectory:
+    """Plan a closed tour through random waypoints and drive it (see the module docstring).
+
+    Parameters
+    ----------
+    plan
+        The floor plan.
+    cfg
+        Path and motion parameters.
+    rng
+        Source of the waypoint draws.
+
+    Returns
+    -------
+    Trajectory
+
+    Raises
+    ------
+    ConfigError
+        When the robot or the waypoints do not fit in the plan.
+    EstimationError
+        When the executed path comes closer to a wall than ``robot_radius`` (should not happen).
+    """
+    _, waypoints, path, length = plan_tour(plan, cfg, rng)
+    for scale in (1.0, 0.6, 0.35):
+        poses, controls = drive(plan, path, length, cfg, speed_scale=scale)
+        clearance = float(wall_clearance_at(plan, poses[:, :2]).min())
+        if clearance >= cfg.robot_radius:
+            break
+        log.warning("executed path came %.3f m from a wall; driving again at %.0f %% speed", clearance, 60 * scale)
+    else:
+        raise EstimationError(
+            f"the robot's executed path comes {clearance:.3f} m from a wall of '{plan.name}' (radius "
+            f"{cfg.robot_radius} m); raise TrajectoryConfig.clearance_margin"
+        )
+    times = np.arange(poses.shape[0]) * cfg.dt
+    return Trajectory(
+        times=times,
+        poses=poses,
+        controls=controls,
+        waypoints=waypoints,
+        distance=float(np.sum(controls[:, 0]) * cfg.dt),
+        path=path,
+        min_wall_clearance=clearance,
+    )
