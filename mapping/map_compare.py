@@ -1,0 +1,382 @@
+"""Comparing a constructed occupancy map with the true floor plan (no input/output).
+
+The constructed map is resampled onto the true map's grid (nearest cell, then every constructed
+occupied cell is also splatted onto the true cell holding its centre, so a thin wall of a finer
+map survives), optionally after a rigid registration. Wall metrics use distance transforms
+(OpenCV's exact Euclidean transform, ``cv2.DIST_MASK_PRECISE``) measured between cell centres in
+the true map's cells:
+
+- precision: constructed occupied cells within ``tolerance_cells`` of a true wall, over all
+  constructed occupied cells; recall: true wall cells within tolerance of a constructed wall,
+  over the true wall cells (only those inside ``observed`` when given); F1 their harmonic mean
+  (the boundary F-measure of Martin, Fowlkes and Malik, PAMI 2004, used for maps by e.g. the
+  "Map Quality" benchmarks of Schwertfeger and Birk 2013);
+- coverage: recall against all true walls;
+- IoU of the occupied cells (exact cells, no tolerance);
+- chamfer distance between the two sets of wall cell centres (metres, KD-tree);
+- ghost cells: constructed occupied cells farther than the tolerance from any true wall and lying
+  in true free space -- what a mover that entered the map leaves behind;
+- unexplored fraction: true free cells that the constructed map leaves unknown.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from floorplans.errors import ConfigError, DataFormatError
+from floorplans.floorplan import OCCUPIED, UNKNOWN, Floorplan
+
+# Colours of comparison_image (RGB), in drawing order (later entries win).
+LEGEND: dict[str, tuple[int, int, int]] = {
+    "outside the true map (true unknown)": (96, 96, 96),
+    "true free space, unknown in the constructed map": (200, 200, 200),
+    "true free space, free in the constructed map": (255, 255, 255),
+    "missed wall (true wall, no constructed wall within tolerance)": (220, 40, 40),
+    "matched wall (within tolerance of both maps)": (0, 150, 0),
+    "spurious wall outside true free space": (255, 150, 0),
+    "ghost (constructed wall in true free space, beyond tolerance)": (200, 0, 200),
+}
+
+# rotations tried before ICP, smallest first so that ties (symmetric rooms) keep the smaller motion
+_COARSE_ROTATIONS_DEG = sorted(np.arange(-10.0, 10.01, 2.0), key=abs)
+_COARSE_SHIFT_M = 1.0  # half-width of the square of translations tried before ICP
+_MAX_COARSE_POINTS = 2000
+
+
+@dataclass
+class MapComparison:
+    """Scores of a constructed map against the true one (see the module docstring)."""
+
+    precision: float  # fraction of constructed wall cells near a true wall
+    recall: float  # fraction of (observed) true wall cells near a constructed wall
+    f1: float  # harmonic mean of precision and recall
+    coverage: float  # fraction of all true wall cells near a constructed wall
+    iou: float  # intersection over union of the occupied cells
+    chamfer_mean_m: float  # m; mean of the two directed mean nearest-wall distances
+    chamfer_p95_m: float  # m; 95th percentile of the nearest-wall distances, both directions pooled
+    chamfer_constructed_to_true_m: float  # m; mean distance of constructed walls to the true ones
+    chamfer_true_to_constructed_m: float  # m; mean distance of (observed) true walls to constructed ones
+    ghost_cells: int  # constructed walls in true free space, beyond tolerance
+    ghost_area_m2: float  # m^2; ghost_cells times the cell area
+    unexplored_fraction: float  # fraction of true free cells unknown in the constructed map
+    constructed_wall_cells: int  # occupied cells of the resampled constructed map
+    true_wall_cells: int  # occupied cells of the true map
+    tolerance_cells: float  # cells of the true map
+    resolution: float  # m; cell size of the true map, the comparison grid
+    aligned: bool  # whether a registration was run
+    transform: tuple[float, float, float] = (0.0, 0.0, 0.0)  # (dx m, dy m, dtheta rad): constructed -> true
+    icp_fitness: float = math.nan  # fraction of source points with a correspondence (aligned only)
+    icp_rmse_m: float = math.nan  # m; RMS of the ICP correspondences (aligned only)
+    notes: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        """A JSON-ready dict; NaN and infinite values become None."""
+        out = asdict(self)
+        for key, value in out.items():
+            if isinstance(value, float) and not math.isfinite(value):
+                out[key] = None
+        out["transform"] = list(self.transform)
+        return out
+
+
+# ---------------------------------------------------------------------- public API
+def compare_maps(
+    constructed: Floorplan,
+    true: Floorplan,
+    tolerance_cells: float = 2,
+    observed: NDArray[np.bool_] | None = None,
+    align: bool = False,
+) -> MapComparison:
+    """Score a constructed map against the true floor plan.
+
+    Parameters
+    ----------
+    constructed
+        The map built by the mapper (any resolution and origin).
+    true
+        The ground-truth plan; its grid is the comparison grid.
+    tolerance_cells
+        Distance, in cells of ``true``, within which a wall counts as matched (>= 0).
+    observed
+        Optional ``(H, W)`` bool mask on ``true``'s grid (row 0 at the bottom) of the cells the
+        sensor saw; recall and the true-to-constructed chamfer then only count true walls in it.
+    align
+        Register the constructed wall points onto the true ones first (a coarse search over
+        rotations and translations, then open3d point-to-point ICP) instead of trusting the
+        origins.
+
+    Returns
+    -------
+    MapComparison
+    """
+    tol = _check_tolerance(tolerance_cells)
+    obs = _check_observed(observed, true)
+    notes: list[str] = []
+    fitness = rmse = math.nan
+    transform = (0.0, 0.0, 0.0)
+    if align:
+        transform, fitness, rmse = register_walls(constructed, true, tol)
+    state = _ComparisonState(constructed, true, tol, transform)
+
+    C, T = state.C, state.T
+    n_c, n_t = int(C.sum()), int(T.sum())
+    if n_c == 0:
+        notes.append("the constructed map has no occupied cells")
+    near_true = state.d_true <= tol
+    near_con = state.d_con <= tol
+    precision = _ratio((C & near_true).sum(), n_c)
+    T_obs = T if obs is None else T & obs
+    recall = _ratio((T_obs & near_con).sum(), T_obs.sum())
+    coverage = _ratio((T & near_con).sum(), n_t)
+    f1 = 0.0 if precision + recall == 0 else 2.0 * precision * recall / (precision + recall)
+    iou = _ratio((C & T).sum(), (C | T).sum())
+    ghost = int(state.ghost.sum())
+    true_free = true.free
+    unexplored = _ratio((true_free & (state.con == UNKNOWN)).sum(), true_free.sum())
+
+    true_pts = true.cell_to_world(np.argwhere(T_obs)[:, ::-1])
+    c2t, t2c = _directed_distances(state.con_points, true_pts)
+    pooled = np.concatenate([c2t, t2c])
+    both = len(c2t) > 0 and len(t2c) > 0
+    return MapComparison(
+        precision=precision,
+        recall=recall,
+        f1=f1,
+        coverage=coverage,
+        iou=iou,
+        chamfer_mean_m=0.5 * (float(c2t.mean()) + float(t2c.mean())) if both else math.nan,
+        chamfer_p95_m=float(np.percentile(pooled, 95)) if both else math.nan,
+        chamfer_constructed_to_true_m=float(c2t.mean()) if both else math.nan,
+        chamfer_true_to_constructed_m=float(t2c.mean()) if both else math.nan,
+        ghost_cells=ghost,
+        ghost_area_m2=ghost * true.resolution**2,
+        unexplored_fraction=unexplored,
+        constructed_wall_cells=n_c,
+        true_wall_cells=n_t,
+        tolerance_cells=tol,
+        resolution=true.resolution,
+        aligned=bool(align),
+        transform=transform,
+        icp_fitness=fitness,
+        icp_rmse_m=rmse,
+        notes=notes,
+    )
+
+
+def comparison_image(
+    constructed: Floorplan,
+    true: Floorplan,
+    tolerance_cells: float = 2,
+    transform: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> NDArray[np.uint8]:
+    """A colour-coded ``(H, W, 3)`` uint8 RGB picture of the comparison on ``true``'s grid.
+
+    The image is top row first (the top of the map at the top, as in image files). Colours are in
+    :data:`LEGEND`: matched walls green, missed true walls red, ghosts magenta, constructed walls
+    off true free space orange, free space white, true free space still unknown light grey,
+    outside the true map dark grey. ``transform`` (constructed -> true, as found by
+    ``compare_maps(..., align=True).transform``) is applied first.
+    """
+    tol = _check_tolerance(tolerance_cells)
+    state = _ComparisonState(constructed, true, tol, transform)
+    C, T = state.C, state.T
+    near_true = state.d_true <= tol
+    near_con = state.d_con <= tol
+    layers = (
+        true.unknown,
+        true.free & (state.con == UNKNOWN),
+        true.free & (state.con != UNKNOWN),
+        T & ~near_con,
+        (C & near_true) | (T & near_con),
+        C & ~near_true & ~true.free,
+        state.ghost,
+    )
+    img = np.zeros((*true.occupancy.shape, 3), dtype=np.uint8)
+    for mask, colour in zip(layers, LEGEND.values(), strict=True):
+        img[mask] = colour
+    return np.ascontiguousarray(img[::-1])
+
+
+def register_walls(
+    constructed: Floorplan, true: Floorplan, tolerance_cells: float = 2
+) -> tuple[tuple[float, float, float], float, float]:
+    """Rigid transform taking the constructed map's walls onto the true ones.
+
+    A coarse search scores rotations of +-10 deg (2 deg steps) about the constructed walls'
+    centroid and translations on a square of +-1 m (2-cell steps) around both zero and the
+    centroid difference, by the mean (capped) distance-transform value of the moved points on the
+    true walls; open3d point-to-point ICP (Besl and McKay, PAMI 1992) on 2D points with z = 0
+    then refines the best candidate, with correspondences up to ``max(3, tolerance + 1)`` cells and
+    then 1.5 cells.
+
+    Returns
+    -------
+    transform
+        ``(dx, dy, dtheta)``: a constructed point ``p`` maps to ``R(dtheta) p + (dx, dy)``.
+    fitness
+        Fraction of constructed wall points with a correspondence in the final ICP.
+    rmse
+        RMS distance of those correspondences, metres.
+    """
+    import open3d as o3d
+
+    src = constructed.cell_to_world(np.argwhere(constructed.occupied)[:, ::-1])
+    dst = true.cell_to_world(np.argwhere(true.occupied)[:, ::-1])
+    if len(src) < 3 or len(dst) < 3:
+        raise DataFormatError(
+            f"cannot align: the constructed map has {len(src)} and the true map {len(dst)} wall cells; need 3 or more"
+        )
+    init = _coarse_alignment(src, true)
+    reg = o3d.pipelines.registration
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.column_stack([src, np.zeros(len(src))])))
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.column_stack([dst, np.zeros(len(dst))])))
+    M = _se2_matrix(*init)
+    res = true.resolution
+    result = None
+    for max_dist in (max(3.0, tolerance_cells + 1.0) * res, 1.5 * res):
+        result = reg.registration_icp(
+            source,
+            target,
+            max_dist,
+            M,
+            reg.TransformationEstimationPointToPoint(),
+            reg.ICPConvergenceCriteria(max_iteration=50),
+        )
+        if result.fitness > 0.0:
+            M = np.asarray(result.transformation)
+    yaw = math.atan2(M[1, 0], M[0, 0])
+    transform = (float(M[0, 3]), float(M[1, 3]), yaw)
+    assert result is not None
+    return transform, float(result.fitness), float(result.inlier_rmse)
+
+
+# ---------------------------------------------------------------------- internals
+class _ComparisonState:
+    """The constructed map on the true grid and the two wall distance transforms (in true cells)."""
+
+    def __init__(
+        self, constructed: Floorplan, true: Floorplan, tol: float, transform: tuple[float, float, float]
+    ) -> None:
+        self.con, self.con_points = _resample(constructed, true, transform)
+        self.C = self.con == OCCUPIED
+        self.T = true.occupied
+        self.d_true = _distance_to(self.T)
+        self.d_con = _distance_to(self.C)
+        self.ghost = self.C & (self.d_true > tol) & true.free
+
+
+def _check_tolerance(tolerance_cells: float) -> float:
+    tol = float(tolerance_cells)
+    if not (math.isfinite(tol) and tol >= 0.0):
+        raise ConfigError(f"tolerance_cells = {tolerance_cells!r}: must be a finite number of cells >= 0")
+    return tol
+
+
+def _check_observed(observed: NDArray[np.bool_] | None, true: Floorplan) -> NDArray[np.bool_] | None:
+    if observed is None:
+        return None
+    obs = np.asarray(observed)
+    if obs.shape != true.occupancy.shape:
+        raise DataFormatError(
+            f"the observed mask has shape {obs.shape} but the true map {true.occupancy.shape}; give a mask on the true grid"
+        )
+    return obs.astype(bool)
+
+
+def _ratio(num: float, den: float) -> float:
+    return float(num) / float(den) if den > 0 else 0.0
+
+
+def _distance_to(mask: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """Euclidean distance, in cells, from every cell centre to the nearest True cell centre (inf if none)."""
+    if not mask.any():
+        return np.full(mask.shape, np.inf)
+    src = np.where(mask, 0, 1).astype(np.uint8)
+    return cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).astype(np.float64)
+
+
+def _rotation(theta: float) -> NDArray[np.float64]:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def _se2_matrix(dx: float, dy: float, theta: float) -> NDArray[np.float64]:
+    M = np.eye(4)
+    M[:2, :2] = _rotation(theta)
+    M[:2, 3] = (dx, dy)
+    return M
+
+
+def _resample(
+    constructed: Floorplan, true: Floorplan, transform: tuple[float, float, float]
+) -> tuple[NDArray[np.int8], NDArray[np.float64]]:
+    """The constructed map on the true grid, and its wall cell centres in the true frame.
+
+    Each true cell takes the value of the constructed cell under its centre (inverse-transformed);
+    then each constructed occupied cell marks the true cell under its transformed centre occupied.
+    """
+    dx, dy, theta = transform
+    R = _rotation(theta)
+    t = np.array([dx, dy])
+    H, W = true.occupancy.shape
+    iy, ix = np.mgrid[0:H, 0:W]
+    centres = true.cell_to_world(np.stack([ix.ravel(), iy.ravel()], axis=1))
+    back = (centres - t) @ R  # R^T (q - t), row-vector form
+    out = constructed.value_at(back).reshape(H, W)
+    con_pts = constructed.cell_to_world(np.argwhere(constructed.occupied)[:, ::-1]) @ R.T + t
+    cells = true.world_to_cell(con_pts)
+    inside = true.in_bounds(cells)
+    out[cells[inside, 1], cells[inside, 0]] = OCCUPIED
+    return out, con_pts
+
+
+def _directed_distances(a: NDArray[np.float64], b: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
+    """Nearest-neighbour distances a -> b and b -> a (empty arrays when either set is empty)."""
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros(0), np.zeros(0)
+    d_ab, _ = cKDTree(b).query(a)
+    d_ba, _ = cKDTree(a).query(b)
+    return np.asarray(d_ab, dtype=np.float64), np.asarray(d_ba, dtype=np.float64)
+
+
+def _coarse_alignment(src: NDArray[np.float64], true: Floorplan) -> tuple[float, float, float]:
+    """Best (dx, dy, dtheta) of a grid search scored on the true walls' distance transform."""
+    res = true.resolution
+    cap = 10.0  # cells; distances beyond count as this much, so outliers do not dominate
+    dist = np.minimum(_distance_to(true.occupied), cap)
+    stride = max(1, len(src) // _MAX_COARSE_POINTS)
+    pts = src[::stride]
+    c = pts.mean(axis=0)
+    true_pts = true.cell_to_world(np.argwhere(true.occupied)[:, ::-1])
+    steps = np.arange(-_COARSE_SHIFT_M, _COARSE_SHIFT_M + 1e-9, 2.0 * res)
+    gx, gy = np.meshgrid(steps, steps)
+    offsets = np.column_stack([gx.ravel(), gy.ravel()])
+    offsets = offsets[np.argsort(np.hypot(offsets[:, 0], offsets[:, 1]), kind="stable")]
+    centres = [np.zeros(2), true_pts.mean(axis=0) - c]
+    H, W = dist.shape
+    o = np.asarray(true.origin[:2])
+    best = (math.inf, 0.0, 0.0, 0.0)
+    for deg in _COARSE_ROTATIONS_DEG:
+        theta = math.radians(float(deg))
+        R = _rotation(theta)
+        moved = (pts - c) @ R.T + c  # rotated about the centroid
+        for centre in centres:
+            shifts = offsets + centre  # (K, 2)
+            q = (moved[None, :, :] + shifts[:, None, :] - o) / res  # (K, M, 2) in cells
+            ix = np.floor(q[..., 0]).astype(np.int64)
+            iy = np.floor(q[..., 1]).astype(np.int64)
+            ok = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
+            d = np.full(ix.shape, cap)
+            d[ok] = dist[iy[ok], ix[ok]]
+            score = d.mean(axis=1)
+            k = int(np.argmin(score))
+            if score[k] < best[0] - 1e-9:
+                shift = shifts[k] + c - R @ c  # p -> R p + shift
+                best = (float(score[k]), float(shift[0]), float(shift[1]), theta)
+    return best[1], best[2], best[3]

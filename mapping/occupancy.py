@@ -1,0 +1,357 @@
+"""A log-odds occupancy grid built from 2D lidar scans.
+
+The grid follows the binary Bayes filter of Thrun, Burgard and Fox, *Probabilistic Robotics*
+(2005), ch. 9 (Table 9.1, ``occupancy_grid_mapping``): each cell stores the log odds
+
+    l = log(p / (1 - p)),
+
+and a scan adds the inverse sensor model's log odds, ``l <- l + inverse_sensor_model - l0``, with
+``l0 = 0`` (prior p = 0.5). The inverse sensor model (Table 9.2, simplified to the usual
+hit/miss form) gives ``logit(p_hit)`` to the cell holding a beam's endpoint and ``logit(p_miss)``
+to every cell the beam crosses before it. Log odds are clamped to ``[clamp_min, clamp_max]`` so
+the map can still change when the world does (people walk through, doors open).
+
+Cells follow the :class:`floorplans.Floorplan` convention: ``log_odds[iy, ix]``, row 0 at the
+bottom, ``origin`` the world pose of the bottom-left corner of cell (0, 0), yaw 0.
+
+This is an estimator module: no file input/output, no logging in the update loop.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+from numpy.typing import ArrayLike, NDArray
+
+from floorplans.errors import ConfigError, DataFormatError
+from floorplans.floorplan import FREE, OCCUPIED, UNKNOWN, Floorplan
+
+
+def logit(p: float) -> float:
+    """Log odds ``log(p / (1 - p))`` of a probability ``p`` in (0, 1) (Thrun et al. 2005, eq. 4.2)."""
+    return math.log(p / (1.0 - p))
+
+
+@dataclass
+class OccupancyConfig:
+    """Parameters of the occupancy grid's inverse sensor model and of its trinary export.
+
+    The clamping defaults are Cartographer's (probabilities 0.12 and 0.97); the export thresholds
+    are ROS map_saver's (free below 0.25, occupied above 0.65).
+    """
+
+    p_hit: float = 0.7  # probability that the cell of a beam's endpoint is occupied, in (0.5, 1)
+    p_miss: float = 0.4  # probability that a cell a beam crosses is occupied, in (0, 0.5)
+    clamp_min: float = -2.0  # lower bound of a cell's log odds (p = 0.12), < 0
+    clamp_max: float = 3.5  # upper bound of a cell's log odds (p = 0.97), > 0
+    occupied_thresh: float = 0.65  # export: probability above which a cell is OCCUPIED, in (0.5, 1)
+    free_thresh: float = 0.25  # export: probability below which a cell is FREE, in (0, 0.5)
+    no_return_clear_m: float = 4.0  # m; free space cleared along a no-return beam (0 disables)
+
+    def __post_init__(self) -> None:
+        checks = (
+            ("p_hit", 0.5 < self.p_hit < 1.0, "a probability in (0.5, 1)"),
+            ("p_miss", 0.0 < self.p_miss < 0.5, "a probability in (0, 0.5)"),
+            ("clamp_min", math.isfinite(self.clamp_min) and self.clamp_min < 0.0, "a finite negative log odds"),
+            ("clamp_max", math.isfinite(self.clamp_max) and self.clamp_max > 0.0, "a finite positive log odds"),
+            ("occupied_thresh", 0.5 < self.occupied_thresh < 1.0, "a probability in (0.5, 1)"),
+            ("free_thresh", 0.0 < self.free_thresh < 0.5, "a probability in (0, 0.5)"),
+            (
+                "no_return_clear_m",
+                math.isfinite(self.no_return_clear_m) and self.no_return_clear_m >= 0.0,
+                "a finite distance >= 0 in metres (0 disables)",
+            ),
+        )
+        for name, ok, what in checks:
+            if not ok:
+                raise ConfigError(f"OccupancyConfig.{name} = {getattr(self, name)!r}: must be {what}")
+
+    @property
+    def l_hit(self) -> float:
+        """Log odds added to an endpoint cell."""
+        return logit(self.p_hit)
+
+    @property
+    def l_miss(self) -> float:
+        """Log odds added to a cell a beam passes through (negative)."""
+        return logit(self.p_miss)
+
+
+class OccupancyGrid:
+    """A log-odds occupancy grid in a fixed metric frame.
+
+    Parameters
+    ----------
+    shape
+        ``(height, width)`` in cells.
+    resolution
+        Cell side in metres.
+    origin
+        World pose ``(x, y, yaw)`` of the bottom-left corner of cell (0, 0); yaw must be 0.
+    config
+        The inverse sensor model and export thresholds (defaults when None).
+    """
+
+    def __init__(
+        self,
+        shape: tuple[int, int],
+        resolution: float,
+        origin: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        config: OccupancyConfig | None = None,
+    ) -> None:
+        height, width = (int(v) for v in shape)
+        if height <= 0 or width <= 0:
+            raise ConfigError(f"OccupancyGrid shape {shape!r}: height and width must be positive cell counts")
+        if not (math.isfinite(resolution) and resolution > 0.0):
+            raise ConfigError(f"OccupancyGrid resolution {resolution!r}: must be a positive number of metres")
+        if len(origin) != 3 or not all(math.isfinite(v) for v in origin):
+            raise ConfigError(f"OccupancyGrid origin {origin!r}: must be three finite numbers (x, y, yaw)")
+        if origin[2] != 0.0:
+            raise ConfigError(f"OccupancyGrid origin yaw {origin[2]!r}: only yaw 0 is supported; rotate the world")
+        self.config = OccupancyConfig() if config is None else config
+        self.resolution = float(resolution)
+        self.origin = (float(origin[0]), float(origin[1]), float(origin[2]))
+        self.log_odds = np.zeros((height, width), dtype=np.float64)  # l[iy, ix], 0 = prior p 0.5
+        # _mark[iy, ix]: 0 never observed, 1 observed before the current cycle of slots, 2 j a miss
+        # and 2 j + 1 a hit in the scan of slot j (1..127). One byte a cell keeps the per-scan
+        # bookkeeping in cache; the slots restart every 127 scans.
+        self._mark = np.zeros((height, width), dtype=np.uint8)
+        self._slot = 0
+        self.scans = 0
+
+    @classmethod
+    def like(cls, plan: Floorplan, config: OccupancyConfig | None = None) -> OccupancyGrid:
+        """An empty grid with the frame, shape and resolution of ``plan``."""
+        return cls(plan.occupancy.shape, plan.resolution, plan.origin, config)
+
+    # ------------------------------------------------------------------ geometry
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(height, width)`` in cells."""
+        return self.log_odds.shape  # type: ignore[return-value]
+
+    @property
+    def height(self) -> int:
+        return int(self.log_odds.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.log_odds.shape[1])
+
+    def cell_to_world(self, ij: ArrayLike) -> NDArray[np.float64]:
+        """World coordinates of the centres of cells ``(ix, iy)``, ``(N, 2)`` or ``(2,)``."""
+        c = np.asarray(ij, dtype=np.float64)
+        return np.asarray(self.origin[:2]) + (c + 0.5) * self.resolution
+
+    # ------------------------------------------------------------------ update
+    def update(self, pose: ArrayLike, ranges: ArrayLike, angles: ArrayLike, occupied: ArrayLike) -> None:
+        """Integrate one scan (Thrun et al. 2005, Table 9.1, with the hit/miss inverse sensor model).
+
+        Parameters
+        ----------
+        pose
+            ``(3,)`` sensor pose ``(x, y, theta)`` in the world, metres and radians.
+        ranges
+            ``(B,)`` ranges in metres; NaN (or inf) for a beam with no return.
+        angles
+            ``(B,)`` beam angles in the robot frame, radians, counter-clockwise.
+        occupied
+            ``(B,)`` bool; True marks the endpoint cell occupied. Beams with False (moving points)
+            still clear the cells in front of their endpoint, but not the endpoint cell itself.
+
+        Notes
+        -----
+        Every finite beam adds ``logit(p_miss)`` to the cells strictly before its endpoint cell, and
+        an ``occupied`` beam adds ``logit(p_hit)`` to its endpoint cell. A no-return beam adds
+        ``logit(p_miss)`` to every cell up to ``no_return_clear_m``. Within one scan a cell gets at
+        most one hit and at most one miss, and a hit cancels the miss. Rays are clipped to the grid.
+        """
+        x = np.asarray(pose, dtype=np.float64).reshape(-1)
+        r = np.ascontiguousarray(ranges, dtype=np.float64).reshape(-1)
+        a = np.ascontiguousarray(angles, dtype=np.float64).reshape(-1)
+        hit = np.ascontiguousarray(occupied, dtype=np.bool_).reshape(-1)
+        if x.shape != (3,):
+            raise DataFormatError(f"OccupancyGrid.update: pose must have shape (3,), got {np.shape(pose)}")
+        if not (r.shape == a.shape == hit.shape):
+            raise DataFormatError(
+                f"OccupancyGrid.update: ranges {r.shape}, angles {a.shape} and occupied {hit.shape} must have equal shapes"
+            )
+        if not np.isfinite(x).all():
+            raise DataFormatError("OccupancyGrid.update: the pose is not finite; skip the scan or fix the estimate")
+        self.scans += 1
+        self._slot += 1
+        if self._slot > _MAX_SLOT:
+            np.minimum(self._mark, 1, out=self._mark)
+            self._slot = 1
+        cfg = self.config
+        _integrate_scan(
+            self.log_odds,
+            self._mark,
+            self._slot,
+            (x[0] - self.origin[0]) / self.resolution,
+            (x[1] - self.origin[1]) / self.resolution,
+            x[2],
+            r / self.resolution,
+            a,
+            hit,
+            cfg.no_return_clear_m / self.resolution,
+            cfg.l_hit,
+            cfg.l_miss,
+            cfg.clamp_min,
+            cfg.clamp_max,
+        )
+
+    # ------------------------------------------------------------------ read-out
+    def probability(self) -> NDArray[np.float64]:
+        """Occupancy probability of every cell, ``p = 1 - 1 / (1 + exp(l))`` (Thrun et al. 2005, eq. 9.6)."""
+        return 1.0 - 1.0 / (1.0 + np.exp(self.log_odds))
+
+    def observed(self) -> NDArray[np.bool_]:
+        """Cells that at least one beam has hit or crossed."""
+        return self._mark > 0
+
+    def to_trinary(self) -> NDArray[np.int8]:
+        """``(height, width)`` int8: :data:`OCCUPIED` above ``occupied_thresh``, :data:`FREE` below
+        ``free_thresh``, :data:`UNKNOWN` otherwise (row 0 at the bottom)."""
+        out = np.full(self.shape, UNKNOWN, dtype=np.int8)
+        out[self.log_odds < logit(self.config.free_thresh)] = FREE
+        out[self.log_odds > logit(self.config.occupied_thresh)] = OCCUPIED
+        return out
+
+    def to_floorplan(self, name: str = "constructed") -> Floorplan:
+        """The trinary map as a :class:`Floorplan` in the grid's frame (possibly without walls)."""
+        return Floorplan(occupancy=self.to_trinary(), resolution=self.resolution, origin=self.origin, name=name)
+
+    def occupied_points(self) -> NDArray[np.float64]:
+        """``(N, 2)`` world coordinates of the centres of the occupied cells, metres."""
+        iy, ix = np.nonzero(self.log_odds > logit(self.config.occupied_thresh))
+        return self.cell_to_world(np.column_stack([ix, iy]))
+
+    def __repr__(self) -> str:
+        return (
+            f"OccupancyGrid({self.width} x {self.height} cells at {self.resolution:g} m, "
+            f"origin ({self.origin[0]:g}, {self.origin[1]:g}), {self.scans} scans)"
+        )
+
+
+# ---------------------------------------------------------------------- compiled kernel
+_MAX_SLOT = 127  # 2 * 127 + 1 = 255 is the largest uint8 mark
+
+
+@njit(cache=True, nogil=True)
+def _clip_segment(x0, y0, x1, y1, W, H):  # pragma: no cover - compiled
+    """Liang-Barsky clipping of the segment p0 -> p1 to [0, W] x [0, H]; returns (t0, t1), t0 > t1 if outside."""
+    t0 = 0.0
+    t1 = 1.0
+    dx = x1 - x0
+    dy = y1 - y0
+    for k in range(4):
+        if k == 0:
+            p, q = -dx, x0
+        elif k == 1:
+            p, q = dx, W - x0
+        elif k == 2:
+            p, q = -dy, y0
+        else:
+            p, q = dy, H - y0
+        if p == 0.0:
+            if q < 0.0:
+                return 1.0, 0.0
+        else:
+            t = q / p
+            if p < 0.0:
+                if t > t0:
+                    t0 = t
+            elif t < t1:
+                t1 = t
+    return t0, t1
+
+
+@njit(cache=True, nogil=True)
+def _integrate_scan(
+    L, mark, k, sx, sy, theta, ranges, angles, hit, clear, l_hit, l_miss, lmin, lmax
+):  # pragma: no cover - compiled
+    """Apply one scan to the log odds ``L`` in place.
+
+    Coordinates are continuous cell units (``sx, sy`` the sensor, ``ranges`` and ``clear`` in
+    cells). Pass 1 adds ``l_hit`` to the endpoint cell of every ``hit`` beam, pass 2 traverses
+    every ray with Bresenham's line (Bresenham 1965) and adds ``l_miss`` to each crossed cell not
+    hit or already missed in this scan (mark ``2k+1`` = hit, ``2k`` = missed in slot ``k``).
+    """
+    H, W = L.shape
+    B = ranges.shape[0]
+    hit_mark = 2 * k + 1
+    miss_mark = 2 * k
+    c = np.cos(theta)
+    s = np.sin(theta)
+    # pass 1: endpoint hits
+    for b in range(B):
+        rb = ranges[b]
+        if not hit[b] or not np.isfinite(rb) or rb <= 0.0:
+            continue
+        ca = np.cos(angles[b])
+        sa = np.sin(angles[b])
+        ex = sx + rb * (c * ca - s * sa)
+        ey = sy + rb * (s * ca + c * sa)
+        ix = int(np.floor(ex))
+        iy = int(np.floor(ey))
+        if ix < 0 or iy < 0 or ix >= W or iy >= H:
+            continue
+        if mark[iy, ix] != hit_mark:
+            mark[iy, ix] = hit_mark
+            v = L[iy, ix] + l_hit
+            L[iy, ix] = lmax if v > lmax else v
+    # pass 2: free space along each ray
+    for b in range(B):
+        rb = ranges[b]
+        include_end = False
+        if np.isfinite(rb):
+            if rb <= 0.0:
+                continue
+        else:
+            if clear <= 0.0:
+                continue
+            rb = clear
+            include_end = True
+        ca = np.cos(angles[b])
+        sa = np.sin(angles[b])
+        ex = sx + rb * (c * ca - s * sa)
+        ey = sy + rb * (s * ca + c * sa)
+        t0, t1 = _clip_segment(sx, sy, ex, ey, W, H)
+        if t0 > t1:
+            continue
+        if t1 < 1.0:
+            include_end = True  # the endpoint lies outside: every cell up to the border is crossed
+        dx = ex - sx
+        dy = ey - sy
+        ix = min(max(int(np.floor(sx + t0 * dx)), 0), W - 1)
+        iy = min(max(int(np.floor(sy + t0 * dy)), 0), H - 1)
+        jx = min(max(int(np.floor(sx + t1 * dx)), 0), W - 1)
+        jy = min(max(int(np.floor(sy + t1 * dy)), 0), H - 1)
+        # Bresenham's line between the centres of the first and the last cell (8-connected),
+        # written as a digital differential analyser along the major axis (no data-dependent branches)
+        ax = abs(jx - ix)
+        ay = abs(jy - iy)
+        n = max(ax, ay)
+        if n == 0:
+            if include_end and mark[iy, ix] < miss_mark:
+                mark[iy, ix] = miss_mark
+                v = L[iy, ix] + l_miss
+                L[iy, ix] = lmin if v < lmin else v
+            continue
+        gx = (jx - ix) / n  # cell step per iteration: +-1 on the major axis, |g| <= 1 on the other
+        gy = (jy - iy) / n
+        fx = ix + 0.5
+        fy = iy + 0.5
+        if not include_end:
+            n -= 1  # stop before the endpoint cell
+        for m in range(n + 1):
+            cx = int(fx + m * gx)
+            cy = int(fy + m * gy)
+            if mark[cy, cx] < miss_mark:
+                mark[cy, cx] = miss_mark
+                v = L[cy, cx] + l_miss
+                L[cy, cx] = lmin if v < lmin else v
