@@ -1,0 +1,290 @@
+"""The rerun recording: written with RerunRecorder, read back with rerun's own RrdReader."""
+
+from __future__ import annotations
+
+import inspect
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+from rerun.chunk import RrdReader
+
+from mapping.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
+from mapping.recording import (
+    ENTITY_CLOUD,
+    ENTITY_COMPARISON,
+    ENTITY_COUNTS,
+    ENTITY_COVARIANCE,
+    ENTITY_MAP,
+    ENTITY_MOVERS,
+    ENTITY_OCCUPANCY,
+    ENTITY_OTHER,
+    ENTITY_PLAN,
+    ENTITY_POSE_EST,
+    ENTITY_POSE_TRUE,
+    ENTITY_SCAN,
+    ENTITY_TRAJ_EST,
+    ENTITY_TRAJ_ODOM,
+    ENTITY_TRAJ_TRUE,
+    SCALAR_HEADING_ERROR,
+    SCALAR_MS_PER_SCAN,
+    SCALAR_POSITION_ERROR,
+    TIMELINE_SCAN,
+    TIMELINE_TIME,
+    NullRecorder,
+    RerunRecorder,
+    covariance_ellipse,
+    grid_image,
+    probability_image,
+)
+from tests.conftest import box_world
+
+N_SCANS = 20
+N_BEAMS = 36
+OCC_EVERY = 5
+
+
+def _scan(k: int, rng: np.random.Generator) -> dict:
+    """Made-up inputs of one scan: a robot on a circle in the box world, random beams."""
+    th = 0.2 * k
+    pose = np.array([2.0 + 0.8 * np.cos(th), 1.5 + 0.8 * np.sin(th), th + np.pi / 2])
+    angles = np.linspace(-np.pi, np.pi, N_BEAMS, endpoint=False)
+    ranges = rng.uniform(0.3, 1.5, N_BEAMS)
+    labels = rng.integers(STATIC, UNCONFIRMED + 1, N_BEAMS)
+    no_return = rng.random(N_BEAMS) < 0.2
+    ranges[no_return] = np.nan
+    labels[no_return] = NO_RETURN
+    points = pose[:2] + ranges[:, None] * np.stack([np.cos(angles + pose[2]), np.sin(angles + pose[2])], axis=1)
+    return {
+        "step": k,
+        "time": 0.1 * k,
+        "points_world": points,
+        "gate_labels": labels,
+        "pose_est": pose + 0.01,
+        "cov_est": np.diag([0.01, 0.02, 0.001]),
+        "pose_true": pose,
+        "pose_odom": pose - 0.02,
+        "mover_positions": rng.uniform(0.5, 3.5, (k % 3, 2)),
+        "scalars": {SCALAR_POSITION_ERROR: 0.01 * k, SCALAR_HEADING_ERROR: 0.001, SCALAR_MS_PER_SCAN: 2.0, "misc": 1.0},
+    }
+
+
+def _write(path: Path, batch_scans: int = 7) -> tuple[list[dict], list[int]]:
+    """A synthetic recording; returns the scans logged and the steps whose occupancy was computed."""
+    rng = np.random.default_rng(7)
+    plan = box_world()
+    scans = [_scan(k, rng) for k in range(N_SCANS)]
+    computed: list[int] = []
+    with RerunRecorder(path, recording_name="test", occupancy_every=OCC_EVERY, batch_scans=batch_scans) as rec:
+        rec.log_plan(plan)
+        prob = np.full(plan.occupancy.shape, np.nan)
+        for s in scans:
+            rec.log_scan(**s)
+            prob[: s["step"] + 1, :] = 0.2
+
+            def grid(k: int = s["step"]) -> np.ndarray:
+                computed.append(k)
+                return prob
+
+            rec.log_occupancy(s["step"], s["time"], grid, plan.resolution, plan.origin)
+        static = rng.uniform(0.0, 4.0, (50, 2))
+        comparison = rng.integers(0, 256, (plan.height, plan.width, 3), dtype=np.uint8)
+        rec.log_final(plan.to_image(), plan.resolution, plan.origin, static, comparison)
+    return scans, computed
+
+
+def _read(path: Path) -> dict[str, pa.Table]:
+    """Every entity's rows, as one arrow table per entity path (without the leading slash)."""
+    tables: dict[str, list[pa.Table]] = {}
+    for chunk in RrdReader(path).stream().to_chunks():
+        tables.setdefault(chunk.entity_path.lstrip("/"), []).append(pa.Table.from_batches([chunk.to_record_batch()]))
+    return {p: pa.concat_tables(t, promote_options="permissive") for p, t in tables.items()}
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[dict], list[int], dict[str, pa.Table]]:
+    path = tmp_path_factory.mktemp("rec") / "recording.rrd"
+    scans, computed = _write(path)
+    return path, scans, computed, _read(path)
+
+
+def _steps(table: pa.Table) -> list[int]:
+    """The sorted ``scan`` values of an entity's temporal rows (static rows have none)."""
+    return sorted(s for s in table.column(TIMELINE_SCAN).to_pylist() if s is not None)
+
+
+def test_entities_exist_and_scan_timeline_has_one_step_per_scan(recording) -> None:
+    path, _, _, tables = recording
+    expected = {
+        ENTITY_PLAN,
+        ENTITY_SCAN,
+        ENTITY_MOVERS,
+        ENTITY_POSE_EST,
+        ENTITY_POSE_TRUE,
+        ENTITY_COVARIANCE,
+        ENTITY_TRAJ_TRUE,
+        ENTITY_TRAJ_ODOM,
+        ENTITY_TRAJ_EST,
+        ENTITY_OCCUPANCY,
+        ENTITY_MAP,
+        ENTITY_CLOUD,
+        ENTITY_COMPARISON,
+        "plots/errors/position_m",
+        "plots/errors/heading_rad",
+        "plots/timing/ms_per_scan",
+        f"{ENTITY_OTHER}/misc",
+        f"{ENTITY_COUNTS}/static",
+        f"{ENTITY_COUNTS}/no_return",
+    }
+    assert expected <= set(tables)
+    for entity in (ENTITY_SCAN, ENTITY_POSE_EST, ENTITY_COVARIANCE, "plots/errors/position_m"):
+        steps = _steps(tables[entity])
+        assert steps == list(range(N_SCANS)), entity
+    # Trajectories are appended one segment per scan after the first.
+    for entity in (ENTITY_TRAJ_TRUE, ENTITY_TRAJ_ODOM, ENTITY_TRAJ_EST):
+        assert _steps(tables[entity]) == list(range(1, N_SCANS))
+    # The time timeline is in seconds (stored as nanoseconds).
+    t = tables[ENTITY_SCAN].column(TIMELINE_TIME).cast(pa.int64()).to_pylist()
+    assert sorted(x for x in t if x is not None) == [round(0.1 * k * 1e9) for k in range(N_SCANS)]
+    reader = RrdReader(path)
+    assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1
+
+
+def test_scan_points_and_counts_match_the_inputs(recording) -> None:
+    _, scans, _, tables = recording
+    table = tables[ENTITY_SCAN]
+    rows = {s: i for i, s in enumerate(table.column(TIMELINE_SCAN).to_pylist()) if s is not None}
+    for s in scans:
+        i = rows[s["step"]]
+        positions = np.asarray(table.column("Points3D:positions")[i].as_py(), dtype=np.float64)
+        class_ids = np.asarray(table.column("Points3D:class_ids")[i].as_py())
+        keep = s["gate_labels"] != NO_RETURN
+        np.testing.assert_allclose(positions[:, :2], s["points_world"][keep], atol=1e-5)
+        assert np.all(positions[:, 2] == 0.0)
+        np.testing.assert_array_equal(class_ids, s["gate_labels"][keep])
+    moving = tables[f"{ENTITY_COUNTS}/moving"]
+    values = dict(
+        zip(moving.column(TIMELINE_SCAN).to_pylist(), moving.column("Scalars:scalars").to_pylist(), strict=True)
+    )
+    for s in scans:
+        assert values[s["step"]] == [float(np.sum(s["gate_labels"] == MOVING))]
+
+
+def test_plan_is_flipped_and_placed_in_metres(recording) -> None:
+    _, _, _, tables = recording
+    plan = box_world()
+    table = tables[ENTITY_PLAN]
+    data = np.frombuffer(bytes(table.column("GridMap:data")[0].as_py()[0]), dtype=np.uint8)
+    image = data.reshape(plan.height, plan.width)
+    # Row 0 of the logged image is the top of the map (the plan's last row).
+    np.testing.assert_array_equal(image, plan.to_image())
+    assert table.column("GridMap:cell_size")[0].as_py() == [pytest.approx(plan.resolution)]
+    tx, ty, tz = table.column("GridMap:translation")[0].as_py()[0]
+    assert (tx, ty) == pytest.approx(plan.origin[:2]) and tz < 0.0
+
+
+def test_occupancy_is_logged_every_n_scans_and_computed_only_then(recording) -> None:
+    _, _, computed, tables = recording
+    kept = list(range(0, N_SCANS, OCC_EVERY))
+    assert computed == kept
+    table = tables[ENTITY_OCCUPANCY]
+    assert _steps(table) == kept
+    plan = box_world()
+    last = table.column(TIMELINE_SCAN).to_pylist().index(kept[-1])
+    image = np.frombuffer(bytes(table.column("GridMap:data")[last].as_py()[0]), dtype=np.uint8)
+    image = image.reshape(plan.height, plan.width)
+    # probability 0.2 on the bottom kept[-1] + 1 rows (at the bottom of the picture), unknown above
+    assert np.all(image[-(kept[-1] + 1) :] == round(255 * 0.8))
+    assert np.all(image[: -(kept[-1] + 1)] == 205)
+
+
+def test_rrd_verify_accepts_the_file(recording) -> None:
+    path = recording[0]
+    done = subprocess.run(
+        [sys.executable, "-m", "rerun", "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+
+
+def test_close_renames_and_leaves_no_temporary_file(tmp_path: Path) -> None:
+    path = tmp_path / "recording.rrd"
+    rec = RerunRecorder(path)
+    assert not path.exists()
+    assert len(list(tmp_path.iterdir())) == 1  # the temporary file
+    rec.log_plan(box_world())
+    rec.close()
+    rec.close()  # idempotent
+    assert [p.name for p in tmp_path.iterdir()] == ["recording.rrd"]
+    assert path.stat().st_size > 0
+
+
+def test_exception_in_with_body_leaves_nothing_under_the_final_name(tmp_path: Path) -> None:
+    path = tmp_path / "recording.rrd"
+    rng = np.random.default_rng(3)
+    with pytest.raises(RuntimeError, match="boom"), RerunRecorder(path) as rec:
+        rec.log_plan(box_world())
+        for k in range(3):
+            rec.log_scan(**_scan(k, rng))
+        raise RuntimeError("boom")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_exception_keeps_an_older_file_untouched(tmp_path: Path) -> None:
+    path = tmp_path / "recording.rrd"
+    path.write_bytes(b"old")
+    with pytest.raises(OSError), RerunRecorder(path):
+        raise OSError("disk on fire")
+    assert path.read_bytes() == b"old"
+    assert [p.name for p in tmp_path.iterdir()] == ["recording.rrd"]
+
+
+def test_null_recorder_has_the_same_methods_and_accepts_the_calls() -> None:
+    public = [n for n, _ in inspect.getmembers(RerunRecorder, inspect.isfunction) if not n.startswith("_")]
+    for name in [*public, "__enter__", "__exit__"]:
+        if name == "flush":
+            continue  # RerunRecorder's own batching detail
+        r_params = list(inspect.signature(getattr(RerunRecorder, name)).parameters)
+        n_params = list(inspect.signature(getattr(NullRecorder, name)).parameters)
+        assert r_params == n_params, name
+    rng = np.random.default_rng(5)
+    plan = box_world()
+    with NullRecorder() as rec:
+        rec.log_plan(plan)
+        for k in range(3):
+            rec.log_scan(**_scan(k, rng))
+            assert rec.wants_occupancy(k) is False
+            rec.log_occupancy(k, 0.1 * k, lambda: pytest.fail("NullRecorder computed the grid"), 0.05, (0, 0))
+        rec.log_final(plan.to_image(), plan.resolution, plan.origin, np.zeros((0, 2)), None)
+    rec.close()
+
+
+def test_covariance_ellipse_lies_on_the_two_sigma_contour() -> None:
+    R = np.array([[np.cos(0.6), -np.sin(0.6)], [np.sin(0.6), np.cos(0.6)]])
+    P = R @ np.diag([0.09, 0.01]) @ R.T
+    mean = np.array([1.0, -2.0])
+    ring = covariance_ellipse(mean, P, n_sigma=2.0, n_points=40)
+    d = ring - mean
+    mahalanobis2 = np.einsum("ni,ij,nj->n", d, np.linalg.inv(P), d)
+    np.testing.assert_allclose(mahalanobis2, 4.0, rtol=1e-9)
+    np.testing.assert_allclose(ring[0], ring[-1], atol=1e-12)
+    # the semi-major axis is 2 * 0.3 m along the rotated x axis
+    assert np.max(np.linalg.norm(d, axis=1)) == pytest.approx(0.6, rel=1e-2)
+
+
+def test_probability_image_flips_rows_and_maps_values() -> None:
+    p = np.array([[1.0, 0.0, np.nan], [0.5, 0.25, 0.0]])  # row 0 = bottom
+    img = probability_image(p)
+    np.testing.assert_array_equal(img, [[128, 191, 255], [0, 255, 205]])
+
+
+def test_grid_image_keeps_one_cell_walls() -> None:
+    img = np.full((9, 10), 254, dtype=np.uint8)
+    img[4, :] = 0  # a one-cell wall
+    small = grid_image(img, 4)
+    assert small.shape == (3, 3)
+    # padding goes to the top of the picture, so the wall at row 4 (+3 pad) lands in block row 1
+    assert np.all(small[1] == 0)
+    assert small[0, 0] == 205 and small[2, 0] == 254
