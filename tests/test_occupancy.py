@@ -1,0 +1,191 @@
+"""The log-odds occupancy grid: inverse sensor model, ray tracing, clamping, exports."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from floorplans.errors import ConfigError, DataFormatError
+from floorplans.floorplan import FREE, OCCUPIED, UNKNOWN
+from mapping.occupancy import OccupancyConfig, OccupancyGrid, logit
+from tests.conftest import box_world
+
+RES = 0.05
+ROW = 50  # the sensor sits at the centre of cell (20, 50)
+SENSOR = np.array([20.5 * RES, ROW * RES + 0.5 * RES, 0.0])
+
+
+def make_grid(**config) -> OccupancyGrid:
+    return OccupancyGrid((100, 100), RES, (0.0, 0.0, 0.0), OccupancyConfig(**config))
+
+
+def one_beam(grid: OccupancyGrid, r: float, occupied: bool = True, angle: float = 0.0, pose=SENSOR) -> None:
+    grid.update(pose, np.array([r]), np.array([angle]), np.array([occupied]))
+
+
+def test_hit_cell_occupied_ray_free_and_cells_behind_unknown():
+    grid = make_grid()
+    cfg = grid.config
+    one_beam(grid, 1.0)  # endpoint x = 2.025 m -> cell 40
+    row = grid.log_odds[ROW]
+    assert row[40] == pytest.approx(logit(0.7))
+    np.testing.assert_allclose(row[20:40], logit(0.4))
+    assert not row[41:].any() and not row[:20].any()
+    # nothing off the beam's row is touched
+    assert np.count_nonzero(grid.log_odds) == 21
+    trinary = grid.to_trinary()
+    assert trinary[ROW, 40] == OCCUPIED
+    assert (trinary[ROW, 41:] == UNKNOWN).all()
+    # one miss (p = 0.4) is not yet free at free_thresh 0.25; three are (p = 0.229)
+    assert (trinary[ROW, 20:40] == UNKNOWN).all()
+    one_beam(grid, 1.0)
+    one_beam(grid, 1.0)
+    trinary = grid.to_trinary()
+    assert (trinary[ROW, 20:40] == FREE).all()
+    assert (trinary[ROW, 41:] == UNKNOWN).all()
+    assert grid.probability()[ROW, 40] == pytest.approx(1.0 - 1.0 / (1.0 + math.exp(min(3 * cfg.l_hit, 3.5))))
+    obs = grid.observed()
+    assert obs[ROW, 20:41].all() and not obs[ROW, 41:].any() and obs.sum() == 21
+
+
+def test_moving_endpoint_clears_free_space_but_is_not_marked():
+    grid = make_grid()
+    one_beam(grid, 1.0, occupied=False)
+    row = grid.log_odds[ROW]
+    assert row[40] == 0.0
+    np.testing.assert_allclose(row[20:40], logit(0.4))
+    assert np.count_nonzero(grid.log_odds) == 20
+    assert len(grid.occupied_points()) == 0
+
+
+def test_no_return_clears_up_to_configured_distance():
+    grid = make_grid(no_return_clear_m=0.5)
+    one_beam(grid, math.nan)  # cleared to x = 1.525 m -> cell 30, inclusive
+    row = grid.log_odds[ROW]
+    np.testing.assert_allclose(row[20:31], logit(0.4))
+    assert not row[31:].any()
+    assert np.count_nonzero(grid.log_odds) == 11
+    grid_inf = make_grid(no_return_clear_m=0.5)
+    one_beam(grid_inf, math.inf)
+    np.testing.assert_array_equal(grid_inf.log_odds, grid.log_odds)
+    off = make_grid(no_return_clear_m=0.0)
+    one_beam(off, math.nan)
+    assert not off.log_odds.any() and not off.observed().any()
+
+
+def test_clamping_holds():
+    grid = make_grid(clamp_min=-1.5, clamp_max=2.0)
+    for _ in range(40):
+        one_beam(grid, 1.0)
+    row = grid.log_odds[ROW]
+    assert row[40] == 2.0
+    np.testing.assert_array_equal(row[20:40], -1.5)
+    assert grid.log_odds.min() == -1.5 and grid.log_odds.max() == 2.0
+
+
+def test_once_per_scan_and_hit_beats_miss_across_slot_cycles():
+    # clamp far away so sums are visible; 300 scans run through the 127-scan mark cycle twice
+    grid = make_grid(clamp_min=-1000.0, clamp_max=1000.0)
+    ranges = np.array([1.0, 1.5, 1.5])  # beam 2 and 3 cross the hit cell of beam 1 and repeat each other
+    angles = np.zeros(3)
+    occupied = np.array([True, True, True])
+    n = 300
+    for _ in range(n):
+        grid.update(SENSOR, ranges, angles, occupied)
+    row = grid.log_odds[ROW]
+    np.testing.assert_allclose(row[20:40], n * logit(0.4), rtol=1e-9)
+    assert row[40] == pytest.approx(n * logit(0.7))  # hit only, never missed
+    np.testing.assert_allclose(row[41:50], n * logit(0.4), rtol=1e-9)
+    assert row[50] == pytest.approx(n * logit(0.7))  # hit once per scan although two beams end there
+
+
+def test_rays_leaving_the_grid_are_clipped():
+    grid = make_grid()
+    one_beam(grid, 50.0)  # far beyond the east edge: free to the border, no hit
+    row = grid.log_odds[ROW]
+    np.testing.assert_allclose(row[20:], logit(0.4))
+    assert grid.log_odds.max() == 0.0
+    # sensor outside the grid, west of it: the ray enters at column 0 and hits at x = 1.0 m
+    outside = make_grid()
+    one_beam(outside, 2.0, pose=np.array([-1.0, SENSOR[1], 0.0]))
+    row = outside.log_odds[ROW]
+    np.testing.assert_allclose(row[:20], logit(0.4))
+    assert row[20] == pytest.approx(logit(0.7))
+    assert np.count_nonzero(outside.log_odds) == 21
+    # a ray that never meets the grid changes nothing
+    away = make_grid()
+    one_beam(away, 3.0, angle=math.pi, pose=np.array([-1.0, SENSOR[1], 0.0]))
+    assert not away.log_odds.any()
+
+
+def test_free_cells_never_pass_the_hit(rng):
+    grid_size = 100
+    for _ in range(60):
+        grid = make_grid()
+        pose = np.array([*rng.uniform(1.0, 4.0, 2), rng.uniform(-math.pi, math.pi)])
+        r = float(rng.uniform(0.2, 3.0))
+        a = float(rng.uniform(-math.pi, math.pi))
+        one_beam(grid, r, angle=a, pose=pose)
+        end = pose[:2] + r * np.array([math.cos(pose[2] + a), math.sin(pose[2] + a)])
+        eix, eiy = np.floor(end / RES).astype(int)
+        iy, ix = np.nonzero(grid.log_odds < 0)
+        centres = (np.column_stack([ix, iy]) + 0.5) * RES
+        # every free cell lies between sensor and endpoint (within a cell diagonal of the segment)
+        along = (centres - pose[:2]) @ (end - pose[:2]) / r
+        assert along.max() <= r + RES * math.sqrt(0.5) + 1e-12
+        if 0 <= eix < grid_size and 0 <= eiy < grid_size:
+            # Bresenham: one free cell per step along the major axis, the endpoint excluded
+            assert len(ix) == max(abs(eix - int(pose[0] / RES)), abs(eiy - int(pose[1] / RES)))
+            assert grid.log_odds[eiy, eix] == pytest.approx(logit(0.7))
+            assert (grid.log_odds > 0).sum() == 1
+
+
+def test_trinary_floorplan_and_points():
+    plan = box_world(origin=(-1.0, 2.0, 0.0))
+    grid = OccupancyGrid.like(plan)
+    assert grid.shape == plan.occupancy.shape and grid.resolution == plan.resolution
+    assert grid.origin == plan.origin
+    empty = grid.to_floorplan("empty")
+    assert (empty.occupancy == UNKNOWN).all() and empty.origin == plan.origin
+    pose = np.array([1.0, 3.5, 0.0])  # world; cell (40, 30)
+    for _ in range(3):
+        grid.update(pose, np.array([0.5, 0.5]), np.array([0.0, math.pi / 2]), np.array([True, False]))
+    pts = grid.occupied_points()
+    np.testing.assert_allclose(pts, [[1.525, 3.525]])
+    fp = grid.to_floorplan("built")
+    assert fp.name == "built" and fp.occupancy.dtype == np.int8
+    assert fp.value_at(np.array([[1.525, 3.525]]))[0] == OCCUPIED
+    assert fp.value_at(np.array([[1.3, 3.525]]))[0] == FREE
+    assert fp.value_at(np.array([[1.025, 3.8]]))[0] == FREE  # in front of the moving point
+    assert fp.value_at(np.array([[1.025, 4.025]]))[0] == UNKNOWN  # the moving point's own cell
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"p_hit": 0.5},
+        {"p_miss": 0.6},
+        {"clamp_min": 0.0},
+        {"clamp_max": math.inf},
+        {"occupied_thresh": 0.4},
+        {"free_thresh": 0.5},
+        {"no_return_clear_m": -1.0},
+    ],
+)
+def test_config_rejects_impossible_values(bad):
+    with pytest.raises(ConfigError, match=next(iter(bad))):
+        OccupancyConfig(**bad)
+
+
+def test_bad_inputs_raise_project_errors():
+    with pytest.raises(ConfigError):
+        OccupancyGrid((0, 10), RES)
+    with pytest.raises(ConfigError):
+        OccupancyGrid((10, 10), RES, (0.0, 0.0, 0.3))
+    grid = make_grid()
+    with pytest.raises(DataFormatError):
+        grid.update(SENSOR, np.ones(3), np.zeros(2), np.ones(3, bool))
+    with pytest.raises(DataFormatError):
+        grid.update(np.array([math.nan, 0.0, 0.0]), np.ones(1), np.zeros(1), np.ones(1, bool))
