@@ -58,6 +58,7 @@ the same question for callers that prefer to ask.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time as _time
@@ -171,6 +172,7 @@ Z_MAP = -0.01
 
 GREY_UNKNOWN = 205  # map_server's trinary grey for unknown cells
 ARROW_LENGTH_M = 0.4
+VIEWER_FLUSH_TIMEOUT_S = 10.0  # how long close() waits for a spawned viewer before giving up on it
 ELLIPSE_POINTS = 49
 
 
@@ -205,9 +207,16 @@ def covariance_ellipse(
     S = 0.5 * (S + S.T)
     lam, V = np.linalg.eigh(S)  # eigenvalues (ascending) and eigenvectors of the covariance
     A = V * np.sqrt(np.clip(lam, 0.0, None))  # A A^T = P
+    return mu + n_sigma * (A @ _unit_circle(n_points)).T
+
+
+@functools.lru_cache(maxsize=8)
+def _unit_circle(n_points: int) -> NDArray[np.float64]:
+    """``(2, n_points)`` closed unit circle (read-only, shared)."""
     t = np.linspace(0.0, 2.0 * np.pi, n_points)
-    circle = np.stack([np.cos(t), np.sin(t)])  # (2, n_points) unit circle
-    return mu + n_sigma * (A @ circle).T
+    circle = np.stack([np.cos(t), np.sin(t)])
+    circle.flags.writeable = False
+    return circle
 
 
 def probability_image(probability: ArrayLike) -> NDArray[np.uint8]:
@@ -481,6 +490,7 @@ class RerunRecorder:
         if occupancy_max_cells < 1:
             raise ConfigError(f"occupancy_max_cells = {occupancy_max_cells}: must be at least 1")
         self.path = Path(path)
+        self._spawn = bool(spawn)
         self.occupancy_every = int(occupancy_every)
         self.occupancy_max_cells = int(occupancy_max_cells)
         self._atomic = atomic_path(self.path)
@@ -490,7 +500,7 @@ class RerunRecorder:
         self.batch_scans = int(batch_scans)
         self._buffers: dict[str, _Series] = {}
         self._pending = 0
-        self._last_xy: dict[str, NDArray[np.float32]] = {}
+        self._last_xy: dict[str, tuple[float, float]] = {}  # last pose of each trajectory
         self._scalar_paths: dict[str, str] = {}
         self._last_step = 0
         self._last_time = 0.0
@@ -532,7 +542,13 @@ class RerunRecorder:
         self._open = False
         try:
             self.flush()
-            self.rec.flush()
+            try:
+                self.rec.flush(timeout_sec=VIEWER_FLUSH_TIMEOUT_S if self._spawn else 1e38)
+            except RuntimeError as exc:
+                if not self._spawn:
+                    raise
+                # The viewer went away or never came up; the file sink has its own copy of the data.
+                logger.warning("rerun viewer unreachable (%s); the file %s is still written", exc, self.path)
             self.rec.disconnect()
         except BaseException:
             self._atomic.__exit__(_DiscardError, _DiscardError(), None)
@@ -557,6 +573,7 @@ class RerunRecorder:
     def _log_static_styles(self) -> None:
         rec = self.rec
         rec.log(ENTITY_WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log(ENTITY_CLOUD.split("/")[0], rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         rec.log(
             ENTITY_WORLD,
             rr.AnnotationContext(
@@ -614,11 +631,12 @@ class RerunRecorder:
         return series
 
     def _segment(self, path: str, step: int, time: float, pose: NDArray[np.float64]) -> None:
-        xy = np.array([pose[0], pose[1], 0.0], dtype=np.float32)
+        x, y = float(pose[0]), float(pose[1])
         prev = self._last_xy.get(path)
-        self._last_xy[path] = xy
-        if prev is not None and np.isfinite(prev).all() and np.isfinite(xy).all():
-            self._series(path, _strip_columns).add(step, time, np.stack([prev, xy]))
+        self._last_xy[path] = (x, y)
+        if prev is not None and math.isfinite(prev[0] + prev[1] + x + y):
+            segment = np.array([[prev[0], prev[1], 0.0], [x, y, 0.0]], dtype=np.float32)
+            self._series(path, _strip_columns).add(step, time, segment)
 
     def flush(self) -> None:
         """Send the buffered scans to the sinks (done every ``batch_scans`` scans and on close)."""
