@@ -12,6 +12,7 @@ import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
 
+from floorplans.errors import ConfigError, OutputError
 from mapping.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
 from mapping.recording import (
     ENTITY_CLOUD,
@@ -288,3 +289,15 @@ def test_grid_image_keeps_one_cell_walls() -> None:
     # padding goes to the top of the picture, so the wall at row 4 (+3 pad) lands in block row 1
     assert np.all(small[1] == 0)
     assert small[0, 0] == 205 and small[2, 0] == 254
+
+
+def test_bad_parameters_raise_project_errors_and_leave_no_file(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="occupancy_every"):
+        RerunRecorder(tmp_path / "r.rrd", occupancy_every=0)
+    with pytest.raises(OutputError):
+        RerunRecorder(tmp_path / "missing" / "r.rrd")
+    assert list(tmp_path.iterdir()) == []
+    with RerunRecorder(tmp_path / "r.rrd") as rec, pytest.raises(ConfigError, match="gate_labels"):
+        s = _scan(0, np.random.default_rng(0))
+        s["gate_labels"] = s["gate_labels"][:-1]
+        rec.log_scan(**s)
