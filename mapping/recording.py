@@ -9,7 +9,8 @@ no ``if record:`` branches (KISS-ICP does the same with its visualizer and stub)
         for k in range(n_scans):
             ...
             recorder.log_scan(k, t, points, labels, x[:3], P[:3, :3], pose_true, pose_odom, movers, scalars)
-            recorder.log_occupancy(k, t, grid.probability, grid.resolution, grid.origin)
+            recorder.log_occupancy(k, t, lambda: np.where(grid.observed(), grid.probability(), np.nan),
+                                   grid.resolution, grid.origin)
         recorder.log_final(map_image, resolution, origin, static_points, comparison)
 
 :class:`RerunRecorder` writes a ``.rrd`` file without a viewer (``spawn=True`` also opens one). The
@@ -19,8 +20,8 @@ name (:func:`floorplans.fileio.atomic_path`).
 
 How the map is drawn
 --------------------
-rerun 0.41's 2D view has its y axis pointing *down* (screen convention) and cannot be flipped, so
-a floor plan drawn there would be upside down relative to the world. The "map" view is therefore a
+rerun 0.41's 2D view has its y axis pointing *down* (screen convention) and this SDK version has
+no archetype to flip it, so a floor plan drawn there would be mirrored relative to the world. The "map" view is therefore a
 3D view of the plane z = 0, looked at from above with +y up on the screen, and every world-frame
 primitive is logged as its 3D counterpart at z = 0 (``Points3D``, ``LineStrips3D``, ``Arrows3D``):
 metres in, metres shown, x to the right and y up.
@@ -28,7 +29,8 @@ metres in, metres shown, x to the right and y up.
 The plan, the live occupancy grid and the final map are ``rr.GridMap`` layers: raw 8-bit grey
 images with ``cell_size`` = resolution and ``translation`` = the world position of the map's
 bottom-left corner. ``GridMap`` draws the image's row 0 at the *top* edge (like a picture seen from
-above), while :class:`floorplans.Floorplan` stores row 0 at the bottom, so the rows are flipped
+above; the viewer's ``grid_map.rs`` puts texture row 0 at ``(0, height * cell_size)`` of the grid
+frame and runs the rows towards -y), while :class:`floorplans.Floorplan` stores row 0 at the bottom, so the rows are flipped
 before logging. The layers sit a few millimetres below z = 0 (plan lowest) so that they do not
 z-fight with each other or with the points.
 
@@ -47,6 +49,12 @@ each have a time-series panel (``errors``, ``counts``, ``timing``), anything els
 ``plots/other``. The per-label point counts are computed by the recorder from the gate labels.
 The standard names are :data:`SCALAR_POSITION_ERROR`, :data:`SCALAR_HEADING_ERROR` and
 :data:`SCALAR_MS_PER_SCAN`.
+
+Batching
+--------
+A single ``rr.log`` call costs 0.1-0.4 ms on the 2-core test machine, and a scan needs about 15
+entities, so :meth:`RerunRecorder.log_scan` only buffers numpy arrays; every ``batch_scans`` scans
+(and on close) each entity's rows go out in one ``send_columns`` call, on both timelines.
 
 Occupancy cadence
 -----------------
