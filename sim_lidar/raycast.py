@@ -57,8 +57,8 @@ _OCCUPIED_MARK = np.float32(-1.0)
 _SKIP_MIN = 2.0  # cells; shorter jumps cost more than the cell steps they save
 _SKIP_MARGIN = 0.01  # cells; keeps a landing point strictly clear of occupied cells
 _NO_OBSTACLE_SKIP = 1.0e6  # cells; jump length in a plan without any occupied cell
-# Raycaster.cast uses threads from this many beams on: starting them costs more than a short scan.
-PARALLEL_BEAMS: int = 4096
+# cast_batch uses threads from this many rays on; for fewer, starting them costs more than it saves.
+_PARALLEL_MIN_RAYS = 50_000
 
 
 @dataclass
@@ -195,103 +195,105 @@ def _trace(skip, gx, gy, dx, dy, tmax):  # pragma: no cover - compiled
 
 
 @njit(cache=True, fastmath=False)
-def _hit_movers(x, y, dx, dy, discs, disc_ids, boxes, box_ids):  # pragma: no cover - compiled
-    """Nearest mover hit ``(t metres, mover id)`` on the ray ``(x, y) + t (dx, dy)``; ``(inf, -1)`` if none."""
-    best = np.inf
-    best_id = -1
+def _hit_movers(
+    x, y, cos_a, sin_a, max_range, discs, disc_ids, boxes, box_ids, ranges, labels
+):  # pragma: no cover - compiled
+    """Overwrite each beam's range and label where a mover surface is nearer than what it holds.
+
+    Beams start at ``(x, y)`` with unit directions ``(cos_a, sin_a)``. Discs: the smaller root
+    of ``|o + t d - c|^2 = r^2``. Boxes: slab intersection in the box frame (Kay & Kajiya 1986).
+    An origin inside a shape gives 0.
+    """
+    n_beams = cos_a.shape[0]
     for k in range(discs.shape[0]):
         fx = x - discs[k, 0]
         fy = y - discs[k, 1]
-        r = discs[k, 2]
-        b = fx * dx + fy * dy
-        c = fx * fx + fy * fy - r * r
-        if c <= 0.0:
-            t = 0.0  # origin inside the disc
-        else:
-            disc = b * b - c
-            if b >= 0.0 or disc < 0.0:
-                continue  # disc behind the origin, or missed
-            t = -b - math.sqrt(disc)
-        if t < best:
-            best = t
-            best_id = disc_ids[k]
+        c = fx * fx + fy * fy - discs[k, 2] * discs[k, 2]
+        label = disc_ids[k] + 1
+        for b in range(n_beams):
+            if c <= 0.0:
+                t = 0.0  # origin inside the disc
+            else:
+                half_b = fx * cos_a[b] + fy * sin_a[b]
+                disc = half_b * half_b - c
+                if half_b >= 0.0 or disc < 0.0:
+                    continue  # disc behind the origin, or missed
+                t = -half_b - math.sqrt(disc)
+            if t <= max_range and (labels[b] == NO_RETURN or t < ranges[b]):
+                ranges[b] = t
+                labels[b] = label
     for j in range(boxes.shape[0]):
         cs = math.cos(boxes[j, 4])
         sn = math.sin(boxes[j, 4])
-        # Origin and direction in the box frame.
+        # Origin in the box frame.
         px = cs * (x - boxes[j, 0]) + sn * (y - boxes[j, 1])
         py = -sn * (x - boxes[j, 0]) + cs * (y - boxes[j, 1])
-        qx = cs * dx + sn * dy
-        qy = -sn * dx + cs * dy
         hx = boxes[j, 2]
         hy = boxes[j, 3]
-        t_in = 0.0
-        t_out = np.inf
-        if qx != 0.0:
-            t1 = (-hx - px) / qx
-            t2 = (hx - px) / qx
-            t_in = max(t_in, min(t1, t2))
-            t_out = min(t_out, max(t1, t2))
-        elif abs(px) > hx:
-            continue
-        if qy != 0.0:
-            t1 = (-hy - py) / qy
-            t2 = (hy - py) / qy
-            t_in = max(t_in, min(t1, t2))
-            t_out = min(t_out, max(t1, t2))
-        elif abs(py) > hy:
-            continue
-        if t_in <= t_out and t_in < best:
-            best = t_in
-            best_id = box_ids[j]
-    return best, best_id
+        label = box_ids[j] + 1
+        for b in range(n_beams):
+            qx = cs * cos_a[b] + sn * sin_a[b]
+            qy = -sn * cos_a[b] + cs * sin_a[b]
+            t_in = 0.0
+            t_out = np.inf
+            if qx != 0.0:
+                t1 = (-hx - px) / qx
+                t2 = (hx - px) / qx
+                t_in = max(t_in, min(t1, t2))
+                t_out = min(t_out, max(t1, t2))
+            elif abs(px) > hx:
+                continue
+            if qy != 0.0:
+                t1 = (-hy - py) / qy
+                t2 = (hy - py) / qy
+                t_in = max(t_in, min(t1, t2))
+                t_out = min(t_out, max(t1, t2))
+            elif abs(py) > hy:
+                continue
+            if t_in <= t_out and t_in <= max_range and (labels[b] == NO_RETURN or t_in < ranges[b]):
+                ranges[b] = t_in
+                labels[b] = label
 
 
 @njit(cache=True, fastmath=False)
-def _cast_beam(
-    skip, corner, resolution, origin, angle, max_range, discs, disc_ids, boxes, box_ids
-):  # pragma: no cover - compiled
-    """Range (m, NaN for none) and label of one beam against the plan and the movers."""
-    dx = math.cos(angle)
-    dy = math.sin(angle)
-    gx = (origin[0] - corner[0]) / resolution
-    gy = (origin[1] - corner[1]) / resolution
-    r = _trace(skip, gx, gy, dx, dy, max_range / resolution) * resolution
-    label = STATIC
-    if not r <= max_range:
-        r = np.nan
-        label = NO_RETURN
-    t_mover, mover = _hit_movers(origin[0], origin[1], dx, dy, discs, disc_ids, boxes, box_ids)
-    if t_mover <= max_range and (label == NO_RETURN or t_mover < r):
-        r = t_mover
-        label = mover + 1
-    return r, label
+def _scan_static(skip, gx, gy, cos_a, sin_a, ch, sh, tmax, resolution, out):  # pragma: no cover - compiled
+    """Static ranges (m, NaN for none) of one scan from grid point ``(gx, gy)``; beam ``b`` points
+    along ``(cos_a[b], sin_a[b])`` turned by the heading whose cosine and sine are ``(ch, sh)``."""
+    max_range = tmax * resolution
+    for b in range(cos_a.shape[0]):
+        # Direction of angle + heading by the angle-sum identities.
+        dx = cos_a[b] * ch - sin_a[b] * sh
+        dy = sin_a[b] * ch + cos_a[b] * sh
+        r = _trace(skip, gx, gy, dx, dy, tmax) * resolution
+        out[b] = r if r <= max_range else np.nan
 
 
 @njit(cache=True, fastmath=False)
 def _cast_scan(
     skip, corner, resolution, origin, angles, max_range, discs, disc_ids, boxes, box_ids, ranges, labels
 ):  # pragma: no cover - compiled
-    for b in range(angles.shape[0]):
-        ranges[b], labels[b] = _cast_beam(
-            skip, corner, resolution, origin, angles[b], max_range, discs, disc_ids, boxes, box_ids
-        )
-
-
-@njit(cache=True, fastmath=False, parallel=True)
-def _cast_scan_parallel(
-    skip, corner, resolution, origin, angles, max_range, discs, disc_ids, boxes, box_ids, ranges, labels
-):  # pragma: no cover - compiled
-    for b in prange(angles.shape[0]):
-        ranges[b], labels[b] = _cast_beam(
-            skip, corner, resolution, origin, angles[b], max_range, discs, disc_ids, boxes, box_ids
-        )
+    """One scan against the plan and the movers; False (nothing cast) if an angle is not finite."""
+    n_beams = angles.shape[0]
+    cos_a = np.empty(n_beams)
+    sin_a = np.empty(n_beams)
+    for b in range(n_beams):
+        if not math.isfinite(angles[b]):
+            return False
+        cos_a[b] = math.cos(angles[b])
+        sin_a[b] = math.sin(angles[b])
+    gx = (origin[0] - corner[0]) / resolution
+    gy = (origin[1] - corner[1]) / resolution
+    _scan_static(skip, gx, gy, cos_a, sin_a, 1.0, 0.0, max_range / resolution, resolution, ranges)
+    for b in range(n_beams):
+        labels[b] = STATIC if ranges[b] == ranges[b] else NO_RETURN
+    if discs.shape[0] + boxes.shape[0] > 0:
+        _hit_movers(origin[0], origin[1], cos_a, sin_a, max_range, discs, disc_ids, boxes, box_ids, ranges, labels)
+    return True
 
 
 @njit(cache=True, fastmath=False, parallel=True)
 def _cast_many(skip, corner, resolution, origins, angles, headings, max_range, out):  # pragma: no cover - compiled
-    tmax = max_range / resolution
-    n_beams = angles.shape[0]
+    """Static scans from many poses, in parallel over scans."""
     cos_a = np.cos(angles)
     sin_a = np.sin(angles)
     for i in prange(origins.shape[0]):
@@ -299,12 +301,22 @@ def _cast_many(skip, corner, resolution, origins, angles, headings, max_range, o
         gy = (origins[i, 1] - corner[1]) / resolution
         ch = math.cos(headings[i])
         sh = math.sin(headings[i])
-        for b in range(n_beams):
-            # Direction of angles[b] + headings[i] by the angle-sum identities.
-            dx = cos_a[b] * ch - sin_a[b] * sh
-            dy = sin_a[b] * ch + cos_a[b] * sh
-            r = _trace(skip, gx, gy, dx, dy, tmax) * resolution
-            out[i, b] = r if r <= max_range else np.nan
+        _scan_static(skip, gx, gy, cos_a, sin_a, ch, sh, max_range / resolution, resolution, out[i])
+
+
+@njit(cache=True, fastmath=False)
+def _cast_many_serial(
+    skip, corner, resolution, origins, angles, headings, max_range, out
+):  # pragma: no cover - compiled
+    """:func:`_cast_many` on the calling thread (cheaper for small batches)."""
+    cos_a = np.cos(angles)
+    sin_a = np.sin(angles)
+    for i in range(origins.shape[0]):
+        gx = (origins[i, 0] - corner[0]) / resolution
+        gy = (origins[i, 1] - corner[1]) / resolution
+        ch = math.cos(headings[i])
+        sh = math.sin(headings[i])
+        _scan_static(skip, gx, gy, cos_a, sin_a, ch, sh, max_range / resolution, resolution, out[i])
 
 
 # ---------------------------------------------------------------------------------- API
@@ -386,21 +398,22 @@ class Raycaster:
         labels
             ``(B,)`` int16: :data:`NO_RETURN`, :data:`STATIC`, or mover index + 1.
         """
-        o = np.ascontiguousarray(origin, dtype=np.float64).reshape(-1)
-        if o.shape != (2,) or not np.isfinite(o).all():
-            raise ConfigError(f"origin must be a finite (2,) position in metres (got {o!r})")
-        a = _float_array(angles, (), "angles")
+        o = np.asarray(origin, dtype=np.float64)
+        if o.shape != (2,) or not (math.isfinite(o[0]) and math.isfinite(o[1])):
+            raise ConfigError(f"origin must be a finite (2,) position in metres (got {origin!r})")
+        a = np.asarray(angles, dtype=np.float64)
+        if a.ndim != 1:
+            raise ConfigError(f"angles must have shape (B,) (got {a.shape}); pass a 1-D float array")
         r_max = _check_range(max_range)
         m = movers if movers is not None else _EMPTY
         ranges = np.empty(a.shape[0], dtype=np.float64)
         labels = np.empty(a.shape[0], dtype=np.int16)
-        kernel = _cast_scan_parallel if a.shape[0] >= PARALLEL_BEAMS else _cast_scan
-        kernel(
+        done = _cast_scan(
             self._skip,
             self._corner,
             self.resolution,
-            o,
-            a,
+            np.ascontiguousarray(o),
+            np.ascontiguousarray(a),
             r_max,
             m.discs,
             m.disc_ids,
@@ -409,6 +422,8 @@ class Raycaster:
             ranges,
             labels,
         )
+        if not done:
+            raise ConfigError("angles holds a non-finite value; pass finite beam directions in radians")
         return ranges, labels
 
     def cast_batch(
@@ -444,7 +459,8 @@ class Raycaster:
             )
         r_max = _check_range(max_range)
         out = np.empty((o.shape[0], a.shape[0]), dtype=np.float64)
-        _cast_many(self._skip, self._corner, self.resolution, o, a, h, r_max, out)
+        kernel = _cast_many if o.shape[0] > 1 and out.size >= _PARALLEL_MIN_RAYS else _cast_many_serial
+        kernel(self._skip, self._corner, self.resolution, o, a, h, r_max, out)
         return out
 
 

@@ -103,13 +103,14 @@ def test_cast_batch_equals_cast(world) -> None:
     plan, _ = world
     rc = Raycaster(plan)
     rng = np.random.default_rng(5)
-    origins = _random_free_points(plan, 20, rng)
-    headings = rng.uniform(-math.pi, math.pi, 20)
+    origins = _random_free_points(plan, 300, rng)
+    headings = rng.uniform(-math.pi, math.pi, 300)
     angles = -math.pi + 2 * math.pi / 180 * np.arange(180)
-    batch = rc.cast_batch(origins, angles, headings, 4.0)
-    assert batch.shape == (20, 180)
+    batch = rc.cast_batch(origins, angles, headings, 4.0)  # large enough for the threaded kernel
+    assert batch.shape == (300, 180)
     assert np.isnan(batch).any() and np.isfinite(batch).any()
-    for i in range(20):
+    np.testing.assert_array_equal(rc.cast_batch(origins[:20], angles, headings[:20], 4.0), batch[:20])
+    for i in range(300):
         single, _ = rc.cast(origins[i], angles + headings[i], 4.0)
         np.testing.assert_array_equal(np.isnan(single), np.isnan(batch[i]))
         np.testing.assert_allclose(batch[i], single, atol=1e-9, rtol=0, equal_nan=True)
@@ -315,6 +316,10 @@ def test_invalid_inputs_raise_config_error(world) -> None:
         rc.cast([1.0, 1.0], np.zeros(3), 0.0)
     with pytest.raises(ConfigError, match="origin"):
         rc.cast([1.0, np.nan], np.zeros(3), 5.0)
+    with pytest.raises(ConfigError, match="angles"):
+        rc.cast([1.0, 1.0], np.array([0.0, np.inf]), 5.0)
+    with pytest.raises(ConfigError, match="angles"):
+        rc.cast_batch(np.ones((2, 2)), np.array([np.nan]), np.zeros(2), 5.0)
     with pytest.raises(ConfigError, match="headings"):
         rc.cast_batch(np.ones((3, 2)), np.zeros(4), np.zeros(2), 5.0)
     with pytest.raises(ConfigError, match="disc_ids"):
