@@ -54,13 +54,18 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise OutputError(f"{final}: cannot write here ({exc.strerror}); choose another output folder") from None
     os.close(fd)
     tmp_path = Path(tmp)
+    # mkstemp creates the file readable by its owner only; give it the usual umask-based mode.
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp_path, 0o666 & ~umask)
     try:
         yield tmp_path
-        os.replace(tmp_path, final)
-    except OSError as exc:
-        raise OutputError(
-            f"{final}: cannot write the file ({exc.strerror}); check free disk space and permissions"
-        ) from None
+        try:
+            os.replace(tmp_path, final)
+        except OSError as exc:
+            raise OutputError(
+                f"{final}: cannot write the file ({exc.strerror}); check free disk space and permissions"
+            ) from None
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
@@ -71,10 +76,19 @@ def atomic_write(path: str | Path, mode: str = "w", encoding: str | None = "utf-
     """Open a temporary file beside ``path`` for writing; rename it to ``path`` on success."""
     with atomic_path(path) as tmp:
         kwargs = {} if "b" in mode else {"encoding": encoding}
-        with open(tmp, mode, **kwargs) as fh:
+        fh = open(tmp, mode, **kwargs)
+        try:
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
+        except OSError as exc:
+            if exc.filename not in (None, str(tmp)):
+                raise
+            raise OutputError(
+                f"{path}: cannot write the file ({exc.strerror}); check free disk space and permissions"
+            ) from None
+        finally:
+            fh.close()
 
 
 def write_pgm(path: str | Path, image: NDArray[np.uint8]) -> None:

@@ -74,6 +74,14 @@ def run_command(run, args: argparse.Namespace) -> int:
     except EuclidSlamError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        # A last resort for file-system failures outside the project's own checks.
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(
+            f"{PROG}: error: {where}{exc.strerror or exc}; check the path, permissions and free disk space",
+            file=sys.stderr,
+        )
+        return 2
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; no partial output was left under a final name", file=sys.stderr)
         return 130
