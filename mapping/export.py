@@ -151,6 +151,8 @@ def write_tum(path: str | Path, times: ArrayLike, poses: ArrayLike) -> Path:
     x = np.asarray(poses, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] != 3 or len(x) != len(t):
         raise OutputError(f"{final}: need times (T,) and poses (T, 3) of equal length, got {t.shape} and {x.shape}")
+    if not (np.isfinite(t).all() and np.isfinite(x).all()):
+        raise OutputError(f"{final}: the trajectory has NaN or infinite values; drop those poses before writing")
     q = yaw_to_quaternion(x[:, 2])
     with atomic_write(final) as fh:
         fh.write("# timestamp tx ty tz qx qy qz qw\n")

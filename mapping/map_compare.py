@@ -46,7 +46,7 @@ LEGEND: dict[str, tuple[int, int, int]] = {
 # rotations tried before ICP, smallest first so that ties (symmetric rooms) keep the smaller motion
 _COARSE_ROTATIONS_DEG = sorted(np.arange(-10.0, 10.01, 2.0), key=abs)
 _COARSE_SHIFT_M = 1.0  # half-width of the square of translations tried before ICP
-_MAX_COARSE_POINTS = 2000
+_MAX_COARSE_POINTS = 1000
 
 
 @dataclass
@@ -128,6 +128,9 @@ def compare_maps(
     n_c, n_t = int(C.sum()), int(T.sum())
     if n_c == 0:
         notes.append("the constructed map has no occupied cells")
+    outside = int((~true.in_bounds(true.world_to_cell(state.con_points))).sum())
+    if outside:
+        notes.append(f"{outside} constructed wall cells lie outside the true map and are not scored")
     near_true = state.d_true <= tol
     near_con = state.d_con <= tol
     precision = _ratio((C & near_true).sum(), n_c)
@@ -208,10 +211,9 @@ def register_walls(
 ) -> tuple[tuple[float, float, float], float, float]:
     """Rigid transform taking the constructed map's walls onto the true ones.
 
-    A coarse search scores rotations of +-10 deg (2 deg steps) about the constructed walls'
-    centroid and translations on a square of +-1 m (2-cell steps) around both zero and the
-    centroid difference, by the mean (capped) distance-transform value of the moved points on the
-    true walls; open3d point-to-point ICP (Besl and McKay, PAMI 1992) on 2D points with z = 0
+    A coarse search (:func:`_coarse_alignment`: rotations of +-10 deg, translations of +-1 m
+    around zero and around the centroid difference, then a finer local search) scores candidates
+    by the mean capped distance of up to 1000 moved wall points to the true walls; open3d point-to-point ICP (Besl and McKay, PAMI 1992) on 2D points with z = 0
     then refines the best candidate, with correspondences up to ``max(3, tolerance + 1)`` cells and
     then 1.5 cells.
 
@@ -346,37 +348,54 @@ def _directed_distances(a: NDArray[np.float64], b: NDArray[np.float64]) -> tuple
 
 
 def _coarse_alignment(src: NDArray[np.float64], true: Floorplan) -> tuple[float, float, float]:
-    """Best (dx, dy, dtheta) of a grid search scored on the true walls' distance transform."""
+    """Best (dx, dy, dtheta) of a two-stage grid search scored on the true walls' distance transform.
+
+    Stage 1 tries the rotations of ``_COARSE_ROTATIONS_DEG`` about the points' centroid and whole-cell
+    translations every 2 cells within +-``_COARSE_SHIFT_M`` around zero and around the centroid
+    difference; stage 2 tries rotations within +-1.5 deg (0.5 deg steps) and every cell within +-2
+    cells of the stage-1 winner. The score is the mean distance (capped at 10 cells) from the
+    moved points to the nearest true wall.
+    """
     res = true.resolution
     cap = 10.0  # cells; distances beyond count as this much, so outliers do not dominate
-    dist = np.minimum(_distance_to(true.occupied), cap)
     stride = max(1, len(src) // _MAX_COARSE_POINTS)
     pts = src[::stride]
     c = pts.mean(axis=0)
     true_pts = true.cell_to_world(np.argwhere(true.occupied)[:, ::-1])
-    steps = np.arange(-_COARSE_SHIFT_M, _COARSE_SHIFT_M + 1e-9, 2.0 * res)
-    gx, gy = np.meshgrid(steps, steps)
-    offsets = np.column_stack([gx.ravel(), gy.ravel()])
-    offsets = offsets[np.argsort(np.hypot(offsets[:, 0], offsets[:, 1]), kind="stable")]
-    centres = [np.zeros(2), true_pts.mean(axis=0) - c]
-    H, W = dist.shape
+    reach = max(1, round(_COARSE_SHIFT_M / res))
+    centre_shift = np.rint((true_pts.mean(axis=0) - c) / res).astype(np.int64)
+    margin = reach + int(np.abs(centre_shift).max()) + 2  # largest shift tried, plus slack
+    pad = 2 * margin
+    # distance field padded with ``cap`` so that every shifted index stays inside the array
+    dist = np.pad(np.minimum(_distance_to(true.occupied), cap), pad, constant_values=cap)
+    Hp, Wp = dist.shape
     o = np.asarray(true.origin[:2])
-    best = (math.inf, 0.0, 0.0, 0.0)
-    for deg in _COARSE_ROTATIONS_DEG:
-        theta = math.radians(float(deg))
-        R = _rotation(theta)
-        moved = (pts - c) @ R.T + c  # rotated about the centroid
-        for centre in centres:
-            shifts = offsets + centre  # (K, 2)
-            q = (moved[None, :, :] + shifts[:, None, :] - o) / res  # (K, M, 2) in cells
-            ix = np.floor(q[..., 0]).astype(np.int64)
-            iy = np.floor(q[..., 1]).astype(np.int64)
-            ok = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
-            d = np.full(ix.shape, cap)
-            d[ok] = dist[iy[ok], ix[ok]]
-            score = d.mean(axis=1)
-            k = int(np.argmin(score))
-            if score[k] < best[0] - 1e-9:
-                shift = shifts[k] + c - R @ c  # p -> R p + shift
-                best = (float(score[k]), float(shift[0]), float(shift[1]), theta)
-    return best[1], best[2], best[3]
+
+    def offsets(half: int, step: int, around: NDArray[np.int64]) -> NDArray[np.int64]:
+        k = np.arange(-half, half + 1, step)
+        grid = np.stack(np.meshgrid(k, k), axis=-1).reshape(-1, 2)
+        grid = grid[np.argsort(np.hypot(grid[:, 0], grid[:, 1]), kind="stable")]  # small motions win ties
+        return grid + around
+
+    def search(thetas, candidates, best):
+        for theta in thetas:
+            R = _rotation(theta)
+            cells = np.floor(((pts - c) @ R.T + c - o) / res).astype(np.int64) + pad
+            # points far outside are clipped into the padding, where any allowed shift keeps them
+            ix = np.clip(cells[:, 0], margin, Wp - 1 - margin)
+            iy = np.clip(cells[:, 1], margin, Hp - 1 - margin)
+            for shifts in candidates:
+                score = dist[iy[None, :] + shifts[:, 1:2], ix[None, :] + shifts[:, 0:1]].mean(axis=1)
+                k = int(np.argmin(score))
+                if score[k] < best[0] - 1e-9:
+                    best = (float(score[k]), theta, shifts[k].copy())
+        return best
+
+    zero = np.zeros(2, dtype=np.int64)
+    stage1 = [offsets(reach, 2, zero), offsets(reach, 2, centre_shift)]
+    best = search([math.radians(float(d)) for d in _COARSE_ROTATIONS_DEG], stage1, (math.inf, 0.0, zero))
+    thetas = best[1] + np.radians(sorted(np.arange(-1.5, 1.51, 0.5), key=abs))
+    best = search(thetas, [offsets(2, 1, best[2])], best)
+    _, theta, cells_shift = best
+    shift = cells_shift * res + c - _rotation(theta) @ c  # p -> R p + shift
+    return float(shift[0]), float(shift[1]), float(theta)

@@ -112,6 +112,9 @@ class OccupancyGrid:
         if origin[2] != 0.0:
             raise ConfigError(f"OccupancyGrid origin yaw {origin[2]!r}: only yaw 0 is supported; rotate the world")
         self.config = OccupancyConfig() if config is None else config
+        cfg = self.config
+        # (clear distance in cells, l_hit, l_miss, clamp_min, clamp_max), read once from the config
+        self._model = (cfg.no_return_clear_m / resolution, cfg.l_hit, cfg.l_miss, cfg.clamp_min, cfg.clamp_max)
         self.resolution = float(resolution)
         self.origin = (float(origin[0]), float(origin[1]), float(origin[2]))
         self.log_odds = np.zeros((height, width), dtype=np.float64)  # l[iy, ix], 0 = prior p 0.5
@@ -179,29 +182,27 @@ class OccupancyGrid:
             raise DataFormatError(
                 f"OccupancyGrid.update: ranges {r.shape}, angles {a.shape} and occupied {hit.shape} must have equal shapes"
             )
-        if not np.isfinite(x).all():
+        px, py, ptheta = float(x[0]), float(x[1]), float(x[2])
+        if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(ptheta)):
             raise DataFormatError("OccupancyGrid.update: the pose is not finite; skip the scan or fix the estimate")
         self.scans += 1
         self._slot += 1
         if self._slot > _MAX_SLOT:
             np.minimum(self._mark, 1, out=self._mark)
             self._slot = 1
-        cfg = self.config
+        inv_res = 1.0 / self.resolution
         _integrate_scan(
             self.log_odds,
             self._mark,
             self._slot,
-            (x[0] - self.origin[0]) / self.resolution,
-            (x[1] - self.origin[1]) / self.resolution,
-            x[2],
-            r / self.resolution,
+            (px - self.origin[0]) * inv_res,
+            (py - self.origin[1]) * inv_res,
+            ptheta,
+            r,
             a,
             hit,
-            cfg.no_return_clear_m / self.resolution,
-            cfg.l_hit,
-            cfg.l_miss,
-            cfg.clamp_min,
-            cfg.clamp_max,
+            inv_res,
+            *self._model,
         )
 
     # ------------------------------------------------------------------ read-out
@@ -272,32 +273,32 @@ def _clip_segment(x0, y0, x1, y1, W, H):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def _integrate_scan(
-    L, mark, k, sx, sy, theta, ranges, angles, hit, clear, l_hit, l_miss, lmin, lmax
+    L, mark, k, sx, sy, theta, ranges, angles, hit, inv_res, clear, l_hit, l_miss, lmin, lmax
 ):  # pragma: no cover - compiled
     """Apply one scan to the log odds ``L`` in place.
 
-    Coordinates are continuous cell units (``sx, sy`` the sensor, ``ranges`` and ``clear`` in
-    cells). Pass 1 adds ``l_hit`` to the endpoint cell of every ``hit`` beam, pass 2 traverses
-    every ray with Bresenham's line (Bresenham 1965) and adds ``l_miss`` to each crossed cell not
-    hit or already missed in this scan (mark ``2k+1`` = hit, ``2k`` = missed in slot ``k``).
+    Coordinates are continuous cell units: ``sx, sy`` the sensor, ``clear`` the no-return
+    clearing distance; ``ranges`` are metres, scaled by ``inv_res`` (cells per metre). Pass 1
+    adds ``l_hit`` to the endpoint cell of every ``hit`` beam, pass 2 traverses every ray with
+    Bresenham's line (Bresenham 1965) and adds ``l_miss`` to each crossed cell not hit or already
+    missed in this scan (mark ``2k+1`` = hit, ``2k`` = missed in slot ``k``).
     """
     H, W = L.shape
     B = ranges.shape[0]
     hit_mark = 2 * k + 1
     miss_mark = 2 * k
-    c = np.cos(theta)
-    s = np.sin(theta)
-    # pass 1: endpoint hits
+    # pass 1: beam directions in the grid frame (one sin/cos per beam) and endpoint hits
+    ux = np.empty(B)
+    uy = np.empty(B)
     for b in range(B):
-        rb = ranges[b]
+        phi = theta + angles[b]
+        ux[b] = np.cos(phi)
+        uy[b] = np.sin(phi)
+        rb = ranges[b] * inv_res
         if not hit[b] or not np.isfinite(rb) or rb <= 0.0:
             continue
-        ca = np.cos(angles[b])
-        sa = np.sin(angles[b])
-        ex = sx + rb * (c * ca - s * sa)
-        ey = sy + rb * (s * ca + c * sa)
-        ix = int(np.floor(ex))
-        iy = int(np.floor(ey))
+        ix = int(np.floor(sx + rb * ux[b]))
+        iy = int(np.floor(sy + rb * uy[b]))
         if ix < 0 or iy < 0 or ix >= W or iy >= H:
             continue
         if mark[iy, ix] != hit_mark:
@@ -306,7 +307,7 @@ def _integrate_scan(
             L[iy, ix] = lmax if v > lmax else v
     # pass 2: free space along each ray
     for b in range(B):
-        rb = ranges[b]
+        rb = ranges[b] * inv_res
         include_end = False
         if np.isfinite(rb):
             if rb <= 0.0:
@@ -316,10 +317,8 @@ def _integrate_scan(
                 continue
             rb = clear
             include_end = True
-        ca = np.cos(angles[b])
-        sa = np.sin(angles[b])
-        ex = sx + rb * (c * ca - s * sa)
-        ey = sy + rb * (s * ca + c * sa)
+        ex = sx + rb * ux[b]
+        ey = sy + rb * uy[b]
         t0, t1 = _clip_segment(sx, sy, ex, ey, W, H)
         if t0 > t1:
             continue
