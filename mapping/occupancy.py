@@ -31,7 +31,7 @@ from floorplans.floorplan import FREE, OCCUPIED, UNKNOWN, Floorplan
 
 
 def logit(p: float) -> float:
-    """Log odds ``log(p / (1 - p))`` of a probability ``p`` in (0, 1) (Thrun et al. 2005, eq. 4.2)."""
+    """Log odds ``log(p / (1 - p))`` of a probability ``p`` in (0, 1) (Thrun et al. 2005, sec. 4.2)."""
     return math.log(p / (1.0 - p))
 
 
@@ -92,7 +92,15 @@ class OccupancyGrid:
     origin
         World pose ``(x, y, yaw)`` of the bottom-left corner of cell (0, 0); yaw must be 0.
     config
-        The inverse sensor model and export thresholds (defaults when None).
+        The inverse sensor model and export thresholds (defaults when None). The sensor model is
+        read once here; the export thresholds are read at each export.
+
+    Attributes
+    ----------
+    log_odds
+        ``(height, width)`` float64 log odds ``l[iy, ix]``; 0 is the prior p = 0.5.
+    scans
+        Number of scans integrated.
     """
 
     def __init__(
@@ -207,7 +215,7 @@ class OccupancyGrid:
 
     # ------------------------------------------------------------------ read-out
     def probability(self) -> NDArray[np.float64]:
-        """Occupancy probability of every cell, ``p = 1 - 1 / (1 + exp(l))`` (Thrun et al. 2005, eq. 9.6)."""
+        """Occupancy probability of every cell, ``p = 1 - 1 / (1 + exp(l))`` (Thrun et al. 2005, sec. 9.2)."""
         return 1.0 - 1.0 / (1.0 + np.exp(self.log_odds))
 
     def observed(self) -> NDArray[np.bool_]:
