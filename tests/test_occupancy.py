@@ -189,3 +189,64 @@ def test_bad_inputs_raise_project_errors():
         grid.update(SENSOR, np.ones(3), np.zeros(2), np.ones(3, bool))
     with pytest.raises(DataFormatError):
         grid.update(np.array([math.nan, 0.0, 0.0]), np.ones(1), np.zeros(1), np.ones(1, bool))
+
+
+def march_ranges(plan, pose, angles, max_range=8.0, disc=None):
+    """Exact-enough test ranges: first occupied cell along each beam (5 mm steps), or a disc mover.
+
+    Returns ranges (NaN beyond ``max_range``) and whether each beam ended on the disc."""
+    t = np.arange(0.0, max_range, 0.005)
+    phi = pose[2] + angles
+    u = np.column_stack([np.cos(phi), np.sin(phi)])
+    pts = pose[:2] + t[None, :, None] * u[:, None, :]  # (B, S, 2)
+    vals = plan.value_at(pts.reshape(-1, 2)).reshape(len(angles), len(t))
+    wall = vals == OCCUPIED
+    r = np.where(wall.any(axis=1), t[np.argmax(wall, axis=1)], np.nan)
+    on_disc = np.zeros(len(angles), dtype=bool)
+    if disc is not None:
+        centre, radius = np.asarray(disc[0]), disc[1]
+        w = pose[:2] - centre
+        b = u @ w
+        disc_c = w @ w - radius**2
+        disc_term = b * b - disc_c
+        t_disc = np.where(disc_term >= 0, -b - np.sqrt(np.maximum(disc_term, 0.0)), np.inf)
+        t_disc = np.where(t_disc > 0, t_disc, np.inf)
+        on_disc = t_disc < np.nan_to_num(r, nan=np.inf)
+        r = np.where(on_disc, t_disc, r)
+    return r, on_disc
+
+
+def test_map_of_exact_scans_matches_the_plan_and_movers_leave_no_ghost():
+    from mapping.map_compare import compare_maps
+
+    plan = box_world(width=100, height=80, boxes=((30, 20, 45, 35), (65, 45, 75, 60)))
+    angles = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+    poses = [
+        np.array([1.0, 1.0, 0.0]),
+        np.array([3.9, 3.0, 1.0]),
+        np.array([1.0, 3.2, -0.5]),
+        np.array([4.2, 1.0, 2.0]),
+    ]
+    disc = ((2.6, 2.0), 0.15)  # a person standing in free space during every scan
+
+    def build(label_mover_static: bool) -> OccupancyGrid:
+        grid = OccupancyGrid.like(plan)
+        for pose in poses:
+            for _ in range(3):
+                r, on_disc = march_ranges(plan, pose, angles, disc=disc)
+                occupied = np.isfinite(r) & (label_mover_static | ~on_disc)
+                grid.update(pose, r, angles, occupied)
+        return grid
+
+    grid = build(label_mover_static=False)
+    built = grid.to_floorplan()
+    result = compare_maps(built, plan, tolerance_cells=1, observed=grid.observed())
+    assert result.ghost_cells == 0
+    assert result.precision > 0.98 and result.recall > 0.9
+    assert result.chamfer_constructed_to_true_m < 0.03
+    # the cells in front of the person are free, the person's own cells were never marked
+    assert built.value_at(np.array([[2.2, 2.0]]))[0] == FREE
+    assert (built.value_at(np.array([[2.6, 2.0], [2.48, 2.0]])) != OCCUPIED).all()
+    # had the gate let the person through as static, it would have left a ghost
+    ghosted = compare_maps(build(label_mover_static=True).to_floorplan(), plan, tolerance_cells=1)
+    assert ghosted.ghost_cells > 5
