@@ -58,7 +58,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="metres per pixel for images without a map_server YAML (loader default 0.05 m)",
     )
     parser.add_argument("--json", metavar="FILE", default=None, help="write the metrics as JSON here")
-    parser.add_argument("--image", metavar="FILE", default=None, help="write the colour-coded comparison PNG here")
+    parser.add_argument(
+        "--image",
+        metavar="FILE",
+        default=None,
+        help="write the colour-coded comparison PNG here: matched walls green, missed walls red, ghosts magenta, "
+        "constructed walls off true free space orange, free white, true free space left unknown light grey, "
+        "outside the true map dark grey",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
