@@ -327,10 +327,21 @@ def _resample(
     R = _rotation(theta)
     t = np.array([dx, dy])
     H, W = true.occupancy.shape
-    iy, ix = np.mgrid[0:H, 0:W]
-    centres = true.cell_to_world(np.stack([ix.ravel(), iy.ravel()], axis=1))
-    back = (centres - t) @ R  # R^T (q - t), row-vector form
-    out = constructed.value_at(back).reshape(H, W)
+    if theta == 0.0:
+        # axis-aligned: the nearest constructed column and row of every true column and row
+        xs = true.origin[0] + (np.arange(W) + 0.5) * true.resolution - dx
+        ys = true.origin[1] + (np.arange(H) + 0.5) * true.resolution - dy
+        cx = np.floor((xs - constructed.origin[0]) / constructed.resolution).astype(np.int64)
+        cy = np.floor((ys - constructed.origin[1]) / constructed.resolution).astype(np.int64)
+        okx = (cx >= 0) & (cx < constructed.width)
+        oky = (cy >= 0) & (cy < constructed.height)
+        out = np.full((H, W), UNKNOWN, dtype=np.int8)
+        out[np.ix_(oky, okx)] = constructed.occupancy[np.ix_(cy[oky], cx[okx])]
+    else:
+        iy, ix = np.mgrid[0:H, 0:W]
+        centres = true.cell_to_world(np.stack([ix.ravel(), iy.ravel()], axis=1))
+        back = (centres - t) @ R  # R^T (q - t), row-vector form
+        out = constructed.value_at(back).reshape(H, W)
     con_pts = constructed.cell_to_world(np.argwhere(constructed.occupied)[:, ::-1]) @ R.T + t
     cells = true.world_to_cell(con_pts)
     inside = true.in_bounds(cells)

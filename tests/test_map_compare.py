@@ -192,3 +192,15 @@ def test_script_wrapper_missing_file(tmp_path):
     )
     assert proc.returncode == 2
     assert len(proc.stderr.strip().splitlines()) == 1 and "nope.pgm" in proc.stderr
+
+
+def test_axis_aligned_resampling_matches_the_general_path(plan):
+    from mapping.map_compare import _resample
+
+    fine = np.repeat(np.repeat(plan.occupancy, 2, axis=0), 2, axis=1)
+    other = Floorplan(fine[5:, 3:], 0.025, (plan.origin[0] + 0.088, plan.origin[1] + 0.138, 0.0))
+    fast, pts_fast = _resample(other, plan, (0.031, -0.047, 0.0))
+    slow, pts_slow = _resample(other, plan, (0.031, -0.047, 1e-12))
+    np.testing.assert_array_equal(fast, slow)
+    np.testing.assert_allclose(pts_fast, pts_slow, atol=1e-9)
+    assert (fast == UNKNOWN).any() and (fast == OCCUPIED).any() and (fast == FREE).any()
