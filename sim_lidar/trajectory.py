@@ -39,6 +39,7 @@ R. C. Coulter, "Implementation of the pure pursuit path tracking algorithm", CMU
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 from dataclasses import dataclass
@@ -156,6 +157,8 @@ class NavigationGrid:
         self.index = np.full(self.mask.shape, -1, dtype=np.int64)
         self.index[iy, ix] = np.arange(iy.size)
         self.points = plan.cell_to_world(self.cells)  # (N, 2) cell centres, metres
+        self._padded = np.pad(self.mask, 1, constant_values=False)  # so out-of-grid lookups read False
+        self._clip_max = np.array([self.mask.shape[1] + 1, self.mask.shape[0] + 1])
         self.graph = self._build_graph()
 
     @property
@@ -183,16 +186,16 @@ class NavigationGrid:
         r = np.concatenate(rows)
         c = np.concatenate(cols)
         wts = np.concatenate(weights)
-        return coo_matrix((wts, (r, c)), shape=(self.size, self.size)).tocsr()
+        # both directions stored, so searches need not symmetrise the graph each time
+        return coo_matrix(
+            (np.concatenate([wts, wts]), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(self.size, self.size)
+        ).tocsr()
 
     def contains(self, xy: ArrayLike) -> NDArray[np.bool_]:
-        """Whether world points ``(N, 2)`` lie in navigable cells."""
-        ij = np.floor((np.asarray(xy, dtype=np.float64) - self._origin) / self.resolution).astype(np.int64)
-        h, w = self.mask.shape
-        inside = (ij[..., 0] >= 0) & (ij[..., 0] < w) & (ij[..., 1] >= 0) & (ij[..., 1] < h)
-        out = np.zeros(inside.shape, dtype=bool)
-        out[inside] = self.mask[ij[inside][..., 1], ij[inside][..., 0]]
-        return out
+        """Whether world points ``(..., 2)`` lie in navigable cells."""
+        ij = np.floor((np.asarray(xy, dtype=np.float64) - self._origin) * (1.0 / self.resolution)).astype(np.int64)
+        np.clip(ij + 1, 0, self._clip_max, out=ij)
+        return self._padded[ij[..., 1], ij[..., 0]]
 
     def node_of(self, xy: ArrayLike) -> NDArray[np.int64]:
         """Graph node of the navigable cell nearest to each world point ``(N, 2)``."""
@@ -219,7 +222,7 @@ class NavigationGrid:
             ``(S, N)`` predecessor of each node on its shortest path (-9999 for none).
         """
         dist, pred = dijkstra(
-            self.graph, directed=False, indices=np.asarray(sources), return_predecessors=True, limit=limit
+            self.graph, directed=True, indices=np.asarray(sources), return_predecessors=True, limit=limit
         )
         return np.atleast_2d(dist), np.atleast_2d(pred)
 
@@ -237,7 +240,7 @@ class NavigationGrid:
         """Whether the segment from ``p`` to ``q`` stays in navigable cells (sampled every quarter cell)."""
         a = np.asarray(p, dtype=np.float64)
         b = np.asarray(q, dtype=np.float64)
-        n = max(2, int(math.ceil(float(np.hypot(*(b - a))) / (0.25 * self.resolution))) + 1)
+        n = max(2, math.ceil(float(np.hypot(*(b - a))) / (0.25 * self.resolution)) + 1)
         t = np.linspace(0.0, 1.0, n)[:, None]
         return bool(self.contains(a + t * (b - a)).all())
 
@@ -277,8 +280,8 @@ class NavigationGrid:
 def densify(points: NDArray[np.float64], spacing: float) -> NDArray[np.float64]:
     """Insert points along a polyline ``(P, 2)`` so that consecutive points are at most ``spacing`` apart."""
     out = [points[:1]]
-    for a, b in zip(points[:-1], points[1:], strict=True):
-        n = max(1, int(math.ceil(float(np.hypot(*(b - a))) / spacing)))
+    for a, b in itertools.pairwise(points):
+        n = max(1, math.ceil(float(np.hypot(*(b - a))) / spacing))
         t = np.arange(1, n + 1, dtype=np.float64)[:, None] / n
         out.append(a + t * (b - a))
     return np.concatenate(out, axis=0)
@@ -306,7 +309,7 @@ def resample_closed(points: NDArray[np.float64], spacing: float) -> tuple[NDArra
     seg = np.hypot(*np.diff(loop, axis=0).T)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     length = float(s[-1])
-    n = max(8, int(round(length / spacing)))
+    n = max(8, round(length / spacing))
     t = np.arange(n) * (length / n)
     out = np.stack([np.interp(t, s, loop[:, 0]), np.interp(t, s, loop[:, 1])], axis=1)
     return out, length
@@ -466,7 +469,7 @@ def _speed_profile(path: NDArray[np.float64], length: float, cfg: TrajectoryConf
     heading = np.arctan2(*(np.roll(path, -1, axis=0) - path)[:, ::-1].T)
     dtheta = np.abs(_wrap(heading - np.roll(heading, 1)))
     # curvature over a window of +-0.15 m, so a single kink does not dominate
-    w = max(1, int(round(0.15 / ds)))
+    w = max(1, round(0.15 / ds))
     kernel = np.ones(2 * w + 1) / ((2 * w + 1) * ds)
     kappa = np.convolve(np.concatenate([dtheta[-w:], dtheta, dtheta[:w]]), kernel, mode="valid")
     # rate of change of curvature: omega changes by v^2 dkappa/ds, which alpha_max bounds
@@ -521,7 +524,7 @@ def drive(
     window = np.arange(-4, int(1.0 / ds) + 1)
     for _ in range(max_steps - 1 if cfg.steps is not None else max_steps):
         # progress: nearest path point in a window ahead of the last one
-        i0 = int(round(s_near / ds))
+        i0 = round(s_near / ds)
         idx = i0 + window
         pts = path[idx % n]
         d2 = np.sum((pts - pose[:2]) ** 2, axis=1)
@@ -534,7 +537,7 @@ def drive(
             break
         look = cfg.lookahead + 0.2 * v
         s_t = min(s_near + look, end_s)
-        i_t = int(round(s_t / ds))
+        i_t = round(s_t / ds)
         target = path[i_t % n]
         to = target - pose[:2]
         alpha = float(_wrap(math.atan2(to[1], to[0]) - pose[2]))

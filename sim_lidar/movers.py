@@ -1,0 +1,502 @@
+"""Moving obstacles (people, carts) that share the floor with the robot.
+
+Every mover is a disc or an oriented box that moves at a fixed speed (at most ``speed dt`` per
+step) through the free space of the plan, given the robot's whole trajectory in advance. Modes:
+
+- ``random_walk``: collision-free paths (the robot's planner, :class:`~sim_lidar.trajectory.NavigationGrid`)
+  to goals drawn near the robot's *future* positions, so the mover stays around the robot's route
+  for much of the run, as the paper keeps its movers among the waypoints (NOTES.md).
+- ``crossing``: back and forth across the robot's route a little ahead of the robot, then on to a
+  new crossing point.
+- ``circling``: the blind spot of the Euclidean test (paper, Fig. 3; NOTES.md): the mover keeps a
+  constant distance ``circle_radius`` from the robot and travels around it. Where the circle is
+  blocked the mover reverses; only when no point of the circle within reach is free does its
+  distance change.
+
+Hard constraints at every step (checked against the footprint radius: the disc radius, or the
+half diagonal of a box): the mover's cell lies on a navigation grid whose cells have at least the
+footprint radius plus a margin of clearance (unknown cells count as blocked, so
+``wall_clearance >= radius`` holds); its distance to the robot is at least
+``robot_radius + radius + gap`` and to every other mover at least ``2 radius + gap``. A mover whose
+next step would break one of them waits or steps aside (the free step that keeps farthest from the
+robot over the next second), and re-plans when it stays blocked.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from floorplans.errors import ConfigError, EstimationError
+from floorplans.floorplan import Floorplan
+from sim_lidar.trajectory import NavigationGrid, densify
+
+SHAPES = ("disc", "box")
+MODES = ("random_walk", "crossing", "circling")
+GAP = 0.05  # m, free space kept between a mover and the robot or another mover
+_WALL_MARGIN = 0.05  # m, clearance beyond the footprint radius on the movers' grid
+_ESCAPE_DIRECTIONS = 16
+_AHEAD_STEPS = 20  # steps of the robot's future a mover's next position must keep clear of
+_LOOK_STEPS = 40  # steps of the robot's future a mover stepping aside keeps away from
+_EVADE_STEPS = 60  # steps of the robot's future a mover gets out of the way of
+_REPLAN_AFTER = 15  # blocked steps before a mover re-plans
+
+
+@dataclass
+class MoverConfig:
+    """Moving obstacles. Validation raises :class:`~floorplans.errors.ConfigError`."""
+
+    count: int = 1  # number of movers, >= 0
+    shape: str = "disc"  # 'disc' or 'box'
+    radius: float = 0.25  # m, disc radius
+    box_size: tuple[float, float] = (0.6, 0.4)  # m, box length (along its heading) and width
+    speed: float = 1.0  # m/s, fixed walking speed
+    mode: str = "random_walk"  # 'random_walk', 'crossing' or 'circling'
+    circle_radius: float = 2.0  # m, distance kept from the robot in 'circling' mode
+    near_robot: float = 4.0  # m, random-walk goals and crossings lie this close to the robot's route
+    crossing_half_width: float = 2.5  # m, how far a crossing mover goes either side of the route
+
+    def __post_init__(self) -> None:
+        if isinstance(self.count, bool) or not isinstance(self.count, (int, np.integer)) or self.count < 0:
+            raise ConfigError(f"MoverConfig.count must be an integer >= 0 (got {self.count!r})")
+        self.count = int(self.count)
+        if self.shape not in SHAPES:
+            raise ConfigError(f"MoverConfig.shape must be one of {', '.join(SHAPES)} (got {self.shape!r})")
+        if self.mode not in MODES:
+            raise ConfigError(f"MoverConfig.mode must be one of {', '.join(MODES)} (got {self.mode!r})")
+        for name in ("radius", "speed", "circle_radius", "near_robot", "crossing_half_width"):
+            value = getattr(self, name)
+            try:
+                value = float(value)
+            except (TypeError, ValueError):
+                raise ConfigError(f"MoverConfig.{name} must be a number (got {value!r})") from None
+            if not math.isfinite(value) or value <= 0.0:
+                raise ConfigError(f"MoverConfig.{name} must be a finite number > 0 (got {value!r})")
+            setattr(self, name, value)
+        try:
+            size = tuple(float(v) for v in self.box_size)
+        except (TypeError, ValueError):
+            raise ConfigError(f"MoverConfig.box_size must be two lengths in metres (got {self.box_size!r})") from None
+        if len(size) != 2 or not all(math.isfinite(v) and v > 0.0 for v in size):
+            raise ConfigError(f"MoverConfig.box_size must be two positive lengths in metres (got {self.box_size!r})")
+        self.box_size = size
+
+    @property
+    def footprint_radius(self) -> float:
+        """Radius of the disc that contains the mover: the radius, or a box's half diagonal (m)."""
+        if self.shape == "disc":
+            return self.radius
+        return 0.5 * math.hypot(*self.box_size)
+
+
+@dataclass
+class MoverTracks:
+    """Where every mover is at every step.
+
+    Attributes
+    ----------
+    positions
+        ``(T, N, 2)`` centres in metres.
+    headings
+        ``(T, N)`` direction of travel in radians (a box's yaw).
+    shape
+        ``'disc'`` or ``'box'``.
+    radius
+        Disc radius in metres.
+    box_size
+        Box length and width in metres.
+    """
+
+    positions: NDArray[np.float64]
+    headings: NDArray[np.float64]
+    shape: str = "disc"
+    radius: float = 0.25
+    box_size: tuple[float, float] = (0.6, 0.4)
+    _ids: NDArray[np.int64] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._ids = np.arange(self.positions.shape[1], dtype=np.int64)
+
+    @property
+    def count(self) -> int:
+        """Number of movers."""
+        return int(self.positions.shape[1])
+
+    @property
+    def footprint_radius(self) -> float:
+        """Radius of the disc containing one mover, metres."""
+        return self.radius if self.shape == "disc" else 0.5 * math.hypot(*self.box_size)
+
+    def shapes_at(self, k: int):
+        """The movers' shapes at step ``k`` as :class:`sim_lidar.raycast.MoverShapes`."""
+        from sim_lidar.raycast import MoverShapes
+
+        p = self.positions[k]
+        n = p.shape[0]
+        if self.shape == "disc":
+            discs = np.column_stack([p, np.full(n, self.radius)])
+            return MoverShapes(discs=discs, disc_ids=self._ids.copy())
+        hx, hy = 0.5 * self.box_size[0], 0.5 * self.box_size[1]
+        boxes = np.column_stack([p, np.full(n, hx), np.full(n, hy), self.headings[k]])
+        return MoverShapes(boxes=boxes, box_ids=self._ids.copy())
+
+
+# ---------------------------------------------------------------------- simulation
+class _Mover:
+    """State of one mover: position, heading, the polyline it follows and its progress."""
+
+    def __init__(self, xy: NDArray[np.float64], heading: float) -> None:
+        self.xy = xy.copy()
+        self.heading = heading
+        self.route: NDArray[np.float64] | None = None  # (P, 2) dense polyline, 5 cm spacing
+        self.route_i = 0
+        self.blocked = 0
+        self.crossings_left = 0
+        self.ends: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+        self.phi = 0.0
+        self.direction = 1.0
+        self.evading = False
+
+
+class _Simulator:
+    def __init__(
+        self,
+        plan: Floorplan,
+        robot_xy: NDArray[np.float64],
+        robot_heading: NDArray[np.float64],
+        dt: float,
+        cfg: MoverConfig,
+        rng: np.random.Generator,
+        robot_radius: float,
+    ) -> None:
+        self.cfg = cfg
+        self.rng = rng
+        self.robot = robot_xy
+        self.robot_heading = robot_heading
+        self.T = robot_xy.shape[0]
+        self.dt = dt
+        self.R = cfg.footprint_radius
+        self.step = cfg.speed * dt
+        self.d_robot = robot_radius + self.R + GAP  # minimum centre distance to the robot
+        self.d_mover = 2.0 * self.R + GAP  # minimum centre distance between movers
+        try:
+            self.grid = NavigationGrid(plan, self.R + _WALL_MARGIN, "a mover")
+        except ConfigError:
+            raise ConfigError(
+                f"MoverConfig: a mover of radius {self.R:.2f} m does not fit anywhere in plan '{plan.name}'; "
+                "use a smaller radius or box_size"
+            ) from None
+        if cfg.mode == "circling" and cfg.circle_radius < self.d_robot:
+            raise ConfigError(
+                f"MoverConfig.circle_radius={cfg.circle_radius:g} m must be at least robot radius + mover radius "
+                f"+ {GAP} m = {self.d_robot:.2f} m"
+            )
+        self.movers: list[_Mover] = []
+        # evasion targets: every other cell in x and y is enough
+        self._coarse = (self.grid.cells[:, 0] % 2 == 0) & (self.grid.cells[:, 1] % 2 == 0)
+
+    # ------------------------------------------------------------------ checks
+    def _robot_ok(self, xy: NDArray[np.float64], k: int, ahead: int = 3) -> NDArray[np.bool_]:
+        """Whether points ``(C, 2)`` keep their distance from the robot over steps ``k..k+ahead``."""
+        r = self.robot[k : min(self.T, k + ahead + 1)]
+        d = np.sqrt(np.min(np.sum((xy[:, None, :] - r[None, :, :]) ** 2, axis=2), axis=1))
+        return d >= self.d_robot
+
+    def _movers_ok(self, xy: NDArray[np.float64], me: int, others: NDArray[np.float64]) -> NDArray[np.bool_]:
+        if others.shape[0] <= 1:
+            return np.ones(xy.shape[0], dtype=bool)
+        o = others[np.arange(others.shape[0]) != me]
+        d = np.sqrt(np.min(np.sum((xy[:, None, :] - o[None, :, :]) ** 2, axis=2), axis=1))
+        return d >= self.d_mover
+
+    def _valid(
+        self, xy: NDArray[np.float64], k: int, me: int, others: NDArray[np.float64], ahead: int = _AHEAD_STEPS
+    ) -> NDArray[np.bool_]:
+        return self.grid.contains(xy) & self._robot_ok(xy, k, ahead) & self._movers_ok(xy, me, others)
+
+    # ------------------------------------------------------------------ placement
+    def place(self) -> None:
+        cfg = self.cfg
+        placed = np.zeros((0, 2))
+        for i in range(cfg.count):
+            xy = self._initial_position(i, placed)
+            if xy is None:
+                raise ConfigError(
+                    f"MoverConfig.count={cfg.count}: only {i} movers of radius {self.R:.2f} m fit near the robot's "
+                    "start without overlapping; use fewer or smaller movers"
+                )
+            m = _Mover(xy, float(self.rng.uniform(-math.pi, math.pi)))
+            if cfg.mode == "circling":
+                d = xy - self.robot[0]
+                m.phi = math.atan2(d[1], d[0])
+                m.direction = 1.0 if i % 2 == 0 else -1.0
+            self.movers.append(m)
+            placed = np.vstack([placed, xy])
+
+    def _initial_position(self, i: int, placed: NDArray[np.float64]) -> NDArray[np.float64] | None:
+        cfg = self.cfg
+        start = self.robot[0]
+        if cfg.mode == "circling":
+            phis = self.rng.uniform(-math.pi, math.pi) + np.linspace(0.0, 2.0 * math.pi, 72, endpoint=False)
+            cand = start + cfg.circle_radius * np.column_stack([np.cos(phis), np.sin(phis)])
+        else:
+            d = np.hypot(*(self.grid.points - start).T)
+            near = np.flatnonzero((d >= self.d_robot + 0.5) & (d <= max(cfg.near_robot, self.d_robot + 1.0)))
+            pool = near if near.size else np.arange(self.grid.size)
+            cand = self.grid.points[self.rng.permutation(pool)[:4000]]
+        ok = self.grid.contains(cand) & self._robot_ok(cand, 0)
+        if placed.shape[0]:
+            dm = np.sqrt(np.min(np.sum((cand[:, None] - placed[None]) ** 2, axis=2), axis=1))
+            ok &= dm >= self.d_mover
+        hits = np.flatnonzero(ok)
+        return cand[hits[0]].copy() if hits.size else None
+
+    # ------------------------------------------------------------------ routes
+    def _route_to(self, m: _Mover, goal: NDArray[np.float64]) -> NDArray[np.float64] | None:
+        src, dst = (int(v) for v in self.grid.node_of(np.vstack([m.xy, goal])))
+        if src == dst:
+            return None
+        if self.grid.line_of_sight(m.xy, self.grid.points[dst]):
+            return densify(np.vstack([m.xy, self.grid.points[dst]]), 0.05)
+        straight = float(np.hypot(*(self.grid.points[dst] - self.grid.points[src])))
+        for limit in (1.2 * straight + 1.0, 4.0 * straight + 10.0):  # bounded searches first: faster
+            dist, pred = self.grid.shortest_paths([src], limit=limit)
+            if np.isfinite(dist[0, dst]):
+                break
+        else:
+            return None
+        cells = self.grid.path_points(pred[0], src, dst)
+        cells[0] = m.xy
+        return densify(self.grid.shortcut(cells), 0.05)
+
+    def _new_route(self, m: _Mover, k: int) -> None:
+        cfg = self.cfg
+        m.route, m.route_i, m.blocked = None, 0, 0
+        for _ in range(8):
+            if cfg.mode == "crossing":
+                goal = self._crossing_goal(m, k)
+            else:
+                ahead = min(self.T - 1, k + round(self.rng.uniform(3.0, 10.0) / self.dt))
+                r = cfg.near_robot * math.sqrt(self.rng.random())
+                a = self.rng.uniform(-math.pi, math.pi)
+                goal = self.robot[ahead] + r * np.array([math.cos(a), math.sin(a)])
+            route = self._route_to(m, goal)
+            if route is not None and route.shape[0] > 1:
+                m.route = route
+                return
+
+    def _crossing_goal(self, m: _Mover, k: int) -> NDArray[np.float64]:
+        cfg = self.cfg
+        if m.crossings_left <= 0 or m.ends is None:
+            ahead = min(self.T - 1, k + round(self.rng.uniform(2.0, 6.0) / self.dt))
+            q = self.robot[ahead]
+            th = self.robot_heading[ahead]
+            n = np.array([-math.sin(th), math.cos(th)])
+            ends = []
+            for sign in (1.0, -1.0):
+                s = np.linspace(0.0, cfg.crossing_half_width, 51)[:, None]
+                line = q + sign * s * n
+                inside = self.grid.contains(line)
+                last = int(np.argmin(inside)) - 1 if not inside.all() else line.shape[0] - 1
+                ends.append(line[max(last, 0)])
+            m.ends = (ends[0], ends[1])
+            m.crossings_left = 4
+            # start with the far end
+            far = int(np.argmax([np.hypot(*(e - m.xy)) for e in m.ends]))
+            m.ends = (m.ends[far], m.ends[1 - far])
+        m.crossings_left -= 1
+        goal = m.ends[0]
+        m.ends = (m.ends[1], m.ends[0])
+        return goal
+
+    # ------------------------------------------------------------------ stepping
+    def _escape(self, m: _Mover, k: int, me: int, others: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Best free position within one step: farthest from the robot's next seconds of travel."""
+        a = np.linspace(0.0, 2.0 * math.pi, _ESCAPE_DIRECTIONS, endpoint=False)
+        cand = np.vstack([m.xy, m.xy + self.step * np.column_stack([np.cos(a), np.sin(a)])])
+        cand = np.vstack([cand, m.xy + 0.5 * self.step * np.column_stack([np.cos(a), np.sin(a)])])
+        r = self.robot[k : min(self.T, k + _LOOK_STEPS + 1)]
+        d_r = np.sqrt(np.min(np.sum((cand[:, None] - r[None]) ** 2, axis=2), axis=1))
+        for ahead in (_AHEAD_STEPS, 0):
+            ok = self._valid(cand, k, me, others, ahead)
+            if ok.any():
+                score = np.where(ok, d_r, -np.inf)
+                return cand[int(np.argmax(score))]
+        # nothing satisfies every constraint: keep what the walls allow, farthest from the robot
+        on_grid = self.grid.contains(cand)
+        score = np.where(on_grid, d_r, -np.inf)
+        return cand[int(np.argmax(score))]
+
+    def _evade(self, m: _Mover, k: int) -> bool:
+        """When the robot's next seconds pass close by, route to the nearest cell (geodesically) that they
+        keep well clear of. Returns whether an evasion route was set."""
+        r = self.robot[k : min(self.T, k + _EVADE_STEPS + 1) : 3]  # every third pose: < 0.2 m apart
+        if float(np.min(np.sum((r - m.xy) ** 2, axis=1))) >= (self.d_robot + 0.3) ** 2:
+            return False
+        src = int(self.grid.node_of(m.xy[None])[0])
+        dist, pred = self.grid.shortest_paths([src], limit=3.0)
+        reach = np.flatnonzero(np.isfinite(dist[0]) & self._coarse)
+        if reach.size == 0:
+            return False
+        pts = self.grid.points[reach]
+        d2 = np.min(np.sum((pts[:, None, :] - r[None, :, :]) ** 2, axis=2), axis=1)
+        clear = d2 >= (self.d_robot + 0.5) ** 2
+        if not clear.any():
+            return False
+        best = reach[clear][int(np.argmin(dist[0, reach[clear]]))]
+        cells = self.grid.path_points(pred[0], src, int(best))
+        cells[0] = m.xy
+        m.route, m.route_i, m.blocked, m.evading = densify(cells, 0.05), 0, 0, True
+        return True
+
+    def _advance_route(self, m: _Mover, k: int, me: int, others: NDArray[np.float64]) -> NDArray[np.float64]:
+        if not m.evading and self.cfg.mode != "circling" and k % 3 == 0:
+            self._evade(m, k)
+        if m.evading and (m.route is None or m.route_i >= m.route.shape[0] - 1):
+            m.evading = False
+            m.route = None
+        if (m.route is None or m.route_i >= m.route.shape[0] - 1) and self.cfg.mode != "circling":
+            self._new_route(m, k)
+            if m.route is None:
+                return self._escape(m, k, me, others) if not self._valid(m.xy[None], k, me, others)[0] else m.xy
+        # walk speed*dt along the route from the current position
+        remaining = self.step
+        pos = m.xy.copy()
+        i = m.route_i
+        while i < m.route.shape[0] - 1 and remaining > 0:
+            nxt = m.route[i + 1]
+            d = float(np.hypot(*(nxt - pos)))
+            if d <= remaining:
+                pos, remaining, i = nxt.copy(), remaining - d, i + 1
+            else:
+                pos = pos + (nxt - pos) * (remaining / d)
+                remaining = 0.0
+        if self._valid(pos[None], k, me, others)[0]:
+            m.route_i = i
+            m.blocked = 0
+            return pos
+        m.blocked += 1
+        if m.blocked >= _REPLAN_AFTER:
+            m.route, m.evading = None, False
+            m.crossings_left = 0 if self.cfg.mode == "crossing" else m.crossings_left
+        if self._valid(m.xy[None], k, me, others)[0]:
+            return m.xy  # wait
+        m.route = None
+        return self._escape(m, k, me, others)
+
+    def _advance_circle(self, m: _Mover, k: int, me: int, others: NDArray[np.float64]) -> NDArray[np.float64]:
+        Rc = self.cfg.circle_radius
+        c = self.robot[k]
+        span = 2.5 * self.step / Rc
+        dphi = np.linspace(-span, span, 201)
+        phis = m.phi + dphi
+        cand = c + Rc * np.column_stack([np.cos(phis), np.sin(phis)])
+        reach = np.hypot(*(cand - m.xy).T) <= self.step + 1e-12
+        ok = reach & self._valid(cand, k, me, others, ahead=0)
+        if ok.any():
+            progress = np.where(ok, m.direction * dphi, -np.inf)
+            j = int(np.argmax(progress))
+            if progress[j] <= 0.0:
+                # blocked ahead: turn round next time
+                m.direction = -m.direction
+            m.phi = float(phis[j])
+            m.route = None
+            return cand[j]
+        # the circle is out of reach: head for the nearest free point of it along a planned route
+        ring = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+        full = c + Rc * np.column_stack([np.cos(ring), np.sin(ring)])
+        free = full[self.grid.contains(full)]
+        if free.shape[0]:
+            target = free[int(np.argmin(np.hypot(*(free - m.xy).T)))]
+            if m.route is None or m.blocked >= _REPLAN_AFTER or k % 10 == 0:
+                m.route, m.route_i, m.blocked = self._route_to(m, target), 0, 0
+        else:
+            m.route = None
+        if m.route is not None and m.route_i < m.route.shape[0] - 1:
+            pos = self._advance_route(m, k, me, others)
+        else:
+            pos = self._escape(m, k, me, others)
+        off = pos - c
+        m.phi = math.atan2(off[1], off[0])
+        return pos
+
+    def run(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        n = len(self.movers)
+        positions = np.zeros((self.T, n, 2))
+        headings = np.zeros((self.T, n))
+        if n == 0:
+            return positions, headings
+        positions[0] = [m.xy for m in self.movers]
+        headings[0] = [m.heading for m in self.movers]
+        current = positions[0].copy()
+        for k in range(1, self.T):
+            for i, m in enumerate(self.movers):
+                if self.cfg.mode == "circling":
+                    new = self._advance_circle(m, k, i, current)
+                else:
+                    new = self._advance_route(m, k, i, current)
+                move = new - m.xy
+                if float(np.hypot(*move)) > 1e-9:
+                    m.heading = math.atan2(move[1], move[0])
+                m.xy = np.asarray(new, dtype=np.float64).copy()
+                current[i] = m.xy
+            positions[k] = current
+            headings[k] = [m.heading for m in self.movers]
+        return positions, headings
+
+
+def simulate_movers(
+    plan: Floorplan,
+    robot_poses: ArrayLike,
+    times: ArrayLike,
+    cfg: MoverConfig,
+    rng: np.random.Generator,
+    robot_radius: float = 0.2,
+) -> MoverTracks:
+    """Simulate the movers around a given robot trajectory (see the module docstring).
+
+    Parameters
+    ----------
+    plan
+        The floor plan.
+    robot_poses
+        ``(T, 3)`` true robot poses.
+    times
+        ``(T,)`` seconds, evenly spaced (the step ``dt`` is ``times[1] - times[0]``).
+    cfg
+        Mover parameters.
+    rng
+        Source of every random choice (start positions, goals, crossing points).
+    robot_radius
+        The robot's radius in metres.
+
+    Returns
+    -------
+    MoverTracks
+
+    Raises
+    ------
+    ConfigError
+        When the movers do not fit in the plan or near the robot's start, or ``circle_radius`` is
+        too small.
+    """
+    poses = np.asarray(robot_poses, dtype=np.float64)
+    t = np.asarray(times, dtype=np.float64)
+    if poses.ndim != 2 or poses.shape[1] != 3 or poses.shape[0] < 1 or t.shape != (poses.shape[0],):
+        raise ConfigError(f"robot_poses must be (T, 3) and times (T,), got {poses.shape} and {t.shape}")
+    dt = float(t[1] - t[0]) if t.size > 1 else 0.1
+    if not dt > 0:
+        raise ConfigError(f"times must increase, got a first step of {dt!r} s")
+    if cfg.count == 0:
+        return MoverTracks(
+            np.zeros((poses.shape[0], 0, 2)), np.zeros((poses.shape[0], 0)), cfg.shape, cfg.radius, cfg.box_size
+        )
+    sim = _Simulator(plan, poses[:, :2], poses[:, 2], dt, cfg, rng, robot_radius)
+    sim.place()
+    positions, headings = sim.run()
+    if not np.isfinite(positions).all():
+        raise EstimationError("mover simulation produced non-finite positions; report this as a bug")
+    return MoverTracks(positions, headings, cfg.shape, cfg.radius, cfg.box_size)
