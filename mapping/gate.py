@@ -12,7 +12,11 @@ counterpart in the previous scan, so the two-snapshot test cannot be run) and :d
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from floorplans.errors import ConfigError
@@ -23,9 +27,16 @@ __all__ = [
     "NO_RETURN",
     "STATIC",
     "UNCONFIRMED",
+    "GateConfig",
+    "ScanPrediction",
+    "adaptive_labels",
+    "adaptive_threshold",
+    "beam_layout",
     "default_epsilon",
+    "euclidean_labels",
     "euclidean_landmark_test",
     "law_of_cosines_distance",
+    "predict_scan",
 ]
 
 STATIC: int = 0
@@ -118,3 +129,439 @@ def default_epsilon(sigma_x: float, sigma_m: float) -> float:
     if not (np.isfinite(sigma_m) and sigma_m >= 0.0):
         raise ConfigError(f"sigma_m must be a finite number >= 0 metres, got {sigma_m}")
     return float(4.0 * np.sqrt((4.0 - np.pi) / 2.0) * sigma_x + 3.0 * sigma_m)
+
+
+# ---------------------------------------------------------------------------------- dense scans
+@dataclass
+class GateConfig:
+    """Which moving-point gate to run on dense scans, and its parameters.
+
+    ``none`` uses every point (the conventional filter); ``euclidean`` is the paper's test carried
+    over to dense scans (:func:`predict_scan`, :func:`euclidean_labels`); ``adaptive`` scales the
+    threshold by each point's predicted uncertainty and also tests points against the static map
+    built so far (:func:`adaptive_labels`).
+    """
+
+    name: str = "euclidean"  # one of GATES
+    epsilon: float | None = None  # m; None: default_epsilon(sigma_x, sigma_m) of the assumed noise
+    jump_abs: float = 0.10  # m; neighbouring returns closer than jump_abs + jump_rel * range form a surface
+    jump_rel: float = 0.10  # unitless; see jump_abs
+    max_span_beams: int = 24  # beams; longest surface segment rendered between two neighbouring returns
+    chi2: float = 10.83  # adaptive: 1-dof chi-square bound of a static point's residual (99.9 %)
+    sigma_model: float = 0.01  # m; adaptive: model error of the interpolated prediction (std)
+    map_near: float = 0.10  # m; adaptive: a point this close to the static map is static
+    map_far: float = 0.20  # m; adaptive: a point farther than this from the map, in free space, is moving
+    free_logodds: float = -1.0  # adaptive: cells with log odds below this are known free
+
+    def __post_init__(self) -> None:
+        if self.name not in GATES:
+            raise ConfigError(f"GateConfig.name={self.name!r}: choose one of {', '.join(GATES)}")
+        if self.epsilon is not None and not (math.isfinite(self.epsilon) and self.epsilon > 0.0):
+            raise ConfigError(f"GateConfig.epsilon={self.epsilon!r}: give a positive number of metres or None")
+        for field_name in ("jump_abs", "jump_rel", "chi2", "sigma_model", "map_near", "map_far"):
+            value = float(getattr(self, field_name))
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ConfigError(f"GateConfig.{field_name}={value!r}: must be a finite number >= 0")
+        if self.map_far < self.map_near:
+            raise ConfigError(f"GateConfig.map_far={self.map_far} must be >= map_near={self.map_near} metres")
+        if int(self.max_span_beams) < 1:
+            raise ConfigError(f"GateConfig.max_span_beams={self.max_span_beams}: must be at least 1 beam")
+        if not (math.isfinite(self.free_logodds) and self.free_logodds < 0.0):
+            raise ConfigError(f"GateConfig.free_logodds={self.free_logodds}: must be a negative log odds")
+
+
+@dataclass
+class ScanPrediction:
+    """The previous scan's surfaces seen from the current pose, per current beam.
+
+    Attributes
+    ----------
+    d_hat : (B,) float64
+        Predicted range of a stationary world on each current beam, metres: of the previous
+        scan's surfaces that fall on the beam, the one nearest to the measured range; NaN where
+        no surface of the previous scan projects onto the beam.
+    slope : (B,) float64
+        ``d d_hat / d bearing`` of that surface, metres per radian (0 for a lone point).
+    d_front : (B,) float64
+        The nearest predicted surface on the beam (what a stationary world would occlude with).
+    source_moving : (B,) bool
+        That front surface may vanish from the beam without the world having moved: it came
+        from a point the gate labelled :data:`MOVING` in the previous scan, or from the end of a
+        surface (or a lone point), past which parallax reveals what was hidden.
+    """
+
+    d_hat: NDArray[np.float64]
+    slope: NDArray[np.float64]
+    d_front: NDArray[np.float64]
+    source_moving: NDArray[np.bool_]
+
+
+@njit(cache=True, nogil=True)
+def _offer(j, t, sl, mv, d_now, d_hat, slope, d_front, front_moving):  # pragma: no cover - compiled
+    """Offer the predicted surface distance ``t`` to beam ``j``: keep the best match and the front.
+
+    ``mv`` is True when the surface may vanish from this beam without anything having moved
+    (it came from a moving point, or from the end of a surface, where parallax reveals what
+    lies behind).
+    """
+    if t <= 0.0:
+        return
+    if not (t >= d_front[j]):
+        d_front[j] = t
+        front_moving[j] = mv
+    if math.isnan(d_hat[j]) or abs(d_now[j] - t) < abs(d_now[j] - d_hat[j]):
+        d_hat[j] = t
+        slope[j] = sl
+
+
+@njit(cache=True, nogil=True)
+def _render(
+    qx, qy, valid, connected, moving, d_now, a0, da, B, full, max_span, d_hat, slope, d_front, front_moving
+):  # pragma: no cover - compiled
+    """Render the previous scan (points ``q`` in the current frame) onto the current beams.
+
+    A beam ``j`` has angle ``a0 + j da``. Consecutive connected points form a segment; every
+    current beam whose direction lies between the segment's end bearings (extended by one
+    beam past a surface's end) gets the ray-line intersection distance; a point connected to
+    neither neighbour is splatted onto its nearest beam. Each beam keeps the candidate nearest to
+    its measured range ``d_now`` and, separately, the nearest candidate to the robot.
+    """
+    N = qx.shape[0]
+    for i in range(N):
+        if not valid[i]:
+            continue
+        bi = math.atan2(qy[i], qx[i])
+        ui = (bi - a0) / da
+        has_left = connected[i - 1]  # connected[-1] is False unless the scan is a full circle
+        if connected[i]:
+            k = i + 1
+            if k == N:
+                k = 0
+            bk = math.atan2(qy[k], qx[k])
+            uk = (bk - a0) / da
+            if full:
+                if uk - ui > 0.5 * B:
+                    uk -= B
+                elif ui - uk > 0.5 * B:
+                    uk += B
+            ext_i = 0.0 if has_left else 1.0
+            ext_k = 0.0 if connected[k] else 1.0
+            if ui <= uk:
+                lo = ui - ext_i
+                hi = uk + ext_k
+            else:
+                lo = uk - ext_k
+                hi = ui + ext_i
+            j0 = math.ceil(lo)
+            j1 = math.floor(hi)
+            if j1 - j0 + 1 > max_span:
+                continue
+            ex = qx[k] - qx[i]
+            ey = qy[k] - qy[i]
+            di = math.hypot(qx[i], qy[i])
+            dk = math.hypot(qx[k], qy[k])
+            du = uk - ui
+            sl = 0.0
+            if du != 0.0:
+                sl = (dk - di) / (du * da)
+            mv = moving[i] or moving[k]
+            for j in range(j0, j1 + 1):
+                edge = j < min(ui, uk) or j > max(ui, uk)
+                jj = j
+                if full:
+                    jj = j % B
+                elif j < 0 or j >= B:
+                    continue
+                a = a0 + j * da
+                cx = math.cos(a)
+                cy = math.sin(a)
+                # ray t (cx, cy) = q_i + s e  ->  t = (q_i x e) / (c x e)
+                den = cx * ey - cy * ex
+                if den == 0.0:
+                    t = min(di, dk)
+                else:
+                    t = (qx[i] * ey - qy[i] * ex) / den
+                _offer(jj, t, sl, mv or edge, d_now, d_hat, slope, d_front, front_moving)
+        elif not has_left:
+            j = math.floor(ui + 0.5)
+            if full:
+                j = j % B
+            elif j < 0 or j >= B:
+                continue
+            _offer(j, math.hypot(qx[i], qy[i]), 0.0, True, d_now, d_hat, slope, d_front, front_moving)
+
+
+@njit(cache=True, nogil=True)
+def _predict(
+    r, a, moving, d_now, tx, ty, dth, jump_abs, jump_rel, a0, da, full, max_span, d_hat, slope, d_front, src_moving
+):  # pragma: no cover
+    """Move the previous returns into the current frame, find surfaces, and render them."""
+    B = r.shape[0]
+    valid = np.empty(B, dtype=np.bool_)
+    qx = np.empty(B)
+    qy = np.empty(B)
+    c = math.cos(dth)
+    s = math.sin(dth)
+    for i in range(B):
+        valid[i] = math.isfinite(r[i])
+        ri = r[i] if valid[i] else 0.0
+        px = ri * math.cos(a[i]) - tx
+        py = ri * math.sin(a[i]) - ty
+        qx[i] = c * px + s * py
+        qy[i] = -s * px + c * py
+        d_hat[i] = np.nan
+        d_front[i] = np.nan
+        slope[i] = 0.0
+        src_moving[i] = False
+    connected = np.zeros(B, dtype=np.bool_)
+    for i in range(B):
+        k = i + 1
+        if k == B:
+            if not full:
+                break
+            k = 0
+        if valid[i] and valid[k]:
+            connected[i] = abs(r[i] - r[k]) <= jump_abs + jump_rel * min(r[i], r[k])
+    _render(qx, qy, valid, connected, moving, d_now, a0, da, B, full, max_span, d_hat, slope, d_front, src_moving)
+
+
+def beam_layout(angles: ArrayLike) -> tuple[float, float, bool]:
+    """``(a0, da, full_circle)`` of evenly spaced, increasing beam angles (radians)."""
+    angles = np.asarray(angles, dtype=np.float64)
+    B = angles.shape[0]
+    if B < 2:
+        raise ConfigError("a dense gate needs scans of at least 2 beams; use gate 'none' for single beams")
+    da = float(angles[1] - angles[0])
+    if not da > 0.0 or not np.allclose(np.diff(angles), da, rtol=1e-6, atol=1e-9):
+        raise ConfigError("beam angles must be evenly spaced and increasing for the dense gate; resample the scan")
+    full = abs(B * da - 2.0 * np.pi) < 0.5 * da
+    return float(angles[0]), da, bool(full)
+
+
+def predict_scan(
+    prev_ranges: ArrayLike,
+    prev_labels: ArrayLike,
+    motion: ArrayLike,
+    angles: ArrayLike,
+    ranges: ArrayLike,
+    jump_abs: float = 0.10,
+    jump_rel: float = 0.10,
+    max_span_beams: int = 24,
+    layout: tuple[float, float, bool] | None = None,
+) -> ScanPrediction:
+    """Predict, per current beam, the range of a stationary world from the previous scan.
+
+    Parameters
+    ----------
+    prev_ranges : array_like, shape (B,)
+        The previous scan's ranges, metres, NaN for no return. Same beam angles as now.
+    prev_labels : array_like, shape (B,)
+        The gate labels of the previous scan.
+    motion : array_like, shape (3,)
+        The robot's own estimate of its motion ``(dx, dy, dtheta)`` from the previous scan to
+        this one, in the previous robot frame (odometry and compass, never ground truth).
+    angles : array_like, shape (B,)
+        Beam angles in the robot frame, evenly spaced and increasing, radians.
+    ranges : array_like, shape (B,)
+        The current ranges; where several predicted surfaces fall on one beam (an occlusion
+        edge, a surface seen through a gap) the one nearest to the measured range is the beam's
+        counterpart.
+    jump_abs, jump_rel, max_span_beams
+        Surface reconstruction: neighbouring returns ``i, i+1`` of the previous scan form a
+        surface segment when ``|r_i - r_{i+1}| <= jump_abs + jump_rel min(r_i, r_{i+1})``.
+    layout : tuple, optional
+        ``(a0, da, full_circle)`` of ``angles`` from :func:`beam_layout`, to skip its checks.
+
+    Returns
+    -------
+    ScanPrediction
+
+    Notes
+    -----
+    This is Algorithm 2 of the paper for every point at once. A previous point ``p`` at range
+    ``d_k`` and bearing ``phi`` is moved into the current frame, ``q = R(-dtheta) (p - t)`` with
+    ``t = (dx, dy)``; its distance ``|q|`` is exactly the law-of-cosines prediction
+    ``d_hat = sqrt(d_s^2 + d_k^2 - 2 d_s d_k cos(alpha))`` with ``d_s = |t|`` and
+    ``alpha = phi - atan2(dy, dx)`` (paper Fig. 2; :func:`law_of_cosines_distance`). A dense
+    scan has no landmark identities, so the association is by bearing: the current beam on which
+    ``q`` lies measures the same surface. Between two neighbouring returns on one surface the
+    prediction is the ray-segment intersection, so a beam that falls between two projected
+    points (bearings rarely coincide) still gets the surface's distance; a lone point is splatted
+    onto its nearest beam. Where surfaces overlap after the motion the nearest one wins
+    (occlusion) for ``d_front``, and the one nearest the measured range is the counterpart
+    ``d_hat``; a beam onto which nothing projects gets NaN (newly seen, no counterpart).
+    """
+    r = np.ascontiguousarray(prev_ranges, dtype=np.float64)
+    a = np.ascontiguousarray(angles, dtype=np.float64)
+    lab = np.asarray(prev_labels)
+    u = np.asarray(motion, dtype=np.float64).reshape(3)
+    if r.shape != a.shape or lab.shape != a.shape:
+        raise ConfigError(
+            f"previous scan has {r.shape[0]} ranges and {lab.shape[0]} labels for {a.shape[0]} beams; keep the beam layout"
+        )
+    a0, da, full = beam_layout(a) if layout is None else layout
+    B = a.shape[0]
+    d_now = np.ascontiguousarray(ranges, dtype=np.float64)
+    if d_now.shape != a.shape:
+        raise ConfigError(f"current scan has {d_now.shape[0]} ranges for {a.shape[0]} beams; pass one range per beam")
+    d_hat = np.empty(B)
+    d_front = np.empty(B)
+    slope = np.empty(B)
+    src_moving = np.empty(B, dtype=np.bool_)
+    _predict(
+        r,
+        a,
+        lab == MOVING,
+        d_now,
+        float(u[0]),
+        float(u[1]),
+        float(u[2]),
+        float(jump_abs),
+        float(jump_rel),
+        a0,
+        da,
+        bool(full),
+        int(max_span_beams),
+        d_hat,
+        slope,
+        d_front,
+        src_moving,
+    )
+    return ScanPrediction(d_hat=d_hat, slope=slope, d_front=d_front, source_moving=src_moving)
+
+
+def euclidean_labels(ranges: ArrayLike, prediction: ScanPrediction, epsilon: float | ArrayLike) -> NDArray[np.int8]:
+    """Gate labels of a dense scan by the paper's Euclidean test.
+
+    Parameters
+    ----------
+    ranges : array_like, shape (B,)
+        The current scan's ranges d, metres, NaN for no return.
+    prediction : ScanPrediction
+        From :func:`predict_scan`.
+    epsilon : float or array_like (B,)
+        Threshold, metres (per beam for the adaptive gate).
+
+    Returns
+    -------
+    ndarray of int8, shape (B,)
+        :data:`NO_RETURN` for NaN ranges; :data:`UNCONFIRMED` where nothing of the previous scan
+        projects onto the beam; :data:`STATIC` where ``|d_hat - d| <= epsilon`` (paper, Algorithm
+        2); :data:`MOVING` otherwise, except that a beam whose range *grew* past a front surface
+        that was itself moving, or was the end of a surface, is :data:`UNCONFIRMED`: it most
+        likely sees background revealed by a departed mover or by parallax, which one snapshot
+        cannot confirm. (A beam whose range grew through the middle of a static surface stays
+        :data:`MOVING`: static surfaces do not vanish.)
+    """
+    d = np.asarray(ranges, dtype=np.float64)
+    d_hat = prediction.d_hat
+    out = np.full(d.shape, MOVING, dtype=np.int8)
+    with np.errstate(invalid="ignore"):
+        resid = d - d_hat
+        static = np.abs(resid) <= epsilon
+        revealed = (d - prediction.d_front > epsilon) & prediction.source_moving
+    out[static] = STATIC
+    out[revealed] = UNCONFIRMED
+    out[np.isnan(d_hat)] = UNCONFIRMED
+    out[~np.isfinite(d)] = NO_RETURN
+    return out
+
+
+def adaptive_threshold(
+    ranges: ArrayLike,
+    angles: ArrayLike,
+    prediction: ScanPrediction,
+    Q: ArrayLike,
+    sigma_range: float,
+    sigma_model: float,
+    chi2: float,
+) -> NDArray[np.float64]:
+    """Per-beam threshold ``sqrt(chi2 * var)`` of the residual ``d - d_hat`` of a static point.
+
+    Parameters
+    ----------
+    ranges, angles : array_like, shape (B,)
+        The current scan.
+    prediction : ScanPrediction
+        From :func:`predict_scan`; its ``slope`` carries the surface's incidence.
+    Q : array_like, shape (3, 3)
+        Covariance of the motion estimate between the two scans, ``(dx, dy, dtheta)``.
+    sigma_range : float
+        Range noise standard deviation, metres.
+    sigma_model, chi2 : float
+        Interpolation model error (metres) and the chi-square bound (1 dof).
+
+    Returns
+    -------
+    ndarray, shape (B,)
+        Threshold in metres.
+
+    Notes
+    -----
+    First-order propagation (Thrun et al. 2005, sec. 3.3): with ``e`` the unit vector of the
+    beam and ``n`` its normal, a translation error ``dt`` changes the range of the point by
+    ``-e . dt`` and its bearing by ``-(n . dt) / d``, a heading error ``dtheta`` changes the
+    bearing by ``-dtheta``; a bearing change moves the prediction along the surface by ``slope``
+    per radian. Both scans' range noise adds ``2 sigma_range^2``.
+    """
+    d = np.asarray(ranges, dtype=np.float64)
+    a = np.asarray(angles, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    ex, ey = np.cos(a), np.sin(a)
+    var_along = ex * ex * Q[0, 0] + 2.0 * ex * ey * Q[0, 1] + ey * ey * Q[1, 1]
+    var_normal = ey * ey * Q[0, 0] - 2.0 * ex * ey * Q[0, 1] + ex * ex * Q[1, 1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        dd = np.where(np.isfinite(d) & (d > 0.0), d, 1.0)
+        var_bearing = var_normal / (dd * dd) + Q[2, 2]
+    var = 2.0 * sigma_range**2 + sigma_model**2 + var_along + prediction.slope**2 * var_bearing
+    return np.sqrt(chi2 * var)
+
+
+def adaptive_labels(
+    ranges: ArrayLike,
+    prediction: ScanPrediction,
+    threshold: ArrayLike,
+    map_distance: ArrayLike,
+    in_free_space: ArrayLike,
+    map_near: float,
+    map_far: float,
+) -> NDArray[np.int8]:
+    """Gate labels combining the uncertainty-scaled scan test with the static map built so far.
+
+    Parameters
+    ----------
+    ranges : array_like, shape (B,)
+        Current ranges, metres.
+    prediction : ScanPrediction
+        From :func:`predict_scan`.
+    threshold : array_like, shape (B,)
+        From :func:`adaptive_threshold`, metres.
+    map_distance : array_like, shape (B,)
+        Distance from each point (placed with the predicted pose) to the nearest point of the
+        static map, metres (inf when none is within reach).
+    in_free_space : array_like, shape (B,)
+        The point lies in cells the occupancy grid knows to be free.
+    map_near, map_far : float
+        Distances to the map, metres, below which a point is static and above which a point in
+        free space is moving.
+
+    Returns
+    -------
+    ndarray of int8, shape (B,)
+
+    Notes
+    -----
+    Rules, in order: a point farther than ``map_far`` from every static map point and inside
+    known free space is :data:`MOVING` (a static world cannot put a surface where beams have passed
+    freely; this catches slow movers and the circling mover of the paper's Fig. 3, which keep the
+    scan-to-scan residual small); a point within ``map_near`` of the static map is :data:`STATIC`
+    (it lies on a surface seen before, e.g. the wall revealed behind a departed mover); any other
+    point gets the scan-to-scan test of :func:`euclidean_labels` with the per-point threshold.
+    """
+    out = euclidean_labels(ranges, prediction, np.asarray(threshold, dtype=np.float64))
+    dist = np.asarray(map_distance, dtype=np.float64)
+    free = np.asarray(in_free_space, dtype=np.bool_)
+    valid = out != NO_RETURN
+    out[valid & (dist <= map_near)] = STATIC
+    out[valid & (dist > map_far) & free] = MOVING
+    return out

@@ -1,0 +1,279 @@
+"""The Mapper: gate, scan-to-map UKF and occupancy grid, one lidar scan at a time.
+
+Per scan (:meth:`Mapper.step`):
+
+1. predict the pose with the odometry increment, correct the heading with the compass;
+2. gate the scan (:mod:`mapping.gate`) with the robot's own motion estimate from the previous
+   posterior to this prediction, and for the adaptive gate the static map seen from the
+   predicted pose;
+3. correct the pose with the gated points against the static point map
+   (:class:`mapping.scan_filter.ScanPoseFilter`), then add the static points to that map;
+4. integrate the scan into the occupancy grid: static and unconfirmed points mark their cell
+   occupied, moving points only clear the free space in front of them.
+
+The first scan is taken at the known start pose and initialises both maps with every return.
+No input/output happens here; the caller owns files, terminals and viewers.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from floorplans.errors import ConfigError, DataFormatError
+from floorplans.floorplan import Floorplan
+from mapping.angles import angle_residual
+from mapping.gate import (
+    MOVING,
+    NO_RETURN,
+    STATIC,
+    UNCONFIRMED,
+    GateConfig,
+    adaptive_labels,
+    adaptive_threshold,
+    beam_layout,
+    default_epsilon,
+    euclidean_labels,
+    predict_scan,
+)
+from mapping.occupancy import OccupancyConfig, OccupancyGrid
+from mapping.scan_filter import FilterNoise, ScanFilterConfig, ScanPoseFilter, scan_to_world
+
+__all__ = ["GridSpec", "Mapper", "MapperConfig", "StepResult"]
+
+
+@dataclass
+class MapperConfig:
+    """The mapper's stages and the noise levels its filter assumes."""
+
+    gate: GateConfig = field(default_factory=GateConfig)
+    filter: ScanFilterConfig = field(default_factory=ScanFilterConfig)
+    occupancy: OccupancyConfig = field(default_factory=OccupancyConfig)
+    noise: FilterNoise = field(default_factory=FilterNoise)
+    use_unconfirmed: bool = False  # let unconfirmed points (no counterpart yet) into the pose update
+    prune_every: int = 10  # scans between removals of static-map points in known free space (0: never)
+
+    def __post_init__(self) -> None:
+        if int(self.prune_every) < 0:
+            raise ConfigError(f"MapperConfig.prune_every={self.prune_every}: use 0 (never) or a positive scan count")
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """The frame of the maps when no floor plan is given: cells, resolution and origin."""
+
+    shape: tuple[int, int]  # (height, width) cells
+    resolution: float  # m per cell
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)  # world pose of cell (0, 0)'s corner
+
+
+@dataclass
+class StepResult:
+    """What one :meth:`Mapper.step` produced.
+
+    ``labels`` are the gate labels of the scan's beams (:data:`~mapping.gate.STATIC`, ...);
+    times are wall-clock milliseconds per stage.
+    """
+
+    pose: NDArray[np.float64]  # (3,) posterior pose
+    covariance: NDArray[np.float64]  # (3, 3)
+    labels: NDArray[np.int8]  # (B,)
+    gate_ms: float
+    update_ms: float
+    occupancy_ms: float
+    total_ms: float
+    points_used: int = 0
+
+
+class Mapper:
+    """Online mapping of one lidar run in a dynamic world.
+
+    Parameters
+    ----------
+    config : MapperConfig
+    grid_like : Floorplan or GridSpec
+        The frame, size and resolution of the occupancy grid (and the extent of the point map).
+        A floor plan is used for its frame only, never for its contents.
+    start_pose : array_like, shape (3,)
+        The known start pose ``(x, y, theta)``.
+    """
+
+    def __init__(self, config: MapperConfig, grid_like: Floorplan | GridSpec, start_pose: ArrayLike) -> None:
+        self.config = config
+        if isinstance(grid_like, Floorplan):
+            self.grid = OccupancyGrid.like(grid_like, config.occupancy)
+        elif isinstance(grid_like, GridSpec):
+            self.grid = OccupancyGrid(grid_like.shape, grid_like.resolution, grid_like.origin, config.occupancy)
+        else:
+            raise ConfigError("Mapper grid_like must be a Floorplan or a GridSpec; pass the plan or the grid frame")
+        ox, oy, _ = self.grid.origin
+        h, w = self.grid.shape
+        res = self.grid.resolution
+        bounds = (ox, ox + w * res, oy, oy + h * res)
+        self.filter = ScanPoseFilter(config.filter, config.noise, start_pose, bounds)
+        self.gate = config.gate
+        self._prev: tuple[NDArray[np.float64], NDArray[np.int8], NDArray[np.float64]] | None = None
+        self._x_prev = self.filter.x.copy()
+        self._layout: tuple[float, float, bool] | None = None
+        self.steps = 0
+
+    # -------------------------------------------------------------- accessors
+    @property
+    def pose(self) -> NDArray[np.float64]:
+        """The current pose estimate ``(x, y, theta)``."""
+        return self.filter.x.copy()
+
+    def occupancy_grid(self) -> OccupancyGrid:
+        """The occupancy grid built so far."""
+        return self.grid
+
+    def static_points(self) -> NDArray[np.float64]:
+        """``(M, 2)`` the static point map (one mean point per voxel), metres."""
+        return self.filter.map.points()
+
+    def epsilon(self, Q: ArrayLike) -> float:
+        """The Euclidean gate's threshold for a step with motion covariance ``Q``.
+
+        ``GateConfig.epsilon`` if set, else :func:`~mapping.gate.default_epsilon` with
+        ``sigma_X`` the larger position std of ``Q`` (from the configured odometry noise) and
+        ``sigma_M`` the configured range noise.
+        """
+        if self.gate.epsilon is not None:
+            return float(self.gate.epsilon)
+        Q = np.asarray(Q)
+        sigma_x = math.sqrt(max(Q[0, 0], Q[1, 1], 0.0))
+        return default_epsilon(sigma_x, self.config.noise.range_sigma)
+
+    # -------------------------------------------------------------- one scan
+    def step(
+        self,
+        ranges: ArrayLike,
+        angles: ArrayLike,
+        odometry_increment: ArrayLike,
+        compass: float | None = None,
+    ) -> StepResult:
+        """Process one scan.
+
+        Parameters
+        ----------
+        ranges : array_like, shape (B,)
+            Ranges in metres, NaN for no return.
+        angles : array_like, shape (B,)
+            Beam angles in the robot frame, radians (evenly spaced for the dense gates).
+        odometry_increment : array_like, shape (3,)
+            Measured ``(dx, dy, dtheta)`` since the previous scan, in the previous robot frame
+            (ignored for the first scan).
+        compass : float, optional
+            Measured absolute heading, radians; None or NaN for none.
+
+        Returns
+        -------
+        StepResult
+        """
+        t0 = time.perf_counter()
+        r = np.ascontiguousarray(ranges, dtype=np.float64).reshape(-1)
+        a = np.ascontiguousarray(angles, dtype=np.float64).reshape(-1)
+        if r.shape != a.shape:
+            raise DataFormatError(f"Mapper.step: {r.shape[0]} ranges for {a.shape[0]} angles; give one angle per beam")
+        finite = np.isfinite(r)
+        flt = self.filter
+        if self._prev is None:
+            labels = np.where(finite, STATIC, NO_RETURN).astype(np.int8)
+            t1 = time.perf_counter()
+            flt.insert(r, a, finite)
+            t2 = time.perf_counter()
+        else:
+            flt.predict(odometry_increment)
+            if compass is not None:
+                flt.update_compass(float(compass))
+            labels = self._gate(r, a)
+            t1 = time.perf_counter()
+            use = labels == STATIC
+            if self.config.use_unconfirmed:
+                use |= labels == UNCONFIRMED
+            info = flt.update_scan(r, a, use)
+            flt.insert(r, a, labels == STATIC)
+            if self.config.prune_every and self.steps % self.config.prune_every == 0:
+                self._prune()
+            t2 = time.perf_counter()
+        self.grid.update(flt.x, r, a, finite & (labels != MOVING))
+        t3 = time.perf_counter()
+        self._prev = (r, labels, a)
+        self._x_prev = flt.x.copy()
+        self.steps += 1
+        return StepResult(
+            pose=flt.x.copy(),
+            covariance=flt.P.copy(),
+            labels=labels,
+            gate_ms=1e3 * (t1 - t0),
+            update_ms=1e3 * (t2 - t1),
+            occupancy_ms=1e3 * (t3 - t2),
+            total_ms=1e3 * (t3 - t0),
+            points_used=0 if self.steps == 1 else info.used,
+        )
+
+    def _gate(self, r: NDArray[np.float64], a: NDArray[np.float64]) -> NDArray[np.int8]:
+        finite = np.isfinite(r)
+        name = self.gate.name
+        if name == "none":
+            return np.where(finite, STATIC, NO_RETURN).astype(np.int8)
+        prev_r, prev_labels, prev_a = self._prev
+        if prev_a is not a and (prev_a.shape != a.shape or not np.array_equal(prev_a, a)):
+            raise DataFormatError("Mapper.step: the beam angles changed between scans; the dense gate needs one layout")
+        flt = self.filter
+        motion = _relative(self._x_prev, flt.x)
+        g = self.gate
+        if self._layout is None:
+            self._layout = beam_layout(a)
+        pred = predict_scan(prev_r, prev_labels, motion, a, r, g.jump_abs, g.jump_rel, g.max_span_beams, self._layout)
+        if name == "euclidean":
+            return euclidean_labels(r, pred, self.epsilon(flt.Q))
+        # adaptive: per-point chi-square threshold and the test against the maps built so far
+        Q_rel = _rotate_cov(flt.Q, -self._x_prev[2])
+        thr = adaptive_threshold(r, a, pred, Q_rel, self.config.noise.range_sigma, g.sigma_model, g.chi2)
+        pts = scan_to_world(flt.x, np.where(finite, r, 0.0), a)
+        _, dist = flt.map.nearest(pts, g.map_far + 1e-9)
+        free = self._in_free_space(pts) & finite
+        return adaptive_labels(r, pred, thr, dist, free, g.map_near, g.map_far)
+
+    def _in_free_space(self, pts: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """Points whose grid cell and its 8 neighbours all have log odds below ``free_logodds``."""
+        grid = self.grid
+        L = grid.log_odds
+        H, W = L.shape
+        ix = np.floor((pts[:, 0] - grid.origin[0]) / grid.resolution).astype(np.int64)
+        iy = np.floor((pts[:, 1] - grid.origin[1]) / grid.resolution).astype(np.int64)
+        inside = (ix >= 1) & (iy >= 1) & (ix < W - 1) & (iy < H - 1)
+        ixc = np.where(inside, ix, 1)
+        iyc = np.where(inside, iy, 1)
+        worst = np.full(pts.shape[0], -np.inf, dtype=np.float32)
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                np.maximum(worst, L[iyc + dy, ixc + dx], out=worst)
+        return inside & (worst < self.gate.free_logodds)
+
+    def _prune(self) -> None:
+        """Drop static-map points that now lie in known free space (a mover taken for static)."""
+        pts = self.filter.map.points()
+        if pts.shape[0] == 0:
+            return
+        drop = self._in_free_space(pts)
+        self.filter.map.remove_where(drop)
+
+
+def _relative(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The increment from pose ``a`` to pose ``b`` in the frame of ``a``."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy, float(angle_residual(b[2], a[2]))])
+
+
+def _rotate_cov(Q: NDArray[np.float64], angle: float) -> NDArray[np.float64]:
+    """A pose covariance expressed in a frame rotated by ``angle`` (the position block rotates)."""
+    c, s = math.cos(angle), math.sin(angle)
+    Rm = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return Rm @ Q @ Rm.T

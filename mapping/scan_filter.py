@@ -1,0 +1,844 @@
+"""Scan-to-map pose filter: a UKF over the robot pose ``(x, y, theta)`` with dense lidar updates.
+
+Prediction uses the odometry increment with the process noise ``Q`` of the odometry motion
+model (Thrun, Burgard and Fox, *Probabilistic Robotics*, 2005, sec. 5.4, Table 5.6), computed
+from the *configured* noise levels; an optional compass reading corrects the heading. The update
+treats every gated static point of a scan as a landmark of the static point map built so far:
+each point is associated with its nearest map point (within a cut-off) and the measurement model
+is the paper's range and bearing from the pose (Thrun et al. 2005, eq. 6.40). The update is
+iterated with re-association; each pass restarts from the predicted ``(x, P)`` (so information is
+not counted twice) and down-weights outliers with Huber weights after a chi-square cut.
+
+With ``m`` scalar measurements and a diagonal ``R`` the innovation covariance
+``S = Zc^T W Zc + R`` (``Zc`` the ``(2n+1, m)`` centred measurement sigma points, ``W = diag(Wc)``)
+is never formed: by the Woodbury identity (Woodbury 1950; Simon 2006, sec. 1.1.2)
+
+    S^-1 = R^-1 - R^-1 Zc^T (I + W A)^-1 W Zc R^-1,   A = Zc R^-1 Zc^T  ((2n+1) x (2n+1)),
+
+so the gain ``K = Pxz S^-1`` and ``K S K^T = Pxz S^-1 Pxz^T`` need only ``A`` and
+``g = Zc R^-1 nu``. ``Wc_0`` may be negative, so ``I + W A`` is solved by LU, never Cholesky.
+
+The static point map (:class:`PointMap`) is a voxel grid of running point means, searched by
+rings of voxels around each query: insertion and lookup are linear in the number of points and
+need no tree rebuild.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+from numpy.typing import ArrayLike, NDArray
+
+from floorplans.errors import ConfigError, EstimationError
+from mapping.angles import wrap_angle
+from mapping.ukf import MerweScaledSigmaPoints, make_mean_fn, make_residual_fn
+
+__all__ = [
+    "FilterNoise",
+    "PointMap",
+    "ScanFilterConfig",
+    "ScanPoseFilter",
+    "ScanUpdateInfo",
+    "odometry_covariance",
+    "woodbury_update",
+]
+
+Array = NDArray[np.float64]
+
+_pose_mean = make_mean_fn((2,))
+_pose_residual = make_residual_fn((2,))
+
+
+# ---------------------------------------------------------------------------------- config
+@dataclass
+class FilterNoise:
+    """The noise levels the filter *assumes* (configured, never measured from the truth).
+
+    The defaults equal those of the simulator (``sim_lidar.odometry.OdometryConfig`` and
+    ``sim_lidar.lidar.LidarConfig``).
+    """
+
+    alpha1: float = 0.05**2  # rotation variance per rotation^2
+    alpha2: float = 0.02**2  # rotation variance per translation^2, rad^2/m^2
+    alpha3: float = 0.03**2  # translation variance per translation^2
+    alpha4: float = 0.01**2  # translation variance per rotation^2, m^2/rad^2
+    rot_floor: float = 1e-4  # rad, std added to each rotation per step
+    trans_floor: float = 1e-4  # m, std added to the translation per step
+    range_sigma: float = 0.01  # m, lidar range noise std
+    bearing_sigma: float = 1e-3  # rad, lidar bearing noise std (encoder jitter)
+    compass_sigma: float = math.radians(1.0)  # rad, compass noise std
+
+    def __post_init__(self) -> None:
+        for name in self.__dataclass_fields__:
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ConfigError(f"FilterNoise.{name}={value!r}: noise must be a finite number >= 0")
+        if self.range_sigma <= 0.0 or self.bearing_sigma <= 0.0:
+            raise ConfigError("FilterNoise.range_sigma and bearing_sigma must be > 0 so that R is invertible")
+
+
+@dataclass
+class ScanFilterConfig:
+    """Parameters of the scan-to-map UKF."""
+
+    voxel_size: float = 0.05  # m, side of a static-map voxel (one mean point per voxel)
+    max_correspondence: float = 0.30  # m, nearest-neighbour association cut-off
+    iterations: int = 3  # update passes with re-association, 1..10
+    huber_k: float = 2.0  # normalised residual beyond which Huber down-weights a point
+    chi2_cut: float = 16.0  # 2-dof chi-square bound above which a point is dropped (~99.97 %)
+    map_sigma: float | None = None  # m, std of a map point's position; None: voxel_size / sqrt(6)
+    r_inflation: float = 1.0  # R is multiplied by this (> 1 when scan points' errors are correlated)
+    max_points: int = 0  # points used per update, evenly subsampled; 0 = all
+    use_compass: bool = True  # fuse compass readings when given
+    sigma_alpha: float = 0.5  # sigma-point spread alpha (0, 1]
+    sigma_beta: float = 2.0  # sigma-point beta
+    sigma_kappa: float = 0.0  # sigma-point kappa
+    initial_sigma_xy: float = 1e-3  # m, std of the known start position
+    initial_sigma_theta: float = 1e-3  # rad, std of the known start heading
+
+    def __post_init__(self) -> None:
+        for name in ("voxel_size", "max_correspondence", "huber_k", "chi2_cut", "r_inflation"):
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value > 0.0):
+                raise ConfigError(f"ScanFilterConfig.{name}={value!r}: must be a positive finite number")
+        if not 1 <= int(self.iterations) <= 10:
+            raise ConfigError(f"ScanFilterConfig.iterations={self.iterations}: use 1..10 update passes")
+        if int(self.max_points) < 0:
+            raise ConfigError(f"ScanFilterConfig.max_points={self.max_points}: use 0 (all points) or a positive count")
+        if self.map_sigma is not None and not (math.isfinite(self.map_sigma) and self.map_sigma >= 0.0):
+            raise ConfigError(f"ScanFilterConfig.map_sigma={self.map_sigma!r}: give metres >= 0 or None")
+        if not 0.0 < self.sigma_alpha <= 1.0:
+            raise ConfigError(f"ScanFilterConfig.sigma_alpha={self.sigma_alpha}: must be in (0, 1]")
+        for name in ("initial_sigma_xy", "initial_sigma_theta"):
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value > 0.0):
+                raise ConfigError(f"ScanFilterConfig.{name}={value!r}: must be a positive std")
+
+
+# ---------------------------------------------------------------------------------- motion model
+def odometry_covariance(x: ArrayLike, u: ArrayLike, noise: FilterNoise) -> Array:
+    """Process noise ``Q`` of one odometry increment in world coordinates.
+
+    Parameters
+    ----------
+    x : array_like, shape (3,)
+        The pose before the increment.
+    u : array_like, shape (3,)
+        The measured increment ``(dx, dy, dtheta)`` in the frame of ``x``.
+    noise : FilterNoise
+        The assumed ``alpha1..alpha4`` and floors.
+
+    Returns
+    -------
+    ndarray, shape (3, 3)
+        ``Q = V M V^T`` (Thrun et al. 2005, Table 7.1, lines 3-6, for the odometry model): ``M``
+        holds the Table 5.6 variances of ``(delta_rot1, delta_trans, delta_rot2)`` and ``V`` the
+        Jacobian of the pose after the increment with respect to them.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)
+    trans = math.hypot(u[0], u[1])
+    rot1 = math.atan2(u[1], u[0]) if trans > 1e-9 else 0.0
+    rot2 = float(wrap_angle(u[2] - rot1))
+    M = np.diag(
+        [
+            noise.alpha1 * rot1**2 + noise.alpha2 * trans**2 + noise.rot_floor**2,
+            noise.alpha3 * trans**2 + noise.alpha4 * (rot1**2 + rot2**2) + noise.trans_floor**2,
+            noise.alpha1 * rot2**2 + noise.alpha2 * trans**2 + noise.rot_floor**2,
+        ]
+    )
+    h = x[2] + rot1
+    V = np.array(
+        [
+            [-trans * math.sin(h), math.cos(h), 0.0],
+            [trans * math.cos(h), math.sin(h), 0.0],
+            [1.0, 0.0, 1.0],
+        ]
+    )
+    return V @ M @ V.T
+
+
+def _compose_sigmas(sigmas: Array, u: Array) -> Array:
+    """``sigmas (+) u`` for ``(k, 3)`` poses (Smith, Self and Cheeseman 1990)."""
+    c = np.cos(sigmas[:, 2])
+    s = np.sin(sigmas[:, 2])
+    out = np.empty_like(sigmas)
+    out[:, 0] = sigmas[:, 0] + c * u[0] - s * u[1]
+    out[:, 1] = sigmas[:, 1] + s * u[0] + c * u[1]
+    out[:, 2] = wrap_angle(sigmas[:, 2] + u[2])
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _sigmas_fast(x, P, scale):  # pragma: no cover - compiled
+    """Sigma points ``x +- columns of chol(scale P)`` (NOTES.md erratum 2); raises if P is not PD."""
+    n = x.shape[0]
+    L = np.linalg.cholesky(scale * P)
+    out = np.empty((2 * n + 1, n))
+    for q in range(n):
+        out[0, q] = x[q]
+    for i in range(n):
+        for q in range(n):
+            out[1 + i, q] = x[q] + L[q, i]
+            out[1 + n + i, q] = x[q] - L[q, i]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _wrap1(t):  # pragma: no cover - compiled
+    return math.pi - (math.pi - t) % (2.0 * math.pi)
+
+
+@njit(cache=True, nogil=True)
+def _predict_fast(sigmas, u, Q, Wm, Wc):  # pragma: no cover - compiled
+    """Unscented transform of ``sigma (+) u`` with a circular heading mean, plus ``Q``."""
+    k = sigmas.shape[0]
+    f = np.empty((k, 3))
+    for i in range(k):
+        c = math.cos(sigmas[i, 2])
+        s = math.sin(sigmas[i, 2])
+        f[i, 0] = sigmas[i, 0] + c * u[0] - s * u[1]
+        f[i, 1] = sigmas[i, 1] + s * u[0] + c * u[1]
+        f[i, 2] = _wrap1(sigmas[i, 2] + u[2])
+    x = np.zeros(3)
+    ss = 0.0
+    cc = 0.0
+    for i in range(k):
+        x[0] += Wm[i] * f[i, 0]
+        x[1] += Wm[i] * f[i, 1]
+        ss += Wm[i] * math.sin(f[i, 2])
+        cc += Wm[i] * math.cos(f[i, 2])
+    x[2] = math.atan2(ss, cc)
+    P = Q.copy()
+    d = np.empty(3)
+    for i in range(k):
+        d[0] = f[i, 0] - x[0]
+        d[1] = f[i, 1] - x[1]
+        d[2] = _wrap1(f[i, 2] - x[2])
+        for p in range(3):
+            for q in range(3):
+                P[p, q] += Wc[i] * d[p] * d[q]
+    return x, 0.5 * (P + P.T)
+
+
+# ---------------------------------------------------------------------------------- Woodbury update
+def woodbury_update(
+    x: ArrayLike,
+    sigmas: ArrayLike,
+    Wc: ArrayLike,
+    Zc: ArrayLike,
+    nu: ArrayLike,
+    R_diag: ArrayLike,
+) -> tuple[Array, Array]:
+    """UKF correction with a diagonal ``R`` through the Woodbury identity.
+
+    Parameters
+    ----------
+    x : array_like, shape (n,)
+        Predicted state (the sigma points' mean).
+    sigmas : array_like, shape (2n+1, n)
+        Sigma points of the predicted ``(x, P)``.
+    Wc : array_like, shape (2n+1,)
+        Covariance weights (``Wc_0`` may be negative).
+    Zc : array_like, shape (2n+1, m)
+        Measurement sigma points minus their mean ``z_hat`` (angle components wrapped).
+    nu : array_like, shape (m,)
+        Innovation ``z - z_hat`` (wrapped).
+    R_diag : array_like, shape (m,)
+        Diagonal of the measurement noise covariance.
+
+    Returns
+    -------
+    dx : ndarray, shape (n,)
+        The correction ``K nu`` to add to ``x``.
+    dP : ndarray, shape (n, n)
+        ``K S K^T`` to subtract from the predicted covariance.
+
+    Notes
+    -----
+    ``S = Zc^T W Zc + R`` and ``Pxz = Xc^T W Zc`` (NOTES.md erratum 4; ``Xc`` the centred sigma
+    points). With ``A = Zc R^-1 Zc^T``, ``g = Zc R^-1 nu`` and ``M = (I + W A)^-1 W`` the Woodbury
+    identity gives ``Zc S^-1 nu = g - A M g`` and ``Zc S^-1 Zc^T = A - A M A``, hence
+    ``K nu = Xc^T W (g - A M g)`` and ``K S K^T = Xc^T W (A - A M A) W Xc``: cost ``O(m (2n+1)^2)``
+    instead of ``O(m^3)``.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    Xc = _pose_residual(np.asarray(sigmas, dtype=np.float64), x) if x.shape[0] == 3 else np.asarray(sigmas) - x
+    W = np.asarray(Wc, dtype=np.float64)
+    Zc = np.asarray(Zc, dtype=np.float64)
+    Ri = 1.0 / np.asarray(R_diag, dtype=np.float64)
+    A = (Zc * Ri) @ Zc.T
+    g = Zc @ (Ri * np.asarray(nu, dtype=np.float64))
+    return _woodbury_core(Xc, W, A, g)
+
+
+def _woodbury_core(Xc: Array, W: Array, A: Array, g: Array) -> tuple[Array, Array]:
+    k = W.shape[0]
+    C = np.eye(k) + W[:, None] * A
+    try:
+        M = np.linalg.solve(C, np.diag(W))  # (I + W A)^-1 W
+    except np.linalg.LinAlgError:
+        raise EstimationError("the Woodbury core I + W A is singular; check R and the sigma-point weights") from None
+    XW = Xc.T * W  # (n, k)
+    dx = XW @ (g - A @ (M @ g))
+    dP = XW @ (A - A @ M @ A) @ XW.T
+    return dx, 0.5 * (dP + dP.T)
+
+
+# ---------------------------------------------------------------------------------- point map
+@njit(cache=True, nogil=True)
+def _insert(px, py, ox, oy, inv, index, sums, counts, cells, means, n):  # pragma: no cover - compiled
+    H, W = index.shape
+    cap = counts.shape[0]
+    for i in range(px.shape[0]):
+        ix = math.floor((px[i] - ox) * inv)
+        iy = math.floor((py[i] - oy) * inv)
+        if ix < 0 or iy < 0 or ix >= W or iy >= H:
+            continue
+        j = index[iy, ix]
+        if j < 0:
+            if n >= cap:
+                return n
+            j = n
+            n += 1
+            index[iy, ix] = j
+            cells[j, 0] = iy
+            cells[j, 1] = ix
+            sums[j, 0] = 0.0
+            sums[j, 1] = 0.0
+            counts[j] = 0.0
+        sums[j, 0] += px[i]
+        sums[j, 1] += py[i]
+        counts[j] += 1.0
+        means[j, 0] = sums[j, 0] / counts[j]
+        means[j, 1] = sums[j, 1] / counts[j]
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _nearest(px, py, ox, oy, inv, voxel, index, means, max_dist, out_idx, out_dist):  # pragma: no cover - compiled
+    """Nearest map mean within ``max_dist`` by rings of voxels (stop once no closer voxel remains)."""
+    H, W = index.shape
+    rings = math.ceil(max_dist * inv) + 1
+    for i in range(px.shape[0]):
+        x = px[i]
+        y = py[i]
+        out_idx[i] = -1
+        out_dist[i] = np.inf
+        if not (math.isfinite(x) and math.isfinite(y)):
+            continue
+        cx = math.floor((x - ox) * inv)
+        cy = math.floor((y - oy) * inv)
+        best = max_dist * max_dist
+        bj = -1
+        for ring in range(rings + 1):
+            if bj >= 0 and (ring - 1) * voxel > 0.0 and ((ring - 1) * voxel) ** 2 >= best:
+                break
+            for dy in range(-ring, ring + 1):
+                iy = cy + dy
+                if iy < 0 or iy >= H:
+                    continue
+                edge = dy == -ring or dy == ring
+                step = 1 if edge else 2 * ring
+                if ring == 0:
+                    step = 1
+                dx = -ring
+                while dx <= ring:
+                    ix = cx + dx
+                    if 0 <= ix < W:
+                        j = index[iy, ix]
+                        if j >= 0:
+                            ex = means[j, 0] - x
+                            ey = means[j, 1] - y
+                            d2 = ex * ex + ey * ey
+                            if d2 <= best:
+                                best = d2
+                                bj = j
+                    dx += step
+        if bj >= 0:
+            out_idx[i] = bj
+            out_dist[i] = math.sqrt(best)
+
+
+class PointMap:
+    """The static point map: one running-mean point per voxel of a fixed metric grid.
+
+    Parameters
+    ----------
+    bounds : tuple of float
+        ``(xmin, xmax, ymin, ymax)`` in metres; points outside are ignored.
+    voxel_size : float
+        Voxel side in metres.
+    """
+
+    def __init__(self, bounds: tuple[float, float, float, float], voxel_size: float) -> None:
+        xmin, xmax, ymin, ymax = (float(v) for v in bounds)
+        if not (xmax > xmin and ymax > ymin and voxel_size > 0.0):
+            raise ConfigError(
+                f"PointMap bounds {bounds} / voxel {voxel_size}: need xmax > xmin, ymax > ymin, voxel > 0"
+            )
+        self.voxel_size = float(voxel_size)
+        self.origin = (xmin, ymin)
+        W = math.ceil((xmax - xmin) / voxel_size)
+        H = math.ceil((ymax - ymin) / voxel_size)
+        self._index = np.full((H, W), -1, dtype=np.int32)
+        cap = 4096
+        self._sums = np.zeros((cap, 2))
+        self._counts = np.zeros(cap)
+        self._cells = np.zeros((cap, 2), dtype=np.int64)
+        self._means = np.zeros((cap, 2))
+        self._n = 0
+
+    def __len__(self) -> int:
+        return int(np.count_nonzero(self._counts[: self._n] > 0))
+
+    def insert(self, points: ArrayLike) -> None:
+        """Add ``(N, 2)`` world points (metres) to the voxels' running means."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        while self._n + p.shape[0] > self._counts.shape[0]:
+            self._grow()
+        n = _insert(
+            np.ascontiguousarray(p[:, 0]),
+            np.ascontiguousarray(p[:, 1]),
+            self.origin[0],
+            self.origin[1],
+            1.0 / self.voxel_size,
+            self._index,
+            self._sums,
+            self._counts,
+            self._cells,
+            self._means,
+            self._n,
+        )
+        self._n = n
+
+    def _grow(self) -> None:
+        cap = 2 * self._counts.shape[0]
+        for name in ("_sums", "_counts", "_cells", "_means"):
+            old = getattr(self, name)
+            new = np.zeros((cap, *old.shape[1:]), dtype=old.dtype)
+            new[: old.shape[0]] = old
+            setattr(self, name, new)
+
+    def nearest(self, points: ArrayLike, max_dist: float) -> tuple[NDArray[np.int64], Array]:
+        """Nearest map point of each ``(N, 2)`` query within ``max_dist`` metres.
+
+        Returns ``(index (N,), distance (N,))``; index -1 and distance inf where none is in reach.
+        """
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        idx = np.empty(p.shape[0], dtype=np.int64)
+        dist = np.empty(p.shape[0])
+        _nearest(
+            np.ascontiguousarray(p[:, 0]),
+            np.ascontiguousarray(p[:, 1]),
+            self.origin[0],
+            self.origin[1],
+            1.0 / self.voxel_size,
+            self.voxel_size,
+            self._index,
+            self._means,
+            float(max_dist),
+            idx,
+            dist,
+        )
+        return idx, dist
+
+    def means(self, index: NDArray[np.int64]) -> Array:
+        """The mean points of voxels ``index``, ``(N, 2)``."""
+        return self._means[index]
+
+    def points(self) -> Array:
+        """``(M, 2)`` the map's points (one per live voxel), metres."""
+        live = self._counts[: self._n] > 0
+        return self._means[: self._n][live].copy()
+
+    def remove_where(self, drop: NDArray[np.bool_]) -> int:
+        """Remove the voxels ``j`` with ``drop[j]`` (``drop`` in the order of :meth:`points`). Returns the count."""
+        live = np.flatnonzero(self._counts[: self._n] > 0)
+        gone = live[np.asarray(drop, dtype=bool)]
+        if gone.size:
+            cells = self._cells[gone]
+            self._index[cells[:, 0], cells[:, 1]] = -1
+            self._counts[gone] = 0.0
+            self._sums[gone] = 0.0
+        return int(gone.size)
+
+
+# ---------------------------------------------------------------------------------- the filter
+@dataclass
+class ScanUpdateInfo:
+    """What a scan update did: points offered, associated and used on the last pass, passes run."""
+
+    offered: int
+    associated: int
+    used: int
+    iterations: int
+
+
+@njit(cache=True, nogil=True)
+def _scan_terms(
+    sigmas, Wm, Wc, x_it, r, b, mx, my, var_r, var_b, huber_k, chi2_cut, A, g
+):  # pragma: no cover - compiled
+    """Accumulate ``A = Zc R^-1 Zc^T`` and ``g = Zc R^-1 nu`` over associated points.
+
+    For point ``j`` with measured range ``r_j`` and bearing ``b_j`` and map point ``m_j``: the
+    sigma points' range ``|m_j - p_i|`` and bearing ``atan2(m_j - p_i) - theta_i`` (taken relative
+    to ``b_j`` and wrapped, so their weighted mean is the circular mean for a tight spread).
+    The robust weight of the point comes from its residual at the current iterate ``x_it``:
+    dropped above ``chi2_cut``, Huber-weighted above ``huber_k`` (R divided by the weight).
+    Returns the number of points used.
+    """
+    k = sigmas.shape[0]
+    N = r.shape[0]
+    zr = np.empty(k)
+    zb = np.empty(k)
+    used = 0
+    for j in range(N):
+        # residual at the iterate, for the robust weights
+        ex = mx[j] - x_it[0]
+        ey = my[j] - x_it[1]
+        er = r[j] - math.sqrt(ex * ex + ey * ey)
+        eb = b[j] - (math.atan2(ey, ex) - x_it[2])
+        eb = eb - 2.0 * math.pi * math.floor((eb + math.pi) / (2.0 * math.pi))
+        # sigma points
+        zr_mean = 0.0
+        zb_mean = 0.0
+        for i in range(k):
+            dx = mx[j] - sigmas[i, 0]
+            dy = my[j] - sigmas[i, 1]
+            zr[i] = math.sqrt(dx * dx + dy * dy)
+            t = math.atan2(dy, dx) - sigmas[i, 2] - b[j]
+            zb[i] = t - 2.0 * math.pi * math.floor((t + math.pi) / (2.0 * math.pi))
+            zr_mean += Wm[i] * zr[i]
+            zb_mean += Wm[i] * zb[i]
+        s_rr = 0.0
+        s_bb = 0.0
+        for i in range(k):
+            zr[i] -= zr_mean
+            zb[i] -= zb_mean
+            s_rr += Wc[i] * zr[i] * zr[i]
+            s_bb += Wc[i] * zb[i] * zb[i]
+        s_rr = max(s_rr, 0.0) + var_r[j]
+        s_bb = max(s_bb, 0.0) + var_b[j]
+        m2 = er * er / s_rr + eb * eb / s_bb
+        if m2 > chi2_cut:
+            continue
+        w = 1.0
+        m = math.sqrt(m2)
+        if m > huber_k:
+            w = huber_k / m
+        ir = w / var_r[j]
+        ib = w / var_b[j]
+        nr = r[j] - zr_mean
+        nb = -zb_mean
+        for p in range(k):
+            g[p] += zr[p] * ir * nr + zb[p] * ib * nb
+            for q in range(p, k):
+                A[p, q] += zr[p] * ir * zr[q] + zb[p] * ib * zb[q]
+        used += 1
+    for p in range(k):
+        for q in range(p):
+            A[p, q] = A[q, p]
+    return used
+
+
+@njit(cache=True, nogil=True)
+def _nearest_two(x, y, ox, oy, inv, voxel, index, means, max_dist):  # pragma: no cover - compiled
+    """The two nearest map means to ``(x, y)`` within ``max_dist`` (ring search); -1 if none."""
+    H, W = index.shape
+    rings = math.ceil(max_dist * inv) + 1
+    cx = math.floor((x - ox) * inv)
+    cy = math.floor((y - oy) * inv)
+    best = max_dist * max_dist
+    second = best
+    bj = -1
+    sj = -1
+    for ring in range(rings + 1):
+        if sj >= 0 and ring >= 2 and ((ring - 1) * voxel) ** 2 >= second:
+            break
+        for dy in range(-ring, ring + 1):
+            iy = cy + dy
+            if iy < 0 or iy >= H:
+                continue
+            step = 1 if (dy == -ring or dy == ring or ring == 0) else 2 * ring
+            dx = -ring
+            while dx <= ring:
+                ix = cx + dx
+                if 0 <= ix < W:
+                    j = index[iy, ix]
+                    if j >= 0:
+                        ex = means[j, 0] - x
+                        ey = means[j, 1] - y
+                        d2 = ex * ex + ey * ey
+                        if d2 <= best:
+                            second = best
+                            sj = bj
+                            best = d2
+                            bj = j
+                        elif d2 <= second:
+                            second = d2
+                            sj = j
+                dx += step
+    return bj, sj
+
+
+@njit(cache=True, nogil=True)
+def _iterated_update(
+    sigmas,
+    Wm,
+    Wc,
+    Xc,
+    x_pred,
+    r,
+    b,
+    var_r,
+    var_b,
+    ox,
+    oy,
+    inv,
+    voxel,
+    index,
+    means,
+    max_dist,
+    iterations,
+    huber_k,
+    chi2_cut,
+    out_x,
+    out_dP,
+):  # pragma: no cover - compiled
+    """All passes of :meth:`ScanPoseFilter.update_scan` in one compiled loop.
+
+    Returns ``(passes, associated, used)``; ``out_x`` and ``out_dP`` receive the final state and
+    ``K S K^T`` (Woodbury, see :func:`woodbury_update`).
+    """
+    k = sigmas.shape[0]
+    n = x_pred.shape[0]
+    N = r.shape[0]
+    mx = np.empty(N)
+    my = np.empty(N)
+    ok = np.empty(N, dtype=np.int64)
+    cb = np.cos(b)
+    sb = np.sin(b)
+    x_it = x_pred.copy()
+    passes = 0
+    associated = 0
+    used = 0
+    I = np.eye(k)
+    Wd = np.diag(Wc)
+    for _ in range(iterations):
+        c = math.cos(x_it[2])
+        s = math.sin(x_it[2])
+        m = 0
+        for j in range(N):
+            wx = x_it[0] + r[j] * (c * cb[j] - s * sb[j])
+            wy = x_it[1] + r[j] * (s * cb[j] + c * sb[j])
+            jj, _ = _nearest_two(wx, wy, ox, oy, inv, voxel, index, means, max_dist)
+            if jj >= 0:
+                ok[m] = j
+                mx[m] = means[jj, 0]
+                my[m] = means[jj, 1]
+                m += 1
+        associated = m
+        if m < 3:
+            break
+        sel = ok[:m]
+        A = np.zeros((k, k))
+        g = np.zeros(k)
+        used = _scan_terms(
+            sigmas, Wm, Wc, x_it, r[sel], b[sel], mx[:m], my[:m], var_r[sel], var_b[sel], huber_k, chi2_cut, A, g
+        )
+        if used < 3:
+            break
+        C = I + Wd @ A
+        M = np.linalg.solve(C, Wd)
+        XW = Xc.T * Wc
+        dx = XW @ (g - A @ (M @ g))
+        dP = XW @ (A - A @ M @ A) @ XW.T
+        x_new = x_pred + dx
+        t = x_new[2]
+        x_new[2] = t - 2.0 * math.pi * math.floor((t + math.pi) / (2.0 * math.pi))
+        passes += 1
+        e0 = abs(x_new[0] - x_it[0])
+        e1 = abs(x_new[1] - x_it[1])
+        e2 = abs(x_new[2] - x_it[2])
+        x_it = x_new
+        for q in range(n):
+            out_x[q] = x_it[q]
+            for p in range(n):
+                out_dP[q, p] = 0.5 * (dP[q, p] + dP[p, q])
+        if e0 < 1e-4 and e1 < 1e-4 and e2 < 1e-4:
+            break
+    return passes, associated, used
+
+
+class ScanPoseFilter:
+    """UKF over ``(x, y, theta)`` with odometry prediction, compass and scan-to-map updates.
+
+    Parameters
+    ----------
+    config : ScanFilterConfig
+    noise : FilterNoise
+        The noise levels the filter assumes.
+    start_pose : array_like, shape (3,)
+        The known start pose.
+    bounds : tuple of float
+        ``(xmin, xmax, ymin, ymax)`` of the point map, metres.
+
+    Attributes
+    ----------
+    x : (3,) state, P : (3, 3) covariance, Q : (3, 3) process noise of the last prediction,
+    map : PointMap of the static points.
+    """
+
+    def __init__(
+        self,
+        config: ScanFilterConfig,
+        noise: FilterNoise,
+        start_pose: ArrayLike,
+        bounds: tuple[float, float, float, float],
+    ) -> None:
+        self.config = config
+        self.noise = noise
+        self.x = np.asarray(start_pose, dtype=np.float64).reshape(3).copy()  # pose estimate
+        self.x[2] = wrap_angle(self.x[2])
+        self.P = np.diag(
+            [config.initial_sigma_xy**2, config.initial_sigma_xy**2, config.initial_sigma_theta**2]
+        )  # pose covariance
+        self.Q = np.zeros((3, 3))  # process noise of the last predict
+        self.points = MerweScaledSigmaPoints(config.sigma_alpha, config.sigma_beta, config.sigma_kappa)
+        Wm, Wc = self.points.weights(3)
+        self._weights = (np.array(Wm), np.array(Wc))  # contiguous copies for the compiled kernels
+        self._scale = 3.0 + self.points.lambda_(3)  # n + lambda_
+        self.map = PointMap(bounds, config.voxel_size)
+        map_sigma = config.voxel_size / math.sqrt(6.0) if config.map_sigma is None else config.map_sigma
+        self._map_var = map_sigma**2
+
+    # -------------------------------------------------------------- predict
+    def predict(self, u: ArrayLike) -> None:
+        """Propagate by the odometry increment ``u = (dx, dy, dtheta)`` (frame of the last pose).
+
+        Unscented transform of the compounding ``x (+) u`` plus ``Q`` from
+        :func:`odometry_covariance` (NOTES.md errata 3-4).
+        """
+        u = np.asarray(u, dtype=np.float64).reshape(3)
+        self.Q = odometry_covariance(self.x, u, self.noise)
+        Wm, Wc = self._weights
+        sigmas = self._sigma_points(self.x, self.P)
+        x, P = _predict_fast(sigmas, u, self.Q, Wm, Wc)
+        x[2] = _wrap1(x[2])
+        self.x, self.P = x, P
+
+    def _sigma_points(self, x: Array, P: Array) -> Array:
+        """Sigma points of ``(x, P)``; the compiled path, or :mod:`mapping.ukf`'s repaired one."""
+        try:
+            return _sigmas_fast(x, P, self._scale)
+        except Exception:  # numba's cholesky failed: P needs the repair of safe_cholesky
+            return self.points.sigma_points(x, P)
+
+    def update_compass(self, heading: float) -> None:
+        """Correct the heading with a compass reading (radians); NaN is ignored.
+
+        ``h(x) = theta`` is linear, so the unscented update reduces to the Kalman update with
+        ``H = [0, 0, 1]``, ``S = P_tt + sigma_c^2`` (Simon 2006, sec. 14.3).
+        """
+        if not np.isfinite(heading) or not self.config.use_compass:
+            return
+        S = self.P[2, 2] + self.noise.compass_sigma**2  # innovation variance
+        K = self.P[:, 2] / S  # gain (3,)
+        nu = _wrap1(float(heading) - self.x[2])  # innovation
+        x = self.x + K * nu
+        x[2] = _wrap1(x[2])
+        self.x = x
+        self.P = self.P - np.outer(K, K) * S
+
+    # -------------------------------------------------------------- scan update
+    def update_scan(self, ranges: ArrayLike, angles: ArrayLike, use: ArrayLike) -> ScanUpdateInfo:
+        """Correct the pose with the points ``use`` of a scan against the static point map.
+
+        Parameters
+        ----------
+        ranges, angles : array_like, shape (B,)
+            The scan (robot frame), metres and radians.
+        use : array_like of bool, shape (B,)
+            The points the gate lets in (static, finite).
+
+        Returns
+        -------
+        ScanUpdateInfo
+
+        Notes
+        -----
+        Each pass ``it``: place the points with the current iterate ``x_it``, associate each with
+        its nearest map point within ``max_correspondence``, and run the Woodbury UKF update from
+        the *predicted* ``(x, P)`` with those associations; ``x_it`` becomes the result. The
+        covariance of the last pass is kept. Measurement noise per point:
+        ``var_r = c (sigma_r^2 + sigma_map^2)``, ``var_b = c (sigma_b^2 + sigma_map^2 / r^2)``.
+        """
+        cfg = self.config
+        r = np.asarray(ranges, dtype=np.float64)
+        a = np.asarray(angles, dtype=np.float64)
+        sel = np.flatnonzero(np.asarray(use, dtype=bool) & np.isfinite(r) & (r > 0.0))
+        if cfg.max_points and sel.size > cfg.max_points:
+            sel = sel[np.linspace(0, sel.size - 1, cfg.max_points).astype(np.int64)]
+        offered = int(sel.size)
+        if offered == 0 or len(self.map) == 0:
+            return ScanUpdateInfo(offered, 0, 0, 0)
+        r = np.ascontiguousarray(r[sel])
+        b = np.ascontiguousarray(a[sel])
+        c = cfg.r_inflation
+        var_r_all = np.full(r.shape, c * (self.noise.range_sigma**2 + self._map_var))
+        var_b_all = c * (self.noise.bearing_sigma**2 + self._map_var / (r * r))
+        x_pred, P_pred = self.x.copy(), self.P.copy()
+        Wm, Wc = self._weights
+        sigmas = self._sigma_points(x_pred, P_pred)
+        Xc = sigmas - x_pred
+        Xc[:, 2] = (Xc[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
+        pm = self.map
+        x_new = x_pred.copy()
+        dP = np.zeros((3, 3))
+        passes, associated, used = _iterated_update(
+            sigmas,
+            Wm,
+            Wc,
+            Xc,
+            x_pred,
+            r,
+            b,
+            var_r_all,
+            var_b_all,
+            pm.origin[0],
+            pm.origin[1],
+            1.0 / pm.voxel_size,
+            pm.voxel_size,
+            pm._index,
+            pm._means,
+            float(cfg.max_correspondence),
+            int(cfg.iterations),
+            float(cfg.huber_k),
+            float(cfg.chi2_cut),
+            x_new,
+            dP,
+        )
+        if passes:
+            self.x = x_new
+            P = P_pred - dP
+            self.P = 0.5 * (P + P.T)
+        return ScanUpdateInfo(offered, associated, used, passes)
+
+    def insert(self, ranges: ArrayLike, angles: ArrayLike, mask: ArrayLike) -> None:
+        """Add the points ``mask`` of a scan, placed with the current estimate, to the static map."""
+        r = np.asarray(ranges, dtype=np.float64)
+        a = np.asarray(angles, dtype=np.float64)
+        keep = np.asarray(mask, dtype=bool) & np.isfinite(r)
+        self.map.insert(scan_to_world(self.x, r[keep], a[keep]))
+
+
+def scan_to_world(pose: ArrayLike, ranges: ArrayLike, angles: ArrayLike) -> Array:
+    """``(N, 2)`` world points of a scan's returns seen from ``pose`` (metres)."""
+    x = np.asarray(pose, dtype=np.float64)
+    r = np.asarray(ranges, dtype=np.float64)
+    h = x[2] + np.asarray(angles, dtype=np.float64)
+    return np.column_stack([x[0] + r * np.cos(h), x[1] + r * np.sin(h)])
