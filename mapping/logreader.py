@@ -65,7 +65,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from floorplans.errors import DataFormatError
+from floorplans.errors import ConfigError, DataFormatError
 from floorplans.fileio import atomic_write
 from mapping.relations import Relations
 
@@ -307,7 +307,7 @@ def read_log(path: str | Path, lenient: bool = False, max_range: float | None = 
     """
     path = Path(path)
     if max_range is not None and not (math.isfinite(max_range) and max_range > 0):
-        raise DataFormatError(f"max_range must be a finite number of metres > 0 (got {max_range!r})")
+        raise ConfigError(f"max_range must be a finite number of metres > 0 (got {max_range!r})")
     lines = list(_open_lines(path))
     gfs = any(line.startswith(_GFS_MARKERS) for line in lines)
     fmt = "gfs" if gfs else "carmen"

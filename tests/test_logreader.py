@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from floorplans.errors import DataFormatError
+from floorplans.errors import ConfigError, DataFormatError
 from mapping.logreader import DEFAULT_MAX_RANGE, carmen_angle_increment, read_log, read_relations, write_carmen
 
 
@@ -133,6 +133,8 @@ def test_params_set_field_of_view_resolution_and_max_range(tmp_path, rng):
     np.testing.assert_array_equal(np.isnan(log.scans.ranges), np.isnan(ranges) | (ranges >= 5.0))
     # an explicit max_range argument wins over the PARAM
     assert read_log(tmp_path / "p.log", max_range=2.0).scans.max_range == 2.0
+    with pytest.raises(ConfigError, match="max_range"):
+        read_log(tmp_path / "p.log", max_range=0.0)
 
 
 def test_carmen_angle_increment_guesses():
