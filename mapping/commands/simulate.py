@@ -1,0 +1,106 @@
+"""Simulate a lidar run through a floor plan and save it as one .npz file.
+
+The run (true poses, odometry, compass, scans with true beam labels, movers) is written by
+:meth:`sim_lidar.run.SimulatedRun.save`; ``euclid-slam map --dataset`` reads it back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from floorplans.loader import load_floorplan
+from sim_lidar.lidar import LidarConfig
+from sim_lidar.movers import MODES, MoverConfig
+from sim_lidar.odometry import OdometryConfig
+from sim_lidar.run import SimulationConfig, simulate
+from sim_lidar.trajectory import TrajectoryConfig
+
+_LIDAR = LidarConfig()
+_MOVERS = MoverConfig()
+_TRAJ = TrajectoryConfig()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``euclid-slam simulate``."""
+    parser.add_argument("plan", metavar="PLAN", help="floor plan: image, map_server YAML or a bundled name (lab.png)")
+    parser.add_argument("--out", type=Path, required=True, help="the .npz file to write")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (integer >= 0); same seed, same run")
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="number of scans to simulate; None runs until --distance, or one closed tour",
+    )
+    parser.add_argument(
+        "--distance",
+        type=float,
+        default=None,
+        metavar="M",
+        help="stop after the robot has driven this many metres; None drives one closed tour",
+    )
+    parser.add_argument("--waypoints", type=int, default=_TRAJ.waypoints, help="waypoints of the robot's closed tour")
+    parser.add_argument("--movers", type=int, default=_MOVERS.count, help="number of moving obstacles")
+    parser.add_argument("--mover-speed", type=float, default=_MOVERS.speed, metavar="M_S", help="mover speed in m/s")
+    parser.add_argument("--mover-mode", choices=MODES, default=_MOVERS.mode, help="how the movers move")
+    parser.add_argument("--beams", type=int, default=_LIDAR.beams, help="beams per scan")
+    parser.add_argument("--fov", type=float, default=_LIDAR.fov_deg, metavar="DEG", help="field of view in degrees")
+    parser.add_argument(
+        "--max-range", type=float, default=_LIDAR.max_range, metavar="M", help="lidar maximum range in metres"
+    )
+    parser.add_argument(
+        "--range-noise",
+        type=float,
+        default=_LIDAR.range_noise,
+        metavar="M",
+        help="standard deviation of the range noise in metres",
+    )
+    parser.add_argument(
+        "--resolution",
+        type=float,
+        default=None,
+        metavar="M",
+        help="metres per pixel for an image without a map_server YAML (loader default 0.05 m)",
+    )
+
+
+def build_config(args: argparse.Namespace) -> SimulationConfig:
+    """The :class:`SimulationConfig` the options describe (ConfigError for impossible values)."""
+    return SimulationConfig(
+        trajectory=TrajectoryConfig(waypoints=args.waypoints, steps=args.steps, distance_m=args.distance),
+        odometry=OdometryConfig(),
+        lidar=LidarConfig(beams=args.beams, fov_deg=args.fov, max_range=args.max_range, range_noise=args.range_noise),
+        movers=MoverConfig(count=args.movers, speed=args.mover_speed, mode=args.mover_mode),
+        seed=args.seed,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Load the plan, simulate, save, and print a summary."""
+    config = build_config(args)
+    plan = load_floorplan(args.plan, args.resolution)
+    start = time.perf_counter()
+    sim = simulate(plan, config)
+    elapsed = time.perf_counter() - start
+    path = sim.save(args.out)
+    returns = np.isfinite(sim.ranges)
+    rows = [
+        ("plan", f"{plan.name} ({plan.width} x {plan.height} cells at {plan.resolution:g} m)"),
+        ("steps", f"{sim.steps} ({sim.times[-1]:.1f} s)"),
+        ("distance", f"{sim.distance:.1f} m"),
+        ("beams", f"{sim.angles.size} per scan, {100 * returns.mean():.1f} % returns"),
+        (
+            "movers",
+            f"{sim.mover_positions.shape[1]} ({config.movers.mode}), {100 * (sim.labels > 0).mean():.2f} % of beams",
+        ),
+        ("seed", str(config.seed)),
+        ("time", f"{elapsed:.1f} s"),
+    ]
+    width = max(len(name) for name, _ in rows)
+    for name, value in rows:
+        print(f"{name:<{width}}  {value}")
+    print(f"wrote {path}")
+    return 0
