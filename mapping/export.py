@@ -32,6 +32,11 @@ from mapping.occupancy import OccupancyGrid
 MAP_OCCUPIED_THRESH = 0.65
 MAP_FREE_THRESH = 0.196
 
+_EMPTY_PLY = (
+    b"ply\nformat binary_little_endian 1.0\nelement vertex 0\n"
+    b"property double x\nproperty double y\nproperty double z\nend_header\n"
+)
+
 
 def _as_floorplan(source: OccupancyGrid | Floorplan, name: str = "map") -> Floorplan:
     return source.to_floorplan(name) if isinstance(source, OccupancyGrid) else source
@@ -117,6 +122,11 @@ def write_point_cloud(path: str | Path, points: ArrayLike, colors: ArrayLike | N
             raise OutputError(f"{final}: colors must have shape ({len(xyz)}, 3), got {rgb.shape}")
         rgb = rgb / 255.0 if rgb.dtype == np.uint8 else rgb.astype(np.float64)
         cloud.colors = o3d.utility.Vector3dVector(np.ascontiguousarray(np.clip(rgb, 0.0, 1.0)))
+    if len(xyz) == 0:
+        # open3d refuses to write an empty cloud; an empty map is still a valid output
+        with atomic_write(final, "wb") as fh:
+            fh.write(_EMPTY_PLY)
+        return final
     with atomic_path(final) as tmp:
         if not o3d.io.write_point_cloud(str(tmp), cloud, write_ascii=False):
             raise OutputError(f"{final}: open3d could not write the point cloud; check the folder and disk space")

@@ -90,6 +90,8 @@ def test_point_cloud_round_trip(tmp_path, rng):
     pts3 = rng.normal(size=(50, 3))
     back = np.asarray(o3d.io.read_point_cloud(str(write_point_cloud(tmp_path / "p3.ply", pts3))).points)
     np.testing.assert_allclose(back, pts3, atol=1e-12)
+    empty = write_point_cloud(tmp_path / "empty.ply", np.zeros((0, 2)))  # an empty map is still an output
+    assert empty.read_bytes().startswith(b"ply\n") and len(o3d.io.read_point_cloud(str(empty)).points) == 0
     with pytest.raises(OutputError, match=r"\.ply"):
         write_point_cloud(tmp_path / "walls.xyz", pts)
     with pytest.raises(OutputError):
