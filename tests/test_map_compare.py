@@ -204,3 +204,15 @@ def test_axis_aligned_resampling_matches_the_general_path(plan):
     np.testing.assert_array_equal(fast, slow)
     np.testing.assert_allclose(pts_fast, pts_slow, atol=1e-9)
     assert (fast == UNKNOWN).any() and (fast == OCCUPIED).any() and (fast == FREE).any()
+
+
+def test_empty_constructed_map(plan):
+    empty = edited(plan, np.full_like(plan.occupancy, UNKNOWN))
+    r = compare_maps(empty, plan)
+    assert r.f1 == 0.0 and r.precision == 0.0 and r.coverage == 0.0 and r.ghost_cells == 0
+    assert r.unexplored_fraction == 1.0 and r.constructed_wall_cells == 0
+    d = r.to_dict()
+    assert d["chamfer_mean_m"] is None and d["notes"]
+    json.dumps(d, allow_nan=False)
+    img = comparison_image(empty, plan)
+    assert (img[::-1][plan.occupied] == LEGEND["missed wall (true wall, no constructed wall within tolerance)"]).all()
