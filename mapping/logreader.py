@@ -355,11 +355,15 @@ def read_log(path: str | Path, lenient: bool = False, max_range: float | None = 
                     scan = _parse_laser_reading(tok)
                 else:
                     scan = _parse_flaser(tok)
-                if scans and (scan.ranges.shape != scans[0].ranges.shape or scan.layout != scans[0].layout):
+                if scans and scan.ranges.shape != scans[0].ranges.shape:
                     raise _MalformedError(
-                        f"{kind} scan has {scan.ranges.shape[0]} beams (layout {scan.layout}) but the first scan "
-                        f"(line {scan_lines[0]}) has {scans[0].ranges.shape[0]} (layout {scans[0].layout}); "
-                        "one log must hold one beam layout"
+                        f"{kind} scan has {scan.ranges.shape[0]} beams but the first scan (line {scan_lines[0]}) "
+                        f"has {scans[0].ranges.shape[0]}; one log must hold one beam layout"
+                    )
+                if scans and scan.layout != scans[0].layout:
+                    raise _MalformedError(
+                        f"{kind} scan has the angle layout (start, step, max range) {scan.layout} but the first "
+                        f"scan (line {scan_lines[0]}) has {scans[0].layout}; one log must hold one beam layout"
                     )
                 scans.append(scan)
                 scan_lines.append(lineno)

@@ -169,6 +169,11 @@ def test_robotlaser1_and_other_lasers_are_counted(tmp_path):
     np.testing.assert_allclose(log.scans.odom_poses[0], [1.0, 2.0, 0.3])
     np.testing.assert_allclose(log.scans.times, [10.5, 12.5])
     assert log.ignored == {"FLASER": 1, "SOMETHING_ELSE": 1, "NEFF": 1}
+    # a ROBOTLASER1 with the same beam count but another start angle breaks the layout
+    path.write_text(text + "\n" + robot.replace(" -0.5 ", " -0.4 ") + "\n", encoding="utf-8")
+    with pytest.raises(DataFormatError, match=r"robot\.log:7: ROBOTLASER1 scan has the angle layout"):
+        read_log(path)
+    assert len(read_log(path, lenient=True).scans) == 2
 
 
 # ---------------------------------------------------------------- bad input
