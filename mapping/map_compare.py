@@ -9,8 +9,7 @@ the true map's cells:
 - precision: constructed occupied cells within ``tolerance_cells`` of a true wall, over all
   constructed occupied cells; recall: true wall cells within tolerance of a constructed wall,
   over the true wall cells (only those inside ``observed`` when given); F1 their harmonic mean
-  (the boundary F-measure of Martin, Fowlkes and Malik, PAMI 2004, used for maps by e.g. the
-  "Map Quality" benchmarks of Schwertfeger and Birk 2013);
+  (the tolerance-matched boundary F-measure of Martin, Fowlkes and Malik, PAMI 2004);
 - coverage: recall against all true walls;
 - IoU of the occupied cells (exact cells, no tolerance);
 - chamfer distance between the two sets of wall cell centres (metres, KD-tree);
