@@ -1,0 +1,602 @@
+"""Simulate a 2D lidar run through a floor plan, map it, and compare the map with the true one.
+
+The pipeline, as a flat list of named steps (KISS-ICP's ``OdometryPipeline`` style):
+``_load`` the plan and config, ``_simulate`` (or read ``--dataset``), ``_run_mapper`` scan by scan
+with the recorder injected, ``_evaluate`` against the simulator's truth (truth only scores, the
+mapper never sees it), ``_write_outputs``. Every file is written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from floorplans import Floorplan, load_floorplan
+from floorplans.errors import ConfigError, DataFormatError
+from floorplans.fileio import atomic_write, ensure_dir
+from mapping import gate as gate_mod
+from mapping.configio import from_dict, merge, read_yaml_config, to_dict, write_yaml_config
+from mapping.mapper import MapperConfig
+from sim_lidar.run import SimulationConfig
+
+log = logging.getLogger(__name__)
+
+DEFAULT_GATE = "adaptive"  # the best measured gate (BENCHMARKS.md, "Gates")
+
+
+@dataclass
+class RecordingConfig:
+    """Options of the rerun recording."""
+
+    enabled: bool = True
+    occupancy_every_s: float = 1.0  # s of robot time between occupancy-grid snapshots in the recording
+
+    def __post_init__(self) -> None:
+        if not self.occupancy_every_s > 0:
+            raise ConfigError(f"recording.occupancy_every_s must be > 0 s, got {self.occupancy_every_s}")
+
+
+@dataclass
+class ComparisonConfig:
+    """Options of the map comparison."""
+
+    tolerance_cells: int = 2  # cells within which a constructed wall matches a true wall
+
+    def __post_init__(self) -> None:
+        if self.tolerance_cells < 0:
+            raise ConfigError(f"comparison.tolerance_cells must be >= 0, got {self.tolerance_cells}")
+
+
+@dataclass
+class RunConfig:
+    """The effective configuration of one map_floorplan run (written as config.yaml)."""
+
+    simulation: SimulationConfig = field(default_factory=SimulationConfig)
+    mapper: MapperConfig = field(default_factory=MapperConfig)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
+    comparison: ComparisonConfig = field(default_factory=ComparisonConfig)
+
+
+# ---------------------------------------------------------------------- arguments
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {v}")
+    return v
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {v}")
+    return v
+
+
+def _float_in(lo: float, hi: float, lo_open: bool = False):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        ok = (v > lo if lo_open else v >= lo) and v <= hi and np.isfinite(v)
+        if not ok:
+            left = "(" if lo_open else "["
+            raise argparse.ArgumentTypeError(f"expected a number in {left}{lo:g}, {hi:g}], got {text}")
+        return v
+
+    return parse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``map_floorplan.py`` / ``euclid-slam map``."""
+    parser.add_argument("plan", metavar="PLAN", help="floor plan: image, map_server YAML, or a bundled name (lab.png)")
+    parser.add_argument("--out", type=Path, default=None, help="output folder (default: out/<plan stem>/)")
+    parser.add_argument(
+        "--dataset",
+        type=Path,
+        default=None,
+        help="read a saved run (.npz from `euclid-slam simulate`) instead of simulating",
+    )
+    parser.add_argument("--gate", choices=gate_mod.GATES, default=DEFAULT_GATE, help="moving-point gate")
+    parser.add_argument("--seed", type=_nonneg_int, default=None, help="random seed of the simulation (default 0)")
+    parser.add_argument("--steps", type=_positive_int, default=None, help="number of scans (default: one closed tour)")
+    parser.add_argument("--distance", type=_float_in(0, 1e6, True), default=None, help="m; stop after this distance")
+    parser.add_argument("--movers", type=_nonneg_int, default=None, help="number of moving objects (default 1)")
+    parser.add_argument("--mover-speed", type=_float_in(0, 10, True), default=None, help="m/s (default 1.0)")
+    parser.add_argument("--beams", type=_positive_int, default=None, help="beams per scan (default 360)")
+    parser.add_argument("--fov", type=_float_in(0, 360, True), default=None, help="deg, field of view (default 360)")
+    parser.add_argument("--max-range", type=_float_in(0, 1000, True), default=None, help="m (default 12)")
+    parser.add_argument(
+        "--range-noise", type=_float_in(0, 10), default=None, help="m, range noise sigma (default 0.01)"
+    )
+    parser.add_argument(
+        "--odometry-noise",
+        type=_float_in(0, 100),
+        default=None,
+        help="scale factor on the default odometry noise model (default 1.0; 0 = perfect odometry)",
+    )
+    parser.add_argument(
+        "--resolution",
+        type=_float_in(0, 100, True),
+        default=None,
+        help="m per pixel for plans without YAML (default 0.05)",
+    )
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="YAML file of options (sections: simulation, mapper, recording, comparison)",
+    )
+    parser.add_argument(
+        "--compare-gates",
+        action="store_true",
+        help="run none, euclidean and adaptive on the same run; write a table and figure",
+    )
+    parser.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
+    parser.add_argument("--spawn", action="store_true", help="open the rerun viewer (when installed) as well")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def build_config(args: argparse.Namespace):
+    """Defaults <- ``--config`` YAML <- command-line options."""
+    data = to_dict(RunConfig())
+    if args.config is not None:
+        data = merge(data, read_yaml_config(args.config))
+    sim = data["simulation"]
+    overrides: list[tuple[tuple[str, ...], Any]] = [
+        (("simulation", "seed"), args.seed),
+        (("simulation", "trajectory", "steps"), args.steps),
+        (("simulation", "trajectory", "distance_m"), args.distance),
+        (("simulation", "movers", "count"), args.movers),
+        (("simulation", "movers", "speed"), args.mover_speed),
+        (("simulation", "lidar", "beams"), args.beams),
+        (("simulation", "lidar", "fov_deg"), args.fov),
+        (("simulation", "lidar", "max_range"), args.max_range),
+        (("simulation", "lidar", "range_noise"), args.range_noise),
+    ]
+    for keys, value in overrides:
+        if value is None:
+            continue
+        node = data
+        for k in keys[:-1]:
+            node = node[k]
+        if keys[-1] not in node:
+            raise ConfigError(f"option {'.'.join(keys)} is not known to this version")
+        node[keys[-1]] = value
+    if args.odometry_noise is not None:
+        odo = sim["odometry"]
+        for key in ("alpha1", "alpha2", "alpha3", "alpha4"):  # variances: scale squared
+            odo[key] = odo[key] * args.odometry_noise**2
+        for key in ("rot_floor", "trans_floor"):  # standard deviations
+            odo[key] = odo[key] * args.odometry_noise
+    data["mapper"]["gate"]["name"] = args.gate
+    noise_given = args.config is not None and "noise" in (read_yaml_config(args.config).get("mapper") or {})
+    config = from_dict(RunConfig, data)
+    if not noise_given:
+        config.mapper.noise = assumed_noise(config.simulation)
+    return config
+
+
+def assumed_noise(simulation):
+    """The noise levels the filter assumes: the *configured* sensor and odometry noise.
+
+    A robot's designer knows its sensors' specifications; the filter is given those, never the
+    realised errors.
+    """
+    import math
+
+    from mapping.scan_filter import FilterNoise
+
+    odo, lidar = simulation.odometry, simulation.lidar
+    return FilterNoise(
+        alpha1=odo.alpha1,
+        alpha2=odo.alpha2,
+        alpha3=odo.alpha3,
+        alpha4=odo.alpha4,
+        rot_floor=max(odo.rot_floor, 1e-5),
+        trans_floor=max(odo.trans_floor, 1e-5),
+        range_sigma=max(lidar.range_noise, 1e-3),
+        bearing_sigma=max(math.radians(lidar.angular_jitter_deg), 1e-3),
+        compass_sigma=math.radians(odo.compass_sigma_deg),
+    )
+
+
+# ---------------------------------------------------------------------- pipeline steps
+@dataclass
+class MapRun:
+    """Everything one mapper pass produced, for evaluation and output."""
+
+    gate: str
+    poses: NDArray[np.float64]  # (T, 3) estimated poses
+    covariances: NDArray[np.float64]  # (T, 3, 3)
+    gate_labels: NDArray[np.int8]  # (T, B)
+    total_ms: NDArray[np.float64]  # (T,) mapper wall time per scan
+    stage_ms: dict[str, NDArray[np.float64]]  # per-stage wall time per scan
+    mapper: Any  # the Mapper, holding the occupancy grid and the static point map
+
+
+def _simulate(plan: Floorplan, config, dataset: Path | None):
+    from sim_lidar.run import SimulatedRun, simulate
+
+    if dataset is not None:
+        run = SimulatedRun.load(dataset)
+        if run.plan_name and run.plan_name != plan.name:
+            log.warning("the dataset was simulated on plan %r, mapping it on %r", run.plan_name, plan.name)
+        return run
+    return simulate(plan, config.simulation)
+
+
+def odometry_poses(start: NDArray[np.float64], increments: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Dead-reckoned poses from a start pose and per-step increments (row 0 of ``increments`` unused)."""
+    from sim_lidar.odometry import compose
+
+    out = np.empty((len(increments), 3))
+    out[0] = start
+    for k in range(1, len(increments)):
+        out[k] = compose(out[k - 1], increments[k])
+    return out
+
+
+def _run_mapper(plan: Floorplan, run, mapper_config, recorder, progress: bool, gate_name: str) -> MapRun:
+    from mapping.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
+    from mapping.mapper import Mapper
+    from mapping.trajectory_metrics import heading_errors, position_errors
+
+    cfg = dataclasses.replace(mapper_config, gate=dataclasses.replace(mapper_config.gate, name=gate_name))
+    start = run.poses[0]  # the known start pose: the map frame is anchored there, as in any SLAM system
+    mapper = Mapper(cfg, plan, start)
+    T, B = run.ranges.shape
+    poses = np.empty((T, 3))
+    covs = np.empty((T, 3, 3))
+    labels = np.empty((T, B), dtype=np.int8)
+    total = np.empty(T)
+    stages = {"gate": np.empty(T), "update": np.empty(T), "occupancy": np.empty(T)}
+    odo = odometry_poses(start, run.odometry)
+    compass = run.compass if run.compass is not None else np.full(T, np.nan)
+    bar = _progress(T, f"mapping ({gate_name})", progress)
+    angles = run.angles
+    cos_a, sin_a = np.cos(angles), np.sin(angles)
+    for k in range(T):
+        heading = compass[k] if np.isfinite(compass[k]) else None
+        res = mapper.step(run.ranges[k], angles, run.odometry[k], heading)
+        poses[k], covs[k], labels[k] = res.pose, res.covariance, res.labels
+        total[k] = res.total_ms
+        stages["gate"][k], stages["update"][k], stages["occupancy"][k] = res.gate_ms, res.update_ms, res.occupancy_ms
+        if recorder is not None:
+            r = run.ranges[k]
+            c, s = np.cos(res.pose[2]), np.sin(res.pose[2])
+            px = res.pose[0] + r * (c * cos_a - s * sin_a)
+            py = res.pose[1] + r * (s * cos_a + c * sin_a)
+            ok = np.isfinite(r)
+            lab = res.labels[ok]
+            scalars = {
+                "errors/position_m": float(position_errors(res.pose[None], run.poses[k][None])[0]),
+                "errors/heading_deg": float(np.degrees(np.abs(heading_errors(res.pose[None], run.poses[k][None])[0]))),
+                "counts/static": float(np.count_nonzero(lab == STATIC)),
+                "counts/moving": float(np.count_nonzero(lab == MOVING)),
+                "counts/unconfirmed": float(np.count_nonzero(lab == UNCONFIRMED)),
+                "counts/no_return": float(np.count_nonzero(res.labels == NO_RETURN)),
+                "timing/ms_per_scan": res.total_ms,
+            }
+            recorder.log_scan(
+                k,
+                float(run.times[k]),
+                np.column_stack([px[ok], py[ok]]),
+                lab,
+                res.pose,
+                res.covariance,
+                run.poses[k],
+                odo[k],
+                run.mover_positions[k] if run.mover_positions.size else np.empty((0, 2)),
+                scalars,
+            )
+            if recorder.wants_occupancy(k):
+                grid = mapper.occupancy_grid()
+                recorder.log_occupancy(k, float(run.times[k]), grid.probability, grid.resolution, grid.origin)
+        bar.update(1)
+    bar.close()
+    return MapRun(gate_name, poses, covs, labels, total, stages, mapper)
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="scan", disable=not (enabled and sys.stderr.isatty()), leave=False)
+
+
+def observable_walls(plan: Floorplan, run) -> NDArray[np.bool_]:
+    """True wall cells that some beam of the true run hit (scoring only: uses the true poses).
+
+    Each static-labelled return is placed at the true pose; the true occupied cells within one cell
+    of those endpoints are the observable walls.
+    """
+    import cv2
+
+    from sim_lidar.raycast import STATIC
+
+    hit = np.zeros(plan.occupancy.shape, dtype=np.uint8)
+    angles = run.angles
+    for k in range(run.ranges.shape[0]):
+        ok = run.labels[k] == STATIC
+        if not ok.any():
+            continue
+        x, y, th = run.poses[k]
+        r = run.ranges[k, ok]
+        a = angles[ok] + th
+        pts = np.column_stack([x + r * np.cos(a), y + r * np.sin(a)])
+        ij = plan.world_to_cell(pts)
+        inside = plan.in_bounds(ij)
+        hit[ij[inside, 1], ij[inside, 0]] = 1
+    near = cv2.dilate(hit, np.ones((3, 3), np.uint8)).astype(bool)
+    return near & plan.occupied
+
+
+def gate_scores(gate_labels: NDArray[np.int8], truth_labels: NDArray[np.int16]) -> dict[str, float]:
+    """Precision, recall and false-positive rate of the gate on returned beams.
+
+    A beam is *flagged* when its gate label is MOVING; it is *moving* when the simulator says it hit
+    a mover (label >= 1). Beams with no return are not counted.
+    """
+    from mapping.gate import MOVING
+
+    returned = truth_labels >= 0
+    moving = (truth_labels >= 1) & returned
+    flagged = (gate_labels == MOVING) & returned
+    tp = int(np.count_nonzero(flagged & moving))
+    fp = int(np.count_nonzero(flagged & ~moving))
+    n_moving = int(np.count_nonzero(moving))
+    n_static = int(np.count_nonzero(returned & ~moving))
+    return {
+        "precision": tp / (tp + fp) if tp + fp else float("nan"),
+        "recall": tp / n_moving if n_moving else float("nan"),
+        "false_positive_rate": fp / n_static if n_static else float("nan"),
+        "moving_points": n_moving,
+        "static_points": n_static,
+    }
+
+
+def _evaluate(plan: Floorplan, run, result: MapRun, observed: NDArray[np.bool_], tolerance: int) -> dict[str, Any]:
+    from mapping.map_compare import compare_maps
+    from mapping.trajectory_metrics import ate_rmse, final_error, iae
+
+    constructed = result.mapper.occupancy_grid().to_floorplan(f"{plan.name}_constructed")
+    cmp_ = compare_maps(constructed, plan, tolerance_cells=tolerance, observed=observed)
+    steps = np.linalg.norm(np.diff(run.poses[:, :2], axis=0), axis=1)
+    return {
+        "ate_rmse_m": ate_rmse(result.poses, run.poses),
+        "iae_m_s": iae(run.times, result.poses, run.poses),
+        "final_error_m": final_error(result.poses, run.poses),
+        "gate": {"name": result.gate, **gate_scores(result.gate_labels, run.labels)},
+        "map": {
+            "precision": cmp_.precision,
+            "recall": cmp_.recall,
+            "f1": cmp_.f1,
+            "coverage": cmp_.coverage,
+            "iou": cmp_.iou,
+            "chamfer_mean_m": cmp_.chamfer_mean_m,
+            "chamfer_p95_m": cmp_.chamfer_p95_m,
+            "ghost_cells": cmp_.ghost_cells,
+            "unexplored_fraction": cmp_.unexplored_fraction,
+            "observable_wall_cells": int(observed.sum()),
+        },
+        "ms_per_scan": {
+            "median": float(np.median(result.total_ms)),
+            "p95": float(np.percentile(result.total_ms, 95)),
+            **{f"{k}_median": float(np.median(v)) for k, v in result.stage_ms.items()},
+        },
+        "scans": int(run.ranges.shape[0]),
+        "beams": int(run.ranges.shape[1]),
+        "distance_m": float(steps.sum()),
+        "duration_s": float(run.times[-1] - run.times[0]),
+        "seed": int(run.config.get("seed", 0)) if isinstance(run.config, dict) else None,
+    }
+
+
+def _json_ready(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        f = float(value)
+        return f if np.isfinite(f) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def write_json(path: Path, data: Any) -> None:
+    """Write JSON atomically (NaN becomes null)."""
+    with atomic_write(path) as fh:
+        json.dump(_json_ready(data), fh, indent=2)
+        fh.write("\n")
+
+
+def _write_outputs(
+    out: Path, plan: Floorplan, run, result: MapRun, metrics: dict, config, tolerance: int
+) -> list[Path]:
+    from mapping.export import write_map, write_map_png, write_png, write_point_cloud, write_tum
+    from mapping.map_compare import comparison_image
+
+    grid = result.mapper.occupancy_grid()
+    written: list[Path] = []
+    written += list(write_map(out / "map", grid))
+    written.append(write_map_png(out / "map.png", grid))
+    written.append(write_point_cloud(out / "points.ply", result.mapper.static_points()))
+    written.append(write_tum(out / "estimate.tum", run.times, result.poses))
+    written.append(write_tum(out / "groundtruth.tum", run.times, run.poses))
+    image = comparison_image(grid.to_floorplan("constructed"), plan, tolerance_cells=tolerance)
+    written.append(write_png(out / "comparison.png", image))
+    write_json(out / "metrics.json", metrics)
+    written.append(out / "metrics.json")
+    write_yaml_config(out / "config.yaml", config)
+    written.append(out / "config.yaml")
+    return written
+
+
+def _summary(metrics: dict) -> str:
+    g, m, t = metrics["gate"], metrics["map"], metrics["ms_per_scan"]
+
+    def f(v: Any, fmt: str) -> str:
+        return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, fmt)
+
+    rows = [
+        ("scans", f"{metrics['scans']} ({metrics['beams']} beams), {metrics['distance_m']:.1f} m"),
+        ("ATE RMSE", f"{metrics['ate_rmse_m']:.4f} m"),
+        ("IAE", f"{metrics['iae_m_s']:.3f} m s"),
+        ("final error", f"{metrics['final_error_m']:.4f} m"),
+        (
+            f"gate {g['name']}",
+            f"precision {f(g['precision'], '.3f')}, recall {f(g['recall'], '.3f')}, FPR {f(g['false_positive_rate'], '.4f')}",
+        ),
+        (
+            "map",
+            f"F1 {m['f1']:.3f} (P {m['precision']:.3f}, R {m['recall']:.3f}), coverage {m['coverage']:.3f}, IoU {m['iou']:.3f}",
+        ),
+        (
+            "map chamfer",
+            f"mean {m['chamfer_mean_m']:.3f} m, p95 {m['chamfer_p95_m']:.3f} m, ghost cells {m['ghost_cells']}",
+        ),
+        ("time per scan", f"median {t['median']:.3f} ms, p95 {t['p95']:.3f} ms"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
+
+
+def _compare_gates_outputs(
+    out: Path, plan: Floorplan, run, results: list[MapRun], all_metrics: dict, tolerance: int
+) -> list[Path]:
+    """Write gates.json, gates.md and gates.png (the constructed maps side by side)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from floorplans.fileio import atomic_path
+    from mapping.map_compare import comparison_image
+
+    write_json(out / "gates.json", all_metrics)
+    lines = [
+        "| gate | ATE RMSE (m) | IAE (m s) | recall | FPR | map F1 | ghost cells | ms/scan (median) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, m in all_metrics.items():
+        lines.append(
+            f"| {name} | {m['ate_rmse_m']:.4f} | {m['iae_m_s']:.3f} | {_fmt(m['gate']['recall'])} | "
+            f"{_fmt(m['gate']['false_positive_rate'], '.4f')} | {m['map']['f1']:.3f} | {m['map']['ghost_cells']} | "
+            f"{m['ms_per_scan']['median']:.3f} |"
+        )
+    with atomic_write(out / "gates.md") as fh:
+        fh.write("\n".join(lines) + "\n")
+    fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 4.2), constrained_layout=True)
+    for ax, res in zip(np.atleast_1d(axes), results, strict=True):
+        img = comparison_image(res.mapper.occupancy_grid().to_floorplan("c"), plan, tolerance_cells=tolerance)
+        x0, x1, y0, y1 = plan.extent
+        ax.imshow(img, extent=(x0, x1, y0, y1), interpolation="nearest")
+        ax.plot(run.poses[:, 0], run.poses[:, 1], lw=0.6, color="tab:blue", label="truth")
+        ax.plot(res.poses[:, 0], res.poses[:, 1], lw=0.6, color="tab:orange", label="estimate")
+        m = all_metrics[res.gate]
+        ax.set_title(
+            f"{res.gate}: F1 {m['map']['f1']:.3f}, ghosts {m['map']['ghost_cells']}, ATE {m['ate_rmse_m']:.3f} m"
+        )
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+    np.atleast_1d(axes)[0].legend(loc="lower left", fontsize=7)
+    with atomic_path(out / "gates.png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return [out / "gates.json", out / "gates.md", out / "gates.png"]
+
+
+def _fmt(v: Any, fmt: str = ".3f") -> str:
+    return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, fmt)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the whole pipeline; returns the exit code."""
+    from mapping.recording import NullRecorder, RerunRecorder
+
+    t_start = time.perf_counter()
+    plan = load_floorplan(args.plan, resolution=args.resolution)
+    config = build_config(args)
+    out = ensure_dir(args.out if args.out is not None else Path("out") / plan.name)
+    progress = not args.no_progress
+    print(f"{plan}")
+    t0 = time.perf_counter()
+    sim = _simulate(plan, config, args.dataset)
+    sim_s = time.perf_counter() - t0
+    if sim.ranges.ndim != 2 or sim.ranges.shape[0] < 2:
+        raise DataFormatError(f"{args.dataset or 'simulation'}: the run has fewer than 2 scans; simulate more steps")
+    print(f"simulated {sim.ranges.shape[0]} scans of {sim.ranges.shape[1]} beams in {sim_s:.1f} s")
+    observed = observable_walls(plan, sim)
+    tolerance = config.comparison.tolerance_cells
+    gates = list(gate_mod.GATES) if args.compare_gates else [config.mapper.gate.name]
+    record = config.recording.enabled and not args.no_record
+    dt = float(np.median(np.diff(sim.times))) if len(sim.times) > 1 else 0.1
+    every = max(1, round(config.recording.occupancy_every_s / dt))
+    written: list[Path] = []
+    all_metrics: dict[str, dict] = {}
+    results: list[MapRun] = []
+    main_gate = config.mapper.gate.name
+    for name in gates:
+        # Only the run with the chosen gate is recorded; the others are for the side-by-side table.
+        recorder = (
+            RerunRecorder(
+                out / "recording.rrd", recording_name=f"{plan.name} ({name})", occupancy_every=every, spawn=args.spawn
+            )
+            if record and name == main_gate
+            else NullRecorder()
+        )
+        with recorder:
+            recorder.log_plan(plan)
+            result = _run_mapper(plan, sim, config.mapper, recorder, progress, name)
+            metrics = _evaluate(plan, sim, result, observed, tolerance)
+            if name == main_gate:
+                from mapping.export import map_image
+                from mapping.map_compare import comparison_image
+
+                grid = result.mapper.occupancy_grid()
+                recorder.log_final(
+                    map_image(grid, probability=False),
+                    grid.resolution,
+                    grid.origin,
+                    result.mapper.static_points(),
+                    comparison_image(grid.to_floorplan("constructed"), plan, tolerance_cells=tolerance),
+                )
+        if name == main_gate:
+            metrics["simulation_s"] = sim_s
+            written += _write_outputs(out, plan, sim, result, metrics, config, tolerance)
+            if record:
+                written.append(out / "recording.rrd")
+        all_metrics[name] = metrics
+        results.append(result)
+    if args.compare_gates:
+        written += _compare_gates_outputs(out, plan, sim, results, all_metrics, tolerance)
+        print("gate comparison (same simulated run):")
+        for name, m in all_metrics.items():
+            print(
+                f"  {name:<10} ATE {m['ate_rmse_m']:.4f} m, map F1 {m['map']['f1']:.3f}, ghost cells {m['map']['ghost_cells']}, "
+                f"recall {_fmt(m['gate']['recall'])}, FPR {_fmt(m['gate']['false_positive_rate'], '.4f')}"
+            )
+    print(f"results with gate '{main_gate}':")
+    print(_summary(all_metrics[main_gate]))
+    print(f"wall time {time.perf_counter() - t_start:.1f} s; files written to {out}:")
+    for p in written:
+        print(f"  {p}")
+    return 0
