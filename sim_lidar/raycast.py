@@ -17,8 +17,13 @@ steps).
   A beam whose origin lies outside the grid is a no-return too.
 - **A beam starting inside an occupied cell** (or inside a mover) has range 0.
 - **Movers** are discs and oriented boxes intersected analytically (ray-circle and slab
-  intersection in the box frame); the nearest surface, static or mover, wins. Movers are hit
-  wherever they are within ``max_range`` (even outside the grid) unless a static hit is nearer.
+  intersection in the box frame); the nearest surface, static or mover, wins (a static surface
+  at exactly the same distance wins the tie). Movers are hit wherever they are within
+  ``max_range`` (even outside the grid) unless a static hit is nearer.
+
+Threads: :meth:`Raycaster.cast` runs on the calling thread (a single scan is too short to gain
+from starting threads); :meth:`Raycaster.cast_batch` spreads scans over numba's threads from
+50 000 rays on.
 
 Free space is skipped with a distance transform: from any point of a cell whose centre lies
 ``d`` cells from the nearest occupied cell's centre, no occupied cell is closer than
@@ -41,7 +46,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit, prange
+from numba import njit, parallel_chunksize, prange
 from numpy.typing import ArrayLike, NDArray
 from scipy.ndimage import distance_transform_edt
 
@@ -59,6 +64,7 @@ _SKIP_MARGIN = 0.01  # cells; keeps a landing point strictly clear of occupied c
 _NO_OBSTACLE_SKIP = 1.0e6  # cells; jump length in a plan without any occupied cell
 # cast_batch uses threads from this many rays on; for fewer, starting them costs more than it saves.
 _PARALLEL_MIN_RAYS = 50_000
+_CHUNK_SCANS = 8  # scans per chunk of cast_batch's parallel loop
 
 
 @dataclass
@@ -460,7 +466,10 @@ class Raycaster:
         r_max = _check_range(max_range)
         out = np.empty((o.shape[0], a.shape[0]), dtype=np.float64)
         kernel = _cast_many if o.shape[0] > 1 and out.size >= _PARALLEL_MIN_RAYS else _cast_many_serial
-        kernel(self._skip, self._corner, self.resolution, o, a, h, r_max, out)
+        # Small chunks of scans are handed out on demand, so a thread that the OS holds back
+        # (other processes on the cores) does not leave the others waiting at the end.
+        with parallel_chunksize(_CHUNK_SCANS):
+            kernel(self._skip, self._corner, self.resolution, o, a, h, r_max, out)
         return out
 
 

@@ -73,6 +73,27 @@ def test_box_world_matches_slab_reference(world) -> None:
     assert worst < 1e-6
 
 
+def test_cluttered_grid_matches_brute_force() -> None:
+    """Scattered single occupied cells (and unknown ones, which must not block) against slabs on
+    every occupied cell; exercises the open-space jumps next to many small obstacles."""
+    rng = np.random.default_rng(21)
+    occ = np.full((90, 120), FREE, dtype=np.int8)
+    occ[rng.random(occ.shape) < 0.01] = OCCUPIED
+    occ[rng.random(occ.shape) < 0.05] = UNKNOWN
+    plan = Floorplan(occupancy=occ, resolution=0.1, origin=(2.0, -3.0, 0.0))
+    iy, ix = np.nonzero(occ == OCCUPIED)
+    rects = _rects_of(plan, np.stack([ix, iy, ix + 1, iy + 1], axis=1))
+    rc = Raycaster(plan)
+    for o in _random_free_points(plan, 60, rng):
+        angles = rng.uniform(-math.pi, math.pi, 60)
+        ranges, labels = rc.cast(o, angles, 100.0)
+        expected = _slab_reference(rects, o, angles)
+        hit = np.isfinite(expected)
+        assert hit.any() and (~hit).any()
+        np.testing.assert_allclose(ranges[hit], expected[hit], atol=1e-6, rtol=0)
+        assert np.isnan(ranges[~hit]).all() and (labels[~hit] == NO_RETURN).all()
+
+
 def test_axis_aligned_and_diagonal_beams(world) -> None:
     """Beams parallel to the grid axes (a zero direction component) and along diagonals."""
     plan, rects = world
