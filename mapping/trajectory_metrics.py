@@ -1,0 +1,141 @@
+"""Trajectory and map error metrics shared by the landmark study and the dense mapper.
+
+Inputs are times ``(T,)`` in seconds and estimated / true poses ``(T, 3)`` ``(x, y, theta)`` in
+the same frame (the estimators start from the known first pose, so no alignment is applied).
+Only the ``x, y`` columns enter the position metrics.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from floorplans.errors import ConfigError
+from mapping.angles import angle_residual
+
+__all__ = [
+    "ate_rmse",
+    "final_error",
+    "gate_precision_recall",
+    "heading_errors",
+    "iae",
+    "landmark_map_rmse",
+    "position_errors",
+]
+
+
+def _poses(est: ArrayLike, true: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    e = np.asarray(est, dtype=np.float64)
+    t = np.asarray(true, dtype=np.float64)
+    if e.ndim != 2 or e.shape[1] < 2 or e.shape != t.shape:
+        raise ConfigError(f"estimated poses {e.shape} and true poses {t.shape} must both be (T, 3) (or (T, 2))")
+    return e, t
+
+
+def position_errors(est: ArrayLike, true: ArrayLike) -> NDArray[np.float64]:
+    """Per-step position error ``||p_hat(t_k) - p(t_k)||``, ``(T,)`` metres."""
+    e, t = _poses(est, true)
+    return np.hypot(e[:, 0] - t[:, 0], e[:, 1] - t[:, 1])
+
+
+def heading_errors(est: ArrayLike, true: ArrayLike) -> NDArray[np.float64]:
+    """Per-step absolute heading error, wrapped, ``(T,)`` radians."""
+    e, t = _poses(est, true)
+    return np.abs(angle_residual(e[:, 2], t[:, 2]))
+
+
+def iae(times: ArrayLike, est: ArrayLike, true: ArrayLike) -> float:
+    """Integral absolute error ``IAE = int ||p_hat(t) - p(t)|| dt`` (paper sec. V-B), metre-seconds.
+
+    Parameters
+    ----------
+    times : (T,) increasing sample times, seconds
+    est, true : (T, 3) estimated and true poses
+
+    Returns
+    -------
+    float
+        The trapezoidal rule over the samples, ``sum_k (t_{k+1} - t_k) (e_k + e_{k+1}) / 2`` with
+        ``e_k`` the position error (Coughanowr and LeBlanc, *Process Systems Analysis and
+        Control*, 2008, for the IAE criterion). NaN if any error is NaN (a diverged filter).
+        Note that the authors' released code computes an RMSE under this name (NOTES.md); that
+        figure is :func:`ate_rmse`.
+    """
+    t = np.asarray(times, dtype=np.float64)
+    err = position_errors(est, true)
+    if t.shape != err.shape:
+        raise ConfigError(f"times {t.shape} must be (T,) matching the poses ({err.shape[0]} rows)")
+    if t.size < 2:
+        return 0.0
+    if np.any(np.diff(t) <= 0):
+        raise ConfigError("times must be strictly increasing")
+    return float(np.sum(np.diff(t) * 0.5 * (err[1:] + err[:-1])))
+
+
+def ate_rmse(est: ArrayLike, true: ArrayLike) -> float:
+    """Absolute trajectory error: ``sqrt(mean_k ||p_hat_k - p_k||^2)``, metres, without alignment."""
+    err = position_errors(est, true)
+    return float(np.sqrt(np.mean(err**2))) if err.size else 0.0
+
+
+def final_error(est: ArrayLike, true: ArrayLike) -> float:
+    """Position error at the last sample, metres."""
+    err = position_errors(est, true)
+    return float(err[-1]) if err.size else 0.0
+
+
+def landmark_map_rmse(est: ArrayLike, true: ArrayLike, keep: ArrayLike | None = None) -> float:
+    """RMSE of landmark position estimates over the selected landmarks, metres.
+
+    Parameters
+    ----------
+    est : (N, 2) estimated positions, NaN for landmarks not in the map
+    true : (N, 2) true positions
+    keep : (N,) bool, optional
+        Landmarks to score (for the study: the static ones). Only those also present in ``est``
+        (finite) count: "correctly kept" landmarks.
+
+    Returns
+    -------
+    float
+        ``sqrt(mean ||m_hat - m||^2)`` over the counted landmarks, NaN if there are none.
+    """
+    e = np.asarray(est, dtype=np.float64)
+    t = np.asarray(true, dtype=np.float64)
+    mask = np.all(np.isfinite(e), axis=1)
+    if keep is not None:
+        mask &= np.asarray(keep, dtype=bool)
+    if not mask.any():
+        return float("nan")
+    d = e[mask] - t[mask]
+    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+
+
+def gate_precision_recall(
+    flagged: ArrayLike, moving: ArrayLike, judged: ArrayLike | None = None
+) -> tuple[float, float]:
+    """Precision and recall of a moving-landmark gate over observations.
+
+    Parameters
+    ----------
+    flagged : bool array
+        True where the gate called the observation moving.
+    moving : bool array (same shape, or broadcastable)
+        Ground truth: the landmark was moving.
+    judged : bool array, optional
+        Observations that count (for example: visible and testable); default all.
+
+    Returns
+    -------
+    (precision, recall)
+        ``TP / (TP + FP)`` and ``TP / (TP + FN)``; NaN when the denominator is zero.
+    """
+    f = np.asarray(flagged, dtype=bool)
+    m = np.broadcast_to(np.asarray(moving, dtype=bool), f.shape)
+    j = np.ones_like(f) if judged is None else np.broadcast_to(np.asarray(judged, dtype=bool), f.shape)
+    tp = int(np.sum(f & m & j))
+    fp = int(np.sum(f & ~m & j))
+    fn = int(np.sum(~f & m & j))
+    precision = tp / (tp + fp) if tp + fp else float("nan")
+    recall = tp / (tp + fn) if tp + fn else float("nan")
+    return precision, recall
