@@ -254,8 +254,8 @@ def odometry_poses(start: NDArray[np.float64], increments: NDArray[np.float64]) 
 
 
 def _run_mapper(plan: Floorplan, run, mapper_config, recorder, progress: bool, gate_name: str) -> MapRun:
-    from mapping.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
     from mapping.mapper import Mapper
+    from mapping.recording import SCALAR_HEADING_ERROR, SCALAR_MS_PER_SCAN, SCALAR_POSITION_ERROR
     from mapping.trajectory_metrics import heading_errors, position_errors
 
     cfg = dataclasses.replace(mapper_config, gate=dataclasses.replace(mapper_config.gate, name=gate_name))
@@ -284,21 +284,16 @@ def _run_mapper(plan: Floorplan, run, mapper_config, recorder, progress: bool, g
             px = res.pose[0] + r * (c * cos_a - s * sin_a)
             py = res.pose[1] + r * (s * cos_a + c * sin_a)
             ok = np.isfinite(r)
-            lab = res.labels[ok]
             scalars = {
-                "errors/position_m": float(position_errors(res.pose[None], run.poses[k][None])[0]),
-                "errors/heading_deg": float(np.degrees(np.abs(heading_errors(res.pose[None], run.poses[k][None])[0]))),
-                "counts/static": float(np.count_nonzero(lab == STATIC)),
-                "counts/moving": float(np.count_nonzero(lab == MOVING)),
-                "counts/unconfirmed": float(np.count_nonzero(lab == UNCONFIRMED)),
-                "counts/no_return": float(np.count_nonzero(res.labels == NO_RETURN)),
-                "timing/ms_per_scan": res.total_ms,
+                SCALAR_POSITION_ERROR: float(position_errors(res.pose[None], run.poses[k][None])[0]),
+                SCALAR_HEADING_ERROR: float(np.abs(heading_errors(res.pose[None], run.poses[k][None])[0])),
+                SCALAR_MS_PER_SCAN: res.total_ms,
             }
             recorder.log_scan(
                 k,
                 float(run.times[k]),
                 np.column_stack([px[ok], py[ok]]),
-                lab,
+                res.labels[ok],
                 res.pose,
                 res.covariance,
                 run.poses[k],
@@ -308,10 +303,17 @@ def _run_mapper(plan: Floorplan, run, mapper_config, recorder, progress: bool, g
             )
             if recorder.wants_occupancy(k):
                 grid = mapper.occupancy_grid()
-                recorder.log_occupancy(k, float(run.times[k]), grid.probability, grid.resolution, grid.origin)
+                recorder.log_occupancy(
+                    k, float(run.times[k]), lambda g=grid: _probability_or_nan(g), grid.resolution, grid.origin
+                )
         bar.update(1)
     bar.close()
     return MapRun(gate_name, poses, covs, labels, total, stages, mapper)
+
+
+def _probability_or_nan(grid) -> NDArray[np.float64]:
+    """Occupancy probability with never-observed cells as NaN (drawn as unknown)."""
+    return np.where(grid.observed(), grid.probability(), np.nan)
 
 
 def _progress(total: int, desc: str, enabled: bool):

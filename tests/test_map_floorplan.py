@@ -1,0 +1,158 @@
+"""The main job end to end: every output exists and parses, metrics are in bounds, bad input is one line."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from floorplans import load_floorplan
+from mapping.cli import main
+
+REPO = Path(__file__).resolve().parent.parent
+SCRIPT = REPO / "scripts" / "map_floorplan.py"
+
+
+@pytest.fixture(scope="module")
+def office_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("office")
+    cfg = out / "cfg.yaml"
+    cfg.write_text("simulation:\n  trajectory:\n    waypoints: 6\n")
+    code = main(
+        ["map", "office.png", "--out", str(out), "--steps", "300", "--seed", "3", "--config", str(cfg), "--no-progress"]
+    )
+    assert code == 0
+    return out
+
+
+def test_every_output_exists_and_parses(office_run):
+    out = office_run
+    for name in (
+        "recording.rrd",
+        "map.pgm",
+        "map.yaml",
+        "map.png",
+        "points.ply",
+        "estimate.tum",
+        "groundtruth.tum",
+        "metrics.json",
+        "comparison.png",
+        "config.yaml",
+    ):
+        assert (out / name).is_file(), name
+        assert (out / name).stat().st_size > 0, name
+    plan = load_floorplan(out / "map.yaml")
+    truth = load_floorplan("office.png")
+    assert plan.occupancy.shape == truth.occupancy.shape
+    assert plan.origin == truth.origin
+    import open3d as o3d
+
+    cloud = o3d.io.read_point_cloud(str(out / "points.ply"))
+    assert len(cloud.points) > 100
+    est = np.loadtxt(out / "estimate.tum")
+    gt = np.loadtxt(out / "groundtruth.tum")
+    assert est.shape == gt.shape == (300, 8)
+    assert np.array_equal(est[:, 0], gt[:, 0])
+    config = yaml.safe_load((out / "config.yaml").read_text())
+    assert config["simulation"]["trajectory"]["waypoints"] == 6
+    assert config["simulation"]["seed"] == 3
+    assert not list(out.glob(".*tmp*")), "temporary files were left behind"
+
+
+def test_metrics_within_bounds(office_run):
+    m = json.loads((office_run / "metrics.json").read_text())
+    for key in ("ate_rmse_m", "iae_m_s", "final_error_m", "gate", "map", "ms_per_scan", "scans", "distance_m", "seed"):
+        assert key in m
+    for key in ("precision", "recall", "f1", "coverage", "iou", "chamfer_mean_m", "ghost_cells"):
+        assert key in m["map"]
+    for key in ("name", "precision", "recall", "false_positive_rate"):
+        assert key in m["gate"]
+    assert m["scans"] == 300 and m["seed"] == 3
+    est = np.loadtxt(office_run / "estimate.tum")
+    gt = np.loadtxt(office_run / "groundtruth.tum")
+    ate = float(np.sqrt(np.mean(np.sum((est[:, 1:3] - gt[:, 1:3]) ** 2, axis=1))))
+    assert m["ate_rmse_m"] == pytest.approx(ate, rel=1e-6, abs=1e-9)
+    assert m["ate_rmse_m"] < 0.15
+    assert m["map"]["f1"] > 0.7
+    assert 0.0 <= m["map"]["coverage"] <= m["map"]["recall"] + 1e-12
+    assert m["distance_m"] > 5.0
+
+
+def test_recording_reads_back_with_one_scan_step_per_scan(office_run):
+    rrd = office_run / "recording.rrd"
+    verify = subprocess.run(
+        [sys.executable, "-m", "rerun", "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120
+    )
+    assert verify.returncode == 0, verify.stderr[-500:]
+    from rerun.chunk import RrdReader
+
+    from mapping import recording
+
+    steps: set[int] = set()
+    paths: set[str] = set()
+    for chunk in RrdReader(rrd).stream().to_chunks():
+        path = chunk.entity_path.lstrip("/")
+        paths.add(path)
+        table = chunk.to_record_batch()
+        if path == recording.ENTITY_SCAN and recording.TIMELINE_SCAN in table.schema.names:
+            steps.update(v for v in table.column(recording.TIMELINE_SCAN).to_pylist() if v is not None)
+    assert steps == set(range(300))
+    for entity in (
+        recording.ENTITY_PLAN,
+        recording.ENTITY_SCAN,
+        recording.ENTITY_POSE_EST,
+        recording.ENTITY_MAP,
+        recording.ENTITY_CLOUD,
+        recording.ENTITY_COMPARISON,
+        recording.ENTITY_TRAJ_EST,
+    ):
+        assert entity in paths, entity
+
+
+def test_bad_plan_is_one_line_exit_2(tmp_path):
+    bad = tmp_path / "bad.png"
+    bad.write_text("not an image")
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), str(bad), "--out", str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert "bad.png" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("option", "value"),
+    [("--beams", "0"), ("--max-range", "-1"), ("--range-noise", "-0.1"), ("--gate", "magic"), ("--fov", "400")],
+)
+def test_invalid_option_gives_its_range(capsys, option, value):
+    with pytest.raises(SystemExit) as exc:
+        main(["map", "lab.png", option, value])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and option in err
+
+
+def test_unwritable_output_folder(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    code = main(["map", "lab.png", "--out", str(blocker / "sub"), "--steps", "5"])
+    assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "output folder" in err
+
+
+def test_bad_config_key_is_one_line(tmp_path, capsys):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("simulation:\n  lidar:\n    beamz: 10\n")
+    code = main(["map", "lab.png", "--config", str(cfg), "--out", str(tmp_path / "o")])
+    assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "beamz" in err
