@@ -42,7 +42,7 @@ _ESCAPE_DIRECTIONS = 16
 _AHEAD_STEPS = 20  # steps of the robot's future a mover's next position must keep clear of
 _LOOK_STEPS = 40  # steps of the robot's future a mover stepping aside keeps away from
 _EVADE_STEPS = 60  # steps of the robot's future a mover gets out of the way of
-_REPLAN_AFTER = 15  # blocked steps before a mover re-plans
+_REPLAN_AFTER = 10  # blocked steps before a mover re-plans
 
 
 @dataclass
@@ -159,6 +159,7 @@ class _Mover:
         self.phi = 0.0
         self.direction = 1.0
         self.evading = False
+        self.blocker: NDArray[np.float64] | None = None  # where the mover that last blocked this one was
 
 
 class _Simulator:
@@ -262,7 +263,7 @@ class _Simulator:
         if self.grid.line_of_sight(m.xy, self.grid.points[dst]):
             return densify(np.vstack([m.xy, self.grid.points[dst]]), 0.05)
         straight = float(np.hypot(*(self.grid.points[dst] - self.grid.points[src])))
-        for limit in (1.2 * straight + 1.0, 4.0 * straight + 10.0):  # bounded searches first: faster
+        for limit in (1.5 * straight + 1.5, 4.0 * straight + 10.0):  # bounded searches first: faster
             dist, pred = self.grid.shortest_paths([src], limit=limit)
             if np.isfinite(dist[0, dst]):
                 break
@@ -283,10 +284,16 @@ class _Simulator:
                 r = cfg.near_robot * math.sqrt(self.rng.random())
                 a = self.rng.uniform(-math.pi, math.pi)
                 goal = self.robot[ahead] + r * np.array([math.cos(a), math.sin(a)])
+                if float(np.hypot(*(goal - m.xy))) < 1.5:
+                    continue  # too short a walk
+                if m.blocker is not None and np.dot(goal - m.xy, m.blocker - m.xy) > 0.0:
+                    continue  # blocked by another mover: walk away from it
             route = self._route_to(m, goal)
             if route is not None and route.shape[0] > 1:
                 m.route = route
+                m.blocker = None
                 return
+        m.blocker = None
 
     def _crossing_goal(self, m: _Mover, k: int) -> NDArray[np.float64]:
         cfg = self.cfg
@@ -352,6 +359,20 @@ class _Simulator:
         m.route, m.route_i, m.blocked, m.evading = densify(cells, 0.05), 0, 0, True
         return True
 
+    def _detour(self, m: _Mover, k: int, me: int, others: NDArray[np.float64], i: int) -> NDArray[np.float64] | None:
+        """A free full step that gets no farther from the route half a metre ahead (around a blocker)."""
+        target = m.route[min(i + 10, m.route.shape[0] - 1)]
+        a = np.linspace(0.0, 2.0 * math.pi, _ESCAPE_DIRECTIONS, endpoint=False)
+        cand = m.xy + self.step * np.column_stack([np.cos(a), np.sin(a)])
+        ok = self._valid(cand, k, me, others)
+        if not ok.any():
+            return None
+        d = np.where(ok, np.hypot(*(cand - target).T), np.inf)
+        j = int(np.argmin(d))
+        if d[j] > float(np.hypot(*(m.xy - target))) + 0.2 * self.step:
+            return None
+        return cand[j]
+
     def _advance_route(self, m: _Mover, k: int, me: int, others: NDArray[np.float64]) -> NDArray[np.float64]:
         if not m.evading and self.cfg.mode != "circling" and k % 3 == 0:
             self._evade(m, k)
@@ -379,6 +400,12 @@ class _Simulator:
             m.blocked = 0
             return pos
         m.blocked += 1
+        if not self._movers_ok(pos[None], me, others)[0]:
+            o = others[np.arange(others.shape[0]) != me]
+            m.blocker = o[int(np.argmin(np.hypot(*(o - pos).T)))].copy()
+        detour = self._detour(m, k, me, others, i)
+        if detour is not None:
+            return detour
         if m.blocked >= _REPLAN_AFTER:
             m.route, m.evading = None, False
             m.crossings_left = 0 if self.cfg.mode == "crossing" else m.crossings_left

@@ -43,10 +43,12 @@ import itertools
 import logging
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.ndimage import distance_transform_edt
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
@@ -197,17 +199,21 @@ class NavigationGrid:
         np.clip(ij + 1, 0, self._clip_max, out=ij)
         return self._padded[ij[..., 1], ij[..., 0]]
 
+    @cached_property
+    def _nearest(self) -> NDArray[np.int64]:
+        """Graph node of the navigable cell nearest to every cell of the plan (Euclidean distance transform)."""
+        _, (iy, ix) = distance_transform_edt(~self.mask, return_indices=True)
+        return self.index[iy, ix]
+
     def node_of(self, xy: ArrayLike) -> NDArray[np.int64]:
-        """Graph node of the navigable cell nearest to each world point ``(N, 2)``."""
+        """Graph node of the navigable cell nearest to each world point ``(N, 2)`` (points off the grid
+        are first clamped to its edge)."""
         p = np.atleast_2d(np.asarray(xy, dtype=np.float64))
         ij = np.floor((p - self._origin) / self.resolution).astype(np.int64)
         h, w = self.mask.shape
-        out = np.full(p.shape[0], -1, dtype=np.int64)
-        inside = (ij[:, 0] >= 0) & (ij[:, 0] < w) & (ij[:, 1] >= 0) & (ij[:, 1] < h)
-        out[inside] = self.index[ij[inside, 1], ij[inside, 0]]
-        for k in np.flatnonzero(out < 0):
-            out[k] = int(np.argmin(np.sum((self.points - p[k]) ** 2, axis=1)))
-        return out
+        ix = np.clip(ij[:, 0], 0, w - 1)
+        iy = np.clip(ij[:, 1], 0, h - 1)
+        return self._nearest[iy, ix]
 
     def shortest_paths(
         self, sources: ArrayLike, limit: float = np.inf
