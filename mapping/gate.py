@@ -152,6 +152,7 @@ class GateConfig:
     map_near: float = 0.10  # m; adaptive: a point this close to the static map is static
     map_far: float = 0.20  # m; adaptive: a point farther than this from the map, in free space, is moving
     free_logodds: float = -1.0  # adaptive: cells with log odds below this are known free
+    map_established: int = 10  # adaptive: points a map voxel must have averaged to vouch for a point near it
 
     def __post_init__(self) -> None:
         if self.name not in GATES:
@@ -525,6 +526,7 @@ def adaptive_labels(
     in_free_space: ArrayLike,
     map_near: float,
     map_far: float,
+    map_established: ArrayLike | None = None,
 ) -> NDArray[np.int8]:
     """Gate labels combining the uncertainty-scaled scan test with the static map built so far.
 
@@ -544,6 +546,9 @@ def adaptive_labels(
     map_near, map_far : float
         Distances to the map, metres, below which a point is static and above which a point in
         free space is moving.
+    map_established : array_like of bool, shape (B,), optional
+        The nearest map point has been seen often enough to vouch for a point near it (default:
+        every map point does).
 
     Returns
     -------
@@ -554,14 +559,19 @@ def adaptive_labels(
     Rules, in order: a point farther than ``map_far`` from every static map point and inside
     known free space is :data:`MOVING` (a static world cannot put a surface where beams have passed
     freely; this catches slow movers and the circling mover of the paper's Fig. 3, which keep the
-    scan-to-scan residual small); a point within ``map_near`` of the static map is :data:`STATIC`
-    (it lies on a surface seen before, e.g. the wall revealed behind a departed mover); any other
-    point gets the scan-to-scan test of :func:`euclidean_labels` with the per-point threshold.
+    scan-to-scan residual small); a point within ``map_near`` of an established static map point
+    is :data:`STATIC` (it lies on a surface seen many times, e.g. the wall revealed behind a
+    departed mover; a young map point might be a mover taken for static once, so it does not
+    vouch); any other point gets the scan-to-scan test of :func:`euclidean_labels` with the
+    per-point threshold.
     """
     out = euclidean_labels(ranges, prediction, np.asarray(threshold, dtype=np.float64))
     dist = np.asarray(map_distance, dtype=np.float64)
     free = np.asarray(in_free_space, dtype=np.bool_)
     valid = out != NO_RETURN
-    out[valid & (dist <= map_near)] = STATIC
+    near = valid & (dist <= map_near)
+    if map_established is not None:
+        near &= np.asarray(map_established, dtype=np.bool_)
+    out[near] = STATIC
     out[valid & (dist > map_far) & free] = MOVING
     return out

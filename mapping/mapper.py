@@ -236,9 +236,18 @@ class Mapper:
         Q_rel = _rotate_cov(flt.Q, -self._x_prev[2])
         thr = adaptive_threshold(r, a, pred, Q_rel, self.config.noise.range_sigma, g.sigma_model, g.chi2)
         pts = scan_to_world(flt.x, np.where(finite, r, 0.0), a)
-        _, dist = flt.map.nearest(pts, g.map_far + 1e-9)
+        idx, dist = flt.map.nearest(pts, g.map_far + 1e-9)
+        has = idx >= 0
+        # a map point in known free space is stale (a mover once taken for static): drop it
+        stale = np.zeros(has.shape, dtype=bool)
+        stale[has] = self._in_free_space(flt.map.means(idx[has]))
+        if stale.any():
+            flt.map.remove(idx[stale])
+            dist = np.where(stale, np.inf, dist)
+        established = np.zeros(has.shape, dtype=bool)
+        established[has] = flt.map.counts(idx[has]) >= g.map_established
         free = self._in_free_space(pts) & finite
-        return adaptive_labels(r, pred, thr, dist, free, g.map_near, g.map_far)
+        return adaptive_labels(r, pred, thr, dist, free, g.map_near, g.map_far, established)
 
     def _in_free_space(self, pts: NDArray[np.float64]) -> NDArray[np.bool_]:
         """Points whose grid cell and its 8 neighbours all have log odds below ``free_logodds``."""

@@ -91,6 +91,8 @@ class ScanFilterConfig:
     chi2_cut: float = 16.0  # 2-dof chi-square bound above which a point is dropped (~99.97 %)
     map_sigma: float | None = None  # m, std of a map point's position; None: voxel_size / sqrt(6)
     r_inflation: float = 1.0  # R is multiplied by this (> 1 when scan points' errors are correlated)
+    densify_jump_abs: float = 0.10  # m; neighbouring returns closer than this + densify_jump_rel * range
+    densify_jump_rel: float = 0.10  # are one surface, densified in the map at half a voxel (0 + 0: off)
     max_points: int = 0  # points used per update, evenly subsampled; 0 = all
     use_compass: bool = True  # fuse compass readings when given
     sigma_alpha: float = 0.5  # sigma-point spread alpha (0, 1]
@@ -449,6 +451,22 @@ class PointMap:
     def means(self, index: NDArray[np.int64]) -> Array:
         """The mean points of voxels ``index``, ``(N, 2)``."""
         return self._means[index]
+
+    def counts(self, index: NDArray[np.int64]) -> Array:
+        """How many points voxels ``index`` have averaged, ``(N,)`` (0 for a removed voxel)."""
+        return self._counts[index]
+
+    def remove(self, index: NDArray[np.int64]) -> int:
+        """Remove voxels by their ``index`` (as returned by :meth:`nearest`); returns how many."""
+        gone = np.unique(np.asarray(index, dtype=np.int64))
+        gone = gone[(gone >= 0) & (gone < self._n)]
+        gone = gone[self._counts[gone] > 0]
+        if gone.size:
+            cells = self._cells[gone]
+            self._index[cells[:, 0], cells[:, 1]] = -1
+            self._counts[gone] = 0.0
+            self._sums[gone] = 0.0
+        return int(gone.size)
 
     def points(self) -> Array:
         """``(M, 2)`` the map's points (one per live voxel), metres."""
@@ -829,11 +847,69 @@ class ScanPoseFilter:
         return ScanUpdateInfo(offered, associated, used, passes)
 
     def insert(self, ranges: ArrayLike, angles: ArrayLike, mask: ArrayLike) -> None:
-        """Add the points ``mask`` of a scan, placed with the current estimate, to the static map."""
-        r = np.asarray(ranges, dtype=np.float64)
-        a = np.asarray(angles, dtype=np.float64)
-        keep = np.asarray(mask, dtype=bool) & np.isfinite(r)
-        self.map.insert(scan_to_world(self.x, r[keep], a[keep]))
+        """Add the points ``mask`` of a scan, placed with the current estimate, to the static map.
+
+        Between two neighbouring kept returns on one surface (range jump at most
+        ``densify_jump_abs + densify_jump_rel * range``) points are added every half voxel, so
+        the map samples surfaces at the voxel grid rather than at the scan's beam spacing: with
+        beam-spaced map points the nearest-neighbour residuals of the next scan share one
+        along-surface offset and bias the heading (the sampling bias of point-to-point ICP).
+        """
+        r = np.ascontiguousarray(ranges, dtype=np.float64)
+        a = np.ascontiguousarray(angles, dtype=np.float64)
+        keep = np.ascontiguousarray(np.asarray(mask, dtype=bool) & np.isfinite(r))
+        cfg = self.config
+        pts = _densified_points(
+            self.x[0],
+            self.x[1],
+            self.x[2],
+            r,
+            a,
+            keep,
+            0.5 * cfg.voxel_size,
+            cfg.densify_jump_abs,
+            cfg.densify_jump_rel,
+        )
+        self.map.insert(pts)
+
+
+@njit(cache=True, nogil=True)
+def _densified_points(x, y, th, r, a, keep, spacing, jump_abs, jump_rel):  # pragma: no cover - compiled
+    """World points of the kept returns plus points every ``spacing`` between surface neighbours."""
+    B = r.shape[0]
+    n_extra = 0
+    for i in range(B - 1):
+        if keep[i] and keep[i + 1] and abs(r[i] - r[i + 1]) <= jump_abs + jump_rel * min(r[i], r[i + 1]):
+            gap = math.hypot(
+                r[i + 1] * math.cos(a[i + 1]) - r[i] * math.cos(a[i]),
+                r[i + 1] * math.sin(a[i + 1]) - r[i] * math.sin(a[i]),
+            )
+            n_extra += max(int(gap / spacing), 0)
+    out = np.empty((B + n_extra, 2))
+    c = math.cos(th)
+    s = math.sin(th)
+    m = 0
+    for i in range(B):
+        if not keep[i]:
+            continue
+        px = r[i] * math.cos(a[i])
+        py = r[i] * math.sin(a[i])
+        out[m, 0] = x + c * px - s * py
+        out[m, 1] = y + s * px + c * py
+        m += 1
+        if i + 1 < B and keep[i + 1] and abs(r[i] - r[i + 1]) <= jump_abs + jump_rel * min(r[i], r[i + 1]):
+            qx = r[i + 1] * math.cos(a[i + 1])
+            qy = r[i + 1] * math.sin(a[i + 1])
+            gap = math.hypot(qx - px, qy - py)
+            k = max(int(gap / spacing), 0)
+            for t in range(1, k + 1):
+                f = t / (k + 1.0)
+                ux = px + f * (qx - px)
+                uy = py + f * (qy - py)
+                out[m, 0] = x + c * ux - s * uy
+                out[m, 1] = y + s * ux + c * uy
+                m += 1
+    return out[:m]
 
 
 def scan_to_world(pose: ArrayLike, ranges: ArrayLike, angles: ArrayLike) -> Array:

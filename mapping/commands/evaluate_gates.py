@@ -1,0 +1,197 @@
+"""Score every moving-point gate on the same simulated runs.
+
+For each seed one run is simulated (the bundled lab by default, one mover at 1 m/s, the default
+noise, a run of ``--distance`` metres) and mapped once per gate (``none``, ``euclidean``,
+``adaptive``). Per gate the command prints the ATE RMSE (mean and worst over the seeds), the
+recall of mover points (fraction of the simulator's mover beams labelled moving), the static
+false-positive rate (fraction of static beams labelled moving) and the median milliseconds per
+scan of gate + pose update + occupancy update. The filter gets only the simulated measurements
+and its configured noise levels; the simulator's truth only scores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from floorplans.errors import ConfigError
+from floorplans.fileio import atomic_write
+from floorplans.loader import load_floorplan
+from mapping.gate import GATES, MOVING, GateConfig
+from mapping.mapper import Mapper, MapperConfig
+from mapping.scan_filter import FilterNoise
+from mapping.trajectory_metrics import ate_rmse
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``euclid-slam evaluate-gates``."""
+    parser.add_argument("plan", metavar="PLAN", help="floor plan (image, map_server YAML or a bundled plan name)")
+    parser.add_argument("--seeds", type=int, default=10, help="number of simulated runs (seeds 0..N-1)")
+    parser.add_argument("--distance", type=float, default=100.0, help="metres driven per run")
+    parser.add_argument("--beams", type=int, default=360, help="lidar beams per 360-degree scan")
+    parser.add_argument("--movers", type=int, default=1, help="number of movers")
+    parser.add_argument("--mover-speed", type=float, default=1.0, help="mover speed, m/s")
+    parser.add_argument(
+        "--mover-mode", default="random_walk", help="mover behaviour: random_walk, crossing or circling"
+    )
+    parser.add_argument("--gates", default=",".join(GATES), help="comma-separated gates to score")
+    parser.add_argument("--workers", type=int, default=2, help="processes (1 = in this process)")
+    parser.add_argument("--json", metavar="FILE", default=None, help="write the per-gate summary as JSON here")
+
+
+def _noise_from(sim_cfg: Any) -> FilterNoise:
+    """The noise levels the filter assumes: the simulator's *configured* ones."""
+    o, lidar = sim_cfg.odometry, sim_cfg.lidar
+    return FilterNoise(
+        alpha1=o.alpha1,
+        alpha2=o.alpha2,
+        alpha3=o.alpha3,
+        alpha4=o.alpha4,
+        rot_floor=o.rot_floor,
+        trans_floor=o.trans_floor,
+        range_sigma=max(lidar.range_noise, 1e-4),
+        bearing_sigma=max(math.radians(lidar.angular_jitter_deg), 1e-3),
+        compass_sigma=math.radians(max(o.compass_sigma_deg, 1e-3)),
+    )
+
+
+def map_run(plan: Any, run: Any, gate: str, noise: FilterNoise, config: MapperConfig | None = None) -> dict[str, Any]:
+    """Map one simulated run with one gate and score it against the simulator's truth."""
+    base = config or MapperConfig()
+    cfg = replace(base, gate=replace(base.gate, name=gate), noise=noise)
+    mapper = Mapper(cfg, plan, run.poses[0])
+    T = run.poses.shape[0]
+    est = np.empty((T, 3))
+    labels = np.empty(run.ranges.shape, dtype=np.int8)
+    total = np.empty(T)
+    parts = np.empty((T, 3))
+    angles = np.ascontiguousarray(run.angles, dtype=np.float64)
+    for k in range(T):
+        res = mapper.step(run.ranges[k], angles, run.odometry[k], run.compass[k])
+        est[k] = res.pose
+        labels[k] = res.labels
+        total[k] = res.total_ms
+        parts[k] = (res.gate_ms, res.update_ms, res.occupancy_ms)
+    mover = run.labels > 0
+    static = run.labels == 0
+    return {
+        "ate_rmse_m": ate_rmse(est, run.poses),
+        "moving_hits": int(np.count_nonzero(labels[mover] == MOVING)),
+        "mover_points": int(np.count_nonzero(mover)),
+        "static_flagged": int(np.count_nonzero(labels[static] == MOVING)),
+        "static_points": int(np.count_nonzero(static)),
+        "ms_per_scan_median": float(np.median(total[1:])),
+        "ms_stage_median": [float(v) for v in np.median(parts[1:], axis=0)],
+        "scans": T,
+    }
+
+
+def _one_seed(job: tuple[str, int, dict[str, Any], tuple[str, ...]]) -> dict[str, dict[str, Any]]:
+    from sim_lidar.run import SimulationConfig, simulate
+
+    plan_source, seed, sim_kwargs, gates = job
+    plan = load_floorplan(plan_source)
+    sim_cfg = SimulationConfig.from_dict({**sim_kwargs, "seed": seed})
+    t0 = time.perf_counter()
+    run = simulate(plan, sim_cfg)
+    log.info("seed %d: simulated %d scans in %.1f s", seed, run.poses.shape[0], time.perf_counter() - t0)
+    noise = _noise_from(sim_cfg)
+    return {g: map_run(plan, run, g, noise) for g in gates}
+
+
+def evaluate(
+    plan_source: str,
+    seeds: int,
+    distance: float,
+    beams: int,
+    movers: int,
+    mover_speed: float,
+    mover_mode: str,
+    gates: tuple[str, ...],
+    workers: int,
+) -> dict[str, dict[str, Any]]:
+    """Simulate ``seeds`` runs, map each with every gate; the per-gate summary and per-seed results."""
+    sim_kwargs = {
+        "trajectory": {"distance_m": float(distance)},
+        "lidar": {"beams": int(beams)},
+        "movers": {"count": int(movers), "speed": float(mover_speed), "mode": mover_mode},
+    }
+    jobs = [(plan_source, s, sim_kwargs, gates) for s in range(seeds)]
+    if workers > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            per_seed = list(pool.map(_one_seed, jobs))
+    else:
+        per_seed = [_one_seed(j) for j in jobs]
+    summary: dict[str, dict[str, Any]] = {}
+    for g in gates:
+        ate = np.array([r[g]["ate_rmse_m"] for r in per_seed])
+        hits = sum(r[g]["moving_hits"] for r in per_seed)
+        mpts = sum(r[g]["mover_points"] for r in per_seed)
+        flagged = sum(r[g]["static_flagged"] for r in per_seed)
+        spts = sum(r[g]["static_points"] for r in per_seed)
+        entry: dict[str, Any] = {
+            "ate_rmse_m_mean": float(ate.mean()),
+            "ate_rmse_m_max": float(ate.max()),
+            "recall": hits / mpts if mpts else float("nan"),
+            "false_positive_rate": flagged / spts if spts else float("nan"),
+            "ms_per_scan_median": float(np.median([r[g]["ms_per_scan_median"] for r in per_seed])),
+            "ms_stage_median": [float(v) for v in np.median([r[g]["ms_stage_median"] for r in per_seed], axis=0)],
+            "ate_rmse_m_per_seed": [float(v) for v in ate],
+        }
+        if "none" in gates:
+            base = np.array([r["none"]["ate_rmse_m"] for r in per_seed])
+            entry["beats_none_in_all_seeds"] = bool(g != "none" and np.all(ate < base))
+        summary[g] = entry
+    return summary
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of ``euclid-slam evaluate-gates``."""
+    gates = tuple(g.strip() for g in args.gates.split(",") if g.strip())
+    for g in gates:
+        GateConfig(name=g)  # validates the name
+    if args.seeds < 1:
+        raise ConfigError(f"--seeds={args.seeds}: give at least 1 seed")
+    if args.workers < 1:
+        raise ConfigError(f"--workers={args.workers}: give at least 1 process")
+    t0 = time.perf_counter()
+    summary = evaluate(
+        args.plan,
+        args.seeds,
+        args.distance,
+        args.beams,
+        args.movers,
+        args.mover_speed,
+        args.mover_mode,
+        gates,
+        min(args.workers, args.seeds),
+    )
+    print(
+        f"{args.seeds} seeds, {args.distance:g} m per run, {args.beams} beams, "
+        f"{args.movers} mover(s) at {args.mover_speed:g} m/s ({args.mover_mode}); {time.perf_counter() - t0:.0f} s"
+    )
+    header = (
+        f"{'gate':<10} {'ATE mean m':>10} {'ATE max m':>10} {'recall':>7} {'FP rate':>8} {'ms/scan':>8}  beats none"
+    )
+    print(header)
+    for g, e in summary.items():
+        beats = "-" if g == "none" or "beats_none_in_all_seeds" not in e else str(e["beats_none_in_all_seeds"])
+        print(
+            f"{g:<10} {e['ate_rmse_m_mean']:>10.4f} {e['ate_rmse_m_max']:>10.4f} {e['recall']:>7.3f} "
+            f"{e['false_positive_rate']:>8.4f} {e['ms_per_scan_median']:>8.3f}  {beats}"
+        )
+    if args.json:
+        with atomic_write(args.json) as fh:
+            json.dump(summary, fh, indent=2)
+        print(f"wrote {args.json}")
+    return 0
