@@ -345,24 +345,29 @@ def sample_waypoints(
         When ``count`` waypoints at that spacing do not fit.
     """
     order = rng.permutation(grid.size)
-    pts = grid.points[order]
     if spacing is not None:
         tries = [float(spacing)]
     else:
         tries = [max(1.0, 0.8 * math.sqrt(grid.area / count))]
         while tries[-1] > 1.0:
             tries.append(max(1.0, 0.8 * tries[-1]))
+    cells = grid.cells[order]  # (N, 2) (ix, iy) in the same random order
+    h, w = grid.mask.shape
     for s in tries:
+        # a raster of cells closer than s to a kept waypoint (cell-centre distances, so this is exact)
+        r = math.ceil(s / grid.resolution)
+        off = np.arange(-r, r + 1)
+        disc = (off[:, None] ** 2 + off[None, :] ** 2) * grid.resolution**2 < s * s  # [dy, dx]
+        near = np.zeros((h + 2 * r, w + 2 * r), dtype=bool)
         chosen: list[int] = []
-        kept = np.empty((count, 2))
-        s2 = s * s
-        for k in range(pts.shape[0]):
-            if chosen and np.min(np.sum((kept[: len(chosen)] - pts[k]) ** 2, axis=1)) < s2:
+        for k in range(cells.shape[0]):
+            ix, iy = cells[k]
+            if near[iy + r, ix + r]:
                 continue
-            kept[len(chosen)] = pts[k]
             chosen.append(k)
             if len(chosen) == count:
                 return order[np.array(chosen)]
+            near[iy : iy + 2 * r + 1, ix : ix + 2 * r + 1] |= disc
     raise ConfigError(
         f"TrajectoryConfig.waypoints={count}: only {len(chosen)} waypoints {tries[-1]:g} m apart fit in the "
         f"{grid.area:.0f} m^2 of free space of plan '{grid.plan.name}'; ask for fewer waypoints or a smaller waypoint_spacing"
