@@ -231,7 +231,7 @@ class MapRun:
     mapper: Any  # the Mapper, holding the occupancy grid and the static point map
 
 
-def _simulate(plan: Floorplan, config, dataset: Path | None):
+def _simulate(plan: Floorplan, config, dataset: Path | None, waypoints_given: bool = False):
     from sim_lidar.run import SimulatedRun, simulate
 
     if dataset is not None:
@@ -239,7 +239,19 @@ def _simulate(plan: Floorplan, config, dataset: Path | None):
         if run.plan_name and run.plan_name != plan.name:
             log.warning("the dataset was simulated on plan %r, mapping it on %r", run.plan_name, plan.name)
         return run
-    return simulate(plan, config.simulation)
+    sim = config.simulation
+    while True:
+        try:
+            return simulate(plan, sim)
+        except ConfigError as exc:
+            # A small plan may not hold the default number of waypoints: take fewer, and say so.
+            n = sim.trajectory.waypoints
+            if waypoints_given or "TrajectoryConfig.waypoints" not in str(exc) or n <= 3:
+                raise
+            fewer = max(3, int(n * 0.7))
+            print(f"note: {n} waypoints do not fit in plan '{plan.name}'; using {fewer}")
+            sim = dataclasses.replace(sim, trajectory=dataclasses.replace(sim.trajectory, waypoints=fewer))
+            config.simulation = sim
 
 
 def odometry_poses(start: NDArray[np.float64], increments: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -541,7 +553,10 @@ def run(args: argparse.Namespace) -> int:
     progress = not args.no_progress
     print(f"{plan}")
     t0 = time.perf_counter()
-    sim = _simulate(plan, config, args.dataset)
+    waypoints_given = args.config is not None and "waypoints" in str(
+        read_yaml_config(args.config).get("simulation", {})
+    )
+    sim = _simulate(plan, config, args.dataset, waypoints_given)
     sim_s = time.perf_counter() - t0
     if sim.ranges.ndim != 2 or sim.ranges.shape[0] < 2:
         raise DataFormatError(f"{args.dataset or 'simulation'}: the run has fewer than 2 scans; simulate more steps")
