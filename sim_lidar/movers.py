@@ -17,9 +17,20 @@ Hard constraints at every step (checked against the footprint radius: the disc r
 half diagonal of a box): the mover's cell lies on a navigation grid whose cells have at least the
 footprint radius plus a margin of clearance (unknown cells count as blocked, so
 ``wall_clearance >= radius`` holds); its distance to the robot is at least
-``robot_radius + radius + gap`` and to every other mover at least ``2 radius + gap``. A mover whose
-next step would break one of them waits or steps aside (the free step that keeps farthest from the
-robot over the next second), and re-plans when it stays blocked.
+``robot_radius + radius + gap`` and to every other mover at least ``2 radius + gap``.
+
+Because the robot's path is fixed in advance (so that movers never change it), the movers give way:
+
+- a next position must also keep clear of where the robot will be over the next 2 s;
+- when the robot's next 6 s pass close by, the mover walks (geodesically) to the nearest cell that
+  they keep well clear of;
+- a mover whose next step is blocked steps around the blocker if a free step gets it no farther
+  from its route, otherwise waits, and after 1 s of waiting re-plans, away from a blocking mover;
+- a mover whose current position is about to be run over steps to the free position within one
+  step that stays farthest from the robot's next 4 s.
+
+These rules are a greedy policy, not a proof: a mover trapped in a dead end that the robot drives
+into could still be reached. The tests check the constraints on the bundled plans.
 """
 
 from __future__ import annotations
@@ -37,7 +48,7 @@ from sim_lidar.trajectory import NavigationGrid, densify
 SHAPES = ("disc", "box")
 MODES = ("random_walk", "crossing", "circling")
 GAP = 0.05  # m, free space kept between a mover and the robot or another mover
-_WALL_MARGIN = 0.05  # m, clearance beyond the footprint radius on the movers' grid
+_WALL_MARGIN = 0.02  # m, clearance beyond the footprint radius (plus half a cell diagonal) on the movers' grid
 _ESCAPE_DIRECTIONS = 16
 _AHEAD_STEPS = 20  # steps of the robot's future a mover's next position must keep clear of
 _LOOK_STEPS = 40  # steps of the robot's future a mover stepping aside keeps away from
@@ -184,7 +195,9 @@ class _Simulator:
         self.d_robot = robot_radius + self.R + GAP  # minimum centre distance to the robot
         self.d_mover = 2.0 * self.R + GAP  # minimum centre distance between movers
         try:
-            self.grid = NavigationGrid(plan, self.R + _WALL_MARGIN, "a mover")
+            # a mover lies within half a cell diagonal of the cell centre its clearance is measured at
+            margin = _WALL_MARGIN + 0.5 * math.sqrt(2.0) * plan.resolution
+            self.grid = NavigationGrid(plan, self.R + margin, "a mover")
         except ConfigError:
             raise ConfigError(
                 f"MoverConfig: a mover of radius {self.R:.2f} m does not fit anywhere in plan '{plan.name}'; "

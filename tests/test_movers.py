@@ -170,3 +170,12 @@ def test_movers_that_cannot_fit() -> None:
         with pytest.raises(ConfigError) as exc:
             simulate_movers(plan, poses, t, cfg, np.random.default_rng(0))
         assert "\n" not in str(exc.value)
+
+
+def test_movers_on_a_coarse_real_map(shared_floorplans) -> None:
+    # willow is 0.1 m per cell: the half-cell-diagonal allowance matters there
+    plan = load_floorplan(shared_floorplans / "willow-2010-02-18-0.10.yaml")
+    traj = plan_trajectory(plan, TrajectoryConfig(waypoints=4, steps=400), np.random.default_rng(1))
+    cfg = MoverConfig(count=2, mode="crossing")
+    tracks = simulate_movers(plan, traj.poses, traj.times, cfg, np.random.default_rng(0))
+    _check_tracks(plan, traj.poses, tracks, cfg)
