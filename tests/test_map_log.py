@@ -1,0 +1,202 @@
+"""euclid-slam map-log: a real-log run end to end on a synthetic CARMEN log and on real slices."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from floorplans import load_floorplan
+from mapping.cli import main
+from mapping.commands.map_log import (
+    LogGridConfig,
+    LogRunConfig,
+    align_se2,
+    dead_reckoning,
+    grid_spec,
+    mode_defaults,
+    motion_input,
+)
+from mapping.export import read_tum
+from mapping.kiss_odometry import perturb_increments, pose_increments
+from mapping.logreader import read_log, write_carmen
+
+ROOM = (0.0, 8.0, 0.0, 6.0)  # xmin, xmax, ymin, ymax of the room's walls, m
+PILLAR = (5.0, 5.6, 1.2, 2.0)  # an inner box that breaks the room's symmetry, m
+OUTPUTS = ("map.pgm", "map.yaml", "map.png", "points.ply", "estimate.tum", "metrics.json", "config.yaml")
+
+
+def _ray_box(ox: float, oy: float, dx: np.ndarray, dy: np.ndarray, box, inside: bool) -> np.ndarray:
+    """Distance along unit rays to an axis-aligned box (slab method): exit distance from inside, entry from outside."""
+    x0, x1, y0, y1 = box
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tx0, tx1 = (x0 - ox) / dx, (x1 - ox) / dx
+        ty0, ty1 = (y0 - oy) / dy, (y1 - oy) / dy
+    t_near = np.maximum(np.minimum(tx0, tx1), np.minimum(ty0, ty1))
+    t_far = np.minimum(np.maximum(tx0, tx1), np.maximum(ty0, ty1))
+    if inside:
+        return t_far
+    hit = (t_near <= t_far) & (t_near > 0)
+    return np.where(hit, t_near, np.inf)
+
+
+def _scan(pose, angles: np.ndarray) -> np.ndarray:
+    """Analytic ranges from ``pose`` in the room with its pillar."""
+    x, y, th = pose
+    dx, dy = np.cos(th + angles), np.sin(th + angles)
+    return np.minimum(_ray_box(x, y, dx, dy, ROOM, True), _ray_box(x, y, dx, dy, PILLAR, False))
+
+
+def _synthetic_log(path: Path, steps: int = 24) -> tuple[Path, np.ndarray, np.ndarray]:
+    """A CARMEN log of a robot driving an arc through the room (181 beams, -90..+90 deg)."""
+    angles = np.radians(np.arange(181) - 90.0)
+    k = np.arange(steps)
+    theta = 0.3 + np.radians(4.0) * k  # 4 deg per scan
+    poses = np.empty((steps, 3))
+    poses[0] = (1.5, 1.5, theta[0])
+    for i in range(1, steps):  # 0.15 m per scan along the heading
+        poses[i, :2] = poses[i - 1, :2] + 0.15 * np.array([math.cos(theta[i - 1]), math.sin(theta[i - 1])])
+        poses[i, 2] = theta[i]
+    ranges = np.stack([_scan(p, angles) for p in poses])
+    times = 100.0 + 0.5 * k
+    return write_carmen(path, times, ranges, poses, times, poses, max_range=30.0), times, poses
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    d = tmp_path_factory.mktemp("maplog")
+    return _synthetic_log(d / "room.log")
+
+
+def _run(argv: list[str]) -> int:
+    return main(["map-log", *argv, "--no-progress"])
+
+
+def _heading_error_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.degrees(np.abs(np.angle(np.exp(1j * (a - b)))))
+
+
+@pytest.mark.parametrize(("odometry", "bound_m", "bound_deg"), [("log", 0.03, 0.5), ("none", 0.10, 2.0)])
+def test_synthetic_log_end_to_end(tmp_path, synthetic, odometry, bound_m, bound_deg):
+    path, times, truth = synthetic
+    out = tmp_path / odometry
+    record = [] if odometry == "log" else ["--no-record"]
+    assert _run([str(path), "--out", str(out), "--odometry", odometry, "--resolution", "0.05", *record]) == 0
+    for name in OUTPUTS + (("recording.rrd",) if odometry == "log" else ()):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    plan = load_floorplan(out / "map.yaml")
+    assert plan.resolution == pytest.approx(0.05)
+    assert np.count_nonzero(plan.occupied) > 100  # the walls were mapped
+    # the room's walls lie inside the map frame (poses' extent plus the longest return)
+    x0, x1, y0, y1 = plan.extent
+    assert x0 <= ROOM[0] and x1 >= ROOM[1] and y0 <= ROOM[2] and y1 >= ROOM[3]
+    t, est = read_tum(out / "estimate.tum")
+    np.testing.assert_allclose(t, times, atol=1e-6)  # the log's own time base
+    assert est.shape == truth.shape
+    assert np.max(np.hypot(*(est[:, :2] - truth[:, :2]).T)) < bound_m
+    assert np.max(_heading_error_deg(est[:, 2], truth[:, 2])) < bound_deg
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["scans"] == len(times) and metrics["beams"] == 181 and metrics["odometry"] == odometry
+    assert sum(metrics["gate_labels"].values()) == len(times) * 181
+    assert metrics["distance_m"] == pytest.approx(0.15 * (len(times) - 1), rel=0.1)
+    assert metrics["ms_per_scan"]["p95"] >= metrics["ms_per_scan"]["median"] > 0
+    assert "reference" not in metrics  # a CARMEN log has no GMapping reference
+    config = yaml.safe_load((out / "config.yaml").read_text())
+    assert config["odometry"] == odometry and config["grid"]["resolution"] == 0.05
+
+
+def test_perturbed_motion_input_is_the_documented_noise(synthetic):
+    path, _, truth = synthetic
+    scans = read_log(path).scans
+    u = pose_increments(scans.poses)
+    cfg = LogRunConfig(odometry="perturbed", seed=3)
+    got = motion_input(scans, cfg)
+    want = perturb_increments(u, np.random.default_rng(3), 0.05, 2.0)
+    np.testing.assert_array_equal(got.increments[1:], want[1:])
+    assert np.all(got.increments[0] == 0.0)
+    np.testing.assert_allclose(got.poses, dead_reckoning(scans.poses[0], got.increments))
+    again = motion_input(scans, LogRunConfig(odometry="perturbed", seed=3))
+    np.testing.assert_array_equal(again.increments, got.increments)  # same seed, same noise
+    other = motion_input(scans, LogRunConfig(odometry="perturbed", seed=4))
+    assert not np.array_equal(other.increments, got.increments)
+    exact = motion_input(scans, LogRunConfig(odometry="log"))
+    np.testing.assert_allclose(exact.poses, truth, atol=1e-5)
+    assert motion_input(scans, LogRunConfig(odometry="none")).increments is None
+
+
+def test_grid_frame_covers_the_poses_and_the_longest_return():
+    poses = np.array([[-2.0, 1.0, 0.0], [3.0, 4.0, 1.0]])
+    ranges = np.array([[1.0, np.nan, 7.5]])
+    spec = grid_spec(poses, ranges, LogGridConfig(resolution=0.1))
+    ox, oy, _ = spec.origin
+    h, w = spec.shape
+    assert ox <= -2.0 - 7.5 and oy <= 1.0 - 7.5
+    assert ox + w * 0.1 >= 3.0 + 7.5 and oy + h * 0.1 >= 4.0 + 7.5
+    assert w * 0.1 < 5.0 + 2 * 7.5 + 1.0  # and not much more
+
+
+def test_align_se2_recovers_a_rigid_motion(rng):
+    p = rng.uniform(-5, 5, size=(50, 2))
+    th = 0.7
+    R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    q = p @ R.T + np.array([3.0, -1.0])
+    np.testing.assert_allclose(align_se2(p, q), [3.0, -1.0, th], atol=1e-12)
+
+
+def test_mode_defaults_widen_the_motion_noise_without_odometry():
+    wide, exact = mode_defaults("none"), mode_defaults("log")
+    assert wide.noise.alpha3 > exact.noise.alpha3 and wide.noise.trans_floor > exact.noise.trans_floor
+    assert wide.filter.max_correspondence > exact.filter.max_correspondence
+
+
+def test_malformed_log_is_one_line_and_exit_2(tmp_path, synthetic, capsys):
+    path, _, _ = synthetic
+    lines = path.read_text().splitlines()
+    k = next(i for i, line in enumerate(lines) if line.startswith("FLASER"))
+    lines[k] = lines[k].replace("FLASER 181", "FLASER 18x")
+    bad = tmp_path / "bad.log"
+    bad.write_text("\n".join(lines) + "\n")
+    assert _run([str(bad), "--out", str(tmp_path / "bad"), "--no-record"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert f"bad.log:{k + 1}:" in err
+    # skipped and counted with --lenient
+    assert _run([str(bad), "--out", str(tmp_path / "lenient"), "--no-record", "--lenient"]) == 0
+    metrics = json.loads((tmp_path / "lenient" / "metrics.json").read_text())
+    assert metrics["skipped_lines"] == 1 and metrics["scans"] == len(synthetic[1]) - 1
+
+
+def _head(src: Path, dst: Path, lines: int) -> Path:
+    with open(src, encoding="utf-8") as fh:
+        dst.write_text("".join(line for _, line in zip(range(lines), fh, strict=False)), encoding="utf-8")
+    return dst
+
+
+def test_intel_slice_runs(tmp_path, shared_lidar):
+    log = _head(shared_lidar / "intel.gfs.log", tmp_path / "intel_head.log", 606)  # 25 FLASER scans
+    out = tmp_path / "intel"
+    assert _run([str(log), "--out", str(out), "--odometry", "perturbed", "--seed", "1", "--no-record"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["scans"] == 25 and metrics["beams"] == 180 and metrics["seed"] == 1
+    t, est = read_tum(out / "estimate.tum")
+    truth = read_log(log).scans
+    np.testing.assert_allclose(t, truth.times)
+    # the corrected poses of the log stay within half a metre over these 25 scans
+    assert np.max(np.hypot(*(est[:, :2] - truth.poses[:, :2]).T)) < 0.5
+
+
+def test_csail_slice_compares_with_the_gmapping_reference(tmp_path, shared_lidar):
+    log = _head(shared_lidar / "csail.corrected.gfs", tmp_path / "csail_head.gfs", 490)
+    n = len(read_log(log).scans)
+    out = tmp_path / "csail"
+    assert _run([str(log), "--out", str(out), "--odometry", "log", "--no-record"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["scans"] == n and metrics["format"] == "gfs"
+    ref = metrics["reference"]
+    assert ref["estimate"]["count"] == n - 1  # the last scan's SM_UPDATE lies beyond the slice
+    assert 0.0 <= ref["estimate"]["mean_m"] <= ref["estimate"]["max_m"] < 1.0
+    assert (out / "reference.tum").is_file() and (out / "odometry.tum").is_file()
