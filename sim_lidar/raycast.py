@@ -16,6 +16,11 @@ steps).
 - **Leaving the grid ends a beam as a no-return**, as does travelling ``max_range`` without a hit.
   A beam whose origin lies outside the grid is a no-return too.
 - **A beam starting inside an occupied cell** (or inside a mover) has range 0.
+- **Corners:** a beam passing through a cell corner (to within 1e-9 cells) touches the two cells
+  beside it and stops there if either is occupied, so a 45-degree beam from a cell centre, which
+  meets corner after corner, neither slips past a box's corner nor through a diagonal wall by
+  rounding. (A beam running exactly along a cell edge sees the cells on the side that rounding
+  puts it on.)
 - **Movers** are discs and oriented boxes intersected analytically (ray-circle and slab
   intersection in the box frame); the nearest surface, static or mover, wins (a static surface
   at exactly the same distance wins the tie). Movers are hit wherever they are within
@@ -62,6 +67,7 @@ _OCCUPIED_MARK = np.float32(-1.0)
 _SKIP_MIN = 2.0  # cells; shorter jumps cost more than the cell steps they save
 _SKIP_MARGIN = 0.01  # cells; keeps a landing point strictly clear of occupied cells
 _NO_OBSTACLE_SKIP = 1.0e6  # cells; jump length in a plan without any occupied cell
+_CORNER_TOL = 1.0e-9  # cells; boundary crossings this close together are a pass through a corner
 # cast_batch uses threads from this many rays on; for fewer, starting them costs more than it saves.
 _PARALLEL_MIN_RAYS = 50_000
 _CHUNK_SCANS = 8  # scans per chunk of cast_batch's parallel loop
@@ -184,17 +190,38 @@ def _trace(skip, gx, gy, dx, dy, tmax):  # pragma: no cover - compiled
             elif step_y < 0:
                 t_next_y = (iy - gy) * inv_y
             continue
-        if t_next_x < t_next_y:
+        gap = t_next_x - t_next_y
+        if gap < -_CORNER_TOL:
             t = t_next_x
             ix += step_x
             if ix < 0 or ix >= width:
                 return np.nan
             t_next_x = (ix + (step_x > 0) - gx) * inv_x
-        else:
+        elif gap > _CORNER_TOL:
             t = t_next_y
             iy += step_y
             if iy < 0 or iy >= height:
                 return np.nan
+            t_next_y = (iy + (step_y > 0) - gy) * inv_y
+        else:
+            # Through a cell corner (to rounding): the ray touches both side cells, which count
+            # as hit (closed squares), then continues in the diagonal cell.
+            t = min(t_next_x, t_next_y)
+            if t > tmax:
+                return np.nan
+            nx = ix + step_x
+            ny = iy + step_y
+            x_inside = 0 <= nx < width
+            y_inside = 0 <= ny < height
+            if x_inside and skip[iy, nx] < 0.0:
+                return t_next_x
+            if y_inside and skip[ny, ix] < 0.0:
+                return t_next_y
+            if not (x_inside and y_inside):
+                return np.nan
+            ix = nx
+            iy = ny
+            t_next_x = (ix + (step_x > 0) - gx) * inv_x
             t_next_y = (iy + (step_y > 0) - gy) * inv_y
         if t > tmax:
             return np.nan

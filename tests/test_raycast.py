@@ -23,15 +23,18 @@ def _rects_of(plan: Floorplan, cells) -> np.ndarray:
     return np.array([[ox + a * r, oy + b * r, ox + c * r, oy + d * r] for a, b, c, d in cells], dtype=np.float64)
 
 
-def _slab_reference(rects: np.ndarray, origin: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """Distance along each ray to the nearest closed rectangle (Kay & Kajiya slabs); inf if none."""
+def _slab_reference(rects: np.ndarray, origin: np.ndarray, angles: np.ndarray, touch: float = 1e-10) -> np.ndarray:
+    """Distance along each ray to the nearest closed rectangle (Kay & Kajiya slabs); inf if none.
+
+    A ray passing within ``touch`` metres of a corner touches the rectangle (rounding decides
+    otherwise which side of an exact corner a 45-degree beam from a cell centre passes)."""
     d = np.stack([np.cos(angles), np.sin(angles)], axis=1)[:, None, :]
     with np.errstate(divide="ignore", invalid="ignore"):
         t1 = (rects[None, :, 0:2] - origin) / d
         t2 = (rects[None, :, 2:4] - origin) / d
     t_in = np.minimum(t1, t2).max(axis=2)
     t_out = np.maximum(t1, t2).min(axis=2)
-    hit = (t_in <= t_out) & (t_out >= 0.0)
+    hit = (t_in <= t_out + touch) & (t_out >= 0.0)
     return np.where(hit, np.maximum(t_in, 0.0), np.inf).min(axis=1)
 
 
@@ -102,6 +105,35 @@ def test_axis_aligned_and_diagonal_beams(world) -> None:
     for o in _random_free_points(plan, 50, np.random.default_rng(3)):
         ranges, _ = rc.cast(o, angles, 50.0)
         np.testing.assert_allclose(ranges, _slab_reference(rects, o, angles), atol=1e-6, rtol=0)
+
+
+def test_cell_centre_origins_and_standard_beams(world) -> None:
+    """Cell-centre origins with headings on the axes: the 45-degree beams pass exactly through
+    cell corners, and a box corner they touch stops them."""
+    plan, rects = world
+    rc = Raycaster(plan)
+    free = np.argwhere(plan.free)[::53]
+    origins = plan.cell_to_world(free[:, ::-1])
+    angles = -math.pi + 2 * math.pi / 360 * np.arange(360)
+    worst = 0.0
+    for k, o in enumerate(origins):
+        a = angles + (k % 4) * math.pi / 2
+        ranges, _ = rc.cast(o, a, 50.0)
+        worst = max(worst, float(np.abs(ranges - _slab_reference(rects, o, a)).max()))
+    assert len(origins) > 300 and worst < 1e-6
+
+
+def test_diagonal_wall_does_not_leak() -> None:
+    n = 60
+    occ = np.full((n, n), FREE, dtype=np.int8)
+    k = np.arange(n)
+    occ[n - 1 - k, k] = OCCUPIED  # an 8-connected anti-diagonal wall, cells touching at corners
+    rc = Raycaster(Floorplan(occupancy=occ, resolution=0.05))
+    for i in range(2, 25):
+        o = (np.array([i, i]) + 0.5) * 0.05  # cell centres below the wall
+        ranges, labels = rc.cast(o, np.array([math.pi / 4]), 10.0)
+        # The first corner on the wall is at (n/2, n/2) cells.
+        assert labels[0] == STATIC and ranges[0] == pytest.approx(math.sqrt(2) * (n / 2 - i - 0.5) * 0.05, abs=1e-9)
 
 
 def test_max_range_cuts_to_no_return(world) -> None:
