@@ -53,7 +53,8 @@ PAPER_SLAM_MS = {"conventional": 0.04, "proposed": 0.05}  # the paper's reported
 class Sizes:
     """How much work each benchmark does."""
 
-    repeats: int  # timed repetitions of every figure
+    repeats: int  # timed repetitions of the ray-casting and landmark-SLAM figures
+    run_repeats: int  # timed repetitions of the mapper and KISS-ICP passes over the simulated runs
     ray_scans: int  # scans per ray-casting measurement
     steps: int | None  # scans of the simulated lab runs (None: one closed tour)
     slam_trials: int  # landmark trials timed per method
@@ -61,8 +62,8 @@ class Sizes:
     e2e_repeats: int
 
 
-QUICK = Sizes(repeats=2, ray_scans=200, steps=120, slam_trials=1, e2e_steps=40, e2e_repeats=1)
-FULL = Sizes(repeats=5, ray_scans=2000, steps=None, slam_trials=3, e2e_steps=None, e2e_repeats=3)
+QUICK = Sizes(repeats=2, run_repeats=2, ray_scans=200, steps=120, slam_trials=1, e2e_steps=40, e2e_repeats=1)
+FULL = Sizes(repeats=5, run_repeats=3, ray_scans=2000, steps=None, slam_trials=3, e2e_steps=None, e2e_repeats=3)
 
 
 # ---------------------------------------------------------------------------------- helpers
@@ -327,7 +328,7 @@ def bench_mapper(plan: Floorplan, runs: dict[str, tuple[Any, Any]], sizes: Sizes
     for key, (config, sim) in runs.items():
         per_run: dict[str, list[float]] = {}
         ate = []
-        for _ in range(sizes.repeats):
+        for _ in range(sizes.run_repeats):
             ms, a = _ours(plan, config, sim)
             for k, v in ms.items():
                 per_run.setdefault(k, []).append(v)
@@ -349,7 +350,7 @@ def bench_kiss(runs: dict[str, tuple[Any, Any]], sizes: Sizes, voxel_size: float
     for key in ("360_mover", "360_static"):
         _, sim = runs[key]
         ms, cpu, ate = [], [], []
-        for _ in range(sizes.repeats):
+        for _ in range(sizes.run_repeats):
             m, c, a = _kiss(sim, voxel_size)
             ms.append(m)
             cpu.append(c)
@@ -619,7 +620,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the figures as JSON")
     parser.add_argument(
-        "--repeats", type=int, default=None, help="timed repetitions per figure (default 2 quick, 5 otherwise)"
+        "--repeats",
+        type=int,
+        default=None,
+        help="timed repetitions of every figure (default: 2 with --quick; otherwise 5, and 3 for the mapper and KISS-ICP passes)",
     )
     parser.add_argument("--voxel-size", type=float, default=0.05, help="m, KISS-ICP voxel size for the 2D scans")
     parser.add_argument("--no-end-to-end", action="store_true", help="skip the map_floorplan.py subprocess runs")
@@ -635,7 +639,7 @@ def collect(args: argparse.Namespace, say: Callable[[str], None] = print) -> dic
     if args.repeats is not None:
         if args.repeats < 1:
             raise ConfigError(f"--repeats must be >= 1 (got {args.repeats})")
-        sizes = dataclasses.replace(sizes, repeats=args.repeats)
+        sizes = dataclasses.replace(sizes, repeats=args.repeats, run_repeats=args.repeats)
     if not (math.isfinite(args.voxel_size) and args.voxel_size > 0):
         raise ConfigError(f"--voxel-size must be > 0 m (got {args.voxel_size})")
     t_start = time.perf_counter()
@@ -677,7 +681,8 @@ def run(args: argparse.Namespace) -> int:
     m = results["machine"]
     print(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy {m['numpy']}, numba {m['numba']}")
     print(
-        f"mode {results['mode']}; each figure: median, min and max over {results['sizes']['repeats']} runs; "
+        f"mode {results['mode']}; each figure: median, min and max over {results['sizes']['repeats']} runs "
+        f"({results['sizes']['run_repeats']} for the mapper and KISS-ICP); "
         f"load average {m['load_average_at_start']} at the start, {m['load_average_at_end']} at the end"
     )
     print(_table(results))
