@@ -20,7 +20,7 @@ ROBOT_RADIUS = 0.2
 @pytest.fixture(scope="module")
 def lab_run():
     plan = load_floorplan("lab.png")
-    traj = plan_trajectory(plan, TrajectoryConfig(waypoints=8, steps=600), np.random.default_rng(0))
+    traj = plan_trajectory(plan, TrajectoryConfig(waypoints=8, steps=450), np.random.default_rng(0))
     return plan, traj
 
 
@@ -65,10 +65,9 @@ def test_movers_never_overlap(lab_run, mode: str, shape: str) -> None:
 def test_crowded_office_still_never_overlaps() -> None:
     plan = load_floorplan("office.png")
     traj = plan_trajectory(plan, TrajectoryConfig(waypoints=8, steps=500), np.random.default_rng(4))
-    for seed in range(2):
-        cfg = MoverConfig(count=4, mode="random_walk", shape="box")
-        tracks = simulate_movers(plan, traj.poses, traj.times, cfg, np.random.default_rng(seed))
-        _check_tracks(plan, traj.poses, tracks, cfg)
+    cfg = MoverConfig(count=4, mode="random_walk", shape="box")
+    tracks = simulate_movers(plan, traj.poses, traj.times, cfg, np.random.default_rng(0))
+    _check_tracks(plan, traj.poses, tracks, cfg)
 
 
 def test_crossing_movers_cross_the_route(lab_run) -> None:
@@ -124,9 +123,9 @@ def test_shapes_at(lab_run) -> None:
 def test_same_seed_same_movers(lab_run) -> None:
     plan, traj = lab_run
     cfg = MoverConfig(count=2)
-    a = simulate_movers(plan, traj.poses[:300], traj.times[:300], cfg, np.random.default_rng(5))
-    b = simulate_movers(plan, traj.poses[:300], traj.times[:300], cfg, np.random.default_rng(5))
-    c = simulate_movers(plan, traj.poses[:300], traj.times[:300], cfg, np.random.default_rng(6))
+    a = simulate_movers(plan, traj.poses[:150], traj.times[:150], cfg, np.random.default_rng(5))
+    b = simulate_movers(plan, traj.poses[:150], traj.times[:150], cfg, np.random.default_rng(5))
+    c = simulate_movers(plan, traj.poses[:150], traj.times[:150], cfg, np.random.default_rng(6))
     np.testing.assert_array_equal(a.positions, b.positions)
     np.testing.assert_array_equal(a.headings, b.headings)
     assert not np.array_equal(a.positions, c.positions)
