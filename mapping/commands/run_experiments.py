@@ -17,6 +17,7 @@ import logging
 import math
 import os
 import platform
+import resource
 import sys
 import time
 from pathlib import Path
@@ -58,6 +59,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="use at most this many evenly spaced points per experiment (smoke runs)",
     )
     parser.add_argument("--circling-seeds", type=int, default=5, help="trials of the paper's Fig. 3 circling case")
+
+
+def _cpu_seconds() -> float:
+    """User + system CPU time of this process and its finished children, seconds."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def _fmt(v) -> str:
@@ -172,8 +180,9 @@ def _report(args, summary, accept, circling, seconds, n_tasks) -> str:
         + "`"
     )
     out.append(
-        f"Wall time {seconds:.1f} s for {n_tasks} trials on {args.jobs} worker process(es), "
-        f"{os.cpu_count()} CPU(s), Python {platform.python_version()}."
+        f"Wall time {seconds:.1f} s (CPU time {getattr(args, 'cpu_seconds', float('nan')):.1f} s) for {n_tasks} "
+        f"trials on {args.jobs} worker process(es), {os.cpu_count()} CPU(s), Python {platform.python_version()}; "
+        f"system load average at the end {os.getloadavg()[0]:.1f}."
     )
     out.append("")
     out.append(
@@ -222,8 +231,10 @@ def run(args: argparse.Namespace) -> int:
     out = ensure_dir(args.out)
     tasks = ex.tasks_for(args.experiments, args.trials, args.seed, max_points=args.max_points)
     t0 = time.perf_counter()
+    cpu0 = _cpu_seconds()
     rows = _run_trials(args, tasks)
     seconds = time.perf_counter() - t0
+    args.cpu_seconds = _cpu_seconds() - cpu0
     summary = ex.summarise(rows)
     _timing_ci(rows, summary)
     accept = ex.acceptance(summary)
@@ -246,6 +257,7 @@ def run(args: argparse.Namespace) -> int:
                         for n, e in ex.EXPERIMENTS.items() if n in args.experiments},
         "trials": args.trials, "seed": args.seed, "jobs": args.jobs, "max_points": args.max_points,
         "slam": SlamConfig().__dict__, "methods": list(METHODS), "wall_seconds": seconds,
+        "cpu_seconds": args.cpu_seconds,
     }  # fmt: skip
     with atomic_write(out / "config.json") as fh:
         json.dump(config, fh, indent=2)
