@@ -508,9 +508,20 @@ def _speed_profile(path: NDArray[np.float64], length: float, cfg: TrajectoryConf
 
 
 def drive(
-    plan: Floorplan, path: NDArray[np.float64], length: float, cfg: TrajectoryConfig, speed_scale: float = 1.0
+    path: NDArray[np.float64], length: float, cfg: TrajectoryConfig, speed_scale: float = 1.0
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Follow a closed path with a pure-pursuit unicycle (step 6 of the module docstring).
+
+    Parameters
+    ----------
+    path
+        ``(P, 2)`` closed path, points evenly spaced by arc length.
+    length
+        Its length in metres (including the closing segment).
+    cfg
+        Motion limits, look-ahead and when to stop (``steps``, ``distance_m`` or one tour).
+    speed_scale
+        Factor on the target speed profile (a slower second try when a pose came too close to a wall).
 
     Returns
     -------
@@ -605,7 +616,7 @@ def plan_trajectory(plan: Floorplan, cfg: TrajectoryConfig, rng: np.random.Gener
     """
     _, waypoints, path, length = plan_tour(plan, cfg, rng)
     for scale in (1.0, 0.6, 0.35):
-        poses, controls = drive(plan, path, length, cfg, speed_scale=scale)
+        poses, controls = drive(path, length, cfg, speed_scale=scale)
         clearance = float(wall_clearance_at(plan, poses[:, :2]).min())
         if clearance >= cfg.robot_radius:
             break
