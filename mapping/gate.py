@@ -37,6 +37,7 @@ __all__ = [
     "euclidean_landmark_test",
     "law_of_cosines_distance",
     "predict_scan",
+    "propagate_to_objects",
 ]
 
 STATIC: int = 0
@@ -151,8 +152,12 @@ class GateConfig:
     sigma_model: float = 0.01  # m; adaptive: model error of the interpolated prediction (std)
     map_near: float = 0.10  # m; adaptive: a point this close to the static map is static
     map_far: float = 0.20  # m; adaptive: a point farther than this from the map, in free space, is moving
-    free_logodds: float = -1.0  # adaptive: cells with log odds below this are known free
-    map_established: int = 10  # adaptive: points a map voxel must have averaged to vouch for a point near it
+    free_logodds: float = -1.0  # adaptive: a point whose cell and 8 neighbours are below this is in free space
+    free_logodds_strict: float = -1.6  # adaptive: ... and so is a point whose own cell is below this
+    map_established: int = 10  # adaptive: a map voxel that averaged this many points vouches for points near it,
+    object_extent: float = 1.2  # m; adaptive: segments this small are objects, moving as a whole
+    object_fraction: float = 0.1  # adaptive: fraction of an object's points that must be moving
+    map_age: int = 5  # scans; ... and so does one that has survived this long without being found in free space
 
     def __post_init__(self) -> None:
         if self.name not in GATES:
@@ -167,8 +172,10 @@ class GateConfig:
             raise ConfigError(f"GateConfig.map_far={self.map_far} must be >= map_near={self.map_near} metres")
         if int(self.max_span_beams) < 1:
             raise ConfigError(f"GateConfig.max_span_beams={self.max_span_beams}: must be at least 1 beam")
-        if not (math.isfinite(self.free_logodds) and self.free_logodds < 0.0):
-            raise ConfigError(f"GateConfig.free_logodds={self.free_logodds}: must be a negative log odds")
+        for field_name in ("free_logodds", "free_logodds_strict"):
+            value = getattr(self, field_name)
+            if not (math.isfinite(value) and value < 0.0):
+                raise ConfigError(f"GateConfig.{field_name}={value}: must be a negative log odds")
 
 
 @dataclass
@@ -468,6 +475,97 @@ def euclidean_labels(ranges: ArrayLike, prediction: ScanPrediction, epsilon: flo
     return out
 
 
+@njit(cache=True, nogil=True)
+def _propagate(r, a, labels, full, jump_abs, jump_rel, max_extent, min_fraction, out):  # pragma: no cover
+    B = r.shape[0]
+    for i in range(B):
+        out[i] = labels[i]
+    # start each segment after a break, so a full-circle scan's wrap-around segment stays whole
+    start = 0
+    if full:
+        for i in range(B):
+            k = i + 1 if i + 1 < B else 0
+            if not (
+                math.isfinite(r[i])
+                and math.isfinite(r[k])
+                and abs(r[i] - r[k]) <= jump_abs + jump_rel * min(r[i], r[k])
+            ):
+                start = k
+                break
+    i = 0
+    while i < B:
+        j0 = (start + i) % B
+        if not math.isfinite(r[j0]):
+            i += 1
+            continue
+        n = 1
+        moving = 1 if labels[j0] == 1 else 0
+        while i + n < B:
+            jp = (start + i + n - 1) % B
+            jn = (start + i + n) % B
+            if not full and jn < jp:
+                break
+            if not (math.isfinite(r[jn]) and abs(r[jp] - r[jn]) <= jump_abs + jump_rel * min(r[jp], r[jn])):
+                break
+            if labels[jn] == 1:
+                moving += 1
+            n += 1
+        j1 = (start + i + n - 1) % B
+        ex = r[j1] * math.cos(a[j1]) - r[j0] * math.cos(a[j0])
+        ey = r[j1] * math.sin(a[j1]) - r[j0] * math.sin(a[j0])
+        if moving >= 2 and moving >= min_fraction * n and math.hypot(ex, ey) <= max_extent:
+            for t in range(n):
+                out[(start + i + t) % B] = 1
+        i += n
+
+
+def propagate_to_objects(
+    ranges: ArrayLike,
+    angles: ArrayLike,
+    labels: ArrayLike,
+    jump_abs: float = 0.10,
+    jump_rel: float = 0.10,
+    max_extent: float = 1.2,
+    min_fraction: float = 0.2,
+) -> NDArray[np.int8]:
+    """Label whole small objects moving when enough of their points are.
+
+    Parameters
+    ----------
+    ranges, angles : array_like, shape (B,)
+        The scan, metres and radians (angles increasing).
+    labels : array_like, shape (B,)
+        Gate labels.
+    jump_abs, jump_rel : float
+        Neighbouring returns with ``|r_i - r_{i+1}| <= jump_abs + jump_rel min(r_i, r_{i+1})``
+        belong to one surface segment.
+    max_extent : float
+        Segments whose end points are at most this far apart (metres) are objects (a person, a
+        cart); longer ones are walls and are left alone.
+    min_fraction : float
+        The fraction (and at least 2) of an object's points that must be :data:`MOVING`.
+
+    Returns
+    -------
+    ndarray of int8
+        ``labels`` with every point of such an object set to :data:`MOVING`.
+
+    Notes
+    -----
+    A mover that slides along its own outline (slowly, or around the robot as in the paper's
+    Fig. 3) keeps most of its points at the distance the scan-to-scan test predicts; only its
+    leading and trailing edges disagree. Its points form one compact segment, so the edges'
+    verdict is extended to the whole segment.
+    """
+    r = np.ascontiguousarray(ranges, dtype=np.float64)
+    a = np.ascontiguousarray(angles, dtype=np.float64)
+    lab = np.ascontiguousarray(labels, dtype=np.int8)
+    out = np.empty_like(lab)
+    full = r.shape[0] >= 2 and beam_layout(a)[2]
+    _propagate(r, a, lab, bool(full), float(jump_abs), float(jump_rel), float(max_extent), float(min_fraction), out)
+    return out
+
+
 def adaptive_threshold(
     ranges: ArrayLike,
     angles: ArrayLike,
@@ -556,22 +654,22 @@ def adaptive_labels(
 
     Notes
     -----
-    Rules, in order: a point farther than ``map_far`` from every static map point and inside
-    known free space is :data:`MOVING` (a static world cannot put a surface where beams have passed
+    Rules, strongest last: a point gets the scan-to-scan test of :func:`euclidean_labels` with the
+    per-point threshold; a point within ``map_near`` of an established static map point is
+    :data:`STATIC` (it lies on a surface seen many times, e.g. the wall revealed behind a
+    departed mover); a point inside known free space and not within ``map_far`` of an established
+    map point is :data:`MOVING` (a static world cannot put a surface where beams have passed
     freely; this catches slow movers and the circling mover of the paper's Fig. 3, which keep the
-    scan-to-scan residual small); a point within ``map_near`` of an established static map point
-    is :data:`STATIC` (it lies on a surface seen many times, e.g. the wall revealed behind a
-    departed mover; a young map point might be a mover taken for static once, so it does not
-    vouch); any other point gets the scan-to-scan test of :func:`euclidean_labels` with the
-    per-point threshold.
+    scan-to-scan residual small). Young map points do not vouch for anything: they may be a mover
+    that passed the scan-to-scan test once and would otherwise drag the map along with it.
     """
     out = euclidean_labels(ranges, prediction, np.asarray(threshold, dtype=np.float64))
     dist = np.asarray(map_distance, dtype=np.float64)
     free = np.asarray(in_free_space, dtype=np.bool_)
     valid = out != NO_RETURN
-    near = valid & (dist <= map_near)
-    if map_established is not None:
-        near &= np.asarray(map_established, dtype=np.bool_)
-    out[near] = STATIC
-    out[valid & (dist > map_far) & free] = MOVING
+    established = (
+        np.ones(dist.shape, dtype=np.bool_) if map_established is None else np.asarray(map_established, dtype=np.bool_)
+    )
+    out[valid & (dist <= map_near) & established] = STATIC
+    out[valid & free & ~((dist <= map_far) & established)] = MOVING
     return out

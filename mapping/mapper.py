@@ -39,6 +39,7 @@ from mapping.gate import (
     default_epsilon,
     euclidean_labels,
     predict_scan,
+    propagate_to_objects,
 )
 from mapping.occupancy import OccupancyConfig, OccupancyGrid
 from mapping.scan_filter import FilterNoise, ScanFilterConfig, ScanPoseFilter, scan_to_world
@@ -184,7 +185,7 @@ class Mapper:
         if self._prev is None:
             labels = np.where(finite, STATIC, NO_RETURN).astype(np.int8)
             t1 = time.perf_counter()
-            flt.insert(r, a, finite)
+            flt.insert(r, a, finite, self.steps)
             t2 = time.perf_counter()
         else:
             flt.predict(odometry_increment)
@@ -196,7 +197,7 @@ class Mapper:
             if self.config.use_unconfirmed:
                 use |= labels == UNCONFIRMED
             info = flt.update_scan(r, a, use)
-            flt.insert(r, a, labels == STATIC)
+            flt.insert(r, a, labels == STATIC, self.steps)
             if self.config.prune_every and self.steps % self.config.prune_every == 0:
                 self._prune()
             t2 = time.perf_counter()
@@ -240,37 +241,42 @@ class Mapper:
         has = idx >= 0
         # a map point in known free space is stale (a mover once taken for static): drop it
         stale = np.zeros(has.shape, dtype=bool)
-        stale[has] = self._in_free_space(flt.map.means(idx[has]))
+        stale[has] = self._in_free_space(flt.map.means(idx[has]), reach=1)
         if stale.any():
             flt.map.remove(idx[stale])
             dist = np.where(stale, np.inf, dist)
         established = np.zeros(has.shape, dtype=bool)
-        established[has] = flt.map.counts(idx[has]) >= g.map_established
-        free = self._in_free_space(pts) & finite
-        return adaptive_labels(r, pred, thr, dist, free, g.map_near, g.map_far, established)
+        established[has] = (flt.map.counts(idx[has]) >= g.map_established) | (
+            self.steps - flt.map.born(idx[has]) >= g.map_age
+        )
+        free = (self._in_free_space(pts) | self._in_free_space(pts, 0, g.free_logodds_strict)) & finite
+        labels = adaptive_labels(r, pred, thr, dist, free, g.map_near, g.map_far, established)
+        return propagate_to_objects(r, a, labels, g.jump_abs, g.jump_rel, g.object_extent, g.object_fraction)
 
-    def _in_free_space(self, pts: NDArray[np.float64]) -> NDArray[np.bool_]:
-        """Points whose grid cell and its 8 neighbours all have log odds below ``free_logodds``."""
+    def _in_free_space(self, pts: NDArray[np.float64], reach: int = 1, below: float | None = None) -> NDArray[np.bool_]:
+        """Points whose grid cell and the cells within ``reach`` cells of it have log odds below
+        ``below`` (default ``free_logodds``): space the beams have crossed freely."""
+        below = self.gate.free_logodds if below is None else below
         grid = self.grid
         L = grid.log_odds
         H, W = L.shape
         ix = np.floor((pts[:, 0] - grid.origin[0]) / grid.resolution).astype(np.int64)
         iy = np.floor((pts[:, 1] - grid.origin[1]) / grid.resolution).astype(np.int64)
-        inside = (ix >= 1) & (iy >= 1) & (ix < W - 1) & (iy < H - 1)
-        ixc = np.where(inside, ix, 1)
-        iyc = np.where(inside, iy, 1)
+        inside = (ix >= reach) & (iy >= reach) & (ix < W - reach) & (iy < H - reach)
+        ixc = np.where(inside, ix, reach)
+        iyc = np.where(inside, iy, reach)
         worst = np.full(pts.shape[0], -np.inf, dtype=np.float32)
-        for dy in (-1, 0, 1):
-            for dx in (-1, 0, 1):
+        for dy in range(-reach, reach + 1):
+            for dx in range(-reach, reach + 1):
                 np.maximum(worst, L[iyc + dy, ixc + dx], out=worst)
-        return inside & (worst < self.gate.free_logodds)
+        return inside & (worst < below)
 
     def _prune(self) -> None:
         """Drop static-map points that now lie in known free space (a mover taken for static)."""
         pts = self.filter.map.points()
         if pts.shape[0] == 0:
             return
-        drop = self._in_free_space(pts)
+        drop = self._in_free_space(pts, reach=1)
         self.filter.map.remove_where(drop)
 
 

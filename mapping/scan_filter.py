@@ -292,7 +292,7 @@ def _woodbury_core(Xc: Array, W: Array, A: Array, g: Array) -> tuple[Array, Arra
 
 # ---------------------------------------------------------------------------------- point map
 @njit(cache=True, nogil=True)
-def _insert(px, py, ox, oy, inv, index, sums, counts, cells, means, n):  # pragma: no cover - compiled
+def _insert(px, py, ox, oy, inv, index, sums, counts, cells, means, born, stamp, n):  # pragma: no cover - compiled
     H, W = index.shape
     cap = counts.shape[0]
     for i in range(px.shape[0]):
@@ -309,6 +309,7 @@ def _insert(px, py, ox, oy, inv, index, sums, counts, cells, means, n):  # pragm
             index[iy, ix] = j
             cells[j, 0] = iy
             cells[j, 1] = ix
+            born[j] = stamp
             sums[j, 0] = 0.0
             sums[j, 1] = 0.0
             counts[j] = 0.0
@@ -392,13 +393,17 @@ class PointMap:
         self._counts = np.zeros(cap)
         self._cells = np.zeros((cap, 2), dtype=np.int64)
         self._means = np.zeros((cap, 2))
+        self._born = np.zeros(cap, dtype=np.int64)
         self._n = 0
 
     def __len__(self) -> int:
         return int(np.count_nonzero(self._counts[: self._n] > 0))
 
-    def insert(self, points: ArrayLike) -> None:
-        """Add ``(N, 2)`` world points (metres) to the voxels' running means."""
+    def insert(self, points: ArrayLike, stamp: int = 0) -> None:
+        """Add ``(N, 2)`` world points (metres) to the voxels' running means.
+
+        ``stamp`` (e.g. the scan number) is recorded as the birth of the voxels this creates.
+        """
         p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         while self._n + p.shape[0] > self._counts.shape[0]:
             self._grow()
@@ -413,13 +418,15 @@ class PointMap:
             self._counts,
             self._cells,
             self._means,
+            self._born,
+            int(stamp),
             self._n,
         )
         self._n = n
 
     def _grow(self) -> None:
         cap = 2 * self._counts.shape[0]
-        for name in ("_sums", "_counts", "_cells", "_means"):
+        for name in ("_sums", "_counts", "_cells", "_means", "_born"):
             old = getattr(self, name)
             new = np.zeros((cap, *old.shape[1:]), dtype=old.dtype)
             new[: old.shape[0]] = old
@@ -455,6 +462,10 @@ class PointMap:
     def counts(self, index: NDArray[np.int64]) -> Array:
         """How many points voxels ``index`` have averaged, ``(N,)`` (0 for a removed voxel)."""
         return self._counts[index]
+
+    def born(self, index: NDArray[np.int64]) -> NDArray[np.int64]:
+        """The ``stamp`` at which voxels ``index`` were created, ``(N,)``."""
+        return self._born[index]
 
     def remove(self, index: NDArray[np.int64]) -> int:
         """Remove voxels by their ``index`` (as returned by :meth:`nearest`); returns how many."""
@@ -846,8 +857,10 @@ class ScanPoseFilter:
             self.P = 0.5 * (P + P.T)
         return ScanUpdateInfo(offered, associated, used, passes)
 
-    def insert(self, ranges: ArrayLike, angles: ArrayLike, mask: ArrayLike) -> None:
+    def insert(self, ranges: ArrayLike, angles: ArrayLike, mask: ArrayLike, stamp: int = 0) -> None:
         """Add the points ``mask`` of a scan, placed with the current estimate, to the static map.
+
+        ``stamp`` is passed to :meth:`PointMap.insert` (the scan number).
 
         Between two neighbouring kept returns on one surface (range jump at most
         ``densify_jump_abs + densify_jump_rel * range``) points are added every half voxel, so
@@ -870,7 +883,7 @@ class ScanPoseFilter:
             cfg.densify_jump_abs,
             cfg.densify_jump_rel,
         )
-        self.map.insert(pts)
+        self.map.insert(pts, stamp)
 
 
 @njit(cache=True, nogil=True)

@@ -54,3 +54,131 @@ def test_default_epsilon_authors_value():
 def test_label_constants():
     assert (gate.STATIC, gate.MOVING, gate.UNCONFIRMED, gate.NO_RETURN) == (0, 1, 2, 3)
     assert gate.GATES == ("none", "euclidean", "adaptive")
+
+
+# ---------------------------------------------------------------------------------- dense scans
+ANGLES = -np.pi + 2 * np.pi * np.arange(360) / 360
+
+
+def _room():
+    from tests.conftest import box_world
+
+    return box_world(width=120, height=100, boxes=((30, 30, 45, 40), (80, 60, 95, 80)))
+
+
+def _scan(caster, pose, rng, mover=None, sigma=0.01, radius=0.25):
+    from sim_lidar.raycast import MoverShapes
+
+    movers = None
+    if mover is not None:
+        movers = MoverShapes(discs=np.array([[mover[0], mover[1], radius]]), disc_ids=np.array([0]))
+    r, lab = caster.cast(pose[:2], ANGLES + pose[2], 12.0, movers)
+    return r + rng.normal(0.0, sigma, r.shape), lab
+
+
+def _motion(a, b):
+    c, s = np.cos(a[2]), np.sin(a[2])
+    d = np.asarray(b) - np.asarray(a)
+    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])
+
+
+def test_static_world_flags_at_most_the_expected_rate(rng):
+    from sim_lidar.raycast import Raycaster
+
+    caster = Raycaster(_room())
+    sigma, eps = 0.01, default_epsilon(0.005, 0.01)  # 0.043 m, 3 sigma of the 2-scan difference
+    flagged = total = 0
+    pose = np.array([0.6, 0.7, 0.2])
+    r_prev, _ = _scan(caster, pose, rng, sigma=sigma)
+    labels_prev = np.zeros(360, dtype=np.int8)
+    for _ in range(30):
+        nxt = pose + np.array([0.05, 0.01, 0.02])
+        r, _ = _scan(caster, nxt, rng, sigma=sigma)
+        u = _motion(pose, nxt) + rng.normal(0, [0.002, 0.002, 0.001])  # the robot's own estimate
+        pred = gate.predict_scan(r_prev, labels_prev, u, ANGLES, r)
+        labels = gate.euclidean_labels(r, pred, eps)
+        flagged += np.count_nonzero(labels == gate.MOVING)
+        total += np.count_nonzero(np.isfinite(r))
+        pose, r_prev, labels_prev = nxt, r, labels
+    # Gaussian tail of |N(0, 2 sigma^2)| > 0.043 m is 0.2 %; edges and odometry error add a little
+    assert flagged / total < 0.01
+
+
+def test_law_of_cosines_is_what_the_dense_prediction_uses(rng):
+    """A lone point (splatted, no neighbours) is predicted at exactly law_of_cosines_distance."""
+    r_prev = np.full(360, np.nan)
+    r_prev[100] = 4.0
+    u = np.array([0.3, 0.1, 0.05])
+    # the current beam on which the point lands
+    phi = ANGLES[100]
+    q = np.array([4.0 * np.cos(phi) - u[0], 4.0 * np.sin(phi) - u[1]])
+    bearing = np.arctan2(q[1], q[0]) - u[2]
+    j = int(np.argmin(np.abs(np.angle(np.exp(1j * (ANGLES - bearing))))))
+    r_now = np.full(360, np.nan)
+    r_now[j] = 3.9
+    pred = gate.predict_scan(r_prev, np.zeros(360), u, ANGLES, r_now)
+    d_s = np.hypot(u[0], u[1])
+    alpha = phi - np.arctan2(u[1], u[0])
+    assert pred.d_hat[j] == pytest.approx(law_of_cosines_distance(4.0, d_s, alpha), abs=1e-12)
+    assert np.count_nonzero(np.isfinite(pred.d_hat)) == 1
+
+
+def test_mover_walking_straight_at_robot_is_flagged(rng):
+    from sim_lidar.raycast import Raycaster
+
+    caster = Raycaster(_room())
+    pose = np.array([1.0, 2.5, 0.0])
+    mover = np.array([4.5, 2.5])
+    r_prev, _ = _scan(caster, pose, rng, mover)
+    labels_prev = np.zeros(360, dtype=np.int8)
+    hits = total = 0
+    for _ in range(10):
+        nxt = pose + np.array([0.05, 0.0, 0.0])
+        mover = mover - np.array([0.1, 0.0])  # 1 m/s towards the robot, dt 0.1 s
+        r, lab = _scan(caster, nxt, rng, mover)
+        pred = gate.predict_scan(r_prev, labels_prev, _motion(pose, nxt), ANGLES, r)
+        labels = gate.euclidean_labels(r, pred, default_epsilon(0.005, 0.01))
+        on_mover = lab == 1
+        hits += np.count_nonzero(labels[on_mover] == gate.MOVING)
+        total += np.count_nonzero(on_mover)
+        pose, r_prev, labels_prev = nxt, r, labels
+    assert total > 50
+    assert hits / total > 0.9
+
+
+def _circling_run(gate_name, rng, steps=60):
+    from mapping.mapper import Mapper, MapperConfig
+    from sim_lidar.raycast import Raycaster
+
+    plan = _room()
+    caster = Raycaster(plan)
+    mapper = Mapper(MapperConfig(gate=gate.GateConfig(name=gate_name)), plan, [3.0, 2.5, 0.0])
+    centre = np.array([3.0, 2.5])
+    hits = static = total = 0
+    for k in range(steps):
+        phase = -0.02 * k  # a 0.4 m disc on a 1.5 m circle around the robot, 0.3 m/s
+        mover = centre + 1.5 * np.array([np.cos(phase), np.sin(phase)])
+        r, lab = _scan(caster, np.array([3.0, 2.5, 0.0]), rng, mover, radius=0.4)
+        res = mapper.step(r, ANGLES, np.zeros(3), None)
+        if k >= 20:  # after the robot has seen the room's free space
+            on_mover = lab == 1
+            hits += np.count_nonzero(res.labels[on_mover] == gate.MOVING)
+            static += np.count_nonzero(res.labels[on_mover] == gate.STATIC)
+            total += np.count_nonzero(on_mover)
+    return hits / total, static / total
+
+
+def test_circling_mover_passes_euclidean_and_is_caught_by_adaptive(rng):
+    _, static_e = _circling_run("euclidean", rng)
+    recall_a, _ = _circling_run("adaptive", rng)
+    assert static_e > 0.5  # the paper's blind spot (Fig. 3): constant distance passes the test
+    assert recall_a > 0.9
+
+
+def test_gate_config_validation():
+    with pytest.raises(ConfigError):
+        gate.GateConfig(name="bogus")
+    with pytest.raises(ConfigError):
+        gate.GateConfig(epsilon=-1.0)
+    with pytest.raises(ConfigError):
+        gate.GateConfig(map_near=0.3, map_far=0.2)
