@@ -379,23 +379,23 @@ def _ukf_measure(x, P, n, cols, m_l, alpha, beta, kappa, R, zhat, S, Pxz, L):  #
         for j in range(ns):
             dZ[j, 2 * u] -= mr
             dZ[j, 2 * u + 1] = _wrap(dZ[j, 2 * u + 1] - mb)
-    # S = sum Wc_j dZ_j dZ_j^T + R
+    # S = sum Wc_j dZ_j dZ_j^T + R and Pxz = sum_j Wc_j (chi_j - x) dZ_j^T
+    #   = W1 sum_i L[:, i] (dZ_{+i} - dZ_{-i})^T, as matrix products (BLAS)
+    D = np.ascontiguousarray(dZ[1:])
+    St = W1 * (D.T @ D)
+    Dd = np.ascontiguousarray(dZ[1 : n + 1] - dZ[n + 1 :])
+    Ln = np.ascontiguousarray(L[:n, :n])
+    Pt = W1 * (Ln @ Dd)
     for p in range(m):
         for q in range(p + 1):
-            t = Wc0 * dZ[0, p] * dZ[0, q]
-            acc = 0.0
-            for j in range(1, ns):
-                acc += dZ[j, p] * dZ[j, q]
-            t += W1 * acc + R[p % 2, q % 2] * (1.0 if p // 2 == q // 2 else 0.0)
+            t = St[p, q] + Wc0 * dZ[0, p] * dZ[0, q]
+            if p // 2 == q // 2:
+                t += R[p % 2, q % 2]
             S[p, q] = t
             S[q, p] = t
-    # Pxz = sum_j Wc_j (chi_j - x) dZ_j^T = W1 sum_i L[:, i] (dZ_{+i} - dZ_{-i})^T
     for r in range(n):
         for p in range(m):
-            t = 0.0
-            for i in range(r + 1):  # L is lower triangular: L[r, i] = 0 for i > r
-                t += L[r, i] * (dZ[1 + i, p] - dZ[1 + n + i, p])
-            Pxz[r, p] = W1 * t
+            Pxz[r, p] = Pt[r, p]
     return True
 
 
@@ -454,19 +454,28 @@ def _apply_update(x, P, n, z, zhat, S, Pxz, sel, m):  # pragma: no cover - compi
     Ls = np.zeros((m, m))
     if not _cholesky(Ss, m, Ls):
         return False
-    # K^T = S^-1 Pxz^T: solve L L^T K^T = Pxz^T column by column (one per state row)
+    # K^T = S^-1 Pxz^T: solve L L^T K^T = Pxz^T, one row of K^T (all state rows) at a time
     Kt = np.empty((m, n))
-    for r in range(n):
-        for p in range(m):
-            t = Pxz[r, sel[p]]
-            for k in range(p):
-                t -= Ls[p, k] * Kt[k, r]
-            Kt[p, r] = t / Ls[p, p]
-        for p in range(m - 1, -1, -1):
-            t = Kt[p, r]
-            for k in range(p + 1, m):
-                t -= Ls[k, p] * Kt[k, r]
-            Kt[p, r] = t / Ls[p, p]
+    for p in range(m):
+        sp = sel[p]
+        for r in range(n):
+            Kt[p, r] = Pxz[r, sp]
+    for p in range(m):
+        for k in range(p):
+            lpk = Ls[p, k]
+            for r in range(n):
+                Kt[p, r] -= lpk * Kt[k, r]
+        inv = 1.0 / Ls[p, p]
+        for r in range(n):
+            Kt[p, r] *= inv
+    for p in range(m - 1, -1, -1):
+        for k in range(p + 1, m):
+            lkp = Ls[k, p]
+            for r in range(n):
+                Kt[p, r] -= lkp * Kt[k, r]
+        inv = 1.0 / Ls[p, p]
+        for r in range(n):
+            Kt[p, r] *= inv
     y = np.empty(m)
     for p in range(m):
         sp = sel[p]
@@ -478,14 +487,18 @@ def _apply_update(x, P, n, z, zhat, S, Pxz, sel, m):  # pragma: no cover - compi
             t += Kt[p, r] * y[p]
         x[r] += t
     x[2] = _wrap(x[2])
+    # P -= K Pxz^T (= K S K^T), as a matrix product (BLAS), symmetrised
+    Ps = np.empty((m, n))
+    for p in range(m):
+        sp = sel[p]
+        for r in range(n):
+            Ps[p, r] = Pxz[r, sp]
+    KP = Kt.T @ Ps
     for r in range(n):
-        for s in range(r + 1):
-            t = 0.0
-            for p in range(m):
-                t += Kt[p, r] * Pxz[s, sel[p]]
-            v = P[r, s] - t
-            P[r, s] = v
-            P[s, r] = v
+        for q in range(r + 1):
+            v = P[r, q] - 0.5 * (KP[r, q] + KP[q, r])
+            P[r, q] = v
+            P[q, r] = v
     # symmetric by construction of K S K^T = K Pxz^T; keep the lower triangle's value
     return True
 
