@@ -29,6 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 from floorplans.errors import ConfigError, DataFormatError
 from mapping.angles import wrap_angle
 from mapping.relations import Relations, RelationsResult, relations_error, relative_motion
+from sim_lidar.odometry import compose
 
 __all__ = [
     "MIN_POINTS",
@@ -116,32 +117,6 @@ def _se2_to_matrix(x: NDArray[np.float64]) -> NDArray[np.float64]:
 def _matrix_to_se2(T: NDArray[np.float64]) -> NDArray[np.float64]:
     """The planar part of a 4x4 transform: ``(t_x, t_y, atan2(R_10, R_00))``."""
     return np.array([T[0, 3], T[1, 3], float(wrap_angle(np.arctan2(T[1, 0], T[0, 0])))])
-
-
-def compose(a: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
-    """SE(2) pose compounding ``a (+) b`` (Smith, Self and Cheeseman 1990).
-
-    Parameters
-    ----------
-    a, b : (..., 3) array_like
-        Poses or motions ``(x, y, theta)``; ``b`` is expressed in the frame of ``a``.
-
-    Returns
-    -------
-    (..., 3) ndarray
-        ``(p_a + R(theta_a) p_b, wrap(theta_a + theta_b))``.
-    """
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    return np.stack(
-        [
-            a[..., 0] + c * b[..., 0] - s * b[..., 1],
-            a[..., 1] + s * b[..., 0] + c * b[..., 1],
-            wrap_angle(a[..., 2] + b[..., 2]),
-        ],
-        axis=-1,
-    )
 
 
 def pose_increments(poses: ArrayLike) -> NDArray[np.float64]:

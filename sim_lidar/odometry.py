@@ -110,6 +110,33 @@ def relative(a: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
     return np.stack([c * dx + s * dy, -s * dx + c * dy, _wrap(pb[..., 2] - pa[..., 2])], axis=-1)
 
 
+def integrate(start: ArrayLike, increments: ArrayLike) -> NDArray[np.float64]:
+    """Dead reckoning: poses from a start pose and per-step increments.
+
+    Parameters
+    ----------
+    start
+        ``(3,)`` the pose at step 0.
+    increments
+        ``(T, 3)`` increments; row ``k`` moves pose ``k - 1`` to pose ``k`` in the frame of pose
+        ``k - 1`` (row 0 is not used).
+
+    Returns
+    -------
+    ``(T, 3)`` poses, ``p_k = p_{k-1} (+) u_k`` (:func:`compose`).
+    """
+    u = np.asarray(increments, dtype=np.float64)
+    out = np.empty((len(u), 3))
+    out[0] = np.asarray(start, dtype=np.float64)
+    x, y, th = out[0]
+    for k in range(1, len(u)):
+        c, s = np.cos(th), np.sin(th)
+        x, y, th = x + c * u[k, 0] - s * u[k, 1], y + s * u[k, 0] + c * u[k, 1], th + u[k, 2]
+        th = float(_wrap(th))
+        out[k] = (x, y, th)
+    return out
+
+
 # ---------------------------------------------------------------------- configuration
 @dataclass
 class OdometryConfig:

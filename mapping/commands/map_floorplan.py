@@ -27,6 +27,7 @@ from floorplans.fileio import atomic_write, ensure_dir
 from mapping import gate as gate_mod
 from mapping.configio import from_dict, merge, read_yaml_config, to_dict, write_yaml_config
 from mapping.mapper import MapperConfig
+from sim_lidar.odometry import integrate as odometry_poses  # noqa: F401 - kept for mapping.commands.bench
 from sim_lidar.run import SimulationConfig
 
 log = logging.getLogger(__name__)
@@ -254,21 +255,11 @@ def _simulate(plan: Floorplan, config, dataset: Path | None, waypoints_given: bo
             config.simulation = sim
 
 
-def odometry_poses(start: NDArray[np.float64], increments: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Dead-reckoned poses from a start pose and per-step increments (row 0 of ``increments`` unused)."""
-    from sim_lidar.odometry import compose
-
-    out = np.empty((len(increments), 3))
-    out[0] = start
-    for k in range(1, len(increments)):
-        out[k] = compose(out[k - 1], increments[k])
-    return out
-
-
 def _run_mapper(plan: Floorplan, run, mapper_config, recorder, progress: bool, gate_name: str) -> MapRun:
     from mapping.mapper import Mapper
     from mapping.recording import SCALAR_HEADING_ERROR, SCALAR_MS_PER_SCAN, SCALAR_POSITION_ERROR
     from mapping.trajectory_metrics import heading_errors, position_errors
+    from sim_lidar.odometry import integrate
 
     cfg = dataclasses.replace(mapper_config, gate=dataclasses.replace(mapper_config.gate, name=gate_name))
     start = run.poses[0]  # the known start pose: the map frame is anchored there, as in any SLAM system
@@ -279,7 +270,7 @@ def _run_mapper(plan: Floorplan, run, mapper_config, recorder, progress: bool, g
     labels = np.empty((T, B), dtype=np.int8)
     total = np.empty(T)
     stages = {"gate": np.empty(T), "update": np.empty(T), "occupancy": np.empty(T)}
-    odo = odometry_poses(start, run.odometry)
+    odo = integrate(start, run.odometry)
     compass = run.compass if run.compass is not None else np.full(T, np.nan)
     bar = _progress(T, f"mapping ({gate_name})", progress)
     angles = run.angles
