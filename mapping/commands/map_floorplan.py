@@ -25,6 +25,7 @@ from floorplans import Floorplan, load_floorplan
 from floorplans.errors import ConfigError, DataFormatError
 from floorplans.fileio import atomic_write, ensure_dir
 from mapping import gate as gate_mod
+from mapping.commands.argtypes import float_in, nonneg_int, positive_int
 from mapping.configio import from_dict, merge, read_yaml_config, to_dict, write_yaml_config
 from mapping.mapper import MapperConfig
 from sim_lidar.odometry import integrate as odometry_poses  # noqa: F401 - kept for mapping.commands.bench
@@ -69,41 +70,6 @@ class RunConfig:
 
 
 # ---------------------------------------------------------------------- arguments
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {v}")
-    return v
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {v}")
-    return v
-
-
-def _float_in(lo: float, hi: float, lo_open: bool = False):
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        ok = (v > lo if lo_open else v >= lo) and v <= hi and np.isfinite(v)
-        if not ok:
-            left = "(" if lo_open else "["
-            raise argparse.ArgumentTypeError(f"expected a number in {left}{lo:g}, {hi:g}], got {text}")
-        return v
-
-    return parse
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``map_floorplan.py`` / ``euclid-slam map``."""
     parser.add_argument("plan", metavar="PLAN", help="floor plan: image, map_server YAML, or a bundled name (lab.png)")
@@ -115,26 +81,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="read a saved run (.npz from `euclid-slam simulate`) instead of simulating",
     )
     parser.add_argument("--gate", choices=gate_mod.GATES, default=DEFAULT_GATE, help="moving-point gate")
-    parser.add_argument("--seed", type=_nonneg_int, default=None, help="random seed of the simulation (default 0)")
-    parser.add_argument("--steps", type=_positive_int, default=None, help="number of scans (default: one closed tour)")
-    parser.add_argument("--distance", type=_float_in(0, 1e6, True), default=None, help="m; stop after this distance")
-    parser.add_argument("--movers", type=_nonneg_int, default=None, help="number of moving objects (default 1)")
-    parser.add_argument("--mover-speed", type=_float_in(0, 10, True), default=None, help="m/s (default 1.0)")
-    parser.add_argument("--beams", type=_positive_int, default=None, help="beams per scan (default 360)")
-    parser.add_argument("--fov", type=_float_in(0, 360, True), default=None, help="deg, field of view (default 360)")
-    parser.add_argument("--max-range", type=_float_in(0, 1000, True), default=None, help="m (default 12)")
-    parser.add_argument(
-        "--range-noise", type=_float_in(0, 10), default=None, help="m, range noise sigma (default 0.01)"
-    )
+    parser.add_argument("--seed", type=nonneg_int, default=None, help="random seed of the simulation (default 0)")
+    parser.add_argument("--steps", type=positive_int, default=None, help="number of scans (default: one closed tour)")
+    parser.add_argument("--distance", type=float_in(0, 1e6, True), default=None, help="m; stop after this distance")
+    parser.add_argument("--movers", type=nonneg_int, default=None, help="number of moving objects (default 1)")
+    parser.add_argument("--mover-speed", type=float_in(0, 10, True), default=None, help="m/s (default 1.0)")
+    parser.add_argument("--beams", type=positive_int, default=None, help="beams per scan (default 360)")
+    parser.add_argument("--fov", type=float_in(0, 360, True), default=None, help="deg, field of view (default 360)")
+    parser.add_argument("--max-range", type=float_in(0, 1000, True), default=None, help="m (default 12)")
+    parser.add_argument("--range-noise", type=float_in(0, 10), default=None, help="m, range noise sigma (default 0.01)")
     parser.add_argument(
         "--odometry-noise",
-        type=_float_in(0, 100),
+        type=float_in(0, 100),
         default=None,
         help="scale factor on the default odometry noise model (default 1.0; 0 = perfect odometry)",
     )
     parser.add_argument(
         "--resolution",
-        type=_float_in(0, 100, True),
+        type=float_in(0, 100, True),
         default=None,
         help="m per pixel for plans without YAML (default 0.05)",
     )
