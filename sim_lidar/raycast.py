@@ -33,7 +33,8 @@ from starting threads); :meth:`Raycaster.cast_batch` spreads scans over numba's 
 Free space is skipped with a distance transform: from any point of a cell whose centre lies
 ``d`` cells from the nearest occupied cell's centre, no occupied cell is closer than
 ``d - sqrt(2)`` cells (each cell lies within ``sqrt(2)/2`` of its centre), so the ray can jump that
-far and restart the traversal there without missing a cell. The jump only changes the speed, not
+far (rounded down to whole cells, at most 254, stored in one byte per cell) and restart the
+traversal there without missing a cell. The jump only changes the speed, not
 the result: the final hit is still the exact boundary crossing.
 
 Labels (int16): :data:`NO_RETURN` = -1, :data:`STATIC` = 0, and mover ``k`` (0-based) is ``k + 1``.
@@ -61,12 +62,12 @@ from floorplans.floorplan import Floorplan
 NO_RETURN: int = -1
 STATIC: int = 0
 
-# Skip-field values: occupied cells are negative; a free or unknown cell holds the distance in
-# cells that a ray may jump from anywhere inside it, or 0 where stepping cell by cell is cheaper.
-_OCCUPIED_MARK = np.float32(-1.0)
+# Skip-field values (uint8): 255 marks an occupied cell; a free or unknown cell holds the whole
+# number of cells a ray may jump from anywhere inside it, or 0 where stepping cell by cell is cheaper.
+_OCCUPIED_MARK = 255
+_MAX_JUMP = 254  # cells; longer open stretches take several jumps
 _SKIP_MIN = 2.0  # cells; shorter jumps cost more than the cell steps they save
 _SKIP_MARGIN = 0.01  # cells; keeps a landing point strictly clear of occupied cells
-_NO_OBSTACLE_SKIP = 1.0e6  # cells; jump length in a plan without any occupied cell
 _CORNER_TOL = 1.0e-9  # cells; boundary crossings this close together are a pass through a corner
 # cast_batch uses threads from this many rays on; for fewer, starting them costs more than it saves.
 _PARALLEL_MIN_RAYS = 50_000
@@ -168,9 +169,9 @@ def _trace(skip, gx, gy, dx, dy, tmax):  # pragma: no cover - compiled
     t = 0.0
     while True:
         s = skip[iy, ix]
-        if s < 0.0:
+        if s == _OCCUPIED_MARK:
             return t
-        if s > 0.0:
+        if s != 0:
             # Jump through open space and restart the traversal at the landing cell.
             t += s
             if t > tmax:
@@ -213,9 +214,9 @@ def _trace(skip, gx, gy, dx, dy, tmax):  # pragma: no cover - compiled
             ny = iy + step_y
             x_inside = 0 <= nx < width
             y_inside = 0 <= ny < height
-            if x_inside and skip[iy, nx] < 0.0:
+            if x_inside and skip[iy, nx] == _OCCUPIED_MARK:
                 return t_next_x
-            if y_inside and skip[ny, ix] < 0.0:
+            if y_inside and skip[ny, ix] == _OCCUPIED_MARK:
                 return t_next_y
             if not (x_inside and y_inside):
                 return np.nan
@@ -353,20 +354,21 @@ def _cast_many_serial(
 
 
 # ---------------------------------------------------------------------------------- API
-def _skip_field(plan: Floorplan) -> NDArray[np.float32]:
-    """Per-cell jump length in cells (see the module docstring); -1 marks occupied cells."""
+def _skip_field(plan: Floorplan) -> NDArray[np.uint8]:
+    """Per-cell jump length in whole cells (see the module docstring); 255 marks occupied cells.
+
+    One byte per cell keeps the field of a 1000 x 1000 plan (1 MB) in the processor's cache.
+    """
     occupied = plan.occupied
     if not occupied.any():
-        return np.full(occupied.shape, _NO_OBSTACLE_SKIP, dtype=np.float32)
+        return np.full(occupied.shape, _MAX_JUMP, dtype=np.uint8)
     # Distance from each cell centre to the nearest occupied cell centre, in cells (exact EDT).
     d = distance_transform_edt(~occupied)
-    jump = d - math.sqrt(2.0) - _SKIP_MARGIN
-    jump[jump < _SKIP_MIN] = 0.0
-    out = jump.astype(np.float32)
-    # float32 rounding must never lengthen a jump past the safe bound.
-    out = np.where(out.astype(np.float64) > jump, np.nextafter(out, np.float32(0.0)), out)
+    jump = np.floor(np.minimum(d - math.sqrt(2.0) - _SKIP_MARGIN, _MAX_JUMP))
+    jump[jump < _SKIP_MIN] = 0
+    out = jump.astype(np.uint8)
     out[occupied] = _OCCUPIED_MARK
-    return np.ascontiguousarray(out, dtype=np.float32)
+    return np.ascontiguousarray(out)
 
 
 def _check_range(max_range: float) -> float:
