@@ -224,11 +224,12 @@ def _offer(j, t, sl, mv, d_now, d_hat, slope, d_front, front_moving):  # pragma:
 
 @njit(cache=True, nogil=True)
 def _render(
-    qx, qy, valid, connected, moving, d_now, a0, da, B, full, max_span, d_hat, slope, d_front, front_moving
+    qx, qy, u, dq, valid, connected, moving, d_now, ca, sa, B, full, max_span, d_hat, slope, d_front, front_moving
 ):  # pragma: no cover - compiled
     """Render the previous scan (points ``q`` in the current frame) onto the current beams.
 
-    A beam ``j`` has angle ``a0 + j da``. Consecutive connected points form a segment; every
+    A beam ``j`` has direction ``(ca[j], sa[j])``; ``u`` is each point's bearing in beam units
+    and ``dq`` its distance. Consecutive connected points form a segment; every
     current beam whose direction lies between the segment's end bearings (extended by one
     beam past a surface's end) gets the ray-line intersection distance; a point connected to
     neither neighbour is splatted onto its nearest beam. Each beam keeps the candidate nearest to
@@ -238,15 +239,13 @@ def _render(
     for i in range(N):
         if not valid[i]:
             continue
-        bi = math.atan2(qy[i], qx[i])
-        ui = (bi - a0) / da
+        ui = u[i]
         has_left = connected[i - 1]  # connected[-1] is False unless the scan is a full circle
         if connected[i]:
             k = i + 1
             if k == N:
                 k = 0
-            bk = math.atan2(qy[k], qx[k])
-            uk = (bk - a0) / da
+            uk = u[k]
             if full:
                 if uk - ui > 0.5 * B:
                     uk -= B
@@ -266,12 +265,12 @@ def _render(
                 continue
             ex = qx[k] - qx[i]
             ey = qy[k] - qy[i]
-            di = math.hypot(qx[i], qy[i])
-            dk = math.hypot(qx[k], qy[k])
+            di = dq[i]
+            dk = dq[k]
             du = uk - ui
             sl = 0.0
             if du != 0.0:
-                sl = (dk - di) / (du * da)
+                sl = (dk - di) / du  # per beam; the caller divides by da
             mv = moving[i] or moving[k]
             for j in range(j0, j1 + 1):
                 edge = j < min(ui, uk) or j > max(ui, uk)
@@ -280,9 +279,8 @@ def _render(
                     jj = j % B
                 elif j < 0 or j >= B:
                     continue
-                a = a0 + j * da
-                cx = math.cos(a)
-                cy = math.sin(a)
+                cx = ca[jj]
+                cy = sa[jj]
                 # ray t (cx, cy) = q_i + s e  ->  t = (q_i x e) / (c x e)
                 den = cx * ey - cy * ex
                 if den == 0.0:
@@ -296,7 +294,7 @@ def _render(
                 j = j % B
             elif j < 0 or j >= B:
                 continue
-            _offer(j, math.hypot(qx[i], qy[i]), 0.0, True, d_now, d_hat, slope, d_front, front_moving)
+            _offer(j, dq[i], 0.0, True, d_now, d_hat, slope, d_front, front_moving)
 
 
 @njit(cache=True, nogil=True)
@@ -308,15 +306,24 @@ def _predict(
     valid = np.empty(B, dtype=np.bool_)
     qx = np.empty(B)
     qy = np.empty(B)
+    u = np.empty(B)
+    dq = np.empty(B)
+    ca = np.empty(B)
+    sa = np.empty(B)
     c = math.cos(dth)
     s = math.sin(dth)
     for i in range(B):
+        ca[i] = math.cos(a[i])
+        sa[i] = math.sin(a[i])
+    for i in range(B):
         valid[i] = math.isfinite(r[i])
         ri = r[i] if valid[i] else 0.0
-        px = ri * math.cos(a[i]) - tx
-        py = ri * math.sin(a[i]) - ty
+        px = ri * ca[i] - tx
+        py = ri * sa[i] - ty
         qx[i] = c * px + s * py
         qy[i] = -s * px + c * py
+        u[i] = (math.atan2(qy[i], qx[i]) - a0) / da
+        dq[i] = math.hypot(qx[i], qy[i])
         d_hat[i] = np.nan
         d_front[i] = np.nan
         slope[i] = 0.0
@@ -330,7 +337,11 @@ def _predict(
             k = 0
         if valid[i] and valid[k]:
             connected[i] = abs(r[i] - r[k]) <= jump_abs + jump_rel * min(r[i], r[k])
-    _render(qx, qy, valid, connected, moving, d_now, a0, da, B, full, max_span, d_hat, slope, d_front, src_moving)
+    _render(
+        qx, qy, u, dq, valid, connected, moving, d_now, ca, sa, B, full, max_span, d_hat, slope, d_front, src_moving
+    )
+    for i in range(B):
+        slope[i] /= da
 
 
 def beam_layout(angles: ArrayLike) -> tuple[float, float, bool]:
@@ -461,18 +472,26 @@ def euclidean_labels(ranges: ArrayLike, prediction: ScanPrediction, epsilon: flo
         cannot confirm. (A beam whose range grew through the middle of a static surface stays
         :data:`MOVING`: static surfaces do not vanish.)
     """
-    d = np.asarray(ranges, dtype=np.float64)
-    d_hat = prediction.d_hat
-    out = np.full(d.shape, MOVING, dtype=np.int8)
-    with np.errstate(invalid="ignore"):
-        resid = d - d_hat
-        static = np.abs(resid) <= epsilon
-        revealed = (d - prediction.d_front > epsilon) & prediction.source_moving
-    out[static] = STATIC
-    out[revealed] = UNCONFIRMED
-    out[np.isnan(d_hat)] = UNCONFIRMED
-    out[~np.isfinite(d)] = NO_RETURN
+    d = np.ascontiguousarray(ranges, dtype=np.float64)
+    eps = np.broadcast_to(np.asarray(epsilon, dtype=np.float64), d.shape)
+    out = np.empty(d.shape, dtype=np.int8)
+    _classify(d, prediction.d_hat, prediction.d_front, prediction.source_moving, np.ascontiguousarray(eps), out)
     return out
+
+
+@njit(cache=True, nogil=True)
+def _classify(d, d_hat, d_front, source_moving, eps, out):  # pragma: no cover - compiled
+    for j in range(d.shape[0]):
+        if not math.isfinite(d[j]):
+            out[j] = NO_RETURN
+        elif math.isnan(d_hat[j]):
+            out[j] = UNCONFIRMED
+        elif abs(d[j] - d_hat[j]) <= eps[j]:
+            out[j] = STATIC
+        elif source_moving[j] and d[j] - d_front[j] > eps[j]:
+            out[j] = UNCONFIRMED
+        else:
+            out[j] = MOVING
 
 
 @njit(cache=True, nogil=True)
@@ -526,7 +545,8 @@ def propagate_to_objects(
     jump_abs: float = 0.10,
     jump_rel: float = 0.10,
     max_extent: float = 1.2,
-    min_fraction: float = 0.2,
+    min_fraction: float = 0.1,
+    layout: tuple[float, float, bool] | None = None,
 ) -> NDArray[np.int8]:
     """Label whole small objects moving when enough of their points are.
 
@@ -544,6 +564,8 @@ def propagate_to_objects(
         cart); longer ones are walls and are left alone.
     min_fraction : float
         The fraction (and at least 2) of an object's points that must be :data:`MOVING`.
+    layout : tuple, optional
+        :func:`beam_layout` of ``angles``, to skip its checks.
 
     Returns
     -------
@@ -561,7 +583,7 @@ def propagate_to_objects(
     a = np.ascontiguousarray(angles, dtype=np.float64)
     lab = np.ascontiguousarray(labels, dtype=np.int8)
     out = np.empty_like(lab)
-    full = r.shape[0] >= 2 and beam_layout(a)[2]
+    full = (beam_layout(a) if layout is None else layout)[2]
     _propagate(r, a, lab, bool(full), float(jump_abs), float(jump_rel), float(max_extent), float(min_fraction), out)
     return out
 
@@ -603,17 +625,24 @@ def adaptive_threshold(
     bearing by ``-dtheta``; a bearing change moves the prediction along the surface by ``slope``
     per radian. Both scans' range noise adds ``2 sigma_range^2``.
     """
-    d = np.asarray(ranges, dtype=np.float64)
-    a = np.asarray(angles, dtype=np.float64)
-    Q = np.asarray(Q, dtype=np.float64)
-    ex, ey = np.cos(a), np.sin(a)
-    var_along = ex * ex * Q[0, 0] + 2.0 * ex * ey * Q[0, 1] + ey * ey * Q[1, 1]
-    var_normal = ey * ey * Q[0, 0] - 2.0 * ex * ey * Q[0, 1] + ex * ex * Q[1, 1]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        dd = np.where(np.isfinite(d) & (d > 0.0), d, 1.0)
+    d = np.ascontiguousarray(ranges, dtype=np.float64)
+    a = np.ascontiguousarray(angles, dtype=np.float64)
+    Q = np.ascontiguousarray(Q, dtype=np.float64)
+    out = np.empty(d.shape[0])
+    _threshold(d, a, prediction.slope, Q, 2.0 * sigma_range**2 + sigma_model**2, float(chi2), out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _threshold(d, a, slope, Q, var0, chi2, out):  # pragma: no cover - compiled
+    for j in range(d.shape[0]):
+        ex = math.cos(a[j])
+        ey = math.sin(a[j])
+        var_along = ex * ex * Q[0, 0] + 2.0 * ex * ey * Q[0, 1] + ey * ey * Q[1, 1]
+        var_normal = ey * ey * Q[0, 0] - 2.0 * ex * ey * Q[0, 1] + ex * ex * Q[1, 1]
+        dd = d[j] if (math.isfinite(d[j]) and d[j] > 0.0) else 1.0
         var_bearing = var_normal / (dd * dd) + Q[2, 2]
-    var = 2.0 * sigma_range**2 + sigma_model**2 + var_along + prediction.slope**2 * var_bearing
-    return np.sqrt(chi2 * var)
+        out[j] = math.sqrt(chi2 * (var0 + var_along + slope[j] * slope[j] * var_bearing))
 
 
 def adaptive_labels(

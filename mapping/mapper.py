@@ -22,6 +22,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from floorplans.errors import ConfigError, DataFormatError
@@ -42,7 +43,7 @@ from mapping.gate import (
     propagate_to_objects,
 )
 from mapping.occupancy import OccupancyConfig, OccupancyGrid
-from mapping.scan_filter import FilterNoise, ScanFilterConfig, ScanPoseFilter, scan_to_world
+from mapping.scan_filter import FilterNoise, ScanFilterConfig, ScanPoseFilter, _nearest_two
 
 __all__ = ["GridSpec", "Mapper", "MapperConfig", "StepResult"]
 
@@ -236,22 +237,44 @@ class Mapper:
         # adaptive: per-point chi-square threshold and the test against the maps built so far
         Q_rel = _rotate_cov(flt.Q, -self._x_prev[2])
         thr = adaptive_threshold(r, a, pred, Q_rel, self.config.noise.range_sigma, g.sigma_model, g.chi2)
-        pts = scan_to_world(flt.x, np.where(finite, r, 0.0), a)
-        idx, dist = flt.map.nearest(pts, g.map_far + 1e-9)
-        has = idx >= 0
-        # a map point in known free space is stale (a mover once taken for static): drop it
-        stale = np.zeros(has.shape, dtype=bool)
-        stale[has] = self._in_free_space(flt.map.means(idx[has]), reach=1)
-        if stale.any():
-            flt.map.remove(idx[stale])
-            dist = np.where(stale, np.inf, dist)
-        established = np.zeros(has.shape, dtype=bool)
-        established[has] = (flt.map.counts(idx[has]) >= g.map_established) | (
-            self.steps - flt.map.born(idx[has]) >= g.map_age
+        pm = flt.map
+        grid = self.grid
+        dist = np.empty(r.shape[0])
+        established = np.empty(r.shape[0], dtype=np.bool_)
+        free = np.empty(r.shape[0], dtype=np.bool_)
+        stale = np.full(r.shape[0], -1, dtype=np.int64)
+        _map_evidence(
+            flt.x,
+            r,
+            a,
+            pm.origin[0],
+            pm.origin[1],
+            1.0 / pm.voxel_size,
+            pm.voxel_size,
+            pm._index,
+            pm._means,
+            pm._counts,
+            pm._born,
+            grid.log_odds,
+            grid.origin[0],
+            grid.origin[1],
+            1.0 / grid.resolution,
+            float(g.map_far),
+            float(g.free_logodds),
+            float(g.free_logodds_strict),
+            float(g.map_established),
+            int(self.steps - g.map_age),
+            dist,
+            established,
+            free,
+            stale,
         )
-        free = (self._in_free_space(pts) | self._in_free_space(pts, 0, g.free_logodds_strict)) & finite
+        if (stale >= 0).any():  # map points in known free space: a mover once taken for static
+            pm.remove(stale[stale >= 0])
         labels = adaptive_labels(r, pred, thr, dist, free, g.map_near, g.map_far, established)
-        return propagate_to_objects(r, a, labels, g.jump_abs, g.jump_rel, g.object_extent, g.object_fraction)
+        return propagate_to_objects(
+            r, a, labels, g.jump_abs, g.jump_rel, g.object_extent, g.object_fraction, self._layout
+        )
 
     def _in_free_space(self, pts: NDArray[np.float64], reach: int = 1, below: float | None = None) -> NDArray[np.bool_]:
         """Points whose grid cell and the cells within ``reach`` cells of it have log odds below
@@ -278,6 +301,79 @@ class Mapper:
             return
         drop = self._in_free_space(pts, reach=1)
         self.filter.map.remove_where(drop)
+
+
+@njit(cache=True, nogil=True)
+def _free_at(L, gx, gy, reach, below):  # pragma: no cover - compiled
+    """Cell ``(gx, gy)`` (continuous cell units) and its neighbours within ``reach`` all below ``below``."""
+    H, W = L.shape
+    ix = math.floor(gx)
+    iy = math.floor(gy)
+    if ix < reach or iy < reach or ix >= W - reach or iy >= H - reach:
+        return False
+    for dy in range(-reach, reach + 1):
+        for dx in range(-reach, reach + 1):
+            if not L[iy + dy, ix + dx] < below:
+                return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _map_evidence(
+    x,
+    r,
+    a,
+    mox,
+    moy,
+    minv,
+    voxel,
+    index,
+    means,
+    counts,
+    born,
+    L,
+    gox,
+    goy,
+    ginv,
+    map_far,
+    free_l,
+    strict_l,
+    min_count,
+    born_before,
+    dist,
+    established,
+    free,
+    stale,
+):  # pragma: no cover - compiled
+    """Per beam: distance to the nearest static-map point (within ``map_far``), whether that point
+    is established (enough points averaged, or born at or before ``born_before``), whether the
+    beam's point lies in known free space, and the index of a nearest map point found in free
+    space (stale, to remove; -1 otherwise)."""
+    c = math.cos(x[2])
+    s = math.sin(x[2])
+    for j in range(r.shape[0]):
+        dist[j] = np.inf
+        established[j] = False
+        free[j] = False
+        stale[j] = -1
+        if not math.isfinite(r[j]):
+            continue
+        lx = r[j] * math.cos(a[j])
+        ly = r[j] * math.sin(a[j])
+        px = x[0] + c * lx - s * ly
+        py = x[1] + s * lx + c * ly
+        j1, _ = _nearest_two(px, py, mox, moy, minv, voxel, index, means, map_far)
+        if j1 >= 0:
+            mx = means[j1, 0]
+            my = means[j1, 1]
+            if _free_at(L, (mx - gox) * ginv, (my - goy) * ginv, 1, free_l):
+                stale[j] = j1
+            else:
+                dist[j] = math.hypot(mx - px, my - py)
+                established[j] = counts[j1] >= min_count or born[j1] <= born_before
+        gx = (px - gox) * ginv
+        gy = (py - goy) * ginv
+        free[j] = _free_at(L, gx, gy, 1, free_l) or _free_at(L, gx, gy, 0, strict_l)
 
 
 def _relative(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:

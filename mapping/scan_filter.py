@@ -87,6 +87,7 @@ class ScanFilterConfig:
     voxel_size: float = 0.05  # m, side of a static-map voxel (one mean point per voxel)
     max_correspondence: float = 0.30  # m, nearest-neighbour association cut-off
     iterations: int = 3  # update passes with re-association, 1..10
+    coarse_stride: int = 3  # passes before the last use every coarse_stride-th point
     huber_k: float = 2.0  # normalised residual beyond which Huber down-weights a point
     chi2_cut: float = 16.0  # 2-dof chi-square bound above which a point is dropped (~99.97 %)
     map_sigma: float | None = None  # m, std of a map point's position; None: voxel_size / sqrt(6)
@@ -108,6 +109,8 @@ class ScanFilterConfig:
                 raise ConfigError(f"ScanFilterConfig.{name}={value!r}: must be a positive finite number")
         if not 1 <= int(self.iterations) <= 10:
             raise ConfigError(f"ScanFilterConfig.iterations={self.iterations}: use 1..10 update passes")
+        if int(self.coarse_stride) < 1:
+            raise ConfigError(f"ScanFilterConfig.coarse_stride={self.coarse_stride}: use 1 (every point) or more")
         if int(self.max_points) < 0:
             raise ConfigError(f"ScanFilterConfig.max_points={self.max_points}: use 0 (all points) or a positive count")
         if self.map_sigma is not None and not (math.isfinite(self.map_sigma) and self.map_sigma >= 0.0):
@@ -635,12 +638,15 @@ def _iterated_update(
     iterations,
     huber_k,
     chi2_cut,
+    coarse_stride,
     out_x,
     out_dP,
 ):  # pragma: no cover - compiled
     """All passes of :meth:`ScanPoseFilter.update_scan` in one compiled loop.
 
-    Returns ``(passes, associated, used)``; ``out_x`` and ``out_dP`` receive the final state and
+    Passes before the last use every ``coarse_stride``-th point (they only steer the
+    re-association); the last pass uses every point and gives the result. Returns
+    ``(passes, associated, used)``; ``out_x`` and ``out_dP`` receive the final state and
     ``K S K^T`` (Woodbury, see :func:`woodbury_update`).
     """
     k = sigmas.shape[0]
@@ -657,11 +663,14 @@ def _iterated_update(
     used = 0
     I = np.eye(k)
     Wd = np.diag(Wc)
-    for _ in range(iterations):
+    it = 0
+    while it < iterations:
+        last = it == iterations - 1
+        stride = 1 if last else coarse_stride
         c = math.cos(x_it[2])
         s = math.sin(x_it[2])
         m = 0
-        for j in range(N):
+        for j in range(0, N, stride):
             wx = x_it[0] + r[j] * (c * cb[j] - s * sb[j])
             wy = x_it[1] + r[j] * (s * cb[j] + c * sb[j])
             jj, _ = _nearest_two(wx, wy, ox, oy, inv, voxel, index, means, max_dist)
@@ -672,7 +681,10 @@ def _iterated_update(
                 m += 1
         associated = m
         if m < 3:
-            break
+            if last:
+                break
+            it = iterations - 1
+            continue
         sel = ok[:m]
         A = np.zeros((k, k))
         g = np.zeros(k)
@@ -680,7 +692,10 @@ def _iterated_update(
             sigmas, Wm, Wc, x_it, r[sel], b[sel], mx[:m], my[:m], var_r[sel], var_b[sel], huber_k, chi2_cut, A, g
         )
         if used < 3:
-            break
+            if last:
+                break
+            it = iterations - 1
+            continue
         C = I + Wd @ A
         M = np.linalg.solve(C, Wd)
         XW = Xc.T * Wc
@@ -694,12 +709,15 @@ def _iterated_update(
         e1 = abs(x_new[1] - x_it[1])
         e2 = abs(x_new[2] - x_it[2])
         x_it = x_new
-        for q in range(n):
-            out_x[q] = x_it[q]
-            for p in range(n):
-                out_dP[q, p] = 0.5 * (dP[q, p] + dP[p, q])
-        if e0 < 1e-4 and e1 < 1e-4 and e2 < 1e-4:
+        if last:
+            for q in range(n):
+                out_x[q] = x_it[q]
+                for p in range(n):
+                    out_dP[q, p] = 0.5 * (dP[q, p] + dP[p, q])
             break
+        it += 1
+        if e0 < 1e-4 and e1 < 1e-4 and e2 < 1e-4:
+            it = iterations - 1  # converged: the full final pass
     return passes, associated, used
 
 
@@ -848,6 +866,7 @@ class ScanPoseFilter:
             int(cfg.iterations),
             float(cfg.huber_k),
             float(cfg.chi2_cut),
+            int(cfg.coarse_stride),
             x_new,
             dP,
         )

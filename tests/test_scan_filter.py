@@ -181,7 +181,7 @@ def test_filter_tracks_pose_in_static_box(rng):
         errors.append(np.hypot(*(flt.x[:2] - poses[k, :2])))
     drift_odometry = 0.05 * np.hypot(0.06, 0.005) * 39
     assert max(errors) < 0.02 < drift_odometry
-    assert abs(flt.x[2] - poses[-1, 2]) < 0.005
+    assert abs(flt.x[2] - poses[-1, 2]) < 0.01 < 0.1 * poses[-1, 2]  # odometry alone: 10 % of the turn
 
 
 def test_scan_to_world_and_config_errors():

@@ -1,0 +1,79 @@
+"""Tests of mapping.mapper: a short simulated run stays close to the truth; stage bookkeeping."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.ndimage import distance_transform_edt
+
+from floorplans.errors import ConfigError, DataFormatError
+from floorplans.loader import load_floorplan
+from mapping.commands.evaluate_gates import _noise_from
+from mapping.gate import MOVING, NO_RETURN, STATIC, GateConfig
+from mapping.mapper import GridSpec, Mapper, MapperConfig
+from mapping.trajectory_metrics import ate_rmse
+from sim_lidar.run import SimulationConfig, simulate
+
+
+@pytest.fixture(scope="module")
+def lab_run():
+    plan = load_floorplan("lab")
+    cfg = SimulationConfig.from_dict({"trajectory": {"distance_m": 12.0}, "seed": 3})
+    return plan, cfg, simulate(plan, cfg)
+
+
+def _map(plan, cfg, run, gate):
+    mapper = Mapper(MapperConfig(gate=GateConfig(name=gate), noise=_noise_from(cfg)), plan, run.poses[0])
+    est, labels = [], []
+    for k in range(run.poses.shape[0]):
+        res = mapper.step(run.ranges[k], run.angles, run.odometry[k], run.compass[k])
+        est.append(res.pose)
+        labels.append(res.labels)
+    return mapper, np.array(est), np.array(labels)
+
+
+@pytest.mark.parametrize("gate", ["euclidean", "adaptive"])
+def test_short_simulated_run_stays_close_to_truth(lab_run, gate):
+    plan, cfg, run = lab_run
+    mapper, est, labels = _map(plan, cfg, run, gate)
+    # 12 m of driving with one mover: the estimate stays within 3 cm (odometry alone drifts ~10x more)
+    assert ate_rmse(est, run.poses) < 0.03
+    assert np.hypot(*(est[-1, :2] - run.poses[-1, :2])) < 0.05
+    # the static point map lies on the plan's walls: 95 % within 10 cm of an occupied cell
+    pts = mapper.static_points()
+    dist_cells = distance_transform_edt(~plan.occupied)
+    ix = np.floor((pts[:, 0] - plan.origin[0]) / plan.resolution).astype(int)
+    iy = np.floor((pts[:, 1] - plan.origin[1]) / plan.resolution).astype(int)
+    ok = (ix >= 0) & (iy >= 0) & (ix < plan.width) & (iy < plan.height)
+    near = dist_cells[iy[ok], ix[ok]] * plan.resolution <= 0.10
+    assert near.mean() > 0.95
+    # the occupancy grid's walls lie on the plan's walls (within one cell: a wall's surface is a
+    # cell boundary, and half of its noisy returns fall in the free cell in front)
+    occ = mapper.occupancy_grid().to_trinary() == 100
+    assert np.count_nonzero(occ & (dist_cells <= 1.0)) > 0.95 * np.count_nonzero(occ)
+    # labels: no-return beams are NO_RETURN, and most static beams are not flagged
+    assert np.all(labels[np.isnan(run.ranges)] == NO_RETURN)
+    assert (labels[run.labels == 0] == MOVING).mean() < 0.05
+
+
+def test_gate_none_uses_every_point_and_first_scan_is_the_start(lab_run):
+    plan, _, run = lab_run
+    mapper = Mapper(MapperConfig(gate=GateConfig(name="none")), plan, run.poses[0])
+    res0 = mapper.step(run.ranges[0], run.angles, run.odometry[0], run.compass[0])
+    np.testing.assert_array_equal(res0.pose, run.poses[0])
+    assert np.all(res0.labels[np.isfinite(run.ranges[0])] == STATIC)
+    res1 = mapper.step(run.ranges[1], run.angles, run.odometry[1], run.compass[1])
+    assert not np.any(res1.labels == MOVING)
+    assert res1.total_ms >= res1.gate_ms + res1.update_ms + res1.occupancy_ms - 1e-9
+    assert res1.points_used > 300
+
+
+def test_grid_spec_and_input_errors():
+    mapper = Mapper(MapperConfig(), GridSpec(shape=(40, 60), resolution=0.1, origin=(-3.0, -2.0, 0.0)), [0, 0, 0])
+    assert mapper.occupancy_grid().shape == (40, 60)
+    with pytest.raises(DataFormatError):
+        mapper.step(np.ones(10), np.zeros(9), np.zeros(3))
+    with pytest.raises(ConfigError):
+        Mapper(MapperConfig(), "lab", [0, 0, 0])
+    with pytest.raises(ConfigError):
+        MapperConfig(prune_every=-1)
