@@ -15,11 +15,13 @@ from mapping.cli import main
 from mapping.commands.map_log import (
     LogGridConfig,
     LogRunConfig,
+    PrealignConfig,
     align_se2,
     dead_reckoning,
     grid_spec,
     mode_defaults,
     motion_input,
+    prealign,
 )
 from mapping.export import read_tum
 from mapping.kiss_odometry import perturb_increments, pose_increments
@@ -147,10 +149,33 @@ def test_align_se2_recovers_a_rigid_motion(rng):
     np.testing.assert_allclose(align_se2(p, q), [3.0, -1.0, th], atol=1e-12)
 
 
+def test_prealign_recovers_a_pose_error_beyond_the_mappers_cut_off():
+    from mapping.scan_filter import PointMap
+
+    angles = np.radians(np.arange(181) - 90.0)
+    truth = np.array([3.0, 2.5, 0.4])
+    ranges = _scan(truth, angles)
+    pts = np.column_stack([ranges * np.cos(angles), ranges * np.sin(angles)])
+    c, s = math.cos(truth[2]), math.sin(truth[2])
+    world = truth[:2] + pts @ np.array([[c, s], [-s, c]])
+    point_map = PointMap((-1.0, 9.0, -1.0, 7.0), 0.05)
+    point_map.insert(world)
+    guess = truth + np.array([0.25, -0.2, math.radians(4.0)])  # 0.32 m and 4 deg off
+    pose, n = prealign(point_map, guess, pts, PrealignConfig(prior_weight=0.0))
+    assert n > 150
+    assert np.hypot(*(pose[:2] - truth[:2])) < 0.02 and abs(pose[2] - truth[2]) < math.radians(0.3)
+    # the pull towards the prediction leaves part of the error, within the mapper's own 0.15 m cut-off
+    pulled, _ = prealign(point_map, guess, pts, PrealignConfig(prior_weight=0.1))
+    assert 0.02 < np.hypot(*(pulled[:2] - truth[:2])) < 0.15 and abs(pulled[2] - truth[2]) < math.radians(2.0)
+    # too few points: the guess is kept
+    same, n = prealign(point_map, guess, pts[:5], PrealignConfig())
+    assert n == 0 and np.array_equal(same, guess)
+
+
 def test_mode_defaults_widen_the_motion_noise_without_odometry():
     wide, exact = mode_defaults("none"), mode_defaults("log")
     assert wide.noise.alpha3 > exact.noise.alpha3 and wide.noise.trans_floor > exact.noise.trans_floor
-    assert wide.filter.max_correspondence > exact.filter.max_correspondence
+    assert wide.noise.rot_floor > exact.noise.rot_floor
 
 
 def test_malformed_log_is_one_line_and_exit_2(tmp_path, synthetic, capsys):

@@ -17,9 +17,14 @@ Odometry modes (the motion input of the UKF prediction and of the Euclidean gate
 - ``kiss-icp``: KISS-ICP lidar odometry run on the scans themselves (its own constant-velocity
   prediction, no wheel odometry), whose increments are the motion input.
 
-Each mode has its own assumed motion noise and association cut-off (:func:`mode_defaults`), chosen
-for scans far apart (Intel: 3.35 s, 0.67 m and 22 deg between scans); a ``--config`` YAML can
-override any of them.
+Before each mapper step the scan is pre-aligned to the static map built so far, coarse to fine
+(:func:`prealign`, :class:`PrealignConfig`, off with ``--no-prealign``), starting from the previous
+estimate composed with the motion input; the increment to the aligned pose is what the mapper is
+given. The mapper's own association has one cut-off, which cannot both capture the errors of
+scans far apart (Intel: 3.35 s, 0.67 m and 22 deg between scans) and stay precise.
+
+Each mode has its own assumed motion noise (:func:`mode_defaults`); a ``--config`` YAML can
+override any option.
 """
 
 from __future__ import annotations
@@ -38,7 +43,8 @@ from numpy.typing import NDArray
 from floorplans.errors import ConfigError, DataFormatError
 from floorplans.fileio import ensure_dir
 from mapping import gate as gate_mod
-from mapping.commands.map_floorplan import DEFAULT_GATE, RecordingConfig, _float_in, _nonneg_int, _progress, write_json
+from mapping.commands.argtypes import float_in, nonneg_int
+from mapping.commands.map_floorplan import DEFAULT_GATE, RecordingConfig, _progress, write_json
 from mapping.configio import from_dict, merge, read_yaml_config, to_dict, write_yaml_config
 from mapping.gate import GateConfig
 from mapping.kiss_odometry import KissOdometryConfig
@@ -82,17 +88,57 @@ class LogGridConfig:
 
 
 @dataclass
+class PrealignConfig:
+    """The coarse-to-fine alignment of each scan to the static map before the mapper's step.
+
+    The mapper associates each point with its nearest map point within one cut-off
+    (``mapper.filter.max_correspondence``): a wide cut-off captures large prediction errors but
+    lets wrong associations pull the match off; a narrow one is precise but has a narrow basin.
+    This stage bridges the two: starting from the prediction, it tries ``headings_deg`` offsets,
+    keeps the one with the most points within the first cut-off, then runs point-to-point ICP
+    (:func:`align_se2` on nearest-neighbour pairs) with each cut-off of ``cutoffs_m`` in turn.
+    The increment from the previous estimate to the aligned pose becomes the motion input.
+    Four anchor points 1 m around the robot, placed with the prediction, join every ICP step with
+    a total weight of ``prior_weight`` times the associated points: a weak pull towards the
+    prediction that keeps the match from sliding along a featureless corridor.
+    """
+
+    enabled: bool = True
+    cutoffs_m: tuple[float, ...] = (1.0, 0.5, 0.25, 0.12)  # m, association cut-offs, coarse to fine
+    iterations: int = 6  # ICP iterations per cut-off
+    headings_deg: tuple[float, ...] = (0.0,)  # deg, heading offsets tried before ICP
+    min_points: int = 20  # fewer associated points: keep the prediction
+    prior_weight: float = 0.1  # pull towards the prediction, as a fraction of the associated points
+
+    def __post_init__(self) -> None:
+        if not self.cutoffs_m or not all(math.isfinite(c) and c > 0.0 for c in self.cutoffs_m):
+            raise ConfigError(f"prealign.cutoffs_m={self.cutoffs_m!r}: give one or more positive distances in m")
+        if not 1 <= int(self.iterations) <= 50:
+            raise ConfigError(f"prealign.iterations={self.iterations}: use 1..50 ICP iterations per cut-off")
+        if not self.headings_deg or not all(math.isfinite(h) and abs(h) <= 180.0 for h in self.headings_deg):
+            raise ConfigError(f"prealign.headings_deg={self.headings_deg!r}: give offsets in [-180, 180] deg")
+        if not (math.isfinite(self.prior_weight) and self.prior_weight >= 0.0):
+            raise ConfigError(f"prealign.prior_weight={self.prior_weight!r}: must be a finite number >= 0")
+        if int(self.min_points) < 3:
+            raise ConfigError(f"prealign.min_points={self.min_points}: use at least 3 points")
+
+
+@dataclass
 class LogRunConfig:
     """The effective configuration of one map_log run (written as config.yaml)."""
 
     odometry: str = DEFAULT_ODOMETRY  # one of ODOMETRY_MODES
     seed: int = 0  # seed of the perturbation noise (--odometry perturbed)
     max_range: float | None = None  # m; readings at or beyond are no returns; None: the log's own
+    velocity_factor: float = 1.0  # --odometry none: the prediction is this times the previous increment
     max_step_m: float = 2.0  # m; --odometry none: the constant-velocity step is clipped to this length
     max_turn_deg: float = 60.0  # deg; --odometry none: and its rotation to this angle
     perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
-    kiss: KissOdometryConfig = field(default_factory=lambda: KissOdometryConfig(voxel_size=0.2, max_range=80.0))
+    kiss: KissOdometryConfig = field(
+        default_factory=lambda: KissOdometryConfig(voxel_size=0.2, max_range=80.0, fixed_threshold=0.3)
+    )  # the steadiest KISS-ICP setting on Intel (docs/real_logs.md)
     grid: LogGridConfig = field(default_factory=LogGridConfig)
+    prealign: PrealignConfig = field(default_factory=PrealignConfig)
     mapper: MapperConfig = field(default_factory=MapperConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
 
@@ -103,6 +149,8 @@ class LogRunConfig:
             raise ConfigError(f"seed={self.seed}: use a whole number >= 0")
         if self.max_range is not None and not (math.isfinite(self.max_range) and self.max_range > 0.0):
             raise ConfigError(f"max_range={self.max_range!r}: give metres > 0, or null for the log's own")
+        if not (math.isfinite(self.velocity_factor) and 0.0 <= self.velocity_factor <= 1.0):
+            raise ConfigError(f"velocity_factor={self.velocity_factor!r}: must be in [0, 1] (1: constant velocity)")
         for name in ("max_step_m", "max_turn_deg"):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value > 0.0):
@@ -116,13 +164,16 @@ def mode_defaults(odometry: str, perturbation: PerturbationConfig | None = None)
     Table 5.6) covers the error of the motion input: for ``perturbed`` the configured perturbation
     (a lateral error of ``trans_frac`` of the step is a rotation of about ``trans_frac`` rad of the
     direction of travel, hence ``alpha1``); for ``none`` the change of velocity between scans; for
-    ``kiss-icp`` a few centimetres and a degree. The association cut-off and the gate's ``epsilon``
-    grow with that uncertainty.
+    ``kiss-icp`` a few centimetres and a degree. The gate's ``epsilon`` grows with that
+    uncertainty. The association cut-off stays narrow (0.15 m): the coarse part of the match is
+    the pre-alignment's (:class:`PrealignConfig`); a wide cut-off in the mapper's own update lets
+    wrong associations pull a good prediction off (measured on Intel: an exact increment ends
+    0.23 m off with 0.4 m, 0.02 m off with 0.15 m).
     """
     p = perturbation if perturbation is not None else PerturbationConfig()
     if odometry == "log":
         noise = FilterNoise(alpha1=0.05**2, alpha2=0.05**2, alpha3=0.05**2, alpha4=0.02**2, range_sigma=0.02)
-        flt = ScanFilterConfig(voxel_size=0.05, max_correspondence=0.3, iterations=5)
+        flt = ScanFilterConfig(voxel_size=0.05, max_correspondence=0.15, iterations=5)
     elif odometry == "perturbed":
         lateral = max(p.trans_frac, 1e-3)
         rot = max(math.radians(p.rot_deg_per_m), 1e-3)
@@ -135,7 +186,7 @@ def mode_defaults(odometry: str, perturbation: PerturbationConfig | None = None)
             trans_floor=0.01,
             range_sigma=0.02,
         )
-        flt = ScanFilterConfig(voxel_size=0.05, max_correspondence=0.4, iterations=6)
+        flt = ScanFilterConfig(voxel_size=0.05, max_correspondence=0.15, iterations=6)
     elif odometry == "none":
         noise = FilterNoise(
             alpha1=0.3**2,
@@ -146,7 +197,7 @@ def mode_defaults(odometry: str, perturbation: PerturbationConfig | None = None)
             trans_floor=0.25,
             range_sigma=0.02,
         )
-        flt = ScanFilterConfig(voxel_size=0.05, max_correspondence=1.0, iterations=10)
+        flt = ScanFilterConfig(voxel_size=0.05, max_correspondence=0.15, iterations=10)
     elif odometry == "kiss-icp":
         noise = FilterNoise(
             alpha1=0.05**2,
@@ -157,7 +208,7 @@ def mode_defaults(odometry: str, perturbation: PerturbationConfig | None = None)
             trans_floor=0.02,
             range_sigma=0.02,
         )
-        flt = ScanFilterConfig(voxel_size=0.05, max_correspondence=0.4, iterations=6)
+        flt = ScanFilterConfig(voxel_size=0.05, max_correspondence=0.15, iterations=6)
     else:
         raise ConfigError(f"odometry={odometry!r}: choose one of {', '.join(ODOMETRY_MODES)}")
     return MapperConfig(gate=GateConfig(name=DEFAULT_GATE), filter=flt, occupancy=OccupancyConfig(), noise=noise)
@@ -176,15 +227,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="motion input: the log's increments, none (constant velocity), the log's increments perturbed "
         "(5 %% of distance, 2 deg/m), or KISS-ICP lidar odometry",
     )
-    parser.add_argument("--seed", type=_nonneg_int, default=None, help="seed of the perturbation noise (default 0)")
+    parser.add_argument("--seed", type=nonneg_int, default=None, help="seed of the perturbation noise (default 0)")
     parser.add_argument(
-        "--resolution", type=_float_in(0, 10, True), default=None, help="m per occupancy cell (default 0.05)"
+        "--resolution", type=float_in(0, 10, True), default=None, help="m per occupancy cell (default 0.05)"
     )
     parser.add_argument(
         "--max-range",
-        type=_float_in(0, 1000, True),
+        type=float_in(0, 1000, True),
         default=None,
         help="m; readings at or beyond are no returns (default: the log's own, else 80)",
+    )
+    parser.add_argument(
+        "--no-prealign",
+        action="store_true",
+        help="give the mapper the motion input as it is, without the coarse-to-fine scan-to-map pre-alignment",
     )
     parser.add_argument("--lenient", action="store_true", help="skip and count malformed log lines instead of failing")
     parser.add_argument(
@@ -219,6 +275,8 @@ def build_config(args: argparse.Namespace) -> LogRunConfig:
         data["max_range"] = args.max_range
     if args.resolution is not None:
         data["grid"]["resolution"] = args.resolution
+    if args.no_prealign:
+        data["prealign"]["enabled"] = False
     data["mapper"]["gate"]["name"] = args.gate
     return from_dict(LogRunConfig, data)
 
@@ -327,8 +385,57 @@ def clip_increment(u: NDArray[np.float64], max_step_m: float, max_turn_deg: floa
     return out
 
 
+def prealign(point_map, pose: NDArray[np.float64], points_xy: NDArray[np.float64], cfg: PrealignConfig):
+    """Align a scan's points (robot frame) to the static point map, starting from ``pose``.
+
+    Returns ``(pose, associated)``: the aligned pose and the number of points within the last
+    cut-off, or the input pose and 0 when too few points found a neighbour. See
+    :class:`PrealignConfig`; each ICP step is the least-squares rigid motion of the associated
+    pairs (:func:`align_se2`; Besl and McKay, "A method for registration of 3-D shapes", IEEE
+    TPAMI 14(2), 1992).
+    """
+    if points_xy.shape[0] < cfg.min_points or len(point_map) == 0:
+        return pose, 0
+
+    def world(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        c, s = math.cos(x[2]), math.sin(x[2])
+        return np.column_stack(
+            [x[0] + c * points_xy[:, 0] - s * points_xy[:, 1], x[1] + s * points_xy[:, 0] + c * points_xy[:, 1]]
+        )
+
+    best, best_n = pose, -1
+    for offset in cfg.headings_deg:
+        x = np.array([pose[0], pose[1], pose[2] + math.radians(offset)])
+        idx, _ = point_map.nearest(world(x), cfg.cutoffs_m[0])
+        n = int(np.count_nonzero(idx >= 0))
+        if n > best_n:
+            best, best_n = x, n
+    x = best
+    anchors_robot = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    c0, s0 = math.cos(pose[2]), math.sin(pose[2])
+    anchors_target = pose[:2] + anchors_robot @ np.array([[c0, s0], [-s0, c0]])
+    n = 0
+    for cut in cfg.cutoffs_m:
+        for _ in range(int(cfg.iterations)):
+            p = world(x)
+            idx, _ = point_map.nearest(p, cut)
+            ok = idx >= 0
+            n = int(np.count_nonzero(ok))
+            if n < cfg.min_points:
+                return pose, 0
+            c, s = math.cos(x[2]), math.sin(x[2])
+            anchors = x[:2] + anchors_robot @ np.array([[c, s], [-s, c]])
+            w = np.concatenate([np.ones(n), np.full(4, cfg.prior_weight * n / 4.0)])
+            T = align_se2(np.vstack([p[ok], anchors]), np.vstack([point_map.means(idx[ok]), anchors_target]), w)
+            x = _apply(T, x[None])[0]
+            if abs(T[0]) < 1e-4 and abs(T[1]) < 1e-4 and abs(T[2]) < 1e-5:
+                break
+    return x, n
+
+
 def _run_mapper(scans, motion: MotionInput, config: LogRunConfig, recorder, progress: bool) -> LogMapRun:
     from mapping.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
+    from mapping.kiss_odometry import compose, scan_points
     from mapping.mapper import Mapper
 
     start = scans.poses[0]  # the map frame is the log's frame, anchored at the first scan
@@ -340,6 +447,7 @@ def _run_mapper(scans, motion: MotionInput, config: LogRunConfig, recorder, prog
     total = np.empty(S)
     used = np.zeros(S, dtype=np.int64)
     stages = {"gate": np.empty(S), "update": np.empty(S), "occupancy": np.empty(S)}
+    prealign_ms = np.zeros(S)
     angles = scans.angles
     cos_a, sin_a = np.cos(angles), np.sin(angles)
     no_truth = np.full(3, np.nan)
@@ -350,12 +458,19 @@ def _run_mapper(scans, motion: MotionInput, config: LogRunConfig, recorder, prog
         if motion.increments is not None:
             u = motion.increments[k]
         elif k >= 2:  # constant velocity: the previous estimated increment, within the robot's limits
-            u = clip_increment(_relative(poses[k - 2], poses[k - 1]), config.max_step_m, config.max_turn_deg)
+            u = config.velocity_factor * _relative(poses[k - 2], poses[k - 1])
+            u = clip_increment(u, config.max_step_m, config.max_turn_deg)
         else:
             u = np.zeros(3)
+        if config.prealign.enabled and k >= 1:
+            t0 = time.perf_counter()
+            guess = compose(poses[k - 1], u)
+            aligned, _ = prealign(mapper.filter.map, guess, scan_points(scans.ranges[k], angles), config.prealign)
+            u = _relative(poses[k - 1], aligned)
+            prealign_ms[k] = 1e3 * (time.perf_counter() - t0)
         res = mapper.step(scans.ranges[k], angles, u)
         poses[k], covs[k], labels[k] = res.pose, res.covariance, res.labels
-        total[k], used[k] = res.total_ms, res.points_used
+        total[k], used[k] = res.total_ms + prealign_ms[k], res.points_used
         stages["gate"][k], stages["update"][k], stages["occupancy"][k] = res.gate_ms, res.update_ms, res.occupancy_ms
         r = scans.ranges[k]
         ok = np.isfinite(r)
@@ -394,6 +509,7 @@ def _run_mapper(scans, motion: MotionInput, config: LogRunConfig, recorder, prog
             )
         bar.update(1)
     bar.close()
+    stages["prealign"] = prealign_ms
     return LogMapRun(poses, covs, labels, total, stages, used, mapper)
 
 
@@ -408,15 +524,19 @@ def kiss_baseline(scans, motion: MotionInput, config: LogRunConfig) -> tuple[NDA
     return poses, time.perf_counter() - t0
 
 
-def align_se2(source: NDArray[np.float64], target: NDArray[np.float64]) -> NDArray[np.float64]:
+def align_se2(
+    source: NDArray[np.float64], target: NDArray[np.float64], weights: NDArray[np.float64] | None = None
+) -> NDArray[np.float64]:
     """The rigid motion ``(x, y, theta)`` that best maps the ``(N, 2)`` ``source`` points onto ``target``.
 
-    Least squares without scale (Umeyama, "Least-squares estimation of transformation parameters
-    between two point patterns", IEEE TPAMI 13(4), 1991, eqs. 40-42, in 2D).
+    (Weighted) least squares without scale (Umeyama, "Least-squares estimation of transformation
+    parameters between two point patterns", IEEE TPAMI 13(4), 1991, eqs. 40-42, in 2D).
     """
-    mu_s, mu_t = source.mean(axis=0), target.mean(axis=0)
+    w = np.ones(source.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / w.sum()
+    mu_s, mu_t = w @ source, w @ target
     A, B = source - mu_s, target - mu_t
-    H = A.T @ B  # 2x2 cross covariance
+    H = (A * w[:, None]).T @ B  # 2x2 weighted cross covariance
     theta = math.atan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
     c, s = math.cos(theta), math.sin(theta)
     t = mu_t - np.array([[c, -s], [s, c]]) @ mu_s
