@@ -397,10 +397,11 @@ class PointMap:
         self._cells = np.zeros((cap, 2), dtype=np.int64)
         self._means = np.zeros((cap, 2))
         self._born = np.zeros(cap, dtype=np.int64)
-        self._n = 0
+        self._n = 0  # voxel slots used (live or removed)
+        self._live = 0  # live voxels
 
     def __len__(self) -> int:
-        return int(np.count_nonzero(self._counts[: self._n] > 0))
+        return self._live
 
     def insert(self, points: ArrayLike, stamp: int = 0) -> None:
         """Add ``(N, 2)`` world points (metres) to the voxels' running means.
@@ -425,6 +426,7 @@ class PointMap:
             int(stamp),
             self._n,
         )
+        self._live += n - self._n
         self._n = n
 
     def _grow(self) -> None:
@@ -480,6 +482,7 @@ class PointMap:
             self._index[cells[:, 0], cells[:, 1]] = -1
             self._counts[gone] = 0.0
             self._sums[gone] = 0.0
+            self._live -= int(gone.size)
         return int(gone.size)
 
     def points(self) -> Array:
@@ -496,6 +499,7 @@ class PointMap:
             self._index[cells[:, 0], cells[:, 1]] = -1
             self._counts[gone] = 0.0
             self._sums[gone] = 0.0
+            self._live -= int(gone.size)
         return int(gone.size)
 
 
