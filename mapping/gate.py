@@ -8,6 +8,26 @@ between its direction of travel and the direction to the landmark.
 
 Gate labels (docs/ARCHITECTURE.md): :data:`STATIC`, :data:`MOVING`, :data:`UNCONFIRMED` (no
 counterpart in the previous scan, so the two-snapshot test cannot be run) and :data:`NO_RETURN`.
+
+Dense scans (:data:`GATES`):
+
+- ``none``: the conventional filter, every return is used.
+- ``euclidean``: the paper's test for every point. The association is by bearing: each return of
+  scan k is moved into the frame of scan k+1 by the robot's own motion estimate (odometry and
+  compass, never the truth), where its distance is the law-of-cosines ``d_hat``; neighbouring
+  returns on one surface are joined so that every beam of scan k+1 between them gets the
+  surface's distance (:func:`predict_scan`). ``|d_hat - d| <= epsilon`` keeps the point as
+  static. A beam on which nothing of scan k lands is unconfirmed; a beam whose range grew past
+  a surface that was moving, or was the end of a surface, sees revealed background and is
+  unconfirmed too (:func:`euclidean_labels`). ``epsilon`` defaults to :func:`default_epsilon`
+  of the configured noise.
+- ``adaptive`` (beyond the paper): the threshold of each point is a chi-square bound of its
+  predicted residual (range noise plus the motion covariance projected onto the point and onto
+  the surface's slope, :func:`adaptive_threshold`), and the points are tested against the maps
+  built so far (:func:`adaptive_labels`): a point in space the occupancy grid knows to be free
+  and away from every established static map point is moving, whatever its scan-to-scan
+  residual (this catches slow movers and the circling mover of the paper's Fig. 3). Finally a
+  compact object some of whose points move is moving as a whole (:func:`propagate_to_objects`).
 """
 
 from __future__ import annotations

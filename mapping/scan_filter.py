@@ -20,7 +20,9 @@ so the gain ``K = Pxz S^-1`` and ``K S K^T = Pxz S^-1 Pxz^T`` need only ``A`` an
 
 The static point map (:class:`PointMap`) is a voxel grid of running point means, searched by
 rings of voxels around each query: insertion and lookup are linear in the number of points and
-need no tree rebuild.
+need no tree rebuild. Scans are inserted densified along their surfaces (a point every half
+voxel between neighbouring returns of one surface): with map points only at the previous scans'
+beam spacing, nearest-neighbour residuals share one along-surface offset and bias the heading.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from floorplans.errors import ConfigError, EstimationError
 from mapping.angles import wrap_angle
-from mapping.ukf import MerweScaledSigmaPoints, make_mean_fn, make_residual_fn
+from mapping.ukf import MerweScaledSigmaPoints, make_residual_fn
 
 __all__ = [
     "FilterNoise",
@@ -48,7 +50,6 @@ __all__ = [
 
 Array = NDArray[np.float64]
 
-_pose_mean = make_mean_fn((2,))
 _pose_residual = make_residual_fn((2,))
 
 
@@ -164,17 +165,6 @@ def odometry_covariance(x: ArrayLike, u: ArrayLike, noise: FilterNoise) -> Array
         ]
     )
     return V @ M @ V.T
-
-
-def _compose_sigmas(sigmas: Array, u: Array) -> Array:
-    """``sigmas (+) u`` for ``(k, 3)`` poses (Smith, Self and Cheeseman 1990)."""
-    c = np.cos(sigmas[:, 2])
-    s = np.sin(sigmas[:, 2])
-    out = np.empty_like(sigmas)
-    out[:, 0] = sigmas[:, 0] + c * u[0] - s * u[1]
-    out[:, 1] = sigmas[:, 1] + s * u[0] + c * u[1]
-    out[:, 2] = wrap_angle(sigmas[:, 2] + u[2])
-    return out
 
 
 @njit(cache=True, nogil=True)

@@ -182,3 +182,16 @@ def test_gate_config_validation():
         gate.GateConfig(epsilon=-1.0)
     with pytest.raises(ConfigError):
         gate.GateConfig(map_near=0.3, map_far=0.2)
+
+
+def test_propagate_to_objects_spreads_within_small_objects_only():
+    r = np.full(360, np.nan)
+    r[10:30] = 1.5  # an object ~0.5 m wide at 1.5 m
+    r[100:250] = 3.0  # a long wall
+    labels = np.where(np.isfinite(r), gate.STATIC, gate.NO_RETURN).astype(np.int8)
+    labels[[12, 13]] = gate.MOVING
+    labels[[150, 151, 152]] = gate.MOVING
+    out = gate.propagate_to_objects(r, ANGLES, labels, max_extent=1.2, min_fraction=0.1)
+    assert np.all(out[10:30] == gate.MOVING)
+    np.testing.assert_array_equal(out[100:250], labels[100:250])
+    assert np.all(out[np.isnan(r)] == gate.NO_RETURN)
