@@ -111,7 +111,8 @@ def _plot(summary, name: str, path: Path) -> None:
         else:
             ys = np.array([r["mean_iae"] for r in rs])
             band = np.array([r["ci95_iae"] for r in rs])
-        ax.plot(xs, ys, "o-", color=COLORS.get(method), label=method, ms=3)
+        style = "s--" if method == "ekf" else "o-"  # ekf overlaps conventional: dashed
+        ax.plot(xs, ys, style, color=COLORS.get(method), label=method, ms=3)
         ok = np.isfinite(band)
         if ok.any():
             ax.fill_between(xs[ok], (ys - band)[ok], (ys + band)[ok], color=COLORS.get(method), alpha=0.2, lw=0)
