@@ -190,3 +190,41 @@ def test_invalid_config_and_method():
     with pytest.raises(ConfigError, match="method"):
         LandmarkSlam(3, "magic")
     assert SlamConfig().effective_epsilon == pytest.approx(0.0862, abs=1e-4)
+
+
+def test_ekf_step_matches_the_textbook_equations():
+    from mapping.ekf_slam import EkfSlam
+
+    cfg = SlamConfig()
+    P0 = np.diag([0.01, 0.02, 0.003])
+    x0 = np.array([1.0, -1.0, 0.3])
+    slam = EkfSlam(1, x0=x0, P0=P0, config=cfg)
+    slam.step(np.zeros(3), np.array([2.0]), np.array([0.4]))  # initialise the landmark
+    x, P = slam.state
+    odo = np.array([0.05, 0.0, 0.1])
+    # prediction (Thrun et al. 2005, Table 10.1)
+    th = x[2]
+    G = np.eye(5)
+    G[0, 2] = -odo[0] * np.sin(th)
+    G[1, 2] = odo[0] * np.cos(th)
+    xp = x.copy()
+    xp[:3] = [x[0] + odo[0] * np.cos(th), x[1] + odo[0] * np.sin(th), th + odo[2]]
+    Q = np.zeros((5, 5))
+    Q[:3, :3] = np.diag([cfg.sigma_x**2, cfg.sigma_y**2, cfg.sigma_theta**2])
+    Pp = G @ P @ G.T + Q
+    # correction with one range-bearing measurement
+    d = xp[3:] - xp[:2]
+    q = d @ d
+    r = np.sqrt(q)
+    zhat = np.array([r, wrap_angle(np.arctan2(d[1], d[0]) - xp[2])])
+    H = np.array([[-d[0] / r, -d[1] / r, 0, d[0] / r, d[1] / r], [d[1] / q, -d[0] / q, -1, -d[1] / q, d[0] / q]])
+    R = np.diag([cfg.sigma_range**2, cfg.sigma_bearing**2])
+    S = H @ Pp @ H.T + R
+    K = Pp @ H.T @ np.linalg.inv(S)
+    z = zhat + np.array([0.01, -0.02])
+    x_ref = xp + K @ (z - zhat)
+    P_ref = Pp - K @ S @ K.T
+    slam.step(odo, z[:1], z[1:])
+    x_new, P_new = slam.state
+    np.testing.assert_allclose(x_new, x_ref, atol=1e-12)
+    np.testing.assert_allclose(P_new, P_ref, atol=1e-12)
