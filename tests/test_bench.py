@@ -67,7 +67,7 @@ def test_spread_and_target_verdicts():
     assert spread([3.0, 1.0, 2.0]) == {"median": 2.0, "min": 1.0, "max": 3.0, "n": 3}
     flat = {
         "raycast_mrays_per_s": 12.0,  # at least 10: pass
-        "raycast_mrays_per_cpu_s": 8.0,  # miss
+        "raycast_mrays_per_s_all_cores_free": 8.0,  # miss
         "mapper_ms_per_scan_360": 1.5,  # at most 1: miss
         "mapper_cpu_ms_per_scan_360": 0.9,
         "ours_over_kiss_ate": 0.5,

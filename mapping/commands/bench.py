@@ -250,6 +250,8 @@ def _run_config(extra: Sequence[str]):
 
 def _simulated_runs(plan: Floorplan, sizes: Sizes) -> dict[str, tuple[Any, Any]]:
     """The simulated lab runs: key -> (RunConfig, SimulatedRun)."""
+    import dataclasses
+
     from sim_lidar.run import simulate
 
     steps = [] if sizes.steps is None else ["--steps", str(sizes.steps)]
@@ -261,6 +263,10 @@ def _simulated_runs(plan: Floorplan, sizes: Sizes) -> dict[str, tuple[Any, Any]]
     ):
         config = _run_config([*extra, *steps])
         out[key] = (config, simulate(plan, config.simulation))
+    # The same run with the compass readings removed: KISS-ICP has no compass, so this is ours on
+    # KISS-ICP's information (odometry and scans only).
+    config, sim = out["360_mover"]
+    out["360_mover_no_compass"] = (config, dataclasses.replace(sim, compass=np.full(sim.steps, np.nan)))
     return out
 
 
@@ -337,6 +343,7 @@ def bench_mapper(plan: Floorplan, runs: dict[str, tuple[Any, Any]], sizes: Sizes
             "scans": sim.steps,
             "beams": int(sim.ranges.shape[1]),
             "movers": int(config.simulation.movers.count),
+            "compass": bool(np.isfinite(sim.compass).any()),
             "gate": config.mapper.gate.name,
             "ate_m": spread(ate),
             **{k: spread(v) for k, v in per_run.items()},
@@ -345,10 +352,15 @@ def bench_mapper(plan: Floorplan, runs: dict[str, tuple[Any, Any]], sizes: Sizes
 
 
 def bench_kiss(runs: dict[str, tuple[Any, Any]], sizes: Sizes, voxel_size: float) -> dict[str, Any]:
-    """KISS-ICP ms per frame and ATE on the 360-beam runs with and without a mover."""
+    """KISS-ICP ms per frame and ATE on the 360-beam runs with and without a mover (and, for
+    reference, the ATE of dead reckoning on the odometry both methods are given)."""
+    from mapping.commands.map_floorplan import odometry_poses
+    from mapping.trajectory_metrics import ate_rmse
+
     out = {}
     for key in ("360_mover", "360_static"):
         _, sim = runs[key]
+        dead_reckoning = ate_rmse(odometry_poses(sim.poses[0], sim.odometry), sim.poses)
         ms, cpu, ate = [], [], []
         for _ in range(sizes.run_repeats):
             m, c, a = _kiss(sim, voxel_size)
@@ -361,6 +373,7 @@ def bench_kiss(runs: dict[str, tuple[Any, Any]], sizes: Sizes, voxel_size: float
             "ms_per_frame": spread(ms),
             "cpu_ms_per_frame": spread(cpu),
             "ate_m": spread(ate),
+            "odometry_only_ate_m": dead_reckoning,
         }
     return out
 
@@ -478,6 +491,9 @@ def headline(results: dict[str, Any]) -> dict[str, float]:
     put("raycast_mrays_per_s", rays[("grid1000", 360, "static")]["mrays_per_s"])
     put("raycast_mover_mrays_per_s", rays[("grid1000", 360, "movers")]["mrays_per_s"])
     put("raycast_mrays_per_cpu_s", rays[("grid1000", 360, "static")]["mrays_per_cpu_s"])
+    # CPU seconds are summed over the threads: with every core free the rate would be this many times the per-CPU-s rate.
+    cores = results["machine"]["usable_cores"]
+    flat["raycast_mrays_per_s_all_cores_free"] = flat["raycast_mrays_per_cpu_s"] * cores
     put("raycast_mover_mrays_per_cpu_s", rays[("grid1000", 360, "movers")]["mrays_per_cpu_s"])
     mapper, kiss = results["mapper"], results["kiss_icp"]
     for beams in (360, 1080):
@@ -489,6 +505,7 @@ def headline(results: dict[str, Any]) -> dict[str, float]:
     for suffix, key in (("", "360_mover"), ("_no_mover", "360_static")):
         put(f"ours_ate_m{suffix}", mapper[key]["ate_m"])
         put(f"kiss_icp_ate_m{suffix}", kiss[key]["ate_m"])
+        put(f"odometry_ate_m{suffix}", kiss[key]["odometry_only_ate_m"])
         put(f"ours_ms_per_frame{suffix}", mapper[key]["total_ms"])
         put(f"kiss_icp_ms_per_frame{suffix}", kiss[key]["ms_per_frame"])
         put(f"ours_cpu_ms_per_frame{suffix}", mapper[key]["cpu_ms"])
@@ -498,6 +515,8 @@ def headline(results: dict[str, Any]) -> dict[str, float]:
         flat[f"ours_over_kiss_cpu_ms{suffix}"] = (
             flat[f"ours_cpu_ms_per_frame{suffix}"] / flat[f"kiss_icp_cpu_ms_per_frame{suffix}"]
         )
+    put("ours_ate_m_no_compass", mapper["360_mover_no_compass"]["ate_m"])
+    flat["ours_over_kiss_ate_no_compass"] = flat["ours_ate_m_no_compass"] / flat["kiss_icp_ate_m"]
     slam = results["landmark_slam"]
     for method in ("conventional", "proposed"):
         put(f"ukf_slam_step_ms_{method}", slam[method]["ms_per_step"])
@@ -514,7 +533,7 @@ def headline(results: dict[str, Any]) -> dict[str, float]:
 # (target, wall-clock key, CPU-time key, bound, at most?, unit)
 TARGETS = (
     ("static ray casting >= 10 M rays/s (1000 x 1000 plan, 360 beams)",
-     "raycast_mrays_per_s", "raycast_mrays_per_cpu_s", TARGET_MRAYS, False, "M rays/s"),
+     "raycast_mrays_per_s", "raycast_mrays_per_s_all_cores_free", TARGET_MRAYS, False, "M rays/s"),
     ("mapper <= 1 ms per 360-beam scan",
      "mapper_ms_per_scan_360", "mapper_cpu_ms_per_scan_360", TARGET_MAPPER_MS, True, "ms"),
     ("ATE below KISS-ICP's with a mover (ours / KISS < 1)", "ours_over_kiss_ate", "ours_over_kiss_ate", 1.0, True, ""),
@@ -529,7 +548,8 @@ TARGETS = (
 
 def targets(flat: dict[str, float]) -> list[dict[str, Any]]:
     """Each target: the measured wall-clock value (what PASS/MISS judges), its ratio to the bound,
-    and the same figure from CPU time (less disturbed by other processes on the machine)."""
+    and the same figure from CPU time (less disturbed by other processes on the machine; for the
+    multi-threaded ray casting, the per-CPU-second rate times the usable cores)."""
     rows = []
     for name, key, cpu_key, bound, at_most, unit in TARGETS:
         value, cpu = flat[key], flat[cpu_key]
@@ -550,11 +570,11 @@ def targets(flat: dict[str, float]) -> list[dict[str, Any]]:
 
 
 def _table(results: dict[str, Any]) -> str:
-    lines = [f"{'figure':<60} {'median':>9} {'min':>9} {'max':>9}  {'CPU-time':>9}  unit"]
+    lines = [f"{'figure':<68} {'median':>9} {'min':>9} {'max':>9}  {'CPU-time':>9}  unit"]
 
     def add(label: str, s: dict[str, float], unit: str, cpu: dict[str, float] | None = None) -> None:
         c = f"{cpu['median']:>9.4g}" if cpu is not None else " " * 9
-        lines.append(f"{label:<60} {s['median']:>9.4g} {s['min']:>9.4g} {s['max']:>9.4g}  {c}  {unit}")
+        lines.append(f"{label:<68} {s['median']:>9.4g} {s['min']:>9.4g} {s['max']:>9.4g}  {c}  {unit}")
 
     for r in results["raycast"]:
         add(
@@ -564,7 +584,7 @@ def _table(results: dict[str, Any]) -> str:
             r["mrays_per_cpu_s"],
         )
     for m in results["mapper"].values():
-        label = f"mapper {m['beams']} beams, {m['movers']} mover(s), {m['scans']} scans"
+        label = f"mapper {m['beams']} beams, {m['movers']} mover(s){'' if m['compass'] else ', no compass'}, {m['scans']} scans"
         for stage in ("gate", "update", "occupancy"):
             add(f"{label}: {stage}", m[f"{stage}_ms"], "ms/scan")
         add(f"{label}: total", m["total_ms"], "ms/scan", m["cpu_ms"])
@@ -573,6 +593,7 @@ def _table(results: dict[str, Any]) -> str:
         label = f"KISS-ICP 360 beams, {'1 mover' if key.endswith('mover') else '0 movers'}, {k['scans']} scans"
         add(f"{label}: time", k["ms_per_frame"], "ms/frame", k["cpu_ms_per_frame"])
         add(f"{label}: ATE", k["ate_m"], "m")
+        add("  odometry alone (dead reckoning): ATE", spread([k["odometry_only_ate_m"]]), "m")
     slam = results["landmark_slam"]
     for method in ("conventional", "proposed"):
         s = slam[method]
@@ -588,13 +609,14 @@ def _table(results: dict[str, Any]) -> str:
     add("map_floorplan.py lab.png: peak memory (RSS)", e2e["peak_mb"], "MB")
     if "experiments" in results["end_to_end"]:
         x = results["end_to_end"]["experiments"]
-        lines.append(f"{'euclid-slam experiments: wall time':<60} {x['wall_s']:>9.4g}{'':>20}  {x['cpu_s']:>9.4g}  s")
-        lines.append(f"{'euclid-slam experiments: peak memory (RSS)':<60} {x['peak_mb']:>9.4g}{'':>31}  MB")
+        lines.append(f"{'euclid-slam experiments: wall time':<68} {x['wall_s']:>9.4g}{'':>20}  {x['cpu_s']:>9.4g}  s")
+        lines.append(f"{'euclid-slam experiments: peak memory (RSS)':<68} {x['peak_mb']:>9.4g}{'':>31}  MB")
     lines.append("")
     lines.append(
         f"ours / KISS-ICP with a mover: ATE {results['ours_over_kiss_ate']:.3f}, time {results['ours_over_kiss_ms']:.3f} "
         f"(CPU {results['ours_over_kiss_cpu_ms']:.3f}); without a mover: ATE {results['ours_over_kiss_ate_no_mover']:.3f}, "
-        f"time {results['ours_over_kiss_ms_no_mover']:.3f} (CPU {results['ours_over_kiss_cpu_ms_no_mover']:.3f})"
+        f"time {results['ours_over_kiss_ms_no_mover']:.3f} (CPU {results['ours_over_kiss_cpu_ms_no_mover']:.3f}); "
+        f"ours without the compass, with a mover: ATE {results['ours_over_kiss_ate_no_compass']:.3f}"
     )
     lines.append("targets (judged on the wall-clock median; CPU-time figure in brackets):")
     for t in results["targets"]:
