@@ -78,7 +78,9 @@ class StepResult:
     """What one :meth:`Mapper.step` produced.
 
     ``labels`` are the gate labels of the scan's beams (:data:`~mapping.gate.STATIC`, ...);
-    times are wall-clock milliseconds per stage.
+    times are wall-clock milliseconds per stage: ``gate_ms`` the gate, ``update_ms`` the UKF
+    (prediction, compass, scan update) and the static-map insertion, ``occupancy_ms`` the
+    occupancy grid, ``total_ms`` the whole step.
     """
 
     pose: NDArray[np.float64]  # (3,) posterior pose
@@ -185,13 +187,14 @@ class Mapper:
         flt = self.filter
         if self._prev is None:
             labels = np.where(finite, STATIC, NO_RETURN).astype(np.int8)
-            t1 = time.perf_counter()
+            tp = t1 = time.perf_counter()
             flt.insert(r, a, finite, self.steps)
             t2 = time.perf_counter()
         else:
             flt.predict(odometry_increment)
             if compass is not None:
                 flt.update_compass(float(compass))
+            tp = time.perf_counter()
             labels = self._gate(r, a)
             t1 = time.perf_counter()
             use = labels == STATIC
@@ -211,8 +214,8 @@ class Mapper:
             pose=flt.x.copy(),
             covariance=flt.P.copy(),
             labels=labels,
-            gate_ms=1e3 * (t1 - t0),
-            update_ms=1e3 * (t2 - t1),
+            gate_ms=1e3 * (t1 - tp),
+            update_ms=1e3 * ((tp - t0) + (t2 - t1)),
             occupancy_ms=1e3 * (t3 - t2),
             total_ms=1e3 * (t3 - t0),
             points_used=0 if self.steps == 1 else info.used,

@@ -94,7 +94,8 @@ class ScanFilterConfig:
     map_sigma: float | None = None  # m, std of a map point's position; None: voxel_size / sqrt(6)
     r_inflation: float = 1.0  # R is multiplied by this (> 1 when scan points' errors are correlated)
     densify_jump_abs: float = 0.10  # m; neighbouring returns closer than this + densify_jump_rel * range
-    densify_jump_rel: float = 0.10  # are one surface, densified in the map at half a voxel (0 + 0: off)
+    densify_jump_rel: float = 0.10  # are one surface, densified in the map (0 and 0: off)
+    densify_spacing: float = 0.5  # voxels; spacing of the points added between surface neighbours
     max_points: int = 0  # points used per update, evenly subsampled; 0 = all
     use_compass: bool = True  # fuse compass readings when given
     sigma_alpha: float = 0.5  # sigma-point spread alpha (0, 1]
@@ -104,7 +105,7 @@ class ScanFilterConfig:
     initial_sigma_theta: float = 1e-3  # rad, std of the known start heading
 
     def __post_init__(self) -> None:
-        for name in ("voxel_size", "max_correspondence", "huber_k", "chi2_cut", "r_inflation"):
+        for name in ("voxel_size", "max_correspondence", "huber_k", "chi2_cut", "r_inflation", "densify_spacing"):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"ScanFilterConfig.{name}={value!r}: must be a positive finite number")
@@ -144,27 +145,27 @@ def odometry_covariance(x: ArrayLike, u: ArrayLike, noise: FilterNoise) -> Array
         holds the Table 5.6 variances of ``(delta_rot1, delta_trans, delta_rot2)`` and ``V`` the
         Jacobian of the pose after the increment with respect to them.
     """
-    x = np.asarray(x, dtype=np.float64)
-    u = np.asarray(u, dtype=np.float64)
-    trans = math.hypot(u[0], u[1])
-    rot1 = math.atan2(u[1], u[0]) if trans > 1e-9 else 0.0
-    rot2 = float(wrap_angle(u[2] - rot1))
-    M = np.diag(
-        [
-            noise.alpha1 * rot1**2 + noise.alpha2 * trans**2 + noise.rot_floor**2,
-            noise.alpha3 * trans**2 + noise.alpha4 * (rot1**2 + rot2**2) + noise.trans_floor**2,
-            noise.alpha1 * rot2**2 + noise.alpha2 * trans**2 + noise.rot_floor**2,
-        ]
-    )
-    h = x[2] + rot1
-    V = np.array(
-        [
-            [-trans * math.sin(h), math.cos(h), 0.0],
-            [trans * math.cos(h), math.sin(h), 0.0],
-            [1.0, 0.0, 1.0],
-        ]
-    )
-    return V @ M @ V.T
+    x = np.asarray(x, dtype=np.float64).reshape(3)
+    u = np.asarray(u, dtype=np.float64).reshape(3)
+    n = noise
+    return _odometry_q(x[2], u[0], u[1], u[2], n.alpha1, n.alpha2, n.alpha3, n.alpha4, n.rot_floor**2, n.trans_floor**2)
+
+
+@njit(cache=True, nogil=True)
+def _odometry_q(theta, dx, dy, dth, a1, a2, a3, a4, rot_var0, trans_var0):  # pragma: no cover - compiled
+    trans = math.hypot(dx, dy)
+    rot1 = math.atan2(dy, dx) if trans > 1e-9 else 0.0
+    rot2 = math.pi - (math.pi - (dth - rot1)) % (2.0 * math.pi)
+    m0 = a1 * rot1 * rot1 + a2 * trans * trans + rot_var0
+    m1 = a3 * trans * trans + a4 * (rot1 * rot1 + rot2 * rot2) + trans_var0
+    m2 = a1 * rot2 * rot2 + a2 * trans * trans + rot_var0
+    h = theta + rot1
+    V = np.array([[-trans * math.sin(h), math.cos(h), 0.0], [trans * math.cos(h), math.sin(h), 0.0], [1.0, 0.0, 1.0]])
+    Q = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            Q[i, j] = V[i, 0] * m0 * V[j, 0] + V[i, 1] * m1 * V[j, 1] + V[i, 2] * m2 * V[j, 2]
+    return Q
 
 
 @njit(cache=True, nogil=True)
@@ -876,7 +877,8 @@ class ScanPoseFilter:
         ``stamp`` is passed to :meth:`PointMap.insert` (the scan number).
 
         Between two neighbouring kept returns on one surface (range jump at most
-        ``densify_jump_abs + densify_jump_rel * range``) points are added every half voxel, so
+        ``densify_jump_abs + densify_jump_rel * range``) points are added every
+        ``densify_spacing`` voxels, so
         the map samples surfaces at the voxel grid rather than at the scan's beam spacing: with
         beam-spaced map points the nearest-neighbour residuals of the next scan share one
         along-surface offset and bias the heading (the sampling bias of point-to-point ICP).
@@ -892,7 +894,7 @@ class ScanPoseFilter:
             r,
             a,
             keep,
-            0.5 * cfg.voxel_size,
+            cfg.densify_spacing * cfg.voxel_size,
             cfg.densify_jump_abs,
             cfg.densify_jump_rel,
         )
