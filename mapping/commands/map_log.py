@@ -140,7 +140,8 @@ class LogRunConfig:
     grid: LogGridConfig = field(default_factory=LogGridConfig)
     prealign: PrealignConfig = field(default_factory=PrealignConfig)
     mapper: MapperConfig = field(default_factory=MapperConfig)
-    recording: RecordingConfig = field(default_factory=RecordingConfig)
+    # a 1.5 Mcell grid costs about 0.1 s to record; Intel's scans are 3.35 s apart
+    recording: RecordingConfig = field(default_factory=lambda: RecordingConfig(occupancy_every_s=30.0))
 
     def __post_init__(self) -> None:
         if self.odometry not in ODOMETRY_MODES:
