@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from scipy.ndimage import distance_transform_edt
@@ -77,3 +79,23 @@ def test_grid_spec_and_input_errors():
         Mapper(MapperConfig(), "lab", [0, 0, 0])
     with pytest.raises(ConfigError):
         MapperConfig(prune_every=-1)
+
+
+def test_evaluate_gates_summary_on_a_short_run(tmp_path):
+    from mapping.cli import script_main
+
+    out = tmp_path / "gates.json"
+    code = script_main(
+        "mapping.commands.evaluate_gates",
+        ["lab", "--seeds", "1", "--distance", "5", "--workers", "1", "--json", str(out)],
+    )
+    assert code == 0
+    summary = json.loads(out.read_text())
+    assert set(summary) == {"none", "euclidean", "adaptive"}
+    for gate, e in summary.items():
+        assert 0.0 <= e["ate_rmse_m_mean"] <= e["ate_rmse_m_max"] < 0.05
+        assert 0.0 <= e["false_positive_rate"] <= 1.0
+        assert e["ms_per_scan_median"] > 0.0
+        assert isinstance(e["beats_none_in_all_seeds"], bool)
+        if gate == "none":
+            assert e["recall"] == 0.0 and e["beats_none_in_all_seeds"] is False
