@@ -44,6 +44,9 @@ def test_quick_run_writes_every_figure_as_a_positive_finite_number(tmp_path, cap
     assert len(data["targets"]) == len(TARGETS)
     for t in data["targets"]:
         assert t["ratio"] == t["value"] / t["bound"]
+    # the KISS-ICP voxel sweep includes the headline voxel size with the headline ATE
+    sweep = {r["voxel_size_m"]: r["ate_m"] for r in data["kiss_icp"]["360_mover"]["voxel_sweep"]}
+    assert sweep[0.05] == data["kiss_icp_ate_m"] and data["kiss_icp_best_ate_m"] == min(sweep.values())
     # the 1000 x 1000 plan and the lab, both beam counts, static and with movers
     cases = {(r["plan"], r["beams"], r["kind"]) for r in data["raycast"]}
     assert cases == {(p, b, k) for p in ("lab", "grid1000") for b in (360, 1080) for k in ("static", "movers")}
@@ -73,12 +76,15 @@ def test_spread_and_target_verdicts():
         "ours_over_kiss_ate": 0.5,
         "ours_over_kiss_ms": 1.2,
         "ours_over_kiss_cpu_ms": 0.8,
+        "ours_over_kiss_best_ate": 2.0,
+        "ours_over_kiss_best_ms": 0.5,
+        "ours_over_kiss_best_cpu_ms": 1.5,
         "ukf_slam_step_ms_conventional": 0.05,  # exactly the bound: pass
         "ukf_slam_cpu_ms_per_step_conventional": 0.04,
         "ukf_slam_step_ms_proposed": 0.06,
         "ukf_slam_cpu_ms_per_step_proposed": 0.03,
     }
     rows = targets(flat)
-    assert [r["pass"] for r in rows] == [True, False, True, False, True, False]
-    assert [r["cpu_pass"] for r in rows] == [False, True, True, True, True, True]
+    assert [r["pass"] for r in rows] == [True, False, True, False, False, True, True, False]
+    assert [r["cpu_pass"] for r in rows] == [False, True, True, True, False, False, True, True]
     assert rows[1]["ratio"] == 1.5 and rows[0]["ratio"] == 1.2

@@ -46,6 +46,7 @@ PLAN = "lab.png"  # the bundled plan every run-based figure uses
 TARGET_MRAYS = 10.0  # M rays/s, static plan, at least
 TARGET_MAPPER_MS = 1.0  # ms per 360-beam scan, at most
 TARGET_SLAM_MS = 0.05  # ms per landmark SLAM step (10 landmarks), at most
+KISS_VOXELS = (0.1, 0.2, 0.3, 0.5)  # m, the KISS-ICP voxel sizes also tried (one pass each)
 PAPER_SLAM_MS = {"conventional": 0.04, "proposed": 0.05}  # the paper's reported times (sec. "Timing")
 
 
@@ -374,8 +375,17 @@ def bench_kiss(runs: dict[str, tuple[Any, Any]], sizes: Sizes, voxel_size: float
             "cpu_ms_per_frame": spread(cpu),
             "ate_m": spread(ate),
             "odometry_only_ate_m": dead_reckoning,
+            "voxel_sweep": [_kiss_row(voxel_size, spread(ms)["median"], spread(cpu)["median"], ate[0])],
         }
+        for v in KISS_VOXELS:
+            if v != voxel_size:
+                out[key]["voxel_sweep"].append(_kiss_row(v, *_kiss(sim, v)))
+        out[key]["voxel_sweep"].sort(key=lambda r: r["voxel_size_m"])
     return out
+
+
+def _kiss_row(voxel: float, ms: float, cpu: float, ate: float) -> dict[str, float]:
+    return {"voxel_size_m": voxel, "ms_per_frame": ms, "cpu_ms_per_frame": cpu, "ate_m": ate}
 
 
 def _append_run(done: list, fn: Callable[..., Any], *args: Any) -> None:
@@ -515,6 +525,13 @@ def headline(results: dict[str, Any]) -> dict[str, float]:
         flat[f"ours_over_kiss_cpu_ms{suffix}"] = (
             flat[f"ours_cpu_ms_per_frame{suffix}"] / flat[f"kiss_icp_cpu_ms_per_frame{suffix}"]
         )
+    best = min(kiss["360_mover"]["voxel_sweep"], key=lambda r: r["ate_m"])
+    flat["kiss_icp_best_voxel_m"] = best["voxel_size_m"]
+    flat["kiss_icp_best_ate_m"] = best["ate_m"]
+    flat["kiss_icp_best_ms_per_frame"] = best["ms_per_frame"]
+    flat["ours_over_kiss_best_ate"] = flat["ours_ate_m"] / best["ate_m"]
+    flat["ours_over_kiss_best_ms"] = flat["ours_ms_per_frame"] / best["ms_per_frame"]
+    flat["ours_over_kiss_best_cpu_ms"] = flat["ours_cpu_ms_per_frame"] / best["cpu_ms_per_frame"]
     put("ours_ate_m_no_compass", mapper["360_mover_no_compass"]["ate_m"])
     flat["ours_over_kiss_ate_no_compass"] = flat["ours_ate_m_no_compass"] / flat["kiss_icp_ate_m"]
     slam = results["landmark_slam"]
@@ -539,6 +556,10 @@ TARGETS = (
     ("ATE below KISS-ICP's with a mover (ours / KISS < 1)", "ours_over_kiss_ate", "ours_over_kiss_ate", 1.0, True, ""),
     ("cost per frame below KISS-ICP's with a mover (ours / KISS < 1)",
      "ours_over_kiss_ms", "ours_over_kiss_cpu_ms", 1.0, True, ""),
+    ("the same against KISS-ICP at its best voxel size: ATE (ours / KISS < 1)",
+     "ours_over_kiss_best_ate", "ours_over_kiss_best_ate", 1.0, True, ""),
+    ("the same against KISS-ICP at its best voxel size: cost per frame (ours / KISS < 1)",
+     "ours_over_kiss_best_ms", "ours_over_kiss_best_cpu_ms", 1.0, True, ""),
     ("landmark SLAM step <= 0.05 ms, conventional",
      "ukf_slam_step_ms_conventional", "ukf_slam_cpu_ms_per_step_conventional", TARGET_SLAM_MS, True, "ms"),
     ("landmark SLAM step <= 0.05 ms, proposed",
@@ -594,6 +615,11 @@ def _table(results: dict[str, Any]) -> str:
         add(f"{label}: time", k["ms_per_frame"], "ms/frame", k["cpu_ms_per_frame"])
         add(f"{label}: ATE", k["ate_m"], "m")
         add("  odometry alone (dead reckoning): ATE", spread([k["odometry_only_ate_m"]]), "m")
+        for r in k["voxel_sweep"]:
+            lines.append(
+                f"  voxel {r['voxel_size_m']:.2f} m (one pass): {r['ms_per_frame']:.3g} ms/frame "
+                f"(CPU {r['cpu_ms_per_frame']:.3g}), ATE {r['ate_m']:.4g} m"
+            )
     slam = results["landmark_slam"]
     for method in ("conventional", "proposed"):
         s = slam[method]
