@@ -17,7 +17,6 @@ from mapping.commands.map_log import (
     LogRunConfig,
     PrealignConfig,
     align_se2,
-    dead_reckoning,
     grid_spec,
     mode_defaults,
     motion_input,
@@ -26,6 +25,7 @@ from mapping.commands.map_log import (
 from mapping.export import read_tum
 from mapping.kiss_odometry import perturb_increments, pose_increments
 from mapping.logreader import read_log, write_carmen
+from sim_lidar.odometry import integrate
 
 ROOM = (0.0, 8.0, 0.0, 6.0)  # xmin, xmax, ymin, ymax of the room's walls, m
 PILLAR = (5.0, 5.6, 1.2, 2.0)  # an inner box that breaks the room's symmetry, m
@@ -120,7 +120,7 @@ def test_perturbed_motion_input_is_the_documented_noise(synthetic):
     want = perturb_increments(u, np.random.default_rng(3), 0.05, 2.0)
     np.testing.assert_array_equal(got.increments[1:], want[1:])
     assert np.all(got.increments[0] == 0.0)
-    np.testing.assert_allclose(got.poses, dead_reckoning(scans.poses[0], got.increments))
+    np.testing.assert_allclose(got.poses, integrate(scans.poses[0], got.increments))
     again = motion_input(scans, LogRunConfig(odometry="perturbed", seed=3))
     np.testing.assert_array_equal(again.increments, got.increments)  # same seed, same noise
     other = motion_input(scans, LogRunConfig(odometry="perturbed", seed=4))

@@ -314,20 +314,10 @@ def _read(args: argparse.Namespace, config: LogRunConfig):
     return lidar_log
 
 
-def dead_reckoning(start: NDArray[np.float64], increments: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Poses from a start pose and per-step increments (row 0 unused), by composition."""
-    from mapping.kiss_odometry import compose
-
-    out = np.empty((len(increments), 3))
-    out[0] = start
-    for k in range(1, len(increments)):
-        out[k] = compose(out[k - 1], increments[k])
-    return out
-
-
 def motion_input(scans, config: LogRunConfig) -> MotionInput:
     """The increments the mapper is given, for ``config.odometry`` (see the module docstring)."""
     from mapping.kiss_odometry import perturb_increments, pose_increments, run_kiss_odometry
+    from sim_lidar.odometry import integrate
 
     t0 = time.perf_counter()
     start = scans.poses[0]
@@ -342,7 +332,7 @@ def motion_input(scans, config: LogRunConfig) -> MotionInput:
         p = config.perturbation
         u = perturb_increments(u, np.random.default_rng(config.seed), p.trans_frac, p.rot_deg_per_m)
         u[0] = 0.0
-    return MotionInput(u, dead_reckoning(start, u), time.perf_counter() - t0)
+    return MotionInput(u, integrate(start, u), time.perf_counter() - t0)
 
 
 def grid_spec(poses: NDArray[np.float64], ranges: NDArray[np.float64], grid: LogGridConfig):
@@ -740,7 +730,6 @@ __all__ = [
     "add_arguments",
     "align_se2",
     "build_config",
-    "dead_reckoning",
     "grid_spec",
     "mode_defaults",
     "motion_input",
