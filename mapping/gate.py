@@ -712,13 +712,26 @@ def adaptive_labels(
     scan-to-scan residual small). Young map points do not vouch for anything: they may be a mover
     that passed the scan-to-scan test once and would otherwise drag the map along with it.
     """
-    out = euclidean_labels(ranges, prediction, np.asarray(threshold, dtype=np.float64))
-    dist = np.asarray(map_distance, dtype=np.float64)
-    free = np.asarray(in_free_space, dtype=np.bool_)
-    valid = out != NO_RETURN
-    established = (
-        np.ones(dist.shape, dtype=np.bool_) if map_established is None else np.asarray(map_established, dtype=np.bool_)
-    )
-    out[valid & (dist <= map_near) & established] = STATIC
-    out[valid & free & ~((dist <= map_far) & established)] = MOVING
+    d = np.ascontiguousarray(ranges, dtype=np.float64)
+    thr = np.ascontiguousarray(np.broadcast_to(np.asarray(threshold, dtype=np.float64), d.shape))
+    dist = np.ascontiguousarray(map_distance, dtype=np.float64)
+    free = np.ascontiguousarray(in_free_space, dtype=np.bool_)
+    if map_established is None:
+        established = np.ones(d.shape, dtype=np.bool_)
+    else:
+        established = np.ascontiguousarray(map_established, dtype=np.bool_)
+    out = np.empty(d.shape, dtype=np.int8)
+    _classify(d, prediction.d_hat, prediction.d_front, prediction.source_moving, thr, out)
+    _map_rules(out, dist, free, established, float(map_near), float(map_far))
     return out
+
+
+@njit(cache=True, nogil=True)
+def _map_rules(out, dist, free, established, map_near, map_far):  # pragma: no cover - compiled
+    for j in range(out.shape[0]):
+        if out[j] == NO_RETURN:
+            continue
+        if established[j] and dist[j] <= map_near:
+            out[j] = STATIC
+        if free[j] and not (established[j] and dist[j] <= map_far):
+            out[j] = MOVING
