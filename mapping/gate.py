@@ -159,8 +159,9 @@ class GateConfig:
 
     ``none`` uses every point (the conventional filter); ``euclidean`` is the paper's test carried
     over to dense scans (:func:`predict_scan`, :func:`euclidean_labels`); ``adaptive`` scales the
-    threshold by each point's predicted uncertainty and also tests points against the static map
-    built so far (:func:`adaptive_labels`).
+    threshold by each point's predicted uncertainty, also tests points against the static map
+    built so far (:func:`adaptive_labels`) and extends a verdict to small objects
+    (:func:`propagate_to_objects`).
     """
 
     name: str = "euclidean"  # one of GATES
@@ -175,16 +176,22 @@ class GateConfig:
     free_logodds: float = -1.0  # adaptive: a point whose cell and 8 neighbours are below this is in free space
     free_logodds_strict: float = -1.6  # adaptive: ... and so is a point whose own cell is below this
     map_established: int = 10  # adaptive: a map voxel that averaged this many points vouches for points near it,
+    map_age: int = 5  # scans; ... and so does one that has survived this long without being found in free space
     object_extent: float = 1.2  # m; adaptive: segments this small are objects, moving as a whole
     object_fraction: float = 0.1  # adaptive: fraction of an object's points that must be moving
-    map_age: int = 5  # scans; ... and so does one that has survived this long without being found in free space
 
     def __post_init__(self) -> None:
         if self.name not in GATES:
             raise ConfigError(f"GateConfig.name={self.name!r}: choose one of {', '.join(GATES)}")
         if self.epsilon is not None and not (math.isfinite(self.epsilon) and self.epsilon > 0.0):
             raise ConfigError(f"GateConfig.epsilon={self.epsilon!r}: give a positive number of metres or None")
-        for field_name in ("jump_abs", "jump_rel", "chi2", "sigma_model", "map_near", "map_far"):
+        if int(self.map_established) < 1 or int(self.map_age) < 0:
+            raise ConfigError(
+                f"GateConfig.map_established={self.map_established} / map_age={self.map_age}: use >= 1 points / >= 0 scans"
+            )
+        if not 0.0 < self.object_fraction <= 1.0:
+            raise ConfigError(f"GateConfig.object_fraction={self.object_fraction}: must be in (0, 1]")
+        for field_name in ("jump_abs", "jump_rel", "chi2", "sigma_model", "map_near", "map_far", "object_extent"):
             value = float(getattr(self, field_name))
             if not (math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"GateConfig.{field_name}={value!r}: must be a finite number >= 0")
