@@ -25,7 +25,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from floorplans.errors import ConfigError, DataFormatError
+from floorplans.errors import ConfigError, DataFormatError, EstimationError
 from floorplans.floorplan import Floorplan
 from mapping.angles import angle_residual
 from mapping.gate import (
@@ -205,6 +205,11 @@ class Mapper:
             if self.config.prune_every and self.steps % self.config.prune_every == 0:
                 self._prune()
             t2 = time.perf_counter()
+            if not (np.isfinite(flt.x).all() and np.isfinite(flt.P).all()):
+                raise EstimationError(
+                    f"the pose estimate diverged at scan {self.steps} (non-finite); "
+                    "check the odometry input and the assumed noise levels"
+                )
         self.grid.update(flt.x, r, a, finite & (labels != MOVING))
         t3 = time.perf_counter()
         self._prev = (r, labels, a)

@@ -716,6 +716,23 @@ def _iterated_update(
     return passes, associated, used
 
 
+def _keep_positive_definite(P: Array, P_prior: Array) -> Array:
+    """Symmetrise ``P = P_pred - K S K^T``; clamp its eigenvalues when rounding made it indefinite.
+
+    With a negative first covariance weight and robust re-weighting the subtraction can leave a
+    slightly negative variance (seen on real logs with widely spaced scans). The floor is a tiny
+    fraction of the prior's variance, so a well-conditioned update is returned unchanged.
+    """
+    P = 0.5 * (P + P.T)
+    try:
+        np.linalg.cholesky(P)
+        return P
+    except np.linalg.LinAlgError:
+        w, V = np.linalg.eigh(P)
+        floor = 1e-9 * max(float(np.trace(P_prior)), 1e-12)
+        return (V * np.maximum(w, floor)) @ V.T
+
+
 class ScanPoseFilter:
     """UKF over ``(x, y, theta)`` with odometry prediction, compass and scan-to-map updates.
 
@@ -867,8 +884,7 @@ class ScanPoseFilter:
         )
         if passes:
             self.x = x_new
-            P = P_pred - dP
-            self.P = 0.5 * (P + P.T)
+            self.P = _keep_positive_definite(P_pred - dP, P_pred)
         return ScanUpdateInfo(offered, associated, used, passes)
 
     def insert(self, ranges: ArrayLike, angles: ArrayLike, mask: ArrayLike, stamp: int = 0) -> None:
