@@ -44,8 +44,9 @@ from mapping.gate import (
 )
 from mapping.occupancy import OccupancyConfig, OccupancyGrid
 from mapping.scan_filter import FilterNoise, ScanFilterConfig, ScanPoseFilter, _nearest_two
+from sim_lidar.run import SimulationConfig
 
-__all__ = ["GridSpec", "Mapper", "MapperConfig", "StepResult"]
+__all__ = ["GridSpec", "Mapper", "MapperConfig", "StepResult", "assumed_noise"]
 
 
 @dataclass
@@ -62,6 +63,26 @@ class MapperConfig:
     def __post_init__(self) -> None:
         if int(self.prune_every) < 0:
             raise ConfigError(f"MapperConfig.prune_every={self.prune_every}: use 0 (never) or a positive scan count")
+
+
+def assumed_noise(simulation: SimulationConfig) -> FilterNoise:
+    """The noise levels the filter assumes for a simulated run: the simulator's *configured* ones.
+
+    A robot's designer knows its sensors' specifications; the filter is given those, never the
+    realised errors. Zero noise is replaced by a tiny positive value so that R stays invertible.
+    """
+    o, lidar = simulation.odometry, simulation.lidar
+    return FilterNoise(
+        alpha1=o.alpha1,
+        alpha2=o.alpha2,
+        alpha3=o.alpha3,
+        alpha4=o.alpha4,
+        rot_floor=o.rot_floor,
+        trans_floor=o.trans_floor,
+        range_sigma=max(lidar.range_noise, 1e-4),
+        bearing_sigma=max(math.radians(lidar.angular_jitter_deg), 1e-3),
+        compass_sigma=math.radians(max(o.compass_sigma_deg, 1e-3)),
+    )
 
 
 @dataclass(frozen=True)

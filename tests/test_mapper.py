@@ -10,9 +10,8 @@ from scipy.ndimage import distance_transform_edt
 
 from floorplans.errors import ConfigError, DataFormatError
 from floorplans.loader import load_floorplan
-from mapping.commands.evaluate_gates import _noise_from
 from mapping.gate import MOVING, NO_RETURN, STATIC, GateConfig
-from mapping.mapper import GridSpec, Mapper, MapperConfig
+from mapping.mapper import GridSpec, Mapper, MapperConfig, assumed_noise
 from mapping.trajectory_metrics import ate_rmse
 from sim_lidar.run import SimulationConfig, simulate
 
@@ -25,7 +24,7 @@ def lab_run():
 
 
 def _map(plan, cfg, run, gate):
-    mapper = Mapper(MapperConfig(gate=GateConfig(name=gate), noise=_noise_from(cfg)), plan, run.poses[0])
+    mapper = Mapper(MapperConfig(gate=GateConfig(name=gate), noise=assumed_noise(cfg)), plan, run.poses[0])
     est, labels = [], []
     for k in range(run.poses.shape[0]):
         res = mapper.step(run.ranges[k], run.angles, run.odometry[k], run.compass[k])

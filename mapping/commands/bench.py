@@ -11,7 +11,7 @@ ours), ``bench_landmark_slam`` (the landmark UKF-SLAM step with 10 landmarks), a
 
 The mapper runs with exactly the configuration ``map_floorplan.py`` builds from its options
 (:func:`mapping.commands.map_floorplan.build_config`, so the filter assumes the configured noise,
-:func:`~mapping.commands.map_floorplan.assumed_noise`) and through the same loop
+:func:`~mapping.mapper.assumed_noise`) and through the same loop
 (:func:`~mapping.commands.map_floorplan._run_mapper`, without a recorder).
 """
 
@@ -355,13 +355,13 @@ def bench_mapper(plan: Floorplan, runs: dict[str, tuple[Any, Any]], sizes: Sizes
 def bench_kiss(runs: dict[str, tuple[Any, Any]], sizes: Sizes, voxel_size: float) -> dict[str, Any]:
     """KISS-ICP ms per frame and ATE on the 360-beam runs with and without a mover (and, for
     reference, the ATE of dead reckoning on the odometry both methods are given)."""
-    from mapping.commands.map_floorplan import odometry_poses
     from mapping.trajectory_metrics import ate_rmse
+    from sim_lidar.odometry import integrate
 
     out = {}
     for key in ("360_mover", "360_static"):
         _, sim = runs[key]
-        dead_reckoning = ate_rmse(odometry_poses(sim.poses[0], sim.odometry), sim.poses)
+        dead_reckoning = ate_rmse(integrate(sim.poses[0], sim.odometry), sim.poses)
         ms, cpu, ate = [], [], []
         for _ in range(sizes.run_repeats):
             m, c, a = _kiss(sim, voxel_size)

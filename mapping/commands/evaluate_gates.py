@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
@@ -26,7 +25,7 @@ from floorplans.errors import ConfigError
 from floorplans.fileio import atomic_write
 from floorplans.loader import load_floorplan
 from mapping.gate import GATES, MOVING, GateConfig
-from mapping.mapper import Mapper, MapperConfig
+from mapping.mapper import Mapper, MapperConfig, assumed_noise
 from mapping.scan_filter import FilterNoise
 from mapping.trajectory_metrics import ate_rmse
 
@@ -47,22 +46,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gates", default=",".join(GATES), help="comma-separated gates to score")
     parser.add_argument("--workers", type=int, default=2, help="processes (1 = in this process)")
     parser.add_argument("--json", metavar="FILE", default=None, help="write the per-gate summary as JSON here")
-
-
-def _noise_from(sim_cfg: Any) -> FilterNoise:
-    """The noise levels the filter assumes: the simulator's *configured* ones."""
-    o, lidar = sim_cfg.odometry, sim_cfg.lidar
-    return FilterNoise(
-        alpha1=o.alpha1,
-        alpha2=o.alpha2,
-        alpha3=o.alpha3,
-        alpha4=o.alpha4,
-        rot_floor=o.rot_floor,
-        trans_floor=o.trans_floor,
-        range_sigma=max(lidar.range_noise, 1e-4),
-        bearing_sigma=max(math.radians(lidar.angular_jitter_deg), 1e-3),
-        compass_sigma=math.radians(max(o.compass_sigma_deg, 1e-3)),
-    )
 
 
 def map_run(plan: Any, run: Any, gate: str, noise: FilterNoise, config: MapperConfig | None = None) -> dict[str, Any]:
@@ -105,7 +88,7 @@ def _one_seed(job: tuple[str, int, dict[str, Any], tuple[str, ...]]) -> dict[str
     t0 = time.perf_counter()
     run = simulate(plan, sim_cfg)
     log.info("seed %d: simulated %d scans in %.1f s", seed, run.poses.shape[0], time.perf_counter() - t0)
-    noise = _noise_from(sim_cfg)
+    noise = assumed_noise(sim_cfg)
     return {g: map_run(plan, run, g, noise) for g in gates}
 
 

@@ -27,8 +27,7 @@ from floorplans.fileio import atomic_write, ensure_dir
 from mapping import gate as gate_mod
 from mapping.commands.argtypes import float_in, nonneg_int, positive_int
 from mapping.configio import from_dict, merge, read_yaml_config, to_dict, write_yaml_config
-from mapping.mapper import MapperConfig
-from sim_lidar.odometry import integrate as odometry_poses  # noqa: F401 - kept for mapping.commands.bench
+from mapping.mapper import MapperConfig, assumed_noise
 from sim_lidar.run import SimulationConfig
 
 log = logging.getLogger(__name__)
@@ -156,30 +155,6 @@ def build_config(args: argparse.Namespace):
     if not noise_given:
         config.mapper.noise = assumed_noise(config.simulation)
     return config
-
-
-def assumed_noise(simulation):
-    """The noise levels the filter assumes: the *configured* sensor and odometry noise.
-
-    A robot's designer knows its sensors' specifications; the filter is given those, never the
-    realised errors.
-    """
-    import math
-
-    from mapping.scan_filter import FilterNoise
-
-    odo, lidar = simulation.odometry, simulation.lidar
-    return FilterNoise(
-        alpha1=odo.alpha1,
-        alpha2=odo.alpha2,
-        alpha3=odo.alpha3,
-        alpha4=odo.alpha4,
-        rot_floor=max(odo.rot_floor, 1e-5),
-        trans_floor=max(odo.trans_floor, 1e-5),
-        range_sigma=max(lidar.range_noise, 1e-3),
-        bearing_sigma=max(math.radians(lidar.angular_jitter_deg), 1e-3),
-        compass_sigma=math.radians(odo.compass_sigma_deg),
-    )
 
 
 # ---------------------------------------------------------------------- pipeline steps
