@@ -12,19 +12,11 @@ import yaml
 
 from floorplans import load_floorplan
 from mapping.cli import main
-from mapping.commands.map_log import (
-    LogGridConfig,
-    LogRunConfig,
-    PrealignConfig,
-    align_se2,
-    grid_spec,
-    mode_defaults,
-    motion_input,
-    prealign,
-)
+from mapping.commands.map_log import LogGridConfig, LogRunConfig, grid_spec, mode_defaults, motion_input
 from mapping.export import read_tum
 from mapping.kiss_odometry import perturb_increments, pose_increments
 from mapping.logreader import read_log, write_carmen
+from mapping.prealign import PrealignConfig, align_se2, prealign
 from sim_lidar.odometry import integrate
 
 ROOM = (0.0, 8.0, 0.0, 6.0)  # xmin, xmax, ymin, ymax of the room's walls, m

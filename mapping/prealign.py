@@ -1,0 +1,147 @@
+"""Coarse-to-fine alignment of a scan to the static point map, before the mapper's UKF step.
+
+Used for real logs whose scans are far apart (the Intel log: 0.67 m and 22 deg between scans),
+where the mapper's single association cut-off cannot both capture the prediction error and stay
+precise. Point-to-point ICP (Besl and McKay 1992) on the mapper's own voxel point map, each step
+the weighted least-squares rigid motion of Umeyama (1991), with a weak pull to the prediction.
+No input/output happens here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from floorplans.errors import ConfigError
+
+__all__ = ["PrealignConfig", "align_se2", "apply_transform", "clip_increment", "prealign"]
+
+
+@dataclass
+class PrealignConfig:
+    """The coarse-to-fine alignment of each scan to the static map before the mapper's step.
+
+    The mapper associates each point with its nearest map point within one cut-off
+    (``mapper.filter.max_correspondence``): a wide cut-off captures large prediction errors but
+    lets wrong associations pull the match off; a narrow one is precise but has a narrow basin.
+    This stage bridges the two: starting from the prediction, it tries ``headings_deg`` offsets,
+    keeps the one with the most points within the first cut-off, then runs point-to-point ICP
+    (:func:`align_se2` on nearest-neighbour pairs) with each cut-off of ``cutoffs_m`` in turn.
+    The increment from the previous estimate to the aligned pose becomes the motion input.
+    Four anchor points 1 m around the robot, placed with the prediction, join every ICP step with
+    a total weight of ``prior_weight`` times the associated points: a weak pull towards the
+    prediction that keeps the match from sliding along a featureless corridor.
+    """
+
+    enabled: bool = True
+    cutoffs_m: tuple[float, ...] = (1.0, 0.5, 0.25, 0.12)  # m, association cut-offs, coarse to fine
+    iterations: int = 6  # ICP iterations per cut-off
+    headings_deg: tuple[float, ...] = (0.0,)  # deg, heading offsets tried before ICP
+    min_points: int = 20  # fewer associated points: keep the prediction
+    prior_weight: float = 0.1  # pull towards the prediction, as a fraction of the associated points
+
+    def __post_init__(self) -> None:
+        if not self.cutoffs_m or not all(math.isfinite(c) and c > 0.0 for c in self.cutoffs_m):
+            raise ConfigError(f"prealign.cutoffs_m={self.cutoffs_m!r}: give one or more positive distances in m")
+        if not 1 <= int(self.iterations) <= 50:
+            raise ConfigError(f"prealign.iterations={self.iterations}: use 1..50 ICP iterations per cut-off")
+        if not self.headings_deg or not all(math.isfinite(h) and abs(h) <= 180.0 for h in self.headings_deg):
+            raise ConfigError(f"prealign.headings_deg={self.headings_deg!r}: give offsets in [-180, 180] deg")
+        if not (math.isfinite(self.prior_weight) and self.prior_weight >= 0.0):
+            raise ConfigError(f"prealign.prior_weight={self.prior_weight!r}: must be a finite number >= 0")
+        if int(self.min_points) < 3:
+            raise ConfigError(f"prealign.min_points={self.min_points}: use at least 3 points")
+
+
+def clip_increment(u: NDArray[np.float64], max_step_m: float, max_turn_deg: float) -> NDArray[np.float64]:
+    """``u = (dx, dy, dtheta)`` with its length clipped to ``max_step_m`` and its turn to ``max_turn_deg``.
+
+    Keeps a constant-velocity prediction from feeding on itself once scan matching has lost track.
+    """
+    out = np.array(u, dtype=np.float64)
+    d = math.hypot(out[0], out[1])
+    if d > max_step_m:
+        out[:2] *= max_step_m / d
+    limit = math.radians(max_turn_deg)
+    out[2] = min(max(out[2], -limit), limit)
+    return out
+
+
+def prealign(point_map, pose: NDArray[np.float64], points_xy: NDArray[np.float64], cfg: PrealignConfig):
+    """Align a scan's points (robot frame) to the static point map, starting from ``pose``.
+
+    Returns ``(pose, associated)``: the aligned pose and the number of points within the last
+    cut-off, or the input pose and 0 when too few points found a neighbour. See
+    :class:`PrealignConfig`; each ICP step is the least-squares rigid motion of the associated
+    pairs (:func:`align_se2`; Besl and McKay, "A method for registration of 3-D shapes", IEEE
+    TPAMI 14(2), 1992).
+    """
+    if points_xy.shape[0] < cfg.min_points or len(point_map) == 0:
+        return pose, 0
+
+    def world(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        c, s = math.cos(x[2]), math.sin(x[2])
+        return np.column_stack(
+            [x[0] + c * points_xy[:, 0] - s * points_xy[:, 1], x[1] + s * points_xy[:, 0] + c * points_xy[:, 1]]
+        )
+
+    best, best_n = pose, -1
+    for offset in cfg.headings_deg:
+        x = np.array([pose[0], pose[1], pose[2] + math.radians(offset)])
+        idx, _ = point_map.nearest(world(x), cfg.cutoffs_m[0])
+        n = int(np.count_nonzero(idx >= 0))
+        if n > best_n:
+            best, best_n = x, n
+    x = best
+    anchors_robot = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    c0, s0 = math.cos(pose[2]), math.sin(pose[2])
+    anchors_target = pose[:2] + anchors_robot @ np.array([[c0, s0], [-s0, c0]])
+    n = 0
+    for cut in cfg.cutoffs_m:
+        for _ in range(int(cfg.iterations)):
+            p = world(x)
+            idx, _ = point_map.nearest(p, cut)
+            ok = idx >= 0
+            n = int(np.count_nonzero(ok))
+            if n < cfg.min_points:
+                return pose, 0
+            c, s = math.cos(x[2]), math.sin(x[2])
+            anchors = x[:2] + anchors_robot @ np.array([[c, s], [-s, c]])
+            w = np.concatenate([np.ones(n), np.full(4, cfg.prior_weight * n / 4.0)])
+            T = align_se2(np.vstack([p[ok], anchors]), np.vstack([point_map.means(idx[ok]), anchors_target]), w)
+            x = apply_transform(T, x[None])[0]
+            if abs(T[0]) < 1e-4 and abs(T[1]) < 1e-4 and abs(T[2]) < 1e-5:
+                break
+    return x, n
+
+
+def align_se2(
+    source: NDArray[np.float64], target: NDArray[np.float64], weights: NDArray[np.float64] | None = None
+) -> NDArray[np.float64]:
+    """The rigid motion ``(x, y, theta)`` that best maps the ``(N, 2)`` ``source`` points onto ``target``.
+
+    (Weighted) least squares without scale (Umeyama, "Least-squares estimation of transformation
+    parameters between two point patterns", IEEE TPAMI 13(4), 1991, eqs. 40-42, in 2D).
+    """
+    w = np.ones(source.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / w.sum()
+    mu_s, mu_t = w @ source, w @ target
+    A, B = source - mu_s, target - mu_t
+    H = (A * w[:, None]).T @ B  # 2x2 weighted cross covariance
+    theta = math.atan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
+    c, s = math.cos(theta), math.sin(theta)
+    t = mu_t - np.array([[c, -s], [s, c]]) @ mu_s
+    return np.array([t[0], t[1], theta])
+
+
+def apply_transform(T: NDArray[np.float64], poses: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Poses ``(N, 3)`` moved by the rigid motion ``T = (x, y, theta)`` in the world frame."""
+    c, s = math.cos(T[2]), math.sin(T[2])
+    out = np.empty_like(poses)
+    out[:, 0] = T[0] + c * poses[:, 0] - s * poses[:, 1]
+    out[:, 1] = T[1] + s * poses[:, 0] + c * poses[:, 1]
+    out[:, 2] = np.angle(np.exp(1j * (poses[:, 2] + T[2])))
+    return out
