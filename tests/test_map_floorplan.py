@@ -156,3 +156,23 @@ def test_bad_config_key_is_one_line(tmp_path, capsys):
     assert code == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "beamz" in err
+
+
+def test_config_file_options_reach_the_run_and_the_command_line_wins(tmp_path):
+    import argparse
+
+    from mapping.commands.map_floorplan import add_arguments, build_config
+
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(
+        "simulation:\n  movers: {count: 3, mode: crossing}\n  lidar: {beams: 90}\nmapper:\n  gate: {name: euclidean}\n"
+    )
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    config = build_config(parser.parse_args(["lab.png", "--config", str(cfg)]))
+    assert config.mapper.gate.name == "euclidean"
+    assert config.simulation.movers.count == 3 and config.simulation.movers.mode == "crossing"
+    assert config.simulation.lidar.beams == 90
+    config = build_config(parser.parse_args(["lab.png", "--config", str(cfg), "--gate", "none", "--beams", "45"]))
+    assert config.mapper.gate.name == "none" and config.simulation.lidar.beams == 45
+    assert build_config(parser.parse_args(["lab.png"])).mapper.gate.name == "adaptive"

@@ -79,7 +79,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="read a saved run (.npz from `euclid-slam simulate`) instead of simulating",
     )
-    parser.add_argument("--gate", choices=gate_mod.GATES, default=DEFAULT_GATE, help="moving-point gate")
+    parser.add_argument(
+        "--gate",
+        choices=gate_mod.GATES,
+        default=None,
+        help=f"moving-point gate (default: {DEFAULT_GATE}, or the --config file's)",
+    )
     parser.add_argument("--seed", type=nonneg_int, default=None, help="random seed of the simulation (default 0)")
     parser.add_argument("--steps", type=positive_int, default=None, help="number of scans (default: one closed tour)")
     parser.add_argument("--distance", type=float_in(0, 1e6, True), default=None, help="m; stop after this distance")
@@ -120,6 +125,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def build_config(args: argparse.Namespace):
     """Defaults <- ``--config`` YAML <- command-line options."""
     data = to_dict(RunConfig())
+    data["mapper"]["gate"]["name"] = DEFAULT_GATE
     if args.config is not None:
         data = merge(data, read_yaml_config(args.config))
     sim = data["simulation"]
@@ -149,7 +155,8 @@ def build_config(args: argparse.Namespace):
             odo[key] = odo[key] * args.odometry_noise**2
         for key in ("rot_floor", "trans_floor"):  # standard deviations
             odo[key] = odo[key] * args.odometry_noise
-    data["mapper"]["gate"]["name"] = args.gate
+    if args.gate is not None:
+        data["mapper"]["gate"]["name"] = args.gate
     noise_given = args.config is not None and "noise" in (read_yaml_config(args.config).get("mapper") or {})
     config = from_dict(RunConfig, data)
     if not noise_given:

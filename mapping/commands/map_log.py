@@ -185,7 +185,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``map_log.py`` / ``euclid-slam map-log``."""
     parser.add_argument("log", metavar="LOG", type=Path, help="CARMEN log or GMapping .gfs file (plain or gzip)")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default: out/<log stem>_<odometry>/)")
-    parser.add_argument("--gate", choices=gate_mod.GATES, default=DEFAULT_GATE, help="moving-point gate")
+    parser.add_argument(
+        "--gate",
+        choices=gate_mod.GATES,
+        default=None,
+        help=f"moving-point gate (default: {DEFAULT_GATE}, or the --config file's)",
+    )
     parser.add_argument(
         "--odometry",
         choices=ODOMETRY_MODES,
@@ -243,7 +248,8 @@ def build_config(args: argparse.Namespace) -> LogRunConfig:
         data["grid"]["resolution"] = args.resolution
     if args.no_prealign:
         data["prealign"]["enabled"] = False
-    data["mapper"]["gate"]["name"] = args.gate
+    if args.gate is not None:
+        data["mapper"]["gate"]["name"] = args.gate
     return from_dict(LogRunConfig, data)
 
 
