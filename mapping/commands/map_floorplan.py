@@ -403,10 +403,7 @@ def _write_outputs(
 
 def _summary(metrics: dict) -> str:
     g, m, t = metrics["gate"], metrics["map"], metrics["ms_per_scan"]
-
-    def f(v: Any, fmt: str) -> str:
-        return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, fmt)
-
+    f = _fmt
     rows = [
         ("scans", f"{metrics['scans']} ({metrics['beams']} beams), {metrics['distance_m']:.1f} m"),
         ("ATE RMSE", f"{metrics['ate_rmse_m']:.4f} m"),
