@@ -176,3 +176,31 @@ def test_config_file_options_reach_the_run_and_the_command_line_wins(tmp_path):
     config = build_config(parser.parse_args(["lab.png", "--config", str(cfg), "--gate", "none", "--beams", "45"]))
     assert config.mapper.gate.name == "none" and config.simulation.lidar.beams == 45
     assert build_config(parser.parse_args(["lab.png"])).mapper.gate.name == "adaptive"
+
+
+def test_ctrl_c_leaves_no_partial_file_under_a_final_name(tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    code = (
+        "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+        "from mapping.cli import script_main\n"
+        f"sys.exit(script_main('mapping.commands.map_floorplan', ['lab.png', '--out', {str(out)!r}, '--no-progress']))\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # wait until the mapper is running (the output folder exists), then interrupt
+    deadline = time.monotonic() + 120
+    while not out.exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    names = {p.name for p in out.iterdir()} if out.exists() else set()
+    assert not any(".tmp" in n for n in names), names
+    if proc.returncode == 130:
+        assert "interrupted" in err and len(err.strip().splitlines()) == 1
+        assert "recording.rrd" not in names and "metrics.json" not in names
+    else:  # the run finished before the signal arrived: then every output is complete
+        assert proc.returncode == 0
+        assert json.loads((out / "metrics.json").read_text())["scans"] > 0
