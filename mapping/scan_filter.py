@@ -724,13 +724,23 @@ def _keep_positive_definite(P: Array, P_prior: Array) -> Array:
     fraction of the prior's variance, so a well-conditioned update is returned unchanged.
     """
     P = 0.5 * (P + P.T)
-    try:
-        np.linalg.cholesky(P)
-        return P
-    except np.linalg.LinAlgError:
-        w, V = np.linalg.eigh(P)
-        floor = 1e-9 * max(float(np.trace(P_prior)), 1e-12)
-        return (V * np.maximum(w, floor)) @ V.T
+    if P.shape == (3, 3):
+        # Sylvester's criterion on the leading principal minors: cheaper than a Cholesky call.
+        a, b, c = P[0, 0], P[0, 1], P[0, 2]
+        e, f, i = P[1, 1], P[1, 2], P[2, 2]
+        m2 = a * e - b * b
+        det = a * (e * i - f * f) - b * (b * i - f * c) + c * (b * f - e * c)
+        if a > 0.0 and m2 > 0.0 and det > 0.0:
+            return P
+    else:
+        try:
+            np.linalg.cholesky(P)
+            return P
+        except np.linalg.LinAlgError:
+            pass
+    w, V = np.linalg.eigh(P)
+    floor = 1e-9 * max(float(np.trace(P_prior)), 1e-12)
+    return (V * np.maximum(w, floor)) @ V.T
 
 
 class ScanPoseFilter:

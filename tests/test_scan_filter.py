@@ -191,3 +191,19 @@ def test_scan_to_world_and_config_errors():
         ScanFilterConfig(iterations=0)
     with pytest.raises(ConfigError):
         FilterNoise(range_sigma=0.0)
+
+
+def test_posterior_covariance_is_kept_positive_definite():
+    from mapping.scan_filter import _keep_positive_definite
+
+    rng = np.random.default_rng(7)
+    for _ in range(500):
+        A = rng.normal(size=(3, 3))
+        P = A @ A.T * rng.uniform(1e-8, 1.0) + np.diag(rng.normal(size=3)) * rng.uniform(0.0, 0.5)
+        P = 0.5 * (P + P.T)
+        out = _keep_positive_definite(P, np.eye(3))
+        if np.all(np.linalg.eigvalsh(P) > 0):
+            assert np.array_equal(out, P)  # a valid update is returned unchanged
+        else:
+            assert np.all(np.linalg.eigvalsh(out) > 0)
+            assert np.allclose(out, out.T)
