@@ -37,11 +37,16 @@ class PrealignConfig:
     """
 
     enabled: bool = True
-    cutoffs_m: tuple[float, ...] = (1.0, 0.5, 0.25, 0.12)  # m, association cut-offs, coarse to fine
+    cutoffs_m: tuple[float, ...] = (1.0, 0.5, 0.25, 0.12, 0.06)  # m, association cut-offs, coarse to fine
     iterations: int = 6  # ICP iterations per cut-off
     headings_deg: tuple[float, ...] = (0.0,)  # deg, heading offsets tried before ICP
+    forward_m: tuple[float, ...] = (0.0,)  # m, offsets along the predicted heading tried before ICP
+    lateral_m: tuple[float, ...] = (0.0,)  # m, offsets across it (each combined with every heading)
+    search_iterations: int = 0  # coarse ICP iterations per candidate before scoring; 0: score as given
+    search_cutoff_m: float = 0.25  # m; with search_iterations > 0, a candidate's score is its points this close
     min_points: int = 20  # fewer associated points: keep the prediction
     prior_weight: float = 0.1  # pull towards the prediction, as a fraction of the associated points
+    point_to_line_m: float = 0.0  # m; cut-offs at or below this minimise point-to-line distances; 0: never
 
     def __post_init__(self) -> None:
         if not self.cutoffs_m or not all(math.isfinite(c) and c > 0.0 for c in self.cutoffs_m):
@@ -52,6 +57,15 @@ class PrealignConfig:
             raise ConfigError(f"prealign.headings_deg={self.headings_deg!r}: give offsets in [-180, 180] deg")
         if not (math.isfinite(self.prior_weight) and self.prior_weight >= 0.0):
             raise ConfigError(f"prealign.prior_weight={self.prior_weight!r}: must be a finite number >= 0")
+        offsets = (*self.forward_m, *self.lateral_m)
+        if not self.forward_m or not self.lateral_m or not all(math.isfinite(v) and abs(v) <= 10.0 for v in offsets):
+            raise ConfigError("prealign.forward_m and lateral_m: give one or more offsets in [-10, 10] m")
+        if not 0 <= int(self.search_iterations) <= 50:
+            raise ConfigError(f"prealign.search_iterations={self.search_iterations}: use 0..50")
+        if not (math.isfinite(self.search_cutoff_m) and self.search_cutoff_m > 0.0):
+            raise ConfigError(f"prealign.search_cutoff_m={self.search_cutoff_m!r}: give a positive distance in m")
+        if not (math.isfinite(self.point_to_line_m) and self.point_to_line_m >= 0.0):
+            raise ConfigError(f"prealign.point_to_line_m={self.point_to_line_m!r}: give metres >= 0 (0: off)")
         if int(self.min_points) < 3:
             raise ConfigError(f"prealign.min_points={self.min_points}: use at least 3 points")
 
@@ -88,18 +102,26 @@ def prealign(point_map, pose: NDArray[np.float64], points_xy: NDArray[np.float64
             [x[0] + c * points_xy[:, 0] - s * points_xy[:, 1], x[1] + s * points_xy[:, 0] + c * points_xy[:, 1]]
         )
 
-    best, best_n = pose, -1
+    best, best_score = pose, (-1, 0.0)
+    c0, s0 = math.cos(pose[2]), math.sin(pose[2])
     for offset in cfg.headings_deg:
-        x = np.array([pose[0], pose[1], pose[2] + math.radians(offset)])
-        idx, _ = point_map.nearest(world(x), cfg.cutoffs_m[0])
-        n = int(np.count_nonzero(idx >= 0))
-        if n > best_n:
-            best, best_n = x, n
+        for fwd in cfg.forward_m:
+            for lat in cfg.lateral_m:
+                x = np.array(
+                    [pose[0] + c0 * fwd - s0 * lat, pose[1] + s0 * fwd + c0 * lat, pose[2] + math.radians(offset)]
+                )
+                if cfg.search_iterations <= 0:
+                    idx, _ = point_map.nearest(world(x), cfg.cutoffs_m[0])
+                    score = (int(np.count_nonzero(idx >= 0)), 0.0)
+                else:
+                    x, score = _coarse_fit(point_map, world, x, cfg)
+                if score > best_score:
+                    best, best_score = x, score
     x = best
     anchors_robot = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
-    c0, s0 = math.cos(pose[2]), math.sin(pose[2])
     anchors_target = pose[:2] + anchors_robot @ np.array([[c0, s0], [-s0, c0]])
     n = 0
+    normals = None
     for cut in cfg.cutoffs_m:
         for _ in range(int(cfg.iterations)):
             p = world(x)
@@ -111,11 +133,85 @@ def prealign(point_map, pose: NDArray[np.float64], points_xy: NDArray[np.float64
             c, s = math.cos(x[2]), math.sin(x[2])
             anchors = x[:2] + anchors_robot @ np.array([[c, s], [-s, c]])
             w = np.concatenate([np.ones(n), np.full(4, cfg.prior_weight * n / 4.0)])
-            T = align_se2(np.vstack([p[ok], anchors]), np.vstack([point_map.means(idx[ok]), anchors_target]), w)
+            if cut <= cfg.point_to_line_m:
+                if normals is None:
+                    normals = scan_normals(points_xy)
+                nw = normals[ok] @ np.array([[c, s], [-s, c]])  # normals in the world frame
+                T = _point_to_line_step(x, p[ok], point_map.means(idx[ok]), nw, anchors, anchors_target, w[-1])
+            else:
+                T = align_se2(np.vstack([p[ok], anchors]), np.vstack([point_map.means(idx[ok]), anchors_target]), w)
             x = apply_transform(T, x[None])[0]
             if abs(T[0]) < 1e-4 and abs(T[1]) < 1e-4 and abs(T[2]) < 1e-5:
                 break
     return x, n
+
+
+def _coarse_fit(point_map, world, x: NDArray[np.float64], cfg: PrealignConfig):
+    """``search_iterations`` ICP steps at the coarsest cut-off from candidate ``x``, without the prior.
+
+    Returns the moved candidate and its score: (points within ``search_cutoff_m``, minus their
+    mean distance), higher is better.
+    """
+    for _ in range(int(cfg.search_iterations)):
+        p = world(x)
+        idx, _ = point_map.nearest(p, cfg.cutoffs_m[0])
+        ok = idx >= 0
+        if np.count_nonzero(ok) < cfg.min_points:
+            break
+        x = apply_transform(align_se2(p[ok], point_map.means(idx[ok])), x[None])[0]
+    _, d = point_map.nearest(world(x), cfg.search_cutoff_m)
+    near = np.isfinite(d)
+    n = int(np.count_nonzero(near))
+    return x, (n, -float(d[near].mean()) if n else 0.0)
+
+
+def scan_normals(points_xy: NDArray[np.float64], max_gap_m: float = 0.3) -> NDArray[np.float64]:
+    """Unit normals ``(N, 2)`` of a scan's points (beam order) from their two neighbours; NaN where none.
+
+    The normal of point i is perpendicular to ``p[i+1] - p[i-1]``, when both neighbours lie
+    within ``max_gap_m`` of it (one surface).
+    """
+    normals = np.full_like(points_xy, np.nan)
+    if points_xy.shape[0] < 3:
+        return normals
+    prev, nxt, mid = points_xy[:-2], points_xy[2:], points_xy[1:-1]
+    t = nxt - prev
+    ok = (np.hypot(*(nxt - mid).T) < max_gap_m) & (np.hypot(*(mid - prev).T) < max_gap_m)
+    length = np.hypot(*t.T)
+    ok &= length > 1e-9
+    normals[1:-1][ok] = np.column_stack([-t[ok, 1], t[ok, 0]]) / length[ok, None]
+    return normals
+
+
+def _point_to_line_step(x, p, q, nw, anchors, anchors_target, anchor_w: float) -> NDArray[np.float64]:
+    """One Gauss-Newton step of point-to-line ICP (Chen and Medioni 1992; Censi 2008, in 2D).
+
+    Minimises sum (n.(p' - q))^2 over the points with a normal (the others count both axes),
+    plus the anchors' point-to-point terms of weight ``anchor_w``, for a small rotation
+    ``dtheta`` about the robot's position and a translation ``d``; returns the world-frame rigid
+    motion of the step.
+    """
+    v = p - x[:2]
+    perp = np.column_stack([-v[:, 1], v[:, 0]])
+    has = np.all(np.isfinite(nw), axis=1)
+    rows = [np.column_stack([nw[has], np.sum(nw[has] * perp[has], axis=1)])]
+    rhs = [-np.sum(nw[has] * (p[has] - q[has]), axis=1)]
+    wts = [np.ones(int(has.sum()))]
+    for extra, target, wt in ((p[~has], q[~has], 1.0), (anchors, anchors_target, anchor_w)):
+        va = extra - x[:2]
+        for axis in (0, 1):
+            e = np.zeros((extra.shape[0], 2))
+            e[:, axis] = 1.0
+            rows.append(np.column_stack([e, -va[:, 1] if axis == 0 else va[:, 0]]))
+            rhs.append(-(extra[:, axis] - target[:, axis]))
+            wts.append(np.full(extra.shape[0], wt))
+    A, b, w = np.vstack(rows), np.concatenate(rhs), np.concatenate(wts)
+    H = (A * w[:, None]).T @ A + 1e-9 * np.eye(3)
+    d = np.linalg.solve(H, (A * w[:, None]).T @ b)
+    c, s = math.cos(d[2]), math.sin(d[2])
+    # rotation dtheta about x[:2], then translation d: as a world-frame motion (t, dtheta)
+    t = x[:2] + d[:2] - np.array([[c, -s], [s, c]]) @ x[:2]
+    return np.array([t[0], t[1], d[2]])
 
 
 def align_se2(

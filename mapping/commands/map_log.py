@@ -33,7 +33,7 @@ import argparse
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -98,6 +98,15 @@ class LogRunConfig:
     velocity_factor: float = 1.0  # --odometry none: the prediction is this times the previous increment
     max_step_m: float = 2.0  # m; --odometry none: the constant-velocity step is clipped to this length
     max_turn_deg: float = 60.0  # deg; --odometry none: and its rotation to this angle
+    # scans farther apart than sparse_interval_s (median) get sparse_gate and sparse_prealign, unless
+    # --gate / the config file chose a gate / prealign options; None: keep (see sparse_log)
+    sparse_interval_s: float = 2.0  # s
+    sparse_gate: str | None = "none"
+    sparse_prealign: PrealignConfig | None = field(
+        default_factory=lambda: PrealignConfig(
+            cutoffs_m=(1.0, 0.5, 0.3, 0.2, 0.12, 0.08, 0.06), prior_weight=0.0, point_to_line_m=0.12
+        )
+    )
     perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
     kiss: KissOdometryConfig = field(
         default_factory=lambda: KissOdometryConfig(voxel_size=0.2, max_range=80.0, fixed_threshold=0.3)
@@ -117,7 +126,9 @@ class LogRunConfig:
             raise ConfigError(f"max_range={self.max_range!r}: give metres > 0, or null for the log's own")
         if not (math.isfinite(self.velocity_factor) and 0.0 <= self.velocity_factor <= 1.0):
             raise ConfigError(f"velocity_factor={self.velocity_factor!r}: must be in [0, 1] (1: constant velocity)")
-        for name in ("max_step_m", "max_turn_deg"):
+        if self.sparse_gate is not None and self.sparse_gate not in gate_mod.GATES:
+            raise ConfigError(f"sparse_gate={self.sparse_gate!r}: choose one of {', '.join(gate_mod.GATES)}, or null")
+        for name in ("max_step_m", "max_turn_deg", "sparse_interval_s"):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"{name}={value!r}: must be a positive finite number")
@@ -189,7 +200,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--gate",
         choices=gate_mod.GATES,
         default=None,
-        help=f"moving-point gate (default: {DEFAULT_GATE}, or the --config file's)",
+        help=f"moving-point gate (default: {DEFAULT_GATE}, none for scans over 2 s apart, or the --config file's)",
     )
     parser.add_argument(
         "--odometry",
@@ -250,7 +261,36 @@ def build_config(args: argparse.Namespace) -> LogRunConfig:
         data["prealign"]["enabled"] = False
     if args.gate is not None:
         data["mapper"]["gate"]["name"] = args.gate
+    if args.gate is not None or "name" in ((user.get("mapper") or {}).get("gate") or {}):
+        data["sparse_gate"] = None  # a gate chosen by the user is kept whatever the scan interval
+    if user.get("prealign"):
+        data["sparse_prealign"] = None  # and so are pre-alignment options
     return from_dict(LogRunConfig, data)
+
+
+def sparse_log(config: LogRunConfig, times: NDArray[np.float64]) -> LogRunConfig:
+    """``config`` for scans farther apart than ``sparse_interval_s``: ``sparse_gate`` and ``sparse_prealign``.
+
+    The gates test each scan against the previous one (the adaptive one also against the map made
+    so far). Scans seconds apart (Intel: 3.35 s, 0.67 m and 22 deg) predict each other poorly and
+    the adaptive gate withholds about a tenth of the points (Intel: 5 % moving, 5 % unconfirmed),
+    most of them static. The pre-alignment's pull towards the prediction, which keeps dense scans
+    from sliding along a corridor, leaves part of a large step's error in the pose; and
+    point-to-line steps at the fine cut-offs, more precise on walls, drift on cluttered dense scans.
+    Measured on Intel, perturbed, seeds 1..5: 0.128-0.131 m with the dense defaults, 0.124-0.125 m
+    with these; on CSAIL (0.86 s apart, dense defaults kept) 0.27 m to GMapping's best particle,
+    against 1.8 m with the sparse pre-alignment. BENCHMARKS.md, "Real logs (issue 7)", has the figures.
+    """
+    dt = float(np.median(np.abs(np.diff(times)))) if len(times) > 1 else 0.0
+    if dt <= config.sparse_interval_s:
+        return config
+    mapper, prealign_cfg = config.mapper, config.prealign
+    if config.sparse_gate is not None and mapper.gate.name != config.sparse_gate:
+        log.info("scans %.2f s apart: gate %s instead of %s", dt, config.sparse_gate, mapper.gate.name)
+        mapper = replace(mapper, gate=replace(mapper.gate, name=config.sparse_gate))
+    if config.sparse_prealign is not None:
+        prealign_cfg = replace(config.sparse_prealign, enabled=config.prealign.enabled)
+    return replace(config, mapper=mapper, prealign=prealign_cfg)
 
 
 # ---------------------------------------------------------------------- pipeline steps
@@ -558,6 +598,7 @@ def run(args: argparse.Namespace) -> int:
     config = build_config(args)
     lidar_log = _read(args, config)
     scans = lidar_log.scans
+    config = sparse_log(config, scans.times)
     default_out = Path("out") / f"{Path(args.log).name.split('.')[0]}_{config.odometry}"
     out = ensure_dir(args.out if args.out is not None else default_out)
     progress = not args.no_progress
@@ -610,4 +651,5 @@ __all__ = [
     "motion_input",
     "reference_distance",
     "run",
+    "sparse_log",
 ]
