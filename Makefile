@@ -1,9 +1,9 @@
-# Quick start: `make demo` maps the bundled lab; `make test` runs the test suite.
+# Shortcuts for the README's quick start: `make demo` maps the bundled lab; `make test` runs the tests.
 .PHONY: demo test setup lint
 setup:
 	bash scripts/setup_env.sh
-demo: setup
-	.venv/bin/python scripts/map_floorplan.py lab.png
+demo:
+	bash scripts/demo.sh
 test:
 	bash scripts/run_tests.sh
 lint: setup
