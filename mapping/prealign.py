@@ -37,7 +37,7 @@ class PrealignConfig:
     """
 
     enabled: bool = True
-    cutoffs_m: tuple[float, ...] = (1.0, 0.5, 0.25, 0.12, 0.06)  # m, association cut-offs, coarse to fine
+    cutoffs_m: tuple[float, ...] = (1.0, 0.5, 0.25, 0.12)  # m, association cut-offs, coarse to fine
     iterations: int = 6  # ICP iterations per cut-off
     headings_deg: tuple[float, ...] = (0.0,)  # deg, heading offsets tried before ICP
     forward_m: tuple[float, ...] = (0.0,)  # m, offsets along the predicted heading tried before ICP

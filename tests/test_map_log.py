@@ -167,9 +167,9 @@ def test_prealign_recovers_a_pose_error_beyond_the_mappers_cut_off():
     pose, n = prealign(point_map, guess, pts, PrealignConfig(prior_weight=0.0))
     assert n > 150
     assert np.hypot(*(pose[:2] - truth[:2])) < 0.02 and abs(pose[2] - truth[2]) < math.radians(0.3)
-    # the pull towards the prediction leaves part of the error (here a room without a corridor to slide along)
+    # the pull towards the prediction leaves part of the error, within the mapper's own 0.15 m cut-off
     pulled, _ = prealign(point_map, guess, pts, PrealignConfig(prior_weight=0.1))
-    assert 0.02 < np.hypot(*(pulled[:2] - truth[:2])) < 0.25 and abs(pulled[2] - truth[2]) < math.radians(3.0)
+    assert 0.02 < np.hypot(*(pulled[:2] - truth[:2])) < 0.15 and abs(pulled[2] - truth[2]) < math.radians(2.0)
     # too few points: the guess is kept
     same, n = prealign(point_map, guess, pts[:5], PrealignConfig())
     assert n == 0 and np.array_equal(same, guess)

@@ -277,9 +277,10 @@ def sparse_log(config: LogRunConfig, times: NDArray[np.float64]) -> LogRunConfig
     most of them static. The pre-alignment's pull towards the prediction, which keeps dense scans
     from sliding along a corridor, leaves part of a large step's error in the pose; and
     point-to-line steps at the fine cut-offs, more precise on walls, drift on cluttered dense scans.
-    Measured on Intel, perturbed, seeds 1..5: 0.128-0.131 m with the dense defaults, 0.124-0.125 m
-    with these; on CSAIL (0.86 s apart, dense defaults kept) 0.27 m to GMapping's best particle,
-    against 1.8 m with the sparse pre-alignment. BENCHMARKS.md, "Real logs (issue 7)", has the figures.
+    Measured on Intel, perturbed, seeds 1..10: 0.128-0.132 m (seeds 1..5) with the dense
+    defaults, 0.1244-0.1252 m with these; on CSAIL (0.86 s apart, dense defaults kept) 0.29 m to
+    GMapping's best particle, against 3.1 m with the sparse pre-alignment (5.0 m with gate none as
+    well). BENCHMARKS.md, "Real logs (issue 7)", has the figures.
     """
     dt = float(np.median(np.abs(np.diff(times)))) if len(times) > 1 else 0.0
     if dt <= config.sparse_interval_s:
