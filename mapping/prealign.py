@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from floorplans.errors import ConfigError
 
-__all__ = ["PrealignConfig", "align_se2", "apply_transform", "clip_increment", "prealign"]
+__all__ = ["PrealignConfig", "align_se2", "apply_transform", "clip_increment", "prealign", "scan_normals"]
 
 
 @dataclass
@@ -33,7 +33,11 @@ class PrealignConfig:
     The increment from the previous estimate to the aligned pose becomes the motion input.
     Four anchor points 1 m around the robot, placed with the prediction, join every ICP step with
     a total weight of ``prior_weight`` times the associated points: a weak pull towards the
-    prediction that keeps the match from sliding along a featureless corridor.
+    prediction that keeps the match from sliding along a featureless corridor. At the cut-offs up
+    to ``point_to_line_m`` the steps minimise point-to-line distances instead (normals from the
+    scan's beam neighbours, :func:`scan_normals`). With several ``forward_m`` / ``lateral_m``
+    offsets or ``search_iterations`` > 0, every heading x forward x lateral candidate is first
+    moved by that many coarse ICP steps and scored by its points within ``search_cutoff_m``.
     """
 
     enabled: bool = True

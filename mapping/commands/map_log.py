@@ -23,7 +23,9 @@ estimate composed with the motion input; the increment to the aligned pose is wh
 given. The mapper's own association has one cut-off, which cannot both capture the errors of
 scans far apart (Intel: 3.35 s, 0.67 m and 22 deg between scans) and stay precise.
 
-Each mode has its own assumed motion noise (:func:`mode_defaults`); a ``--config`` YAML can
+Each mode has its own assumed motion noise (:func:`mode_defaults`). Logs whose scans are more
+than ``sparse_interval_s`` (2 s) apart get the gate ``sparse_gate`` and the pre-alignment
+``sparse_prealign`` instead (:func:`sparse_log`; Intel, 3.35 s); a ``--config`` YAML can
 override any option.
 """
 
@@ -234,7 +236,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--config",
         type=Path,
         default=None,
-        help="YAML file of options (keys: odometry, seed, max_range, perturbation, kiss, grid, mapper, recording)",
+        help="YAML file of options (keys: odometry, seed, max_range, perturbation, kiss, grid, prealign, mapper, "
+        "recording, sparse_interval_s, sparse_gate, sparse_prealign)",
     )
     parser.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
     parser.add_argument("--spawn", action="store_true", help="open the rerun viewer (when installed) as well")
