@@ -272,6 +272,11 @@ def test_sparse_scans_drop_the_gate_and_the_pull_unless_chosen(tmp_path):
     assert out.mapper.noise == cfg.mapper.noise and out.prealign.point_to_line_m == pytest.approx(0.12)
     assert cfg.prealign.point_to_line_m == 0.0 and out.prealign.enabled
     assert not sparse_log(_config(["--no-prealign"]), sparse).prealign.enabled
+    # without odometry: a damped constant velocity and a search over headings and forward offsets
+    blind = sparse_log(_config(["--odometry", "none"]), sparse)
+    assert blind.velocity_factor == pytest.approx(0.5) and blind.prealign.search_iterations == 3
+    assert len(blind.prealign.headings_deg) == 7 and blind.prealign.prior_weight == pytest.approx(0.3)
+    assert sparse_log(_config(["--odometry", "none"]), dense).velocity_factor == 1.0
     kept = sparse_log(cfg, dense)
     assert kept.mapper.gate.name == "adaptive" and kept.prealign.prior_weight == pytest.approx(0.1)
     # a gate or a pull chosen on the command line or in the config file is kept

@@ -109,6 +109,19 @@ class LogRunConfig:
             cutoffs_m=(1.0, 0.5, 0.3, 0.2, 0.12, 0.08, 0.06), prior_weight=0.0, point_to_line_m=0.12
         )
     )
+    # --odometry none on sparse scans: a damped constant velocity, a search over headings and
+    # forward offsets, and a firmer pull (Intel: 1.06 m instead of 9.6 m, still not stable)
+    sparse_none_velocity_factor: float | None = 0.5
+    sparse_none_prealign: PrealignConfig | None = field(
+        default_factory=lambda: PrealignConfig(
+            cutoffs_m=(1.0, 0.5, 0.3, 0.2, 0.12, 0.08, 0.06),
+            prior_weight=0.3,
+            point_to_line_m=0.12,
+            headings_deg=(-45.0, -30.0, -15.0, 0.0, 15.0, 30.0, 45.0),
+            forward_m=(-0.5, 0.0, 0.5),
+            search_iterations=3,
+        )
+    )
     perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
     kiss: KissOdometryConfig = field(
         default_factory=lambda: KissOdometryConfig(voxel_size=0.2, max_range=80.0, fixed_threshold=0.3)
@@ -130,6 +143,9 @@ class LogRunConfig:
             raise ConfigError(f"velocity_factor={self.velocity_factor!r}: must be in [0, 1] (1: constant velocity)")
         if self.sparse_gate is not None and self.sparse_gate not in gate_mod.GATES:
             raise ConfigError(f"sparse_gate={self.sparse_gate!r}: choose one of {', '.join(gate_mod.GATES)}, or null")
+        v = self.sparse_none_velocity_factor
+        if v is not None and not (math.isfinite(v) and 0.0 <= v <= 1.0):
+            raise ConfigError(f"sparse_none_velocity_factor={v!r}: must be in [0, 1], or null")
         for name in ("max_step_m", "max_turn_deg", "sparse_interval_s"):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value > 0.0):
@@ -267,7 +283,9 @@ def build_config(args: argparse.Namespace) -> LogRunConfig:
     if args.gate is not None or "name" in ((user.get("mapper") or {}).get("gate") or {}):
         data["sparse_gate"] = None  # a gate chosen by the user is kept whatever the scan interval
     if user.get("prealign"):
-        data["sparse_prealign"] = None  # and so are pre-alignment options
+        data["sparse_prealign"] = data["sparse_none_prealign"] = None  # and so are pre-alignment options
+    if "velocity_factor" in user:
+        data["sparse_none_velocity_factor"] = None
     return from_dict(LogRunConfig, data)
 
 
@@ -292,9 +310,14 @@ def sparse_log(config: LogRunConfig, times: NDArray[np.float64]) -> LogRunConfig
     if config.sparse_gate is not None and mapper.gate.name != config.sparse_gate:
         log.info("scans %.2f s apart: gate %s instead of %s", dt, config.sparse_gate, mapper.gate.name)
         mapper = replace(mapper, gate=replace(mapper.gate, name=config.sparse_gate))
-    if config.sparse_prealign is not None:
-        prealign_cfg = replace(config.sparse_prealign, enabled=config.prealign.enabled)
-    return replace(config, mapper=mapper, prealign=prealign_cfg)
+    sparse_prealign, velocity = config.sparse_prealign, config.velocity_factor
+    if config.odometry == "none":
+        sparse_prealign = config.sparse_none_prealign
+        if config.sparse_none_velocity_factor is not None:
+            velocity = config.sparse_none_velocity_factor
+    if sparse_prealign is not None:
+        prealign_cfg = replace(sparse_prealign, enabled=config.prealign.enabled)
+    return replace(config, mapper=mapper, prealign=prealign_cfg, velocity_factor=velocity)
 
 
 # ---------------------------------------------------------------------- pipeline steps
