@@ -15,9 +15,10 @@ from pathlib import Path
 from typing import IO
 
 import numpy as np
+import yaml
 from numpy.typing import NDArray
 
-from floorplans.errors import OutputError
+from floorplans.errors import EuclidSlamError, OutputError
 
 
 def ensure_dir(path: str | Path) -> Path:
@@ -129,3 +130,31 @@ def write_map_server(
     with atomic_write(yml) as fh:
         fh.write(text)
     return pgm, yml
+
+
+def read_yaml_mapping(
+    path: str | Path, error: type[EuclidSlamError], kind: str, expected: str, empty_ok: bool = False
+) -> dict:
+    """Read a YAML file that must hold a mapping; every failure is a one-line ``error``.
+
+    ``kind`` names the file in messages ("YAML", "config YAML"); ``expected`` says what the
+    mapping should hold, for the message when it is not one. An empty file is ``{}`` when
+    ``empty_ok``.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = getattr(exc, "strerror", None) or exc.__class__.__name__
+        raise error(f"{p}: cannot read the {kind} file ({reason}); check the path") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" at line {mark.line + 1}" if mark is not None else ""
+        raise error(f"{p}: the {kind} does not parse{at}; fix its syntax") from None
+    if data is None and empty_ok:
+        return {}
+    if not isinstance(data, dict):
+        raise error(f"{p}: the {kind} is not a mapping of keys; expected {expected}")
+    return data

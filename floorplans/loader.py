@@ -22,11 +22,11 @@ from typing import Any
 
 import cv2
 import numpy as np
-import yaml
 from numpy.typing import NDArray
 from PIL import Image, UnidentifiedImageError
 
 from floorplans.errors import FloorplanError
+from floorplans.fileio import read_yaml_mapping
 from floorplans.floorplan import FREE, OCCUPIED, UNKNOWN, Floorplan
 
 log = logging.getLogger(__name__)
@@ -121,19 +121,7 @@ def load_floorplan(
 
 # ---------------------------------------------------------------------- YAML
 def _read_yaml(path: Path) -> dict[str, Any]:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise FloorplanError(f"{path}: cannot read the YAML file ({exc.__class__.__name__}); check the file") from None
-    try:
-        meta = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        where = getattr(exc, "problem_mark", None)
-        at = f" at line {where.line + 1}" if where is not None else ""
-        raise FloorplanError(f"{path}: the YAML does not parse{at}; fix its syntax") from None
-    if not isinstance(meta, dict):
-        raise FloorplanError(f"{path}: the YAML is not a mapping of keys; expected map_server keys such as image:")
-    return meta
+    return read_yaml_mapping(path, FloorplanError, "YAML", "map_server keys such as image:")
 
 
 def _check_resolution(value: Any, where: str) -> float:

@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 import yaml
 
 from floorplans.errors import ConfigError
-from floorplans.fileio import atomic_write
+from floorplans.fileio import atomic_write, read_yaml_mapping
 
 T = TypeVar("T")
 
@@ -122,22 +122,9 @@ def read_yaml_config(path: str | Path) -> dict[str, Any]:
     ConfigError
         When the file is missing, does not parse, or is not a mapping.
     """
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read the config file ({exc.strerror}); check the path") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{p}: the config YAML does not parse{at}; fix its syntax") from None
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{p}: the config must be a mapping of sections (simulation:, mapper:, ...)")
-    return data
+    return read_yaml_mapping(
+        path, ConfigError, "config YAML", "sections such as simulation: and mapper:", empty_ok=True
+    )
 
 
 def write_yaml_config(path: str | Path, config: Any) -> None:
