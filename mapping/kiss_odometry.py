@@ -28,8 +28,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from floorplans.errors import ConfigError, DataFormatError
 from mapping.angles import wrap_angle
-from mapping.relations import Relations, RelationsResult, relations_error, relative_motion
-from sim_lidar.odometry import compose
+from mapping.relations import Relations, RelationsResult, relations_error
+from sim_lidar.odometry import compose, true_increments
 
 __all__ = [
     "MIN_POINTS",
@@ -136,9 +136,7 @@ def pose_increments(poses: ArrayLike) -> NDArray[np.float64]:
     x = np.asarray(poses, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] != 3:
         raise DataFormatError(f"poses must be (T, 3) (got {x.shape}); pass one (x, y, theta) per step")
-    out = np.zeros_like(x)
-    out[1:] = relative_motion(x[:-1], x[1:])
-    return out
+    return true_increments(x)
 
 
 def perturb_increments(

@@ -27,6 +27,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from floorplans.errors import ConfigError, DataFormatError
 from mapping.angles import wrap_angle
+from sim_lidar.odometry import relative
 
 __all__ = ["INTEL_TIME_OFFSET", "Relations", "RelationsResult", "poses_at", "relations_error", "relative_motion"]
 
@@ -190,13 +191,7 @@ def relative_motion(x1: ArrayLike, x2: ArrayLike) -> NDArray[np.float64]:
         ``(R(theta1)^T (p2 - p1), wrap(theta2 - theta1))`` (the pose compounding inverse
         ``x2 (-) x1`` of Smith, Self and Cheeseman 1990; Kuemmerle et al. 2009, eq. 1).
     """
-    a = np.asarray(x1, dtype=np.float64)
-    b = np.asarray(x2, dtype=np.float64)
-    dx = b[..., 0] - a[..., 0]
-    dy = b[..., 1] - a[..., 1]
-    c = np.cos(a[..., 2])
-    s = np.sin(a[..., 2])
-    return np.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[..., 2] - a[..., 2])], axis=-1)
+    return relative(x1, x2)
 
 
 def _stats(e: NDArray[np.float64]) -> tuple[float, float, float]:

@@ -117,6 +117,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="run none, euclidean and adaptive on the same run; write a table and figure",
     )
+    add_output_arguments(parser)
+
+
+def add_output_arguments(parser: argparse.ArgumentParser) -> None:
+    """The recording and terminal options every mapping command shares."""
     parser.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
     parser.add_argument("--spawn", action="store_true", help="open the rerun viewer (when installed) as well")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

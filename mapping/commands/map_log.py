@@ -46,7 +46,7 @@ from floorplans.errors import ConfigError, DataFormatError
 from floorplans.fileio import ensure_dir
 from mapping import gate as gate_mod
 from mapping.commands.argtypes import float_in, nonneg_int
-from mapping.commands.map_floorplan import DEFAULT_GATE, RecordingConfig, _progress, write_json
+from mapping.commands.map_floorplan import DEFAULT_GATE, RecordingConfig, _progress, add_output_arguments, write_json
 from mapping.configio import from_dict, merge, read_yaml_config, to_dict, write_yaml_config
 from mapping.gate import GateConfig
 from mapping.kiss_odometry import KissOdometryConfig
@@ -255,9 +255,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="YAML file of options (keys: odometry, seed, max_range, perturbation, kiss, grid, prealign, mapper, "
         "recording, sparse_interval_s, sparse_gate, sparse_prealign)",
     )
-    parser.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
-    parser.add_argument("--spawn", action="store_true", help="open the rerun viewer (when installed) as well")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_output_arguments(parser)
 
 
 def build_config(args: argparse.Namespace) -> LogRunConfig:
