@@ -127,12 +127,17 @@ def add_output_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def build_config(args: argparse.Namespace):
-    """Defaults <- ``--config`` YAML <- command-line options."""
+def user_config(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``--config`` YAML as a dict (empty without one)."""
+    return read_yaml_config(args.config) if args.config is not None else {}
+
+
+def build_config(args: argparse.Namespace, user: dict[str, Any] | None = None):
+    """Defaults <- ``--config`` YAML (``user``, read from ``args.config`` when None) <- command-line options."""
+    user = user_config(args) if user is None else user
     data = to_dict(RunConfig())
     data["mapper"]["gate"]["name"] = DEFAULT_GATE
-    if args.config is not None:
-        data = merge(data, read_yaml_config(args.config))
+    data = merge(data, user)
     sim = data["simulation"]
     overrides: list[tuple[tuple[str, ...], Any]] = [
         (("simulation", "seed"), args.seed),
@@ -162,9 +167,8 @@ def build_config(args: argparse.Namespace):
             odo[key] = odo[key] * args.odometry_noise
     if args.gate is not None:
         data["mapper"]["gate"]["name"] = args.gate
-    noise_given = args.config is not None and "noise" in (read_yaml_config(args.config).get("mapper") or {})
     config = from_dict(RunConfig, data)
-    if not noise_given:
+    if "noise" not in (user.get("mapper") or {}):
         config.mapper.noise = assumed_noise(config.simulation)
     return config
 
@@ -487,14 +491,13 @@ def run(args: argparse.Namespace) -> int:
 
     t_start = time.perf_counter()
     plan = load_floorplan(args.plan, resolution=args.resolution)
-    config = build_config(args)
+    user = user_config(args)
+    config = build_config(args, user)
     out = ensure_dir(args.out if args.out is not None else Path("out") / plan.name)
     progress = not args.no_progress
     print(f"{plan}")
     t0 = time.perf_counter()
-    waypoints_given = args.config is not None and "waypoints" in str(
-        read_yaml_config(args.config).get("simulation", {})
-    )
+    waypoints_given = "waypoints" in ((user.get("simulation") or {}).get("trajectory") or {})
     sim = _simulate(plan, config, args.dataset, waypoints_given)
     sim_s = time.perf_counter() - t0
     if sim.ranges.ndim != 2 or sim.ranges.shape[0] < 2:
