@@ -314,17 +314,18 @@ def gate_scores(gate_labels: NDArray[np.int8], truth_labels: NDArray[np.int16]) 
     a mover (label >= 1). Beams with no return are not counted.
     """
     from mapping.gate import MOVING
+    from mapping.trajectory_metrics import gate_precision_recall
 
     returned = truth_labels >= 0
-    moving = (truth_labels >= 1) & returned
-    flagged = (gate_labels == MOVING) & returned
-    tp = int(np.count_nonzero(flagged & moving))
-    fp = int(np.count_nonzero(flagged & ~moving))
+    moving = truth_labels >= 1
+    flagged = gate_labels == MOVING
+    precision, recall = gate_precision_recall(flagged, moving, judged=returned)
+    fp = int(np.count_nonzero(flagged & ~moving & returned))
     n_moving = int(np.count_nonzero(moving))
     n_static = int(np.count_nonzero(returned & ~moving))
     return {
-        "precision": tp / (tp + fp) if tp + fp else float("nan"),
-        "recall": tp / n_moving if n_moving else float("nan"),
+        "precision": precision,
+        "recall": recall,
         "false_positive_rate": fp / n_static if n_static else float("nan"),
         "moving_points": n_moving,
         "static_points": n_static,
