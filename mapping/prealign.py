@@ -10,14 +10,23 @@ No input/output happens here.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from floorplans.errors import ConfigError
+from mapping.correlative import CorrelativeConfig, correlative_match, likelihood_field
 
-__all__ = ["PrealignConfig", "align_se2", "apply_transform", "clip_increment", "prealign", "scan_normals"]
+__all__ = [
+    "PrealignConfig",
+    "align_se2",
+    "apply_transform",
+    "clip_increment",
+    "correlative_start",
+    "prealign",
+    "scan_normals",
+]
 
 
 @dataclass
@@ -38,6 +47,9 @@ class PrealignConfig:
     scan's beam neighbours, :func:`scan_normals`). With several ``forward_m`` / ``lateral_m``
     offsets or ``search_iterations`` > 0, every heading x forward x lateral candidate is first
     moved by that many coarse ICP steps and scored by its points within ``search_cutoff_m``.
+    With ``correlative.enabled``, the start of the ICP is instead the best pose of an exhaustive
+    correlative search of a window around the prediction (:func:`mapping.correlative.correlative_match`),
+    for scans whose motion is unknown.
     """
 
     enabled: bool = True
@@ -51,6 +63,8 @@ class PrealignConfig:
     min_points: int = 20  # fewer associated points: keep the prediction
     prior_weight: float = 0.1  # pull towards the prediction, as a fraction of the associated points
     point_to_line_m: float = 0.0  # m; cut-offs at or below this minimise point-to-line distances; 0: never
+    correlative: CorrelativeConfig = field(default_factory=CorrelativeConfig)  # search before ICP (off)
+    local_scans: int = 0  # >0: align to the points of the last this many scans (a local map); 0: the static map
 
     def __post_init__(self) -> None:
         if not self.cutoffs_m or not all(math.isfinite(c) and c > 0.0 for c in self.cutoffs_m):
@@ -72,6 +86,8 @@ class PrealignConfig:
             raise ConfigError(f"prealign.point_to_line_m={self.point_to_line_m!r}: give metres >= 0 (0: off)")
         if int(self.min_points) < 3:
             raise ConfigError(f"prealign.min_points={self.min_points}: use at least 3 points")
+        if not 0 <= int(self.local_scans) <= 100_000:
+            raise ConfigError(f"prealign.local_scans={self.local_scans}: use 0 (the static map) or a scan count")
 
 
 def clip_increment(u: NDArray[np.float64], max_step_m: float, max_turn_deg: float) -> NDArray[np.float64]:
@@ -108,7 +124,9 @@ def prealign(point_map, pose: NDArray[np.float64], points_xy: NDArray[np.float64
 
     best, best_score = pose, (-1, 0.0)
     c0, s0 = math.cos(pose[2]), math.sin(pose[2])
-    for offset in cfg.headings_deg:
+    if cfg.correlative.enabled:
+        best = correlative_start(point_map, pose, points_xy, cfg.correlative)
+    for offset in () if cfg.correlative.enabled else cfg.headings_deg:
         for fwd in cfg.forward_m:
             for lat in cfg.lateral_m:
                 x = np.array(
@@ -148,6 +166,27 @@ def prealign(point_map, pose: NDArray[np.float64], points_xy: NDArray[np.float64
             if abs(T[0]) < 1e-4 and abs(T[1]) < 1e-4 and abs(T[2]) < 1e-5:
                 break
     return x, n
+
+
+def correlative_start(
+    point_map, pose: NDArray[np.float64], points_xy: NDArray[np.float64], cfg: CorrelativeConfig
+) -> NDArray[np.float64]:
+    """The best pose of the correlative search around ``pose``, on a field of the map near the robot.
+
+    The field covers the map points within reach of the search: the farthest scan point used
+    (at most ``cfg.max_range_m``) plus the window and the field's 3 sigma, around ``pose``.
+    """
+    r = np.hypot(points_xy[:, 0], points_xy[:, 1])
+    keep = np.isfinite(r) & (r <= cfg.max_range_m)
+    if np.count_nonzero(keep) < 3:
+        return pose
+    reach = float(r[keep].max()) + cfg.linear_window_m + 3.0 * cfg.sigma_m + 2.0 * cfg.resolution_m
+    m = point_map.points()
+    lo, hi = pose[:2] - reach, pose[:2] + reach
+    near = np.all((m >= lo) & (m <= hi), axis=1)
+    field_ = likelihood_field(m[near], (lo[0], lo[1], hi[0], hi[1]), cfg.resolution_m, cfg.sigma_m, cfg.coarse_factor)
+    out, _ = correlative_match(field_, pose, points_xy[keep], cfg)
+    return out
 
 
 def _coarse_fit(point_map, world, x: NDArray[np.float64], cfg: PrealignConfig):

@@ -44,6 +44,7 @@ __all__ = [
     "ScanFilterConfig",
     "ScanPoseFilter",
     "ScanUpdateInfo",
+    "densified_scan_points",
     "odometry_covariance",
     "woodbury_update",
 ]
@@ -909,21 +910,7 @@ class ScanPoseFilter:
         beam-spaced map points the nearest-neighbour residuals of the next scan share one
         along-surface offset and bias the heading (the sampling bias of point-to-point ICP).
         """
-        r = np.ascontiguousarray(ranges, dtype=np.float64)
-        a = np.ascontiguousarray(angles, dtype=np.float64)
-        keep = np.ascontiguousarray(np.asarray(mask, dtype=bool) & np.isfinite(r))
-        cfg = self.config
-        pts = _densified_points(
-            self.x[0],
-            self.x[1],
-            self.x[2],
-            r,
-            a,
-            keep,
-            cfg.densify_spacing * cfg.voxel_size,
-            cfg.densify_jump_abs,
-            cfg.densify_jump_rel,
-        )
+        pts = densified_scan_points(self.x, ranges, angles, mask, self.config)
         self.map.insert(pts, stamp)
 
 
@@ -964,6 +951,20 @@ def _densified_points(x, y, th, r, a, keep, spacing, jump_abs, jump_rel):  # pra
                 out[m, 1] = y + s * ux + c * uy
                 m += 1
     return out[:m]
+
+
+def densified_scan_points(
+    pose: ArrayLike, ranges: ArrayLike, angles: ArrayLike, mask: ArrayLike, config: ScanFilterConfig
+) -> Array:
+    """``(N, 2)`` world points of a scan's ``mask`` returns seen from ``pose``, densified as :meth:`ScanPoseFilter.insert`."""
+    x = np.asarray(pose, dtype=np.float64)
+    r = np.ascontiguousarray(ranges, dtype=np.float64)
+    a = np.ascontiguousarray(angles, dtype=np.float64)
+    keep = np.ascontiguousarray(np.asarray(mask, dtype=bool) & np.isfinite(r))
+    c = config
+    return _densified_points(
+        x[0], x[1], x[2], r, a, keep, c.densify_spacing * c.voxel_size, c.densify_jump_abs, c.densify_jump_rel
+    )
 
 
 def scan_to_world(pose: ArrayLike, ranges: ArrayLike, angles: ArrayLike) -> Array:

@@ -272,10 +272,11 @@ def test_sparse_scans_drop_the_gate_and_the_pull_unless_chosen(tmp_path):
     assert out.mapper.noise == cfg.mapper.noise and out.prealign.point_to_line_m == pytest.approx(0.12)
     assert cfg.prealign.point_to_line_m == 0.0 and out.prealign.enabled
     assert not sparse_log(_config(["--no-prealign"]), sparse).prealign.enabled
-    # without odometry: a damped constant velocity and a search over headings and forward offsets
+    # without odometry: constant velocity, a correlative search on a local map of 20 scans
     blind = sparse_log(_config(["--odometry", "none"]), sparse)
-    assert blind.velocity_factor == pytest.approx(0.5) and blind.prealign.search_iterations == 3
-    assert len(blind.prealign.headings_deg) == 7 and blind.prealign.prior_weight == pytest.approx(0.3)
+    assert blind.velocity_factor == pytest.approx(1.0) and blind.prealign.correlative.enabled
+    assert blind.prealign.local_scans == 20 and blind.prealign.prior_weight == 0.0
+    assert not cfg.prealign.correlative.enabled and cfg.prealign.local_scans == 0
     assert sparse_log(_config(["--odometry", "none"]), dense).velocity_factor == 1.0
     kept = sparse_log(cfg, dense)
     assert kept.mapper.gate.name == "adaptive" and kept.prealign.prior_weight == pytest.approx(0.1)

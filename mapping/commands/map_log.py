@@ -35,6 +35,7 @@ import argparse
 import logging
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -48,6 +49,7 @@ from mapping import gate as gate_mod
 from mapping.commands.argtypes import float_in, nonneg_int
 from mapping.commands.map_floorplan import DEFAULT_GATE, RecordingConfig, _progress, add_output_arguments, write_json
 from mapping.configio import from_dict, merge, read_yaml_config, to_dict, write_yaml_config
+from mapping.correlative import CorrelativeConfig
 from mapping.gate import GateConfig
 from mapping.kiss_odometry import KissOdometryConfig
 from mapping.mapper import MapperConfig
@@ -109,17 +111,16 @@ class LogRunConfig:
             cutoffs_m=(1.0, 0.5, 0.3, 0.2, 0.12, 0.08, 0.06), prior_weight=0.0, point_to_line_m=0.12
         )
     )
-    # --odometry none on sparse scans: a damped constant velocity, a search over headings and
-    # forward offsets, and a firmer pull (Intel: 1.06 m instead of 9.6 m, still not stable)
-    sparse_none_velocity_factor: float | None = 0.5
+    # --odometry none on sparse scans: constant velocity, a correlative search of +-1.2 m and
+    # +-60 deg around it on a local map of the last 20 scans, then the sparse ICP (Intel: 0.130 m)
+    sparse_none_velocity_factor: float | None = 1.0
     sparse_none_prealign: PrealignConfig | None = field(
         default_factory=lambda: PrealignConfig(
             cutoffs_m=(1.0, 0.5, 0.3, 0.2, 0.12, 0.08, 0.06),
-            prior_weight=0.3,
+            prior_weight=0.0,
             point_to_line_m=0.12,
-            headings_deg=(-45.0, -30.0, -15.0, 0.0, 15.0, 30.0, 45.0),
-            forward_m=(-0.5, 0.0, 0.5),
-            search_iterations=3,
+            correlative=CorrelativeConfig(enabled=True),
+            local_scans=20,
         )
     )
     perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
@@ -392,6 +393,38 @@ def grid_spec(poses: NDArray[np.float64], ranges: NDArray[np.float64], grid: Log
     return GridSpec(shape=(height, width), resolution=res, origin=(float(lo[0]), float(lo[1]), 0.0))
 
 
+class LocalMap:
+    """The points of the recent scans placed with their estimates: the target of a local pre-alignment.
+
+    Like KISS-ICP's local map: once the trajectory has drifted, a place seen again holds two
+    copies of its walls in the static map, and a scan matched to both is pulled between them; a
+    map of the recent scans alone holds one. Points are densified along surfaces as the static
+    map's (:func:`mapping.scan_filter.densified_scan_points`).
+    """
+
+    def __init__(self, n: int, config: ScanFilterConfig) -> None:
+        self.config = config
+        self.scans: deque[NDArray[np.float64]] = deque(maxlen=int(n))
+
+    def add(self, pose, ranges, angles, mask) -> None:
+        """Add a scan's ``mask`` returns, seen from ``pose``."""
+        from mapping.scan_filter import densified_scan_points
+
+        self.scans.append(densified_scan_points(pose, ranges, angles, mask, self.config))
+
+    def point_map(self):
+        """A :class:`~mapping.scan_filter.PointMap` of the stored points (the static map's voxel)."""
+        from mapping.scan_filter import PointMap
+
+        pts = np.vstack(self.scans) if self.scans else np.zeros((0, 2))
+        v = self.config.voxel_size
+        lo = pts.min(axis=0) - 2 * v if len(pts) else np.zeros(2)
+        hi = pts.max(axis=0) + 2 * v if len(pts) else np.ones(2)
+        point_map = PointMap((lo[0], hi[0], lo[1], hi[1]), v)
+        point_map.insert(pts)
+        return point_map
+
+
 def _run_mapper(scans, motion: MotionInput, config: LogRunConfig, recorder, progress: bool) -> LogMapRun:
     from mapping.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
     from mapping.kiss_odometry import compose, scan_points
@@ -413,6 +446,8 @@ def _run_mapper(scans, motion: MotionInput, config: LogRunConfig, recorder, prog
     no_truth = np.full(3, np.nan)
     no_movers = np.empty((0, 2))
     odo = motion.poses
+    n_local = int(config.prealign.local_scans)
+    local = LocalMap(n_local, config.mapper.filter) if n_local > 0 else None
     bar = _progress(S, f"mapping {scans.kind} ({config.odometry})", progress)
     for k in range(S):
         if motion.increments is not None:
@@ -425,10 +460,13 @@ def _run_mapper(scans, motion: MotionInput, config: LogRunConfig, recorder, prog
         if config.prealign.enabled and k >= 1:
             t0 = time.perf_counter()
             guess = compose(poses[k - 1], u)
-            aligned, _ = prealign(mapper.filter.map, guess, scan_points(scans.ranges[k], angles), config.prealign)
+            target = mapper.filter.map if local is None else local.point_map()
+            aligned, _ = prealign(target, guess, scan_points(scans.ranges[k], angles), config.prealign)
             u = relative(poses[k - 1], aligned)
             prealign_ms[k] = 1e3 * (time.perf_counter() - t0)
         res = mapper.step(scans.ranges[k], angles, u)
+        if local is not None:
+            local.add(res.pose, scans.ranges[k], angles, res.labels != MOVING)
         poses[k], covs[k], labels[k] = res.pose, res.covariance, res.labels
         total[k], used[k] = res.total_ms + prealign_ms[k], res.points_used
         stages["gate"][k], stages["update"][k], stages["occupancy"][k] = res.gate_ms, res.update_ms, res.occupancy_ms

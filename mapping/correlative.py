@@ -1,0 +1,272 @@
+"""Correlative scan matching: an exhaustive search of a pose window on a likelihood field.
+
+For scans whose motion is unknown (``--odometry none``) or known only roughly, and far apart: the
+pose is searched over a whole window around the prediction (translations on the grid's cells,
+rotations in steps) instead of followed down from the prediction, as ICP does. Each candidate
+pose is scored by the mean likelihood of the scan's points on a field made from the static point
+map, times a weak Gaussian prior around the prediction. The search is exact and fast by branch
+and bound on two levels: a coarse grid holds the maximum of the fine field over each block of
+``coarse_factor`` x ``coarse_factor`` cells, so one look-up bounds a whole block of translations.
+
+References: E. Olson, "Real-time correlative scan matching", ICRA 2009 (the likelihood field,
+the search and the multi-resolution bound); W. Hess, D. Kohler, H. Rapp and D. Andor, "Real-time
+loop closure in 2D LIDAR SLAM", ICRA 2016, Sec. V (the bound as a sliding-window maximum).
+No input/output happens here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from floorplans.errors import ConfigError
+
+__all__ = ["CorrelativeConfig", "LikelihoodField", "correlative_match", "likelihood_field"]
+
+
+@dataclass
+class CorrelativeConfig:
+    """The search window, the likelihood field and the prior of :func:`correlative_match`.
+
+    The defaults cover the Intel log's motion between scans 3.35 s apart around a
+    constant-velocity prediction (at most 1.11 m along, 0.65 m across and 56 deg of turn from the
+    previous increment, measured on GMapping's poses; see BENCHMARKS.md, "Real logs (issue 7)").
+    The angular step is coarser than Olson's one cell at the longest range (0.1 deg at 25 m): the
+    search only has to land in the basin of the ICP refinement that follows it. The prior on the
+    distance from the prediction decides along a featureless corridor; too firm, and it also
+    overrules the scan when the robot stops or starts (the Intel log, sigma 2 m: 0.40-0.44 m of
+    relations error, against 0.13-0.49 m at 3 m and divergence at 10 m).
+    """
+
+    enabled: bool = False
+    linear_window_m: float = 1.2  # m; translations within +- this of the prediction, on each axis
+    angular_window_deg: float = 60.0  # deg; rotations within +- this of the prediction
+    angular_step_deg: float = 0.5  # deg between the rotations tried
+    resolution_m: float = 0.05  # m; cell of the likelihood field, and the translation step
+    sigma_m: float = 0.1  # m; width of the likelihood of a point at distance d from the map: exp(-d^2 / 2 sigma^2)
+    coarse_factor: int = 8  # cells per side of the coarse blocks that bound the search (branch and bound)
+    prior_sigma_m: float = 3.0  # m; Gaussian prior on the distance from the prediction
+    prior_sigma_deg: float = 180.0  # deg; and on the turn from it (180: next to none)
+    max_points: int = 400  # the scan is subsampled in beam order to at most this many points
+    max_range_m: float = 40.0  # m; farther points are left out of the search (they set the field's size)
+    min_score: float = 0.2  # best mean likelihood below this: keep the prediction
+
+    def __post_init__(self) -> None:
+        positive = (
+            "linear_window_m",
+            "angular_step_deg",
+            "resolution_m",
+            "sigma_m",
+            "prior_sigma_m",
+            "prior_sigma_deg",
+            "max_range_m",
+        )
+        for name in positive:
+            value = float(getattr(self, name))
+            if not (value > 0.0 and not math.isnan(value)):
+                raise ConfigError(f"correlative.{name}={value!r}: must be a positive number")
+        if not (0.0 <= self.angular_window_deg <= 180.0):
+            raise ConfigError(f"correlative.angular_window_deg={self.angular_window_deg!r}: use 0..180 deg")
+        if not (math.isfinite(self.linear_window_m) and self.linear_window_m <= 20.0):
+            raise ConfigError(f"correlative.linear_window_m={self.linear_window_m!r}: use at most 20 m")
+        if self.linear_window_m / self.resolution_m > 2000:
+            raise ConfigError(
+                "correlative: linear_window_m / resolution_m exceeds 2000 cells; use a coarser resolution"
+            )
+        if not 1 <= int(self.coarse_factor) <= 64:
+            raise ConfigError(f"correlative.coarse_factor={self.coarse_factor}: use 1..64 cells")
+        if int(self.max_points) < 3:
+            raise ConfigError(f"correlative.max_points={self.max_points}: use at least 3 points")
+        if not (0.0 <= self.min_score <= 1.0):
+            raise ConfigError(f"correlative.min_score={self.min_score!r}: use a mean likelihood in [0, 1]")
+
+
+@dataclass
+class LikelihoodField:
+    """A likelihood field on a grid, and its coarse bound (row = y, column = x, cell corner at ``origin``)."""
+
+    L: NDArray[np.float32]  # (H, W) likelihood of a point in each cell
+    C: NDArray[np.float32]  # (H, W) max of L over the block of coarse_factor cells starting at each cell
+    origin: tuple[float, float]  # m, world position of the corner of cell (0, 0)
+    resolution: float  # m per cell
+    coarse_factor: int
+
+
+def likelihood_field(
+    map_xy: NDArray[np.float64],
+    bounds: tuple[float, float, float, float],
+    resolution: float,
+    sigma: float,
+    coarse_factor: int,
+) -> LikelihoodField:
+    """The likelihood field of the map points ``(M, 2)`` over ``bounds = (xmin, ymin, xmax, ymax)``.
+
+    A point at distance d from the nearest map point (cell centres, by the exact Euclidean
+    distance transform) has likelihood ``exp(-d^2 / (2 sigma^2))`` (Thrun, Burgard and Fox,
+    *Probabilistic Robotics*, 2005, Sec. 6.4, the likelihood field model, without its random and
+    max-range terms); the field is cut to zero beyond 3 sigma. The coarse grid ``C`` holds at
+    each cell the maximum of ``L`` over the ``coarse_factor`` x ``coarse_factor`` cells from it
+    upwards in row and column (Hess et al. 2016, eq. 14), so that ``C`` at a point's cell bounds
+    the field over a whole block of translations.
+    """
+    xmin, ymin, xmax, ymax = bounds
+    W = max(1, math.ceil((xmax - xmin) / resolution))
+    H = max(1, math.ceil((ymax - ymin) / resolution))
+    occupied = np.zeros((H, W), dtype=bool)
+    if map_xy.shape[0]:
+        ix = np.floor((map_xy[:, 0] - xmin) / resolution).astype(np.int64)
+        iy = np.floor((map_xy[:, 1] - ymin) / resolution).astype(np.int64)
+        ok = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
+        occupied[iy[ok], ix[ok]] = True
+    if occupied.any():
+        # exact Euclidean distance to the nearest occupied cell (Felzenszwalb-Huttenlocher in OpenCV)
+        d = cv2.distanceTransform((~occupied).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        d *= np.float32(resolution / sigma)
+        L = np.exp(np.float32(-0.5) * d * d)
+        L[d > 3.0] = 0.0
+    else:
+        L = np.zeros((H, W), dtype=np.float32)
+    f = int(coarse_factor)
+    C = _block_max(L, f)
+    return LikelihoodField(L, C, (float(xmin), float(ymin)), float(resolution), f)
+
+
+def _block_max(L: NDArray[np.float32], f: int) -> NDArray[np.float32]:
+    """``C[r, c] = max L[r : r + f, c : c + f]`` (cells past the edge count as 0)."""
+    if f == 1:
+        return L.copy()
+    # a dilation's window with its anchor at (0, 0) spans the cell and the f - 1 cells after it
+    C = cv2.dilate(L, np.ones((f, f), np.uint8), anchor=(0, 0), borderType=cv2.BORDER_CONSTANT, borderValue=0.0)
+    return C
+
+
+def correlative_match(
+    field: LikelihoodField,
+    pose: NDArray[np.float64],
+    points_xy: NDArray[np.float64],
+    cfg: CorrelativeConfig,
+) -> tuple[NDArray[np.float64], float]:
+    """The pose in the window around ``pose`` that best explains the scan points (robot frame).
+
+    Maximises ``s(x) = mean_i L(T_x p_i) * exp(-|t - t0|^2 / 2 sigma_t^2 - (theta - theta0)^2 / 2 sigma_r^2)``
+    over translations on the field's cells within ``linear_window_m`` and rotations in
+    ``angular_step_deg`` steps within ``angular_window_deg`` (Olson 2009, Sec. III-IV; the prior
+    is the motion model term of his eq. 2). Exact by branch and bound: every block of translations
+    is first scored on the coarse grid, an upper bound, and blocks are opened best first until no
+    bound beats the best pose found (Hess et al. 2016, Algorithm 3, on two levels).
+
+    Returns
+    -------
+    (pose, score)
+        The best pose and its score, or ``pose`` unchanged and its own score when the best score
+        is below ``cfg.min_score`` or the scan has fewer than 3 points.
+    """
+    pose = np.asarray(pose, dtype=np.float64)
+    pts = np.asarray(points_xy, dtype=np.float64)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if pts.shape[0] > cfg.max_points:
+        pts = pts[np.linspace(0, pts.shape[0] - 1, int(cfg.max_points)).round().astype(np.int64)]
+    if pts.shape[0] < 3:
+        return pose, 0.0
+    w = np.full(pts.shape[0], 1.0 / pts.shape[0])  # the score is the mean likelihood
+    res = field.resolution
+    n = math.ceil(cfg.linear_window_m / res)
+    step = math.radians(cfg.angular_step_deg)
+    m = math.floor(math.radians(cfg.angular_window_deg) / step + 1e-9)
+    thetas = pose[2] + step * np.arange(-m, m + 1)
+    # world positions of the points at the window's lowest translation (-n, -n) cells, per rotation
+    base_x = pose[0] - n * res - field.origin[0]
+    base_y = pose[1] - n * res - field.origin[1]
+    best = _search(
+        field.L,
+        field.C,
+        field.coarse_factor,
+        pts[:, 0].copy(),
+        pts[:, 1].copy(),
+        w,
+        thetas,
+        base_x,
+        base_y,
+        res,
+        n,
+        m,
+        step,
+        1.0 / cfg.prior_sigma_m**2,
+        1.0 / math.radians(cfg.prior_sigma_deg) ** 2,
+    )
+    score, k, i, j = best
+    if score < cfg.min_score:
+        return pose, float(score)
+    out = np.array([pose[0] + (i - n) * res, pose[1] + (j - n) * res, thetas[int(k)]])
+    out[2] = math.atan2(math.sin(out[2]), math.cos(out[2]))
+    return out, float(score)
+
+
+@njit(cache=True)
+def _cells(px, py, theta, base_x, base_y, res, ix, iy):  # pragma: no cover - compiled
+    c, s = math.cos(theta), math.sin(theta)
+    for p in range(px.shape[0]):
+        ix[p] = math.floor((base_x + c * px[p] - s * py[p]) / res)
+        iy[p] = math.floor((base_y + s * px[p] + c * py[p]) / res)
+
+
+@njit(cache=True)
+def _sum(G, ix, iy, w, di, dj):  # pragma: no cover - compiled
+    H, W = G.shape
+    total = 0.0
+    for p in range(ix.shape[0]):
+        c = ix[p] + di
+        r = iy[p] + dj
+        if 0 <= r < H and 0 <= c < W:
+            total += w[p] * G[r, c]
+    return total
+
+
+@njit(cache=True)
+def _search(L, C, f, px, py, w, thetas, base_x, base_y, res, n, m, step, wt, wr):  # pragma: no cover - compiled
+    N = px.shape[0]
+    K = thetas.shape[0]
+    span = 2 * n + 1
+    nb = (span + f - 1) // f
+    ix_all = np.empty((K, N), dtype=np.int64)
+    iy_all = np.empty((K, N), dtype=np.int64)
+    bounds = np.empty(K * nb * nb)
+    for k in range(K):
+        _cells(px, py, thetas[k], base_x, base_y, res, ix_all[k], iy_all[k])
+        dr = (k - m) * step
+        rot_prior = 0.5 * wr * dr * dr
+        for a in range(nb):
+            # the translation in the block nearest the prediction (cell n), for the prior's bound
+            lo, hi = a * f, min(a * f + f - 1, span - 1)
+            ex = 0.0 if lo <= n <= hi else min(abs(lo - n), abs(hi - n)) * res
+            for b in range(nb):
+                lo2, hi2 = b * f, min(b * f + f - 1, span - 1)
+                ey = 0.0 if lo2 <= n <= hi2 else min(abs(lo2 - n), abs(hi2 - n)) * res
+                prior = math.exp(-rot_prior - 0.5 * wt * (ex * ex + ey * ey))
+                bounds[(k * nb + a) * nb + b] = _sum(C, ix_all[k], iy_all[k], w, a * f, b * f) * prior
+    order = np.argsort(-bounds)
+    best = -1.0
+    bk, bi, bj = m, n, n
+    for q in range(order.shape[0]):
+        idx = order[q]
+        if bounds[idx] <= best:
+            break
+        k = idx // (nb * nb)
+        a = (idx // nb) % nb
+        b = idx % nb
+        dr = (k - m) * step
+        rot_prior = 0.5 * wr * dr * dr
+        for i in range(a * f, min(a * f + f, span)):
+            ex = (i - n) * res
+            for j in range(b * f, min(b * f + f, span)):
+                ey = (j - n) * res
+                prior = math.exp(-rot_prior - 0.5 * wt * (ex * ex + ey * ey))
+                s = _sum(L, ix_all[k], iy_all[k], w, i, j) * prior
+                if s > best:
+                    best, bk, bi, bj = s, k, i, j
+    return best, bk, bi, bj
