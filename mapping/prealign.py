@@ -183,8 +183,12 @@ def correlative_start(
     reach = float(r[keep].max()) + cfg.linear_window_m + 3.0 * cfg.sigma_m + 2.0 * cfg.resolution_m
     m = point_map.points()
     lo, hi = pose[:2] - reach, pose[:2] + reach
-    near = np.all((m >= lo) & (m <= hi), axis=1)
-    field_ = likelihood_field(m[near], (lo[0], lo[1], hi[0], hi[1]), cfg.resolution_m, cfg.sigma_m, cfg.coarse_factor)
+    m = m[np.all((m >= lo) & (m <= hi), axis=1)]
+    if m.shape[0]:  # cut the field to the points' extent (it is zero farther out), on the same cells
+        res, margin = cfg.resolution_m, 3.0 * cfg.sigma_m + 2.0 * cfg.resolution_m
+        lo = lo + np.floor(np.maximum(m.min(axis=0) - margin - lo, 0.0) / res) * res
+        hi = np.minimum(hi, m.max(axis=0) + margin)
+    field_ = likelihood_field(m, (lo[0], lo[1], hi[0], hi[1]), cfg.resolution_m, cfg.sigma_m, cfg.coarse_factor)
     out, _ = correlative_match(field_, pose, points_xy[keep], cfg)
     return out
 
