@@ -72,11 +72,22 @@ class CorrelativeConfig:
                 raise ConfigError(f"correlative.{name}={value!r}: must be a positive number")
         if not (0.0 <= self.angular_window_deg <= 180.0):
             raise ConfigError(f"correlative.angular_window_deg={self.angular_window_deg!r}: use 0..180 deg")
+        if not math.isfinite(self.max_range_m):
+            raise ConfigError(f"correlative.max_range_m={self.max_range_m!r}: give a finite range in m")
         if not (math.isfinite(self.linear_window_m) and self.linear_window_m <= 20.0):
             raise ConfigError(f"correlative.linear_window_m={self.linear_window_m!r}: use at most 20 m")
         if self.linear_window_m / self.resolution_m > 2000:
             raise ConfigError(
                 "correlative: linear_window_m / resolution_m exceeds 2000 cells; use a coarser resolution"
+            )
+        side = 2.0 * (self.max_range_m + self.linear_window_m) / self.resolution_m
+        if side * side > 1e8:
+            raise ConfigError(
+                f"correlative: a field of {side:.0f} x {side:.0f} cells; use a coarser resolution_m or a shorter max_range_m"
+            )
+        if self.angular_window_deg / self.angular_step_deg > 3600:
+            raise ConfigError(
+                "correlative: angular_window_deg / angular_step_deg exceeds 3600 steps; use a coarser step"
             )
         if not 1 <= int(self.coarse_factor) <= 64:
             raise ConfigError(f"correlative.coarse_factor={self.coarse_factor}: use 1..64 cells")

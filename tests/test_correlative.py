@@ -136,6 +136,9 @@ def test_local_map_keeps_only_the_last_scans():
         ("sigma_m", float("nan"), "sigma_m"),
         ("min_score", 1.5, "min_score"),
         ("max_points", 2, "max_points"),
+        ("resolution_m", 0.001, "coarser resolution_m"),
+        ("max_range_m", float("inf"), "max_range_m"),
+        ("angular_step_deg", 0.001, "coarser step"),
     ],
 )
 def test_impossible_options_are_refused(option, value, match):
