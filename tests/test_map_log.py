@@ -217,6 +217,21 @@ def test_intel_slice_runs(tmp_path, shared_lidar):
     assert np.max(np.hypot(*(est[:, :2] - truth.poses[:, :2]).T)) < 0.5
 
 
+def test_intel_slice_without_odometry_follows_the_turns_and_steps(tmp_path, shared_lidar):
+    # 110 scans: 12 turns in place of ~30 deg each, then corridors at ~1 m per scan
+    log = _head(shared_lidar / "intel.gfs.log", tmp_path / "intel_110.log", 2300)
+    out = tmp_path / "intel_none"
+    assert _run([str(log), "--out", str(out), "--odometry", "none", "--no-record"]) == 0
+    t, est = read_tum(out / "estimate.tum")
+    ref = read_log(log).scans  # GMapping's poses, for scoring only
+    assert len(t) == 110
+    # the heading never strays by more than 3 deg (the previous heading search lost 10-28 deg per turn)
+    assert np.max(_heading_error_deg(est[:, 2], ref.poses[:, 2])) < 3.0
+    # the steps between scans, against GMapping's (scan 1 is left out: GMapping's first correction)
+    err = np.hypot(*(pose_increments(ref.poses)[2:, :2] - pose_increments(est)[2:, :2]).T)
+    assert np.median(err) < 0.05 and np.percentile(err, 90) < 0.1 and np.max(err) < 0.5
+
+
 def test_csail_slice_compares_with_the_gmapping_reference(tmp_path, shared_lidar):
     log = _head(shared_lidar / "csail.corrected.gfs", tmp_path / "csail_head.gfs", 490)
     n = len(read_log(log).scans)
