@@ -122,7 +122,7 @@ def likelihood_field(
     *Probabilistic Robotics*, 2005, Sec. 6.4, the likelihood field model, without its random and
     max-range terms); the field is cut to zero beyond 3 sigma. The coarse grid ``C`` holds at
     each cell the maximum of ``L`` over the ``coarse_factor`` x ``coarse_factor`` cells from it
-    upwards in row and column (Hess et al. 2016, eq. 14), so that ``C`` at a point's cell bounds
+    upwards in row and column (the precomputed grids of Hess et al. 2016, Sec. V), so that ``C`` at a point's cell bounds
     the field over a whole block of translations.
     """
     xmin, ymin, xmax, ymax = bounds
@@ -166,16 +166,17 @@ def correlative_match(
 
     Maximises ``s(x) = mean_i L(T_x p_i) * exp(-|t - t0|^2 / 2 sigma_t^2 - (theta - theta0)^2 / 2 sigma_r^2)``
     over translations on the field's cells within ``linear_window_m`` and rotations in
-    ``angular_step_deg`` steps within ``angular_window_deg`` (Olson 2009, Sec. III-IV; the prior
-    is the motion model term of his eq. 2). Exact by branch and bound: every block of translations
-    is first scored on the coarse grid, an upper bound, and blocks are opened best first until no
-    bound beats the best pose found (Hess et al. 2016, Algorithm 3, on two levels).
+    ``angular_step_deg`` steps within ``angular_window_deg`` (Olson 2009; the prior stands for
+    his motion-model term). Exact by branch and bound: every block of translations is first
+    scored on the coarse grid, an upper bound, and blocks are opened best first until no bound
+    beats the best pose found (Olson's multi-resolution search; Hess et al. 2016, Sec. V, on two
+    levels).
 
     Returns
     -------
     (pose, score)
-        The best pose and its score, or ``pose`` unchanged and its own score when the best score
-        is below ``cfg.min_score`` or the scan has fewer than 3 points.
+        The best pose and its score; ``pose`` unchanged (with the best score) when that score is
+        below ``cfg.min_score``, and with score 0 when the scan has fewer than 3 points.
     """
     pose = np.asarray(pose, dtype=np.float64)
     pts = np.asarray(points_xy, dtype=np.float64)
