@@ -10,7 +10,9 @@ Odometry modes (the motion input of the UKF prediction and of the Euclidean gate
 - ``log``: the increments of the poses the log attaches to its scans, as they are (CARMEN: the
   laser pose, which in the Intel log is GMapping's corrected pose; ``.gfs``: the raw odometry).
 - ``none``: no odometry; a constant-velocity prediction (the previous estimated increment) and
-  scan matching only, with a larger assumed motion noise.
+  scan matching only, with a larger assumed motion noise. On sparse logs the prediction starts
+  a correlative search (:mod:`mapping.correlative`) on a local map of the last scans
+  (:class:`LocalMap`) before the ICP.
 - ``perturbed``: the log's increments corrupted by documented noise
   (:func:`mapping.kiss_odometry.perturb_increments`: std ``trans_frac`` of the step length on dx
   and dy, ``rot_deg_per_m`` degrees per metre on dtheta; defaults 5 % and 2 deg/m), with ``--seed``.
