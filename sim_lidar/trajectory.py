@@ -8,7 +8,10 @@ Steps (:func:`plan_trajectory`):
    component. This is the configuration space of a disc robot, inflated by the margin.
 2. **Waypoints**: ``waypoints`` cells drawn by dart throwing (a random order of the grid's cells,
    each kept when it lies at least the spacing from every waypoint kept so far), so they spread
-   over the whole free space. :class:`~floorplans.errors.ConfigError` when they do not fit.
+   over the whole free space. An explicit count raises :class:`~floorplans.errors.ConfigError`
+   when it does not fit; ``"auto"`` (the default) takes 20, or, where 20 do not fit, the first of
+   14, 9, 6, 4, 3 (each ``max(3, int(0.7 n))`` of the one before) that does, on the same random
+   order of cells (:func:`auto_waypoint_counts`).
 3. **Geodesic distances and paths**: Dijkstra's algorithm on the 8-connected grid graph (edge
    length ``resolution`` or ``sqrt(2) resolution``) from every waypoint, with
    ``scipy.sparse.csgraph.dijkstra`` (compiled code). This is A* with a zero heuristic: one search
@@ -47,6 +50,7 @@ import logging
 import math
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -62,6 +66,8 @@ from sim_lidar.tsp import tsp_tour
 log = logging.getLogger(__name__)
 
 _SQRT2 = math.sqrt(2.0)
+AUTO_WAYPOINTS = 20  # TrajectoryConfig.waypoints="auto": this many, or fewer where they do not fit
+MIN_AUTO_WAYPOINTS = 3  # ... but never fewer than this
 
 
 def _wrap(a: ArrayLike) -> NDArray[np.float64]:
@@ -73,7 +79,8 @@ def _wrap(a: ArrayLike) -> NDArray[np.float64]:
 class TrajectoryConfig:
     """Robot path and motion limits. Validation raises :class:`~floorplans.errors.ConfigError`."""
 
-    waypoints: int = 20  # number of waypoints of the closed tour, >= 2
+    # waypoints of the closed tour, >= 2; "auto" = 20, or as many as fit (at least 3; auto_waypoint_counts)
+    waypoints: int | Literal["auto"] = "auto"
     robot_radius: float = 0.2  # m, radius of the disc robot
     clearance_margin: float | None = (
         None  # m, planning clearance beyond robot_radius; None = 0.08 + half a cell diagonal
@@ -89,9 +96,11 @@ class TrajectoryConfig:
     distance_m: float | None = None  # m, stop after this much travel; None = one full closed tour
 
     def __post_init__(self) -> None:
-        if isinstance(self.waypoints, bool) or not isinstance(self.waypoints, (int, np.integer)) or self.waypoints < 2:
-            raise ConfigError(f"TrajectoryConfig.waypoints must be an integer >= 2 (got {self.waypoints!r})")
-        self.waypoints = int(self.waypoints)
+        w = self.waypoints
+        if not (isinstance(w, str) and w == "auto"):
+            if isinstance(w, bool) or not isinstance(w, (int, np.integer)) or w < 2:
+                raise ConfigError(f"TrajectoryConfig.waypoints must be an integer >= 2 or 'auto' (got {w!r})")
+            self.waypoints = int(w)
         for name in ("robot_radius", "dt", "v_max", "omega_max", "a_max", "alpha_max", "lookahead"):
             value = _number(self, name)
             if value <= 0.0:
@@ -325,8 +334,53 @@ def resample_closed(points: NDArray[np.float64], spacing: float) -> tuple[NDArra
 
 
 # ---------------------------------------------------------------------- waypoints
+def auto_waypoint_counts() -> tuple[int, ...]:
+    """The counts ``waypoints="auto"`` tries in turn: 20, then ``max(3, int(0.7 n))`` down to 3.
+
+    Returns
+    -------
+    tuple of int
+        ``(20, 14, 9, 6, 4, 3)``.
+    """
+    counts = [AUTO_WAYPOINTS]
+    while counts[-1] > MIN_AUTO_WAYPOINTS:
+        counts.append(max(MIN_AUTO_WAYPOINTS, int(counts[-1] * 0.7)))
+    return tuple(counts)
+
+
+def _throw_darts(
+    grid: NavigationGrid, cells: NDArray[np.int64], count: int, spacing: float | None
+) -> tuple[list[int], float]:
+    """Indices into ``cells`` of up to ``count`` cells pairwise at least the spacing apart, and the
+    last spacing tried (``count`` of them on success)."""
+    if spacing is not None:
+        tries = [float(spacing)]
+    else:
+        tries = [max(1.0, 0.8 * math.sqrt(grid.area / count))]
+        while tries[-1] > 1.0:
+            tries.append(max(1.0, 0.8 * tries[-1]))
+    h, w = grid.mask.shape
+    chosen: list[int] = []
+    for s in tries:
+        # a raster of cells closer than s to a kept waypoint (cell-centre distances, so this is exact)
+        r = math.ceil(s / grid.resolution)
+        off = np.arange(-r, r + 1)
+        disc = (off[:, None] ** 2 + off[None, :] ** 2) * grid.resolution**2 < s * s  # [dy, dx]
+        near = np.zeros((h + 2 * r, w + 2 * r), dtype=bool)
+        chosen = []
+        for k in range(cells.shape[0]):
+            ix, iy = cells[k]
+            if near[iy + r, ix + r]:
+                continue
+            chosen.append(k)
+            if len(chosen) == count:
+                return chosen, s
+            near[iy : iy + 2 * r + 1, ix : ix + 2 * r + 1] |= disc
+    return chosen, tries[-1]
+
+
 def sample_waypoints(
-    grid: NavigationGrid, count: int, spacing: float | None, rng: np.random.Generator
+    grid: NavigationGrid, count: int | Literal["auto"], spacing: float | None, rng: np.random.Generator
 ) -> NDArray[np.int64]:
     """Draw ``count`` well-spread navigable cells (graph nodes) by dart throwing.
 
@@ -335,45 +389,42 @@ def sample_waypoints(
     grid
         The robot's navigation grid.
     count
-        Number of waypoints.
+        Number of waypoints, or ``"auto"``: the first of :func:`auto_waypoint_counts` that fits,
+        every count thrown on the same random order of cells.
     spacing
         Minimum Euclidean distance between waypoints in metres; None tries
         ``max(1, 0.8 sqrt(area / count))`` first, then 0.8 times that, and so on down to 1 m.
     rng
-        Source of the random order of candidate cells.
+        Source of the random order of candidate cells (one permutation).
+
+    Returns
+    -------
+    nodes : (M,) int64 array
+        Node indices of the waypoints; ``M`` is the count that fitted.
 
     Raises
     ------
     ConfigError
-        When ``count`` waypoints at that spacing do not fit.
+        When ``count`` waypoints (``"auto"``: 3) at that spacing do not fit.
     """
+    auto = isinstance(count, str) and count == "auto"
+    counts = auto_waypoint_counts() if auto else (int(count),)
     order = rng.permutation(grid.size)
-    if spacing is not None:
-        tries = [float(spacing)]
-    else:
-        tries = [max(1.0, 0.8 * math.sqrt(grid.area / count))]
-        while tries[-1] > 1.0:
-            tries.append(max(1.0, 0.8 * tries[-1]))
     cells = grid.cells[order]  # (N, 2) (ix, iy) in the same random order
-    h, w = grid.mask.shape
-    for s in tries:
-        # a raster of cells closer than s to a kept waypoint (cell-centre distances, so this is exact)
-        r = math.ceil(s / grid.resolution)
-        off = np.arange(-r, r + 1)
-        disc = (off[:, None] ** 2 + off[None, :] ** 2) * grid.resolution**2 < s * s  # [dy, dx]
-        near = np.zeros((h + 2 * r, w + 2 * r), dtype=bool)
-        chosen: list[int] = []
-        for k in range(cells.shape[0]):
-            ix, iy = cells[k]
-            if near[iy + r, ix + r]:
-                continue
-            chosen.append(k)
-            if len(chosen) == count:
-                return order[np.array(chosen)]
-            near[iy : iy + 2 * r + 1, ix : ix + 2 * r + 1] |= disc
+    for n in counts:
+        chosen, s = _throw_darts(grid, cells, n, spacing)
+        if len(chosen) == n:
+            if n != counts[0]:
+                log.info("plan '%s': %d waypoints do not fit; using %d", grid.plan.name, counts[0], n)
+            return order[np.array(chosen)]
+    if auto:
+        raise ConfigError(
+            f"TrajectoryConfig.waypoints='auto': not even {n} waypoints {s:g} m apart fit in the {grid.area:.0f} m^2 "
+            f"of free space of plan '{grid.plan.name}'; give a smaller waypoint_spacing or a larger plan"
+        )
     raise ConfigError(
-        f"TrajectoryConfig.waypoints={count}: only {len(chosen)} waypoints {tries[-1]:g} m apart fit in the "
-        f"{grid.area:.0f} m^2 of free space of plan '{grid.plan.name}'; ask for fewer waypoints or a smaller waypoint_spacing"
+        f"TrajectoryConfig.waypoints={n}: only {len(chosen)} waypoints {s:g} m apart fit in the "
+        f"{grid.area:.0f} m^2 of free space of plan '{grid.plan.name}'; ask for fewer waypoints, 'auto' or a smaller waypoint_spacing"
     )
 
 

@@ -204,3 +204,38 @@ def test_ctrl_c_leaves_no_partial_file_under_a_final_name(tmp_path):
     else:  # the run finished before the signal arrived: then every output is complete
         assert proc.returncode == 0
         assert json.loads((out / "metrics.json").read_text())["scans"] > 0
+
+
+def test_auto_waypoints_in_a_small_plan_say_how_many_and_replay_from_config_yaml(tmp_path, capsys):
+    from PIL import Image
+
+    from floorplans.floorplan import FREE
+    from tests.conftest import box_world
+
+    plan = tmp_path / "box.png"  # the 4 m x 3 m conftest room: 20 waypoints do not fit
+    Image.fromarray(np.where(box_world().occupancy == FREE, 254, 0).astype(np.uint8)).save(plan)
+    common = ["--steps", "30", "--beams", "60", "--no-record", "--no-progress"]
+    assert main(["map", str(plan), "--out", str(tmp_path / "a"), *common]) == 0
+    notes = [line for line in capsys.readouterr().out.splitlines() if line.startswith("note:")]
+    assert len(notes) == 1 and notes[0].startswith("note: 20 waypoints do not fit in plan 'box'; using ")
+    used = int(notes[0].rsplit(" ", 1)[1])
+    assert 3 <= used < 20
+    written = tmp_path / "a" / "config.yaml"
+    assert yaml.safe_load(written.read_text())["simulation"]["trajectory"]["waypoints"] == "auto"
+    # the written config.yaml replays the run bit for bit, and so does the count "auto" chose
+    assert main(["map", str(plan), "--out", str(tmp_path / "b"), "--config", str(written), *common]) == 0
+    assert f"using {used}" in capsys.readouterr().out
+    explicit = tmp_path / "explicit.yaml"
+    explicit.write_text(f"simulation:\n  trajectory:\n    waypoints: {used}\n")
+    assert main(["map", str(plan), "--out", str(tmp_path / "c"), "--config", str(explicit), *common]) == 0
+    assert "note:" not in capsys.readouterr().out
+    first = (tmp_path / "a" / "estimate.tum").read_bytes()
+    assert (tmp_path / "b" / "estimate.tum").read_bytes() == first
+    assert (tmp_path / "c" / "estimate.tum").read_bytes() == first
+    # an explicit count that does not fit is a one-line error, not a retry
+    explicit.write_text("simulation:\n  trajectory:\n    waypoints: 20\n")
+    assert main(["map", str(plan), "--out", str(tmp_path / "d"), "--config", str(explicit), *common]) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip()
+    assert "TrajectoryConfig.waypoints=20" in err and len(err.splitlines()) == 1
+    assert "note:" not in captured.out

@@ -219,3 +219,50 @@ def test_cli_writes_a_loadable_run(tmp_path, capsys) -> None:
     assert main(["simulate", "office.png", "--out", str(tmp_path / "x.npz"), "--beams", "0"]) == 2
     assert main(["simulate", "office.png", "--out", str(tmp_path / "x.npz"), "--max-range", "0.05"]) == 2
     assert not (tmp_path / "x.npz").exists()
+
+
+def _box_png(path) -> str:
+    """The 4 m x 3 m conftest box room as an image file (0.05 m per pixel): 20 waypoints do not fit."""
+    from PIL import Image
+
+    from floorplans.floorplan import FREE
+    from tests.conftest import box_world
+
+    occ = box_world().occupancy
+    Image.fromarray(np.where(occ == FREE, 254, 0).astype(np.uint8)).save(path)
+    return str(path)
+
+
+def test_auto_waypoints_round_trip_through_the_config(tmp_path) -> None:
+    import yaml
+
+    from mapping.configio import from_dict, to_dict
+
+    for waypoints in ("auto", 7):
+        cfg = SimulationConfig(trajectory=TrajectoryConfig(waypoints=waypoints))
+        assert SimulationConfig.from_dict(cfg.to_dict()).trajectory.waypoints == waypoints
+        text = yaml.safe_dump(to_dict(cfg))
+        back = from_dict(SimulationConfig, yaml.safe_load(text))
+        assert back.trajectory.waypoints == waypoints and type(back.trajectory.waypoints) is type(waypoints)
+    with pytest.raises(ConfigError, match="waypoints") as exc:
+        from_dict(SimulationConfig, {"trajectory": {"waypoints": "many"}})
+    assert "\n" not in str(exc.value)
+
+
+def test_cli_auto_waypoints_fit_a_small_plan(tmp_path, capsys) -> None:
+    plan = _box_png(tmp_path / "box.png")
+    out = tmp_path / "auto.npz"
+    assert main(["simulate", plan, "--out", str(out), "--steps", "20", "--beams", "30", "--movers", "0"]) == 0
+    back = SimulatedRun.load(out)
+    assert back.config["trajectory"]["waypoints"] == "auto"
+    m = back.waypoints.shape[0]
+    assert 3 <= m < 20
+    explicit = tmp_path / "explicit.npz"
+    args = ["--steps", "20", "--beams", "30", "--movers", "0", "--waypoints", str(m)]
+    assert main(["simulate", plan, "--out", str(explicit), *args]) == 0
+    np.testing.assert_array_equal(SimulatedRun.load(explicit).poses, back.poses)
+    capsys.readouterr()
+    assert main(["simulate", plan, "--out", str(tmp_path / "x.npz"), "--waypoints", "20"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "TrajectoryConfig.waypoints=20" in err and "\n" not in err
+    assert not (tmp_path / "x.npz").exists()

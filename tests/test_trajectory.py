@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import logging
 import math
 
 import numpy as np
@@ -19,7 +20,13 @@ from sim_lidar.odometry import (
     se2_matrix,
     true_increments,
 )
-from sim_lidar.trajectory import NavigationGrid, TrajectoryConfig, plan_trajectory, wall_clearance_at
+from sim_lidar.trajectory import (
+    NavigationGrid,
+    TrajectoryConfig,
+    auto_waypoint_counts,
+    plan_trajectory,
+    wall_clearance_at,
+)
 from sim_lidar.tsp import _nearest_neighbour, tour_length, tsp_tour
 from tests.conftest import box_world
 
@@ -174,6 +181,9 @@ def test_navigation_grid_paths_are_geodesic() -> None:
     "kwargs",
     [
         {"waypoints": 1},
+        {"waypoints": "many"},
+        {"waypoints": 2.5},
+        {"waypoints": True},
         {"robot_radius": 0.0},
         {"v_max": -1.0},
         {"omega_max": 0.0},
@@ -198,6 +208,39 @@ def test_too_many_waypoints_and_too_big_robot() -> None:
     assert "\n" not in str(exc.value)
     with pytest.raises(ConfigError, match="clearance") as exc:
         plan_trajectory(plan, TrajectoryConfig(robot_radius=3.0), np.random.default_rng(0))
+    assert "\n" not in str(exc.value)
+
+
+def test_auto_waypoints_take_the_first_count_that_fits(caplog) -> None:
+    assert TrajectoryConfig().waypoints == "auto"
+    counts = auto_waypoint_counts()
+    assert counts == (20, 14, 9, 6, 4, 3)  # each max(3, int(0.7 n)) of the one before
+    plan = box_world()  # 4 m x 3 m: 20 waypoints 1 m apart do not fit
+    with caplog.at_level(logging.INFO, logger="sim_lidar.trajectory"):
+        auto = plan_trajectory(plan, TrajectoryConfig(steps=60), np.random.default_rng(0))
+    m = auto.waypoints.shape[0]
+    assert m in counts[1:]
+    assert f"plan 'box_world': 20 waypoints do not fit; using {m}" in caplog.text
+    # the same run as asking for that count: every count is thrown on the same random order of cells
+    same = plan_trajectory(plan, TrajectoryConfig(waypoints=m, steps=60), np.random.default_rng(0))
+    np.testing.assert_array_equal(auto.waypoints, same.waypoints)
+    np.testing.assert_array_equal(auto.poses, same.poses)
+    # the count tried before it does not fit: asked for explicitly, that is a one-line ConfigError
+    bigger = counts[counts.index(m) - 1]
+    with pytest.raises(ConfigError, match=rf"TrajectoryConfig.waypoints={bigger}: only \d+ waypoints") as exc:
+        plan_trajectory(plan, TrajectoryConfig(waypoints=bigger), np.random.default_rng(0))
+    assert "\n" not in str(exc.value)
+    # a plan that fits 20 takes 20 and says nothing
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="sim_lidar.trajectory"):
+        lab = plan_trajectory(load_floorplan("lab.png"), TrajectoryConfig(steps=10), np.random.default_rng(0))
+    assert lab.waypoints.shape == (20, 2) and "do not fit" not in caplog.text
+
+
+def test_auto_waypoints_refuse_a_plan_without_room_for_three() -> None:
+    plan = box_world(width=30, height=24, boxes=())  # 1.5 m x 1.2 m
+    with pytest.raises(ConfigError, match="waypoints='auto': not even 3 waypoints") as exc:
+        plan_trajectory(plan, TrajectoryConfig(), np.random.default_rng(0))
     assert "\n" not in str(exc.value)
 
 

@@ -187,27 +187,21 @@ class MapRun:
     mapper: Any  # the Mapper, holding the occupancy grid and the static point map
 
 
-def _simulate(plan: Floorplan, config, dataset: Path | None, waypoints_given: bool = False):
+def _simulate(plan: Floorplan, config, dataset: Path | None):
     from sim_lidar.run import SimulatedRun, simulate
+    from sim_lidar.trajectory import AUTO_WAYPOINTS
 
     if dataset is not None:
         run = SimulatedRun.load(dataset)
         if run.plan_name and run.plan_name != plan.name:
             log.warning("the dataset was simulated on plan %r, mapping it on %r", run.plan_name, plan.name)
         return run
-    sim = config.simulation
-    while True:
-        try:
-            return simulate(plan, sim)
-        except ConfigError as exc:
-            # A small plan may not hold the default number of waypoints: take fewer, and say so.
-            n = sim.trajectory.waypoints
-            if waypoints_given or "TrajectoryConfig.waypoints" not in str(exc) or n <= 3:
-                raise
-            fewer = max(3, int(n * 0.7))
-            print(f"note: {n} waypoints do not fit in plan '{plan.name}'; using {fewer}")
-            sim = dataclasses.replace(sim, trajectory=dataclasses.replace(sim.trajectory, waypoints=fewer))
-            config.simulation = sim
+    run = simulate(plan, config.simulation)
+    used = run.waypoints.shape[0]
+    if config.simulation.trajectory.waypoints == "auto" and used != AUTO_WAYPOINTS:
+        # A small plan does not hold the default number of waypoints: the simulator took fewer; say so.
+        print(f"note: {AUTO_WAYPOINTS} waypoints do not fit in plan '{plan.name}'; using {used}")
+    return run
 
 
 def _run_mapper(plan: Floorplan, run, mapper_config, recorder, progress: bool, gate_name: str) -> MapRun:
@@ -314,21 +308,15 @@ def gate_scores(gate_labels: NDArray[np.int8], truth_labels: NDArray[np.int16]) 
     a mover (label >= 1). Beams with no return are not counted.
     """
     from mapping.gate import MOVING
-    from mapping.trajectory_metrics import gate_precision_recall
+    from mapping.trajectory_metrics import gate_counts
 
-    returned = truth_labels >= 0
-    moving = truth_labels >= 1
-    flagged = gate_labels == MOVING
-    precision, recall = gate_precision_recall(flagged, moving, judged=returned)
-    fp = int(np.count_nonzero(flagged & ~moving & returned))
-    n_moving = int(np.count_nonzero(moving))
-    n_static = int(np.count_nonzero(returned & ~moving))
+    c = gate_counts(gate_labels == MOVING, truth_labels >= 1, judged=truth_labels >= 0)
     return {
-        "precision": precision,
-        "recall": recall,
-        "false_positive_rate": fp / n_static if n_static else float("nan"),
-        "moving_points": n_moving,
-        "static_points": n_static,
+        "precision": c.precision,
+        "recall": c.recall,
+        "false_positive_rate": c.false_positive_rate,
+        "moving_points": c.moving,
+        "static_points": c.static,
     }
 
 
@@ -498,8 +486,7 @@ def run(args: argparse.Namespace) -> int:
     progress = not args.no_progress
     print(f"{plan}")
     t0 = time.perf_counter()
-    waypoints_given = "waypoints" in ((user.get("simulation") or {}).get("trajectory") or {})
-    sim = _simulate(plan, config, args.dataset, waypoints_given)
+    sim = _simulate(plan, config, args.dataset)
     sim_s = time.perf_counter() - t0
     if sim.ranges.ndim != 2 or sim.ranges.shape[0] < 2:
         raise DataFormatError(f"{args.dataset or 'simulation'}: the run has fewer than 2 scans; simulate more steps")

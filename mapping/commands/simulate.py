@@ -24,6 +24,16 @@ _MOVERS = MoverConfig()
 _TRAJ = TrajectoryConfig()
 
 
+def _waypoints(text: str) -> int | str:
+    """``--waypoints`` value: ``auto`` or a whole number (TrajectoryConfig validates it)."""
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number or auto, got {text!r}") from None
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``euclid-slam simulate``."""
     parser.add_argument("plan", metavar="PLAN", help="floor plan: image, map_server YAML or a bundled name (lab.png)")
@@ -42,7 +52,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="M",
         help="stop after the robot has driven this many metres; None drives one closed tour",
     )
-    parser.add_argument("--waypoints", type=int, default=_TRAJ.waypoints, help="waypoints of the robot's closed tour")
+    parser.add_argument(
+        "--waypoints",
+        type=_waypoints,
+        default=_TRAJ.waypoints,
+        help="waypoints of the robot's closed tour: a number, or auto (20, or as many as fit, at least 3)",
+    )
     parser.add_argument("--movers", type=int, default=_MOVERS.count, help="number of moving obstacles")
     parser.add_argument("--mover-speed", type=float, default=_MOVERS.speed, metavar="M_S", help="mover speed in m/s")
     parser.add_argument("--mover-mode", choices=MODES, default=_MOVERS.mode, help="how the movers move")
