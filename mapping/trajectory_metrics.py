@@ -7,6 +7,9 @@ Only the ``x, y`` columns enter the position metrics.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -14,8 +17,10 @@ from floorplans.errors import ConfigError
 from mapping.angles import angle_residual
 
 __all__ = [
+    "GateCounts",
     "ate_rmse",
     "final_error",
+    "gate_counts",
     "gate_precision_recall",
     "heading_errors",
     "iae",
@@ -111,10 +116,59 @@ def landmark_map_rmse(est: ArrayLike, true: ArrayLike, keep: ArrayLike | None = 
     return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
 
 
-def gate_precision_recall(
-    flagged: ArrayLike, moving: ArrayLike, judged: ArrayLike | None = None
-) -> tuple[float, float]:
-    """Precision and recall of a moving-landmark gate over observations.
+@dataclass(frozen=True)
+class GateCounts:
+    """Confusion counts of a moving-landmark gate over judged observations.
+
+    ``tp`` moving and flagged, ``fp`` static and flagged, ``fn`` moving and not flagged, ``tn``
+    static and not flagged. Counts of several runs add (``a + b``, :meth:`pooled`), so pooled
+    scores are ratios of summed counts, not means of per-run ratios.
+    """
+
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+    tn: int = 0
+
+    def __add__(self, other: GateCounts) -> GateCounts:
+        return GateCounts(self.tp + other.tp, self.fp + other.fp, self.fn + other.fn, self.tn + other.tn)
+
+    @classmethod
+    def pooled(cls, counts: Iterable[GateCounts]) -> GateCounts:
+        """The sum of ``counts`` (zero counts for none)."""
+        total = cls()
+        for c in counts:
+            total = total + c
+        return total
+
+    @property
+    def moving(self) -> int:
+        """Judged observations of moving landmarks, ``TP + FN``."""
+        return self.tp + self.fn
+
+    @property
+    def static(self) -> int:
+        """Judged observations of static landmarks, ``FP + TN``."""
+        return self.fp + self.tn
+
+    @property
+    def precision(self) -> float:
+        """``TP / (TP + FP)``; NaN when nothing was flagged."""
+        return self.tp / (self.tp + self.fp) if self.tp + self.fp else float("nan")
+
+    @property
+    def recall(self) -> float:
+        """``TP / (TP + FN)``; NaN without moving observations."""
+        return self.tp / self.moving if self.moving else float("nan")
+
+    @property
+    def false_positive_rate(self) -> float:
+        """``FP / (FP + TN)``; NaN without static observations."""
+        return self.fp / self.static if self.static else float("nan")
+
+
+def gate_counts(flagged: ArrayLike, moving: ArrayLike, judged: ArrayLike | None = None) -> GateCounts:
+    """Confusion counts of a moving-landmark gate over observations.
 
     Parameters
     ----------
@@ -127,15 +181,34 @@ def gate_precision_recall(
 
     Returns
     -------
-    (precision, recall)
-        ``TP / (TP + FP)`` and ``TP / (TP + FN)``; NaN when the denominator is zero.
+    GateCounts
     """
     f = np.asarray(flagged, dtype=bool)
     m = np.broadcast_to(np.asarray(moving, dtype=bool), f.shape)
     j = np.ones_like(f) if judged is None else np.broadcast_to(np.asarray(judged, dtype=bool), f.shape)
-    tp = int(np.sum(f & m & j))
-    fp = int(np.sum(f & ~m & j))
-    fn = int(np.sum(~f & m & j))
-    precision = tp / (tp + fp) if tp + fp else float("nan")
-    recall = tp / (tp + fn) if tp + fn else float("nan")
-    return precision, recall
+    return GateCounts(
+        tp=int(np.sum(f & m & j)),
+        fp=int(np.sum(f & ~m & j)),
+        fn=int(np.sum(~f & m & j)),
+        tn=int(np.sum(~f & ~m & j)),
+    )
+
+
+def gate_precision_recall(
+    flagged: ArrayLike, moving: ArrayLike, judged: ArrayLike | None = None
+) -> tuple[float, float]:
+    """Precision and recall of a moving-landmark gate over observations.
+
+    Parameters
+    ----------
+    flagged, moving, judged
+        As for :func:`gate_counts`.
+
+    Returns
+    -------
+    (precision, recall)
+        ``TP / (TP + FP)`` and ``TP / (TP + FN)``; NaN when the denominator is zero. To pool
+        several runs, add their :class:`GateCounts` instead of averaging these ratios.
+    """
+    c = gate_counts(flagged, moving, judged)
+    return c.precision, c.recall

@@ -10,7 +10,15 @@ import pytest
 from floorplans.errors import ConfigError
 from mapping import experiments as ex
 from mapping.cli import main
-from mapping.trajectory_metrics import ate_rmse, final_error, gate_precision_recall, iae, landmark_map_rmse
+from mapping.trajectory_metrics import (
+    GateCounts,
+    ate_rmse,
+    final_error,
+    gate_counts,
+    gate_precision_recall,
+    iae,
+    landmark_map_rmse,
+)
 from sim_lidar.landmarks import load_trial
 
 
@@ -92,6 +100,49 @@ def test_metrics_on_known_trajectories():
     assert (p, r) == (0.5, pytest.approx(1 / 3))
     with pytest.raises(ConfigError):
         iae(t[:3], est, true)
+
+
+def test_gate_counts_pool_and_match_precision_recall():
+    rng = np.random.default_rng(4)
+    runs = []
+    for n in (500, 300):
+        flagged, moving, judged = rng.random(n) < 0.3, rng.random(n) < 0.2, rng.random(n) < 0.9
+        runs.append((flagged, moving, judged))
+    c = [gate_counts(*r) for r in runs]
+    f, m, j = (np.concatenate(parts) for parts in zip(*runs, strict=True))
+    pooled = GateCounts.pooled(c)
+    assert pooled == c[0] + c[1] == gate_counts(f, m, j)
+    assert pooled.tp + pooled.fp + pooled.fn + pooled.tn == int(j.sum())
+    assert (pooled.precision, pooled.recall) == gate_precision_recall(f, m, j)
+    assert pooled.recall == np.sum(f & m & j) / np.sum(m & j)  # pooled counts, not a mean of per-run ratios
+    assert pooled.false_positive_rate == np.sum(f & ~m & j) / np.sum(~m & j)
+    assert GateCounts.pooled([]) == GateCounts() and np.isnan(GateCounts().recall)
+
+
+def test_evaluate_gates_pools_the_gate_counts_of_its_seeds(monkeypatch):
+    from mapping.commands import evaluate_gates as eg
+
+    rng = np.random.default_rng(8)
+    truth = {s: rng.integers(-1, 3, size=(40, 30)) for s in range(3)}  # NO_RETURN -1, static 0, movers 1..2
+    flags = {s: rng.random((40, 30)) < 0.4 for s in range(3)}
+
+    def fake_seed(job):
+        _, seed, _, gates = job
+        c = gate_counts(flags[seed], truth[seed] > 0, judged=truth[seed] >= 0)
+        return {
+            g: {"ate_rmse_m": 0.1 + seed, "gate_counts": c, "ms_per_scan_median": 1.0, "ms_stage_median": [1.0] * 3}
+            for g in gates
+        }
+
+    monkeypatch.setattr(eg, "_one_seed", fake_seed)
+    summary = eg.evaluate("lab.png", 3, 5.0, 30, 1, 1.0, "random_walk", ("euclidean",), workers=1)
+    f = np.concatenate([flags[s].ravel() for s in range(3)])
+    t = np.concatenate([truth[s].ravel() for s in range(3)])
+    # the figures evaluate-gates prints: pooled recall of mover beams and false-positive rate of static beams
+    assert summary["euclidean"]["recall"] == gate_precision_recall(f, t > 0, judged=t >= 0)[1]
+    assert summary["euclidean"]["recall"] == np.sum(f & (t > 0)) / np.sum(t > 0)
+    assert summary["euclidean"]["false_positive_rate"] == np.sum(f & (t == 0)) / np.sum(t == 0)
+    assert summary["euclidean"]["ate_rmse_m_per_seed"] == [0.1, 1.1, 2.1]
 
 
 def test_dataset_command_round_trip(tmp_path):

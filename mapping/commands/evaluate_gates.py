@@ -27,7 +27,7 @@ from floorplans.loader import load_floorplan
 from mapping.gate import GATES, MOVING, GateConfig
 from mapping.mapper import Mapper, MapperConfig, assumed_noise
 from mapping.scan_filter import FilterNoise
-from mapping.trajectory_metrics import ate_rmse
+from mapping.trajectory_metrics import GateCounts, ate_rmse, gate_counts
 
 log = logging.getLogger(__name__)
 
@@ -65,14 +65,10 @@ def map_run(plan: Any, run: Any, gate: str, noise: FilterNoise, config: MapperCo
         labels[k] = res.labels
         total[k] = res.total_ms
         parts[k] = (res.gate_ms, res.update_ms, res.occupancy_ms)
-    mover = run.labels > 0
-    static = run.labels == 0
     return {
         "ate_rmse_m": ate_rmse(est, run.poses),
-        "moving_hits": int(np.count_nonzero(labels[mover] == MOVING)),
-        "mover_points": int(np.count_nonzero(mover)),
-        "static_flagged": int(np.count_nonzero(labels[static] == MOVING)),
-        "static_points": int(np.count_nonzero(static)),
+        # returned beams only (label >= 0): mover beams (label >= 1) and static beams (label 0)
+        "gate_counts": gate_counts(labels == MOVING, run.labels > 0, judged=run.labels >= 0),
         "ms_per_scan_median": float(np.median(total[1:])),
         "ms_stage_median": [float(v) for v in np.median(parts[1:], axis=0)],
         "scans": T,
@@ -118,15 +114,12 @@ def evaluate(
     summary: dict[str, dict[str, Any]] = {}
     for g in gates:
         ate = np.array([r[g]["ate_rmse_m"] for r in per_seed])
-        hits = sum(r[g]["moving_hits"] for r in per_seed)
-        mpts = sum(r[g]["mover_points"] for r in per_seed)
-        flagged = sum(r[g]["static_flagged"] for r in per_seed)
-        spts = sum(r[g]["static_points"] for r in per_seed)
+        counts = GateCounts.pooled(r[g]["gate_counts"] for r in per_seed)
         entry: dict[str, Any] = {
             "ate_rmse_m_mean": float(ate.mean()),
             "ate_rmse_m_max": float(ate.max()),
-            "recall": hits / mpts if mpts else float("nan"),
-            "false_positive_rate": flagged / spts if spts else float("nan"),
+            "recall": counts.recall,
+            "false_positive_rate": counts.false_positive_rate,
             "ms_per_scan_median": float(np.median([r[g]["ms_per_scan_median"] for r in per_seed])),
             "ms_stage_median": [float(v) for v in np.median([r[g]["ms_stage_median"] for r in per_seed], axis=0)],
             "ate_rmse_m_per_seed": [float(v) for v in ate],
