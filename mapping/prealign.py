@@ -122,24 +122,11 @@ def prealign(point_map, pose: NDArray[np.float64], points_xy: NDArray[np.float64
             [x[0] + c * points_xy[:, 0] - s * points_xy[:, 1], x[1] + s * points_xy[:, 0] + c * points_xy[:, 1]]
         )
 
-    best, best_score = pose, (-1, 0.0)
     c0, s0 = math.cos(pose[2]), math.sin(pose[2])
     if cfg.correlative.enabled:
-        best = correlative_start(point_map, pose, points_xy, cfg.correlative)
-    for offset in () if cfg.correlative.enabled else cfg.headings_deg:
-        for fwd in cfg.forward_m:
-            for lat in cfg.lateral_m:
-                x = np.array(
-                    [pose[0] + c0 * fwd - s0 * lat, pose[1] + s0 * fwd + c0 * lat, pose[2] + math.radians(offset)]
-                )
-                if cfg.search_iterations <= 0:
-                    idx, _ = point_map.nearest(world(x), cfg.cutoffs_m[0])
-                    score = (int(np.count_nonzero(idx >= 0)), 0.0)
-                else:
-                    x, score = _coarse_fit(point_map, world, x, cfg)
-                if score > best_score:
-                    best, best_score = x, score
-    x = best
+        x = correlative_start(point_map, pose, points_xy, cfg.correlative)
+    else:
+        x = _offset_search(point_map, world, pose, cfg)
     anchors_robot = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
     anchors_target = pose[:2] + anchors_robot @ np.array([[c0, s0], [-s0, c0]])
     n = 0
@@ -168,6 +155,30 @@ def prealign(point_map, pose: NDArray[np.float64], points_xy: NDArray[np.float64
     return x, n
 
 
+def _offset_search(point_map, world, pose: NDArray[np.float64], cfg: PrealignConfig) -> NDArray[np.float64]:
+    """The best of the ``headings_deg`` x ``forward_m`` x ``lateral_m`` candidates around ``pose``.
+
+    Without ``search_iterations`` a candidate scores its points within the first cut-off; with
+    them, it is first moved by :func:`_coarse_fit`. Ties keep the earlier candidate.
+    """
+    best, best_score = pose, (-1, 0.0)
+    c0, s0 = math.cos(pose[2]), math.sin(pose[2])
+    for offset in cfg.headings_deg:
+        for fwd in cfg.forward_m:
+            for lat in cfg.lateral_m:
+                x = np.array(
+                    [pose[0] + c0 * fwd - s0 * lat, pose[1] + s0 * fwd + c0 * lat, pose[2] + math.radians(offset)]
+                )
+                if cfg.search_iterations <= 0:
+                    idx, _ = point_map.nearest(world(x), cfg.cutoffs_m[0])
+                    score = (int(np.count_nonzero(idx >= 0)), 0.0)
+                else:
+                    x, score = _coarse_fit(point_map, world, x, cfg)
+                if score > best_score:
+                    best, best_score = x, score
+    return best
+
+
 def correlative_start(
     point_map, pose: NDArray[np.float64], points_xy: NDArray[np.float64], cfg: CorrelativeConfig
 ) -> NDArray[np.float64]:
@@ -180,12 +191,13 @@ def correlative_start(
     keep = np.isfinite(r) & (r <= cfg.max_range_m)
     if np.count_nonzero(keep) < 3:
         return pose
-    reach = float(r[keep].max()) + cfg.linear_window_m + 3.0 * cfg.sigma_m + 2.0 * cfg.resolution_m
+    res = cfg.resolution_m
+    margin = 3.0 * cfg.sigma_m + 2.0 * res  # the field is zero farther than 3 sigma from a map point
+    reach = float(r[keep].max()) + cfg.linear_window_m + margin
     m = point_map.points()
     lo, hi = pose[:2] - reach, pose[:2] + reach
     m = m[np.all((m >= lo) & (m <= hi), axis=1)]
-    if m.shape[0]:  # cut the field to the points' extent (it is zero farther out), on the same cells
-        res, margin = cfg.resolution_m, 3.0 * cfg.sigma_m + 2.0 * cfg.resolution_m
+    if m.shape[0]:  # cut the field to the points' extent, on the same cells
         lo = lo + np.floor(np.maximum(m.min(axis=0) - margin - lo, 0.0) / res) * res
         hi = np.minimum(hi, m.max(axis=0) + margin)
     field_ = likelihood_field(m, (lo[0], lo[1], hi[0], hi[1]), cfg.resolution_m, cfg.sigma_m, cfg.coarse_factor)

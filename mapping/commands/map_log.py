@@ -57,7 +57,7 @@ from mapping.kiss_odometry import KissOdometryConfig
 from mapping.mapper import MapperConfig
 from mapping.occupancy import OccupancyConfig
 from mapping.prealign import PrealignConfig, align_se2, apply_transform, clip_increment, prealign
-from mapping.scan_filter import FilterNoise, ScanFilterConfig
+from mapping.scan_filter import FilterNoise, PointMap, ScanFilterConfig, densified_scan_points
 
 log = logging.getLogger(__name__)
 
@@ -410,14 +410,10 @@ class LocalMap:
 
     def add(self, pose, ranges, angles, mask) -> None:
         """Add a scan's ``mask`` returns, seen from ``pose``."""
-        from mapping.scan_filter import densified_scan_points
-
         self.scans.append(densified_scan_points(pose, ranges, angles, mask, self.config))
 
     def point_map(self):
         """A :class:`~mapping.scan_filter.PointMap` of the stored points (the static map's voxel)."""
-        from mapping.scan_filter import PointMap
-
         pts = np.vstack(self.scans) if self.scans else np.zeros((0, 2))
         v = self.config.voxel_size
         lo = pts.min(axis=0) - 2 * v if len(pts) else np.zeros(2)
