@@ -311,17 +311,10 @@ class Mapper:
         below = self.gate.free_logodds if below is None else below
         grid = self.grid
         L = grid.log_odds
-        H, W = L.shape
-        ix = np.floor((pts[:, 0] - grid.origin[0]) / grid.resolution).astype(np.int64)
-        iy = np.floor((pts[:, 1] - grid.origin[1]) / grid.resolution).astype(np.int64)
-        inside = (ix >= reach) & (iy >= reach) & (ix < W - reach) & (iy < H - reach)
-        ixc = np.where(inside, ix, reach)
-        iyc = np.where(inside, iy, reach)
-        worst = np.full(pts.shape[0], -np.inf, dtype=np.float32)
-        for dy in range(-reach, reach + 1):
-            for dx in range(-reach, reach + 1):
-                np.maximum(worst, L[iyc + dy, ixc + dx], out=worst)
-        return inside & (worst < below)
+        out = np.empty(pts.shape[0], dtype=np.bool_)
+        px, py = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
+        _free_mask(L, px, py, grid.origin[0], grid.origin[1], grid.resolution, int(reach), float(below), out)
+        return out
 
     def _prune(self) -> None:
         """Drop static-map points that now lie in known free space (a mover taken for static)."""
@@ -345,6 +338,13 @@ def _free_at(L, gx, gy, reach, below):  # pragma: no cover - compiled
             if not L[iy + dy, ix + dx] < below:
                 return False
     return True
+
+
+@njit(cache=True, nogil=True)
+def _free_mask(L, px, py, ox, oy, res, reach, below, out):  # pragma: no cover - compiled
+    """``out[i]``: point ``i`` lies in free space (:func:`_free_at` at its cell)."""
+    for i in range(px.shape[0]):
+        out[i] = _free_at(L, (px[i] - ox) / res, (py[i] - oy) / res, reach, below)
 
 
 @njit(cache=True, nogil=True)
