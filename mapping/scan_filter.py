@@ -190,6 +190,17 @@ def _wrap1(t):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def _compass_update(x, P, heading, var_c):  # pragma: no cover - compiled
+    """Kalman update with ``H = [0, 0, 1]``: see :meth:`ScanPoseFilter.update_compass`."""
+    S = P[2, 2] + var_c  # innovation variance
+    K = P[:, 2] / S  # gain (3,)
+    nu = _wrap1(heading - x[2])  # innovation
+    x_new = x + K * nu
+    x_new[2] = _wrap1(x_new[2])
+    return x_new, P - np.outer(K, K) * S
+
+
+@njit(cache=True, nogil=True)
 def _predict_fast(sigmas, u, Q, Wm, Wc):  # pragma: no cover - compiled
     """Unscented transform of ``sigma (+) u`` with a circular heading mean, plus ``Q``."""
     k = sigmas.shape[0]
@@ -814,15 +825,9 @@ class ScanPoseFilter:
         ``h(x) = theta`` is linear, so the unscented update reduces to the Kalman update with
         ``H = [0, 0, 1]``, ``S = P_tt + sigma_c^2`` (Simon 2006, sec. 14.3).
         """
-        if not np.isfinite(heading) or not self.config.use_compass:
+        if not math.isfinite(heading) or not self.config.use_compass:
             return
-        S = self.P[2, 2] + self.noise.compass_sigma**2  # innovation variance
-        K = self.P[:, 2] / S  # gain (3,)
-        nu = _wrap1(float(heading) - self.x[2])  # innovation
-        x = self.x + K * nu
-        x[2] = _wrap1(x[2])
-        self.x = x
-        self.P = self.P - np.outer(K, K) * S
+        self.x, self.P = _compass_update(self.x, self.P, float(heading), self.noise.compass_sigma**2)
 
     # -------------------------------------------------------------- scan update
     def update_scan(self, ranges: ArrayLike, angles: ArrayLike, use: ArrayLike) -> ScanUpdateInfo:
