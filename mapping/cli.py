@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "map-log": ("mapping.commands.map_log", "map a real lidar log (CARMEN or GMapping .gfs)"),
     "relations": ("mapping.commands.relations_error", "score a trajectory with the Freiburg relations metric"),
     "bench": ("mapping.commands.bench", "run the benchmark suite"),
+    "bench-logs": ("mapping.commands.bench_logs", "reproduce the real-log tables (Intel and CSAIL through map-log)"),
 }
 
 

@@ -1,0 +1,153 @@
+"""Reproduce the real-log tables of BENCHMARKS.md, "Real logs (issue 7)": Intel and CSAIL through map-log.
+
+Runs ``euclid-slam map-log`` in-process on the Intel log (``--odometry perturbed`` for each seed,
+``none`` and ``kiss-icp``, each with ``--kiss-baseline``) and on the CSAIL log (``log``), scores
+every Intel trajectory with the Freiburg relations metric (:func:`mapping.relations.relations_error`)
+and reads CSAIL's distance to GMapping's best particle from its ``metrics.json``. ``--sweep`` adds
+the sensitivity sweep of ``--odometry none`` (local map length x prior width). Each run's outputs and
+its printed summary go under ``--out``; the table is printed and, with ``--json``, written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from floorplans.errors import ConfigError
+from floorplans.fileio import atomic_write, ensure_dir
+from mapping.relations import INTEL_TIME_OFFSET
+
+INTEL, INTEL_RELATIONS, CSAIL = "intel.gfs.log", "intel.relations", "csail.corrected.gfs"
+SWEEP_LOCAL_SCANS = (10, 20, 30, 40)  # --sweep: local map lengths (scans)
+SWEEP_PRIOR_M = (2.0, 3.0, 6.0)  # --sweep: prior sigma of the correlative search (m)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``euclid-slam bench-logs``."""
+    parser.add_argument(
+        "--data",
+        type=Path,
+        default=Path("../shared/data/lidar"),
+        help=f"folder holding {INTEL}, {INTEL_RELATIONS} and {CSAIL}",
+    )
+    parser.add_argument("--out", type=Path, default=Path("out/bench_logs"), help="folder for every run's outputs")
+    parser.add_argument(
+        "--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5], metavar="S", help="seeds of --odometry perturbed"
+    )
+    parser.add_argument("--sweep", action="store_true", help="also the sensitivity sweep of --odometry none")
+    parser.add_argument("--json", type=Path, metavar="FILE", help="write the table as JSON")
+
+
+def _none_profile(local_scans: int, prior_sigma_m: float) -> dict[str, Any]:
+    """A --config giving the none profile of map_log with another local map length and prior."""
+    return {
+        "prealign": {
+            "cutoffs_m": [1.0, 0.5, 0.3, 0.2, 0.12, 0.08, 0.06],
+            "prior_weight": 0.0,
+            "point_to_line_m": 0.12,
+            "local_scans": local_scans,
+            "correlative": {"enabled": True, "prior_sigma_m": prior_sigma_m},
+        }
+    }
+
+
+def plan_runs(data: Path, seeds: list[int], sweep: bool) -> list[tuple[str, Path, list[str], dict | None]]:
+    """``(name, log, extra map-log arguments, config or None)`` of every run, in order."""
+    intel, csail = data / INTEL, data / CSAIL
+    runs: list[tuple[str, Path, list[str], dict | None]] = [
+        (f"intel_perturbed_s{s}", intel, ["--odometry", "perturbed", "--seed", str(s), "--kiss-baseline"], None)
+        for s in seeds
+    ]
+    runs.append(("intel_none", intel, ["--odometry", "none", "--kiss-baseline"], None))
+    runs.append(("intel_kiss_icp", intel, ["--odometry", "kiss-icp"], None))
+    runs.append(("csail_log", csail, ["--odometry", "log", "--kiss-baseline"], None))
+    if sweep:
+        for n in SWEEP_LOCAL_SCANS:
+            for sigma in SWEEP_PRIOR_M:
+                runs.append((f"intel_none_n{n}_s{sigma:g}", intel, ["--odometry", "none"], _none_profile(n, sigma)))
+    return runs
+
+
+def _map_log(log: Path, extra: list[str], out: Path, config: dict | None) -> float:
+    """One map-log run in this process, its summary to ``out/summary.txt``; returns the wall time."""
+    from mapping.cli import build_parser
+    from mapping.commands import map_log
+
+    ensure_dir(out)
+    argv = ["map-log", str(log), *extra, "--out", str(out), "--no-record", "--no-progress"]
+    if config is not None:
+        with atomic_write(out / "bench_config.yaml") as fh:
+            yaml.safe_dump(config, fh, sort_keys=False)
+        argv += ["--config", str(out / "bench_config.yaml")]
+    args = build_parser("map-log").parse_args(argv)
+    t0 = time.perf_counter()
+    with atomic_write(out / "summary.txt") as fh, contextlib.redirect_stdout(fh):
+        map_log.run(args)
+    return time.perf_counter() - t0
+
+
+def _relations(tum: Path, relations) -> dict[str, float]:
+    from mapping.export import read_tum
+    from mapping.relations import relations_error
+
+    times, poses = read_tum(tum)
+    res = relations_error(times, poses, relations, time_offset=INTEL_TIME_OFFSET)
+    return {k: v for k, v in res.to_dict().items() if k != "skipped"}
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run every map-log variant, score it, print the table and write the JSON if asked."""
+    from mapping.logreader import read_relations
+
+    for name in (INTEL, INTEL_RELATIONS, CSAIL):
+        if not (args.data / name).is_file():
+            raise ConfigError(f"{args.data / name}: not found; give --data the folder of the real logs")
+    relations = read_relations(args.data / INTEL_RELATIONS)
+    out = ensure_dir(args.out)
+    rows: list[dict[str, Any]] = []
+    for name, log, extra, config in plan_runs(args.data, list(args.seeds), args.sweep):
+        wall = _map_log(log, extra, out / name, config)
+        row: dict[str, Any] = {"run": name, "args": " ".join(extra), "wall_s": wall}
+        if config is not None:
+            row["config"] = config
+        if log.name == INTEL:
+            row["estimate"] = _relations(out / name / "estimate.tum", relations)
+            kiss = out / name / "kiss_icp.tum"
+            if kiss.is_file():
+                row["kiss_icp"] = _relations(kiss, relations)
+        else:
+            reference = json.loads((out / name / "metrics.json").read_text())["reference"]
+            row.update({k: reference[k] for k in ("estimate", "log_poses", "kiss_icp") if k in reference})
+        rows.append(row)
+        print(_line(row), flush=True)
+    if args.json:
+        with atomic_write(args.json) as fh:
+            json.dump(rows, fh, indent=2)
+            fh.write("\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _line(row: dict[str, Any]) -> str:
+    """One printed row: relations error (Intel) or distance to the best particle (CSAIL), ours then KISS-ICP."""
+    parts = [f"{row['run']:<24}"]
+    for key in ("estimate", "kiss_icp", "log_poses"):
+        r = row.get(key)
+        if r is None:
+            continue
+        label = {"estimate": "ours", "kiss_icp": "KISS-ICP", "log_poses": "raw odometry"}[key]
+        if "trans_mean_m" in r:
+            parts.append(
+                f"{label} {r['trans_mean_m']:.4f} +- {r['trans_std_m']:.4f} m (max {r['trans_max_m']:.3f}), "
+                f"{r['rot_mean_deg']:.2f} deg"
+            )
+        else:
+            parts.append(f"{label} {r['mean_m']:.3f} m (max {r['max_m']:.3f})")
+    parts.append(f"{row['wall_s']:.1f} s")
+    return " | ".join(parts)

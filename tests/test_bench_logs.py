@@ -1,0 +1,54 @@
+"""euclid-slam bench-logs: every real-log run of the BENCHMARKS table, on short slices of the logs."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+from mapping.cli import main
+from mapping.commands.bench_logs import plan_runs
+
+
+def _head(src, dst, lines: int) -> None:
+    with open(src, encoding="utf-8") as fh:
+        dst.write_text("".join(line for _, line in zip(range(lines), fh, strict=False)), encoding="utf-8")
+
+
+def test_plan_lists_the_table_rows(tmp_path):
+    names = [name for name, *_ in plan_runs(tmp_path, [1, 2], sweep=False)]
+    assert names == ["intel_perturbed_s1", "intel_perturbed_s2", "intel_none", "intel_kiss_icp", "csail_log"]
+    swept = plan_runs(tmp_path, [1], sweep=True)
+    assert len(swept) == 4 + 12 and swept[-1][3]["prealign"]["local_scans"] == 40
+
+
+def test_missing_logs_are_one_line_and_exit_2(tmp_path, capsys):
+    assert main(["bench-logs", "--data", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "intel.gfs.log" in err[0] and "--data" in err[0]
+
+
+def test_slices_run_and_are_scored(tmp_path, shared_lidar, capsys):
+    data = tmp_path / "data"
+    data.mkdir()
+    _head(shared_lidar / "intel.gfs.log", data / "intel.gfs.log", 1200)  # about 50 scans
+    shutil.copy(shared_lidar / "intel.relations", data / "intel.relations")
+    _head(shared_lidar / "csail.corrected.gfs", data / "csail.corrected.gfs", 490)
+    out_json = tmp_path / "table.json"
+    assert (
+        main(["bench-logs", "--data", str(data), "--out", str(tmp_path / "o"), "--seeds", "1", "--json", str(out_json)])
+        == 0
+    )
+    rows = {row["run"]: row for row in json.loads(out_json.read_text())}
+    assert list(rows) == ["intel_perturbed_s1", "intel_none", "intel_kiss_icp", "csail_log"]
+    for name in ("intel_perturbed_s1", "intel_none"):
+        est, kiss = rows[name]["estimate"], rows[name]["kiss_icp"]
+        assert est["count"] > 50 and est["count"] == kiss["count"]  # the relations within the slice
+        assert 0.0 < est["trans_mean_m"] < 0.5 and math.isfinite(kiss["trans_mean_m"])
+    assert rows["intel_kiss_icp"]["estimate"]["count"] > 50
+    csail = rows["csail_log"]
+    assert 0.0 <= csail["estimate"]["mean_m"] <= csail["estimate"]["max_m"] < 1.0
+    assert csail["log_poses"]["count"] == csail["estimate"]["count"] > 0
+    printed = capsys.readouterr().out
+    assert "intel_none" in printed and "KISS-ICP" in printed and "raw odometry" in printed
+    assert (tmp_path / "o" / "intel_none" / "summary.txt").read_text().count("odometry       none") == 1
