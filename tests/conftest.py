@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gzip
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,17 @@ REPO = Path(__file__).resolve().parent.parent
 SHARED = REPO.parent / "shared"
 SHARED_FLOORPLANS = SHARED / "data" / "floorplans"
 SHARED_LIDAR = SHARED / "data" / "lidar"
+
+
+def log_head(src: Path, dst: Path, lines: int, compress: bool = False) -> Path:
+    """The first ``lines`` lines of a real log, as a small slice (optionally gzip-compressed)."""
+    with open(src, encoding="utf-8") as fh:
+        text = "".join(line for _, line in zip(range(lines), fh, strict=False))
+    if compress:
+        dst.write_bytes(gzip.compress(text.encode("utf-8")))
+    else:
+        dst.write_text(text, encoding="utf-8")
+    return dst
 
 
 def box_world(

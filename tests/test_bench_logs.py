@@ -8,11 +8,7 @@ import shutil
 
 from mapping.cli import main
 from mapping.commands.bench_logs import plan_runs
-
-
-def _head(src, dst, lines: int) -> None:
-    with open(src, encoding="utf-8") as fh:
-        dst.write_text("".join(line for _, line in zip(range(lines), fh, strict=False)), encoding="utf-8")
+from tests.conftest import log_head
 
 
 def test_plan_lists_the_table_rows(tmp_path):
@@ -31,9 +27,9 @@ def test_missing_logs_are_one_line_and_exit_2(tmp_path, capsys):
 def test_slices_run_and_are_scored(tmp_path, shared_lidar, capsys):
     data = tmp_path / "data"
     data.mkdir()
-    _head(shared_lidar / "intel.gfs.log", data / "intel.gfs.log", 1200)  # about 50 scans
+    log_head(shared_lidar / "intel.gfs.log", data / "intel.gfs.log", 1200)  # about 50 scans
     shutil.copy(shared_lidar / "intel.relations", data / "intel.relations")
-    _head(shared_lidar / "csail.corrected.gfs", data / "csail.corrected.gfs", 490)
+    log_head(shared_lidar / "csail.corrected.gfs", data / "csail.corrected.gfs", 490)
     out_json = tmp_path / "table.json"
     assert (
         main(["bench-logs", "--data", str(data), "--out", str(tmp_path / "o"), "--seeds", "1", "--json", str(out_json)])

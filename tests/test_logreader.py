@@ -11,18 +11,7 @@ import pytest
 
 from floorplans.errors import ConfigError, DataFormatError
 from mapping.logreader import DEFAULT_MAX_RANGE, carmen_angle_increment, read_log, read_relations, write_carmen
-
-
-def _head(src: Path, dst: Path, lines: int, compress: bool = False) -> Path:
-    """The first ``lines`` lines of a real log, as a small slice (optionally gzip-compressed)."""
-    with open(src, encoding="utf-8") as fh:
-        text = "".join(line for _, line in zip(range(lines), fh, strict=False))
-    if compress:
-        dst.write_bytes(gzip.compress(text.encode("utf-8")))
-    else:
-        dst.write_text(text, encoding="utf-8")
-    return dst
-
+from tests.conftest import log_head
 
 # ---------------------------------------------------------------- the real logs
 
@@ -54,8 +43,8 @@ def test_intel_counts_layout_and_no_returns(shared_lidar):
 
 
 def test_intel_slice_gzip_equals_plain(shared_lidar, tmp_path):
-    plain = read_log(_head(shared_lidar / "intel.gfs.log", tmp_path / "intel_head.log", 400))
-    packed = read_log(_head(shared_lidar / "intel.gfs.log", tmp_path / "intel_head.log.gz", 400, compress=True))
+    plain = read_log(log_head(shared_lidar / "intel.gfs.log", tmp_path / "intel_head.log", 400))
+    packed = read_log(log_head(shared_lidar / "intel.gfs.log", tmp_path / "intel_head.log.gz", 400, compress=True))
     head = (tmp_path / "intel_head.log").read_text(encoding="utf-8").splitlines()
     assert len(plain.scans) == sum(line.startswith("FLASER ") for line in head) == 16
     assert len(plain.odometry) == sum(line.startswith("ODOM ") for line in head) == 369

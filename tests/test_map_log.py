@@ -29,6 +29,7 @@ from mapping.kiss_odometry import perturb_increments, pose_increments
 from mapping.logreader import read_log, write_carmen
 from mapping.prealign import PrealignConfig, align_se2, prealign
 from sim_lidar.odometry import integrate
+from tests.conftest import log_head
 
 ROOM = (0.0, 8.0, 0.0, 6.0)  # xmin, xmax, ymin, ymax of the room's walls, m
 PILLAR = (5.0, 5.6, 1.2, 2.0)  # an inner box that breaks the room's symmetry, m
@@ -198,14 +199,8 @@ def test_malformed_log_is_one_line_and_exit_2(tmp_path, synthetic, capsys):
     assert metrics["skipped_lines"] == 1 and metrics["scans"] == len(synthetic[1]) - 1
 
 
-def _head(src: Path, dst: Path, lines: int) -> Path:
-    with open(src, encoding="utf-8") as fh:
-        dst.write_text("".join(line for _, line in zip(range(lines), fh, strict=False)), encoding="utf-8")
-    return dst
-
-
 def test_intel_slice_runs(tmp_path, shared_lidar):
-    log = _head(shared_lidar / "intel.gfs.log", tmp_path / "intel_head.log", 606)  # 25 FLASER scans
+    log = log_head(shared_lidar / "intel.gfs.log", tmp_path / "intel_head.log", 606)  # 25 FLASER scans
     out = tmp_path / "intel"
     assert _run([str(log), "--out", str(out), "--odometry", "perturbed", "--seed", "1", "--no-record"]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
@@ -219,7 +214,7 @@ def test_intel_slice_runs(tmp_path, shared_lidar):
 
 def test_intel_slice_without_odometry_follows_the_turns_and_steps(tmp_path, shared_lidar):
     # 110 scans: 12 turns in place of ~30 deg each, then corridors at ~1 m per scan
-    log = _head(shared_lidar / "intel.gfs.log", tmp_path / "intel_110.log", 2300)
+    log = log_head(shared_lidar / "intel.gfs.log", tmp_path / "intel_110.log", 2300)
     out = tmp_path / "intel_none"
     assert _run([str(log), "--out", str(out), "--odometry", "none", "--no-record"]) == 0
     t, est = read_tum(out / "estimate.tum")
@@ -233,7 +228,7 @@ def test_intel_slice_without_odometry_follows_the_turns_and_steps(tmp_path, shar
 
 
 def test_csail_slice_compares_with_the_gmapping_reference(tmp_path, shared_lidar):
-    log = _head(shared_lidar / "csail.corrected.gfs", tmp_path / "csail_head.gfs", 490)
+    log = log_head(shared_lidar / "csail.corrected.gfs", tmp_path / "csail_head.gfs", 490)
     n = len(read_log(log).scans)
     out = tmp_path / "csail"
     assert _run([str(log), "--out", str(out), "--odometry", "log", "--no-record"]) == 0
