@@ -1,6 +1,8 @@
 """Floor plans: loading rasterised plans and ROS map_server maps into a metric three-state grid."""
 
-from floorplans.errors import (
+from floorplans.floorplan import FREE, OCCUPIED, UNKNOWN, Floorplan
+from floorplans.loader import bundled_plans, load_floorplan, resolve_source
+from mapping.core.errors import (
     ConfigError,
     DataFormatError,
     EstimationError,
@@ -8,8 +10,6 @@ from floorplans.errors import (
     FloorplanError,
     OutputError,
 )
-from floorplans.floorplan import FREE, OCCUPIED, UNKNOWN, Floorplan
-from floorplans.loader import bundled_plans, load_floorplan, resolve_source
 
 __all__ = [
     "FREE",

@@ -25,9 +25,9 @@ import numpy as np
 from numpy.typing import NDArray
 from PIL import Image, UnidentifiedImageError
 
-from floorplans.errors import FloorplanError
-from floorplans.fileio import read_yaml_mapping
 from floorplans.floorplan import FREE, OCCUPIED, UNKNOWN, Floorplan
+from mapping.core.errors import FloorplanError
+from mapping.core.fileio import read_yaml_mapping
 
 log = logging.getLogger(__name__)
 

@@ -2,7 +2,7 @@
 
 Each subcommand lives in ``mapping.commands.<module>`` with two functions,
 ``add_arguments(parser)`` and ``run(args) -> int``. Modules are imported only for the command
-that runs, so ``euclid-slam --help`` stays fast. Any :class:`~floorplans.errors.EuclidSlamError`
+that runs, so ``euclid-slam --help`` stays fast. Any :class:`~mapping.core.errors.EuclidSlamError`
 becomes one line on stderr and exit code 2.
 """
 
@@ -15,8 +15,8 @@ import logging
 import sys
 from collections.abc import Sequence
 
-from floorplans.errors import EuclidSlamError
 from mapping import __version__
+from mapping.core.errors import EuclidSlamError
 
 PROG = "euclid-slam"
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from floorplans.fileio import write_map_server
+from mapping.core.fileio import write_map_server
 
 RES = 0.05
 MARGIN = 0.5

@@ -65,8 +65,9 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from floorplans.errors import ConfigError, DataFormatError
-from floorplans.fileio import atomic_path
+from mapping.core.errors import ConfigError, DataFormatError
+from mapping.core.fileio import atomic_path
+from mapping.core.se2 import wrap_angle
 from sim_lidar.tsp import tour_length, tsp_tour
 
 __all__ = [
@@ -90,10 +91,6 @@ FORMAT_NAME = "euclid-slam-landmarks"
 FORMAT_VERSION = 1
 
 Array = NDArray[np.float64]
-
-
-def _wrap(a):
-    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
 
 
 @dataclass
@@ -408,7 +405,7 @@ def observe(
     true_b = np.arctan2(d[..., 1], d[..., 0]) - poses[:, None, 2]
     noise = rng.normal(0.0, 1.0, size=(2, *true_r.shape))
     ranges = true_r + sigma_range * noise[0]
-    bearings = _wrap(true_b + sigma_bearing * noise[1])
+    bearings = wrap_angle(true_b + sigma_bearing * noise[1])
     hidden = true_r > sensing_range
     ranges[hidden] = np.nan
     bearings[hidden] = np.nan

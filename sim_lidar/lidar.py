@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from floorplans.errors import ConfigError
+from mapping.core.errors import ConfigError
 from sim_lidar.raycast import NO_RETURN
 
 
@@ -43,7 +43,7 @@ from sim_lidar.raycast import NO_RETURN
 class LidarConfig:
     """Simulated lidar parameters.
 
-    Validation (in ``__post_init__``) raises :class:`~floorplans.errors.ConfigError`.
+    Validation (in ``__post_init__``) raises :class:`~mapping.core.errors.ConfigError`.
     """
 
     beams: int = 360  # beams per scan, >= 1

@@ -41,8 +41,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from floorplans.errors import ConfigError, EstimationError
 from floorplans.floorplan import Floorplan
+from mapping.core.errors import ConfigError, EstimationError
 from sim_lidar.trajectory import NavigationGrid, densify
 
 SHAPES = ("disc", "box")
@@ -58,7 +58,7 @@ _REPLAN_AFTER = 10  # blocked steps before a mover re-plans
 
 @dataclass
 class MoverConfig:
-    """Moving obstacles. Validation raises :class:`~floorplans.errors.ConfigError`."""
+    """Moving obstacles. Validation raises :class:`~mapping.core.errors.ConfigError`."""
 
     count: int = 1  # number of movers, >= 0
     shape: str = "disc"  # 'disc' or 'box'

@@ -1,4 +1,4 @@
-"""Wheel odometry and compass simulation, and the SE(2) helpers they use.
+"""Wheel odometry and compass simulation.
 
 Odometry convention (docs/ARCHITECTURE.md): per step ``k >= 1`` the measured relative pose
 ``(dx, dy, dtheta)`` from pose ``k - 1`` to pose ``k``, expressed in the frame of pose ``k - 1``;
@@ -24,117 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from floorplans.errors import ConfigError
+from mapping.core.errors import ConfigError
+from mapping.core.se2 import check_poses, true_increments, wrap_angle
 
-_TWO_PI = 2.0 * math.pi
 _TRANS_EPS = 1e-9  # m; below this the direction of a translation is undefined and rot1 is 0
-
-
-def _wrap(a: ArrayLike) -> NDArray[np.float64]:
-    """Wrap to (-pi, pi] (the formula of ``mapping.angles.wrap_angle``; sim_lidar must not import mapping)."""
-    return np.pi - np.mod(np.pi - np.asarray(a, dtype=np.float64), _TWO_PI)
-
-
-# ---------------------------------------------------------------------- SE(2)
-def se2_matrix(pose: ArrayLike) -> NDArray[np.float64]:
-    """Homogeneous matrix of a pose.
-
-    Parameters
-    ----------
-    pose
-        ``(..., 3)`` poses ``(x, y, theta)`` in metres and radians.
-
-    Returns
-    -------
-    ``(..., 3, 3)`` matrices ``[[cos, -sin, x], [sin, cos, y], [0, 0, 1]]`` (the SE(2) group
-    element of the pose; e.g. Thrun et al. 2005, sec. 5.2).
-    """
-    p = np.asarray(pose, dtype=np.float64)
-    c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
-    out = np.zeros((*p.shape[:-1], 3, 3))
-    out[..., 0, 0] = c
-    out[..., 0, 1] = -s
-    out[..., 1, 0] = s
-    out[..., 1, 1] = c
-    out[..., 0, 2] = p[..., 0]
-    out[..., 1, 2] = p[..., 1]
-    out[..., 2, 2] = 1.0
-    return out
-
-
-def compose(pose: ArrayLike, increment: ArrayLike) -> NDArray[np.float64]:
-    """SE(2) composition ``pose (+) increment``: apply an increment given in the pose's frame.
-
-    Parameters
-    ----------
-    pose
-        ``(..., 3)`` poses ``(x, y, theta)``.
-    increment
-        ``(..., 3)`` relative poses ``(dx, dy, dtheta)`` in the frame of ``pose``.
-
-    Returns
-    -------
-    ``(..., 3)``: ``x + dx cos(theta) - dy sin(theta)``, ``y + dx sin(theta) + dy cos(theta)``,
-    ``wrap(theta + dtheta)`` (the pose compounding operator of Smith, Self & Cheeseman 1990).
-    """
-    p = np.asarray(pose, dtype=np.float64)
-    u = np.asarray(increment, dtype=np.float64)
-    c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
-    return np.stack(
-        [
-            p[..., 0] + c * u[..., 0] - s * u[..., 1],
-            p[..., 1] + s * u[..., 0] + c * u[..., 1],
-            _wrap(p[..., 2] + u[..., 2]),
-        ],
-        axis=-1,
-    )
-
-
-def relative(a: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
-    """The increment from pose ``a`` to pose ``b`` in the frame of ``a``: ``(-)a (+) b``.
-
-    Parameters
-    ----------
-    a, b
-        ``(..., 3)`` poses.
-
-    Returns
-    -------
-    ``(..., 3)`` increments ``u`` with ``compose(a, u) == b`` (up to rounding and angle wrapping).
-    """
-    pa = np.asarray(a, dtype=np.float64)
-    pb = np.asarray(b, dtype=np.float64)
-    c, s = np.cos(pa[..., 2]), np.sin(pa[..., 2])
-    dx = pb[..., 0] - pa[..., 0]
-    dy = pb[..., 1] - pa[..., 1]
-    return np.stack([c * dx + s * dy, -s * dx + c * dy, _wrap(pb[..., 2] - pa[..., 2])], axis=-1)
-
-
-def integrate(start: ArrayLike, increments: ArrayLike) -> NDArray[np.float64]:
-    """Dead reckoning: poses from a start pose and per-step increments.
-
-    Parameters
-    ----------
-    start
-        ``(3,)`` the pose at step 0.
-    increments
-        ``(T, 3)`` increments; row ``k`` moves pose ``k - 1`` to pose ``k`` in the frame of pose
-        ``k - 1`` (row 0 is not used).
-
-    Returns
-    -------
-    ``(T, 3)`` poses, ``p_k = p_{k-1} (+) u_k`` (:func:`compose`).
-    """
-    u = np.asarray(increments, dtype=np.float64)
-    out = np.empty((len(u), 3))
-    out[0] = np.asarray(start, dtype=np.float64)
-    x, y, th = out[0]
-    for k in range(1, len(u)):
-        c, s = np.cos(th), np.sin(th)
-        x, y, th = x + c * u[k, 0] - s * u[k, 1], y + s * u[k, 0] + c * u[k, 1], th + u[k, 2]
-        th = float(_wrap(th))
-        out[k] = (x, y, th)
-    return out
 
 
 # ---------------------------------------------------------------------- configuration
@@ -174,31 +67,6 @@ class OdometryConfig:
 
 
 # ---------------------------------------------------------------------- simulation
-def _check_poses(poses: ArrayLike) -> NDArray[np.float64]:
-    p = np.asarray(poses, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 1:
-        raise ConfigError(f"poses must be a (T, 3) array of (x, y, theta) with T >= 1, got shape {p.shape}")
-    return p
-
-
-def true_increments(poses: ArrayLike) -> NDArray[np.float64]:
-    """Exact odometry: the relative pose from step ``k - 1`` to ``k`` in the frame of ``k - 1``.
-
-    Parameters
-    ----------
-    poses
-        ``(T, 3)`` true poses.
-
-    Returns
-    -------
-    ``(T, 3)`` increments ``(dx, dy, dtheta)``; row 0 is zero.
-    """
-    p = _check_poses(poses)
-    out = np.zeros_like(p)
-    out[1:] = relative(p[:-1], p[1:])
-    return out
-
-
 def corrupt_odometry(poses: ArrayLike, cfg: OdometryConfig, rng: np.random.Generator) -> NDArray[np.float64]:
     """Noisy odometry increments by the odometry motion model (Thrun et al. 2005, Table 5.6).
 
@@ -231,8 +99,8 @@ def corrupt_odometry(poses: ArrayLike, cfg: OdometryConfig, rng: np.random.Gener
         return out
     trans = np.hypot(u[:, 0], u[:, 1])
     rot1 = np.where(trans > _TRANS_EPS, np.arctan2(u[:, 1], u[:, 0]), 0.0)
-    rot1 = _wrap(rot1)
-    rot2 = _wrap(u[:, 2] - rot1)
+    rot1 = wrap_angle(rot1)
+    rot2 = wrap_angle(u[:, 2] - rot1)
     # standard deviations of the three components (square roots of the Table 5.6 variances)
     sd_rot1 = np.sqrt(cfg.alpha1 * rot1**2 + cfg.alpha2 * trans**2 + cfg.rot_floor**2)
     sd_trans = np.sqrt(cfg.alpha3 * trans**2 + cfg.alpha4 * (rot1**2 + rot2**2) + cfg.trans_floor**2)
@@ -242,7 +110,7 @@ def corrupt_odometry(poses: ArrayLike, cfg: OdometryConfig, rng: np.random.Gener
     rot2_hat = rot2 + sd_rot2 * eps[:, 2]
     out[1:, 0] = trans_hat * np.cos(rot1_hat)
     out[1:, 1] = trans_hat * np.sin(rot1_hat)
-    out[1:, 2] = _wrap(rot1_hat + rot2_hat)
+    out[1:, 2] = wrap_angle(rot1_hat + rot2_hat)
     return out
 
 
@@ -263,8 +131,8 @@ def compass_readings(poses: ArrayLike, cfg: OdometryConfig, rng: np.random.Gener
     -------
     ``(T,)`` headings in radians, all NaN when ``cfg.compass`` is False.
     """
-    p = _check_poses(poses)
+    p = check_poses(poses)
     noise = rng.normal(0.0, math.radians(cfg.compass_sigma_deg), p.shape[0])
     if not cfg.compass:
         return np.full(p.shape[0], np.nan)
-    return _wrap(p[:, 2] + noise)
+    return wrap_angle(p[:, 2] + noise)

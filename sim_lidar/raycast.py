@@ -56,8 +56,8 @@ from numba import njit, parallel_chunksize, prange
 from numpy.typing import ArrayLike, NDArray
 from scipy.ndimage import distance_transform_edt
 
-from floorplans.errors import ConfigError
 from floorplans.floorplan import Floorplan
+from mapping.core.errors import ConfigError
 
 NO_RETURN: int = -1
 STATIC: int = 0

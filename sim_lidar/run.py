@@ -13,7 +13,7 @@
 
 A :class:`SimulatedRun` is saved as one compressed ``.npz`` with the configuration as JSON inside
 and a format version; :meth:`SimulatedRun.load` refuses other versions and damaged files with a
-:class:`~floorplans.errors.DataFormatError`.
+:class:`~mapping.core.errors.DataFormatError`.
 """
 
 from __future__ import annotations
@@ -29,9 +29,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from floorplans.errors import ConfigError, DataFormatError
-from floorplans.fileio import atomic_path
 from floorplans.floorplan import Floorplan
+from mapping.core.errors import ConfigError, DataFormatError
+from mapping.core.fileio import atomic_path
 from sim_lidar.lidar import LidarConfig, beam_angles, jittered_angles, measure
 from sim_lidar.movers import MoverConfig, MoverTracks, simulate_movers
 from sim_lidar.odometry import OdometryConfig, compass_readings, corrupt_odometry
@@ -60,7 +60,7 @@ _ARRAYS = (
 
 @dataclass
 class SimulationConfig:
-    """Every parameter of a simulated run. Validation raises :class:`~floorplans.errors.ConfigError`."""
+    """Every parameter of a simulated run. Validation raises :class:`~mapping.core.errors.ConfigError`."""
 
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)

@@ -8,7 +8,7 @@ Steps (:func:`plan_trajectory`):
    component. This is the configuration space of a disc robot, inflated by the margin.
 2. **Waypoints**: ``waypoints`` cells drawn by dart throwing (a random order of the grid's cells,
    each kept when it lies at least the spacing from every waypoint kept so far), so they spread
-   over the whole free space. An explicit count raises :class:`~floorplans.errors.ConfigError`
+   over the whole free space. An explicit count raises :class:`~mapping.core.errors.ConfigError`
    when it does not fit; ``"auto"`` (the default) takes 20, or, where 20 do not fit, the first of
    14, 9, 6, 4, 3 (each ``max(3, int(0.7 n))`` of the one before) that does, on the same random
    order of cells (:func:`auto_waypoint_counts`).
@@ -33,7 +33,7 @@ Steps (:func:`plan_trajectory`):
 7. **Check**: every executed pose is verified against ``Floorplan.wall_clearance`` (a lower bound
    half a cell diagonal below the cell-centre value). If a pose comes closer to a wall than
    ``robot_radius`` the path is driven again at 60 % and then 35 % of the speed profile, and
-   :class:`~floorplans.errors.EstimationError` is raised if that does not help either. With the
+   :class:`~mapping.core.errors.EstimationError` is raised if that does not help either. With the
    default margin the tracking error stays below about 7 cm and the first drive passes on the
    bundled plans and the shared real maps.
 
@@ -59,8 +59,9 @@ from scipy.ndimage import distance_transform_edt
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from floorplans.errors import ConfigError, EstimationError
 from floorplans.floorplan import Floorplan
+from mapping.core.errors import ConfigError, EstimationError
+from mapping.core.se2 import wrap_angle
 from sim_lidar.tsp import tsp_tour
 
 log = logging.getLogger(__name__)
@@ -70,14 +71,10 @@ AUTO_WAYPOINTS = 20  # TrajectoryConfig.waypoints="auto": this many, or fewer wh
 MIN_AUTO_WAYPOINTS = 3  # ... but never fewer than this
 
 
-def _wrap(a: ArrayLike) -> NDArray[np.float64]:
-    return np.pi - np.mod(np.pi - np.asarray(a, dtype=np.float64), 2.0 * np.pi)
-
-
 # ---------------------------------------------------------------------- configuration
 @dataclass
 class TrajectoryConfig:
-    """Robot path and motion limits. Validation raises :class:`~floorplans.errors.ConfigError`."""
+    """Robot path and motion limits. Validation raises :class:`~mapping.core.errors.ConfigError`."""
 
     # waypoints of the closed tour, >= 2; "auto" = 20, or as many as fit (at least 3; auto_waypoint_counts)
     waypoints: int | Literal["auto"] = "auto"
@@ -532,7 +529,7 @@ def _speed_profile(path: NDArray[np.float64], length: float, cfg: TrajectoryConf
     n = path.shape[0]
     ds = length / n
     heading = np.arctan2(*(np.roll(path, -1, axis=0) - path)[:, ::-1].T)
-    dtheta = np.abs(_wrap(heading - np.roll(heading, 1)))
+    dtheta = np.abs(wrap_angle(heading - np.roll(heading, 1)))
     # curvature over a window of +-0.15 m, so a single kink does not dominate
     w = max(1, round(0.15 / ds))
     kernel = np.ones(2 * w + 1) / ((2 * w + 1) * ds)
@@ -616,7 +613,7 @@ def drive(
         i_t = round(s_t / ds)
         target = path[i_t % n]
         to = target - pose[:2]
-        alpha = float(_wrap(math.atan2(to[1], to[0]) - pose[2]))
+        alpha = float(wrap_angle(math.atan2(to[1], to[0]) - pose[2]))
         dist_t = max(float(np.hypot(*to)), 1e-6)
         v_ref = float(profile[i0 % n])
         if tour_end:
@@ -633,7 +630,7 @@ def drive(
             [
                 pose[0] + v * math.cos(pose[2]) * dt,
                 pose[1] + v * math.sin(pose[2]) * dt,
-                float(_wrap(pose[2] + omega * dt)),
+                float(wrap_angle(pose[2] + omega * dt)),
             ]
         )
         travelled += v * dt

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from floorplans.errors import ConfigError
+from mapping.core.errors import ConfigError
 
 EXACT_MAX_NODES = 12
 

@@ -1,11 +1,11 @@
-"""Tests of mapping.angles: wrapping to (-pi, pi], residuals and circular means."""
+"""Tests of mapping.core.se2: wrapping to (-pi, pi], residuals and circular means."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from mapping.angles import angle_residual, circular_mean, wrap_angle
+from mapping.core.se2 import angle_residual, circular_mean, wrap_angle
 
 
 def test_wrap_angle_interval_and_endpoints():

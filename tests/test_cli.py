@@ -49,9 +49,27 @@ def test_unknown_option_is_one_line_and_exit_2(capsys):
     assert len(err.splitlines()) == 1 and "error" in err
 
 
-LOWER = {"floorplans": set(), "sim_lidar": {"floorplans"}, "mapping": {"floorplans", "sim_lidar"}}
-APP_MODULES = {"cli.py", "recording.py", "export.py", "logreader.py", "commands"}
+# The import graph, layer by layer (docs/ARCHITECTURE.md): each layer may import the ones listed for it
+# and nothing else of the project. ``mapping.core`` is the bottom; the estimators never see the simulator.
+ALLOWED = {
+    "mapping.core": set(),
+    "floorplans": {"mapping.core"},
+    "sim_lidar": {"mapping.core", "floorplans"},
+    "mapping.estimation": {"mapping.core", "floorplans"},
+    "mapping.evaluation": {"mapping.core", "floorplans", "mapping.estimation"},
+    "mapping.sources": {"mapping.core", "floorplans", "sim_lidar", "mapping.evaluation"},
+    "mapping.study": {"mapping.core", "floorplans", "sim_lidar", "mapping.estimation", "mapping.evaluation"},
+    "mapping.outputs": {"mapping.core", "floorplans", "mapping.estimation", "mapping.evaluation"},
+}
+LIBRARY = {"mapping.core", "floorplans", "sim_lidar", "mapping.estimation", "mapping.evaluation", "mapping.study"}
 FORBIDDEN = {"rerun", "tqdm", "argparse"}
+PROJECT = ("mapping", "floorplans", "sim_lidar")
+
+
+def _layer(module: str) -> str:
+    """The layer of a dotted module name: ``mapping.estimation.gate`` -> ``mapping.estimation``."""
+    parts = module.split(".")
+    return ".".join(parts[:2]) if parts[0] == "mapping" and len(parts) > 1 else parts[0]
 
 
 def _imports(path: Path) -> set[str]:
@@ -59,20 +77,24 @@ def _imports(path: Path) -> set[str]:
     names = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            names |= {a.name.split(".")[0] for a in node.names}
+            names |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module.split(".")[0])
+            names.add(node.module)
+            if node.module == "mapping":
+                names |= {f"mapping.{a.name}" for a in node.names}
     return names
 
 
-@pytest.mark.parametrize("package", ["floorplans", "sim_lidar", "mapping"])
-def test_imports_run_one_way(package):
-    """floorplans -> sim_lidar -> mapping; estimators import no rerun, tqdm or argparse."""
-    higher = {"floorplans": {"sim_lidar", "mapping"}, "sim_lidar": {"mapping"}, "mapping": set()}[package]
-    folder = REPO / package
-    for path in folder.rglob("*.py"):
-        rel = path.relative_to(folder)
+@pytest.mark.parametrize("layer", sorted(ALLOWED))
+def test_imports_run_one_way(layer):
+    """Each layer imports only the layers below it; library layers import no rerun, tqdm or argparse."""
+    folder = REPO.joinpath(*layer.split("."))
+    files = list(folder.rglob("*.py"))
+    assert files, f"no modules in {folder}"
+    for path in files:
         names = _imports(path)
-        assert not names & higher, f"{path} imports a higher layer: {names & higher}"
-        if rel.parts[0] not in APP_MODULES:
-            assert not names & FORBIDDEN, f"{path} imports {names & FORBIDDEN}"
+        project = {_layer(n) for n in names if n.split(".")[0] in PROJECT} - {layer, "mapping"}
+        assert project <= ALLOWED[layer], f"{path} imports a higher layer: {project - ALLOWED[layer]}"
+        if layer in LIBRARY:
+            top = {n.split(".")[0] for n in names}
+            assert not top & FORBIDDEN, f"{path} imports {top & FORBIDDEN}"

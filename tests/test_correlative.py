@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from floorplans.errors import ConfigError
-from mapping.correlative import CorrelativeConfig, _block_max, correlative_match, likelihood_field
-from mapping.prealign import PrealignConfig, prealign
-from mapping.scan_filter import PointMap, ScanFilterConfig
+from mapping.core.errors import ConfigError
+from mapping.estimation.correlative import CorrelativeConfig, _block_max, correlative_match, likelihood_field
+from mapping.estimation.prealign import PrealignConfig, prealign
+from mapping.estimation.scan_filter import PointMap, ScanFilterConfig
 
 
 def _segments(*corners: tuple[float, float], spacing: float = 0.02) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Tests of mapping.experiments and the dataset / experiments commands (miniature runs)."""
+"""Tests of mapping.study.experiments and the dataset / experiments commands (miniature runs)."""
 
 from __future__ import annotations
 
@@ -7,10 +7,9 @@ import csv
 import numpy as np
 import pytest
 
-from floorplans.errors import ConfigError
-from mapping import experiments as ex
 from mapping.cli import main
-from mapping.trajectory_metrics import (
+from mapping.core.errors import ConfigError
+from mapping.evaluation.trajectory_metrics import (
     GateCounts,
     ate_rmse,
     final_error,
@@ -19,6 +18,7 @@ from mapping.trajectory_metrics import (
     iae,
     landmark_map_rmse,
 )
+from mapping.study import experiments as ex
 from sim_lidar.landmarks import load_trial
 
 

@@ -10,10 +10,11 @@ import pytest
 import yaml
 from PIL import Image
 
-from floorplans.errors import DataFormatError, OutputError
 from floorplans.floorplan import FREE, OCCUPIED, UNKNOWN
 from floorplans.loader import load_floorplan
-from mapping.export import (
+from mapping.core.errors import DataFormatError, OutputError
+from mapping.estimation.occupancy import OccupancyGrid
+from mapping.outputs.export import (
     map_image,
     read_tum,
     write_map,
@@ -21,7 +22,6 @@ from mapping.export import (
     write_point_cloud,
     write_tum,
 )
-from mapping.occupancy import OccupancyGrid
 from tests.conftest import box_world, with_unknown_border
 
 

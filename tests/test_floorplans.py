@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from PIL import Image
 
 from floorplans import FREE, OCCUPIED, UNKNOWN, Floorplan, FloorplanError, load_floorplan
-from floorplans.fileio import write_map_server
+from mapping.core.fileio import write_map_server
 from tests.conftest import box_world
 
 

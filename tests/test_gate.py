@@ -1,4 +1,4 @@
-"""Tests of mapping.gate: the paper's Euclidean test and the dense-scan gates."""
+"""Tests of mapping.estimation.gate: the paper's Euclidean test and the dense-scan gates."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from floorplans.errors import ConfigError
-from mapping import gate
-from mapping.gate import (
+from mapping.core.errors import ConfigError
+from mapping.estimation import gate
+from mapping.estimation.gate import (
     default_epsilon,
     euclidean_landmark_test,
     law_of_cosines_distance,
@@ -147,7 +147,7 @@ def test_mover_walking_straight_at_robot_is_flagged(rng):
 
 
 def _circling_run(gate_name, rng, steps=60):
-    from mapping.mapper import Mapper, MapperConfig
+    from mapping.estimation.mapper import Mapper, MapperConfig
     from sim_lidar.raycast import Raycaster
 
     plan = _room()

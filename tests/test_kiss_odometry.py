@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from floorplans.errors import ConfigError, DataFormatError
-from mapping.kiss_odometry import (
+from mapping.core.errors import ConfigError, DataFormatError
+from mapping.estimation.kiss_odometry import (
     MIN_POINTS,
     KissOdometry,
     KissOdometryConfig,
@@ -16,7 +16,7 @@ from mapping.kiss_odometry import (
     run_kiss_odometry,
     scan_points,
 )
-from mapping.relations import relative_motion
+from mapping.evaluation.relations import relative_motion
 
 # A 10 m x 7 m room with a 1 m x 0.6 m pillar and a short wall stub, as segments (x0, y0, x1, y1).
 ROOM = np.array(

@@ -1,16 +1,16 @@
-"""Tests of mapping.landmark_slam: equality with the generic UKF, convergence, the gates, Fig. 3."""
+"""Tests of mapping.study.landmark_slam: equality with the generic UKF, convergence, the gates, Fig. 3."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from floorplans.errors import ConfigError
-from mapping import landmark_slam as ls
-from mapping.angles import wrap_angle
-from mapping.gate import MOVING, STATIC, euclidean_landmark_test
-from mapping.landmark_slam import METHODS, LandmarkSlam, SlamConfig, run_filter
-from mapping.ukf import MerweScaledSigmaPoints, UnscentedKalmanFilter, make_mean_fn, make_residual_fn
+from mapping.core.errors import ConfigError
+from mapping.core.se2 import wrap_angle
+from mapping.estimation.gate import MOVING, STATIC, euclidean_landmark_test
+from mapping.estimation.ukf import MerweScaledSigmaPoints, UnscentedKalmanFilter, make_mean_fn, make_residual_fn
+from mapping.study import landmark_slam as ls
+from mapping.study.landmark_slam import METHODS, LandmarkSlam, SlamConfig, run_filter
 from sim_lidar.landmarks import LandmarkDatasetConfig, generate_circling_trial, generate_trial
 
 
@@ -193,7 +193,7 @@ def test_invalid_config_and_method():
 
 
 def test_ekf_step_matches_the_textbook_equations():
-    from mapping.ekf_slam import EkfSlam
+    from mapping.study.ekf_slam import EkfSlam
 
     cfg = SlamConfig()
     P0 = np.diag([0.01, 0.02, 0.003])

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from floorplans.errors import ConfigError, DataFormatError
+from mapping.core.errors import ConfigError, DataFormatError
 from sim_lidar.landmarks import (
     LandmarkDatasetConfig,
     circling_track,

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from floorplans.errors import ConfigError
+from mapping.core.errors import ConfigError
 from sim_lidar.lidar import LidarConfig, beam_angles, jittered_angles, measure
 from sim_lidar.raycast import NO_RETURN, STATIC
 

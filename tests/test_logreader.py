@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from floorplans.errors import ConfigError, DataFormatError
-from mapping.logreader import DEFAULT_MAX_RANGE, carmen_angle_increment, read_log, read_relations, write_carmen
+from mapping.core.errors import ConfigError, DataFormatError
+from mapping.sources.logreader import DEFAULT_MAX_RANGE, carmen_angle_increment, read_log, read_relations, write_carmen
 from tests.conftest import log_head
 
 # ---------------------------------------------------------------- the real logs

@@ -10,11 +10,11 @@ import sys
 import numpy as np
 import pytest
 
-from floorplans.errors import ConfigError, DataFormatError
 from floorplans.floorplan import FREE, OCCUPIED, UNKNOWN, Floorplan
 from mapping.cli import main
-from mapping.export import write_map
-from mapping.map_compare import LEGEND, compare_maps, comparison_image
+from mapping.core.errors import ConfigError, DataFormatError
+from mapping.evaluation.map_compare import LEGEND, compare_maps, comparison_image
+from mapping.outputs.export import write_map
 from tests.conftest import REPO, box_world, with_unknown_border
 
 BOXES = ((30, 20, 40, 30), (55, 35, 60, 50))
@@ -195,7 +195,7 @@ def test_script_wrapper_missing_file(tmp_path):
 
 
 def test_axis_aligned_resampling_matches_the_general_path(plan):
-    from mapping.map_compare import _resample
+    from mapping.evaluation.map_compare import _resample
 
     fine = np.repeat(np.repeat(plan.occupancy, 2, axis=0), 2, axis=1)
     other = Floorplan(fine[5:, 3:], 0.025, (plan.origin[0] + 0.088, plan.origin[1] + 0.138, 0.0))

@@ -91,7 +91,7 @@ def test_recording_reads_back_with_one_scan_step_per_scan(office_run):
     assert verify.returncode == 0, verify.stderr[-500:]
     from rerun.chunk import RrdReader
 
-    from mapping import recording
+    from mapping.outputs import recording
 
     steps: set[int] = set()
     paths: set[str] = set()

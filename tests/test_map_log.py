@@ -12,7 +12,6 @@ import pytest
 import yaml
 
 from floorplans import load_floorplan
-from floorplans.errors import ConfigError
 from mapping.cli import main
 from mapping.commands.map_log import (
     LogGridConfig,
@@ -24,11 +23,12 @@ from mapping.commands.map_log import (
     motion_input,
     sparse_log,
 )
-from mapping.export import read_tum
-from mapping.kiss_odometry import perturb_increments, pose_increments
-from mapping.logreader import read_log, write_carmen
-from mapping.prealign import PrealignConfig, align_se2, prealign
-from sim_lidar.odometry import integrate
+from mapping.core.errors import ConfigError
+from mapping.core.se2 import integrate
+from mapping.estimation.kiss_odometry import perturb_increments, pose_increments
+from mapping.estimation.prealign import PrealignConfig, align_se2, prealign
+from mapping.outputs.export import read_tum
+from mapping.sources.logreader import read_log, write_carmen
 from tests.conftest import log_head
 
 ROOM = (0.0, 8.0, 0.0, 6.0)  # xmin, xmax, ymin, ymax of the room's walls, m
@@ -154,7 +154,7 @@ def test_align_se2_recovers_a_rigid_motion(rng):
 
 
 def test_prealign_recovers_a_pose_error_beyond_the_mappers_cut_off():
-    from mapping.scan_filter import PointMap
+    from mapping.estimation.scan_filter import PointMap
 
     angles = np.radians(np.arange(181) - 90.0)
     truth = np.array([3.0, 2.5, 0.4])
@@ -241,7 +241,7 @@ def test_csail_slice_compares_with_the_gmapping_reference(tmp_path, shared_lidar
 
 
 def test_prealign_search_recovers_a_large_heading_and_step_error():
-    from mapping.scan_filter import PointMap
+    from mapping.estimation.scan_filter import PointMap
 
     angles = np.radians(np.arange(181) - 90.0)
     truth = np.array([3.0, 2.5, 0.4])

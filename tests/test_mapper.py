@@ -1,4 +1,4 @@
-"""Tests of mapping.mapper: a short simulated run stays close to the truth; stage bookkeeping."""
+"""Tests of mapping.estimation.mapper: a short simulated run stays close to the truth; stage bookkeeping."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from scipy.ndimage import distance_transform_edt
 
-from floorplans.errors import ConfigError, DataFormatError
 from floorplans.loader import load_floorplan
-from mapping.gate import MOVING, NO_RETURN, STATIC, GateConfig
-from mapping.mapper import GridSpec, Mapper, MapperConfig, assumed_noise
-from mapping.trajectory_metrics import ate_rmse
+from mapping.core.errors import ConfigError, DataFormatError
+from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, GateConfig
+from mapping.estimation.mapper import GridSpec, Mapper, MapperConfig
+from mapping.evaluation.trajectory_metrics import ate_rmse
 from sim_lidar.run import SimulationConfig, simulate
 
 
@@ -24,7 +24,7 @@ def lab_run():
 
 
 def _map(plan, cfg, run, gate):
-    mapper = Mapper(MapperConfig(gate=GateConfig(name=gate), noise=assumed_noise(cfg)), plan, run.poses[0])
+    mapper = Mapper(MapperConfig(gate=GateConfig(name=gate)), plan, run.poses[0])
     est, labels = [], []
     for k in range(run.poses.shape[0]):
         res = mapper.step(run.ranges[k], run.angles, run.odometry[k], run.compass[k])

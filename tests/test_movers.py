@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from floorplans.errors import ConfigError
 from floorplans.loader import load_floorplan
+from mapping.core.errors import ConfigError
 from sim_lidar.movers import GAP, MoverConfig, simulate_movers
 from sim_lidar.raycast import MoverShapes
 from sim_lidar.trajectory import TrajectoryConfig, plan_trajectory, wall_clearance_at

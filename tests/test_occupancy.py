@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from floorplans.errors import ConfigError, DataFormatError
 from floorplans.floorplan import FREE, OCCUPIED, UNKNOWN
-from mapping.occupancy import OccupancyConfig, OccupancyGrid, logit
+from mapping.core.errors import ConfigError, DataFormatError
+from mapping.estimation.occupancy import OccupancyConfig, OccupancyGrid, logit
 from tests.conftest import box_world
 
 RES = 0.05
@@ -217,7 +217,7 @@ def march_ranges(plan, pose, angles, max_range=8.0, disc=None):
 
 
 def test_map_of_exact_scans_matches_the_plan_and_movers_leave_no_ghost():
-    from mapping.map_compare import compare_maps
+    from mapping.evaluation.map_compare import compare_maps
 
     plan = box_world(width=100, height=80, boxes=((30, 20, 45, 35), (65, 45, 75, 60)))
     angles = np.linspace(-math.pi, math.pi, 360, endpoint=False)

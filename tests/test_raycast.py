@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from floorplans.errors import ConfigError
 from floorplans.floorplan import FREE, OCCUPIED, UNKNOWN, Floorplan
+from mapping.core.errors import ConfigError
 from sim_lidar.raycast import NO_RETURN, STATIC, MoverShapes, Raycaster, throughput
 from tests.conftest import box_world, with_unknown_border
 

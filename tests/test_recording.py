@@ -12,9 +12,9 @@ import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
 
-from floorplans.errors import ConfigError, OutputError
-from mapping.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
-from mapping.recording import (
+from mapping.core.errors import ConfigError, OutputError
+from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
+from mapping.outputs.recording import (
     ENTITY_CLOUD,
     ENTITY_COMPARISON,
     ENTITY_COUNTS,

@@ -7,17 +7,17 @@ import json
 import numpy as np
 import pytest
 
-from floorplans.errors import ConfigError, DataFormatError
 from mapping.cli import main
-from mapping.export import write_tum
-from mapping.logreader import read_log, read_relations
-from mapping.relations import (
+from mapping.core.errors import ConfigError, DataFormatError
+from mapping.evaluation.relations import (
     INTEL_TIME_OFFSET,
     Relations,
     poses_at,
     relations_error,
     relative_motion,
 )
+from mapping.outputs.export import write_tum
+from mapping.sources.logreader import read_log, read_relations
 
 
 def _wiggly(n: int = 200, dt: float = 0.25) -> tuple[np.ndarray, np.ndarray]:

@@ -1,4 +1,4 @@
-"""Tests of mapping.scan_filter: Woodbury update, point map, odometry noise, scan-to-map UKF."""
+"""Tests of mapping.estimation.scan_filter: Woodbury update, point map, odometry noise, scan-to-map UKF."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from floorplans.errors import ConfigError
-from mapping.scan_filter import (
+from mapping.core.errors import ConfigError
+from mapping.estimation.scan_filter import (
     FilterNoise,
     PointMap,
     ScanFilterConfig,
@@ -17,7 +17,7 @@ from mapping.scan_filter import (
     scan_to_world,
     woodbury_update,
 )
-from mapping.ukf import MerweScaledSigmaPoints, UnscentedKalmanFilter, make_mean_fn, make_residual_fn
+from mapping.estimation.ukf import MerweScaledSigmaPoints, UnscentedKalmanFilter, make_mean_fn, make_residual_fn
 from sim_lidar.raycast import Raycaster
 from tests.conftest import box_world
 
@@ -194,7 +194,7 @@ def test_scan_to_world_and_config_errors():
 
 
 def test_posterior_covariance_is_kept_positive_definite():
-    from mapping.scan_filter import _keep_positive_definite
+    from mapping.estimation.scan_filter import _keep_positive_definite
 
     rng = np.random.default_rng(7)
     for _ in range(500):

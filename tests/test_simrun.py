@@ -8,12 +8,13 @@ import zipfile
 import numpy as np
 import pytest
 
-from floorplans.errors import ConfigError, DataFormatError
 from floorplans.loader import load_floorplan
 from mapping.cli import main
+from mapping.core.errors import ConfigError, DataFormatError
+from mapping.core.se2 import true_increments
 from sim_lidar.lidar import LidarConfig
 from sim_lidar.movers import MoverConfig
-from sim_lidar.odometry import OdometryConfig, true_increments
+from sim_lidar.odometry import OdometryConfig
 from sim_lidar.raycast import NO_RETURN, STATIC
 from sim_lidar.run import FORMAT_VERSION, SimulatedRun, SimulationConfig, simulate
 from sim_lidar.trajectory import TrajectoryConfig
@@ -236,7 +237,7 @@ def _box_png(path) -> str:
 def test_auto_waypoints_round_trip_through_the_config(tmp_path) -> None:
     import yaml
 
-    from mapping.configio import from_dict, to_dict
+    from mapping.outputs.configio import from_dict, to_dict
 
     for waypoints in ("auto", 7):
         cfg = SimulationConfig(trajectory=TrajectoryConfig(waypoints=waypoints))

@@ -9,17 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from floorplans.errors import ConfigError
 from floorplans.loader import load_floorplan
-from sim_lidar.odometry import (
-    OdometryConfig,
-    compass_readings,
-    compose,
-    corrupt_odometry,
-    relative,
-    se2_matrix,
-    true_increments,
-)
+from mapping.core.errors import ConfigError
+from mapping.core.se2 import compose, relative, se2_matrix, true_increments
+from sim_lidar.odometry import OdometryConfig, compass_readings, corrupt_odometry
 from sim_lidar.trajectory import (
     NavigationGrid,
     TrajectoryConfig,

@@ -1,13 +1,13 @@
-"""Tests of mapping.ukf: weights, sigma points, Cholesky repair, and equality with the KF and filterpy."""
+"""Tests of mapping.estimation.ukf: weights, sigma points, Cholesky repair, and equality with the KF and filterpy."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from floorplans.errors import ConfigError, EstimationError
-from mapping.angles import wrap_angle
-from mapping.ukf import (
+from mapping.core.errors import ConfigError, EstimationError
+from mapping.core.se2 import wrap_angle
+from mapping.estimation.ukf import (
     MerweScaledSigmaPoints,
     UnscentedKalmanFilter,
     make_mean_fn,

@@ -10,8 +10,6 @@ ours), ``bench_landmark_slam`` (the landmark UKF-SLAM step with 10 landmarks), a
 ``--full``, of ``euclid-slam experiments``). ``--quick`` runs everything small in under a minute.
 
 The mapper runs with exactly the configuration ``map_floorplan.py`` builds from its options
-(:func:`mapping.commands.map_floorplan.build_config`, so the filter assumes the configured noise,
-:func:`~mapping.mapper.assumed_noise`) and through the same loop
 (:func:`~mapping.commands.map_floorplan._run_mapper`, without a recorder).
 """
 
@@ -36,8 +34,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from floorplans import Floorplan, load_floorplan
-from floorplans.errors import EuclidSlamError
 from floorplans.floorplan import FREE, OCCUPIED
+from mapping.core.errors import EuclidSlamError
 
 REPO = Path(__file__).resolve().parent.parent.parent
 PLAN = "lab.png"  # the bundled plan every run-based figure uses
@@ -274,7 +272,7 @@ def _simulated_runs(plan: Floorplan, sizes: Sizes) -> dict[str, tuple[Any, Any]]
 def _ours(plan: Floorplan, config, sim) -> tuple[dict[str, float], float]:
     """One mapper pass: per-stage median ms per scan, mean CPU ms per scan, and the ATE RMSE."""
     from mapping.commands.map_floorplan import _run_mapper
-    from mapping.trajectory_metrics import ate_rmse
+    from mapping.evaluation.trajectory_metrics import ate_rmse
 
     out: list = []
     _, cpu = timed(
@@ -291,8 +289,8 @@ def _ours(plan: Floorplan, config, sim) -> tuple[dict[str, float], float]:
 def _kiss(sim, voxel_size: float) -> tuple[float, float, float]:
     """One KISS-ICP pass with our odometry as initial guess: median ms per frame, mean CPU ms per
     frame and the ATE RMSE."""
-    from mapping.kiss_odometry import KissOdometry, KissOdometryConfig, scan_points
-    from mapping.trajectory_metrics import ate_rmse
+    from mapping.estimation.kiss_odometry import KissOdometry, KissOdometryConfig, scan_points
+    from mapping.evaluation.trajectory_metrics import ate_rmse
 
     odometry = KissOdometry(KissOdometryConfig(voxel_size=voxel_size), initial_pose=sim.poses[0])
     poses = np.empty((sim.steps, 3))
@@ -355,8 +353,8 @@ def bench_mapper(plan: Floorplan, runs: dict[str, tuple[Any, Any]], sizes: Sizes
 def bench_kiss(runs: dict[str, tuple[Any, Any]], sizes: Sizes, voxel_size: float) -> dict[str, Any]:
     """KISS-ICP ms per frame and ATE on the 360-beam runs with and without a mover (and, for
     reference, the ATE of dead reckoning on the odometry both methods are given)."""
-    from mapping.trajectory_metrics import ate_rmse
-    from sim_lidar.odometry import integrate
+    from mapping.core.se2 import integrate
+    from mapping.evaluation.trajectory_metrics import ate_rmse
 
     out = {}
     for key in ("360_mover", "360_static"):
@@ -394,7 +392,7 @@ def _append_run(done: list, fn: Callable[..., Any], *args: Any) -> None:
 
 def bench_landmark_slam(sizes: Sizes) -> dict[str, Any]:
     """ms per landmark-SLAM step (10 landmarks, 3 moving), compiled loop and the Python step API."""
-    from mapping.landmark_slam import LandmarkSlam, run_filter
+    from mapping.study.landmark_slam import LandmarkSlam, run_filter
     from sim_lidar.landmarks import LandmarkDatasetConfig, generate_trial
 
     cfg = LandmarkDatasetConfig()
@@ -681,7 +679,7 @@ def collect(args: argparse.Namespace, say: Callable[[str], None] = print) -> dic
     """Run every benchmark; returns the nested results with the flat headline figures and targets."""
     import dataclasses
 
-    from floorplans.errors import ConfigError
+    from mapping.core.errors import ConfigError
 
     sizes = QUICK if args.quick else FULL
     if args.repeats is not None:

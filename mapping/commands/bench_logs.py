@@ -2,7 +2,7 @@
 
 Runs ``euclid-slam map-log`` in-process on the Intel log (``--odometry perturbed`` for each seed,
 ``none`` and ``kiss-icp``, each with ``--kiss-baseline``) and on the CSAIL log (``log``), scores
-every Intel trajectory with the Freiburg relations metric (:func:`mapping.relations.relations_error`)
+every Intel trajectory with the Freiburg relations metric (:func:`mapping.evaluation.relations.relations_error`)
 and reads CSAIL's distance to GMapping's best particle from its ``metrics.json``. ``--sweep`` adds
 the sensitivity sweep of ``--odometry none`` (local map length x prior width). Each run's outputs and
 its printed summary go under ``--out``; the table is printed and, with ``--json``, written.
@@ -19,9 +19,9 @@ from typing import Any
 
 import yaml
 
-from floorplans.errors import ConfigError
-from floorplans.fileio import atomic_write, ensure_dir
-from mapping.relations import INTEL_TIME_OFFSET
+from mapping.core.errors import ConfigError
+from mapping.core.fileio import atomic_write, ensure_dir
+from mapping.evaluation.relations import INTEL_TIME_OFFSET
 
 INTEL, INTEL_RELATIONS, CSAIL = "intel.gfs.log", "intel.relations", "csail.corrected.gfs"
 SWEEP_LOCAL_SCANS = (10, 20, 30, 40)  # --sweep: local map lengths (scans)
@@ -93,8 +93,8 @@ def _map_log(log: Path, extra: list[str], out: Path, config: dict | None) -> flo
 
 
 def _relations(tum: Path, relations) -> dict[str, float]:
-    from mapping.export import read_tum
-    from mapping.relations import relations_error
+    from mapping.evaluation.relations import relations_error
+    from mapping.outputs.export import read_tum
 
     times, poses = read_tum(tum)
     res = relations_error(times, poses, relations, time_offset=INTEL_TIME_OFFSET)
@@ -103,7 +103,7 @@ def _relations(tum: Path, relations) -> dict[str, float]:
 
 def run(args: argparse.Namespace) -> int:
     """Run every map-log variant, score it, print the table and write the JSON if asked."""
-    from mapping.logreader import read_relations
+    from mapping.sources.logreader import read_relations
 
     for name in (INTEL, INTEL_RELATIONS, CSAIL):
         if not (args.data / name).is_file():

@@ -2,7 +2,7 @@
 
 Both maps may be anything ``floorplans.load_floorplan`` reads (map_server YAML, PGM/PNG images,
 bundled plan names). The metrics are printed as a table and optionally written as JSON, with a
-colour-coded comparison image (legend in ``mapping.map_compare.LEGEND``).
+colour-coded comparison image (legend in ``mapping.evaluation.map_compare.LEGEND``).
 """
 
 from __future__ import annotations
@@ -16,12 +16,12 @@ import numpy as np
 from numpy.typing import NDArray
 from PIL import Image, UnidentifiedImageError
 
-from floorplans.errors import DataFormatError
-from floorplans.fileio import atomic_write
 from floorplans.floorplan import Floorplan
 from floorplans.loader import load_floorplan
-from mapping.export import write_png
-from mapping.map_compare import LEGEND, MapComparison, compare_maps, comparison_image
+from mapping.core.errors import DataFormatError
+from mapping.core.fileio import atomic_write
+from mapping.evaluation.map_compare import LEGEND, MapComparison, compare_maps, comparison_image
+from mapping.outputs.export import write_png
 
 log = logging.getLogger(__name__)
 

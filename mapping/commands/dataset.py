@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from floorplans.errors import ConfigError
-from floorplans.fileio import atomic_write, ensure_dir
+from mapping.core.errors import ConfigError
+from mapping.core.fileio import atomic_write, ensure_dir
 from sim_lidar.landmarks import LandmarkDatasetConfig, generate_trial, save_trial
 
 log = logging.getLogger(__name__)

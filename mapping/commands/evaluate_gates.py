@@ -21,13 +21,13 @@ from typing import Any
 
 import numpy as np
 
-from floorplans.errors import ConfigError
-from floorplans.fileio import atomic_write
 from floorplans.loader import load_floorplan
-from mapping.gate import GATES, MOVING, GateConfig
-from mapping.mapper import Mapper, MapperConfig, assumed_noise
-from mapping.scan_filter import FilterNoise
-from mapping.trajectory_metrics import GateCounts, ate_rmse, gate_counts
+from mapping.core.errors import ConfigError
+from mapping.core.fileio import atomic_write
+from mapping.estimation.gate import GATES, MOVING, GateConfig
+from mapping.estimation.mapper import Mapper, MapperConfig
+from mapping.estimation.scan_filter import FilterNoise
+from mapping.evaluation.trajectory_metrics import GateCounts, ate_rmse, gate_counts
 
 log = logging.getLogger(__name__)
 
@@ -84,7 +84,7 @@ def _one_seed(job: tuple[str, int, dict[str, Any], tuple[str, ...]]) -> dict[str
     t0 = time.perf_counter()
     run = simulate(plan, sim_cfg)
     log.info("seed %d: simulated %d scans in %.1f s", seed, run.poses.shape[0], time.perf_counter() - t0)
-    noise = assumed_noise(sim_cfg)
+    noise = FilterNoise()
     return {g: map_run(plan, run, g, noise) for g in gates}
 
 

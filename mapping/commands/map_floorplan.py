@@ -22,12 +22,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from floorplans import Floorplan, load_floorplan
-from floorplans.errors import ConfigError, DataFormatError
-from floorplans.fileio import atomic_write, ensure_dir
-from mapping import gate as gate_mod
 from mapping.commands.argtypes import float_in, nonneg_int, positive_int
-from mapping.configio import from_dict, merge, read_yaml_config, to_dict, write_yaml_config
-from mapping.mapper import MapperConfig, assumed_noise
+from mapping.core.errors import ConfigError, DataFormatError
+from mapping.core.fileio import atomic_write, ensure_dir
+from mapping.estimation import gate as gate_mod
+from mapping.estimation.mapper import MapperConfig
+from mapping.outputs.configio import from_dict, merge, read_yaml_config, to_dict, write_yaml_config
 from sim_lidar.run import SimulationConfig
 
 log = logging.getLogger(__name__)
@@ -168,8 +168,6 @@ def build_config(args: argparse.Namespace, user: dict[str, Any] | None = None):
     if args.gate is not None:
         data["mapper"]["gate"]["name"] = args.gate
     config = from_dict(RunConfig, data)
-    if "noise" not in (user.get("mapper") or {}):
-        config.mapper.noise = assumed_noise(config.simulation)
     return config
 
 
@@ -205,10 +203,10 @@ def _simulate(plan: Floorplan, config, dataset: Path | None):
 
 
 def _run_mapper(plan: Floorplan, run, mapper_config, recorder, progress: bool, gate_name: str) -> MapRun:
-    from mapping.mapper import Mapper
-    from mapping.recording import SCALAR_HEADING_ERROR, SCALAR_MS_PER_SCAN, SCALAR_POSITION_ERROR
-    from mapping.trajectory_metrics import heading_errors, position_errors
-    from sim_lidar.odometry import integrate
+    from mapping.core.se2 import integrate
+    from mapping.estimation.mapper import Mapper
+    from mapping.evaluation.trajectory_metrics import heading_errors, position_errors
+    from mapping.outputs.recording import SCALAR_HEADING_ERROR, SCALAR_MS_PER_SCAN, SCALAR_POSITION_ERROR
 
     cfg = dataclasses.replace(mapper_config, gate=dataclasses.replace(mapper_config.gate, name=gate_name))
     start = run.poses[0]  # the known start pose: the map frame is anchored there, as in any SLAM system
@@ -307,8 +305,8 @@ def gate_scores(gate_labels: NDArray[np.int8], truth_labels: NDArray[np.int16]) 
     A beam is *flagged* when its gate label is MOVING; it is *moving* when the simulator says it hit
     a mover (label >= 1). Beams with no return are not counted.
     """
-    from mapping.gate import MOVING
-    from mapping.trajectory_metrics import gate_counts
+    from mapping.estimation.gate import MOVING
+    from mapping.evaluation.trajectory_metrics import gate_counts
 
     c = gate_counts(gate_labels == MOVING, truth_labels >= 1, judged=truth_labels >= 0)
     return {
@@ -321,8 +319,8 @@ def gate_scores(gate_labels: NDArray[np.int8], truth_labels: NDArray[np.int16]) 
 
 
 def _evaluate(plan: Floorplan, run, result: MapRun, observed: NDArray[np.bool_], tolerance: int) -> dict[str, Any]:
-    from mapping.map_compare import compare_maps
-    from mapping.trajectory_metrics import ate_rmse, final_error, iae
+    from mapping.evaluation.map_compare import compare_maps
+    from mapping.evaluation.trajectory_metrics import ate_rmse, final_error, iae
 
     constructed = result.mapper.occupancy_grid().to_floorplan(f"{plan.name}_constructed")
     cmp_ = compare_maps(constructed, plan, tolerance_cells=tolerance, observed=observed)
@@ -380,8 +378,8 @@ def write_json(path: Path, data: Any) -> None:
 def _write_outputs(
     out: Path, plan: Floorplan, run, result: MapRun, metrics: dict, config, tolerance: int
 ) -> list[Path]:
-    from mapping.export import write_map, write_map_png, write_png, write_point_cloud, write_tum
-    from mapping.map_compare import comparison_image
+    from mapping.evaluation.map_compare import comparison_image
+    from mapping.outputs.export import write_map, write_map_png, write_png, write_point_cloud, write_tum
 
     grid = result.mapper.occupancy_grid()
     written: list[Path] = []
@@ -434,8 +432,8 @@ def _compare_gates_outputs(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from floorplans.fileio import atomic_path
-    from mapping.map_compare import comparison_image
+    from mapping.core.fileio import atomic_path
+    from mapping.evaluation.map_compare import comparison_image
 
     write_json(out / "gates.json", all_metrics)
     lines = [
@@ -476,7 +474,7 @@ def _fmt(v: Any, fmt: str = ".3f") -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run the whole pipeline; returns the exit code."""
-    from mapping.recording import NullRecorder, RerunRecorder
+    from mapping.outputs.recording import NullRecorder, RerunRecorder
 
     t_start = time.perf_counter()
     plan = load_floorplan(args.plan, resolution=args.resolution)
@@ -515,8 +513,8 @@ def run(args: argparse.Namespace) -> int:
             result = _run_mapper(plan, sim, config.mapper, recorder, progress, name)
             metrics = _evaluate(plan, sim, result, observed, tolerance)
             if name == main_gate:
-                from mapping.export import map_image
-                from mapping.map_compare import comparison_image
+                from mapping.evaluation.map_compare import comparison_image
+                from mapping.outputs.export import map_image
 
                 grid = result.mapper.occupancy_grid()
                 recorder.log_final(

@@ -11,10 +11,10 @@ Odometry modes (the motion input of the UKF prediction and of the Euclidean gate
   laser pose, which in the Intel log is GMapping's corrected pose; ``.gfs``: the raw odometry).
 - ``none``: no odometry; a constant-velocity prediction (the previous estimated increment) and
   scan matching only, with a larger assumed motion noise. On sparse logs the prediction starts
-  a correlative search (:mod:`mapping.correlative`) on a local map of the last scans
+  a correlative search (:mod:`mapping.estimation.correlative`) on a local map of the last scans
   (:class:`LocalMap`) before the ICP.
 - ``perturbed``: the log's increments corrupted by documented noise
-  (:func:`mapping.kiss_odometry.perturb_increments`: std ``trans_frac`` of the step length on dx
+  (:func:`mapping.estimation.kiss_odometry.perturb_increments`: std ``trans_frac`` of the step length on dx
   and dy, ``rot_deg_per_m`` degrees per metre on dtheta; defaults 5 % and 2 deg/m), with ``--seed``.
 - ``kiss-icp``: KISS-ICP lidar odometry run on the scans themselves (its own constant-velocity
   prediction, no wheel odometry), whose increments are the motion input.
@@ -45,19 +45,19 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from floorplans.errors import ConfigError, DataFormatError
-from floorplans.fileio import ensure_dir
-from mapping import gate as gate_mod
 from mapping.commands.argtypes import float_in, nonneg_int
 from mapping.commands.map_floorplan import DEFAULT_GATE, RecordingConfig, _progress, add_output_arguments, write_json
-from mapping.configio import from_dict, merge, read_yaml_config, to_dict, write_yaml_config
-from mapping.correlative import CorrelativeConfig
-from mapping.gate import GateConfig
-from mapping.kiss_odometry import KissOdometryConfig
-from mapping.mapper import MapperConfig
-from mapping.occupancy import OccupancyConfig
-from mapping.prealign import PrealignConfig, align_se2, apply_transform, clip_increment, prealign
-from mapping.scan_filter import FilterNoise, PointMap, ScanFilterConfig, densified_scan_points
+from mapping.core.errors import ConfigError, DataFormatError
+from mapping.core.fileio import ensure_dir
+from mapping.estimation import gate as gate_mod
+from mapping.estimation.correlative import CorrelativeConfig
+from mapping.estimation.gate import GateConfig
+from mapping.estimation.kiss_odometry import KissOdometryConfig
+from mapping.estimation.mapper import MapperConfig
+from mapping.estimation.occupancy import OccupancyConfig
+from mapping.estimation.prealign import PrealignConfig, align_se2, apply_transform, clip_increment, prealign
+from mapping.estimation.scan_filter import FilterNoise, PointMap, ScanFilterConfig, densified_scan_points
+from mapping.outputs.configio import from_dict, merge, read_yaml_config, to_dict, write_yaml_config
 
 log = logging.getLogger(__name__)
 
@@ -158,7 +158,7 @@ class LogRunConfig:
 def mode_defaults(odometry: str, perturbation: PerturbationConfig | None = None) -> MapperConfig:
     """The mapper configuration used for real logs with the motion input ``odometry``.
 
-    The assumed motion noise (:class:`~mapping.scan_filter.FilterNoise`, Thrun et al. 2005,
+    The assumed motion noise (:class:`~mapping.estimation.scan_filter.FilterNoise`, Thrun et al. 2005,
     Table 5.6) covers the error of the motion input: for ``perturbed`` the configured perturbation
     (a lateral error of ``trans_frac`` of the step is a rotation of about ``trans_frac`` rad of the
     direction of travel, hence ``alpha1``); for ``none`` the change of velocity between scans; for
@@ -345,7 +345,7 @@ class LogMapRun:
 
 
 def _read(args: argparse.Namespace, config: LogRunConfig):
-    from mapping.logreader import read_log
+    from mapping.sources.logreader import read_log
 
     lidar_log = read_log(args.log, lenient=args.lenient, max_range=config.max_range)
     if len(lidar_log.scans) < 2:
@@ -355,8 +355,8 @@ def _read(args: argparse.Namespace, config: LogRunConfig):
 
 def motion_input(scans, config: LogRunConfig) -> MotionInput:
     """The increments the mapper is given, for ``config.odometry`` (see the module docstring)."""
-    from mapping.kiss_odometry import perturb_increments, pose_increments, run_kiss_odometry
-    from sim_lidar.odometry import integrate
+    from mapping.core.se2 import integrate
+    from mapping.estimation.kiss_odometry import perturb_increments, pose_increments, run_kiss_odometry
 
     t0 = time.perf_counter()
     start = scans.poses[0]
@@ -376,7 +376,7 @@ def motion_input(scans, config: LogRunConfig) -> MotionInput:
 
 def grid_spec(poses: NDArray[np.float64], ranges: NDArray[np.float64], grid: LogGridConfig):
     """The map frame: the extent of ``poses`` plus the margin (default the longest return), on whole cells."""
-    from mapping.mapper import GridSpec
+    from mapping.estimation.mapper import GridSpec
 
     margin = grid.margin_m
     if margin is None:
@@ -401,7 +401,7 @@ class LocalMap:
     Like KISS-ICP's local map: once the trajectory has drifted, a place seen again holds two
     copies of its walls in the static map, and a scan matched to both is pulled between them; a
     map of the recent scans alone holds one. Points are densified along surfaces as the static
-    map's (:func:`mapping.scan_filter.densified_scan_points`).
+    map's (:func:`mapping.estimation.scan_filter.densified_scan_points`).
     """
 
     def __init__(self, n: int, config: ScanFilterConfig) -> None:
@@ -413,7 +413,7 @@ class LocalMap:
         self.scans.append(densified_scan_points(pose, ranges, angles, mask, self.config))
 
     def point_map(self):
-        """A :class:`~mapping.scan_filter.PointMap` of the stored points (the static map's voxel)."""
+        """A :class:`~mapping.estimation.scan_filter.PointMap` of the stored points (the static map's voxel)."""
         pts = np.vstack(self.scans) if self.scans else np.zeros((0, 2))
         v = self.config.voxel_size
         lo = pts.min(axis=0) - 2 * v if len(pts) else np.zeros(2)
@@ -424,10 +424,10 @@ class LocalMap:
 
 
 def _run_mapper(scans, motion: MotionInput, config: LogRunConfig, recorder, progress: bool) -> LogMapRun:
-    from mapping.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
-    from mapping.kiss_odometry import compose, scan_points
-    from mapping.mapper import Mapper
-    from sim_lidar.odometry import relative
+    from mapping.core.se2 import relative
+    from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
+    from mapping.estimation.kiss_odometry import compose, scan_points
+    from mapping.estimation.mapper import Mapper
 
     start = scans.poses[0]  # the map frame is the log's frame, anchored at the first scan
     mapper = Mapper(config.mapper, grid_spec(scans.poses, scans.ranges, config.grid), start)
@@ -511,7 +511,7 @@ def _run_mapper(scans, motion: MotionInput, config: LogRunConfig, recorder, prog
 
 def kiss_baseline(scans, motion: MotionInput, config: LogRunConfig) -> tuple[NDArray[np.float64], float]:
     """KISS-ICP on the same scans with the run's motion input as initial guess (None: constant velocity)."""
-    from mapping.kiss_odometry import run_kiss_odometry
+    from mapping.estimation.kiss_odometry import run_kiss_odometry
 
     if config.odometry == "kiss-icp" and motion.poses is not None:
         return motion.poses, motion.seconds
@@ -527,8 +527,8 @@ def reference_distance(times: NDArray[np.float64], poses: NDArray[np.float64], r
     best rigid motion (:func:`align_se2`); ``first_*`` anchor the two at the first scan instead.
     Only reference poses whose time equals a scan time (within 1 ms) are compared.
     """
-    from mapping.kiss_odometry import compose
-    from mapping.relations import relative_motion
+    from mapping.estimation.kiss_odometry import compose
+    from mapping.evaluation.relations import relative_motion
 
     idx = np.searchsorted(times, reference.times)
     idx = np.clip(idx, 0, len(times) - 1)
@@ -556,7 +556,7 @@ def reference_distance(times: NDArray[np.float64], poses: NDArray[np.float64], r
 
 
 def _evaluate(lidar_log, motion: MotionInput, result: LogMapRun, config: LogRunConfig, kiss) -> dict[str, Any]:
-    from mapping.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
+    from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
 
     scans = lidar_log.scans
     steps = np.hypot(*np.diff(result.poses[:, :2], axis=0).T)
@@ -609,7 +609,7 @@ def _evaluate(lidar_log, motion: MotionInput, result: LogMapRun, config: LogRunC
 def _write_outputs(
     out: Path, lidar_log, motion: MotionInput, result: LogMapRun, metrics: dict, config, kiss
 ) -> list[Path]:
-    from mapping.export import write_map, write_map_png, write_point_cloud, write_tum
+    from mapping.outputs.export import write_map, write_map_png, write_point_cloud, write_tum
 
     scans = lidar_log.scans
     grid = result.mapper.occupancy_grid()
@@ -652,8 +652,8 @@ def _summary(metrics: dict) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Map one log; returns the exit code."""
-    from mapping.export import map_image
-    from mapping.recording import NullRecorder, RerunRecorder
+    from mapping.outputs.export import map_image
+    from mapping.outputs.recording import NullRecorder, RerunRecorder
 
     t_start = time.perf_counter()
     config = build_config(args)

@@ -13,11 +13,11 @@ import json
 import logging
 from pathlib import Path
 
-from floorplans.errors import ConfigError
-from floorplans.fileio import atomic_write
-from mapping.export import read_tum
-from mapping.logreader import read_relations
-from mapping.relations import DEFAULT_TOLERANCE, INTEL_TIME_OFFSET, RelationsResult, relations_error
+from mapping.core.errors import ConfigError
+from mapping.core.fileio import atomic_write
+from mapping.evaluation.relations import DEFAULT_TOLERANCE, INTEL_TIME_OFFSET, RelationsResult, relations_error
+from mapping.outputs.export import read_tum
+from mapping.sources.logreader import read_relations
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """Run the paper's four landmark experiments and write summary.csv, trials.csv, figures and report.md.
 
 E1 (moving landmarks), E2 (landmarks), E3 (waypoints) and E4 (time per step) of
-``mapping.experiments``; every method runs on the same generated data per trial. The outputs go
+``mapping.study.experiments``; every method runs on the same generated data per trial. The outputs go
 into ``--out``: ``summary.csv`` (one row per experiment point and method), ``trials.csv`` (one
 row per trial and method), ``E1.png`` ... ``E4.png`` (mean with 95 % band per method),
 ``report.md`` (the tables, the acceptance check, the paper's Fig. 3 case) and ``config.json``.
@@ -24,10 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from floorplans.errors import ConfigError
-from floorplans.fileio import atomic_path, atomic_write, ensure_dir
-from mapping import experiments as ex
-from mapping.landmark_slam import METHODS, SlamConfig
+from mapping.core.errors import ConfigError
+from mapping.core.fileio import atomic_path, atomic_write, ensure_dir
+from mapping.study import experiments as ex
+from mapping.study.landmark_slam import METHODS, SlamConfig
 
 log = logging.getLogger(__name__)
 

@@ -34,9 +34,9 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from floorplans.errors import ConfigError, EstimationError
-from mapping.angles import wrap_angle
-from mapping.ukf import MerweScaledSigmaPoints, make_residual_fn
+from mapping.core.errors import ConfigError, EstimationError
+from mapping.core.se2 import wrap_angle, wrap_angle_jit
+from mapping.estimation.ukf import MerweScaledSigmaPoints, make_residual_fn
 
 __all__ = [
     "FilterNoise",
@@ -57,10 +57,11 @@ _pose_residual = make_residual_fn((2,))
 # ---------------------------------------------------------------------------------- config
 @dataclass
 class FilterNoise:
-    """The noise levels the filter *assumes* (configured, never measured from the truth).
+    """The noise levels the filter *assumes*: its own configuration, never read from a simulator.
 
-    The defaults equal those of the simulator (``sim_lidar.odometry.OdometryConfig`` and
-    ``sim_lidar.lidar.LidarConfig``).
+    The defaults describe a wheeled indoor robot with a 1 cm lidar and a 1 degree compass, the
+    kind of specification a robot's designer has. They happen to equal the simulator's default
+    sensor noise; change them here (``mapper.noise``) when the robot differs.
     """
 
     alpha1: float = 0.05**2  # rotation variance per rotation^2
@@ -156,7 +157,7 @@ def odometry_covariance(x: ArrayLike, u: ArrayLike, noise: FilterNoise) -> Array
 def _odometry_q(theta, dx, dy, dth, a1, a2, a3, a4, rot_var0, trans_var0):  # pragma: no cover - compiled
     trans = math.hypot(dx, dy)
     rot1 = math.atan2(dy, dx) if trans > 1e-9 else 0.0
-    rot2 = math.pi - (math.pi - (dth - rot1)) % (2.0 * math.pi)
+    rot2 = wrap_angle_jit(dth - rot1)
     m0 = a1 * rot1 * rot1 + a2 * trans * trans + rot_var0
     m1 = a3 * trans * trans + a4 * (rot1 * rot1 + rot2 * rot2) + trans_var0
     m2 = a1 * rot2 * rot2 + a2 * trans * trans + rot_var0
@@ -185,18 +186,13 @@ def _sigmas_fast(x, P, scale):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _wrap1(t):  # pragma: no cover - compiled
-    return math.pi - (math.pi - t) % (2.0 * math.pi)
-
-
-@njit(cache=True, nogil=True)
 def _compass_update(x, P, heading, var_c):  # pragma: no cover - compiled
     """Kalman update with ``H = [0, 0, 1]``: see :meth:`ScanPoseFilter.update_compass`."""
     S = P[2, 2] + var_c  # innovation variance
     K = P[:, 2] / S  # gain (3,)
-    nu = _wrap1(heading - x[2])  # innovation
+    nu = wrap_angle_jit(heading - x[2])  # innovation
     x_new = x + K * nu
-    x_new[2] = _wrap1(x_new[2])
+    x_new[2] = wrap_angle_jit(x_new[2])
     return x_new, P - np.outer(K, K) * S
 
 
@@ -210,7 +206,7 @@ def _predict_fast(sigmas, u, Q, Wm, Wc):  # pragma: no cover - compiled
         s = math.sin(sigmas[i, 2])
         f[i, 0] = sigmas[i, 0] + c * u[0] - s * u[1]
         f[i, 1] = sigmas[i, 1] + s * u[0] + c * u[1]
-        f[i, 2] = _wrap1(sigmas[i, 2] + u[2])
+        f[i, 2] = wrap_angle_jit(sigmas[i, 2] + u[2])
     x = np.zeros(3)
     ss = 0.0
     cc = 0.0
@@ -225,7 +221,7 @@ def _predict_fast(sigmas, u, Q, Wm, Wc):  # pragma: no cover - compiled
     for i in range(k):
         d[0] = f[i, 0] - x[0]
         d[1] = f[i, 1] - x[1]
-        d[2] = _wrap1(f[i, 2] - x[2])
+        d[2] = wrap_angle_jit(f[i, 2] - x[2])
         for p in range(3):
             for q in range(3):
                 P[p, q] += Wc[i] * d[p] * d[q]
@@ -541,7 +537,7 @@ def _scan_terms(
         ey = my[j] - x_it[1]
         er = r[j] - math.sqrt(ex * ex + ey * ey)
         eb = b[j] - (math.atan2(ey, ex) - x_it[2])
-        eb = eb - 2.0 * math.pi * math.floor((eb + math.pi) / (2.0 * math.pi))
+        eb = wrap_angle_jit(eb)
         # sigma points
         zr_mean = 0.0
         zb_mean = 0.0
@@ -550,7 +546,7 @@ def _scan_terms(
             dy = my[j] - sigmas[i, 1]
             zr[i] = math.sqrt(dx * dx + dy * dy)
             t = math.atan2(dy, dx) - sigmas[i, 2] - b[j]
-            zb[i] = t - 2.0 * math.pi * math.floor((t + math.pi) / (2.0 * math.pi))
+            zb[i] = wrap_angle_jit(t)
             zr_mean += Wm[i] * zr[i]
             zb_mean += Wm[i] * zb[i]
         s_rr = 0.0
@@ -710,7 +706,7 @@ def _iterated_update(
         dP = XW @ (A - A @ M @ A) @ XW.T
         x_new = x_pred + dx
         t = x_new[2]
-        x_new[2] = t - 2.0 * math.pi * math.floor((t + math.pi) / (2.0 * math.pi))
+        x_new[2] = wrap_angle_jit(t)
         passes += 1
         e0 = abs(x_new[0] - x_it[0])
         e1 = abs(x_new[1] - x_it[1])
@@ -809,11 +805,11 @@ class ScanPoseFilter:
         Wm, Wc = self._weights
         sigmas = self._sigma_points(self.x, self.P)
         x, P = _predict_fast(sigmas, u, self.Q, Wm, Wc)
-        x[2] = _wrap1(x[2])
+        x[2] = wrap_angle_jit(x[2])
         self.x, self.P = x, P
 
     def _sigma_points(self, x: Array, P: Array) -> Array:
-        """Sigma points of ``(x, P)``; the compiled path, or :mod:`mapping.ukf`'s repaired one."""
+        """Sigma points of ``(x, P)``; the compiled path, or :mod:`mapping.estimation.ukf`'s repaired one."""
         try:
             return _sigmas_fast(x, P, self._scale)
         except Exception:  # numba's cholesky failed: P needs the repair of safe_cholesky
@@ -870,7 +866,7 @@ class ScanPoseFilter:
         Wm, Wc = self._weights
         sigmas = self._sigma_points(x_pred, P_pred)
         Xc = sigmas - x_pred
-        Xc[:, 2] = (Xc[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
+        Xc[:, 2] = wrap_angle(Xc[:, 2])
         pm = self.map
         x_new = x_pred.copy()
         dP = np.zeros((3, 3))

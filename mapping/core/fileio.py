@@ -18,7 +18,7 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
-from floorplans.errors import EuclidSlamError, OutputError
+from mapping.core.errors import EuclidSlamError, OutputError
 
 
 def ensure_dir(path: str | Path) -> Path:

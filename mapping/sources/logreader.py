@@ -1,7 +1,7 @@
 """Readers for real 2D laser logs: CARMEN logs and GMapping ``.gfs`` files (an I/O module).
 
 Also the Freiburg relation files of the real-log evaluation (:func:`read_relations`; TUM
-trajectories are read by :func:`mapping.export.read_tum`), and :func:`write_carmen`, which writes a
+trajectories are read by :func:`mapping.outputs.export.read_tum`), and :func:`write_carmen`, which writes a
 synthetic CARMEN log (used by the tests).
 
 Records read
@@ -46,9 +46,9 @@ Conventions
   :attr:`LidarLog.ignored`. All its scans must have the beam count (and, for ROBOTLASER1, the angle
   layout) of its first scan: a scan that differs is a malformed line.
 - Records are kept in file order (the Intel log has a few ODOM lines out of time order);
-  consumers that need sorted times sort them (:func:`mapping.relations.relations_error` does).
+  consumers that need sorted times sort them (:func:`mapping.evaluation.relations.relations_error` does).
 
-Malformed lines raise :class:`~floorplans.errors.DataFormatError` naming the file and the line
+Malformed lines raise :class:`~mapping.core.errors.DataFormatError` naming the file and the line
 number, or with ``lenient=True`` are skipped and counted in :attr:`LidarLog.skipped`.
 """
 
@@ -65,9 +65,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from floorplans.errors import ConfigError, DataFormatError
-from floorplans.fileio import atomic_write
-from mapping.relations import Relations
+from mapping.core.errors import ConfigError, DataFormatError
+from mapping.core.fileio import atomic_write
+from mapping.evaluation.relations import Relations
 
 __all__ = [
     "DEFAULT_MAX_RANGE",

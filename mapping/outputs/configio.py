@@ -2,7 +2,7 @@
 
 Each stage has its own config dataclass (see docs/ARCHITECTURE.md); a run's root config composes
 them. :func:`from_dict` builds a dataclass tree from a mapping, refusing unknown keys and wrong
-types with a one-line :class:`~floorplans.errors.ConfigError`; :func:`to_dict` goes the other way.
+types with a one-line :class:`~mapping.core.errors.ConfigError`; :func:`to_dict` goes the other way.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from typing import Any, TypeVar
 
 import yaml
 
-from floorplans.errors import ConfigError
-from floorplans.fileio import atomic_write, read_yaml_mapping
+from mapping.core.errors import ConfigError
+from mapping.core.fileio import atomic_write, read_yaml_mapping
 
 T = TypeVar("T")
 

@@ -38,10 +38,10 @@ method): ``P_mm = G_x P_rr G_x^T + G_z R G_z^T`` and ``P_m* = G_x P_r*``, with `
 Jacobians with respect to the pose and to ``(r, b)`` (Thrun et al. 2005, sec. 10.2; Bailey et
 al. 2006). The cross-covariances to the whole state are kept.
 
-The UKF (``mapping.ukf`` equations, alpha 1e-2, beta 2, kappa 3 - n by default) runs in numba
+The UKF (``mapping.estimation.ukf`` equations, alpha 1e-2, beta 2, kappa 3 - n by default) runs in numba
 kernels for speed. Two exact simplifications are used, both equal to the full sigma-point
 computation up to rounding (``tests/test_landmark_slam.py`` compares against
-:class:`mapping.ukf.UnscentedKalmanFilter`): in the prediction the landmarks do not move, so with
+:class:`mapping.estimation.ukf.UnscentedKalmanFilter`): in the prediction the landmarks do not move, so with
 the pose first in the state only the first three Cholesky columns move the pose and the other
 ``2(n-3)`` points map to ``f(x)``; in the update a sigma point perturbs only state components at
 and after its column, so a landmark's measurement sigma points beyond its own columns equal the
@@ -60,8 +60,9 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from floorplans.errors import ConfigError, EstimationError
-from mapping.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED, default_epsilon
+from mapping.core.errors import ConfigError, EstimationError
+from mapping.core.se2 import wrap_angle_jit
+from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED, default_epsilon
 
 __all__ = [
     "METHODS",
@@ -130,11 +131,6 @@ class SlamConfig:
 
 
 # ====================================================================================== kernels
-@njit(cache=True, inline="always")
-def _wrap(a):  # pragma: no cover - compiled
-    return math.pi - (math.pi - a) % (2.0 * math.pi)
-
-
 @njit(cache=True)
 def _cholesky(A, n, L):  # pragma: no cover - compiled
     """Lower Cholesky of A[:n, :n] into L[:n, :n]; False when not positive definite."""
@@ -158,7 +154,7 @@ def _cholesky(A, n, L):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _safe_cholesky(A, n, L):  # pragma: no cover - compiled
-    """numba twin of mapping.ukf.safe_cholesky: symmetrise, jitter, then clamp eigenvalues."""
+    """numba twin of mapping.estimation.ukf.safe_cholesky: symmetrise, jitter, then clamp eigenvalues."""
     for i in range(n):
         for j in range(i):
             m = 0.5 * (A[i, j] + A[j, i])
@@ -237,7 +233,7 @@ def _ukf_predict(x, P, n, odo, Q, alpha, beta, kappa, L):  # pragma: no cover - 
             a, b, t = _motion(x[0] + s * L[0, i], x[1] + s * L[1, i], x[2] + s * L[2, i], odo[0], odo[1], odo[2])
             F[2 * i + sgn, 0] = a - f0x
             F[2 * i + sgn, 1] = b - f0y
-            F[2 * i + sgn, 2] = _wrap(t - f0t)
+            F[2 * i + sgn, 2] = wrap_angle_jit(t - f0t)
     # means relative to the central point; circular for the heading
     mx = 0.0
     my = 0.0
@@ -261,7 +257,7 @@ def _ukf_predict(x, P, n, odo, Q, alpha, beta, kappa, L):  # pragma: no cover - 
     for j in range(6):
         rj0 = F[j, 0] - mx
         rj1 = F[j, 1] - my
-        rj2 = _wrap(F[j, 2] - mt)
+        rj2 = wrap_angle_jit(F[j, 2] - mt)
         rj = (rj0, rj1, rj2)
         for a in range(3):
             for b in range(3):
@@ -271,7 +267,7 @@ def _ukf_predict(x, P, n, odo, Q, alpha, beta, kappa, L):  # pragma: no cover - 
     for i in range(3):
         D[i, 0] = F[2 * i, 0] - F[2 * i + 1, 0]
         D[i, 1] = F[2 * i, 1] - F[2 * i + 1, 1]
-        D[i, 2] = _wrap(F[2 * i, 2] - F[2 * i + 1, 2])
+        D[i, 2] = wrap_angle_jit(F[2 * i, 2] - F[2 * i + 1, 2])
     for r in range(3, n):
         for a in range(3):
             t = 0.0
@@ -285,7 +281,7 @@ def _ukf_predict(x, P, n, odo, Q, alpha, beta, kappa, L):  # pragma: no cover - 
             P[a, b] = 0.5 * (Prr[a, b] + Prr[b, a]) + Q[a, b]
     x[0] = f0x + mx
     x[1] = f0y + my
-    x[2] = _wrap(f0t + mt)
+    x[2] = wrap_angle_jit(f0t + mt)
     return True
 
 
@@ -298,7 +294,7 @@ def _ekf_predict(x, P, n, odo, Q):  # pragma: no cover - compiled
     G[0, 2] = -s * odo[0] - c * odo[1]
     G[1, 2] = c * odo[0] - s * odo[1]
     x[0], x[1], x[2] = _motion(x[0], x[1], x[2], odo[0], odo[1], odo[2])
-    x[2] = _wrap(x[2])
+    x[2] = wrap_angle_jit(x[2])
     T = np.zeros((3, n))
     for a in range(3):
         for r in range(n):
@@ -328,7 +324,7 @@ def _ekf_predict(x, P, n, odo, Q):  # pragma: no cover - compiled
 def _observe(px, py, pt, mx, my):  # pragma: no cover - compiled
     dx = mx - px
     dy = my - py
-    return math.sqrt(dx * dx + dy * dy), _wrap(math.atan2(dy, dx) - pt)
+    return math.sqrt(dx * dx + dy * dy), wrap_angle_jit(math.atan2(dy, dx) - pt)
 
 
 @njit(cache=True)
@@ -366,7 +362,7 @@ def _ukf_measure(x, P, n, cols, m_l, alpha, beta, kappa, R, zhat, S, Pxz, L):  #
                 )
                 j = 1 + i + (0 if sgn == 0 else n)
                 dr = zr - z0r
-                db = _wrap(zb - z0b)
+                db = wrap_angle_jit(zb - z0b)
                 dZ[j, 2 * u] = dr
                 dZ[j, 2 * u + 1] = db
                 sr += dr
@@ -375,10 +371,10 @@ def _ukf_measure(x, P, n, cols, m_l, alpha, beta, kappa, R, zhat, S, Pxz, L):  #
         mr = W1 * sr
         mb = math.atan2(W1 * ssb, 1.0 + W1 * scb)
         zhat[2 * u] = z0r + mr
-        zhat[2 * u + 1] = _wrap(z0b + mb)
+        zhat[2 * u + 1] = wrap_angle_jit(z0b + mb)
         for j in range(ns):
             dZ[j, 2 * u] -= mr
-            dZ[j, 2 * u + 1] = _wrap(dZ[j, 2 * u + 1] - mb)
+            dZ[j, 2 * u + 1] = wrap_angle_jit(dZ[j, 2 * u + 1] - mb)
     # S = sum Wc_j dZ_j dZ_j^T + R and Pxz = sum_j Wc_j (chi_j - x) dZ_j^T
     #   = W1 sum_i L[:, i] (dZ_{+i} - dZ_{-i})^T, as matrix products (BLAS)
     D = np.ascontiguousarray(dZ[1:])
@@ -411,7 +407,7 @@ def _ekf_measure(x, P, n, cols, m_l, R, zhat, S, Pxz):  # pragma: no cover - com
         q = dx * dx + dy * dy
         r = math.sqrt(q)
         zhat[2 * u] = r
-        zhat[2 * u + 1] = _wrap(math.atan2(dy, dx) - x[2])
+        zhat[2 * u + 1] = wrap_angle_jit(math.atan2(dy, dx) - x[2])
         H[2 * u, 0] = -dx / r
         H[2 * u, 1] = -dy / r
         H[2 * u, 3] = dx / r
@@ -480,13 +476,13 @@ def _apply_update(x, P, n, z, zhat, S, Pxz, sel, m):  # pragma: no cover - compi
     for p in range(m):
         sp = sel[p]
         d = z[sp] - zhat[sp]
-        y[p] = _wrap(d) if sp % 2 == 1 else d
+        y[p] = wrap_angle_jit(d) if sp % 2 == 1 else d
     for r in range(n):
         t = 0.0
         for p in range(m):
             t += Kt[p, r] * y[p]
         x[r] += t
-    x[2] = _wrap(x[2])
+    x[2] = wrap_angle_jit(x[2])
     # P -= K Pxz^T (= K S K^T), as a matrix product (BLAS), symmetrised
     Ps = np.empty((m, n))
     for p in range(m):
@@ -567,7 +563,7 @@ def _slam_step(
 ):  # fmt: skip  # pragma: no cover - compiled
     """One SLAM step: predict with ``odo`` (k > 0), gate, update, add. Returns the new n, or -1.
 
-    labels[i] receives the gate label of landmark i (mapping.gate constants) and used[i] 1 when
+    labels[i] receives the gate label of landmark i (mapping.estimation.gate constants) and used[i] 1 when
     its measurement entered the update.
     """
     N = ranges.shape[0]
@@ -615,7 +611,7 @@ def _slam_step(
             labels[i] = 2  # UNCONFIRMED
             passes[i] = 0
         else:
-            # paper Algorithm 2: law of cosines from the previous snapshot (mapping.gate)
+            # paper Algorithm 2: law of cosines from the previous snapshot (mapping.estimation.gate)
             al = prev_b[i] - travel
             rad = d_s * d_s + prev_r[i] * prev_r[i] - 2.0 * d_s * prev_r[i] * math.cos(al)
             d_hat = math.sqrt(rad if rad > 0.0 else 0.0)
@@ -662,7 +658,7 @@ def _slam_step(
             for u in range(n_cand):
                 p = 2 * u
                 y0 = z[p] - zhat[p]
-                y1 = _wrap(z[p + 1] - zhat[p + 1])
+                y1 = wrap_angle_jit(z[p + 1] - zhat[p + 1])
                 a11 = S[p, p]
                 a12 = S[p, p + 1]
                 a22 = S[p + 1, p + 1]
@@ -832,7 +828,7 @@ class FilterRun:
 
     method: str
     poses: NDArray[np.float64]  # (T+1, 3) estimated poses
-    labels: NDArray[np.int8]  # (T+1, N) gate labels (mapping.gate constants)
+    labels: NDArray[np.int8]  # (T+1, N) gate labels (mapping.estimation.gate constants)
     used: NDArray[np.int8]  # (T+1, N) 1 where the measurement entered the update
     landmarks: NDArray[np.float64]  # (N, 2) final landmark estimates, NaN if not in the state
     seconds: float  # wall time of the filter loop

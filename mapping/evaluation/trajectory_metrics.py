@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from floorplans.errors import ConfigError
-from mapping.angles import angle_residual
+from mapping.core.errors import ConfigError
+from mapping.core.se2 import angle_residual
 
 __all__ = [
     "GateCounts",

@@ -1,6 +1,6 @@
 """Writing maps, point clouds and trajectories (an application-layer I/O module).
 
-Every writer is atomic (``floorplans.fileio``): an interrupted run never leaves a truncated file
+Every writer is atomic (``mapping.core.fileio``): an interrupted run never leaves a truncated file
 under its final name.
 
 - :func:`write_map` -- a ROS map_server trinary PGM + YAML pair, readable by
@@ -20,10 +20,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from PIL import Image
 
-from floorplans.errors import DataFormatError, OutputError
-from floorplans.fileio import atomic_path, atomic_write, write_map_server
 from floorplans.floorplan import Floorplan
-from mapping.occupancy import OccupancyGrid
+from mapping.core.errors import DataFormatError, OutputError
+from mapping.core.fileio import atomic_path, atomic_write, write_map_server
+from mapping.estimation.occupancy import OccupancyGrid
 
 # Thresholds written in the YAML of a trinary map. They are ROS map_saver's and they read the
 # trinary pixel values back exactly: 0 -> p = 1 (occupied), 254 -> p = 0.004 (free) and

@@ -39,7 +39,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from floorplans.errors import ConfigError
+from mapping.core.errors import ConfigError
 
 __all__ = [
     "GATES",

@@ -1,7 +1,7 @@
 """The conventional EKF-SLAM baseline (Thrun, Burgard and Fox, *Probabilistic Robotics*, 2005, ch. 10).
 
 EKF-SLAM with known correspondences, range-bearing observations and the same state layout,
-odometry model, landmark initialisation and bookkeeping as :mod:`mapping.landmark_slam`, whose
+odometry model, landmark initialisation and bookkeeping as :mod:`mapping.study.landmark_slam`, whose
 compiled step it shares (method ``"ekf"``): every visible landmark is added when first seen and
 used in every update, like the conventional UKF, so comparing the two isolates the unscented
 transform from the moving-landmark gate.
@@ -18,13 +18,13 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from mapping.landmark_slam import FilterRun, LandmarkSlam, SlamConfig, run_filter
+from mapping.study.landmark_slam import FilterRun, LandmarkSlam, SlamConfig, run_filter
 
 __all__ = ["EkfSlam", "run_ekf_slam"]
 
 
 class EkfSlam(LandmarkSlam):
-    """Step-by-step conventional EKF-SLAM (:class:`mapping.landmark_slam.LandmarkSlam` with ``method="ekf"``)."""
+    """Step-by-step conventional EKF-SLAM (:class:`mapping.study.landmark_slam.LandmarkSlam` with ``method="ekf"``)."""
 
     def __init__(
         self,
@@ -44,5 +44,5 @@ def run_ekf_slam(
     config: SlamConfig | None = None,
     P0: NDArray[np.float64] | None = None,
 ) -> FilterRun:
-    """Run conventional EKF-SLAM over a whole trial (see :func:`mapping.landmark_slam.run_filter`)."""
+    """Run conventional EKF-SLAM over a whole trial (see :func:`mapping.study.landmark_slam.run_filter`)."""
     return run_filter(odometry, ranges, bearings, "ekf", x0, config, P0)

@@ -3,11 +3,11 @@
 Per scan (:meth:`Mapper.step`):
 
 1. predict the pose with the odometry increment, correct the heading with the compass;
-2. gate the scan (:mod:`mapping.gate`) with the robot's own motion estimate from the previous
+2. gate the scan (:mod:`mapping.estimation.gate`) with the robot's own motion estimate from the previous
    posterior to this prediction, and for the adaptive gate the static map seen from the
    predicted pose;
 3. correct the pose with the gated points against the static point map
-   (:class:`mapping.scan_filter.ScanPoseFilter`), then add the static points to that map;
+   (:class:`mapping.estimation.scan_filter.ScanPoseFilter`), then add the static points to that map;
 4. integrate the scan into the occupancy grid: static and unconfirmed points mark their cell
    occupied, moving points only clear the free space in front of them.
 
@@ -25,10 +25,10 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from floorplans.errors import ConfigError, DataFormatError, EstimationError
 from floorplans.floorplan import Floorplan
-from mapping.angles import angle_residual
-from mapping.gate import (
+from mapping.core.errors import ConfigError, DataFormatError, EstimationError
+from mapping.core.se2 import angle_residual
+from mapping.estimation.gate import (
     MOVING,
     NO_RETURN,
     STATIC,
@@ -42,11 +42,10 @@ from mapping.gate import (
     predict_scan,
     propagate_to_objects,
 )
-from mapping.occupancy import OccupancyConfig, OccupancyGrid
-from mapping.scan_filter import FilterNoise, ScanFilterConfig, ScanPoseFilter, _nearest_two
-from sim_lidar.run import SimulationConfig
+from mapping.estimation.occupancy import OccupancyConfig, OccupancyGrid
+from mapping.estimation.scan_filter import FilterNoise, ScanFilterConfig, ScanPoseFilter, _nearest_two
 
-__all__ = ["GridSpec", "Mapper", "MapperConfig", "StepResult", "assumed_noise"]
+__all__ = ["GridSpec", "Mapper", "MapperConfig", "StepResult"]
 
 
 @dataclass
@@ -65,26 +64,6 @@ class MapperConfig:
             raise ConfigError(f"MapperConfig.prune_every={self.prune_every}: use 0 (never) or a positive scan count")
 
 
-def assumed_noise(simulation: SimulationConfig) -> FilterNoise:
-    """The noise levels the filter assumes for a simulated run: the simulator's *configured* ones.
-
-    A robot's designer knows its sensors' specifications; the filter is given those, never the
-    realised errors. Zero noise is replaced by a tiny positive value so that R stays invertible.
-    """
-    o, lidar = simulation.odometry, simulation.lidar
-    return FilterNoise(
-        alpha1=o.alpha1,
-        alpha2=o.alpha2,
-        alpha3=o.alpha3,
-        alpha4=o.alpha4,
-        rot_floor=o.rot_floor,
-        trans_floor=o.trans_floor,
-        range_sigma=max(lidar.range_noise, 1e-4),
-        bearing_sigma=max(math.radians(lidar.angular_jitter_deg), 1e-3),
-        compass_sigma=math.radians(max(o.compass_sigma_deg, 1e-3)),
-    )
-
-
 @dataclass(frozen=True)
 class GridSpec:
     """The frame of the maps when no floor plan is given: cells, resolution and origin."""
@@ -98,7 +77,7 @@ class GridSpec:
 class StepResult:
     """What one :meth:`Mapper.step` produced.
 
-    ``labels`` are the gate labels of the scan's beams (:data:`~mapping.gate.STATIC`, ...);
+    ``labels`` are the gate labels of the scan's beams (:data:`~mapping.estimation.gate.STATIC`, ...);
     times are wall-clock milliseconds per stage: ``gate_ms`` the gate, ``update_ms`` the UKF
     (prediction, compass, scan update) and the static-map insertion, ``occupancy_ms`` the
     occupancy grid, ``total_ms`` the whole step.
@@ -163,7 +142,7 @@ class Mapper:
     def epsilon(self, Q: ArrayLike) -> float:
         """The Euclidean gate's threshold for a step with motion covariance ``Q``.
 
-        ``GateConfig.epsilon`` if set, else :func:`~mapping.gate.default_epsilon` with
+        ``GateConfig.epsilon`` if set, else :func:`~mapping.estimation.gate.default_epsilon` with
         ``sigma_X`` the larger position std of ``Q`` (from the configured odometry noise) and
         ``sigma_M`` the configured range noise.
         """

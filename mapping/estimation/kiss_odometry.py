@@ -26,17 +26,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from floorplans.errors import ConfigError, DataFormatError
-from mapping.angles import wrap_angle
-from mapping.relations import Relations, RelationsResult, relations_error
-from sim_lidar.odometry import compose, true_increments
+from mapping.core.errors import ConfigError, DataFormatError
+from mapping.core.se2 import compose, true_increments, wrap_angle
 
 __all__ = [
     "MIN_POINTS",
     "KissOdometry",
     "KissOdometryConfig",
     "compose",
-    "kiss_relations_benchmark",
     "perturb_increments",
     "pose_increments",
     "run_kiss_odometry",
@@ -49,7 +46,7 @@ MIN_POINTS = 10
 
 @dataclass
 class KissOdometryConfig:
-    """KISS-ICP parameters for 2D scans. Validation raises :class:`~floorplans.errors.ConfigError`."""
+    """KISS-ICP parameters for 2D scans. Validation raises :class:`~mapping.core.errors.ConfigError`."""
 
     voxel_size: float = 0.05  # m, map voxel; the scan is downsampled at 0.5x and 1.5x (0.1-0.2 for Intel)
     max_range: float = 30.0  # m, farther points are dropped; also the lever arm of rotation errors
@@ -292,33 +289,3 @@ def run_kiss_odometry(
     for k in range(r.shape[0]):
         poses[k] = odometry.register(scan_points(r[k], a), None if u is None else u[k])
     return poses
-
-
-def kiss_relations_benchmark(
-    scan_times: ArrayLike,
-    ranges: ArrayLike,
-    angles: ArrayLike,
-    scan_poses: ArrayLike,
-    relations: Relations,
-    time_offset: float,
-    rng: np.random.Generator,
-    config: KissOdometryConfig | None = None,
-    trans_frac: float = 0.05,
-    rot_deg_per_m: float = 2.0,
-) -> tuple[RelationsResult, NDArray[np.float64]]:
-    """The KISS-ICP peer figure: odometry guesses from perturbed scan-pose increments, scored by relations.
-
-    The increments of ``scan_poses`` (:func:`pose_increments`) are perturbed with
-    :func:`perturb_increments`, fed to :func:`run_kiss_odometry` as initial guesses, and the
-    resulting scan poses are scored with :func:`~mapping.relations.relations_error`.
-
-    Returns
-    -------
-    result : RelationsResult
-    poses : (S, 3) ndarray
-        The KISS-ICP scan poses.
-    """
-    guesses = perturb_increments(pose_increments(scan_poses), rng, trans_frac, rot_deg_per_m)
-    start = np.asarray(scan_poses, dtype=np.float64)[0]
-    poses = run_kiss_odometry(ranges, angles, config, guesses, initial_pose=start)
-    return relations_error(scan_times, poses, relations, time_offset), poses

@@ -26,8 +26,8 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from floorplans.errors import ConfigError, DataFormatError
 from floorplans.floorplan import FREE, OCCUPIED, UNKNOWN, Floorplan
+from mapping.core.errors import ConfigError, DataFormatError
 
 
 def logit(p: float) -> float:

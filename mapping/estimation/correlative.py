@@ -24,7 +24,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from floorplans.errors import ConfigError
+from mapping.core.errors import ConfigError
 
 __all__ = ["CorrelativeConfig", "LikelihoodField", "correlative_match", "likelihood_field"]
 

@@ -26,10 +26,10 @@ from multiprocessing import get_context
 
 import numpy as np
 
-from floorplans.errors import ConfigError
-from mapping.gate import MOVING, STATIC
-from mapping.landmark_slam import METHODS, SlamConfig, run_filter
-from mapping.trajectory_metrics import ate_rmse, final_error, gate_precision_recall, iae, landmark_map_rmse
+from mapping.core.errors import ConfigError
+from mapping.estimation.gate import MOVING, STATIC
+from mapping.evaluation.trajectory_metrics import ate_rmse, final_error, gate_precision_recall, iae, landmark_map_rmse
+from mapping.study.landmark_slam import METHODS, SlamConfig, run_filter
 from sim_lidar.landmarks import LandmarkDatasetConfig, LandmarkTrial, generate_trial
 
 __all__ = [

@@ -16,7 +16,7 @@ no ``if record:`` branches (KISS-ICP does the same with its visualizer and stub)
 :class:`RerunRecorder` writes a ``.rrd`` file without a viewer (``spawn=True`` also opens one). The
 file is written to a temporary name in the same folder and renamed on :meth:`RerunRecorder.close`;
 when the ``with`` body raises, the temporary file is removed and nothing appears under the final
-name (:func:`floorplans.fileio.atomic_path`).
+name (:func:`mapping.core.fileio.atomic_path`).
 
 How the map is drawn
 --------------------
@@ -80,10 +80,10 @@ import rerun as rr
 import rerun.blueprint as rrb
 from numpy.typing import ArrayLike, NDArray
 
-from floorplans.errors import ConfigError
-from floorplans.fileio import atomic_path
 from floorplans.floorplan import Floorplan
-from mapping.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
+from mapping.core.errors import ConfigError
+from mapping.core.fileio import atomic_path
+from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
 
 __all__ = [
     "APPLICATION_ID",
@@ -674,7 +674,7 @@ class RerunRecorder:
         points_world
             ``(B, 2)`` beam end points in the world frame, metres; NaN rows (no return) are skipped.
         gate_labels
-            ``(B,)`` gate labels (:data:`mapping.gate.STATIC`, ...); ``NO_RETURN`` beams are not drawn.
+            ``(B,)`` gate labels (:data:`mapping.estimation.gate.STATIC`, ...); ``NO_RETURN`` beams are not drawn.
         pose_est, cov_est
             Estimated pose ``(x, y, theta)`` and its ``(3, 3)`` covariance (the xy block is drawn as
             the 2-sigma ellipse).

@@ -28,8 +28,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from floorplans.errors import ConfigError, DataFormatError
 from floorplans.floorplan import OCCUPIED, UNKNOWN, Floorplan
+from mapping.core.errors import ConfigError, DataFormatError
 
 # Colours of comparison_image (RGB), in drawing order (later entries win).
 LEGEND: dict[str, tuple[int, int, int]] = {

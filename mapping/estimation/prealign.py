@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from floorplans.errors import ConfigError
-from mapping.correlative import CorrelativeConfig, correlative_match, likelihood_field
+from mapping.core.errors import ConfigError
+from mapping.estimation.correlative import CorrelativeConfig, correlative_match, likelihood_field
 
 __all__ = [
     "PrealignConfig",
@@ -48,7 +48,7 @@ class PrealignConfig:
     offsets or ``search_iterations`` > 0, every heading x forward x lateral candidate is first
     moved by that many coarse ICP steps and scored by its points within ``search_cutoff_m``.
     With ``correlative.enabled``, the start of the ICP is instead the best pose of an exhaustive
-    correlative search of a window around the prediction (:func:`mapping.correlative.correlative_match`),
+    correlative search of a window around the prediction (:func:`mapping.estimation.correlative.correlative_match`),
     for scans whose motion is unknown.
     """
 

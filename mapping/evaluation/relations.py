@@ -14,7 +14,7 @@ is the nearest estimated pose when one lies within ``tolerance`` (0.1 s), else t
 interpolation of the two poses around that time, with the heading interpolated along the shorter
 arc. Relations with a time outside the trajectory's span are skipped and counted.
 
-This module only computes; :func:`mapping.logreader.read_relations` reads relation files.
+This module only computes; :func:`mapping.sources.logreader.read_relations` reads relation files.
 """
 
 from __future__ import annotations
@@ -25,9 +25,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from floorplans.errors import ConfigError, DataFormatError
-from mapping.angles import wrap_angle
-from sim_lidar.odometry import relative
+from mapping.core.errors import ConfigError, DataFormatError
+from mapping.core.se2 import relative, wrap_angle
 
 __all__ = ["INTEL_TIME_OFFSET", "Relations", "RelationsResult", "poses_at", "relations_error", "relative_motion"]
 

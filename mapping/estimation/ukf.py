@@ -39,8 +39,8 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from floorplans.errors import ConfigError, EstimationError
-from mapping.angles import angle_residual, circular_mean
+from mapping.core.errors import ConfigError, EstimationError
+from mapping.core.se2 import angle_residual, circular_mean
 
 __all__ = [
     "MerweScaledSigmaPoints",
@@ -304,7 +304,7 @@ def make_mean_fn(angle_indices: Sequence[int] = ()) -> MeanFn:
     angle_indices : sequence of int
         Columns that hold angles (e.g. ``(2,)`` for a pose ``(x, y, theta)``, or every bearing
         column of a stacked range-bearing measurement). Their mean is
-        :func:`mapping.angles.circular_mean` (NOTES.md erratum 6).
+        :func:`mapping.core.se2.circular_mean` (NOTES.md erratum 6).
     """
     idx = np.asarray(list(angle_indices), dtype=np.intp)
     if idx.size == 0:
@@ -322,7 +322,7 @@ def make_residual_fn(angle_indices: Sequence[int] = ()) -> ResidualFn:
     """A vectorised residual ``a - b`` with the angle components wrapped to (-pi, pi].
 
     ``a`` is ``(k, d)`` or ``(d,)``, ``b`` is ``(d,)``; angle columns use
-    :func:`mapping.angles.angle_residual`.
+    :func:`mapping.core.se2.angle_residual`.
     """
     idx = np.asarray(list(angle_indices), dtype=np.intp)
     if idx.size == 0:

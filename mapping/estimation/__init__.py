@@ -1,0 +1,1 @@
+"""The estimators: UKF, gates, scan pose filter, occupancy grid, mapper, scan matching. No input/output."""

@@ -1,0 +1,1 @@
+"""Evaluation: map comparison, trajectory metrics, the Freiburg relations metric."""

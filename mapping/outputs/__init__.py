@@ -1,0 +1,1 @@
+"""Outputs: the rerun recording, map and trajectory files, configuration files."""
