@@ -140,6 +140,39 @@ def test_proposed_flags_the_movers_and_beats_conventional(mover_trial):
     assert runs["conventional"].used[seen].mean() > 0.95
 
 
+def test_chi2_gate_leaves_mover_measurements_out_and_keeps_them_in_the_state(mover_trial):
+    tr = mover_trial
+    cfg = SlamConfig()
+    runs = {m: run_filter(tr.odometry, tr.ranges, tr.bearings, m, tr.poses[0], cfg) for m in ("conventional", "chi2")}
+    chi2 = runs["chi2"]
+    seen = np.isfinite(tr.ranges)
+    mv = np.broadcast_to(tr.moving, seen.shape)
+    flagged = chi2.labels == MOVING
+    # a rejected measurement is the gate's 'moving' label and never enters the update; the others
+    # do, apart from each landmark's first sighting, which adds it to the state
+    used = chi2.used.astype(bool)
+    assert not np.any(used & flagged)
+    first = seen & (np.cumsum(seen, axis=0) == 1)
+    np.testing.assert_array_equal(used[seen & ~first], ~flagged[seen & ~first])
+    assert flagged[seen & mv].mean() > 0.9
+    assert flagged[seen & ~mv].mean() < 0.05
+    # the validation gate drops measurements, not landmarks: every landmark seen is still in the state
+    kept = np.all(np.isfinite(chi2.landmarks), axis=1)
+    np.testing.assert_array_equal(kept, seen.any(axis=0))
+    err = {m: np.linalg.norm(r.poses[:, :2] - tr.poses[:, :2], axis=1).mean() for m, r in runs.items()}
+    assert err["chi2"] < 0.5 * err["conventional"]
+
+
+def test_chi2_with_an_open_gate_is_the_conventional_filter(mover_trial):
+    tr = mover_trial
+    cfg = SlamConfig(chi2_gate=1e300)
+    a = run_filter(tr.odometry, tr.ranges, tr.bearings, "chi2", tr.poses[0], cfg)
+    b = run_filter(tr.odometry, tr.ranges, tr.bearings, "conventional", tr.poses[0], cfg)
+    np.testing.assert_array_equal(a.poses, b.poses)
+    np.testing.assert_array_equal(a.landmarks, b.landmarks)
+    np.testing.assert_array_equal(a.used, b.used)
+
+
 def test_kernel_gate_matches_mapping_gate(mover_trial):
     tr = mover_trial
     cfg = SlamConfig()

@@ -33,14 +33,16 @@ log = logging.getLogger(__name__)
 
 SUMMARY_FIELDS = (
     "experiment", "parameter", "value", "method", "trials", "mean_iae", "ci95_iae", "mean_ate_m",
-    "mean_final_m", "win_rate_vs_conventional", "mean_ms_per_step", "median_ms_per_step",
+    "mean_final_m", "win_rate_vs_conventional", "win_rate_vs_chi2", "mean_ms_per_step", "median_ms_per_step",
     "mean_map_rmse_m", "mean_movers_in_map", "gate_precision", "gate_recall", "mean_steps", "failures",
 )  # fmt: skip
 TRIAL_FIELDS = (
     "experiment", "parameter", "value", "trial", "method", "iae", "ate_m", "final_m", "map_rmse_m",
     "movers_in_map", "gate_precision", "gate_recall", "ms_per_step", "steps", "failed_step",
 )  # fmt: skip
-COLORS = {"conventional": "tab:red", "proposed": "tab:blue", "adaptive": "tab:green", "ekf": "tab:gray"}
+COLORS = {
+    "conventional": "tab:red", "chi2": "tab:orange", "proposed": "tab:blue", "adaptive": "tab:green", "ekf": "tab:gray",
+}  # fmt: skip
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -157,18 +159,21 @@ def _table(summary, name: str) -> str:
             lines.append(f"| {v} | " + " | ".join(cells) + " |")
         return "\n".join(lines)
     head = f"| {exp.parameter} | " + " | ".join(f"{m} IAE ± CI95" for m in exp.methods)
-    head += " | proposed ATE m | conventional ATE m | proposed win rate | proposed gate P / R |"
-    lines += [head, "|" + "---|" * (1 + len(exp.methods) + 4)]
+    chi2 = "chi2" in exp.methods
+    head += " | proposed ATE m | conventional ATE m | proposed win rate |"
+    head += " proposed win rate vs chi2 | chi2 gate P / R |" if chi2 else ""
+    head += " proposed gate P / R |"
+    lines += [head, "|" + "---|" * (1 + len(exp.methods) + 4 + 2 * chi2)]
     for v in values:
         cells = [f"{idx[(v, m)]['mean_iae']:.2f} ± {idx[(v, m)]['ci95_iae']:.2f}" for m in exp.methods]
         p = idx[(v, "proposed")]
         c = idx[(v, "conventional")]
-        pr = f"{p['gate_precision']:.3f} / {p['gate_recall']:.3f}"
-        lines.append(
-            f"| {v} | "
-            + " | ".join(cells)
-            + f" | {p['mean_ate_m']:.3f} | {c['mean_ate_m']:.3f} | {p['win_rate_vs_conventional']:.2f} | {pr} |"
-        )
+        cells += [f"{p['mean_ate_m']:.3f}", f"{c['mean_ate_m']:.3f}", f"{p['win_rate_vs_conventional']:.2f}"]
+        if chi2:
+            q = idx[(v, "chi2")]
+            cells += [f"{p['win_rate_vs_chi2']:.2f}", f"{q['gate_precision']:.3f} / {q['gate_recall']:.3f}"]
+        cells.append(f"{p['gate_precision']:.3f} / {p['gate_recall']:.3f}")
+        lines.append(f"| {v} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -188,7 +193,8 @@ def _report(args, summary, accept, circling, seconds, n_tasks) -> str:
     out.append("")
     out.append(
         "IAE: integral of the xy position error over time (m s, trapezoidal); ATE: RMSE of the xy error (m); "
-        "win rate: fraction of trials in which the method's IAE is below the conventional UKF's on the same data; "
+        "win rate: fraction of trials in which the method's IAE is below the conventional UKF's on the same data "
+        "(vs chi2: below the chi-square gated UKF's, the textbook baseline); "
         "gate P / R: precision and recall of the 'moving' label on moving landmarks over judged observations."
     )
     for name in args.experiments:

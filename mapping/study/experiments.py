@@ -232,23 +232,32 @@ def summarise(rows: Sequence[dict]) -> list[dict]:
     """One summary row per (experiment, value, method).
 
     ``mean_iae`` and ``ci95_iae`` (normal approximation, 1.96 standard errors) over the trials
-    that did not diverge; ``win_rate_vs_conventional`` is the fraction of trials in which the
-    method's IAE is below the conventional UKF's on the same data (NaN for conventional itself);
-    ``failures`` counts diverged filters.
+    that did not diverge; ``win_rate_vs_conventional`` (``win_rate_vs_chi2``) is the fraction of
+    trials in which the method's IAE is below the conventional UKF's (the chi-square gated UKF's)
+    on the same data, NaN for the reference itself or where it did not run; ``failures`` counts
+    diverged filters.
     """
     by_key: dict[tuple, list[dict]] = {}
     for r in rows:
         by_key.setdefault((r["experiment"], r["value"], r["method"]), []).append(r)
-    conv = {(r["experiment"], r["value"], r["trial"]): r["iae"] for r in rows if r["method"] == "conventional"}
+    ref = {
+        m: {(r["experiment"], r["value"], r["trial"]): r["iae"] for r in rows if r["method"] == m}
+        for m in ("conventional", "chi2")
+    }
+
+    def win_rate(rs: list[dict], method: str, against: str) -> float:
+        base = ref[against]
+        wins = [
+            r["iae"] < base[(r["experiment"], r["value"], r["trial"])]
+            for r in rs
+            if (r["experiment"], r["value"], r["trial"]) in base and np.isfinite(r["iae"])
+        ]
+        return float(np.mean(wins)) if method != against and wins else float("nan")
+
     out = []
     for (exp, value, method), rs in by_key.items():
         iae_v = np.array([r["iae"] for r in rs], dtype=float)
         ok = np.isfinite(iae_v)
-        wins = [
-            r["iae"] < conv[(exp, value, r["trial"])]
-            for r in rs
-            if (exp, value, r["trial"]) in conv and np.isfinite(r["iae"])
-        ]
 
         def mean(key, rs=rs):
             v = np.array([r[key] for r in rs], dtype=float)
@@ -267,7 +276,8 @@ def summarise(rows: Sequence[dict]) -> list[dict]:
                 "ci95_iae": _ci95(iae_v[ok]),
                 "mean_ate_m": mean("ate_m"),
                 "mean_final_m": mean("final_m"),
-                "win_rate_vs_conventional": float(np.mean(wins)) if method != "conventional" and wins else float("nan"),
+                "win_rate_vs_conventional": win_rate(rs, method, "conventional"),
+                "win_rate_vs_chi2": win_rate(rs, method, "chi2"),
                 "mean_ms_per_step": float(ms.mean()),
                 "median_ms_per_step": float(np.median(ms)),
                 "mean_map_rmse_m": mean("map_rmse_m"),

@@ -27,6 +27,13 @@ Methods (``METHODS``):
     ``chi2_gate`` (default 13.82, the 99.9 % point for 2 degrees of freedom) is treated as a
     failed test (removed, not used). Unlike the Euclidean test it also sees bearing changes, so
     it catches a landmark circling the robot at constant distance (paper Fig. 3).
+``chi2``
+    The textbook baseline: ``conventional`` with a chi-square validation gate on each landmark's
+    innovation and no Euclidean test (the validation gate of Bar-Shalom, Li and Kirubarajan,
+    *Estimation with Applications to Tracking and Navigation*, 2001; the Mahalanobis test of
+    Thrun, Burgard and Fox 2005, ch. 10). A landmark whose normalised innovation squared ``y_i^T S_i^-1 y_i`` exceeds ``chi2_gate``
+    is left out of that step's update (labelled moving) and stays in the state, as a validation
+    gate discards a measurement, not a track.
 ``ekf``
     The conventional EKF-SLAM baseline (Thrun, Burgard and Fox, *Probabilistic Robotics*, 2005,
     ch. 10, with known correspondences), ungated like ``conventional``: it isolates the effect of
@@ -72,9 +79,8 @@ __all__ = [
     "run_filter",
 ]
 
-METHODS: tuple[str, ...] = ("conventional", "proposed", "adaptive", "ekf")
-_CODES = {"conventional": 0, "proposed": 1, "adaptive": 2, "ekf": 0}
-_GATED = (1, 2)
+METHODS: tuple[str, ...] = ("conventional", "chi2", "proposed", "adaptive", "ekf")
+_CODES = {"conventional": 0, "proposed": 1, "adaptive": 2, "ekf": 0, "chi2": 3}  # kernel method codes
 
 # params vector layout
 _P_SX, _P_SY, _P_ST, _P_SR, _P_SB, _P_ALPHA, _P_BETA, _P_KAPPA, _P_EPS, _P_CHI2 = range(10)
@@ -96,7 +102,7 @@ class SlamConfig:
     beta: float = 2.0  # UKF prior-distribution parameter (2: Gaussian)
     kappa: float | None = None  # UKF secondary scaling; None: 3 - n for the current n
     epsilon: float | None = None  # m, Euclidean threshold; None: default_epsilon(sigma_x, sigma_range)
-    chi2_gate: float = 13.82  # adaptive: chi-square bound on a landmark's 2-dof innovation (99.9 %)
+    chi2_gate: float = 13.82  # adaptive, chi2: chi-square bound on a landmark's 2-dof innovation (99.9 %)
 
     def __post_init__(self) -> None:
         for name in ("sigma_x", "sigma_y", "sigma_theta", "sigma_range", "sigma_bearing"):
@@ -653,7 +659,7 @@ def _slam_step(
         sel = np.empty(m, dtype=np.int64)
         n_sel = 0
         keep = np.ones(n_cand, dtype=np.bool_)
-        if method == 2:
+        if method == 2 or method == 3:
             # chi-square gate on each landmark's 2x2 innovation block
             for u in range(n_cand):
                 p = 2 * u
@@ -677,13 +683,15 @@ def _slam_step(
             for u in range(n_cand):
                 if keep[u]:
                     used[cand[u]] = 1
-        # remove the landmarks the chi-square gate rejected (after the update: columns shift)
+        # adaptive removes the landmarks the chi-square gate rejected (after the update: columns
+        # shift); chi2 only leaves their measurements out
         for u in range(n_cand - 1, -1, -1):
             if not keep[u]:
                 i = cand[u]
                 labels[i] = 1
-                passes[i] = 0
-                n = _remove_slot(x, P, n, slot_of[i], slot_of, owner)
+                if method == 2:
+                    passes[i] = 0
+                    n = _remove_slot(x, P, n, slot_of[i], slot_of, owner)
     for u in range(n_add):
         i = add[u]
         n = _add_landmark(x, P, n, i, ranges[i], bearings[i], sr, sb, slot_of, owner)
