@@ -173,7 +173,8 @@ def test_experiments_command_writes_outputs(tmp_path):
     assert rc == 0
     with open(out / "summary.csv") as fh:
         rows = list(csv.DictReader(fh))
-    assert {r["method"] for r in rows if r["experiment"] == "E1"} == {"conventional", "chi2", "proposed", "adaptive", "ekf"}
+    methods = {"conventional", "chi2", "proposed", "adaptive", "ekf"}
+    assert {r["method"] for r in rows if r["experiment"] == "E1"} == methods
     assert {"mean_iae", "ci95_iae", "mean_ate_m", "win_rate_vs_conventional", "mean_ms_per_step"} <= set(rows[0])
     for name in ("E1.png", "E4.png", "report.md", "trials.csv", "config.json"):
         assert (out / name).stat().st_size > 0

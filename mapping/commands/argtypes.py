@@ -1,4 +1,4 @@
-"""argparse value types shared by the commands: each rejects a bad value with its allowed range."""
+"""argparse value types and options shared by the commands: each type rejects a bad value with its allowed range."""
 
 from __future__ import annotations
 
@@ -42,3 +42,19 @@ def float_in(low: float, high: float, low_open: bool = False) -> Callable[[str],
         return value
 
     return parse
+
+
+def add_backend_options(parser: argparse.ArgumentParser) -> None:
+    """``--backend local|dask`` and ``--scheduler ADDRESS`` (mapping.study.backend; docs/cluster.md)."""
+    parser.add_argument(
+        "--backend",
+        choices=("local", "dask"),
+        default="local",
+        help="where the runs go: a local process pool, or Dask (a LocalCluster here, or --scheduler)",
+    )
+    parser.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        default=None,
+        help="a running Dask scheduler, e.g. tcp://host:8786 (with --backend dask; default: start a LocalCluster)",
+    )

@@ -5,7 +5,10 @@ Runs ``euclid-slam map-log`` in-process on the Intel log (``--odometry perturbed
 every Intel trajectory with the Freiburg relations metric (:func:`mapping.evaluation.relations.relations_error`)
 and reads CSAIL's distance to GMapping's best particle from its ``metrics.json``. ``--sweep`` adds
 the sensitivity sweep of ``--odometry none`` (local map length x prior width). Each run's outputs and
-its printed summary go under ``--out``; the table is printed and, with ``--json``, written.
+its printed summary go under ``--out``; the table is printed and, with ``--json``, written. The runs
+go one after the other in this process (``--workers 1``, the default: the wall times of BENCHMARKS.md),
+on a process pool or on Dask (``--backend dask``; remote workers need ``--data`` and ``--out`` at the
+same paths, docs/cluster.md).
 """
 
 from __future__ import annotations
@@ -19,9 +22,11 @@ from typing import Any
 
 import yaml
 
+from mapping.commands.argtypes import add_backend_options, positive_int
 from mapping.core.errors import ConfigError
 from mapping.core.fileio import atomic_write, ensure_dir
 from mapping.evaluation.relations import INTEL_TIME_OFFSET
+from mapping.study.backend import map_trials
 
 INTEL, INTEL_RELATIONS, CSAIL = "intel.gfs.log", "intel.relations", "csail.corrected.gfs"
 SWEEP_LOCAL_SCANS = (10, 20, 30, 40)  # --sweep: local map lengths (scans)
@@ -42,6 +47,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--sweep", action="store_true", help="also the sensitivity sweep of --odometry none")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the table as JSON")
+    parser.add_argument(
+        "--workers", type=positive_int, default=1, help="runs at a time, local or in the Dask LocalCluster"
+    )
+    add_backend_options(parser)
 
 
 def _none_profile(local_scans: int, prior_sigma_m: float) -> dict[str, Any]:
@@ -101,6 +110,27 @@ def _relations(tum: Path, relations) -> dict[str, float]:
     return {k: v for k, v in res.to_dict().items() if k != "skipped"}
 
 
+def _bench_run(job: tuple[str, Path, list[str], dict | None, Path, Path]) -> dict[str, Any]:
+    """One row of the table: run map-log into ``out`` and score it (in whichever worker runs it)."""
+    from mapping.sources.logreader import read_relations
+
+    name, log, extra, config, out, relations_path = job
+    wall = _map_log(log, extra, out, config)
+    row: dict[str, Any] = {"run": name, "args": " ".join(extra), "wall_s": wall}
+    if config is not None:
+        row["config"] = config
+    if log.name == INTEL:
+        relations = read_relations(relations_path)
+        row["estimate"] = _relations(out / "estimate.tum", relations)
+        kiss = out / "kiss_icp.tum"
+        if kiss.is_file():
+            row["kiss_icp"] = _relations(kiss, relations)
+    else:
+        reference = json.loads((out / "metrics.json").read_text())["reference"]
+        row.update({k: reference[k] for k in ("estimate", "log_poses", "kiss_icp") if k in reference})
+    return row
+
+
 def run(args: argparse.Namespace) -> int:
     """Run every map-log variant, score it, print the table and write the JSON if asked."""
     from mapping.sources.logreader import read_relations
@@ -108,24 +138,20 @@ def run(args: argparse.Namespace) -> int:
     for name in (INTEL, INTEL_RELATIONS, CSAIL):
         if not (args.data / name).is_file():
             raise ConfigError(f"{args.data / name}: not found; give --data the folder of the real logs")
-    relations = read_relations(args.data / INTEL_RELATIONS)
+    read_relations(args.data / INTEL_RELATIONS)  # a malformed file stops here, before any run
     out = ensure_dir(args.out)
-    rows: list[dict[str, Any]] = []
-    for name, log, extra, config in plan_runs(args.data, list(args.seeds), args.sweep):
-        wall = _map_log(log, extra, out / name, config)
-        row: dict[str, Any] = {"run": name, "args": " ".join(extra), "wall_s": wall}
-        if config is not None:
-            row["config"] = config
-        if log.name == INTEL:
-            row["estimate"] = _relations(out / name / "estimate.tum", relations)
-            kiss = out / name / "kiss_icp.tum"
-            if kiss.is_file():
-                row["kiss_icp"] = _relations(kiss, relations)
-        else:
-            reference = json.loads((out / name / "metrics.json").read_text())["reference"]
-            row.update({k: reference[k] for k in ("estimate", "log_poses", "kiss_icp") if k in reference})
-        rows.append(row)
-        print(_line(row), flush=True)
+    jobs = [
+        (name, log, extra, config, out / name, args.data / INTEL_RELATIONS)
+        for name, log, extra, config in plan_runs(args.data, list(args.seeds), args.sweep)
+    ]
+    rows = map_trials(
+        _bench_run,
+        jobs,
+        backend=args.backend,
+        scheduler=args.scheduler,
+        workers=args.workers,
+        on_result=lambda _i, row: print(_line(row), flush=True),
+    )
     if args.json:
         with atomic_write(args.json) as fh:
             json.dump(rows, fh, indent=2)

@@ -15,19 +15,20 @@ import argparse
 import json
 import logging
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
 from floorplans.loader import load_floorplan
+from mapping.commands.argtypes import add_backend_options
 from mapping.core.errors import ConfigError
 from mapping.core.fileio import atomic_write
 from mapping.estimation.gate import GATES, MOVING, GateConfig
 from mapping.estimation.mapper import Mapper, MapperConfig
 from mapping.estimation.scan_filter import FilterNoise
 from mapping.evaluation.trajectory_metrics import GateCounts, ate_rmse, gate_counts
+from mapping.study.backend import map_trials
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--mover-mode", default="random_walk", help="mover behaviour: random_walk, crossing or circling"
     )
     parser.add_argument("--gates", default=",".join(GATES), help="comma-separated gates to score")
-    parser.add_argument("--workers", type=int, default=2, help="processes (1 = in this process)")
+    parser.add_argument("--workers", type=int, default=2, help="processes, local or in the Dask LocalCluster")
+    add_backend_options(parser)
     parser.add_argument("--json", metavar="FILE", default=None, help="write the per-gate summary as JSON here")
 
 
@@ -98,6 +100,8 @@ def evaluate(
     mover_mode: str,
     gates: tuple[str, ...],
     workers: int,
+    backend: str = "local",
+    scheduler: str | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Simulate ``seeds`` runs, map each with every gate; the per-gate summary and per-seed results."""
     sim_kwargs = {
@@ -106,11 +110,7 @@ def evaluate(
         "movers": {"count": int(movers), "speed": float(mover_speed), "mode": mover_mode},
     }
     jobs = [(plan_source, s, sim_kwargs, gates) for s in range(seeds)]
-    if workers > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            per_seed = list(pool.map(_one_seed, jobs))
-    else:
-        per_seed = [_one_seed(j) for j in jobs]
+    per_seed = map_trials(_one_seed, jobs, backend=backend, scheduler=scheduler, workers=workers)
     summary: dict[str, dict[str, Any]] = {}
     for g in gates:
         ate = np.array([r[g]["ate_rmse_m"] for r in per_seed])
@@ -151,6 +151,8 @@ def run(args: argparse.Namespace) -> int:
         args.mover_mode,
         gates,
         min(args.workers, args.seeds),
+        backend=args.backend,
+        scheduler=args.scheduler,
     )
     print(
         f"{args.seeds} seeds, {args.distance:g} m per run, {args.beams} beams, "

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mapping.commands.argtypes import add_backend_options
 from mapping.core.errors import ConfigError
 from mapping.core.fileio import atomic_path, atomic_write, ensure_dir
 from mapping.study import experiments as ex
@@ -52,7 +53,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--experiments", nargs="+", default=list(ex.EXPERIMENTS), choices=list(ex.EXPERIMENTS), help="which experiments"
     )
     parser.add_argument("--trials", type=int, default=100, help="trials per experiment point")
-    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)")
+    parser.add_argument(
+        "--jobs", type=int, default=os.cpu_count() or 1, help="worker processes, local or in the Dask LocalCluster"
+    )
+    add_backend_options(parser)
     parser.add_argument("--seed", type=int, default=0, help="base seed of the study")
     parser.add_argument(
         "--max-points",
@@ -90,7 +94,7 @@ def _run_trials(args, tasks):
 
     quiet = not sys.stderr.isatty()
     with tqdm(total=len(tasks), desc="trials", unit="trial", disable=quiet) as bar:
-        return ex.run_tasks(tasks, jobs=args.jobs, progress=bar.update)
+        return ex.run_tasks(tasks, jobs=args.jobs, progress=bar.update, backend=args.backend, scheduler=args.scheduler)
 
 
 def _plot(summary, name: str, path: Path) -> None:
@@ -183,11 +187,16 @@ def _report(args, summary, accept, circling, seconds, n_tasks) -> str:
         f"Command: `euclid-slam experiments --out {args.out} --trials {args.trials} --jobs {args.jobs} "
         f"--seed {args.seed} --experiments {' '.join(args.experiments)}"
         + (f" --max-points {args.max_points}" if args.max_points else "")
+        + (f" --backend {args.backend}" if args.backend != "local" else "")
+        + (f" --scheduler {args.scheduler}" if args.scheduler else "")
         + "`"
+    )
+    where = (
+        f"the Dask cluster at {args.scheduler}" if args.scheduler else f"{args.jobs} {args.backend} worker process(es)"
     )
     out.append(
         f"Wall time {seconds:.1f} s (CPU time {getattr(args, 'cpu_seconds', float('nan')):.1f} s) for {n_tasks} "
-        f"trials on {args.jobs} worker process(es), {os.cpu_count()} CPU(s), Python {platform.python_version()}; "
+        f"trials on {where}, {os.cpu_count()} CPU(s), Python {platform.python_version()}; "
         f"system load average at the end {os.getloadavg()[0]:.1f}."
     )
     out.append("")
@@ -263,6 +272,7 @@ def run(args: argparse.Namespace) -> int:
         "experiments": {n: {"parameter": e.parameter, "values": list(e.values), "fixed": e.fixed, "methods": list(e.methods)}
                         for n, e in ex.EXPERIMENTS.items() if n in args.experiments},
         "trials": args.trials, "seed": args.seed, "jobs": args.jobs, "max_points": args.max_points,
+        "backend": args.backend, "scheduler": args.scheduler,
         "slam": SlamConfig().__dict__, "methods": list(METHODS), "wall_seconds": seconds,
         "cpu_seconds": args.cpu_seconds,
     }  # fmt: skip

@@ -30,3 +30,7 @@ class OutputError(EuclidSlamError):
 
 class EstimationError(EuclidSlamError):
     """A numerical failure inside an estimator (for example a covariance that cannot be repaired)."""
+
+
+class TrialError(EuclidSlamError):
+    """One trial of a study failed in a worker, or the workers (a Dask cluster) failed."""

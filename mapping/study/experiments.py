@@ -12,23 +12,21 @@ Experiments (:data:`EXPERIMENTS`; every point is ``trials`` independent trials):
 
 Every method runs on the same generated trial; a trial's data comes from
 ``numpy.random.SeedSequence([seed, experiment, point, trial])``, so results do not depend on the
-number of worker processes or on the order in which trials finish.
+backend (local process pool or Dask), the number of workers or the order in which trials finish.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
-from multiprocessing import get_context
 
 import numpy as np
 
 from mapping.core.errors import ConfigError
 from mapping.estimation.gate import MOVING, STATIC
 from mapping.evaluation.trajectory_metrics import ate_rmse, final_error, gate_precision_recall, iae, landmark_map_rmse
+from mapping.study.backend import map_trials
 from mapping.study.landmark_slam import METHODS, SlamConfig, run_filter
 from sim_lidar.landmarks import LandmarkDatasetConfig, LandmarkTrial, generate_trial
 
@@ -187,7 +185,7 @@ def run_task(task: TrialTask) -> list[dict]:
 
 
 def _warm_up() -> None:
-    """Load the compiled kernels once (in the parent, before worker processes fork)."""
+    """Load the compiled kernels once per worker process (local pool: in the parent, before it forks)."""
     exp = EXPERIMENTS["E1"]
     cfg = replace(exp.config(1), n_waypoints=3, n_landmarks=2)
     trial = generate_trial(cfg, np.random.default_rng(0))
@@ -195,30 +193,22 @@ def _warm_up() -> None:
 
 
 def run_tasks(
-    tasks: Sequence[TrialTask], jobs: int | None = None, progress: Callable[[int], None] | None = None
+    tasks: Sequence[TrialTask],
+    jobs: int | None = None,
+    progress: Callable[[int], None] | None = None,
+    backend: str = "local",
+    scheduler: str | None = None,
 ) -> list[dict]:
-    """Run ``tasks`` on ``jobs`` processes (default: all cores) and return their rows in task order.
+    """Run ``tasks`` on ``backend`` (:func:`mapping.study.backend.map_trials`) and return their rows in task order.
 
-    ``progress(n)`` is called with the number of tasks just finished. The result does not depend
-    on ``jobs`` apart from the measured times.
+    ``jobs``: worker processes of the local pool or of the Dask LocalCluster (default: all
+    cores); ``scheduler``: a Dask scheduler's address. ``progress(n)`` is called with the number
+    of tasks just finished. The rows do not depend on the backend or ``jobs`` apart from the
+    measured times.
     """
-    jobs = (os.cpu_count() or 1) if jobs is None else int(jobs)
-    if jobs < 1:
-        raise ConfigError(f"jobs={jobs}: must be at least 1")
-    _warm_up()
-    results: list[list[dict] | None] = [None] * len(tasks)
-    if jobs == 1 or len(tasks) <= 1:
-        for i, t in enumerate(tasks):
-            results[i] = run_task(t)
-            if progress:
-                progress(1)
-    else:
-        chunk = max(1, min(16, len(tasks) // (8 * jobs)))
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("fork")) as pool:
-            for i, rows in enumerate(pool.map(run_task, tasks, chunksize=chunk)):
-                results[i] = rows
-                if progress:
-                    progress(1)
+    results = map_trials(
+        run_task, tasks, backend=backend, scheduler=scheduler, workers=jobs, progress=progress, setup=_warm_up
+    )
     return [r for rows in results for r in rows]
 
 
