@@ -103,7 +103,7 @@ def map_trials(
     if backend not in BACKENDS:
         raise ConfigError(f"backend={backend!r}: choose one of {', '.join(BACKENDS)}")
     if scheduler is not None and backend != "dask":
-        raise ConfigError(f"a scheduler address ({scheduler}) needs backend 'dask', not {backend!r}")
+        raise ConfigError(f"a scheduler address ({scheduler}) needs backend 'dask' (--backend dask), not {backend!r}")
     workers = (os.cpu_count() or 1) if workers is None else int(workers)
     if workers < 1:
         raise ConfigError(f"workers={workers}: must be at least 1")
