@@ -171,9 +171,17 @@ def _map_dask(fn, tasks, scheduler, workers, progress, setup, on_result) -> list
     if not tasks:
         return []
     if scheduler is None:
-        cluster = distributed.LocalCluster(
-            n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=logging.ERROR
-        )
+        import dask
+
+        # no dashboard, so no statistical profiler either: it samples every task thread each 10 ms
+        with dask.config.set({"distributed.worker.profile.enabled": False}):
+            cluster = distributed.LocalCluster(
+                n_workers=workers,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+                silence_logs=logging.ERROR,
+            )
         client = distributed.Client(cluster)
         log.info("dask: LocalCluster of %d worker process(es) at %s", workers, cluster.scheduler_address)
     else:
