@@ -42,3 +42,13 @@ def float_in(low: float, high: float, low_open: bool = False) -> Callable[[str],
         return value
 
     return parse
+
+
+def add_bag_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ROS bag reading options (``map-log`` on a bag; see :mod:`mapping.sources.rosbag`)."""
+    group = parser.add_argument_group("ROS bags (a .bag, .mcap or .db3 file, or a ROS 2 bag folder)")
+    group.add_argument("--scan-topic", default=None, help="the LaserScan topic (needed when the bag holds several)")
+    group.add_argument(
+        "--odom-topic", default=None, help="take the motion from this nav_msgs/Odometry topic instead of /tf"
+    )
+    group.add_argument("--odom-frame", default="odom", help="the odometry frame of the /tf transforms odom -> base")

@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from mapping.commands.argtypes import float_in, nonneg_int
+from mapping.commands.argtypes import add_bag_arguments, float_in, nonneg_int
 from mapping.commands.map_floorplan import DEFAULT_GATE, RecordingConfig, _progress, add_output_arguments, write_json
 from mapping.core.errors import ConfigError, DataFormatError
 from mapping.core.fileio import ensure_dir
@@ -215,7 +215,12 @@ def mode_defaults(odometry: str, perturbation: PerturbationConfig | None = None)
 # ---------------------------------------------------------------------- arguments
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``map_log.py`` / ``euclid-slam map-log``."""
-    parser.add_argument("log", metavar="LOG", type=Path, help="CARMEN log or GMapping .gfs file (plain or gzip)")
+    parser.add_argument(
+        "log",
+        metavar="LOG",
+        type=Path,
+        help="CARMEN log, GMapping .gfs file (plain or gzip), ROS bag or simulated .npz",
+    )
     parser.add_argument("--out", type=Path, default=None, help="output folder (default: out/<log stem>_<odometry>/)")
     parser.add_argument(
         "--gate",
@@ -258,6 +263,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="YAML file of options (keys: odometry, seed, max_range, perturbation, kiss, grid, prealign, mapper, "
         "recording, sparse_interval_s, sparse_gate, sparse_prealign)",
     )
+    add_bag_arguments(parser)
     add_output_arguments(parser)
 
 
@@ -346,8 +352,18 @@ class LogMapRun:
 
 def _read(args: argparse.Namespace, config: LogRunConfig):
     from mapping.sources.logreader import read_log
+    from mapping.sources.rosbag import is_bag, read_bag
+    from mapping.sources.simulated import read_simulated_log
 
-    lidar_log = read_log(args.log, lenient=args.lenient, max_range=config.max_range)
+    if is_bag(args.log):
+        need_odometry = config.odometry in ("log", "perturbed")
+        lidar_log = read_bag(
+            args.log, args.scan_topic, args.odom_topic, args.odom_frame, config.max_range, need_odometry
+        )
+    elif args.log.suffix == ".npz":
+        lidar_log = read_simulated_log(args.log)
+    else:
+        lidar_log = read_log(args.log, lenient=args.lenient, max_range=config.max_range)
     if len(lidar_log.scans) < 2:
         raise DataFormatError(f"{args.log}: the log has {len(lidar_log.scans)} scan; mapping needs at least 2")
     return lidar_log
@@ -610,6 +626,7 @@ def _write_outputs(
     out: Path, lidar_log, motion: MotionInput, result: LogMapRun, metrics: dict, config, kiss
 ) -> list[Path]:
     from mapping.outputs.export import write_map, write_map_png, write_point_cloud, write_tum
+    from mapping.sources.rosbag import base_poses
 
     scans = lidar_log.scans
     grid = result.mapper.occupancy_grid()
@@ -617,7 +634,7 @@ def _write_outputs(
     written += list(write_map(out / "map", grid))
     written.append(write_map_png(out / "map.png", grid))
     written.append(write_point_cloud(out / "points.ply", result.mapper.static_points()))
-    written.append(write_tum(out / "estimate.tum", scans.times, result.poses))
+    written.append(write_tum(out / "estimate.tum", scans.times, base_poses(result.poses, lidar_log.mount)))
     if motion.poses is not None:
         written.append(write_tum(out / "odometry.tum", scans.times, motion.poses))
     if kiss is not None:

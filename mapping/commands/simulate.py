@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from floorplans.loader import load_floorplan
+from mapping.outputs.rosbag_writer import BAG_FORMATS, DEFAULT_BAG_FORMAT, BagContent, odometry_covariance, write_bag
 from sim_lidar.lidar import LidarConfig
 from sim_lidar.movers import MODES, MoverConfig
 from sim_lidar.odometry import OdometryConfig
@@ -80,6 +81,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="M",
         help="metres per pixel for an image without a map_server YAML (loader default 0.05 m)",
     )
+    parser.add_argument(
+        "--bag",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="also write the run as a ROS bag (scans, odometry, TF, ground truth, movers, labels, the true map)",
+    )
+    parser.add_argument(
+        "--bag-format",
+        choices=BAG_FORMATS,
+        default=DEFAULT_BAG_FORMAT,
+        help="ROS 2 bag with mcap storage (a name ending in .mcap: one plain MCAP file), ROS 2 sqlite3, or ROS 1 .bag",
+    )
 
 
 def build_config(args: argparse.Namespace) -> SimulationConfig:
@@ -101,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
     sim = simulate(plan, config)
     elapsed = time.perf_counter() - start
     path = sim.save(args.out)
+    bag = write_bag(args.bag, bag_content(sim, plan, config), args.bag_format) if args.bag is not None else None
     returns = np.isfinite(sim.ranges)
     rows = [
         ("plan", f"{plan.name} ({plan.width} x {plan.height} cells at {plan.resolution:g} m)"),
@@ -118,4 +133,41 @@ def run(args: argparse.Namespace) -> int:
     for name, value in rows:
         print(f"{name:<{width}}  {value}")
     print(f"wrote {path}")
+    if bag is not None:
+        print(f"wrote {bag} ({args.bag_format})")
     return 0
+
+
+def bag_content(sim, plan, config: SimulationConfig) -> BagContent:
+    """A simulated run as the content of a ROS bag: the robot's odometry and scans, and the truth beside them.
+
+    The odometry is the run's dead reckoning from the true start pose, with the covariance of its
+    noise model (:func:`~mapping.outputs.rosbag_writer.odometry_covariance`); the laser sits at
+    ``base_link``'s origin.
+    """
+    from mapping.core.se2 import integrate
+
+    odo = config.odometry
+    if sim.mover_shape == "disc":
+        size = (2.0 * sim.mover_radius, 2.0 * sim.mover_radius)
+    else:
+        size = tuple(float(v) for v in sim.mover_box_size)
+    return BagContent(
+        times=sim.times,
+        ranges=sim.ranges,
+        angles=sim.angles,
+        range_min=config.lidar.min_range,
+        range_max=config.lidar.max_range,
+        odom_poses=integrate(sim.poses[0], sim.odometry),
+        odom_covariance=odometry_covariance(
+            sim.odometry, (odo.alpha1, odo.alpha2, odo.alpha3, odo.alpha4), (odo.rot_floor, odo.trans_floor)
+        ),
+        truth_poses=sim.poses,
+        labels=sim.labels,
+        mover_positions=sim.mover_positions,
+        mover_headings=sim.mover_headings,
+        mover_shape=sim.mover_shape,
+        mover_size=size,
+        plan=(plan.occupancy, plan.resolution, plan.origin),
+        scan_time=float(sim.times[1] - sim.times[0]) if sim.steps > 1 else 0.0,
+    )

@@ -135,6 +135,10 @@ class LidarLog:
     skipped: int  # malformed lines skipped (lenient mode)
     params: dict[str, str] = field(default_factory=dict)  # PARAM name -> value
     ignored: dict[str, int] = field(default_factory=dict)  # record kind -> lines not used
+    # the laser's (x, y, theta) in the robot's base frame; scans.poses are the laser's poses and
+    # the base's are scans.poses (+) mount^-1 (a ROS bag's /tf_static mount; zero for CARMEN logs,
+    # whose laser poses are mapped as the robot's)
+    mount: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
 
 
 class _MalformedError(Exception):
