@@ -52,6 +52,7 @@ __all__ = ["BAG_FORMATS", "DEFAULT_BAG_FORMAT", "BagContent", "odometry_covarian
 BAG_FORMATS = ("mcap", "ros2-sqlite3", "ros1")
 DEFAULT_BAG_FORMAT = "mcap"
 ODOM_FRAME, BASE_FRAME, LASER_FRAME, MAP_FRAME = "odom", "base_link", "laser", "map"
+_TF2_MSG = "geometry_msgs/TransformStamped[] transforms"
 
 
 @dataclass
@@ -135,6 +136,10 @@ class _Messages:
 
         self.ros1 = ros1
         self.store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+        if ros1:  # tf2_msgs is not among rosbags' bundled ROS 1 types; its one message, as in ROS
+            from rosbags.typesys import get_types_from_msg
+
+            self.store.register(get_types_from_msg(_TF2_MSG, "tf2_msgs/msg/TFMessage"))
         self.t = self.store.types
 
     def serialize(self, msg: Any) -> bytes:

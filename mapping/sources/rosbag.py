@@ -55,7 +55,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mapping.core.errors import DataFormatError, EuclidSlamError
-from mapping.core.se2 import compose, relative
+from mapping.core.se2 import compose, relative, wrap_angle
 from mapping.sources.logreader import LidarLog, Scans, Trajectory
 
 __all__ = [
@@ -163,8 +163,7 @@ def _open(path: Path):
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
-    store = Stores.ROS1_NOETIC if path.suffix.lower() == ".bag" else Stores.ROS2_HUMBLE
-    return AnyReader([path], default_typestore=get_typestore(store))
+    return AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
 
 
 def _choose_scan_topic(connections, scan_topic: str | None, path: Path) -> tuple[str, str]:
@@ -297,6 +296,7 @@ def _interpolate(t: NDArray, x: NDArray, at: NDArray) -> NDArray[np.float64]:
     out = x[i] + w * (x[i + 1] - x[i])
     exact = at == t[i]
     out[exact] = x[i[exact]]
+    out[..., 2] = wrap_angle(out[..., 2])
     return out
 
 
