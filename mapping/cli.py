@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "map-log": ("mapping.commands.map_log", "map a real lidar log (CARMEN, GMapping .gfs or a ROS bag)"),
     "relations": ("mapping.commands.relations_error", "score a trajectory with the Freiburg relations metric"),
     "bench": ("mapping.commands.bench", "run the benchmark suite"),
+    "bench-rosbag": ("mapping.commands.bench_rosbag", "time reading ROS bags against the CARMEN reader"),
     "bench-logs": ("mapping.commands.bench_logs", "reproduce the real-log tables (Intel and CSAIL through map-log)"),
 }
 

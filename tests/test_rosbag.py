@@ -44,11 +44,13 @@ def lab_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("labbag")
     plan = load_floorplan("lab.png")
     config = SimulationConfig(
-        trajectory=TrajectoryConfig(steps=40), lidar=LidarConfig(beams=360), movers=MoverConfig(count=1), seed=3
+        trajectory=TrajectoryConfig(steps=30), lidar=LidarConfig(beams=360), movers=MoverConfig(count=1), seed=3
     )
     sim = simulate(plan, config)
     npz = sim.save(d / "run.npz")
     bag = write_bag(d / "run_bag", bag_content(sim, plan, config), "mcap")
+    assert _map_log(npz, d / "map_npz") == 0
+    assert _map_log(bag, d / "map_bag") == 0
     return {"dir": d, "plan": plan, "config": config, "sim": sim, "npz": npz, "bag": bag}
 
 
@@ -95,12 +97,11 @@ def test_exported_lab_run_reads_back_with_rosbags(lab_run):
     assert qos["/tf_static"][0].durability.name == "TRANSIENT_LOCAL"
 
 
-def test_simulated_bag_maps_as_the_npz(lab_run, tmp_path):
+def test_simulated_bag_maps_as_the_npz(lab_run):
     # float32 ranges and angles in the bag must not move the estimate by more than 1 cm
-    assert _map_log(lab_run["npz"], tmp_path / "npz") == 0
-    assert _map_log(lab_run["bag"], tmp_path / "bag") == 0
-    t0, a = _estimate(tmp_path / "npz")
-    t1, b = _estimate(tmp_path / "bag")
+    t0, a = _estimate(lab_run["dir"] / "map_npz")
+    t1, b = _estimate(lab_run["dir"] / "map_bag")
+    assert len(t0) == lab_run["sim"].steps
     np.testing.assert_allclose(t1, t0, atol=1e-9)
     assert np.max(np.hypot(*(a[:, :2] - b[:, :2]).T)) < 0.01
 
@@ -129,9 +130,8 @@ def test_laser_ahead_and_upside_down_maps_as_the_plain_one(lab_run, tmp_path):
     np.testing.assert_allclose(lidar.scans.angles, sim.angles, atol=1e-6)
     np.testing.assert_allclose(lidar.scans.ranges, sim.ranges, rtol=1e-6, atol=1e-6)
     assert _map_log(bag, tmp_path / "mounted") == 0
-    assert _map_log(lab_run["bag"], tmp_path / "plain") == 0
     _, est_mounted = _estimate(tmp_path / "mounted")
-    _, est_plain = _estimate(tmp_path / "plain")
+    _, est_plain = _estimate(lab_run["dir"] / "map_bag")
     expected = compose(est_plain, np.broadcast_to(inverse, est_plain.shape))  # base_link of the plain laser
     assert np.max(np.hypot(*(est_mounted[:, :2] - expected[:, :2]).T)) < 0.01
 
@@ -139,7 +139,7 @@ def test_laser_ahead_and_upside_down_maps_as_the_plain_one(lab_run, tmp_path):
 @pytest.fixture(scope="module")
 def intel_slice(tmp_path_factory, shared_lidar_module):
     d = tmp_path_factory.mktemp("intelbag")
-    return log_head(shared_lidar_module / "intel.gfs.log", d / "intel_head.log", 900)
+    return log_head(shared_lidar_module / "intel.gfs.log", d / "intel_head.log", 700)  # 29 scans
 
 
 @pytest.fixture(scope="module")
@@ -155,7 +155,7 @@ def shared_lidar_module():
 def test_intel_slice_through_each_bag_format_maps_as_the_log(intel_slice, tmp_path, odometry):
     assert _map_log(intel_slice, tmp_path / "carmen", "--odometry", odometry) == 0
     t_ref, ref = _estimate(tmp_path / "carmen")
-    assert len(t_ref) >= 30
+    assert len(t_ref) == 29
     for fmt in FORMATS:
         bag = _bag_name(tmp_path, f"intel_{fmt}", fmt)
         assert main(["convert", str(intel_slice), "--bag", str(bag), "--bag-format", fmt]) == 0
@@ -246,7 +246,10 @@ def test_ranges_outside_the_limits_are_no_returns(tmp_path):
     )
     scans = read_bag(write_bag(tmp_path / "limits", content)).scans
     np.testing.assert_array_equal(np.isnan(scans.ranges[0]), [True, False, True, True, True, False])
-    assert read_bag(tmp_path / "limits", max_range=4.0).scans.ranges[0, 5] != read_bag(tmp_path / "limits").scans.ranges[0, 5]
+    assert (
+        read_bag(tmp_path / "limits", max_range=4.0).scans.ranges[0, 5]
+        != read_bag(tmp_path / "limits").scans.ranges[0, 5]
+    )
 
 
 @pytest.mark.parametrize("fmt", FORMATS)

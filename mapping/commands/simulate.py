@@ -86,7 +86,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         default=None,
         metavar="DIR",
-        help="also write the run as a ROS bag (scans, odometry, TF, ground truth, movers, labels, the true map)",
+        help="also write the run as a ROS bag (scans, odometry, TF, ground truth, movers, labels, the true map), "
+        "and beside --out the true trajectory (.truth.tum) and its Freiburg relations (.relations)",
     )
     parser.add_argument(
         "--bag-format",
@@ -115,7 +116,16 @@ def run(args: argparse.Namespace) -> int:
     sim = simulate(plan, config)
     elapsed = time.perf_counter() - start
     path = sim.save(args.out)
-    bag = write_bag(args.bag, bag_content(sim, plan, config), args.bag_format) if args.bag is not None else None
+    bag = None
+    if args.bag is not None:
+        from mapping.outputs.export import write_relations, write_tum
+
+        bag = write_bag(args.bag, bag_content(sim, plan, config), args.bag_format)
+        stem = Path(args.out).with_suffix("")
+        truth = [
+            write_tum(f"{stem}.truth.tum", sim.times, sim.poses),
+            write_relations(f"{stem}.relations", sim.times, sim.poses),
+        ]
     returns = np.isfinite(sim.ranges)
     rows = [
         ("plan", f"{plan.name} ({plan.width} x {plan.height} cells at {plan.resolution:g} m)"),
@@ -134,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"{name:<{width}}  {value}")
     print(f"wrote {path}")
     if bag is not None:
-        print(f"wrote {bag} ({args.bag_format})")
+        print(f"wrote {bag} ({args.bag_format}), and the truth for scoring: {truth[0]}, {truth[1]}")
     return 0
 
 

@@ -220,3 +220,27 @@ def read_tum(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.float64]
     yaw = quaternion_to_yaw(data[:, 4:8])
     yaw = np.where(yaw <= -math.pi, yaw + 2.0 * math.pi, yaw)
     return data[:, 0].copy(), np.column_stack([data[:, 1], data[:, 2], yaw])
+
+
+def write_relations(path: str | Path, times: ArrayLike, poses: ArrayLike, gaps: tuple[int, ...] = (1, 10)) -> Path:
+    """Write Freiburg relations ``t1 t2 dx dy dz droll dpitch dyaw`` of a true trajectory, atomically.
+
+    For each gap ``g`` and each ``k``, the relative motion from pose ``k`` to pose ``k + g`` in the
+    frame of pose ``k`` (``(-)x_k (+) x_{k+g}``, Kümmerle et al., Auton. Robots 27, 2009, eq. 2),
+    so that ``euclid-slam relations`` scores an estimate of a simulated run as it scores Intel.
+    """
+    from mapping.core.se2 import relative
+
+    final = Path(path)
+    t = np.asarray(times, dtype=np.float64).reshape(-1)
+    x = np.asarray(poses, dtype=np.float64)
+    if x.shape != (len(t), 3):
+        raise OutputError(f"{final}: need times (T,) and poses (T, 3) of equal length, got {t.shape} and {x.shape}")
+    with atomic_write(final) as fh:
+        for g in gaps:
+            if g < 1 or g >= len(t):
+                continue
+            d = relative(x[:-g], x[g:])
+            for k in range(len(d)):
+                fh.write(f"{t[k]:.9f} {t[k + g]:.9f} {d[k, 0]:.9f} {d[k, 1]:.9f} 0 0 0 {d[k, 2]:.9f}\n")
+    return final

@@ -187,10 +187,14 @@ def _choose_scan_topic(connections, scan_topic: str | None, path: Path) -> tuple
     return scans[0]
 
 
-def _read_messages(path: Path, scan_topic: str | None, odom_topic: str | None):
-    """One pass over the bag: the scan messages, every Odometry topic's poses and the TF edges."""
+def _read_messages(path: Path, scan_topic: str | None, odom_topic: str | None, odom_frame: str):
+    """The scan messages, the TF edges and, when the motion is not on ``/tf``, one Odometry topic.
+
+    The Odometry messages are read in a second pass, and only when the ``/tf`` transforms do not
+    give ``odom_frame -> base`` (or ``odom_topic`` asks for them): most bags carry the same motion
+    twice and the first pass costs half as much without them.
+    """
     scans: list[_RawScan] = []
-    odometry: dict[str, tuple[list[float], list[tuple[float, float, float]], str]] = {}
     dynamic: dict[str, _Edge] = {}
     static: dict[str, tuple[str, tuple[float, ...]]] = {}
     with _open(path) as reader:
@@ -204,9 +208,7 @@ def _read_messages(path: Path, scan_topic: str | None, odom_topic: str | None):
         wanted = [
             c
             for c in reader.connections
-            if c.topic == topic
-            or c.msgtype == ODOMETRY_TYPE
-            or (c.msgtype == TF_TYPE and c.topic in ("/tf", "/tf_static"))
+            if c.topic == topic or (c.msgtype == TF_TYPE and c.topic in ("/tf", "/tf_static"))
         ]
         multi = msgtype.endswith("MultiEchoLaserScan")
         for conn, _t, raw in reader.messages(connections=wanted):
@@ -225,11 +227,6 @@ def _read_messages(path: Path, scan_topic: str | None, odom_topic: str | None):
                         ranges,
                     )
                 )
-            elif conn.msgtype == ODOMETRY_TYPE:
-                times, poses, _child = odometry.setdefault(conn.topic, ([], [], msg.child_frame_id.lstrip("/")))
-                p, q = msg.pose.pose.position, msg.pose.pose.orientation
-                times.append(_stamp(msg.header))
-                poses.append((float(p.x), float(p.y), float(yaw_from_quaternion(q.x, q.y, q.z, q.w))))
             else:
                 for tf in msg.transforms:
                     t, r = tf.transform.translation, tf.transform.rotation
@@ -241,6 +238,28 @@ def _read_messages(path: Path, scan_topic: str | None, odom_topic: str | None):
                         edge = dynamic.setdefault(child, _Edge(parent, [], []))
                         edge.times.append(_stamp(tf.header))
                         edge.values.append(value)
+        laser = scans[0].frame if scans else ""
+        chain = _static_chain(laser, static)
+        top = chain[-1][0]
+        tf_motion = odom_topic is None and top in dynamic and dynamic[top].parent == odom_frame
+        odometry: dict[str, tuple[list[float], NDArray[np.float64], str]] = {}
+        if not tf_motion and (odom_topic is not None or len(odom_topics) == 1):
+            chosen = odom_topic if odom_topic is not None else odom_topics[0]
+            times: list[float] = []
+            values: list[tuple[float, ...]] = []
+            child = ""
+            conns = [c for c in reader.connections if c.topic == chosen]
+            for conn, _t, raw in reader.messages(connections=conns):
+                msg = reader.deserialize(raw, conn.msgtype)
+                p, q = msg.pose.pose.position, msg.pose.pose.orientation
+                times.append(_stamp(msg.header))
+                values.append((p.x, p.y, q.x, q.y, q.z, q.w))
+                child = msg.child_frame_id.lstrip("/")
+            v = np.asarray(values, dtype=np.float64).reshape(-1, 6)
+            poses = np.column_stack([v[:, 0], v[:, 1], yaw_from_quaternion(v[:, 2], v[:, 3], v[:, 4], v[:, 5])])
+            odometry[chosen] = (times, poses, child)
+        else:
+            odometry = {name: ([], np.zeros((0, 3)), "") for name in odom_topics}  # named in messages only
     return topic, msgtype, scans, odometry, dynamic, static
 
 
@@ -446,7 +465,7 @@ def read_bag(
     if not path.exists():
         raise DataFormatError(f"{path}: no such bag; check the path")
     try:
-        topic, msgtype, raw, odometry, dynamic, static = _read_messages(path, scan_topic, odom_topic)
+        topic, msgtype, raw, odometry, dynamic, static = _read_messages(path, scan_topic, odom_topic, odom_frame)
     except EuclidSlamError:
         raise
     except Exception as exc:  # the bag library's errors for damaged files are of many kinds
