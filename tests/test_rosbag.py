@@ -297,3 +297,72 @@ def test_deskew_puts_a_wall_seen_while_moving_back_in_place():
     x = deskewed * np.cos(angles)
     assert np.max(np.abs(raw_x - 3.0)) > 0.1
     assert np.nanmax(np.abs(x[1:-1] - 3.0)) < 1e-3
+
+
+def _odometry_only_bag(path, poses, times):
+    """MultiEchoLaserScan on /multi and two Odometry topics, no TF (a bag slam_toolbox could not use as is)."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+
+    def header(t, frame):
+        ns = round(t * 1e9)
+        stamp = T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9)
+        return T["std_msgs/msg/Header"](stamp=stamp, frame_id=frame)
+
+    def odom(t, p):
+        point = T["geometry_msgs/msg/Point"](x=p[0], y=p[1], z=0.0)
+        q = T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(p[2] / 2), w=math.cos(p[2] / 2))
+        pose = T["geometry_msgs/msg/PoseWithCovariance"](
+            pose=T["geometry_msgs/msg/Pose"](position=point, orientation=q), covariance=np.zeros(36)
+        )
+        v = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
+        twist = T["geometry_msgs/msg/TwistWithCovariance"](
+            twist=T["geometry_msgs/msg/Twist"](linear=v, angular=v), covariance=np.zeros(36)
+        )
+        return T["nav_msgs/msg/Odometry"](header=header(t, "odom"), child_frame_id="base_link", pose=pose, twist=twist)
+
+    with Writer(path, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
+        scan_c = w.add_connection("/multi", "sensor_msgs/msg/MultiEchoLaserScan", typestore=ts)
+        odom_c = w.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=ts)
+        truth_c = w.add_connection("/truth", "nav_msgs/msg/Odometry", typestore=ts)
+        for k, t in enumerate(times):
+            echoes = [T["sensor_msgs/msg/LaserEcho"](echoes=np.array([1.0 + b, 9.0], np.float32)) for b in range(4)]
+            echoes.append(T["sensor_msgs/msg/LaserEcho"](echoes=np.zeros(0, np.float32)))
+            msg = T["sensor_msgs/msg/MultiEchoLaserScan"](
+                header=header(t + 0.05, "base_link"),
+                angle_min=0.5,
+                angle_max=-0.5,
+                angle_increment=-0.25,
+                time_increment=0.0,
+                scan_time=0.1,
+                range_min=0.1,
+                range_max=10.0,
+                ranges=echoes,
+                intensities=[],
+            )
+            w.write(scan_c, round(t * 1e9), ts.serialize_cdr(msg, msg.__msgtype__))
+            for conn, p in ((odom_c, poses[k]), (truth_c, poses[k] + 1.0)):
+                w.write(conn, round(t * 1e9), ts.serialize_cdr(odom(t, p), "nav_msgs/msg/Odometry"))
+    return path
+
+
+def test_multi_echo_scans_with_odometry_topics(tmp_path):
+    times = 10.0 + 0.1 * np.arange(6)
+    poses = np.column_stack([0.1 * np.arange(6), np.zeros(6), 0.2 * np.arange(6)])
+    bag = _odometry_only_bag(tmp_path / "multi", poses, times)
+    with pytest.raises(DataFormatError, match="--odom-topic"):
+        read_bag(bag)  # two Odometry topics and no /tf: which is the robot's is not guessed
+    lidar = read_bag(bag, odom_topic="/odom")
+    s = lidar.scans
+    assert s.kind == "MultiEchoLaserScan" and lidar.params["odometry"] == "/odom"
+    np.testing.assert_allclose(s.angles, [-0.5, -0.25, 0.0, 0.25, 0.5])  # reordered counter-clockwise
+    # the first echo of each beam, in the reordered order; the beam without echoes is no return
+    np.testing.assert_array_equal(s.ranges[0], [np.nan, 4.0, 3.0, 2.0, 1.0])
+    # the header stamps (0.05 s after the receive times), the odometry interpolated there
+    np.testing.assert_allclose(s.times, times[:5] + 0.05)
+    np.testing.assert_allclose(s.poses[:5, 0], 0.1 * np.arange(5) + 0.05, atol=1e-12)
+    np.testing.assert_allclose(s.poses[:5, 2], 0.2 * np.arange(5) + 0.1, atol=1e-12)
+    assert len(s) == 5  # the last scan is stamped after the last odometry: dropped
