@@ -366,3 +366,57 @@ def test_multi_echo_scans_with_odometry_topics(tmp_path):
     np.testing.assert_allclose(s.poses[:5, 0], 0.1 * np.arange(5) + 0.05, atol=1e-12)
     np.testing.assert_allclose(s.poses[:5, 2], 0.2 * np.arange(5) + 0.1, atol=1e-12)
     assert len(s) == 5  # the last scan is stamped after the last odometry: dropped
+
+
+def test_bad_bag_names_fail_before_any_work(tmp_path, capsys):
+    npz = tmp_path / "run.npz"
+    argv = ["simulate", "lab.png", "--out", str(npz), "--steps", "3", "--bag", str(tmp_path / "run"), "--bag-format"]
+    assert main([*argv, "ros1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and ".bag" in err
+    assert not npz.exists()
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "a.txt").write_text("keep")
+    assert main(["convert", "missing.log", "--bag", str(tmp_path / "notes")]) == 2
+    assert "not a ROS 2 bag" in capsys.readouterr().err
+    folder = tmp_path / "loose"
+    folder.mkdir()
+    (folder / "x.db3").write_bytes(b"")
+    assert is_bag(folder)
+    assert _map_log(folder, tmp_path / "out") == 2
+    assert "metadata.yaml" in capsys.readouterr().err
+
+
+def _room_ranges(pose: np.ndarray, directions: np.ndarray, half: float = 5.0) -> np.ndarray:
+    """Ranges from ``pose[:, :2]`` along world ``directions`` to the walls of the square room |x|, |y| <= half."""
+    c, s = np.cos(directions), np.sin(directions)
+    with np.errstate(divide="ignore"):
+        tx = np.where(c > 0, (half - pose[:, 0]) / c, (-half - pose[:, 0]) / c)
+        ty = np.where(s > 0, (half - pose[:, 1]) / s, (-half - pose[:, 1]) / s)
+    return np.fmin(np.abs(tx), np.abs(ty))
+
+
+def test_sweeping_scans_are_deskewed_with_the_odometry(tmp_path):
+    # a robot turning at 0.8 rad/s while driving at 0.5 m/s; each 360-beam sweep takes 0.1 s
+    B, S, dt = 360, 8, 0.1
+    angles = -np.pi + 2 * np.pi * np.arange(B) / B
+    times = 1.0 + dt * np.arange(S)
+    odom = np.column_stack([0.5 * (times - 1), np.zeros(S), 0.8 * (times - 1)])
+    inc = dt / B
+    swept = np.empty((S, B))
+    still = np.empty((S, B))
+    for k in range(S):
+        tb = (times[k] - 1) + inc * np.arange(B)
+        beam_pose = np.column_stack([0.5 * tb, np.zeros(B), 0.8 * tb])
+        swept[k] = _room_ranges(beam_pose, beam_pose[:, 2] + angles)
+        still[k] = _room_ranges(np.broadcast_to(odom[k], (B, 3)), odom[k, 2] + angles)
+    content = BagContent(
+        times=times, ranges=swept, angles=angles, range_min=0.1, range_max=30.0, odom_poses=odom, time_increment=inc
+    )
+    lidar = read_bag(write_bag(tmp_path / "sweep", content))
+    assert lidar.params["deskewed_scans"] == str(S)
+    # the last sweep runs past the last odometry sample: compare the others
+    err = np.abs(lidar.scans.ranges[:-1] - still[:-1])
+    raw = np.abs(swept[:-1] - still[:-1])
+    assert np.percentile(raw, 95) > 0.1
+    assert np.nanpercentile(err, 95) < 1e-3 and np.nanmedian(err) < 1e-5

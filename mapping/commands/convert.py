@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from mapping.core.errors import DataFormatError
-from mapping.outputs.rosbag_writer import BAG_FORMATS, DEFAULT_BAG_FORMAT, BagContent, write_bag
+from mapping.outputs.rosbag_writer import BAG_FORMATS, DEFAULT_BAG_FORMAT, BagContent, check_bag_path, write_bag
 from mapping.sources.logreader import read_log
 
 
@@ -53,6 +53,7 @@ def log_content(lidar_log) -> BagContent:
 
 def run(args: argparse.Namespace) -> int:
     """Read the log and write the bag."""
+    check_bag_path(args.bag, args.bag_format)
     lidar_log = read_log(args.log, lenient=args.lenient)
     path = write_bag(args.bag, log_content(lidar_log), args.bag_format)
     scans = lidar_log.scans

@@ -13,7 +13,14 @@ from pathlib import Path
 import numpy as np
 
 from floorplans.loader import load_floorplan
-from mapping.outputs.rosbag_writer import BAG_FORMATS, DEFAULT_BAG_FORMAT, BagContent, odometry_covariance, write_bag
+from mapping.outputs.rosbag_writer import (
+    BAG_FORMATS,
+    DEFAULT_BAG_FORMAT,
+    BagContent,
+    check_bag_path,
+    odometry_covariance,
+    write_bag,
+)
 from sim_lidar.lidar import LidarConfig
 from sim_lidar.movers import MODES, MoverConfig
 from sim_lidar.odometry import OdometryConfig
@@ -111,6 +118,8 @@ def build_config(args: argparse.Namespace) -> SimulationConfig:
 def run(args: argparse.Namespace) -> int:
     """Load the plan, simulate, save, and print a summary."""
     config = build_config(args)
+    if args.bag is not None:
+        check_bag_path(args.bag, args.bag_format)
     plan = load_floorplan(args.plan, args.resolution)
     start = time.perf_counter()
     sim = simulate(plan, config)

@@ -47,7 +47,7 @@ from numpy.typing import NDArray
 
 from mapping.core.errors import ConfigError, OutputError
 
-__all__ = ["BAG_FORMATS", "DEFAULT_BAG_FORMAT", "BagContent", "odometry_covariance", "write_bag"]
+__all__ = ["BAG_FORMATS", "DEFAULT_BAG_FORMAT", "BagContent", "check_bag_path", "odometry_covariance", "write_bag"]
 
 BAG_FORMATS = ("mcap", "ros2-sqlite3", "ros1")
 DEFAULT_BAG_FORMAT = "mcap"
@@ -81,6 +81,9 @@ class BagContent:
     plan: tuple[NDArray[np.int8], float, tuple[float, float, float]] | None = None  # occupancy, resolution, origin
     mount: tuple[float, float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     scan_time: float = 0.0  # s between scans (LaserScan.scan_time)
+    # s between beams (LaserScan.time_increment), in the written beam order; the ranges are written as
+    # given, so non-zero only for ranges measured along a sweep (0: every beam at the stamp)
+    time_increment: float = 0.0
 
 
 def odometry_covariance(
@@ -330,7 +333,7 @@ def _write_messages(w: _Writer, m: _Messages, c: BagContent) -> None:
             angle_min=float(angle_min),
             angle_max=float(angle_min + angle_inc * (B - 1)),
             angle_increment=float(angle_inc),
-            time_increment=0.0,
+            time_increment=float(c.time_increment),
             scan_time=float(c.scan_time),
             range_min=float(c.range_min),
             range_max=float(c.range_max),
@@ -412,6 +415,20 @@ def _replace(tmp: Path, final: Path) -> None:
         os.replace(tmp, final)
 
 
+def check_bag_path(path: str | Path, fmt: str) -> Path:
+    """``path`` as a bag of format ``fmt`` can be named (a ConfigError says why not), before any work is done."""
+    final = Path(path)
+    if fmt not in BAG_FORMATS:
+        raise ConfigError(f"bag format {fmt!r}: choose one of {', '.join(BAG_FORMATS)}")
+    if fmt == "ros1" and final.suffix != ".bag":
+        raise ConfigError(f"{final}: a ROS 1 bag is one file; give a name ending in .bag")
+    if fmt != "mcap" and final.suffix == ".mcap":
+        raise ConfigError(f"{final}: a name ending in .mcap is a plain MCAP file; use --bag-format mcap")
+    if final.is_dir() and not (final / "metadata.yaml").is_file() and any(final.iterdir()):
+        raise ConfigError(f"{final}: a folder that is not a ROS 2 bag is in the way; choose another --bag")
+    return final
+
+
 def write_bag(path: str | Path, content: BagContent, fmt: str = DEFAULT_BAG_FORMAT) -> Path:
     """Write ``content`` as a bag at ``path`` (see the module docstring), atomically.
 
@@ -437,13 +454,7 @@ def write_bag(path: str | Path, content: BagContent, fmt: str = DEFAULT_BAG_FORM
     OutputError
         The destination cannot be written.
     """
-    final = Path(path)
-    if fmt not in BAG_FORMATS:
-        raise ConfigError(f"bag format {fmt!r}: choose one of {', '.join(BAG_FORMATS)}")
-    if fmt == "ros1" and final.suffix != ".bag":
-        raise ConfigError(f"{final}: a ROS 1 bag is one file; give a name ending in .bag")
-    if fmt != "mcap" and final.suffix == ".mcap":
-        raise ConfigError(f"{final}: a name ending in .mcap is a plain MCAP file; use --bag-format mcap")
+    final = check_bag_path(path, fmt)
     _check(content)
     plain_mcap = fmt == "mcap" and final.suffix == ".mcap"
     parent = final.parent if str(final.parent) else Path(".")
@@ -455,8 +466,11 @@ def write_bag(path: str | Path, content: BagContent, fmt: str = DEFAULT_BAG_FORM
     try:
         inner = work / (final.stem if plain_mcap else final.name)
         m = _Messages(ros1=fmt == "ros1")
-        with _Writer(inner, fmt, m) as w:
-            _write_messages(w, m, content)
+        try:
+            with _Writer(inner, fmt, m) as w:
+                _write_messages(w, m, content)
+        except OSError as exc:
+            raise OutputError(f"{final}: cannot write the bag ({exc.strerror}); check free disk space") from None
         if plain_mcap:
             files = list(inner.glob("*.mcap"))
             if len(files) != 1:

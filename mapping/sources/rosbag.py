@@ -36,8 +36,9 @@ Conventions
   ``stamp + i * time_increment``; each return is moved into the laser's frame at the stamp with
   the odometry interpolated over the sweep, ``q_i = L(t_0)^-1 L(t_i) p_i`` (the motion
   compensation of a rotating scanner, e.g. Zhang and Singh, LOAM, RSS 2014, sec. V-A), and the
-  scan is resampled at its own beam angles by linear interpolation along each surface (nearest
-  return across a range jump), so ``Scans.angles`` stay one layout for all scans.
+  scan is resampled at its own beam angles: each beam's ray is cut with the segment joining the
+  two moved returns on either side of it (exact on a flat surface), or takes the nearer return
+  across a range jump, so ``Scans.angles`` stay one layout for all scans.
 
 Any failure of the bag library while opening or reading (a truncated or corrupt file) is a
 :class:`~mapping.core.errors.DataFormatError`: one line naming the bag.
@@ -83,10 +84,10 @@ _RANGE_JUMP_FRAC = 0.05
 
 
 def is_bag(path: str | Path) -> bool:
-    """Whether ``path`` names a ROS bag: a folder with ``metadata.yaml``, or a ``.bag``, ``.mcap`` or ``.db3`` file."""
+    """Whether ``path`` names a ROS bag: a folder with ``metadata.yaml`` or .mcap/.db3 files, or such a file."""
     p = Path(path)
     if p.is_dir():
-        return (p / "metadata.yaml").is_file()
+        return (p / "metadata.yaml").is_file() or any(f.suffix in (".mcap", ".db3") for f in p.iterdir())
     return p.suffix.lower() in _BAG_SUFFIXES
 
 
@@ -413,18 +414,23 @@ def _deskew(
     phi = np.where(ok, np.arctan2(qy, qx), angles + D[:, 2])
     rho = np.where(ok, np.hypot(qx, qy), np.nan)
     order = np.argsort(phi, kind="stable")
-    phi, rho = phi[order], rho[order]
+    phi, rho, qx, qy = phi[order], rho[order], qx[order], qy[order]
     j = np.clip(np.searchsorted(phi, angles), 1, len(phi) - 1)
     lo, hi = j - 1, j
-    span = phi[hi] - phi[lo]
-    w = np.where(span > 0, (angles - phi[lo]) / np.where(span > 0, span, 1.0), 0.0)
     near = np.where(np.abs(angles - phi[lo]) <= np.abs(phi[hi] - angles), lo, hi)
     out = rho[near]
+    # between two returns of one surface: where the beam's ray crosses the segment joining them,
+    # rho = (q_lo x d) / (u x d) with d = q_hi - q_lo and u the beam's direction (exact on a wall)
     both = np.isfinite(rho[lo]) & np.isfinite(rho[hi])
     jump = np.abs(rho[hi] - rho[lo]) > np.maximum(_RANGE_JUMP_M, _RANGE_JUMP_FRAC * np.fmin(rho[lo], rho[hi]))
-    inside = (w >= 0.0) & (w <= 1.0)
-    blend = both & ~jump & inside
-    out[blend] = (rho[lo] + w * (rho[hi] - rho[lo]))[blend]
+    inside = (phi[lo] <= angles) & (angles <= phi[hi])
+    dx, dy = qx[hi] - qx[lo], qy[hi] - qy[lo]
+    ux, uy = np.cos(angles), np.sin(angles)
+    den = ux * dy - uy * dx
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cross = (qx[lo] * dy - qy[lo] * dx) / den
+    blend = both & ~jump & inside & (np.abs(den) > 1e-12) & (cross > 0)
+    out[blend] = cross[blend]
     return out
 
 
@@ -464,6 +470,10 @@ def read_bag(
     path = Path(path)
     if not path.exists():
         raise DataFormatError(f"{path}: no such bag; check the path")
+    if path.is_dir() and not (path / "metadata.yaml").is_file():
+        raise DataFormatError(
+            f"{path}: a ROS 2 bag folder without its metadata.yaml; pass the .mcap or .db3 file inside it instead"
+        )
     try:
         topic, msgtype, raw, odometry, dynamic, static = _read_messages(path, scan_topic, odom_topic, odom_frame)
     except EuclidSlamError:
