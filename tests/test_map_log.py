@@ -24,9 +24,9 @@ from mapping.commands.map_log import (
     sparse_log,
 )
 from mapping.core.errors import ConfigError
-from mapping.core.se2 import integrate
+from mapping.core.se2 import align_se2, integrate
 from mapping.estimation.kiss_odometry import perturb_increments, pose_increments
-from mapping.estimation.prealign import PrealignConfig, align_se2, prealign
+from mapping.estimation.prealign import PrealignConfig, prealign
 from mapping.outputs.export import read_tum
 from mapping.sources.logreader import read_log, write_carmen
 from tests.conftest import log_head

@@ -49,13 +49,14 @@ from mapping.commands.argtypes import float_in, nonneg_int
 from mapping.commands.map_floorplan import DEFAULT_GATE, RecordingConfig, _progress, add_output_arguments, write_json
 from mapping.core.errors import ConfigError, DataFormatError
 from mapping.core.fileio import ensure_dir
+from mapping.core.se2 import align_se2, apply_transform
 from mapping.estimation import gate as gate_mod
 from mapping.estimation.correlative import CorrelativeConfig
 from mapping.estimation.gate import GateConfig
 from mapping.estimation.kiss_odometry import KissOdometryConfig
 from mapping.estimation.mapper import MapperConfig
 from mapping.estimation.occupancy import OccupancyConfig
-from mapping.estimation.prealign import PrealignConfig, align_se2, apply_transform, clip_increment, prealign
+from mapping.estimation.prealign import PrealignConfig, clip_increment, prealign
 from mapping.estimation.scan_filter import FilterNoise, PointMap, ScanFilterConfig, densified_scan_points
 from mapping.outputs.configio import from_dict, merge, read_yaml_config, to_dict, write_yaml_config
 

@@ -17,7 +17,9 @@ from numpy.typing import ArrayLike, NDArray
 from mapping.core.errors import ConfigError
 
 __all__ = [
+    "align_se2",
     "angle_residual",
+    "apply_transform",
     "check_poses",
     "circular_mean",
     "compose",
@@ -250,4 +252,33 @@ def true_increments(poses: ArrayLike) -> NDArray[np.float64]:
     p = check_poses(poses)
     out = np.zeros_like(p)
     out[1:] = relative(p[:-1], p[1:])
+    return out
+
+
+def align_se2(
+    source: NDArray[np.float64], target: NDArray[np.float64], weights: NDArray[np.float64] | None = None
+) -> NDArray[np.float64]:
+    """The rigid motion ``(x, y, theta)`` that best maps the ``(N, 2)`` ``source`` points onto ``target``.
+
+    (Weighted) least squares without scale (Umeyama, "Least-squares estimation of transformation
+    parameters between two point patterns", IEEE TPAMI 13(4), 1991, eqs. 40-42, in 2D).
+    """
+    w = np.ones(source.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / w.sum()
+    mu_s, mu_t = w @ source, w @ target
+    A, B = source - mu_s, target - mu_t
+    H = (A * w[:, None]).T @ B  # 2x2 weighted cross covariance
+    theta = math.atan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
+    c, s = math.cos(theta), math.sin(theta)
+    t = mu_t - np.array([[c, -s], [s, c]]) @ mu_s
+    return np.array([t[0], t[1], theta])
+
+
+def apply_transform(T: NDArray[np.float64], poses: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Poses ``(N, 3)`` moved by the rigid motion ``T = (x, y, theta)`` in the world frame."""
+    c, s = math.cos(T[2]), math.sin(T[2])
+    out = np.empty_like(poses)
+    out[:, 0] = T[0] + c * poses[:, 0] - s * poses[:, 1]
+    out[:, 1] = T[1] + s * poses[:, 0] + c * poses[:, 1]
+    out[:, 2] = _wrap_array(poses[:, 2] + T[2])
     return out

@@ -16,12 +16,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mapping.core.errors import ConfigError
+from mapping.core.se2 import align_se2, apply_transform
 from mapping.estimation.correlative import CorrelativeConfig, correlative_match, likelihood_field
 
 __all__ = [
     "PrealignConfig",
-    "align_se2",
-    "apply_transform",
     "clip_increment",
     "correlative_start",
     "prealign",
@@ -271,32 +270,3 @@ def _point_to_line_step(x, p, q, nw, anchors, anchors_target, anchor_w: float) -
     # rotation dtheta about x[:2], then translation d: as a world-frame motion (t, dtheta)
     t = x[:2] + d[:2] - np.array([[c, -s], [s, c]]) @ x[:2]
     return np.array([t[0], t[1], d[2]])
-
-
-def align_se2(
-    source: NDArray[np.float64], target: NDArray[np.float64], weights: NDArray[np.float64] | None = None
-) -> NDArray[np.float64]:
-    """The rigid motion ``(x, y, theta)`` that best maps the ``(N, 2)`` ``source`` points onto ``target``.
-
-    (Weighted) least squares without scale (Umeyama, "Least-squares estimation of transformation
-    parameters between two point patterns", IEEE TPAMI 13(4), 1991, eqs. 40-42, in 2D).
-    """
-    w = np.ones(source.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
-    w = w / w.sum()
-    mu_s, mu_t = w @ source, w @ target
-    A, B = source - mu_s, target - mu_t
-    H = (A * w[:, None]).T @ B  # 2x2 weighted cross covariance
-    theta = math.atan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
-    c, s = math.cos(theta), math.sin(theta)
-    t = mu_t - np.array([[c, -s], [s, c]]) @ mu_s
-    return np.array([t[0], t[1], theta])
-
-
-def apply_transform(T: NDArray[np.float64], poses: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Poses ``(N, 3)`` moved by the rigid motion ``T = (x, y, theta)`` in the world frame."""
-    c, s = math.cos(T[2]), math.sin(T[2])
-    out = np.empty_like(poses)
-    out[:, 0] = T[0] + c * poses[:, 0] - s * poses[:, 1]
-    out[:, 1] = T[1] + s * poses[:, 0] + c * poses[:, 1]
-    out[:, 2] = np.angle(np.exp(1j * (poses[:, 2] + T[2])))
-    return out

@@ -1,8 +1,10 @@
 """Trajectory and map error metrics shared by the landmark study and the dense mapper.
 
 Inputs are times ``(T,)`` in seconds and estimated / true poses ``(T, 3)`` ``(x, y, theta)`` in
-the same frame (the estimators start from the known first pose, so no alignment is applied).
-Only the ``x, y`` columns enter the position metrics.
+the same frame. The estimators start from the known first pose, so :func:`ate_rmse` applies no
+alignment; :func:`aligned_ate` first moves the estimate onto the reference by the best rigid
+motion, as ``evo_ape -a`` does, for references in another frame. Only the ``x, y`` columns
+enter the position metrics.
 """
 
 from __future__ import annotations
@@ -14,10 +16,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from mapping.core.errors import ConfigError
-from mapping.core.se2 import angle_residual
+from mapping.core.se2 import align_se2, angle_residual, apply_transform
 
 __all__ = [
     "GateCounts",
+    "aligned_ate",
     "ate_rmse",
     "final_error",
     "gate_counts",
@@ -212,3 +215,33 @@ def gate_precision_recall(
     """
     c = gate_counts(flagged, moving, judged)
     return c.precision, c.recall
+
+
+def aligned_ate(est: ArrayLike, ref: ArrayLike) -> dict[str, float | int]:
+    """Absolute trajectory error after the best SE(2) alignment of ``est`` onto ``ref``.
+
+    Parameters
+    ----------
+    est, ref : (T, 3) estimated and reference poses at the same times, in any two frames
+
+    Returns
+    -------
+    dict
+        ``rmse_m``, ``max_m``, ``mean_m`` of the position errors ``||R p_hat_k + t - p_k||``
+        after the rigid motion ``(R, t)`` that minimises their sum of squares (Umeyama 1991
+        without scale, :func:`~mapping.core.se2.align_se2`, the alignment of ``evo_ape -a``),
+        ``count`` the number of poses and ``transform`` the motion ``(x, y, theta)``.
+    """
+    e, t = _poses(est, ref)
+    if e.shape[0] < 2:
+        raise ConfigError(f"an aligned ATE needs at least 2 poses, got {e.shape[0]}")
+    T = align_se2(e[:, :2], t[:, :2])
+    moved = apply_transform(T, e if e.shape[1] == 3 else np.column_stack([e, np.zeros(len(e))]))
+    d = np.hypot(moved[:, 0] - t[:, 0], moved[:, 1] - t[:, 1])
+    return {
+        "rmse_m": float(np.sqrt(np.mean(d * d))),
+        "max_m": float(d.max()),
+        "mean_m": float(d.mean()),
+        "count": int(d.shape[0]),
+        "transform": [float(v) for v in T],
+    }
