@@ -9,9 +9,11 @@ becomes one line on stderr and exit code 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import importlib.util
 import logging
+import os
 import sys
 from collections.abc import Sequence
 
@@ -35,6 +37,36 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class DefaultsOnceFormatter(argparse.HelpFormatter):
+    """Help that names each option's default once: appended only where the text does not say it already."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text or action.default in (None, False, argparse.SUPPRESS) or not action.option_strings:
+            return text
+        if action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+def add_verbosity_arguments(parser: argparse.ArgumentParser, default: int | str = 1) -> None:
+    """``-q`` / ``-v``: one verbosity control. 0 prints only errors and no progress bar; 1 prints the summary
+    and a progress bar on a terminal; 2 also logs progress details to stderr."""
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument(
+        "-q", "--quiet", dest="verbosity", action="store_const", const=0, default=default, help="print only errors"
+    )
+    group.add_argument(
+        "-v",
+        "--verbose",
+        dest="verbosity",
+        action="store_const",
+        const=2,
+        default=default,
+        help="log details to stderr",
+    )
+
+
 class OneLineParser(argparse.ArgumentParser):
     """An ArgumentParser whose usage errors are a single line (and exit code 2)."""
 
@@ -54,10 +86,11 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """Build the top-level parser; only ``command``'s module is imported for its options."""
     parser = OneLineParser(prog=PROG, description="2D lidar mapping in dynamic indoor spaces (UKF + Euclidean gate).")
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details to stderr")
+    add_verbosity_arguments(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     for name, (module, text) in _available().items():
-        p = sub.add_parser(name, help=text, description=text, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        p = sub.add_parser(name, help=text, description=text, formatter_class=DefaultsOnceFormatter)
+        add_verbosity_arguments(p, default=argparse.SUPPRESS)
         if name == command:
             importlib.import_module(module).add_arguments(p)
             p.set_defaults(_module=module)
@@ -66,11 +99,14 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 def run_command(run, args: argparse.Namespace) -> int:
     """Call ``run(args)``, turning project errors into one line and exit code 2."""
+    verbosity = getattr(args, "verbosity", 1)
     logging.basicConfig(
-        level=logging.INFO if getattr(args, "verbose", False) else logging.WARNING,
-        format="%(levelname)s %(name)s: %(message)s",
+        level=logging.INFO if verbosity >= 2 else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
     )
     try:
+        if verbosity == 0:
+            with open(os.devnull, "w") as devnull, contextlib.redirect_stdout(devnull):
+                return int(run(args) or 0)
         return int(run(args) or 0)
     except EuclidSlamError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
@@ -108,9 +144,9 @@ def script_main(module_name: str, argv: Sequence[str] | None = None) -> int:
     parser = OneLineParser(
         prog=name,
         description=module.__doc__.strip().splitlines()[0] if module.__doc__ else None,
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=DefaultsOnceFormatter,
     )
-    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details to stderr")
+    add_verbosity_arguments(parser)
     module.add_arguments(parser)
     args = parser.parse_args(argv)
     return run_command(module.run, args)

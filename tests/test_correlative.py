@@ -115,7 +115,7 @@ def test_prealign_with_the_correlative_search_reaches_icp_precision(rng):
 
 
 def test_local_map_keeps_only_the_last_scans():
-    from mapping.commands.map_log import LocalMap
+    from mapping.estimation.prealign import LocalMap
 
     angles = np.radians(np.arange(-90.0, 90.0))
     local = LocalMap(3, ScanFilterConfig(densify_jump_abs=0.0, densify_jump_rel=0.0))  # no densifying

@@ -23,9 +23,7 @@ def office_run(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("office")
     cfg = out / "cfg.yaml"
     cfg.write_text("simulation:\n  trajectory:\n    waypoints: 6\n")
-    code = main(
-        ["map", "office.png", "--out", str(out), "--steps", "300", "--seed", "3", "--config", str(cfg), "--no-progress"]
-    )
+    code = main(["map", "office.png", "--out", str(out), "--steps", "300", "--seed", "3", "--config", str(cfg)])
     assert code == 0
     return out
 
@@ -186,7 +184,7 @@ def test_ctrl_c_leaves_no_partial_file_under_a_final_name(tmp_path):
     code = (
         "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         "from mapping.cli import script_main\n"
-        f"sys.exit(script_main('mapping.commands.map_floorplan', ['lab.png', '--out', {str(out)!r}, '--no-progress']))\n"
+        f"sys.exit(script_main('mapping.commands.map_floorplan', ['lab.png', '--out', {str(out)!r}]))\n"
     )
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     # wait until the mapper is running (the output folder exists), then interrupt
@@ -214,7 +212,7 @@ def test_auto_waypoints_in_a_small_plan_say_how_many_and_replay_from_config_yaml
 
     plan = tmp_path / "box.png"  # the 4 m x 3 m conftest room: 20 waypoints do not fit
     Image.fromarray(np.where(box_world().occupancy == FREE, 254, 0).astype(np.uint8)).save(plan)
-    common = ["--steps", "30", "--beams", "60", "--no-record", "--no-progress"]
+    common = ["--steps", "30", "--beams", "60", "--no-record"]
     assert main(["map", str(plan), "--out", str(tmp_path / "a"), *common]) == 0
     notes = [line for line in capsys.readouterr().out.splitlines() if line.startswith("note:")]
     assert len(notes) == 1 and notes[0].startswith("note: 20 waypoints do not fit in plan 'box'; using ")

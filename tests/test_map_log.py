@@ -13,21 +13,14 @@ import yaml
 
 from floorplans import load_floorplan
 from mapping.cli import main
-from mapping.commands.map_log import (
-    LogGridConfig,
-    LogRunConfig,
-    add_arguments,
-    build_config,
-    grid_spec,
-    mode_defaults,
-    motion_input,
-    sparse_log,
-)
+from mapping.commands.map_log import add_arguments, build_config, motion_input
+from mapping.config import LogRunConfig, mode_defaults, sparse_log
 from mapping.core.errors import ConfigError
 from mapping.core.se2 import align_se2, integrate
 from mapping.estimation.kiss_odometry import perturb_increments, pose_increments
 from mapping.estimation.prealign import PrealignConfig, prealign
 from mapping.outputs.export import read_tum
+from mapping.pipeline import grid_spec
 from mapping.sources.logreader import read_log, write_carmen
 from tests.conftest import log_head
 
@@ -79,7 +72,7 @@ def synthetic(tmp_path_factory):
 
 
 def _run(argv: list[str]) -> int:
-    return main(["map-log", *argv, "--no-progress"])
+    return main(["map-log", *argv])
 
 
 def _heading_error_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -137,7 +130,7 @@ def test_perturbed_motion_input_is_the_documented_noise(synthetic):
 def test_grid_frame_covers_the_poses_and_the_longest_return():
     poses = np.array([[-2.0, 1.0, 0.0], [3.0, 4.0, 1.0]])
     ranges = np.array([[1.0, np.nan, 7.5]])
-    spec = grid_spec(poses, ranges, LogGridConfig(resolution=0.1))
+    spec = grid_spec(poses, ranges, resolution=0.1, margin_m=None)
     ox, oy, _ = spec.origin
     h, w = spec.shape
     assert ox <= -2.0 - 7.5 and oy <= 1.0 - 7.5

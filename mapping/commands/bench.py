@@ -9,8 +9,8 @@ ours), ``bench_landmark_slam`` (the landmark UKF-SLAM step with 10 landmarks), a
 ``bench_end_to_end`` (wall time and peak memory of ``scripts/map_floorplan.py lab.png`` and, with
 ``--full``, of ``euclid-slam experiments``). ``--quick`` runs everything small in under a minute.
 
-The mapper runs with exactly the configuration ``map_floorplan.py`` builds from its options
-(:func:`~mapping.commands.map_floorplan._run_mapper`, without a recorder).
+The mapper runs with the default configuration of ``euclid-slam map`` (:class:`mapping.config.RunConfig`)
+through the one scan loop (:func:`mapping.pipeline.run_scans`), without a recorder.
 """
 
 from __future__ import annotations
@@ -238,13 +238,12 @@ def bench_raycast(plans: dict[str, Floorplan], sizes: Sizes, max_range: float = 
     return rows
 
 
-def _run_config(extra: Sequence[str]):
-    """The RunConfig ``map_floorplan.py lab.png <extra>`` would run with."""
-    from mapping.commands import map_floorplan as mf
+def _run_config(simulation: dict[str, Any]):
+    """The default RunConfig of ``euclid-slam map`` with ``simulation`` options merged in."""
+    from mapping.config import RunConfig
+    from mapping.outputs.configio import from_dict, merge, to_dict
 
-    parser = argparse.ArgumentParser()
-    mf.add_arguments(parser)
-    return mf.build_config(parser.parse_args([PLAN, *extra]))
+    return from_dict(RunConfig, merge(to_dict(RunConfig()), {"simulation": simulation}))
 
 
 def _simulated_runs(plan: Floorplan, sizes: Sizes) -> dict[str, tuple[Any, Any]]:
@@ -253,14 +252,10 @@ def _simulated_runs(plan: Floorplan, sizes: Sizes) -> dict[str, tuple[Any, Any]]
 
     from sim_lidar.run import simulate
 
-    steps = [] if sizes.steps is None else ["--steps", str(sizes.steps)]
+    trajectory = {} if sizes.steps is None else {"trajectory": {"steps": sizes.steps}}
     out = {}
-    for key, extra in (
-        ("360_mover", ["--beams", "360", "--movers", "1"]),
-        ("1080_mover", ["--beams", "1080", "--movers", "1"]),
-        ("360_static", ["--beams", "360", "--movers", "0"]),
-    ):
-        config = _run_config([*extra, *steps])
+    for key, beams, movers in (("360_mover", 360, 1), ("1080_mover", 1080, 1), ("360_static", 360, 0)):
+        config = _run_config({"lidar": {"beams": beams}, "movers": {"count": movers}, **trajectory})
         out[key] = (config, simulate(plan, config.simulation))
     # The same run with the compass readings removed: KISS-ICP has no compass, so this is ours on
     # KISS-ICP's information (odometry and scans only).
@@ -271,13 +266,14 @@ def _simulated_runs(plan: Floorplan, sizes: Sizes) -> dict[str, tuple[Any, Any]]
 
 def _ours(plan: Floorplan, config, sim) -> tuple[dict[str, float], float]:
     """One mapper pass: per-stage median ms per scan, mean CPU ms per scan, and the ATE RMSE."""
-    from mapping.commands.map_floorplan import _run_mapper
     from mapping.evaluation.trajectory_metrics import ate_rmse
+    from mapping.outputs.recording import NullRecorder
+    from mapping.pipeline import run_scans
+    from mapping.sources.scan_source import ScanSource
 
     out: list = []
-    _, cpu = timed(
-        partial(_append_run, out, _run_mapper, plan, sim, config.mapper, None, False, config.mapper.gate.name)
-    )
+    source = ScanSource.from_simulated_run(sim)
+    _, cpu = timed(partial(_append_run, out, run_scans, source, config.mapper, plan, NullRecorder()))
     res = out[0]
     ms = {f"{k}_ms": float(np.median(v)) for k, v in res.stage_ms.items()}
     ms["cpu_ms"] = 1e3 * cpu / sim.steps
@@ -451,7 +447,7 @@ def bench_end_to_end(sizes: Sizes, full: bool, work: Path) -> dict[str, Any]:
     """Wall time and peak memory of map_floorplan.py on the lab (and of the experiments with ``full``)."""
     script = REPO / "scripts" / "map_floorplan.py"
     base = [sys.executable, str(script)] if script.is_file() else [sys.executable, "-m", "mapping.cli", "map"]
-    extra = ["--no-progress"] + ([] if sizes.e2e_steps is None else ["--steps", str(sizes.e2e_steps)])
+    extra = ["--quiet"] + ([] if sizes.e2e_steps is None else ["--steps", str(sizes.e2e_steps)])
     out: dict[str, Any] = {}
     wall, peak, cpu = [], [], []
     for i in range(sizes.e2e_repeats):
@@ -734,7 +730,7 @@ def run(args: argparse.Namespace) -> int:
     print(_table(results))
     print(f"benchmark wall time {results['bench_wall_s']:.1f} s")
     if args.json is not None:
-        from mapping.commands.map_floorplan import write_json
+        from mapping.commands.common import write_json
 
         write_json(args.json, results)
         print(f"wrote {args.json}")

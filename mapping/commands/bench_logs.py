@@ -80,7 +80,7 @@ def _map_log(log: Path, extra: list[str], out: Path, config: dict | None) -> flo
     from mapping.commands import map_log
 
     ensure_dir(out)
-    argv = ["map-log", str(log), *extra, "--out", str(out), "--no-record", "--no-progress"]
+    argv = ["map-log", str(log), *extra, "--out", str(out), "--no-record"]
     if config is not None:
         with atomic_write(out / "bench_config.yaml") as fh:
             yaml.safe_dump(config, fh, sort_keys=False)

@@ -25,9 +25,11 @@ from floorplans.loader import load_floorplan
 from mapping.core.errors import ConfigError
 from mapping.core.fileio import atomic_write
 from mapping.estimation.gate import GATES, MOVING, GateConfig
-from mapping.estimation.mapper import Mapper, MapperConfig
-from mapping.estimation.scan_filter import FilterNoise
+from mapping.estimation.mapper import MapperConfig
 from mapping.evaluation.trajectory_metrics import GateCounts, ate_rmse, gate_counts
+from mapping.outputs.recording import NullRecorder
+from mapping.pipeline import run_scans
+from mapping.sources.scan_source import ScanSource
 
 log = logging.getLogger(__name__)
 
@@ -48,30 +50,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", metavar="FILE", default=None, help="write the per-gate summary as JSON here")
 
 
-def map_run(plan: Any, run: Any, gate: str, noise: FilterNoise, config: MapperConfig | None = None) -> dict[str, Any]:
-    """Map one simulated run with one gate and score it against the simulator's truth."""
+def map_run(plan: Any, run: Any, gate: str, config: MapperConfig | None = None) -> dict[str, Any]:
+    """Map one simulated run with one gate through the scan loop and score it against the simulator's truth."""
     base = config or MapperConfig()
-    cfg = replace(base, gate=replace(base.gate, name=gate), noise=noise)
-    mapper = Mapper(cfg, plan, run.poses[0])
-    T = run.poses.shape[0]
-    est = np.empty((T, 3))
-    labels = np.empty(run.ranges.shape, dtype=np.int8)
-    total = np.empty(T)
-    parts = np.empty((T, 3))
-    angles = np.ascontiguousarray(run.angles, dtype=np.float64)
-    for k in range(T):
-        res = mapper.step(run.ranges[k], angles, run.odometry[k], run.compass[k])
-        est[k] = res.pose
-        labels[k] = res.labels
-        total[k] = res.total_ms
-        parts[k] = (res.gate_ms, res.update_ms, res.occupancy_ms)
+    cfg = replace(base, gate=replace(base.gate, name=gate))
+    res = run_scans(ScanSource.from_simulated_run(run), cfg, plan, NullRecorder())
+    parts = np.column_stack([res.stage_ms["gate"], res.stage_ms["update"], res.stage_ms["occupancy"]])
     return {
-        "ate_rmse_m": ate_rmse(est, run.poses),
+        "ate_rmse_m": ate_rmse(res.poses, run.poses),
         # returned beams only (label >= 0): mover beams (label >= 1) and static beams (label 0)
-        "gate_counts": gate_counts(labels == MOVING, run.labels > 0, judged=run.labels >= 0),
-        "ms_per_scan_median": float(np.median(total[1:])),
+        "gate_counts": gate_counts(res.gate_labels == MOVING, run.labels > 0, judged=run.labels >= 0),
+        "ms_per_scan_median": float(np.median(res.total_ms[1:])),
         "ms_stage_median": [float(v) for v in np.median(parts[1:], axis=0)],
-        "scans": T,
+        "scans": int(run.poses.shape[0]),
     }
 
 
@@ -84,8 +75,7 @@ def _one_seed(job: tuple[str, int, dict[str, Any], tuple[str, ...]]) -> dict[str
     t0 = time.perf_counter()
     run = simulate(plan, sim_cfg)
     log.info("seed %d: simulated %d scans in %.1f s", seed, run.poses.shape[0], time.perf_counter() - t0)
-    noise = FilterNoise()
-    return {g: map_run(plan, run, g, noise) for g in gates}
+    return {g: map_run(plan, run, g) for g in gates}
 
 
 def evaluate(

@@ -1,8 +1,8 @@
 """Simulate a 2D lidar run through a floor plan, map it, and compare the map with the true one.
 
 The pipeline, as a flat list of named steps (KISS-ICP's ``OdometryPipeline`` style):
-``_load`` the plan and config, ``_simulate`` (or read ``--dataset``), ``_run_mapper`` scan by scan
-with the recorder injected, ``_evaluate`` against the simulator's truth (truth only scores, the
+``_load`` the plan and config, ``_simulate`` (or read ``--dataset``), ``_run_mapper`` (the one scan
+loop, :func:`mapping.pipeline.run_scans`, with the recorder injected), ``_evaluate`` against the simulator's truth (truth only scores, the
 mapper never sees it), ``_write_outputs``. Every file is written atomically.
 """
 
@@ -10,11 +10,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import logging
-import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -23,49 +20,17 @@ from numpy.typing import NDArray
 
 from floorplans import Floorplan, load_floorplan
 from mapping.commands.argtypes import float_in, nonneg_int, positive_int
+from mapping.commands.common import add_output_arguments, progress_bar, write_json
+from mapping.config import RunConfig
 from mapping.core.errors import ConfigError, DataFormatError
 from mapping.core.fileio import atomic_write, ensure_dir
 from mapping.estimation import gate as gate_mod
-from mapping.estimation.mapper import MapperConfig
+from mapping.estimation.gate import GateConfig
 from mapping.outputs.configio import from_dict, merge, read_yaml_config, to_dict, write_yaml_config
-from sim_lidar.run import SimulationConfig
+from mapping.pipeline import ScanRunResult, run_scans
+from mapping.sources.scan_source import ScanSource, ScanTruth
 
 log = logging.getLogger(__name__)
-
-DEFAULT_GATE = "adaptive"  # the best measured gate (BENCHMARKS.md, "Gates")
-
-
-@dataclass
-class RecordingConfig:
-    """Options of the rerun recording."""
-
-    enabled: bool = True
-    occupancy_every_s: float = 1.0  # s of robot time between occupancy-grid snapshots in the recording
-
-    def __post_init__(self) -> None:
-        if not self.occupancy_every_s > 0:
-            raise ConfigError(f"recording.occupancy_every_s must be > 0 s, got {self.occupancy_every_s}")
-
-
-@dataclass
-class ComparisonConfig:
-    """Options of the map comparison."""
-
-    tolerance_cells: int = 2  # cells within which a constructed wall matches a true wall
-
-    def __post_init__(self) -> None:
-        if self.tolerance_cells < 0:
-            raise ConfigError(f"comparison.tolerance_cells must be >= 0, got {self.tolerance_cells}")
-
-
-@dataclass
-class RunConfig:
-    """The effective configuration of one map_floorplan run (written as config.yaml)."""
-
-    simulation: SimulationConfig = field(default_factory=SimulationConfig)
-    mapper: MapperConfig = field(default_factory=MapperConfig)
-    recording: RecordingConfig = field(default_factory=RecordingConfig)
-    comparison: ComparisonConfig = field(default_factory=ComparisonConfig)
 
 
 # ---------------------------------------------------------------------- arguments
@@ -83,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--gate",
         choices=gate_mod.GATES,
         default=None,
-        help=f"moving-point gate (default: {DEFAULT_GATE}, or the --config file's)",
+        help=f"moving-point gate (default: {GateConfig().name}, or the --config file's)",
     )
     parser.add_argument("--seed", type=nonneg_int, default=None, help="random seed of the simulation (default 0)")
     parser.add_argument("--steps", type=positive_int, default=None, help="number of scans (default: one closed tour)")
@@ -120,13 +85,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_output_arguments(parser)
 
 
-def add_output_arguments(parser: argparse.ArgumentParser) -> None:
-    """The recording and terminal options every mapping command shares."""
-    parser.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
-    parser.add_argument("--spawn", action="store_true", help="open the rerun viewer (when installed) as well")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
 def user_config(args: argparse.Namespace) -> dict[str, Any]:
     """The ``--config`` YAML as a dict (empty without one)."""
     return read_yaml_config(args.config) if args.config is not None else {}
@@ -136,7 +94,6 @@ def build_config(args: argparse.Namespace, user: dict[str, Any] | None = None):
     """Defaults <- ``--config`` YAML (``user``, read from ``args.config`` when None) <- command-line options."""
     user = user_config(args) if user is None else user
     data = to_dict(RunConfig())
-    data["mapper"]["gate"]["name"] = DEFAULT_GATE
     data = merge(data, user)
     sim = data["simulation"]
     overrides: list[tuple[tuple[str, ...], Any]] = [
@@ -172,19 +129,6 @@ def build_config(args: argparse.Namespace, user: dict[str, Any] | None = None):
 
 
 # ---------------------------------------------------------------------- pipeline steps
-@dataclass
-class MapRun:
-    """Everything one mapper pass produced, for evaluation and output."""
-
-    gate: str
-    poses: NDArray[np.float64]  # (T, 3) estimated poses
-    covariances: NDArray[np.float64]  # (T, 3, 3)
-    gate_labels: NDArray[np.int8]  # (T, B)
-    total_ms: NDArray[np.float64]  # (T,) mapper wall time per scan
-    stage_ms: dict[str, NDArray[np.float64]]  # per-stage wall time per scan
-    mapper: Any  # the Mapper, holding the occupancy grid and the static point map
-
-
 def _simulate(plan: Floorplan, config, dataset: Path | None):
     from sim_lidar.run import SimulatedRun, simulate
     from sim_lidar.trajectory import AUTO_WAYPOINTS
@@ -202,74 +146,16 @@ def _simulate(plan: Floorplan, config, dataset: Path | None):
     return run
 
 
-def _run_mapper(plan: Floorplan, run, mapper_config, recorder, progress: bool, gate_name: str) -> MapRun:
-    from mapping.core.se2 import integrate
-    from mapping.estimation.mapper import Mapper
-    from mapping.evaluation.trajectory_metrics import heading_errors, position_errors
-    from mapping.outputs.recording import SCALAR_HEADING_ERROR, SCALAR_MS_PER_SCAN, SCALAR_POSITION_ERROR
-
+def _run_mapper(
+    plan: Floorplan, run, mapper_config, recorder, args: argparse.Namespace, gate_name: str
+) -> ScanRunResult:
+    """The scan loop over the simulated run with gate ``gate_name``; the truth only reaches the recorder."""
     cfg = dataclasses.replace(mapper_config, gate=dataclasses.replace(mapper_config.gate, name=gate_name))
-    start = run.poses[0]  # the known start pose: the map frame is anchored there, as in any SLAM system
-    mapper = Mapper(cfg, plan, start)
-    T, B = run.ranges.shape
-    poses = np.empty((T, 3))
-    covs = np.empty((T, 3, 3))
-    labels = np.empty((T, B), dtype=np.int8)
-    total = np.empty(T)
-    stages = {"gate": np.empty(T), "update": np.empty(T), "occupancy": np.empty(T)}
-    odo = integrate(start, run.odometry)
-    compass = run.compass if run.compass is not None else np.full(T, np.nan)
-    bar = _progress(T, f"mapping ({gate_name})", progress)
-    angles = run.angles
-    cos_a, sin_a = np.cos(angles), np.sin(angles)
-    for k in range(T):
-        heading = compass[k] if np.isfinite(compass[k]) else None
-        res = mapper.step(run.ranges[k], angles, run.odometry[k], heading)
-        poses[k], covs[k], labels[k] = res.pose, res.covariance, res.labels
-        total[k] = res.total_ms
-        stages["gate"][k], stages["update"][k], stages["occupancy"][k] = res.gate_ms, res.update_ms, res.occupancy_ms
-        if recorder is not None:
-            r = run.ranges[k]
-            c, s = np.cos(res.pose[2]), np.sin(res.pose[2])
-            px = res.pose[0] + r * (c * cos_a - s * sin_a)
-            py = res.pose[1] + r * (s * cos_a + c * sin_a)
-            ok = np.isfinite(r)
-            scalars = {
-                SCALAR_POSITION_ERROR: float(position_errors(res.pose[None], run.poses[k][None])[0]),
-                SCALAR_HEADING_ERROR: float(np.abs(heading_errors(res.pose[None], run.poses[k][None])[0])),
-                SCALAR_MS_PER_SCAN: res.total_ms,
-            }
-            recorder.log_scan(
-                k,
-                float(run.times[k]),
-                np.column_stack([px[ok], py[ok]]),
-                res.labels[ok],
-                res.pose,
-                res.covariance,
-                run.poses[k],
-                odo[k],
-                run.mover_positions[k] if run.mover_positions.size else np.empty((0, 2)),
-                scalars,
-            )
-            if recorder.wants_occupancy(k):
-                grid = mapper.occupancy_grid()
-                recorder.log_occupancy(
-                    k, float(run.times[k]), lambda g=grid: _probability_or_nan(g), grid.resolution, grid.origin
-                )
-        bar.update(1)
+    source = ScanSource.from_simulated_run(run, name=plan.name)
+    bar = progress_bar(len(source), f"mapping ({gate_name})", args)
+    result = run_scans(source, cfg, plan, recorder, truth=ScanTruth.from_simulated_run(run), progress=bar.update)
     bar.close()
-    return MapRun(gate_name, poses, covs, labels, total, stages, mapper)
-
-
-def _probability_or_nan(grid) -> NDArray[np.float64]:
-    """Occupancy probability with never-observed cells as NaN (drawn as unknown)."""
-    return np.where(grid.observed(), grid.probability(), np.nan)
-
-
-def _progress(total: int, desc: str, enabled: bool):
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="scan", disable=not (enabled and sys.stderr.isatty()), leave=False)
+    return result
 
 
 def observable_walls(plan: Floorplan, run) -> NDArray[np.bool_]:
@@ -318,7 +204,9 @@ def gate_scores(gate_labels: NDArray[np.int8], truth_labels: NDArray[np.int16]) 
     }
 
 
-def _evaluate(plan: Floorplan, run, result: MapRun, observed: NDArray[np.bool_], tolerance: int) -> dict[str, Any]:
+def _evaluate(
+    plan: Floorplan, run, result: ScanRunResult, observed: NDArray[np.bool_], tolerance: int
+) -> dict[str, Any]:
     from mapping.evaluation.map_compare import compare_maps
     from mapping.evaluation.trajectory_metrics import ate_rmse, final_error, iae
 
@@ -329,7 +217,7 @@ def _evaluate(plan: Floorplan, run, result: MapRun, observed: NDArray[np.bool_],
         "ate_rmse_m": ate_rmse(result.poses, run.poses),
         "iae_m_s": iae(run.times, result.poses, run.poses),
         "final_error_m": final_error(result.poses, run.poses),
-        "gate": {"name": result.gate, **gate_scores(result.gate_labels, run.labels)},
+        "gate": {"name": result.mapper.config.gate.name, **gate_scores(result.gate_labels, run.labels)},
         "map": {
             "precision": cmp_.precision,
             "recall": cmp_.recall,
@@ -355,28 +243,8 @@ def _evaluate(plan: Floorplan, run, result: MapRun, observed: NDArray[np.bool_],
     }
 
 
-def _json_ready(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _json_ready(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_ready(v) for v in value]
-    if isinstance(value, (np.floating, float)):
-        f = float(value)
-        return f if np.isfinite(f) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
-
-
-def write_json(path: Path, data: Any) -> None:
-    """Write JSON atomically (NaN becomes null)."""
-    with atomic_write(path) as fh:
-        json.dump(_json_ready(data), fh, indent=2)
-        fh.write("\n")
-
-
 def _write_outputs(
-    out: Path, plan: Floorplan, run, result: MapRun, metrics: dict, config, tolerance: int
+    out: Path, plan: Floorplan, run, result: ScanRunResult, metrics: dict, config, tolerance: int
 ) -> list[Path]:
     from mapping.evaluation.map_compare import comparison_image
     from mapping.outputs.export import write_map, write_map_png, write_png, write_point_cloud, write_tum
@@ -424,7 +292,7 @@ def _summary(metrics: dict) -> str:
 
 
 def _compare_gates_outputs(
-    out: Path, plan: Floorplan, run, results: list[MapRun], all_metrics: dict, tolerance: int
+    out: Path, plan: Floorplan, run, results: list[ScanRunResult], all_metrics: dict, tolerance: int
 ) -> list[Path]:
     """Write gates.json, gates.md and gates.png (the constructed maps side by side)."""
     import matplotlib
@@ -455,9 +323,9 @@ def _compare_gates_outputs(
         ax.imshow(img, extent=(x0, x1, y0, y1), interpolation="nearest")
         ax.plot(run.poses[:, 0], run.poses[:, 1], lw=0.6, color="tab:blue", label="truth")
         ax.plot(res.poses[:, 0], res.poses[:, 1], lw=0.6, color="tab:orange", label="estimate")
-        m = all_metrics[res.gate]
+        m = all_metrics[res.mapper.config.gate.name]
         ax.set_title(
-            f"{res.gate}: F1 {m['map']['f1']:.3f}, ghosts {m['map']['ghost_cells']}, ATE {m['ate_rmse_m']:.3f} m"
+            f"{res.mapper.config.gate.name}: F1 {m['map']['f1']:.3f}, ghosts {m['map']['ghost_cells']}, ATE {m['ate_rmse_m']:.3f} m"
         )
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
@@ -481,7 +349,6 @@ def run(args: argparse.Namespace) -> int:
     user = user_config(args)
     config = build_config(args, user)
     out = ensure_dir(args.out if args.out is not None else Path("out") / plan.name)
-    progress = not args.no_progress
     print(f"{plan}")
     t0 = time.perf_counter()
     sim = _simulate(plan, config, args.dataset)
@@ -497,7 +364,7 @@ def run(args: argparse.Namespace) -> int:
     every = max(1, round(config.recording.occupancy_every_s / dt))
     written: list[Path] = []
     all_metrics: dict[str, dict] = {}
-    results: list[MapRun] = []
+    results: list[ScanRunResult] = []
     main_gate = config.mapper.gate.name
     for name in gates:
         # Only the run with the chosen gate is recorded; the others are for the side-by-side table.
@@ -510,7 +377,7 @@ def run(args: argparse.Namespace) -> int:
         )
         with recorder:
             recorder.log_plan(plan)
-            result = _run_mapper(plan, sim, config.mapper, recorder, progress, name)
+            result = _run_mapper(plan, sim, config.mapper, recorder, args, name)
             metrics = _evaluate(plan, sim, result, observed, tolerance)
             if name == main_gate:
                 from mapping.evaluation.map_compare import comparison_image

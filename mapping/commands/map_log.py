@@ -35,10 +35,8 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import time
-from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -46,171 +44,25 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mapping.commands.argtypes import float_in, nonneg_int
-from mapping.commands.map_floorplan import DEFAULT_GATE, RecordingConfig, _progress, add_output_arguments, write_json
+from mapping.commands.common import add_output_arguments, progress_bar, write_json
+from mapping.config import (
+    DEFAULT_ODOMETRY,
+    ODOMETRY_MODES,
+    LogRunConfig,
+    PerturbationConfig,
+    mode_defaults,
+    sparse_log,
+)
 from mapping.core.errors import ConfigError, DataFormatError
 from mapping.core.fileio import ensure_dir
 from mapping.core.se2 import align_se2, apply_transform
 from mapping.estimation import gate as gate_mod
-from mapping.estimation.correlative import CorrelativeConfig
 from mapping.estimation.gate import GateConfig
-from mapping.estimation.kiss_odometry import KissOdometryConfig
-from mapping.estimation.mapper import MapperConfig
-from mapping.estimation.occupancy import OccupancyConfig
-from mapping.estimation.prealign import PrealignConfig, clip_increment, prealign
-from mapping.estimation.scan_filter import FilterNoise, PointMap, ScanFilterConfig, densified_scan_points
 from mapping.outputs.configio import from_dict, merge, read_yaml_config, to_dict, write_yaml_config
+from mapping.pipeline import ScanRunResult, grid_spec, run_scans
+from mapping.sources.scan_source import ScanSource
 
 log = logging.getLogger(__name__)
-
-ODOMETRY_MODES = ("log", "none", "perturbed", "kiss-icp")
-DEFAULT_ODOMETRY = "log"
-
-
-# ---------------------------------------------------------------------- configuration
-@dataclass
-class PerturbationConfig:
-    """The noise added to the log's increments in ``--odometry perturbed`` (std per step)."""
-
-    trans_frac: float = 0.05  # std of the noise on dx and on dy, fraction of the step length
-    rot_deg_per_m: float = 2.0  # std of the noise on dtheta, degrees per metre of step length
-
-    def __post_init__(self) -> None:
-        for name in ("trans_frac", "rot_deg_per_m"):
-            value = float(getattr(self, name))
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ConfigError(f"perturbation.{name}={value!r}: must be a finite number >= 0")
-
-
-@dataclass
-class LogGridConfig:
-    """The frame of the maps: the extent of the log's poses plus a margin."""
-
-    resolution: float = 0.05  # m per occupancy cell
-    margin_m: float | None = None  # m around the poses' extent; None: the longest return in the log
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.resolution) and 0.0 < self.resolution <= 10.0):
-            raise ConfigError(f"grid.resolution={self.resolution!r}: give metres per cell in (0, 10]")
-        if self.margin_m is not None and not (math.isfinite(self.margin_m) and self.margin_m >= 0.0):
-            raise ConfigError(f"grid.margin_m={self.margin_m!r}: give metres >= 0, or null for the longest return")
-
-
-@dataclass
-class LogRunConfig:
-    """The effective configuration of one map_log run (written as config.yaml)."""
-
-    odometry: str = DEFAULT_ODOMETRY  # one of ODOMETRY_MODES
-    seed: int = 0  # seed of the perturbation noise (--odometry perturbed)
-    max_range: float | None = None  # m; readings at or beyond are no returns; None: the log's own
-    velocity_factor: float = 1.0  # --odometry none: the prediction is this times the previous increment
-    max_step_m: float = 2.0  # m; --odometry none: the constant-velocity step is clipped to this length
-    max_turn_deg: float = 60.0  # deg; --odometry none: and its rotation to this angle
-    # scans farther apart than sparse_interval_s (median) get sparse_gate and sparse_prealign, unless
-    # --gate / the config file chose a gate / prealign options; None: keep (see sparse_log)
-    sparse_interval_s: float = 2.0  # s
-    sparse_gate: str | None = "none"
-    sparse_prealign: PrealignConfig | None = field(
-        default_factory=lambda: PrealignConfig(
-            cutoffs_m=(1.0, 0.5, 0.3, 0.2, 0.12, 0.08, 0.06), prior_weight=0.0, point_to_line_m=0.12
-        )
-    )
-    # --odometry none on sparse scans: constant velocity, a correlative search of +-1.2 m and
-    # +-60 deg around it on a local map of the last 20 scans, then the sparse ICP (Intel: 0.130 m)
-    sparse_none_velocity_factor: float | None = 1.0
-    sparse_none_prealign: PrealignConfig | None = field(
-        default_factory=lambda: PrealignConfig(
-            cutoffs_m=(1.0, 0.5, 0.3, 0.2, 0.12, 0.08, 0.06),
-            prior_weight=0.0,
-            point_to_line_m=0.12,
-            correlative=CorrelativeConfig(enabled=True),
-            local_scans=20,
-        )
-    )
-    perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
-    kiss: KissOdometryConfig = field(
-        default_factory=lambda: KissOdometryConfig(voxel_size=0.2, max_range=80.0, fixed_threshold=0.3)
-    )  # the steadiest KISS-ICP setting on Intel (docs/real_logs.md)
-    grid: LogGridConfig = field(default_factory=LogGridConfig)
-    prealign: PrealignConfig = field(default_factory=PrealignConfig)
-    mapper: MapperConfig = field(default_factory=MapperConfig)
-    # a 1.5 Mcell grid costs about 0.1 s to record; Intel's scans are 3.35 s apart
-    recording: RecordingConfig = field(default_factory=lambda: RecordingConfig(occupancy_every_s=30.0))
-
-    def __post_init__(self) -> None:
-        if self.odometry not in ODOMETRY_MODES:
-            raise ConfigError(f"odometry={self.odometry!r}: choose one of {', '.join(ODOMETRY_MODES)}")
-        if int(self.seed) < 0:
-            raise ConfigError(f"seed={self.seed}: use a whole number >= 0")
-        if self.max_range is not None and not (math.isfinite(self.max_range) and self.max_range > 0.0):
-            raise ConfigError(f"max_range={self.max_range!r}: give metres > 0, or null for the log's own")
-        if not (math.isfinite(self.velocity_factor) and 0.0 <= self.velocity_factor <= 1.0):
-            raise ConfigError(f"velocity_factor={self.velocity_factor!r}: must be in [0, 1] (1: constant velocity)")
-        if self.sparse_gate is not None and self.sparse_gate not in gate_mod.GATES:
-            raise ConfigError(f"sparse_gate={self.sparse_gate!r}: choose one of {', '.join(gate_mod.GATES)}, or null")
-        v = self.sparse_none_velocity_factor
-        if v is not None and not (math.isfinite(v) and 0.0 <= v <= 1.0):
-            raise ConfigError(f"sparse_none_velocity_factor={v!r}: must be in [0, 1], or null")
-        for name in ("max_step_m", "max_turn_deg", "sparse_interval_s"):
-            value = float(getattr(self, name))
-            if not (math.isfinite(value) and value > 0.0):
-                raise ConfigError(f"{name}={value!r}: must be a positive finite number")
-
-
-def mode_defaults(odometry: str, perturbation: PerturbationConfig | None = None) -> MapperConfig:
-    """The mapper configuration used for real logs with the motion input ``odometry``.
-
-    The assumed motion noise (:class:`~mapping.estimation.scan_filter.FilterNoise`, Thrun et al. 2005,
-    Table 5.6) covers the error of the motion input: for ``perturbed`` the configured perturbation
-    (a lateral error of ``trans_frac`` of the step is a rotation of about ``trans_frac`` rad of the
-    direction of travel, hence ``alpha1``); for ``none`` the change of velocity between scans; for
-    ``kiss-icp`` a few centimetres and a degree. The gate's ``epsilon`` grows with that
-    uncertainty. The association cut-off stays narrow (0.15 m): the coarse part of the match is
-    the pre-alignment's (:class:`PrealignConfig`); a wide cut-off in the mapper's own update lets
-    wrong associations pull a good prediction off (measured on Intel: an exact increment ends
-    0.23 m off with 0.4 m, 0.02 m off with 0.15 m).
-    """
-    p = perturbation if perturbation is not None else PerturbationConfig()
-    if odometry == "log":
-        noise = FilterNoise(alpha1=0.05**2, alpha2=0.05**2, alpha3=0.05**2, alpha4=0.02**2, range_sigma=0.02)
-        flt = ScanFilterConfig(voxel_size=0.05, max_correspondence=0.15, iterations=5)
-    elif odometry == "perturbed":
-        lateral = max(p.trans_frac, 1e-3)
-        rot = max(math.radians(p.rot_deg_per_m), 1e-3)
-        noise = FilterNoise(
-            alpha1=lateral**2,
-            alpha2=rot**2 + lateral**2,
-            alpha3=2.0 * p.trans_frac**2 + 1e-4,
-            alpha4=0.02**2,
-            rot_floor=0.005,
-            trans_floor=0.01,
-            range_sigma=0.02,
-        )
-        flt = ScanFilterConfig(voxel_size=0.05, max_correspondence=0.15, iterations=6)
-    elif odometry == "none":
-        noise = FilterNoise(
-            alpha1=0.3**2,
-            alpha2=0.3**2,
-            alpha3=0.3**2,
-            alpha4=0.1**2,
-            rot_floor=math.radians(10.0),
-            trans_floor=0.25,
-            range_sigma=0.02,
-        )
-        flt = ScanFilterConfig(voxel_size=0.05, max_correspondence=0.15, iterations=10)
-    elif odometry == "kiss-icp":
-        noise = FilterNoise(
-            alpha1=0.05**2,
-            alpha2=0.05**2,
-            alpha3=0.05**2,
-            alpha4=0.02**2,
-            rot_floor=0.01,
-            trans_floor=0.02,
-            range_sigma=0.02,
-        )
-        flt = ScanFilterConfig(voxel_size=0.05, max_correspondence=0.15, iterations=6)
-    else:
-        raise ConfigError(f"odometry={odometry!r}: choose one of {', '.join(ODOMETRY_MODES)}")
-    return MapperConfig(gate=GateConfig(name=DEFAULT_GATE), filter=flt, occupancy=OccupancyConfig(), noise=noise)
 
 
 # ---------------------------------------------------------------------- arguments
@@ -222,7 +74,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--gate",
         choices=gate_mod.GATES,
         default=None,
-        help=f"moving-point gate (default: {DEFAULT_GATE}, none for scans over 2 s apart, or the --config file's)",
+        help=f"moving-point gate (default: {GateConfig().name}, none for scans over 2 s apart, or the --config file's)",
     )
     parser.add_argument(
         "--odometry",
@@ -291,37 +143,6 @@ def build_config(args: argparse.Namespace) -> LogRunConfig:
     return from_dict(LogRunConfig, data)
 
 
-def sparse_log(config: LogRunConfig, times: NDArray[np.float64]) -> LogRunConfig:
-    """``config`` for scans farther apart than ``sparse_interval_s``: ``sparse_gate`` and ``sparse_prealign``.
-
-    The gates test each scan against the previous one (the adaptive one also against the map made
-    so far). Scans seconds apart (Intel: 3.35 s, 0.67 m and 22 deg) predict each other poorly and
-    the adaptive gate withholds about a tenth of the points (Intel: 5 % moving, 5 % unconfirmed),
-    most of them static. The pre-alignment's pull towards the prediction, which keeps dense scans
-    from sliding along a corridor, leaves part of a large step's error in the pose; and
-    point-to-line steps at the fine cut-offs, more precise on walls, drift on cluttered dense scans.
-    Measured on Intel, perturbed, seeds 1..10: 0.128-0.132 m (seeds 1..5) with the dense
-    defaults, 0.1244-0.1252 m with these; on CSAIL (0.86 s apart, dense defaults kept) 0.29 m to
-    GMapping's best particle, against 3.1 m with the sparse pre-alignment (5.0 m with gate none as
-    well). BENCHMARKS.md, "Real logs (issue 7)", has the figures.
-    """
-    dt = float(np.median(np.abs(np.diff(times)))) if len(times) > 1 else 0.0
-    if dt <= config.sparse_interval_s:
-        return config
-    mapper, prealign_cfg = config.mapper, config.prealign
-    if config.sparse_gate is not None and mapper.gate.name != config.sparse_gate:
-        log.info("scans %.2f s apart: gate %s instead of %s", dt, config.sparse_gate, mapper.gate.name)
-        mapper = replace(mapper, gate=replace(mapper.gate, name=config.sparse_gate))
-    sparse_prealign, velocity = config.sparse_prealign, config.velocity_factor
-    if config.odometry == "none":
-        sparse_prealign = config.sparse_none_prealign
-        if config.sparse_none_velocity_factor is not None:
-            velocity = config.sparse_none_velocity_factor
-    if sparse_prealign is not None:
-        prealign_cfg = replace(sparse_prealign, enabled=config.prealign.enabled)
-    return replace(config, mapper=mapper, prealign=prealign_cfg, velocity_factor=velocity)
-
-
 # ---------------------------------------------------------------------- pipeline steps
 @dataclass
 class MotionInput:
@@ -330,19 +151,6 @@ class MotionInput:
     increments: NDArray[np.float64] | None  # (S, 3) or None (constant velocity, computed online)
     poses: NDArray[np.float64] | None  # (S, 3) their dead reckoning (KISS-ICP: its poses), or None
     seconds: float  # wall time to compute them
-
-
-@dataclass
-class LogMapRun:
-    """Everything one mapper pass over a log produced."""
-
-    poses: NDArray[np.float64]  # (S, 3)
-    covariances: NDArray[np.float64]  # (S, 3, 3)
-    gate_labels: NDArray[np.int8]  # (S, B)
-    total_ms: NDArray[np.float64]  # (S,)
-    stage_ms: dict[str, NDArray[np.float64]]
-    points_used: NDArray[np.int64]  # (S,)
-    mapper: Any
 
 
 def _read(args: argparse.Namespace, config: LogRunConfig):
@@ -375,139 +183,21 @@ def motion_input(scans, config: LogRunConfig) -> MotionInput:
     return MotionInput(u, integrate(start, u), time.perf_counter() - t0)
 
 
-def grid_spec(poses: NDArray[np.float64], ranges: NDArray[np.float64], grid: LogGridConfig):
-    """The map frame: the extent of ``poses`` plus the margin (default the longest return), on whole cells."""
-    from mapping.estimation.mapper import GridSpec
-
-    margin = grid.margin_m
-    if margin is None:
-        finite = ranges[np.isfinite(ranges)]
-        margin = float(finite.max()) if finite.size else 1.0
-    margin += 2.0 * grid.resolution
-    lo = poses[:, :2].min(axis=0) - margin
-    hi = poses[:, :2].max(axis=0) + margin
-    res = grid.resolution
-    lo = np.floor(lo / res) * res
-    width, height = (int(v) for v in np.ceil((hi - lo) / res))
-    if width * height > 100_000_000:
-        raise ConfigError(
-            f"the map would have {width} x {height} cells; use a coarser --resolution or a shorter --max-range"
-        )
-    return GridSpec(shape=(height, width), resolution=res, origin=(float(lo[0]), float(lo[1]), 0.0))
-
-
-class LocalMap:
-    """The points of the recent scans placed with their estimates: the target of a local pre-alignment.
-
-    Like KISS-ICP's local map: once the trajectory has drifted, a place seen again holds two
-    copies of its walls in the static map, and a scan matched to both is pulled between them; a
-    map of the recent scans alone holds one. Points are densified along surfaces as the static
-    map's (:func:`mapping.estimation.scan_filter.densified_scan_points`).
-    """
-
-    def __init__(self, n: int, config: ScanFilterConfig) -> None:
-        self.config = config
-        self.scans: deque[NDArray[np.float64]] = deque(maxlen=int(n))
-
-    def add(self, pose, ranges, angles, mask) -> None:
-        """Add a scan's ``mask`` returns, seen from ``pose``."""
-        self.scans.append(densified_scan_points(pose, ranges, angles, mask, self.config))
-
-    def point_map(self):
-        """A :class:`~mapping.estimation.scan_filter.PointMap` of the stored points (the static map's voxel)."""
-        pts = np.vstack(self.scans) if self.scans else np.zeros((0, 2))
-        v = self.config.voxel_size
-        lo = pts.min(axis=0) - 2 * v if len(pts) else np.zeros(2)
-        hi = pts.max(axis=0) + 2 * v if len(pts) else np.ones(2)
-        point_map = PointMap((lo[0], hi[0], lo[1], hi[1]), v)
-        point_map.insert(pts)
-        return point_map
-
-
-def _run_mapper(scans, motion: MotionInput, config: LogRunConfig, recorder, progress: bool) -> LogMapRun:
-    from mapping.core.se2 import relative
-    from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
-    from mapping.estimation.kiss_odometry import compose, scan_points
-    from mapping.estimation.mapper import Mapper
-
-    start = scans.poses[0]  # the map frame is the log's frame, anchored at the first scan
-    mapper = Mapper(config.mapper, grid_spec(scans.poses, scans.ranges, config.grid), start)
-    S, B = scans.ranges.shape
-    poses = np.empty((S, 3))
-    covs = np.empty((S, 3, 3))
-    labels = np.empty((S, B), dtype=np.int8)
-    total = np.empty(S)
-    used = np.zeros(S, dtype=np.int64)
-    stages = {"gate": np.empty(S), "update": np.empty(S), "occupancy": np.empty(S)}
-    prealign_ms = np.zeros(S)
-    angles = scans.angles
-    cos_a, sin_a = np.cos(angles), np.sin(angles)
-    no_truth = np.full(3, np.nan)
-    no_movers = np.empty((0, 2))
-    odo = motion.poses
-    n_local = int(config.prealign.local_scans)
-    local = LocalMap(n_local, config.mapper.filter) if n_local > 0 else None
-    bar = _progress(S, f"mapping {scans.kind} ({config.odometry})", progress)
-    for k in range(S):
-        if motion.increments is not None:
-            u = motion.increments[k]
-        elif k >= 2:  # constant velocity: the previous estimated increment, within the robot's limits
-            u = config.velocity_factor * relative(poses[k - 2], poses[k - 1])
-            u = clip_increment(u, config.max_step_m, config.max_turn_deg)
-        else:
-            u = np.zeros(3)
-        if config.prealign.enabled and k >= 1:
-            t0 = time.perf_counter()
-            guess = compose(poses[k - 1], u)
-            target = mapper.filter.map if local is None else local.point_map()
-            aligned, _ = prealign(target, guess, scan_points(scans.ranges[k], angles), config.prealign)
-            u = relative(poses[k - 1], aligned)
-            prealign_ms[k] = 1e3 * (time.perf_counter() - t0)
-        res = mapper.step(scans.ranges[k], angles, u)
-        if local is not None:
-            local.add(res.pose, scans.ranges[k], angles, res.labels != MOVING)
-        poses[k], covs[k], labels[k] = res.pose, res.covariance, res.labels
-        total[k], used[k] = res.total_ms + prealign_ms[k], res.points_used
-        stages["gate"][k], stages["update"][k], stages["occupancy"][k] = res.gate_ms, res.update_ms, res.occupancy_ms
-        r = scans.ranges[k]
-        ok = np.isfinite(r)
-        c, s = math.cos(res.pose[2]), math.sin(res.pose[2])
-        pts = np.column_stack(
-            [
-                res.pose[0] + r[ok] * (c * cos_a[ok] - s * sin_a[ok]),
-                res.pose[1] + r[ok] * (s * cos_a[ok] + c * sin_a[ok]),
-            ]
-        )
-        lab = res.labels[ok]
-        scalars = {
-            "counts/static": float(np.count_nonzero(lab == STATIC)),
-            "counts/moving": float(np.count_nonzero(lab == MOVING)),
-            "counts/unconfirmed": float(np.count_nonzero(lab == UNCONFIRMED)),
-            "counts/no_return": float(np.count_nonzero(res.labels == NO_RETURN)),
-            "counts/points_used": float(res.points_used),
-            "timing/ms_per_scan": res.total_ms,
-        }
-        recorder.log_scan(
-            k,
-            float(scans.times[k] - scans.times[0]),
-            pts,
-            lab,
-            res.pose,
-            res.covariance,
-            no_truth,
-            odo[k] if odo is not None else no_truth,
-            no_movers,
-            scalars,
-        )
-        if recorder.wants_occupancy(k):
-            grid = mapper.occupancy_grid()
-            recorder.log_occupancy(
-                k, float(scans.times[k] - scans.times[0]), grid.probability, grid.resolution, grid.origin
-            )
-        bar.update(1)
+def _run_mapper(scans, motion: MotionInput, config: LogRunConfig, recorder, args: argparse.Namespace) -> ScanRunResult:
+    """The scan loop over the log's scans with the run's motion input and front end."""
+    g = config.grid
+    source = ScanSource.from_scans(scans, motion.increments, name=str(args.log))
+    bar = progress_bar(len(source), f"mapping {scans.kind} ({config.odometry})", args)
+    result = run_scans(
+        source,
+        config.mapper,
+        grid_spec(scans.poses, scans.ranges, g.resolution, g.margin_m),
+        recorder,
+        front_end=config.front_end(),
+        progress=bar.update,
+    )
     bar.close()
-    stages["prealign"] = prealign_ms
-    return LogMapRun(poses, covs, labels, total, stages, used, mapper)
+    return result
 
 
 def kiss_baseline(scans, motion: MotionInput, config: LogRunConfig) -> tuple[NDArray[np.float64], float]:
@@ -556,7 +246,7 @@ def reference_distance(times: NDArray[np.float64], poses: NDArray[np.float64], r
     }
 
 
-def _evaluate(lidar_log, motion: MotionInput, result: LogMapRun, config: LogRunConfig, kiss) -> dict[str, Any]:
+def _evaluate(lidar_log, motion: MotionInput, result: ScanRunResult, config: LogRunConfig, kiss) -> dict[str, Any]:
     from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
 
     scans = lidar_log.scans
@@ -608,7 +298,7 @@ def _evaluate(lidar_log, motion: MotionInput, result: LogMapRun, config: LogRunC
 
 
 def _write_outputs(
-    out: Path, lidar_log, motion: MotionInput, result: LogMapRun, metrics: dict, config, kiss
+    out: Path, lidar_log, motion: MotionInput, result: ScanRunResult, metrics: dict, config, kiss
 ) -> list[Path]:
     from mapping.outputs.export import write_map, write_map_png, write_point_cloud, write_tum
 
@@ -663,7 +353,6 @@ def run(args: argparse.Namespace) -> int:
     config = sparse_log(config, scans.times)
     default_out = Path("out") / f"{Path(args.log).name.split('.')[0]}_{config.odometry}"
     out = ensure_dir(args.out if args.out is not None else default_out)
-    progress = not args.no_progress
     print(
         f"{args.log}: {lidar_log.format} log, {len(scans)} {scans.kind} scans of {scans.ranges.shape[1]} beams"
         + (f", {lidar_log.skipped} malformed lines skipped" if lidar_log.skipped else "")
@@ -683,7 +372,7 @@ def run(args: argparse.Namespace) -> int:
         else NullRecorder()
     )
     with recorder:
-        result = _run_mapper(scans, motion, config, recorder, progress)
+        result = _run_mapper(scans, motion, config, recorder, args)
         grid = result.mapper.occupancy_grid()
         recorder.log_final(
             map_image(grid, probability=False), grid.resolution, grid.origin, result.mapper.static_points(), None
@@ -701,17 +390,4 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = [
-    "ODOMETRY_MODES",
-    "LogGridConfig",
-    "LogRunConfig",
-    "PerturbationConfig",
-    "add_arguments",
-    "build_config",
-    "grid_spec",
-    "mode_defaults",
-    "motion_input",
-    "reference_distance",
-    "run",
-    "sparse_log",
-]
+__all__ = ["add_arguments", "build_config", "motion_input", "reference_distance", "run"]

@@ -164,7 +164,7 @@ class GateConfig:
     (:func:`propagate_to_objects`).
     """
 
-    name: str = "euclidean"  # one of GATES
+    name: str = "adaptive"  # one of GATES; adaptive is the best measured (BENCHMARKS.md, "Gates")
     epsilon: float | None = None  # m; None: default_epsilon(sigma_x, sigma_m) of the assumed noise
     jump_abs: float = 0.10  # m; neighbouring returns closer than jump_abs + jump_rel * range form a surface
     jump_rel: float = 0.10  # unitless; see jump_abs

@@ -10,6 +10,7 @@ No input/output happens here.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -18,8 +19,10 @@ from numpy.typing import NDArray
 from mapping.core.errors import ConfigError
 from mapping.core.se2 import align_se2, apply_transform
 from mapping.estimation.correlative import CorrelativeConfig, correlative_match, likelihood_field
+from mapping.estimation.scan_filter import PointMap, ScanFilterConfig, densified_scan_points
 
 __all__ = [
+    "LocalMap",
     "PrealignConfig",
     "clip_increment",
     "correlative_start",
@@ -270,3 +273,31 @@ def _point_to_line_step(x, p, q, nw, anchors, anchors_target, anchor_w: float) -
     # rotation dtheta about x[:2], then translation d: as a world-frame motion (t, dtheta)
     t = x[:2] + d[:2] - np.array([[c, -s], [s, c]]) @ x[:2]
     return np.array([t[0], t[1], d[2]])
+
+
+class LocalMap:
+    """The points of the recent scans placed with their estimates: the target of a local pre-alignment.
+
+    Like KISS-ICP's local map: once the trajectory has drifted, a place seen again holds two
+    copies of its walls in the static map, and a scan matched to both is pulled between them; a
+    map of the recent scans alone holds one. Points are densified along surfaces as the static
+    map's (:func:`mapping.estimation.scan_filter.densified_scan_points`).
+    """
+
+    def __init__(self, n: int, config: ScanFilterConfig) -> None:
+        self.config = config
+        self.scans: deque[NDArray[np.float64]] = deque(maxlen=int(n))
+
+    def add(self, pose, ranges, angles, mask) -> None:
+        """Add a scan's ``mask`` returns, seen from ``pose``."""
+        self.scans.append(densified_scan_points(pose, ranges, angles, mask, self.config))
+
+    def point_map(self):
+        """A :class:`~mapping.estimation.scan_filter.PointMap` of the stored points (the static map's voxel)."""
+        pts = np.vstack(self.scans) if self.scans else np.zeros((0, 2))
+        v = self.config.voxel_size
+        lo = pts.min(axis=0) - 2 * v if len(pts) else np.zeros(2)
+        hi = pts.max(axis=0) + 2 * v if len(pts) else np.ones(2)
+        point_map = PointMap((lo[0], hi[0], lo[1], hi[1]), v)
+        point_map.insert(pts)
+        return point_map

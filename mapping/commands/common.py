@@ -1,0 +1,49 @@
+"""What the mapping commands share: output options, the progress bar, JSON output."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mapping.core.fileio import atomic_write
+
+__all__ = ["add_output_arguments", "progress_bar", "write_json"]
+
+
+def add_output_arguments(parser: argparse.ArgumentParser) -> None:
+    """The recording and terminal options every mapping command shares."""
+    parser.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
+    parser.add_argument("--spawn", action="store_true", help="open the rerun viewer (when installed) as well")
+
+
+def progress_bar(total: int, desc: str, args: argparse.Namespace):
+    """A tqdm bar on stderr, shown at the normal verbosity and above when stderr is a terminal."""
+    from tqdm import tqdm
+
+    enabled = getattr(args, "verbosity", 1) >= 1 and sys.stderr.isatty()
+    return tqdm(total=total, desc=desc, unit="scan", disable=not enabled, leave=False)
+
+
+def _json_ready(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        f = float(value)
+        return f if np.isfinite(f) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def write_json(path: Path, data: Any) -> None:
+    """Write JSON atomically (NaN becomes null)."""
+    with atomic_write(path) as fh:
+        json.dump(_json_ready(data), fh, indent=2)
+        fh.write("\n")

@@ -1,0 +1,207 @@
+"""The one scan loop: every command and benchmark maps a run through :func:`run_scans`.
+
+A run is a :class:`~mapping.sources.scan_source.ScanSource` (a simulated run, a CARMEN or
+``.gfs`` log, a ROS bag), a mapper configuration, the frame of the maps and a recorder. For each
+scan the loop
+
+1. predicts the motion: the source's increment, or without odometry the previous estimated
+   increment (constant velocity) clipped to the robot's limits;
+2. optionally pre-aligns the scan to the map, coarse to fine, from that prediction
+   (:func:`mapping.estimation.prealign.prealign`, on the static map or on a local map of the
+   recent scans) and hands the mapper the increment to the aligned pose;
+3. runs :meth:`mapping.estimation.mapper.Mapper.step` (gate, UKF update, map insertion, occupancy);
+4. hands the recorder what it draws. The recorder is never None: a
+   :class:`~mapping.outputs.recording.NullRecorder` when recording is off.
+
+The loop does no file input/output of its own, and the truth of a simulated run
+(:class:`~mapping.sources.scan_source.ScanTruth`) only reaches the recorder's error plots.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mapping.core.errors import ConfigError
+from mapping.core.se2 import compose, integrate, relative
+from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
+from mapping.estimation.kiss_odometry import scan_points
+from mapping.estimation.mapper import GridSpec, Mapper, MapperConfig
+from mapping.estimation.prealign import LocalMap, PrealignConfig, clip_increment, prealign
+from mapping.evaluation.trajectory_metrics import heading_errors, position_errors
+from mapping.outputs.recording import SCALAR_HEADING_ERROR, SCALAR_MS_PER_SCAN, SCALAR_POSITION_ERROR
+from mapping.sources.scan_source import ScanSource, ScanTruth
+
+if TYPE_CHECKING:
+    from floorplans.floorplan import Floorplan
+    from mapping.outputs.recording import Recorder
+
+__all__ = ["FrontEndConfig", "ScanRunResult", "grid_spec", "run_scans"]
+
+
+@dataclass
+class FrontEndConfig:
+    """How the loop predicts each scan's motion before the mapper's update."""
+
+    prealign: PrealignConfig = field(default_factory=lambda: PrealignConfig(enabled=False))
+    velocity_factor: float = 1.0  # without odometry, the prediction is this times the previous increment
+    max_step_m: float = 2.0  # m; without odometry the predicted step is clipped to this length
+    max_turn_deg: float = 60.0  # deg; and its rotation to this angle
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.velocity_factor) and 0.0 <= self.velocity_factor <= 1.0):
+            raise ConfigError(f"velocity_factor={self.velocity_factor!r}: must be in [0, 1] (1: constant velocity)")
+        for name in ("max_step_m", "max_turn_deg"):
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value > 0.0):
+                raise ConfigError(f"{name}={value!r}: must be a positive finite number")
+
+
+@dataclass
+class ScanRunResult:
+    """Everything one pass of the loop produced."""
+
+    poses: NDArray[np.float64]  # (S, 3) estimated poses
+    covariances: NDArray[np.float64]  # (S, 3, 3)
+    gate_labels: NDArray[np.int8]  # (S, B)
+    total_ms: NDArray[np.float64]  # (S,) wall time per scan, pre-alignment included
+    stage_ms: dict[str, NDArray[np.float64]]  # per-stage wall time per scan: gate, update, occupancy, prealign
+    points_used: NDArray[np.int64]  # (S,) scan points in the pose update
+    odometry_poses: NDArray[np.float64] | None  # (S, 3) dead reckoning of the motion input, None without one
+    mapper: Mapper  # holds the occupancy grid and the static point map
+
+
+def grid_spec(poses: NDArray[np.float64], ranges: NDArray[np.float64], resolution: float, margin_m: float | None):
+    """The map frame around ``poses``: their extent plus ``margin_m`` (None: the longest return), on whole cells."""
+    margin = margin_m
+    if margin is None:
+        finite = ranges[np.isfinite(ranges)]
+        margin = float(finite.max()) if finite.size else 1.0
+    margin += 2.0 * resolution
+    lo = poses[:, :2].min(axis=0) - margin
+    hi = poses[:, :2].max(axis=0) + margin
+    lo = np.floor(lo / resolution) * resolution
+    width, height = (int(v) for v in np.ceil((hi - lo) / resolution))
+    if width * height > 100_000_000:
+        raise ConfigError(
+            f"the map would have {width} x {height} cells; use a coarser --resolution or a shorter --max-range"
+        )
+    return GridSpec(shape=(height, width), resolution=resolution, origin=(float(lo[0]), float(lo[1]), 0.0))
+
+
+def _scan_world(pose: NDArray[np.float64], r: NDArray[np.float64], cos_a, sin_a) -> NDArray[np.float64]:
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return np.column_stack([pose[0] + r * (c * cos_a - s * sin_a), pose[1] + r * (s * cos_a + c * sin_a)])
+
+
+def run_scans(
+    source: ScanSource,
+    mapper_config: MapperConfig,
+    grid_like: Floorplan | GridSpec,
+    recorder: Recorder,
+    front_end: FrontEndConfig | None = None,
+    truth: ScanTruth | None = None,
+    progress: Callable[[int], Any] | None = None,
+) -> ScanRunResult:
+    """Map ``source`` scan by scan (the module docstring lists the steps).
+
+    Parameters
+    ----------
+    source : the scans and the motion input
+    mapper_config : the mapper's configuration (gate, filter, occupancy, assumed noise)
+    grid_like : the frame of the maps (a floor plan is used for its frame only)
+    recorder : where each scan is drawn; a NullRecorder to draw nothing
+    front_end : the motion prediction and pre-alignment (default: the source's increments as they are)
+    truth : a simulated run's truth, for the recorder's error plots only
+    progress : called with 1 after each scan (a progress bar's ``update``)
+    """
+    fe = front_end if front_end is not None else FrontEndConfig()
+    mapper = Mapper(mapper_config, grid_like, source.start_pose)
+    S, B = source.ranges.shape
+    poses = np.empty((S, 3))
+    covs = np.empty((S, 3, 3))
+    labels = np.empty((S, B), dtype=np.int8)
+    total = np.empty(S)
+    used = np.zeros(S, dtype=np.int64)
+    stages = {name: np.zeros(S) for name in ("gate", "update", "occupancy", "prealign")}
+    angles = source.angles
+    cos_a, sin_a = np.cos(angles), np.sin(angles)
+    odo = integrate(source.start_pose, source.increments) if source.increments is not None else None
+    compass = source.compass
+    n_local = int(fe.prealign.local_scans) if fe.prealign.enabled else 0
+    local = LocalMap(n_local, mapper_config.filter) if n_local > 0 else None
+    no_pose = np.full(3, np.nan)
+    no_movers = np.empty((0, 2))
+    t0_run = float(source.times[0])
+    for k in range(S):
+        ranges = source.ranges[k]
+        if source.increments is not None:
+            u = source.increments[k]
+        elif k >= 2:  # constant velocity: the previous estimated increment, within the robot's limits
+            u = clip_increment(
+                fe.velocity_factor * relative(poses[k - 2], poses[k - 1]), fe.max_step_m, fe.max_turn_deg
+            )
+        else:
+            u = np.zeros(3)
+        if fe.prealign.enabled and k >= 1:
+            t0 = time.perf_counter()
+            target = mapper.filter.map if local is None else local.point_map()
+            aligned, _ = prealign(target, compose(poses[k - 1], u), scan_points(ranges, angles), fe.prealign)
+            u = relative(poses[k - 1], aligned)
+            stages["prealign"][k] = 1e3 * (time.perf_counter() - t0)
+        heading = None
+        if compass is not None and np.isfinite(compass[k]):
+            heading = compass[k]
+        res = mapper.step(ranges, angles, u, heading)
+        if local is not None:
+            local.add(res.pose, ranges, angles, res.labels != MOVING)
+        poses[k], covs[k], labels[k] = res.pose, res.covariance, res.labels
+        total[k], used[k] = res.total_ms + stages["prealign"][k], res.points_used
+        stages["gate"][k], stages["update"][k], stages["occupancy"][k] = res.gate_ms, res.update_ms, res.occupancy_ms
+
+        ok = np.isfinite(ranges)
+        lab = res.labels[ok]
+        scalars = {
+            "counts/static": float(np.count_nonzero(lab == STATIC)),
+            "counts/moving": float(np.count_nonzero(lab == MOVING)),
+            "counts/unconfirmed": float(np.count_nonzero(lab == UNCONFIRMED)),
+            "counts/no_return": float(np.count_nonzero(res.labels == NO_RETURN)),
+            "counts/points_used": float(res.points_used),
+            SCALAR_MS_PER_SCAN: res.total_ms,
+        }
+        true_pose, movers = no_pose, no_movers
+        if truth is not None:
+            true_pose = truth.poses[k]
+            movers = truth.mover_positions[k] if truth.mover_positions.size else no_movers
+            scalars[SCALAR_POSITION_ERROR] = float(position_errors(res.pose[None], true_pose[None])[0])
+            scalars[SCALAR_HEADING_ERROR] = float(heading_errors(res.pose[None], true_pose[None])[0])
+        t_k = float(source.times[k]) - t0_run
+        recorder.log_scan(
+            k,
+            t_k,
+            _scan_world(res.pose, ranges[ok], cos_a[ok], sin_a[ok]),
+            lab,
+            res.pose,
+            res.covariance,
+            true_pose,
+            odo[k] if odo is not None else no_pose,
+            movers,
+            scalars,
+        )
+        if recorder.wants_occupancy(k):
+            grid = mapper.occupancy_grid()
+            recorder.log_occupancy(k, t_k, lambda g=grid: probability_or_nan(g), grid.resolution, grid.origin)
+        if progress is not None:
+            progress(1)
+    return ScanRunResult(poses, covs, labels, total, stages, used, odo, mapper)
+
+
+def probability_or_nan(grid) -> NDArray[np.float64]:
+    """Occupancy probability with never-observed cells as NaN (drawn as unknown)."""
+    return np.where(grid.observed(), grid.probability(), np.nan)
