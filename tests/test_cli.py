@@ -60,6 +60,15 @@ ALLOWED = {
     "mapping.sources": {"mapping.core", "floorplans", "sim_lidar", "mapping.evaluation"},
     "mapping.study": {"mapping.core", "floorplans", "sim_lidar", "mapping.estimation", "mapping.evaluation"},
     "mapping.outputs": {"mapping.core", "floorplans", "mapping.estimation", "mapping.evaluation"},
+    "mapping.pipeline": {
+        "mapping.core",
+        "floorplans",
+        "mapping.estimation",
+        "mapping.evaluation",
+        "mapping.sources",
+        "mapping.outputs",
+    },
+    "mapping.config": {"mapping.core", "sim_lidar", "mapping.estimation", "mapping.pipeline"},
 }
 LIBRARY = {"mapping.core", "floorplans", "sim_lidar", "mapping.estimation", "mapping.evaluation", "mapping.study"}
 FORBIDDEN = {"rerun", "tqdm", "argparse"}
@@ -89,7 +98,7 @@ def _imports(path: Path) -> set[str]:
 def test_imports_run_one_way(layer):
     """Each layer imports only the layers below it; library layers import no rerun, tqdm or argparse."""
     folder = REPO.joinpath(*layer.split("."))
-    files = list(folder.rglob("*.py"))
+    files = list(folder.rglob("*.py")) if folder.is_dir() else [folder.with_suffix(".py")]
     assert files, f"no modules in {folder}"
     for path in files:
         names = _imports(path)
@@ -98,3 +107,12 @@ def test_imports_run_one_way(layer):
         if layer in LIBRARY:
             top = {n.split(".")[0] for n in names}
             assert not top & FORBIDDEN, f"{path} imports {top & FORBIDDEN}"
+
+
+def test_no_command_imports_another_command():
+    """Commands share only mapping.commands.common and argtypes; the library does the work."""
+    shared = {"mapping.commands.common", "mapping.commands.argtypes", "mapping.commands"}
+    for path in (REPO / "mapping" / "commands").glob("*.py"):
+        own = f"mapping.commands.{path.stem}"
+        others = {n for n in _imports(path) if n.startswith("mapping.commands")} - shared - {own}
+        assert not others, f"{path} imports the command(s) {others}"
