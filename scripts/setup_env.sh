@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up (or refresh) the project's virtual environment in .venv.
-# Re-running is cheap: nothing is reinstalled unless pyproject.toml changed.
+# Re-running is cheap: nothing is reinstalled unless pyproject.toml or requirements.lock changed.
+# Packages come from requirements.lock (exact versions; scripts/update_lock.sh remakes it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -40,12 +41,24 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 stamp=.venv/.euclid-slam-installed
-want=$(cat pyproject.toml | sha256sum | cut -d' ' -f1)
+want=$(cat pyproject.toml requirements.lock | sha256sum | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "setup: installing euclid-slam and its dependencies into .venv (first run takes a few minutes)"
   log=.venv/pip-install.log
-  if ! { .venv/bin/python -m pip install --disable-pip-version-check --upgrade pip &&
-         .venv/bin/python -m pip install --disable-pip-version-check -e ".[test,dev]"; } >"$log" 2>&1; then
+  # The lock file pins every package for the platform it was made on (its first lines say which);
+  # elsewhere the ranges of pyproject.toml are resolved afresh.
+  lock_target=$(sed -n 2p requirements.lock | grep -o 'CPython [0-9.]* on [A-Za-z]* [a-z0-9_]*' || true)
+  here="CPython $(.venv/bin/python -c 'import sys; print(f"{sys.version_info[0]}.{sys.version_info[1]}")') on $(uname -s) $(uname -m)"
+  if [ "$lock_target" = "$here" ]; then
+    install=(-r requirements.lock)
+    deps=(--no-deps)
+  else
+    echo "setup: requirements.lock is for ${lock_target:-another platform}, this is $here; resolving pyproject.toml's ranges instead" >&2
+    install=()
+    deps=()
+  fi
+  if ! { { [ ${#install[@]} -eq 0 ] || .venv/bin/python -m pip install --disable-pip-version-check "${install[@]}"; } &&
+         .venv/bin/python -m pip install --disable-pip-version-check "${deps[@]}" -e ".[test,dev]"; } >"$log" 2>&1; then
     tail -n 30 "$log" >&2
     echo "setup: pip install failed; the full log is in $log" >&2
     exit 1

@@ -13,6 +13,8 @@ from mapping.estimation.correlative import CorrelativeConfig, _block_max, correl
 from mapping.estimation.prealign import PrealignConfig, prealign
 from mapping.estimation.scan_filter import PointMap, ScanFilterConfig
 
+pytestmark = pytest.mark.simd  # re-run with numpy's AVX-512 paths off (scripts/run_tests.sh)
+
 
 def _segments(*corners: tuple[float, float], spacing: float = 0.02) -> np.ndarray:
     """Points every ``spacing`` metres along the polyline through ``corners``."""

@@ -15,6 +15,8 @@ from mapping.estimation.gate import (
     law_of_cosines_distance,
 )
 
+pytestmark = pytest.mark.simd  # re-run with numpy's AVX-512 paths off (scripts/run_tests.sh)
+
 finite = dict(allow_nan=False, allow_infinity=False)
 
 

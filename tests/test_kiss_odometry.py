@@ -18,6 +18,8 @@ from mapping.estimation.kiss_odometry import (
 )
 from mapping.evaluation.relations import relative_motion
 
+pytestmark = pytest.mark.simd  # re-run with numpy's AVX-512 paths off (scripts/run_tests.sh)
+
 # A 10 m x 7 m room with a 1 m x 0.6 m pillar and a short wall stub, as segments (x0, y0, x1, y1).
 ROOM = np.array(
     [

@@ -14,6 +14,8 @@ import yaml
 from floorplans import load_floorplan
 from mapping.cli import main
 
+pytestmark = pytest.mark.simd  # re-run with numpy's AVX-512 paths off (scripts/run_tests.sh)
+
 REPO = Path(__file__).resolve().parent.parent
 SCRIPT = REPO / "scripts" / "map_floorplan.py"
 

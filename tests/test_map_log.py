@@ -24,6 +24,8 @@ from mapping.pipeline import grid_spec
 from mapping.sources.logreader import read_log, write_carmen
 from tests.conftest import log_head
 
+pytestmark = pytest.mark.simd  # re-run with numpy's AVX-512 paths off (scripts/run_tests.sh)
+
 ROOM = (0.0, 8.0, 0.0, 6.0)  # xmin, xmax, ymin, ymax of the room's walls, m
 PILLAR = (5.0, 5.6, 1.2, 2.0)  # an inner box that breaks the room's symmetry, m
 OUTPUTS = ("map.pgm", "map.yaml", "map.png", "points.ply", "estimate.tum", "metrics.json", "config.yaml")

@@ -15,6 +15,8 @@ from mapping.estimation.mapper import GridSpec, Mapper, MapperConfig
 from mapping.evaluation.trajectory_metrics import ate_rmse
 from sim_lidar.run import SimulationConfig, simulate
 
+pytestmark = pytest.mark.simd  # re-run with numpy's AVX-512 paths off (scripts/run_tests.sh)
+
 
 @pytest.fixture(scope="module")
 def lab_run():

@@ -21,6 +21,8 @@ from mapping.estimation.ukf import MerweScaledSigmaPoints, UnscentedKalmanFilter
 from sim_lidar.raycast import Raycaster
 from tests.conftest import box_world
 
+pytestmark = pytest.mark.simd  # re-run with numpy's AVX-512 paths off (scripts/run_tests.sh)
+
 
 def _range_bearing(sigmas: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
     """(k, 2m) interleaved range and bearing of every landmark from every sigma pose."""
