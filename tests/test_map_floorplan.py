@@ -42,6 +42,7 @@ def test_every_output_exists_and_parses(office_run):
         "groundtruth.tum",
         "metrics.json",
         "comparison.png",
+        "observed.png",
         "config.yaml",
     ):
         assert (out / name).is_file(), name
@@ -239,3 +240,34 @@ def test_auto_waypoints_in_a_small_plan_say_how_many_and_replay_from_config_yaml
     err = captured.err.strip()
     assert "TrajectoryConfig.waypoints=20" in err and len(err.splitlines()) == 1
     assert "note:" not in captured.out
+
+
+def test_compare_with_the_runs_observed_mask_reproduces_its_f1(office_run, capsys):
+    """`compare OUT/map.yaml PLAN --observed OUT/observed.png` gives metrics.json's F1 (the same walls scored)."""
+    metrics = json.loads((office_run / "metrics.json").read_text())
+    capsys.readouterr()
+    json_out = office_run / "compare.json"
+    code = main(
+        ["compare", str(office_run / "map.yaml"), "office.png", "--observed", str(office_run / "observed.png")]
+        + ["--json", str(json_out)]
+    )
+    assert code == 0
+    assert "scored against the true walls in" in capsys.readouterr().out
+    assert abs(json.loads(json_out.read_text())["f1"] - metrics["map"]["f1"]) <= 0.005
+    assert main(["compare", str(office_run / "map.yaml"), "office.png"]) == 0
+    assert "bordering free space" in capsys.readouterr().out
+
+
+def test_metrics_say_the_ate_is_unaligned_and_give_the_aligned_one(office_run):
+    from mapping.evaluation.trajectory_metrics import aligned_ate
+
+    metrics = json.loads((office_run / "metrics.json").read_text())
+    assert metrics["ate_aligned"] is False
+    est = np.loadtxt(office_run / "estimate.tum")
+    gt = np.loadtxt(office_run / "groundtruth.tum")
+    # the aligned figure from the written files (translation columns) equals the run's
+    again = aligned_ate(
+        np.column_stack([est[:, 1:3], np.zeros(len(est))]), np.column_stack([gt[:, 1:3], np.zeros(len(gt))])
+    )
+    assert abs(again["rmse_m"] - metrics["ate_rmse_aligned_m"]) < 1e-6
+    assert metrics["ate_rmse_aligned_m"] <= metrics["ate_rmse_m"] + 1e-12

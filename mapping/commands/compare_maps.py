@@ -20,7 +20,7 @@ from floorplans.floorplan import Floorplan
 from floorplans.loader import load_floorplan
 from mapping.core.errors import DataFormatError
 from mapping.core.fileio import atomic_write
-from mapping.evaluation.map_compare import LEGEND, MapComparison, compare_maps, comparison_image
+from mapping.evaluation.map_compare import LEGEND, MapComparison, bordering_walls, compare_maps, comparison_image
 from mapping.outputs.export import write_png
 
 log = logging.getLogger(__name__)
@@ -40,8 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="MASK",
         default=None,
         help="mask of the cells the sensor saw, on the true map's grid: a .npy bool array (row 0 at the bottom) "
-        "or an image of the same size (non-black pixels are observed, top row first); recall then counts only "
-        "observed true walls",
+        "or an image of the same size (non-black pixels are observed, top row first), such as the observed.png "
+        "a `euclid-slam map` run writes; recall then counts only observed true walls. Without it, the true walls "
+        "that border the plan's free space are scored",
     )
     parser.add_argument(
         "--tolerance",
@@ -72,9 +73,15 @@ def run(args: argparse.Namespace) -> int:
     """Load the two maps, compare them, print the table and write the requested files."""
     constructed = load_floorplan(args.constructed, args.resolution)
     true = load_floorplan(args.true, args.resolution)
-    observed = None if args.observed is None else load_observed_mask(args.observed, true)
+    if args.observed is not None:
+        observed = load_observed_mask(args.observed, true)
+        scored = f"the true walls in {args.observed} ({int((observed & true.occupied).sum())} cells)"
+    else:
+        observed = bordering_walls(true)
+        scored = f"the true walls bordering free space ({int(observed.sum())} cells; --observed for a run's own)"
     result = compare_maps(constructed, true, args.tolerance, observed=observed, align=args.align)
     print(format_table(result, constructed, true))
+    print(f"scored against {scored}")
     written: list[Path] = []
     if args.json:
         payload = {"constructed": str(constructed.source), "true": str(true.source), **result.to_dict()}

@@ -208,13 +208,16 @@ def _evaluate(
     plan: Floorplan, run, result: ScanRunResult, observed: NDArray[np.bool_], tolerance: int
 ) -> dict[str, Any]:
     from mapping.evaluation.map_compare import compare_maps
-    from mapping.evaluation.trajectory_metrics import ate_rmse, final_error, iae
+    from mapping.evaluation.trajectory_metrics import aligned_ate, ate_rmse, final_error, iae
 
     constructed = result.mapper.occupancy_grid().to_floorplan(f"{plan.name}_constructed")
     cmp_ = compare_maps(constructed, plan, tolerance_cells=tolerance, observed=observed)
     steps = np.linalg.norm(np.diff(run.poses[:, :2], axis=0), axis=1)
+    aligned = aligned_ate(result.poses, run.poses)
     return {
         "ate_rmse_m": ate_rmse(result.poses, run.poses),
+        "ate_aligned": False,  # ate_rmse_m compares the poses as estimated, both starting at the known first pose
+        "ate_rmse_aligned_m": aligned["rmse_m"],  # after the best SE(2) motion (evo_ape -a)
         "iae_m_s": iae(run.times, result.poses, run.poses),
         "final_error_m": final_error(result.poses, run.poses),
         "gate": {"name": result.mapper.config.gate.name, **gate_scores(result.gate_labels, run.labels)},
@@ -244,7 +247,14 @@ def _evaluate(
 
 
 def _write_outputs(
-    out: Path, plan: Floorplan, run, result: ScanRunResult, metrics: dict, config, tolerance: int
+    out: Path,
+    plan: Floorplan,
+    run,
+    result: ScanRunResult,
+    metrics: dict,
+    config,
+    tolerance: int,
+    observed: NDArray[np.bool_],
 ) -> list[Path]:
     from mapping.evaluation.map_compare import comparison_image
     from mapping.outputs.export import write_map, write_map_png, write_png, write_point_cloud, write_tum
@@ -258,6 +268,8 @@ def _write_outputs(
     written.append(write_tum(out / "groundtruth.tum", run.times, run.poses))
     image = comparison_image(grid.to_floorplan("constructed"), plan, tolerance_cells=tolerance)
     written.append(write_png(out / "comparison.png", image))
+    # the cells the F1 was scored on, on the plan's grid (top row first): compare --observed reads it
+    written.append(write_png(out / "observed.png", np.where(observed[::-1], 255, 0).astype(np.uint8)))
     write_json(out / "metrics.json", metrics)
     written.append(out / "metrics.json")
     write_yaml_config(out / "config.yaml", config)
@@ -270,7 +282,7 @@ def _summary(metrics: dict) -> str:
     f = _fmt
     rows = [
         ("scans", f"{metrics['scans']} ({metrics['beams']} beams), {metrics['distance_m']:.1f} m"),
-        ("ATE RMSE", f"{metrics['ate_rmse_m']:.4f} m"),
+        ("ATE RMSE", f"{metrics['ate_rmse_m']:.4f} m (unaligned), {metrics['ate_rmse_aligned_m']:.4f} m SE(2)-aligned"),
         ("IAE", f"{metrics['iae_m_s']:.3f} m s"),
         ("final error", f"{metrics['final_error_m']:.4f} m"),
         (
@@ -393,7 +405,7 @@ def run(args: argparse.Namespace) -> int:
                 )
         if name == main_gate:
             metrics["simulation_s"] = sim_s
-            written += _write_outputs(out, plan, sim, result, metrics, config, tolerance)
+            written += _write_outputs(out, plan, sim, result, metrics, config, tolerance, observed)
             if record:
                 written.append(out / "recording.rrd")
         all_metrics[name] = metrics

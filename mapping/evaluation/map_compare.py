@@ -409,3 +409,15 @@ def _coarse_alignment(src: NDArray[np.float64], true: Floorplan) -> tuple[float,
     _, theta, cells_shift = best
     shift = cells_shift * res + c - _rotation(theta) @ c  # p -> R p + shift
     return float(shift[0]), float(shift[1]), float(theta)
+
+
+def bordering_walls(plan: Floorplan) -> NDArray[np.bool_]:
+    """The plan's wall cells that touch its free space (8-neighbourhood): the walls a sensor inside can see.
+
+    Solid interiors (the inside of a thick wall or of a piece of furniture drawn filled) and walls
+    that only face unknown space are left out, so a map made from inside the plan can reach a
+    recall of 1. The mask is on ``plan``'s grid, row 0 at the bottom, for ``compare_maps(observed=...)``.
+    """
+    free = (plan.occupancy == 0).astype(np.uint8)
+    near_free = cv2.dilate(free, np.ones((3, 3), np.uint8)).astype(bool)
+    return near_free & (plan.occupancy == OCCUPIED)
