@@ -247,9 +247,9 @@ def test_compare_with_the_runs_observed_mask_reproduces_its_f1(office_run, capsy
     metrics = json.loads((office_run / "metrics.json").read_text())
     capsys.readouterr()
     json_out = office_run / "compare.json"
+    observed = str(office_run / "observed.png")
     code = main(
-        ["compare", str(office_run / "map.yaml"), "office.png", "--observed", str(office_run / "observed.png")]
-        + ["--json", str(json_out)]
+        ["compare", str(office_run / "map.yaml"), "office.png", "--observed", observed, "--json", str(json_out)]
     )
     assert code == 0
     assert "scored against the true walls in" in capsys.readouterr().out
@@ -271,3 +271,13 @@ def test_metrics_say_the_ate_is_unaligned_and_give_the_aligned_one(office_run):
     )
     assert abs(again["rmse_m"] - metrics["ate_rmse_aligned_m"]) < 1e-6
     assert metrics["ate_rmse_aligned_m"] <= metrics["ate_rmse_m"] + 1e-12
+
+
+def test_help_names_each_default_once(capsys):
+    """No option's help says its default twice (the formatter adds one only where the text has none)."""
+    for command in ("map", "map-log", "experiments", "simulate", "compare", "evaluate-gates"):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        for chunk in text.split(" -"):
+            assert chunk.count("default") <= 1, f"{command}: {chunk}"

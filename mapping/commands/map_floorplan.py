@@ -35,7 +35,8 @@ log = logging.getLogger(__name__)
 
 # ---------------------------------------------------------------------- arguments
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``map_floorplan.py`` / ``euclid-slam map``."""
+    """Options of ``map_floorplan.py`` / ``euclid-slam map``; the defaults shown are the config dataclasses' own."""
+    _SIM = RunConfig().simulation
     parser.add_argument("plan", metavar="PLAN", help="floor plan: image, map_server YAML, or a bundled name (lab.png)")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default: out/<plan stem>/)")
     parser.add_argument(
@@ -50,20 +51,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help=f"moving-point gate (default: {GateConfig().name}, or the --config file's)",
     )
-    parser.add_argument("--seed", type=nonneg_int, default=None, help="random seed of the simulation (default 0)")
+    parser.add_argument(
+        "--seed", type=nonneg_int, default=None, help=f"random seed of the simulation (default {_SIM.seed})"
+    )
     parser.add_argument("--steps", type=positive_int, default=None, help="number of scans (default: one closed tour)")
     parser.add_argument("--distance", type=float_in(0, 1e6, True), default=None, help="m; stop after this distance")
-    parser.add_argument("--movers", type=nonneg_int, default=None, help="number of moving objects (default 1)")
-    parser.add_argument("--mover-speed", type=float_in(0, 10, True), default=None, help="m/s (default 1.0)")
-    parser.add_argument("--beams", type=positive_int, default=None, help="beams per scan (default 360)")
-    parser.add_argument("--fov", type=float_in(0, 360, True), default=None, help="deg, field of view (default 360)")
-    parser.add_argument("--max-range", type=float_in(0, 1000, True), default=None, help="m (default 12)")
-    parser.add_argument("--range-noise", type=float_in(0, 10), default=None, help="m, range noise sigma (default 0.01)")
+    parser.add_argument(
+        "--movers", type=nonneg_int, default=None, help=f"number of moving objects (default {_SIM.movers.count})"
+    )
+    parser.add_argument(
+        "--mover-speed", type=float_in(0, 10, True), default=None, help=f"m/s (default {_SIM.movers.speed:g})"
+    )
+    parser.add_argument("--beams", type=positive_int, default=None, help=f"beams per scan (default {_SIM.lidar.beams})")
+    parser.add_argument(
+        "--fov", type=float_in(0, 360, True), default=None, help=f"deg, field of view (default {_SIM.lidar.fov_deg:g})"
+    )
+    parser.add_argument(
+        "--max-range", type=float_in(0, 1000, True), default=None, help=f"m (default {_SIM.lidar.max_range:g})"
+    )
+    parser.add_argument(
+        "--range-noise",
+        type=float_in(0, 10),
+        default=None,
+        help=f"m, range noise sigma (default {_SIM.lidar.range_noise:g})",
+    )
     parser.add_argument(
         "--odometry-noise",
         type=float_in(0, 100),
         default=None,
-        help="scale factor on the default odometry noise model (default 1.0; 0 = perfect odometry)",
+        help="scale factor on the simulated odometry noise model (default 1.0; 0 = perfect odometry)",
     )
     parser.add_argument(
         "--resolution",
