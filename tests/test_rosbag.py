@@ -31,7 +31,7 @@ def _bag_name(tmp_path, stem: str, fmt: str):
 
 
 def _map_log(src, out, *extra: str) -> int:
-    return main(["map-log", str(src), "--out", str(out), "--no-record", "--no-progress", *extra])
+    return main(["map-log", str(src), "--out", str(out), "--no-record", *extra])
 
 
 def _estimate(out) -> tuple[np.ndarray, np.ndarray]:
