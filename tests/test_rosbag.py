@@ -97,6 +97,7 @@ def test_exported_lab_run_reads_back_with_rosbags(lab_run):
     assert qos["/tf_static"][0].durability.name == "TRANSIENT_LOCAL"
 
 
+@pytest.mark.simd  # rounding-sensitive: re-run with numpy's AVX-512 paths off (scripts/run_tests.sh)
 def test_simulated_bag_maps_as_the_npz(lab_run):
     # float32 ranges and angles in the bag must not move the estimate by more than 1 cm
     t0, a = _estimate(lab_run["dir"] / "map_npz")
@@ -106,6 +107,7 @@ def test_simulated_bag_maps_as_the_npz(lab_run):
     assert np.max(np.hypot(*(a[:, :2] - b[:, :2]).T)) < 0.01
 
 
+@pytest.mark.simd  # rounding-sensitive: re-run with numpy's AVX-512 paths off (scripts/run_tests.sh)
 def test_laser_ahead_and_upside_down_maps_as_the_plain_one(lab_run, tmp_path):
     sim, plan, config = lab_run["sim"], lab_run["plan"], lab_run["config"]
     plain = bag_content(sim, plan, config)
@@ -151,6 +153,7 @@ def shared_lidar_module():
     return SHARED_LIDAR
 
 
+@pytest.mark.simd
 @pytest.mark.parametrize("odometry", ["log", "none"])
 def test_intel_slice_through_each_bag_format_maps_as_the_log(intel_slice, tmp_path, odometry):
     assert _map_log(intel_slice, tmp_path / "carmen", "--odometry", odometry) == 0
