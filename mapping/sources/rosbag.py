@@ -295,28 +295,34 @@ def _mount_2d(T: NDArray[np.float64], laser: str, path: Path) -> tuple[NDArray[n
 
 
 def _sorted_track(times: list[float], poses: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
-    """Samples sorted by time, the last of equal stamps kept, heading unwrapped for interpolation."""
+    """Samples sorted by time, the last of equal stamps kept."""
     t = np.asarray(times, dtype=np.float64)
     x = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
     order = np.argsort(t, kind="stable")
     t, x = t[order], x[order]
     keep = np.append(t[1:] != t[:-1], True)
-    t, x = t[keep], x[keep].copy()
-    x[:, 2] = np.unwrap(x[:, 2])
-    return t, x
+    return t[keep], x[keep].copy()
 
 
 def _interpolate(t: NDArray, x: NDArray, at: NDArray) -> NDArray[np.float64]:
-    """Linear interpolation of the track ``(t, x)`` at times ``at`` (inside its span); a sample time gives the sample."""
+    """Linear interpolation of the track ``(t, x)`` at times ``at`` (inside its span); a sample time gives the sample.
+
+    Positions are interpolated linearly and the heading along the shorter turn between the two
+    samples, so samples must be closer in time than half a turn of the robot.
+    """
     at = np.asarray(at, dtype=np.float64)
     if len(t) == 1:
         return np.broadcast_to(x[0], (*at.shape, 3)).copy()
     i = np.clip(np.searchsorted(t, at, side="right") - 1, 0, len(t) - 2)
     w = ((at - t[i]) / (t[i + 1] - t[i]))[..., None]
-    out = x[i] + w * (x[i + 1] - x[i])
-    exact = at == t[i]
-    out[exact] = x[i[exact]]
-    out[..., 2] = wrap_angle(out[..., 2])
+    step = x[i + 1] - x[i]
+    step[..., 2] = wrap_angle(step[..., 2])  # the heading turns the short way between samples
+    out = x[i] + w * step
+    for j in (i, i + 1):  # a sample's own time gives the sample, bit for bit
+        exact = at == t[j]
+        out[exact] = x[j[exact]]
+    theta = out[..., 2]
+    out[..., 2] = np.where(np.abs(theta) <= math.pi, theta, wrap_angle(theta))  # headings in range stay as they are
     return out
 
 
