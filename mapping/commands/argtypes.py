@@ -58,3 +58,13 @@ def add_backend_options(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="a running Dask scheduler, e.g. tcp://host:8786 (with --backend dask; default: start a LocalCluster)",
     )
+
+
+def add_bag_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ROS bag reading options (``map-log`` on a bag; see :mod:`mapping.sources.rosbag`)."""
+    group = parser.add_argument_group("ROS bags (a .bag, .mcap or .db3 file, or a ROS 2 bag folder)")
+    group.add_argument("--scan-topic", default=None, help="the LaserScan topic (needed when the bag holds several)")
+    group.add_argument(
+        "--odom-topic", default=None, help="take the motion from this nav_msgs/Odometry topic instead of /tf"
+    )
+    group.add_argument("--odom-frame", default="odom", help="the odometry frame of the /tf transforms odom -> base")
