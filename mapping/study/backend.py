@@ -23,10 +23,11 @@ stops the run with a one-line :class:`~mapping.core.errors.TrialError` naming th
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from typing import Any
@@ -166,10 +167,29 @@ def _connect(distributed, scheduler: str):
     return client
 
 
+@contextlib.contextmanager
+def _quiet_dask() -> Iterator[None]:
+    """Dask's own INFO and WARNING records (cluster start, event-loop stalls under load) held back
+    unless this module logs at DEBUG; when the root logger has a handler they reach it directly."""
+    dlog = logging.getLogger("distributed")
+    old = dlog.level
+    if not log.isEnabledFor(logging.DEBUG):
+        dlog.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        dlog.setLevel(old)
+
+
 def _map_dask(fn, tasks, scheduler, workers, progress, setup, on_result) -> list[Any]:
     distributed = _import_dask()
     if not tasks:
         return []
+    with _quiet_dask():
+        return _map_dask_quiet(distributed, fn, tasks, scheduler, workers, progress, setup, on_result)
+
+
+def _map_dask_quiet(distributed, fn, tasks, scheduler, workers, progress, setup, on_result) -> list[Any]:
     if scheduler is None:
         import dask
 
