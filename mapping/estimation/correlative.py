@@ -161,8 +161,11 @@ def correlative_match(
     pose: NDArray[np.float64],
     points_xy: NDArray[np.float64],
     cfg: CorrelativeConfig,
+    weights: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], float]:
     """The pose in the window around ``pose`` that best explains the scan points (robot frame).
+
+    ``weights`` (one per point, default equal) make the score a weighted mean instead.
 
     Maximises ``s(x) = mean_i L(T_x p_i) * exp(-|t - t0|^2 / 2 sigma_t^2 - (theta - theta0)^2 / 2 sigma_r^2)``
     over translations on the field's cells within ``linear_window_m`` and rotations in
@@ -180,12 +183,15 @@ def correlative_match(
     """
     pose = np.asarray(pose, dtype=np.float64)
     pts = np.asarray(points_xy, dtype=np.float64)
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    w = np.ones(pts.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
+    ok = np.all(np.isfinite(pts), axis=1)
+    pts, w = pts[ok], w[ok]
     if pts.shape[0] > cfg.max_points:
-        pts = pts[np.linspace(0, pts.shape[0] - 1, int(cfg.max_points)).round().astype(np.int64)]
-    if pts.shape[0] < 3:
+        sel = np.linspace(0, pts.shape[0] - 1, int(cfg.max_points)).round().astype(np.int64)
+        pts, w = pts[sel], w[sel]
+    if pts.shape[0] < 3 or not w.sum() > 0.0:
         return pose, 0.0
-    w = np.full(pts.shape[0], 1.0 / pts.shape[0])  # the score is the mean likelihood
+    w = w / w.sum()  # the score is the (weighted) mean likelihood
     res = field.resolution
     n = math.ceil(cfg.linear_window_m / res)
     step = math.radians(cfg.angular_step_deg)

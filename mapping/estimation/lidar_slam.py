@@ -1,0 +1,379 @@
+"""Lidar SLAM on submaps with loop closure and a pose graph (Hess, Kohler, Rapp and Andor, ICRA 2016).
+
+Front end (local SLAM), per scan:
+
+1. The prediction: the previous pose composed with the motion input (odometry), or with the
+   previous increment (constant velocity, clipped to the robot's limits) when there is none.
+2. The correlative branch-and-bound search of a window around it on the active submap's field
+   (:func:`mapping.estimation.correlative.correlative_match`), then the refinement of the best
+   pose to convergence on the same field with a weak pull to the prediction
+   (:func:`mapping.estimation.submaps.refine_pose`).
+3. The moving-object gate (the paper's Euclidean test against the previous scan,
+   :func:`mapping.estimation.gate.euclidean_labels`): only static points enter the submaps.
+4. Insertion into the two active submaps. A submap holds ``scans_per_submap`` scans; a new one
+   starts every half of that, so a scan is always matched against a submap that covers it.
+
+Back end: every scan is a node of the pose graph (:class:`mapping.estimation.pose_graph.PoseGraph`);
+consecutive nodes are joined by the front end's motion. Scans are matched against the finished
+submaps near them (:mod:`mapping.estimation.loop_closure`) with a window growing with the
+distance since the last closure; accepted closures join the graph under a Cauchy kernel and the
+graph is re-solved. The front end never sees the optimised poses: it runs in its own frame, and
+the back end's correction of that frame is only used to place the loop searches.
+
+Only the order of the scans is used, never their times: logs whose time stamps are all equal
+(orebro, belgioioso) map as any other.
+
+Every knob is in :class:`LidarSlamConfig`. No input/output happens here.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mapping.core.errors import ConfigError
+from mapping.core.se2 import compose, relative
+from mapping.estimation.correlative import CorrelativeConfig, correlative_match
+from mapping.estimation.gate import (
+    MOVING,
+    NO_RETURN,
+    STATIC,
+    beam_layout,
+    default_epsilon,
+    euclidean_labels,
+    predict_scan,
+)
+from mapping.estimation.loop_closure import angular_window, match_against_submap, search_window
+from mapping.estimation.pose_graph import LoopEdge, PoseGraph
+from mapping.estimation.submaps import Submap, refine_pose, surface_points
+
+__all__ = ["LidarSlam", "LidarSlamConfig", "SlamResult"]
+
+
+@dataclass
+class LidarSlamConfig:
+    """Every setting of lidar SLAM, one default for every log (units in the comments).
+
+    The search window covers a walking-speed robot's change of velocity between scans about a
+    second apart (Radish logs: 0.45-1.05 m per scan; Intel 3.35 s apart and up to 1.11 m off a
+    constant-velocity prediction): it follows from the motion, not from a log.
+    """
+
+    # scan points
+    max_range_m: float = 30.0  # m; farther returns are left out of matching (their angular error grows)
+    min_range_m: float = 0.1  # m; nearer returns (the robot itself) are left out
+    # front end: correlative search around the prediction
+    linear_window_m: float = 1.2  # m; +- on each axis around the prediction
+    angular_window_deg: float = 60.0  # deg; +- around the prediction
+    angular_step_deg: float = 0.5  # deg between the rotations searched
+    resolution_m: float = 0.05  # m; cell of the submaps' fields
+    sigma_m: float = 0.04  # m; std of each point's Gaussian in the smooth field
+    coarse_factor: int = 8  # cells per side of the branch-and-bound blocks
+    prior_sigma_m: float = 3.0  # m; the search's Gaussian prior on the distance from the prediction
+    range_weight_power: float = 1.0  # points weigh range^this (1: each beam counts the surface it spans)
+    max_points: int = 400  # the scan is subsampled in beam order to at most this many points for the search
+    # front end: refinement
+    translation_weight: float = 0.02  # 1/m; pull of the refinement towards the prediction (per unit misfit)
+    rotation_weight: float = 0.02  # 1/rad; and of the heading
+    max_step_m: float = 2.0  # m; the constant-velocity prediction is clipped to this step
+    max_turn_deg: float = 60.0  # deg; and to this turn
+    # submaps
+    surface_spacing_m: float = 0.025  # m; spacing of the points added along a surface between beam neighbours
+    surface_jump_m: float = 0.10  # m; neighbours whose ranges differ by less than this
+    surface_jump_rel: float = 0.10  # plus this fraction of the range are one surface
+    scans_per_submap: int = 30  # scans in a finished submap (two active submaps, offset by half)
+    # gate
+    gate: str = "euclidean"  # "euclidean" (the paper's test against the previous scan) or "none"
+    gate_sigma_x_m: float = 0.03  # m; position std of a matched scan, for the gate's epsilon
+    range_sigma_m: float = 0.02  # m; range noise, for the gate's epsilon
+    # odometry edges
+    odom_sigma_xy_m: float = 0.02  # m; position std of a front-end step
+    odom_sigma_xy_per_m: float = 0.02  # m per m of step length, added to it
+    odom_sigma_theta_deg: float = 0.5  # deg; heading std of a front-end step
+    # loop closure
+    loop_closure: bool = True
+    loop_every: int = 1  # scans between loop searches
+    loop_min_separation: int = 60  # scans; a submap is searched only when its last scan is this many scans back
+    loop_max_distance_m: float = 15.0  # m; submaps whose centre lies farther from the scan are not searched
+    loop_max_candidates: int = 3  # nearest finished submaps searched per scan
+    loop_window_m: float = 1.0  # m; the search's half window right after a closure
+    loop_window_per_m: float = 0.05  # m per m travelled since the last closure
+    loop_window_max_m: float = 5.0  # m
+    loop_angle_deg: float = 10.0  # deg; the rotation half window right after a closure
+    loop_angle_per_m_deg: float = 0.2  # deg per m travelled
+    loop_angle_max_deg: float = 30.0  # deg
+    loop_min_score: float = 0.6  # mean field value of the refined match
+    loop_min_information: float = 0.5  # smallest eigenvalue of the translation information per point (1/m^2)
+    loop_sigma_xy_m: float = 0.05  # m; position std of a loop edge
+    loop_sigma_theta_deg: float = 1.0  # deg; heading std of a loop edge
+    cauchy_scale: float = 1.0  # the loop kernel's scale, sigmas
+    optimize_every: int = 5  # accepted closures between two solves of the graph (and once at the end)
+
+    def __post_init__(self) -> None:
+        positive = (
+            "max_range_m",
+            "linear_window_m",
+            "angular_step_deg",
+            "resolution_m",
+            "sigma_m",
+            "prior_sigma_m",
+            "max_step_m",
+            "max_turn_deg",
+            "gate_sigma_x_m",
+            "range_sigma_m",
+            "odom_sigma_xy_m",
+            "odom_sigma_theta_deg",
+            "loop_window_m",
+            "loop_window_max_m",
+            "loop_angle_deg",
+            "loop_angle_max_deg",
+            "loop_sigma_xy_m",
+            "loop_sigma_theta_deg",
+            "cauchy_scale",
+            "loop_max_distance_m",
+            "surface_spacing_m",
+        )
+        for name in positive:
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value > 0.0):
+                raise ConfigError(f"slam.{name}={value!r}: must be a positive finite number")
+        for name in ("range_weight_power", "surface_jump_m", "surface_jump_rel", "min_range_m", "translation_weight", "rotation_weight", "odom_sigma_xy_per_m"):
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ConfigError(f"slam.{name}={value!r}: must be a finite number >= 0")
+        if self.gate not in ("euclidean", "none"):
+            raise ConfigError(f"slam.gate={self.gate!r}: choose euclidean or none")
+        if int(self.scans_per_submap) < 2:
+            raise ConfigError(f"slam.scans_per_submap={self.scans_per_submap}: use at least 2 scans")
+        for name in ("loop_every", "loop_max_candidates", "optimize_every", "max_points"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"slam.{name}={getattr(self, name)}: use at least 1")
+        if not 0.0 <= self.loop_min_score < 1.0:
+            raise ConfigError(f"slam.loop_min_score={self.loop_min_score}: use a mean field value in [0, 1)")
+
+    def search(self) -> CorrelativeConfig:
+        """The front end's correlative search."""
+        return CorrelativeConfig(
+            enabled=True,
+            linear_window_m=self.linear_window_m,
+            angular_window_deg=self.angular_window_deg,
+            angular_step_deg=self.angular_step_deg,
+            resolution_m=self.resolution_m,
+            sigma_m=self.sigma_m,
+            coarse_factor=self.coarse_factor,
+            prior_sigma_m=self.prior_sigma_m,
+            prior_sigma_deg=180.0,
+            max_points=self.max_points,
+            max_range_m=self.max_range_m,
+            min_score=0.0,
+        )
+
+
+@dataclass
+class SlamResult:
+    """What one run produced."""
+
+    poses: NDArray[np.float64]  # (S, 3) optimised poses
+    front_end_poses: NDArray[np.float64]  # (S, 3) the front end's poses (before optimisation)
+    labels: NDArray[np.int8]  # (S, B) gate labels
+    scores: NDArray[np.float64]  # (S,) mean field value of each scan's front-end match
+    loops: list[LoopEdge]  # accepted closures
+    rejected: int  # loop searches that found a match below the acceptance checks
+    submaps: list[Submap]
+    front_ms: NDArray[np.float64]  # (S,) front end, ms per scan
+    back_ms: NDArray[np.float64]  # (S,) loop search and optimisation, ms per scan
+    loop_residuals: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))  # sigmas, after optimisation
+
+
+class LidarSlam:
+    """Online lidar SLAM; feed scans with :meth:`step`, then :meth:`finish`."""
+
+    def __init__(self, config: LidarSlamConfig, start_pose: NDArray[np.float64]) -> None:
+        self.config = config
+        self._search = config.search()
+        self.start = np.array(start_pose, dtype=np.float64)
+        self.local: list[NDArray[np.float64]] = []  # front-end poses
+        self.scores: list[float] = []
+        self.labels: list[NDArray[np.int8]] = []
+        self.submaps: list[Submap] = []
+        self.active: list[Submap] = []
+        self.graph = PoseGraph(cauchy_scale=config.cauchy_scale)
+        self.correction = np.zeros(3)  # global = correction * local, from the last solve
+        self.travelled = 0.0  # m since the last accepted closure
+        self.rejected = 0
+        self._pending = 0
+        self._prev: tuple[NDArray[np.float64], NDArray[np.int8]] | None = None
+        self._layout = None
+        self.front_ms: list[float] = []
+        self.back_ms: list[float] = []
+
+    # ------------------------------------------------------------------ helpers
+    def _points(self, ranges: NDArray[np.float64], angles: NDArray[np.float64], mask=None) -> NDArray[np.float64]:
+        cfg = self.config
+        ok = np.isfinite(ranges) & (ranges >= cfg.min_range_m) & (ranges <= cfg.max_range_m)
+        if mask is not None:
+            ok &= mask
+        r, a = ranges[ok], angles[ok]
+        return np.column_stack([r * np.cos(a), r * np.sin(a)])
+
+    def _weights(self, pts: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Per point, the length of surface its beam covers (proportional to its range), to the power ``range_weight_power``."""
+        r = np.hypot(pts[:, 0], pts[:, 1])
+        return np.maximum(r, self.config.min_range_m) ** self.config.range_weight_power
+
+    @staticmethod
+    def _world(pose: NDArray[np.float64], pts: NDArray[np.float64]) -> NDArray[np.float64]:
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        return np.column_stack([pose[0] + c * pts[:, 0] - s * pts[:, 1], pose[1] + s * pts[:, 0] + c * pts[:, 1]])
+
+    def _prediction(self, u: NDArray[np.float64] | None) -> NDArray[np.float64]:
+        k = len(self.local)
+        if u is not None:
+            return compose(self.local[-1], u)
+        if k >= 2:
+            v = relative(self.local[-2], self.local[-1])
+            d = math.hypot(v[0], v[1])
+            if d > self.config.max_step_m:
+                v[:2] *= self.config.max_step_m / d
+            lim = math.radians(self.config.max_turn_deg)
+            v[2] = min(max(v[2], -lim), lim)
+            return compose(self.local[-1], v)
+        return self.local[-1].copy()
+
+    def _gate(self, ranges: NDArray[np.float64], angles: NDArray[np.float64], motion) -> NDArray[np.int8]:
+        finite = np.isfinite(ranges)
+        if self.config.gate == "none" or self._prev is None:
+            return np.where(finite, STATIC, NO_RETURN).astype(np.int8)
+        if self._layout is None:
+            self._layout = beam_layout(angles)
+        prev_r, prev_labels = self._prev
+        pred = predict_scan(prev_r, prev_labels, motion, angles, ranges, layout=self._layout)
+        eps = default_epsilon(self.config.gate_sigma_x_m, self.config.range_sigma_m)
+        return euclidean_labels(ranges, pred, eps)
+
+    # ------------------------------------------------------------------ one scan
+    def step(
+        self, ranges: NDArray[np.float64], angles: NDArray[np.float64], odometry: NDArray[np.float64] | None = None
+    ) -> NDArray[np.float64]:
+        """Process one scan (``odometry``: the increment since the previous scan, or None); returns its front-end pose."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        r = np.asarray(ranges, dtype=np.float64)
+        a = np.asarray(angles, dtype=np.float64)
+        pts = self._points(r, a)
+        k = len(self.local)
+        if k == 0:
+            pose = self.start.copy()
+            score = 1.0
+        else:
+            pred = self._prediction(odometry)
+            target = self.active[0]
+            fld = target.field()
+            w = self._weights(pts)
+            coarse, _ = correlative_match(fld.likelihood_field(cfg.coarse_factor), pred, pts, self._search, w)
+            pose, score, _ = refine_pose(
+                fld, coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
+            )
+        motion = relative(self.local[-1], pose) if k else np.zeros(3)
+        labels = self._gate(r, a, motion)
+        self._prev = (r, labels)
+        keep = (labels == STATIC) & (r >= cfg.min_range_m) & (r <= cfg.max_range_m)
+        surf, weights = surface_points(r, a, keep, cfg.surface_spacing_m, cfg.surface_jump_m, cfg.surface_jump_rel)
+        static_pts = self._world(pose, surf)
+        if k % max(1, cfg.scans_per_submap // 2) == 0:
+            sm = Submap(len(self.submaps), k, pose, cfg.resolution_m, cfg.sigma_m)
+            self.submaps.append(sm)
+            self.active.append(sm)
+        for sm in self.active:
+            sm.insert(k, static_pts, weights)
+        if len(self.active[0]) >= cfg.scans_per_submap:
+            self.active[0].finished = True
+            self.active.pop(0)
+        self.local.append(pose)
+        self.scores.append(float(score))
+        self.labels.append(labels)
+        node = self.graph.add_node(compose(self.correction, pose))
+        if k:
+            step = math.hypot(motion[0], motion[1])
+            self.travelled += step
+            sxy = cfg.odom_sigma_xy_m + cfg.odom_sigma_xy_per_m * step
+            cov = np.diag([sxy**2, sxy**2, math.radians(cfg.odom_sigma_theta_deg) ** 2])
+            self.graph.add_odometry(node - 1, node, motion, cov)
+        t1 = time.perf_counter()
+        if cfg.loop_closure and k % cfg.loop_every == 0:
+            self._close_loops(k, pts)
+        t2 = time.perf_counter()
+        self.front_ms.append(1e3 * (t1 - t0))
+        self.back_ms.append(1e3 * (t2 - t1))
+        return pose
+
+    def _close_loops(self, k: int, pts: NDArray[np.float64]) -> None:
+        cfg = self.config
+        g = compose(self.correction, self.local[k])
+        cands = []
+        for sm in self.submaps:
+            if not sm.finished or k - sm.scans[-1] < cfg.loop_min_separation:
+                continue
+            frame = compose(self.graph.poses[sm.anchor], relative(sm.anchor_pose, np.zeros(3)))
+            centre = compose(frame, np.array([*sm.centre(), 0.0]))[:2]
+            d = math.hypot(centre[0] - g[0], centre[1] - g[1])
+            if d <= cfg.loop_max_distance_m:
+                cands.append((d, sm.index, sm, frame))
+        cands.sort(key=lambda c: (c[0], c[1]))
+        lin = search_window(self.travelled, cfg.loop_window_m, cfg.loop_window_per_m, cfg.loop_window_max_m)
+        ang = angular_window(self.travelled, cfg.loop_angle_deg, cfg.loop_angle_per_m_deg, cfg.loop_angle_max_deg)
+        accepted = False
+        for _, _, sm, frame in cands[: cfg.loop_max_candidates]:
+            edge = match_against_submap(
+                sm,
+                frame,
+                g,
+                pts,
+                lin,
+                ang,
+                self._search,
+                cfg.loop_min_score,
+                cfg.loop_min_information,
+                cfg.loop_sigma_xy_m,
+                math.radians(cfg.loop_sigma_theta_deg),
+                self._weights(pts),
+            )
+            if edge is None:
+                self.rejected += 1
+                continue
+            edge.j = k
+            self.graph.add_loop(edge)
+            self._pending += 1
+            accepted = True
+        if accepted:
+            self.travelled = 0.0
+        if self._pending >= cfg.optimize_every:
+            self._solve()
+
+    def _solve(self) -> None:
+        poses = self.graph.optimize()
+        self._pending = 0
+        self.correction = relative(self.local[-1], np.zeros(3))  # local^-1
+        self.correction = compose(poses[-1], self.correction)
+
+    def finish(self) -> SlamResult:
+        """Solve the graph once more and return the run."""
+        if self.graph.loops:
+            self._solve()
+        poses = np.array(self.graph.poses).reshape(-1, 3)
+        return SlamResult(
+            poses=poses,
+            front_end_poses=np.array(self.local).reshape(-1, 3),
+            labels=np.array(self.labels),
+            scores=np.array(self.scores),
+            loops=list(self.graph.loops),
+            rejected=self.rejected,
+            submaps=self.submaps,
+            front_ms=np.array(self.front_ms),
+            back_ms=np.array(self.back_ms),
+            loop_residuals=self.graph.loop_residuals() if self.graph.loops else np.zeros(0),
+        )

@@ -1,0 +1,104 @@
+"""The pose graph of lidar SLAM, optimised with GTSAM.
+
+One ``Pose2`` node per scan. Consecutive scans are joined by the front end's relative motion
+(a ``BetweenFactorPose2`` with the match's covariance); loop closures join a scan to the anchor
+scan of a finished submap, under a robust (Cauchy) kernel so that a wrong closure that passed the
+matcher's checks is down-weighted instead of bending the map (Sunderhauf and Protzel, "Switchable
+constraints for robust pose graph SLAM", IROS 2012, discuss the alternatives; the M-estimator
+form used here is GTSAM's ``noiseModel.Robust``). The first node is held by a tight prior. The
+batch is solved by Levenberg-Marquardt (Dellaert and Kaess, "Factor graphs for robot perception",
+2017, Sec. 2).
+
+No input/output happens here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["LoopEdge", "PoseGraph"]
+
+
+@dataclass
+class LoopEdge:
+    """A loop-closure constraint: the pose of scan ``j`` in the frame of scan ``i``, and its covariance."""
+
+    i: int  # the submap's anchor scan
+    j: int  # the matched scan
+    relative: NDArray[np.float64]  # (3,) (dx, dy, dtheta) of j in i's frame
+    covariance: NDArray[np.float64]  # (3, 3)
+    score: float  # mean field value of the matched scan on the submap
+    submap: int = -1
+
+
+@dataclass
+class PoseGraph:
+    """Nodes per scan, odometry edges from the front end and robust loop edges."""
+
+    cauchy_scale: float = 1.0  # the Cauchy kernel's scale on the whitened loop residual (sigmas)
+    max_iterations: int = 100
+    poses: list[NDArray[np.float64]] = field(default_factory=list)  # initial guesses (front end, then optimised)
+    odometry: list[tuple[int, int, NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=list)
+    loops: list[LoopEdge] = field(default_factory=list)
+
+    def add_node(self, guess: NDArray[np.float64]) -> int:
+        """Add a scan node with its initial guess; returns its index."""
+        self.poses.append(np.array(guess, dtype=np.float64))
+        return len(self.poses) - 1
+
+    def add_odometry(self, i: int, j: int, relative: NDArray[np.float64], covariance: NDArray[np.float64]) -> None:
+        """The front end's motion from node ``i`` to node ``j`` (in i's frame) with its covariance."""
+        self.odometry.append((int(i), int(j), np.asarray(relative, float), np.asarray(covariance, float)))
+
+    def add_loop(self, edge: LoopEdge) -> None:
+        """A loop closure, under the robust kernel."""
+        self.loops.append(edge)
+
+    def _graph(self) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        g = gtsam.NonlinearFactorGraph()
+        v = gtsam.Values()
+        p0 = self.poses[0]
+        g.add(
+            gtsam.PriorFactorPose2(
+                0, gtsam.Pose2(*p0), gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-4, 1e-4, 1e-5]))
+            )
+        )
+        for i, j, rel, cov in self.odometry:
+            g.add(gtsam.BetweenFactorPose2(i, j, gtsam.Pose2(*rel), gtsam.noiseModel.Gaussian.Covariance(cov)))
+        kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(float(self.cauchy_scale))
+        for e in self.loops:
+            noise = gtsam.noiseModel.Robust.Create(kernel, gtsam.noiseModel.Gaussian.Covariance(e.covariance))
+            g.add(gtsam.BetweenFactorPose2(e.i, e.j, gtsam.Pose2(*e.relative), noise))
+        for k, p in enumerate(self.poses):
+            v.insert(k, gtsam.Pose2(*p))
+        return g, v
+
+    def optimize(self) -> NDArray[np.float64]:
+        """Solve the graph from the current guesses; the guesses become the optimum. Returns ``(N, 3)`` poses."""
+        if len(self.poses) < 2:
+            return np.array(self.poses).reshape(-1, 3)
+        g, v = self._graph()
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(int(self.max_iterations))
+        params.setRelativeErrorTol(1e-10)
+        params.setAbsoluteErrorTol(1e-12)
+        result = gtsam.LevenbergMarquardtOptimizer(g, v, params).optimize()
+        out = np.empty((len(self.poses), 3))
+        for k in range(len(self.poses)):
+            p = result.atPose2(k)
+            out[k] = (p.x(), p.y(), p.theta())
+        self.poses = [row.copy() for row in out]
+        return out
+
+    def loop_residuals(self) -> NDArray[np.float64]:
+        """Per loop edge, the Mahalanobis norm of its residual at the current poses (sigmas)."""
+        out = np.empty(len(self.loops))
+        for k, e in enumerate(self.loops):
+            a, b = gtsam.Pose2(*self.poses[e.i]), gtsam.Pose2(*self.poses[e.j])
+            err = gtsam.Pose2.Logmap(gtsam.Pose2(*e.relative).between(a.between(b)))
+            out[k] = float(np.sqrt(err @ np.linalg.solve(e.covariance, err)))
+        return out

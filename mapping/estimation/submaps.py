@@ -1,0 +1,340 @@
+"""Submaps for lidar SLAM, and the continuous scan-to-submap refinement.
+
+A submap is a fixed number of consecutive scans placed with the front end's poses (Hess, Kohler,
+Rapp and Andor, "Real-time loop closure in 2D LIDAR SLAM", ICRA 2016, Sec. IV). It is matched
+through a smooth field: every point is splatted bilinearly onto a grid, the grid is blurred by a
+Gaussian of std ``sigma`` and saturated, ``M(x) = 1 - exp(-D(x))``, where ``D`` is the sum of
+unit-peak Gaussians centred on the points. Every step (splatting, blur, saturation, the bicubic
+interpolation of :func:`refine_pose`) is a continuous function of the points and of the query,
+so a last-bit change of a range moves the field, and the converged match, by a last bit; a field
+made of hard cell occupancy or distance cut-offs would flip whole cells instead.
+
+No input/output happens here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from mapping.estimation.correlative import LikelihoodField, _block_max
+
+__all__ = ["SmoothField", "Submap", "field_values", "refine_pose", "smooth_field", "surface_points"]
+
+
+@dataclass
+class SmoothField:
+    """A smooth matching field ``M`` on a grid (row = y, column = x; cell centres at ``origin + (i + 0.5) res``)."""
+
+    M: NDArray[np.float64]  # (H, W) in [0, 1)
+    origin: tuple[float, float]  # m, world position of the corner of cell (0, 0)
+    resolution: float  # m per cell
+
+    def likelihood_field(self, coarse_factor: int) -> LikelihoodField:
+        """The same field for the correlative search (:func:`mapping.estimation.correlative.correlative_match`)."""
+        L = self.M.astype(np.float32)
+        return LikelihoodField(L, _block_max(L, int(coarse_factor)), self.origin, self.resolution, int(coarse_factor))
+
+
+def smooth_field(
+    points: NDArray[np.float64],
+    resolution: float,
+    sigma: float,
+    margin: float,
+    weights: NDArray[np.float64] | None = None,
+) -> SmoothField:
+    """The field ``M(x) = 1 - exp(-sum_j exp(-|x - m_j|^2 / 2 sigma^2))`` of the points ``m_j`` ``(N, 2)``, sampled.
+
+    The sum of Gaussians is computed as a bilinear splat of the points on the grid followed by a
+    Gaussian blur (a discrete convolution; Thrun, Burgard and Fox, *Probabilistic Robotics*, 2005,
+    Sec. 6.4, the likelihood field, here as a sum instead of the nearest point so that it is
+    continuous in the points). The grid covers the points' extent plus ``margin`` metres.
+    """
+    res = float(resolution)
+    pts = np.asarray(points, dtype=np.float64)
+    w = np.ones(pts.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
+    ok = np.all(np.isfinite(pts), axis=1)
+    pts, w = pts[ok], w[ok]
+    if pts.shape[0] == 0:
+        return SmoothField(np.zeros((1, 1)), (0.0, 0.0), res)
+    lo = np.floor((pts.min(axis=0) - margin) / res) * res
+    hi = pts.max(axis=0) + margin
+    W, H = (int(v) for v in np.ceil((hi - lo) / res) + 1)
+    D = np.zeros((H, W), dtype=np.float64)
+    _splat(pts[:, 0].copy(), pts[:, 1].copy(), w.copy(), float(lo[0]), float(lo[1]), res, D)
+    s = sigma / res
+    k = 2 * int(math.ceil(4.0 * s)) + 1
+    occupied = 1.0 - np.exp(-D)  # per cell: about 0.63 for one point, towards 1 for many
+    D = cv2.GaussianBlur(occupied, (k, k), s, borderType=cv2.BORDER_CONSTANT)
+    D *= math.sqrt(2.0 * math.pi) * s  # a unit-sum kernel times its width: a line of full cells peaks at 1
+    return SmoothField(np.minimum(D, 1.0), (float(lo[0]), float(lo[1])), res)
+
+
+@njit(cache=True)
+def _splat(px, py, w, ox, oy, res, D):  # pragma: no cover - compiled
+    H, W = D.shape
+    for p in range(px.shape[0]):
+        fx = (px[p] - ox) / res - 0.5
+        fy = (py[p] - oy) / res - 0.5
+        i0 = math.floor(fx)
+        j0 = math.floor(fy)
+        ax = fx - i0
+        ay = fy - j0
+        for dj in range(2):
+            for di in range(2):
+                i = i0 + di
+                j = j0 + dj
+                if 0 <= i < W and 0 <= j < H:
+                    D[j, i] += w[p] * (ax if di else 1.0 - ax) * (ay if dj else 1.0 - ay)
+
+
+def surface_points(
+    ranges: NDArray[np.float64],
+    angles: NDArray[np.float64],
+    keep: NDArray[np.bool_],
+    spacing: float,
+    jump_abs: float,
+    jump_rel: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A scan's kept returns (robot frame) and points along the surfaces between beam neighbours, with weights.
+
+    Two neighbouring returns are one surface when their ranges differ by less than
+    ``jump = jump_abs + jump_rel * min(r_i, r_i+1)``; the points between them are weighted so that
+    a segment carries ``gap / spacing`` in total whatever the number of points, and the weight
+    fades linearly to 0 as the range difference goes from ``0.8 jump`` to ``jump``. Both keep the
+    field continuous in the ranges (a hard count or a hard surface test would add or drop points
+    at a threshold). Each return has weight 1.
+    """
+    r = np.ascontiguousarray(ranges, dtype=np.float64)
+    a = np.ascontiguousarray(angles, dtype=np.float64)
+    k = np.ascontiguousarray(np.asarray(keep, dtype=np.bool_) & np.isfinite(r))
+    return _surface_points(r, a, k, float(spacing), float(jump_abs), float(jump_rel))
+
+
+@njit(cache=True)
+def _surface_points(r, a, keep, spacing, jump_abs, jump_rel):  # pragma: no cover - compiled
+    B = r.shape[0]
+    cap = 0
+    for i in range(B):
+        if keep[i]:
+            cap += 1
+            if i + 1 < B and keep[i + 1]:
+                gap = math.hypot(r[i + 1] * math.cos(a[i + 1]) - r[i] * math.cos(a[i]),
+                                 r[i + 1] * math.sin(a[i + 1]) - r[i] * math.sin(a[i]))
+                cap += int(gap / spacing) + 1
+    out = np.empty((cap, 2))
+    w = np.empty(cap)
+    m = 0
+    for i in range(B):
+        if not keep[i]:
+            continue
+        px = r[i] * math.cos(a[i])
+        py = r[i] * math.sin(a[i])
+        out[m, 0] = px
+        out[m, 1] = py
+        w[m] = 1.0
+        m += 1
+        if i + 1 >= B or not keep[i + 1]:
+            continue
+        jump = jump_abs + jump_rel * min(r[i], r[i + 1])
+        fade = min(max((jump - abs(r[i] - r[i + 1])) / (0.2 * jump), 0.0), 1.0)
+        if fade <= 0.0:
+            continue
+        qx = r[i + 1] * math.cos(a[i + 1])
+        qy = r[i + 1] * math.sin(a[i + 1])
+        gap = math.hypot(qx - px, qy - py)
+        n = int(gap / spacing)
+        if n < 1:
+            continue
+        # n points between the two returns carry (gap / spacing - 1) in all: with the returns, gap / spacing
+        wt = fade * (gap / spacing - 1.0) / n
+        for t in range(1, n + 1):
+            f = t / (n + 1.0)
+            out[m, 0] = px + f * (qx - px)
+            out[m, 1] = py + f * (qy - py)
+            w[m] = wt
+            m += 1
+    return out[:m], w[:m]
+
+
+@njit(cache=True)
+def _cubic_weights(t, w, dw):  # pragma: no cover - compiled
+    # Keys' cubic convolution (a = -0.5, Catmull-Rom): C1, exact on quadratics
+    t2 = t * t
+    t3 = t2 * t
+    w[0] = -0.5 * t3 + t2 - 0.5 * t
+    w[1] = 1.5 * t3 - 2.5 * t2 + 1.0
+    w[2] = -1.5 * t3 + 2.0 * t2 + 0.5 * t
+    w[3] = 0.5 * t3 - 0.5 * t2
+    dw[0] = -1.5 * t2 + 2.0 * t - 0.5
+    dw[1] = 4.5 * t2 - 5.0 * t
+    dw[2] = -4.5 * t2 + 4.0 * t + 0.5
+    dw[3] = 1.5 * t2 - t
+
+
+@njit(cache=True)
+def _interp(M, ox, oy, res, x, y, out):  # pragma: no cover - compiled
+    """Bicubic value and gradient (per metre) of the field at world points; 0 outside."""
+    H, W = M.shape
+    wx = np.empty(4)
+    wy = np.empty(4)
+    dwx = np.empty(4)
+    dwy = np.empty(4)
+    for p in range(x.shape[0]):
+        fx = (x[p] - ox) / res - 0.5
+        fy = (y[p] - oy) / res - 0.5
+        i0 = math.floor(fx)
+        j0 = math.floor(fy)
+        _cubic_weights(fx - i0, wx, dwx)
+        _cubic_weights(fy - j0, wy, dwy)
+        v = 0.0
+        gx = 0.0
+        gy = 0.0
+        for b in range(4):
+            j = j0 - 1 + b
+            if j < 0 or j >= H:
+                continue
+            for a in range(4):
+                i = i0 - 1 + a
+                if i < 0 or i >= W:
+                    continue
+                m = M[j, i]
+                v += wx[a] * wy[b] * m
+                gx += dwx[a] * wy[b] * m
+                gy += wx[a] * dwy[b] * m
+        out[p, 0] = v
+        out[p, 1] = gx / res
+        out[p, 2] = gy / res
+
+
+def field_values(field: SmoothField, xy: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``(N, 3)``: the bicubic value of the field and its gradient (per metre) at world points ``(N, 2)``."""
+    out = np.empty((xy.shape[0], 3))
+    _interp(field.M, field.origin[0], field.origin[1], field.resolution, xy[:, 0].copy(), xy[:, 1].copy(), out)
+    return out
+
+
+def refine_pose(
+    field: SmoothField,
+    pose: NDArray[np.float64],
+    points_xy: NDArray[np.float64],
+    prior_pose: NDArray[np.float64] | None = None,
+    translation_weight: float = 0.0,
+    rotation_weight: float = 0.0,
+    max_iterations: int = 100,
+    tolerance: float = 1e-10,
+    weights: NDArray[np.float64] | None = None,
+) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
+    """The pose near ``pose`` that minimises ``sum_i w_i (1 - M(T p_i))^2 / sum w`` plus a prior, by Levenberg-Marquardt.
+
+    The objective is Cartographer's scan-to-submap cost (Hess et al. 2016, Sec. IV-B, eq. (CS)):
+    the squared misfit of each point on the bicubic-interpolated field, plus
+    ``translation_weight^2 |t - t_0|^2 + rotation_weight^2 (theta - theta_0)^2`` towards ``prior_pose``
+    (the motion prediction). The iteration runs until the step is below ``tolerance`` (m and
+    rad), so the result is the converged local minimum, a continuous function of the inputs,
+    not of an iteration count.
+
+    Returns
+    -------
+    (pose, score, H)
+        The refined pose, the (weighted) mean field value of the points there (in [0, 1)), and
+        the Gauss-Newton information matrix ``J^T J`` of the misfit term (a weighted mean over
+        the points, 3 x 3).
+    """
+    x = np.array(pose, dtype=np.float64)
+    pts = np.asarray(points_xy, dtype=np.float64)
+    n = pts.shape[0]
+    if n < 3:
+        return x, 0.0, np.zeros((3, 3))
+    prior = x.copy() if prior_pose is None else np.asarray(prior_pose, dtype=np.float64)
+    w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64)
+    sw = np.sqrt(w / w.sum())  # residuals of a weighted mean
+    wt, wr = float(translation_weight), float(rotation_weight)
+
+    def terms(x):
+        c, s = math.cos(x[2]), math.sin(x[2])
+        wx = x[0] + c * pts[:, 0] - s * pts[:, 1]
+        wy = x[1] + s * pts[:, 0] + c * pts[:, 1]
+        v = field_values(field, np.column_stack([wx, wy]))
+        r = (1.0 - v[:, 0]) * sw
+        dth_x = -s * pts[:, 0] - c * pts[:, 1]
+        dth_y = c * pts[:, 0] - s * pts[:, 1]
+        J = -np.column_stack([v[:, 1], v[:, 2], v[:, 1] * dth_x + v[:, 2] * dth_y]) * sw[:, None]
+        dth = math.atan2(math.sin(x[2] - prior[2]), math.cos(x[2] - prior[2]))
+        rp = np.array([wt * (x[0] - prior[0]), wt * (x[1] - prior[1]), wr * dth])
+        Jp = np.diag([wt, wt, wr])
+        return r, J, rp, Jp, float(sw**2 @ v[:, 0])
+
+    lam = 1e-3
+    r, J, rp, Jp, score = terms(x)
+    cost = float(r @ r + rp @ rp)
+    for _ in range(int(max_iterations)):
+        H = J.T @ J + Jp.T @ Jp
+        g = J.T @ r + Jp.T @ rp
+        step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), -g)
+        x_new = x + step
+        r2, J2, rp2, Jp2, score2 = terms(x_new)
+        cost2 = float(r2 @ r2 + rp2 @ rp2)
+        if cost2 <= cost:
+            x, r, J, rp, Jp, score, cost = x_new, r2, J2, rp2, Jp2, score2, cost2
+            lam = max(lam / 10.0, 1e-9)
+            if abs(step[0]) < tolerance and abs(step[1]) < tolerance and abs(step[2]) < tolerance:
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e8:
+                break
+    x[2] = math.atan2(math.sin(x[2]), math.cos(x[2]))
+    return x, score, J.T @ J
+
+
+class Submap:
+    """A fixed number of scans, their points in the front end's frame, and the smooth field made of them.
+
+    ``anchor`` is the index of the submap's first scan: its pose node in the pose graph stands for
+    the submap's frame (the points are rigid relative to it). The field is rebuilt lazily after
+    an insertion.
+    """
+
+    def __init__(self, index: int, anchor: int, anchor_pose: NDArray[np.float64], resolution: float, sigma: float):
+        self.index = int(index)
+        self.anchor = int(anchor)
+        self.anchor_pose = np.array(anchor_pose, dtype=np.float64)  # front-end pose of the anchor scan
+        self.resolution = float(resolution)
+        self.sigma = float(sigma)
+        self.scans: list[int] = []
+        self._points: list[NDArray[np.float64]] = []
+        self._weights: list[NDArray[np.float64]] = []
+        self._field: SmoothField | None = None
+        self.finished = False
+
+    def __len__(self) -> int:
+        return len(self.scans)
+
+    def insert(self, scan: int, points_world: NDArray[np.float64], weights: NDArray[np.float64]) -> None:
+        """Add scan ``scan``'s points (front end's frame) with their splat weights."""
+        self.scans.append(int(scan))
+        self._points.append(np.asarray(points_world, dtype=np.float64))
+        self._weights.append(np.asarray(weights, dtype=np.float64))
+        self._field = None
+
+    def points(self) -> NDArray[np.float64]:
+        """``(N, 2)`` every inserted point, front end's frame."""
+        return np.vstack(self._points) if self._points else np.zeros((0, 2))
+
+    def field(self) -> SmoothField:
+        """The smooth field of the submap's points (cached until the next insertion)."""
+        if self._field is None:
+            w = np.concatenate(self._weights) if self._weights else np.zeros(0)
+            self._field = smooth_field(self.points(), self.resolution, self.sigma, 4.0 * self.sigma + 1.0, w)
+        return self._field
+
+    def centre(self) -> NDArray[np.float64]:
+        """The mean position of the submap's scans' points, front end's frame (``(2,)``)."""
+        pts = self.points()
+        return pts.mean(axis=0) if pts.shape[0] else self.anchor_pose[:2].copy()
