@@ -10,18 +10,20 @@ No input/output happens here.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from mapping.core.errors import ConfigError
+from mapping.core.se2 import align_se2, apply_transform
 from mapping.estimation.correlative import CorrelativeConfig, correlative_match, likelihood_field
+from mapping.estimation.scan_filter import PointMap, ScanFilterConfig, densified_scan_points
 
 __all__ = [
+    "LocalMap",
     "PrealignConfig",
-    "align_se2",
-    "apply_transform",
     "clip_increment",
     "correlative_start",
     "prealign",
@@ -273,30 +275,29 @@ def _point_to_line_step(x, p, q, nw, anchors, anchors_target, anchor_w: float) -
     return np.array([t[0], t[1], d[2]])
 
 
-def align_se2(
-    source: NDArray[np.float64], target: NDArray[np.float64], weights: NDArray[np.float64] | None = None
-) -> NDArray[np.float64]:
-    """The rigid motion ``(x, y, theta)`` that best maps the ``(N, 2)`` ``source`` points onto ``target``.
+class LocalMap:
+    """The points of the recent scans placed with their estimates: the target of a local pre-alignment.
 
-    (Weighted) least squares without scale (Umeyama, "Least-squares estimation of transformation
-    parameters between two point patterns", IEEE TPAMI 13(4), 1991, eqs. 40-42, in 2D).
+    Like KISS-ICP's local map: once the trajectory has drifted, a place seen again holds two
+    copies of its walls in the static map, and a scan matched to both is pulled between them; a
+    map of the recent scans alone holds one. Points are densified along surfaces as the static
+    map's (:func:`mapping.estimation.scan_filter.densified_scan_points`).
     """
-    w = np.ones(source.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
-    w = w / w.sum()
-    mu_s, mu_t = w @ source, w @ target
-    A, B = source - mu_s, target - mu_t
-    H = (A * w[:, None]).T @ B  # 2x2 weighted cross covariance
-    theta = math.atan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
-    c, s = math.cos(theta), math.sin(theta)
-    t = mu_t - np.array([[c, -s], [s, c]]) @ mu_s
-    return np.array([t[0], t[1], theta])
 
+    def __init__(self, n: int, config: ScanFilterConfig) -> None:
+        self.config = config
+        self.scans: deque[NDArray[np.float64]] = deque(maxlen=int(n))
 
-def apply_transform(T: NDArray[np.float64], poses: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Poses ``(N, 3)`` moved by the rigid motion ``T = (x, y, theta)`` in the world frame."""
-    c, s = math.cos(T[2]), math.sin(T[2])
-    out = np.empty_like(poses)
-    out[:, 0] = T[0] + c * poses[:, 0] - s * poses[:, 1]
-    out[:, 1] = T[1] + s * poses[:, 0] + c * poses[:, 1]
-    out[:, 2] = np.angle(np.exp(1j * (poses[:, 2] + T[2])))
-    return out
+    def add(self, pose, ranges, angles, mask) -> None:
+        """Add a scan's ``mask`` returns, seen from ``pose``."""
+        self.scans.append(densified_scan_points(pose, ranges, angles, mask, self.config))
+
+    def point_map(self):
+        """A :class:`~mapping.estimation.scan_filter.PointMap` of the stored points (the static map's voxel)."""
+        pts = np.vstack(self.scans) if self.scans else np.zeros((0, 2))
+        v = self.config.voxel_size
+        lo = pts.min(axis=0) - 2 * v if len(pts) else np.zeros(2)
+        hi = pts.max(axis=0) + 2 * v if len(pts) else np.ones(2)
+        point_map = PointMap((lo[0], hi[0], lo[1], hi[1]), v)
+        point_map.insert(pts)
+        return point_map
