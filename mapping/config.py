@@ -23,6 +23,7 @@ from mapping.estimation import gate as gate_mod
 from mapping.estimation.correlative import CorrelativeConfig
 from mapping.estimation.gate import GateConfig
 from mapping.estimation.kiss_odometry import KissOdometryConfig
+from mapping.estimation.lidar_slam import LidarSlamConfig
 from mapping.estimation.mapper import MapperConfig
 from mapping.estimation.occupancy import OccupancyConfig
 from mapping.estimation.prealign import PrealignConfig
@@ -33,6 +34,7 @@ from sim_lidar.run import SimulationConfig
 log = logging.getLogger(__name__)
 
 __all__ = [
+    "BACKENDS",
     "DEFAULT_ODOMETRY",
     "ODOMETRY_MODES",
     "ComparisonConfig",
@@ -81,6 +83,7 @@ class RunConfig:
 
 ODOMETRY_MODES = ("log", "none", "perturbed", "kiss-icp")
 DEFAULT_ODOMETRY = "log"
+BACKENDS = ("auto", "slam", "filter")
 
 
 # ---------------------------------------------------------------------- configuration
@@ -143,6 +146,10 @@ class LogRunConfig:
             local_scans=20,
         )
     )
+    # the estimator: "slam" (submaps, loop closure, pose graph: mapping.estimation.lidar_slam), "filter"
+    # (the UKF mapper of the paper), or "auto": slam without odometry, the filter with a motion input
+    backend: str = "auto"
+    slam: LidarSlamConfig = field(default_factory=LidarSlamConfig)
     perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
     kiss: KissOdometryConfig = field(
         default_factory=lambda: KissOdometryConfig(voxel_size=0.2, max_range=80.0, fixed_threshold=0.3)
@@ -157,7 +164,13 @@ class LogRunConfig:
         """The scan loop's motion prediction and pre-alignment for this run."""
         return FrontEndConfig(self.prealign, self.velocity_factor, self.max_step_m, self.max_turn_deg)
 
+    def uses_slam(self) -> bool:
+        """Whether this run maps with lidar SLAM (``backend``) rather than the filter."""
+        return self.backend == "slam" or (self.backend == "auto" and self.odometry == "none")
+
     def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"backend={self.backend!r}: choose one of {', '.join(BACKENDS)}")
         if self.odometry not in ODOMETRY_MODES:
             raise ConfigError(f"odometry={self.odometry!r}: choose one of {', '.join(ODOMETRY_MODES)}")
         if int(self.seed) < 0:

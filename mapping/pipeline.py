@@ -32,8 +32,11 @@ from mapping.core.errors import ConfigError
 from mapping.core.se2 import compose, integrate, relative
 from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
 from mapping.estimation.kiss_odometry import scan_points
+from mapping.estimation.lidar_slam import LidarSlam, LidarSlamConfig, SlamResult
 from mapping.estimation.mapper import GridSpec, Mapper, MapperConfig
+from mapping.estimation.occupancy import OccupancyGrid
 from mapping.estimation.prealign import LocalMap, PrealignConfig, clip_increment, prealign
+from mapping.estimation.scan_filter import PointMap, densified_scan_points
 from mapping.evaluation.trajectory_metrics import heading_errors, position_errors
 from mapping.outputs.recording import SCALAR_HEADING_ERROR, SCALAR_MS_PER_SCAN, SCALAR_POSITION_ERROR
 from mapping.sources.scan_source import ScanSource, ScanTruth
@@ -42,7 +45,7 @@ if TYPE_CHECKING:
     from floorplans.floorplan import Floorplan
     from mapping.outputs.recording import Recorder
 
-__all__ = ["FrontEndConfig", "ScanRunResult", "grid_spec", "run_scans"]
+__all__ = ["FrontEndConfig", "RebuiltMap", "ScanRunResult", "grid_spec", "rebuild_maps", "run_scans", "run_slam"]
 
 
 @dataclass
@@ -74,7 +77,8 @@ class ScanRunResult:
     stage_ms: dict[str, NDArray[np.float64]]  # per-stage wall time per scan: gate, update, occupancy, prealign
     points_used: NDArray[np.int64]  # (S,) scan points in the pose update
     odometry_poses: NDArray[np.float64] | None  # (S, 3) dead reckoning of the motion input, None without one
-    mapper: Mapper  # holds the occupancy grid and the static point map
+    mapper: Mapper | RebuiltMap  # holds the occupancy grid and the static point map
+    slam: SlamResult | None = None  # the pose graph's run, when mapped by lidar SLAM (run_slam)
 
 
 def grid_spec(poses: NDArray[np.float64], ranges: NDArray[np.float64], resolution: float, margin_m: float | None):
@@ -205,3 +209,109 @@ def run_scans(
 def probability_or_nan(grid) -> NDArray[np.float64]:
     """Occupancy probability with never-observed cells as NaN (drawn as unknown)."""
     return np.where(grid.observed(), grid.probability(), np.nan)
+
+
+class RebuiltMap:
+    """The occupancy grid and the static point map rebuilt from a run's final (optimised) poses."""
+
+    def __init__(self, grid: OccupancyGrid, points: PointMap) -> None:
+        self.grid = grid
+        self.points = points
+
+    def occupancy_grid(self) -> OccupancyGrid:
+        """The rebuilt occupancy grid."""
+        return self.grid
+
+    def static_points(self) -> NDArray[np.float64]:
+        """``(M, 2)`` the rebuilt static point map (one mean point per voxel), metres."""
+        return self.points.points()
+
+
+def rebuild_maps(
+    poses: NDArray[np.float64],
+    source: ScanSource,
+    labels: NDArray[np.int8],
+    mapper_config: MapperConfig,
+    resolution: float,
+    margin_m: float | None,
+) -> RebuiltMap:
+    """The occupancy grid (Moravec and Elfes' log odds, :class:`OccupancyGrid`) and the point map of every
+    scan placed at ``poses``; moving points (gate labels) mark neither."""
+    spec = grid_spec(poses, source.ranges, resolution, margin_m)
+    grid = OccupancyGrid(spec.shape, spec.resolution, spec.origin, mapper_config.occupancy)
+    ox, oy, _ = spec.origin
+    h, w = spec.shape
+    points = PointMap((ox, ox + w * resolution, oy, oy + h * resolution), mapper_config.filter.voxel_size)
+    for k in range(poses.shape[0]):
+        r = source.ranges[k]
+        finite = np.isfinite(r)
+        grid.update(poses[k], r, source.angles, finite & (labels[k] != MOVING))
+        points.insert(densified_scan_points(poses[k], r, source.angles, labels[k] == STATIC, mapper_config.filter), k)
+    return RebuiltMap(grid, points)
+
+
+def run_slam(
+    source: ScanSource,
+    slam_config: LidarSlamConfig,
+    mapper_config: MapperConfig,
+    resolution: float,
+    margin_m: float | None,
+    recorder: Recorder,
+    progress: Callable[[int], Any] | None = None,
+) -> tuple[ScanRunResult, SlamResult]:
+    """Map ``source`` with lidar SLAM on submaps, loop closure and the pose graph (:mod:`mapping.estimation.lidar_slam`).
+
+    The source's increments, when it has them, are the front end's prediction; without them it
+    predicts by constant velocity. The recorder draws each scan at its front-end pose; the maps
+    are rebuilt from the optimised poses at the end (:func:`rebuild_maps`), and when the recorder
+    can draw the pose graph (``log_pose_graph``) it gets the submaps, the loop edges and the
+    trajectory before and after optimisation.
+    """
+    slam = LidarSlam(slam_config, source.start_pose)
+    S, B = source.ranges.shape
+    angles = source.angles
+    cos_a, sin_a = np.cos(angles), np.sin(angles)
+    odo = integrate(source.start_pose, source.increments) if source.increments is not None else None
+    no_pose = np.full(3, np.nan)
+    no_movers = np.empty((0, 2))
+    t0_run = float(source.times[0])
+    for k in range(S):
+        ranges = source.ranges[k]
+        u = source.increments[k] if (source.increments is not None and k > 0) else None
+        pose = slam.step(ranges, angles, u)
+        lab = slam.labels[-1]
+        ok = np.isfinite(ranges)
+        scalars = {
+            "counts/static": float(np.count_nonzero(lab[ok] == STATIC)),
+            "counts/moving": float(np.count_nonzero(lab[ok] == MOVING)),
+            "slam/match_score": float(slam.scores[-1]),
+            "slam/loops": float(len(slam.graph.loops)),
+            SCALAR_MS_PER_SCAN: slam.front_ms[-1] + slam.back_ms[-1],
+        }
+        recorder.log_scan(
+            k,
+            float(source.times[k]) - t0_run,
+            _scan_world(pose, ranges[ok], cos_a[ok], sin_a[ok]),
+            lab[ok],
+            pose,
+            np.zeros((3, 3)),
+            no_pose,
+            odo[k] if odo is not None else no_pose,
+            no_movers,
+            scalars,
+        )
+        if progress is not None:
+            progress(1)
+    res = slam.finish()
+    t0 = time.perf_counter()
+    maps = rebuild_maps(res.poses, source, res.labels, mapper_config, resolution, margin_m)
+    rebuild_ms = 1e3 * (time.perf_counter() - t0)
+    log_graph = getattr(recorder, "log_pose_graph", None)
+    if log_graph is not None:
+        log_graph(res)
+    total = res.front_ms + res.back_ms
+    total[-1] += rebuild_ms
+    stages = {"front_end": res.front_ms, "back_end": res.back_ms}
+    covs = np.zeros((S, 3, 3))
+    used = np.array([np.count_nonzero(row == STATIC) for row in res.labels], dtype=np.int64)
+    return ScanRunResult(res.poses, covs, res.labels, total, stages, used, odo, maps, res), res

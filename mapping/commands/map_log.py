@@ -46,6 +46,7 @@ from numpy.typing import NDArray
 from mapping.commands.argtypes import float_in, nonneg_int
 from mapping.commands.common import add_output_arguments, progress_bar, write_json
 from mapping.config import (
+    BACKENDS,
     DEFAULT_ODOMETRY,
     ODOMETRY_MODES,
     LogRunConfig,
@@ -59,7 +60,7 @@ from mapping.core.se2 import align_se2, apply_transform
 from mapping.estimation import gate as gate_mod
 from mapping.estimation.gate import GateConfig
 from mapping.outputs.configio import from_dict, merge, read_yaml_config, to_dict, write_yaml_config
-from mapping.pipeline import ScanRunResult, grid_spec, run_scans
+from mapping.pipeline import ScanRunResult, grid_spec, run_scans, run_slam
 from mapping.sources.scan_source import ScanSource
 
 log = logging.getLogger(__name__)
@@ -98,6 +99,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="give the mapper the motion input as it is, without the coarse-to-fine scan-to-map pre-alignment",
     )
+    parser.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default=None,
+        help="estimator: slam (submaps, loop closure, pose graph), filter (the UKF mapper), or auto: slam "
+        "with --odometry none, the filter otherwise (default auto)",
+    )
     parser.add_argument("--lenient", action="store_true", help="skip and count malformed log lines instead of failing")
     parser.add_argument(
         "--kiss-baseline",
@@ -126,6 +134,8 @@ def build_config(args: argparse.Namespace) -> LogRunConfig:
     data["odometry"] = odometry
     if args.seed is not None:
         data["seed"] = args.seed
+    if getattr(args, "backend", None) is not None:
+        data["backend"] = args.backend
     if args.max_range is not None:
         data["max_range"] = args.max_range
     if args.resolution is not None:
@@ -188,6 +198,10 @@ def _run_mapper(scans, motion: MotionInput, config: LogRunConfig, recorder, args
     g = config.grid
     source = ScanSource.from_scans(scans, motion.increments, name=str(args.log))
     bar = progress_bar(len(source), f"mapping {scans.kind} ({config.odometry})", args)
+    if config.uses_slam():
+        result, _ = run_slam(source, config.slam, config.mapper, g.resolution, g.margin_m, recorder, bar.update)
+        bar.close()
+        return result
     result = run_scans(
         source,
         config.mapper,
@@ -282,6 +296,20 @@ def _evaluate(lidar_log, motion: MotionInput, result: ScanRunResult, config: Log
         "motion_input_s": float(motion.seconds),
         "static_points": int(result.mapper.static_points().shape[0]),
     }
+    slam = result.slam
+    if slam is not None:
+        metrics["backend"] = "slam"
+        metrics["slam"] = {
+            "front_end_ms_per_scan": float(slam.front_ms.mean()),
+            "back_end_ms_per_scan": float(slam.back_ms.mean()),
+            "submaps": len(slam.submaps),
+            "loop_closures_accepted": len(slam.loops),
+            "loop_searches_rejected": int(slam.rejected),
+            "loop_residual_max_sigma": float(slam.loop_residuals.max()) if slam.loop_residuals.size else 0.0,
+            "match_score_min": float(slam.scores[1:].min()) if len(slam.scores) > 1 else 1.0,
+        }
+    else:
+        metrics["backend"] = "filter"
     if kiss is not None:
         metrics["kiss_icp_s"] = float(kiss[1])
     if lidar_log.reference is not None:

@@ -24,6 +24,8 @@ from numpy.typing import NDArray
 
 from mapping.estimation.correlative import LikelihoodField, _block_max
 
+FIELD_CEILING = 1.0  # the field is linear in the blurred occupancy up to one wall's worth, then flat
+
 __all__ = ["SmoothField", "Submap", "field_values", "refine_pose", "smooth_field", "surface_points"]
 
 
@@ -48,12 +50,13 @@ def smooth_field(
     margin: float,
     weights: NDArray[np.float64] | None = None,
 ) -> SmoothField:
-    """The field ``M(x) = 1 - exp(-sum_j exp(-|x - m_j|^2 / 2 sigma^2))`` of the points ``m_j`` ``(N, 2)``, sampled.
+    """The smooth field ``M = min(D, FIELD_CEILING) / FIELD_CEILING`` of the points ``m_j`` ``(N, 2)`` with splat ``weights``, sampled.
 
-    The sum of Gaussians is computed as a bilinear splat of the points on the grid followed by a
-    Gaussian blur (a discrete convolution; Thrun, Burgard and Fox, *Probabilistic Robotics*, 2005,
-    Sec. 6.4, the likelihood field, here as a sum instead of the nearest point so that it is
-    continuous in the points). The grid covers the points' extent plus ``margin`` metres.
+    Each cell's occupancy is ``o = 1 - exp(-n)`` of the points splatted bilinearly on it (``n``,
+    weighted); ``D`` is ``o`` blurred by a Gaussian of std ``sigma`` and scaled so that a wall (a
+    line of full cells) peaks at 1 (Thrun, Burgard and Fox, *Probabilistic Robotics*, 2005,
+    Sec. 6.4, the likelihood field, here as a blur instead of the distance to the nearest point so
+    that it is continuous in the points). The grid covers the points' extent plus ``margin`` metres.
     """
     res = float(resolution)
     pts = np.asarray(points, dtype=np.float64)
@@ -72,7 +75,9 @@ def smooth_field(
     occupied = 1.0 - np.exp(-D)  # per cell: about 0.63 for one point, towards 1 for many
     D = cv2.GaussianBlur(occupied, (k, k), s, borderType=cv2.BORDER_CONSTANT)
     D *= math.sqrt(2.0 * math.pi) * s  # a unit-sum kernel times its width: a line of full cells peaks at 1
-    return SmoothField(np.minimum(D, 1.0), (float(lo[0]), float(lo[1])), res)
+    # saturated at one wall's worth: a lone far return counts as much as a dense near wall (which picks
+    # the right basin among sparse returns); the flat tops bias a match by millimetres to centimetres
+    return SmoothField(np.minimum(D, FIELD_CEILING) / FIELD_CEILING, (float(lo[0]), float(lo[1])), res)
 
 
 @njit(cache=True)
