@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "experiments": ("mapping.commands.run_experiments", "run the paper's four landmark experiments"),
     "map-log": ("mapping.commands.map_log", "map a real lidar log (CARMEN or GMapping .gfs)"),
     "relations": ("mapping.commands.relations_error", "score a trajectory with the Freiburg relations metric"),
+    "ate": ("mapping.commands.ate", "SE(2)-aligned ATE of a trajectory against a reference (TUM or log)"),
     "bench": ("mapping.commands.bench", "run the benchmark suite"),
     "bench-logs": ("mapping.commands.bench_logs", "reproduce the real-log tables (Intel and CSAIL through map-log)"),
 }

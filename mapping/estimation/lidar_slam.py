@@ -110,7 +110,7 @@ class LidarSlamConfig:
     loop_min_information: float = 0.5  # smallest eigenvalue of the translation information per point (1/m^2)
     loop_sigma_xy_m: float = 0.05  # m; position std of a loop edge
     loop_sigma_theta_deg: float = 1.0  # deg; heading std of a loop edge
-    cauchy_scale: float = 1.0  # the loop kernel's scale, sigmas
+    cauchy_scale: float = 3.0  # the loop kernel's scale, sigmas
     optimize_every: int = 5  # accepted closures between two solves of the graph (and once at the end)
 
     def __post_init__(self) -> None:

@@ -39,7 +39,7 @@ class LoopEdge:
 class PoseGraph:
     """Nodes per scan, odometry edges from the front end and robust loop edges."""
 
-    cauchy_scale: float = 1.0  # the Cauchy kernel's scale on the whitened loop residual (sigmas)
+    cauchy_scale: float = 3.0  # the Cauchy kernel's scale on the whitened loop residual (sigmas)
     max_iterations: int = 100
     poses: list[NDArray[np.float64]] = field(default_factory=list)  # initial guesses (front end, then optimised)
     odometry: list[tuple[int, int, NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=list)

@@ -1,0 +1,131 @@
+"""Lidar SLAM (submaps, loop closure, pose graph) and the aligned-ATE command."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from mapping.cli import main
+from mapping.core.se2 import compose, relative
+from mapping.estimation.lidar_slam import LidarSlam, LidarSlamConfig
+from mapping.estimation.pose_graph import LoopEdge, PoseGraph
+from mapping.estimation.submaps import field_values, refine_pose, smooth_field, surface_points
+from mapping.outputs.export import write_tum
+from mapping.sources.logreader import read_log
+
+
+def test_refinement_converges_to_the_pose_a_scan_was_placed_with():
+    # an L-shaped pair of walls seen from the origin: the field of the points at a known pose,
+    # refined from 6 cm and 2 deg off, returns to it (the field is the scan's own)
+    a = np.radians(np.arange(-90.0, 90.0, 1.0))
+    r = np.minimum(3.0 / np.maximum(np.cos(a), 1e-9), 2.0 / np.maximum(np.abs(np.sin(a)), 1e-9))
+    pts, w = surface_points(r, a, np.ones_like(r, dtype=bool), 0.025, 0.1, 0.1)
+    truth = np.array([0.3, -0.2, 0.1])
+    c, s = math.cos(truth[2]), math.sin(truth[2])
+    world = truth[:2] + pts @ np.array([[c, s], [-s, c]])
+    field = smooth_field(world, 0.05, 0.04, 1.0, w)
+    scan = np.column_stack([r * np.cos(a), r * np.sin(a)])
+    got, score, H = refine_pose(field, truth + [0.06, -0.05, math.radians(2.0)], scan)
+    assert np.hypot(*(got[:2] - truth[:2])) < 0.01 and abs(got[2] - truth[2]) < math.radians(0.3)
+    assert score > 0.8 and np.all(np.linalg.eigvalsh(H) > 0)
+
+
+def test_field_gradient_is_the_derivative_of_its_value(rng):
+    pts = rng.uniform(-2, 2, size=(200, 2))
+    field = smooth_field(pts, 0.05, 0.05, 0.5)
+    q = rng.uniform(-1.5, 1.5, size=(50, 2))
+    v = field_values(field, q)
+    h = 1e-6
+    gx = (field_values(field, q + [h, 0])[:, 0] - field_values(field, q - [h, 0])[:, 0]) / (2 * h)
+    gy = (field_values(field, q + [0, h])[:, 0] - field_values(field, q - [0, h])[:, 0]) / (2 * h)
+    np.testing.assert_allclose(v[:, 1], gx, atol=1e-5)
+    np.testing.assert_allclose(v[:, 2], gy, atol=1e-5)
+
+
+def test_pose_graph_loop_edge_pulls_a_drifted_chain_back_and_the_kernel_resists_an_outlier():
+    # a square of four 2 m sides driven with 2 deg too much turn per corner; the loop edge
+    # says the last pose is the first one: after optimisation the end lies near the start
+    g = PoseGraph()
+    step = np.array([2.0, 0.0, math.radians(92.0)])
+    pose = np.zeros(3)
+    g.add_node(pose)
+    cov = np.diag([0.02**2, 0.02**2, math.radians(2.0) ** 2])
+    for k in range(1, 5):
+        pose = compose(pose, step)
+        g.add_node(pose)
+        g.add_odometry(k - 1, k, step, cov)
+    before = np.hypot(*g.poses[4][:2])
+    g.add_loop(LoopEdge(0, 4, np.zeros(3), np.diag([0.05**2, 0.05**2, math.radians(1.0) ** 2]), 0.9))
+    after = g.optimize()
+    assert before > 0.15 and np.hypot(*after[4, :2]) < 0.05
+    # a wrong closure 3 m off, under the Cauchy kernel, moves the end by far less than 3 m
+    g.add_loop(LoopEdge(0, 4, np.array([3.0, 0.0, 0.0]), np.diag([0.05**2, 0.05**2, 0.02**2]), 0.9))
+    moved = g.optimize()
+    assert np.hypot(*moved[4, :2]) < 0.5
+
+
+def _intel_slice(shared_lidar, n=110):
+    scans = read_log(shared_lidar / "intel.gfs.log").scans
+    return scans.ranges[:n], scans.angles, scans.poses[:n]
+
+
+def _slam(ranges, angles, start):
+    slam = LidarSlam(LidarSlamConfig(), start)
+    for k in range(ranges.shape[0]):
+        slam.step(ranges[k], angles)
+    return slam.finish()
+
+
+@pytest.mark.simd
+def test_intel_slice_is_stable_under_last_bit_changes_of_the_ranges(shared_lidar):
+    # chaos check (issue 12): 1e-9 m on every range, or ranges stored as float32 as ROS does,
+    # must move the trajectory by less than 1 cm
+    ranges, angles, ref = _intel_slice(shared_lidar)
+    base = _slam(ranges, angles, ref[0])
+    nudged = _slam(ranges + 1e-9, angles, ref[0])
+    single = _slam(ranges.astype(np.float32).astype(np.float64), angles, ref[0])
+    for other in (nudged, single):
+        assert np.max(np.hypot(*(base.poses[:, :2] - other.poses[:, :2]).T)) < 0.01
+    # and the run is a good one: every accepted closure agrees with GMapping's poses within 0.5 m
+    assert len(base.loops) > 0
+    for e in base.loops:
+        expect = relative(ref[e.i], ref[e.j])
+        assert np.hypot(*(e.relative[:2] - expect[:2])) < 0.5
+
+
+def _umeyama_svd(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    # the textbook SVD form (Umeyama 1991, eqs. 38-41, without scale), independent of align_se2
+    ma, mb = a.mean(axis=0), b.mean(axis=0)
+    U, _, Vt = np.linalg.svd((b - mb).T @ (a - ma) / len(a))
+    S = np.diag([1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ S @ Vt
+    return R, mb - R @ ma
+
+
+def test_ate_command_agrees_with_an_independent_umeyama(tmp_path, rng, capsys):
+    t = np.arange(50.0)
+    ref = np.column_stack([np.cumsum(rng.normal(0.3, 0.1, 50)), np.cumsum(rng.normal(0, 0.1, 50)), rng.normal(0, 1, 50)])
+    c, s = math.cos(0.7), math.sin(0.7)
+    est = ref.copy()
+    est[:, :2] = ref[:, :2] @ np.array([[c, s], [-s, c]]) + [4.0, -2.0] + rng.normal(0, 0.05, (50, 2))
+    est[:, 2] += 0.7
+    write_tum(tmp_path / "est.tum", t, est)
+    write_tum(tmp_path / "ref.tum", t, ref)
+    assert main(["ate", str(tmp_path / "est.tum"), str(tmp_path / "ref.tum"), "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    R, tr = _umeyama_svd(est[:, :2], ref[:, :2])
+    d = np.hypot(*((est[:, :2] @ R.T + tr) - ref[:, :2]).T)
+    assert got["count"] == 50
+    assert got["rmse_m"] == pytest.approx(float(np.sqrt(np.mean(d * d))), abs=1e-9)
+    assert got["max_m"] == pytest.approx(float(d.max()), abs=1e-9)
+
+
+def test_ate_command_with_no_common_times_is_one_line_and_exit_2(tmp_path, capsys):
+    write_tum(tmp_path / "a.tum", np.arange(5.0), np.zeros((5, 3)))
+    write_tum(tmp_path / "b.tum", np.arange(5.0) + 100.0, np.zeros((6, 3))[:5])
+    assert main(["ate", str(tmp_path / "a.tum"), str(tmp_path / "b.tum")]) == 2
+    err = capsys.readouterr().err
+    assert "pair by time" in err and "Traceback" not in err
