@@ -165,7 +165,10 @@ def correlative_match(
 ) -> tuple[NDArray[np.float64], float]:
     """The pose in the window around ``pose`` that best explains the scan points (robot frame).
 
-    ``weights`` (one per point, default equal) make the score a weighted mean instead.
+    ``weights`` (one per point, default equal) make the score a weighted mean instead; negative
+    weights (points that must *not* lie on the map, such as samples along a beam before its return)
+    subtract, and the bound counts only the positive ones (a field is never negative, so the
+    bound stays an upper bound). The weights are normalised by the sum of the positive ones.
 
     Maximises ``s(x) = mean_i L(T_x p_i) * exp(-|t - t0|^2 / 2 sigma_t^2 - (theta - theta0)^2 / 2 sigma_r^2)``
     over translations on the field's cells within ``linear_window_m`` and rotations in
@@ -189,9 +192,10 @@ def correlative_match(
     if pts.shape[0] > cfg.max_points:
         sel = np.linspace(0, pts.shape[0] - 1, int(cfg.max_points)).round().astype(np.int64)
         pts, w = pts[sel], w[sel]
-    if pts.shape[0] < 3 or not w.sum() > 0.0:
+    positive = np.maximum(w, 0.0).sum()
+    if pts.shape[0] < 3 or not positive > 0.0:
         return pose, 0.0
-    w = w / w.sum()  # the score is the (weighted) mean likelihood
+    w = w / positive  # the score is the (weighted) mean likelihood
     res = field.resolution
     n = math.ceil(cfg.linear_window_m / res)
     step = math.radians(cfg.angular_step_deg)
@@ -207,6 +211,7 @@ def correlative_match(
         pts[:, 0].copy(),
         pts[:, 1].copy(),
         w,
+        np.maximum(w, 0.0),
         thetas,
         base_x,
         base_y,
@@ -246,7 +251,7 @@ def _sum(G, ix, iy, w, di, dj):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _search(L, C, f, px, py, w, thetas, base_x, base_y, res, n, m, step, wt, wr):  # pragma: no cover - compiled
+def _search(L, C, f, px, py, w, w_bound, thetas, base_x, base_y, res, n, m, step, wt, wr):  # pragma: no cover - compiled
     N = px.shape[0]
     K = thetas.shape[0]
     span = 2 * n + 1
@@ -266,7 +271,7 @@ def _search(L, C, f, px, py, w, thetas, base_x, base_y, res, n, m, step, wt, wr)
                 lo2, hi2 = b * f, min(b * f + f - 1, span - 1)
                 ey = 0.0 if lo2 <= n <= hi2 else min(abs(lo2 - n), abs(hi2 - n)) * res
                 prior = math.exp(-rot_prior - 0.5 * wt * (ex * ex + ey * ey))
-                bounds[(k * nb + a) * nb + b] = _sum(C, ix_all[k], iy_all[k], w, a * f, b * f) * prior
+                bounds[(k * nb + a) * nb + b] = _sum(C, ix_all[k], iy_all[k], w_bound, a * f, b * f) * prior
     order = np.argsort(-bounds)
     best = -1.0
     bk, bi, bj = m, n, n

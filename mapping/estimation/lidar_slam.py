@@ -74,7 +74,11 @@ class LidarSlamConfig:
     sigma_m: float = 0.04  # m; std of each point's Gaussian in the smooth field
     coarse_factor: int = 8  # cells per side of the branch-and-bound blocks
     prior_sigma_m: float = 3.0  # m; the search's Gaussian prior on the distance from the prediction
+    prior_sigma_deg: float = 180.0  # deg; and on the turn from it (180: next to none; the free-space test decides)
     range_weight_power: float = 1.0  # points weigh range^this (1: each beam counts the surface it spans)
+    free_space_weight: float = 0.5  # weight of the beam samples that must not lie on a wall (0: off)
+    free_space_fractions: tuple[float, ...] = (0.25, 0.5, 0.75)  # where along each beam they are sampled
+    free_space_clearance_m: float = 0.3  # m; samples nearer their return than this are left out
     max_points: int = 400  # the scan is subsampled in beam order to at most this many points for the search
     # front end: refinement
     translation_weight: float = 0.02  # 1/m; pull of the refinement towards the prediction (per unit misfit)
@@ -121,6 +125,7 @@ class LidarSlamConfig:
             "resolution_m",
             "sigma_m",
             "prior_sigma_m",
+            "prior_sigma_deg",
             "max_step_m",
             "max_turn_deg",
             "gate_sigma_x_m",
@@ -141,7 +146,9 @@ class LidarSlamConfig:
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value > 0.0):
                 raise ConfigError(f"slam.{name}={value!r}: must be a positive finite number")
-        for name in ("range_weight_power", "surface_jump_m", "surface_jump_rel", "min_range_m", "translation_weight", "rotation_weight", "odom_sigma_xy_per_m"):
+        if not all(0.0 < f < 1.0 for f in self.free_space_fractions):
+            raise ConfigError(f"slam.free_space_fractions={self.free_space_fractions!r}: give fractions in (0, 1)")
+        for name in ("free_space_weight", "free_space_clearance_m", "range_weight_power", "surface_jump_m", "surface_jump_rel", "min_range_m", "translation_weight", "rotation_weight", "odom_sigma_xy_per_m"):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"slam.{name}={value!r}: must be a finite number >= 0")
@@ -166,8 +173,8 @@ class LidarSlamConfig:
             sigma_m=self.sigma_m,
             coarse_factor=self.coarse_factor,
             prior_sigma_m=self.prior_sigma_m,
-            prior_sigma_deg=180.0,
-            max_points=self.max_points,
+            prior_sigma_deg=self.prior_sigma_deg,
+            max_points=self.max_points * (1 + len(self.free_space_fractions)),
             max_range_m=self.max_range_m,
             min_score=0.0,
         )
@@ -225,6 +232,27 @@ class LidarSlam:
         r = np.hypot(pts[:, 0], pts[:, 1])
         return np.maximum(r, self.config.min_range_m) ** self.config.range_weight_power
 
+    def _search_points(
+        self, pts: NDArray[np.float64], w: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The search's points: the returns (at most ``max_points``, in beam order) and, with negative
+        weights, samples along each beam before its return (a pose at which beams pass through the
+        submap's walls contradicts it: the see-through test of a free-space model)."""
+        cfg = self.config
+        if pts.shape[0] > cfg.max_points:
+            sel = np.linspace(0, pts.shape[0] - 1, int(cfg.max_points)).round().astype(np.int64)
+            pts, w = pts[sel], w[sel]
+        if cfg.free_space_weight <= 0.0:
+            return pts, w
+        r = np.hypot(pts[:, 0], pts[:, 1])
+        out, wts = [pts], [w]
+        fractions = np.asarray(cfg.free_space_fractions)
+        for f in fractions:
+            ok = r * (1.0 - f) >= cfg.free_space_clearance_m
+            out.append(pts[ok] * f)
+            wts.append(-cfg.free_space_weight * w[ok] / len(fractions))
+        return np.vstack(out), np.concatenate(wts)
+
     @staticmethod
     def _world(pose: NDArray[np.float64], pts: NDArray[np.float64]) -> NDArray[np.float64]:
         c, s = math.cos(pose[2]), math.sin(pose[2])
@@ -274,7 +302,8 @@ class LidarSlam:
             target = self.active[0]
             fld = target.field()
             w = self._weights(pts)
-            coarse, _ = correlative_match(fld.likelihood_field(cfg.coarse_factor), pred, pts, self._search, w)
+            sp, sw = self._search_points(pts, w)
+            coarse, _ = correlative_match(fld.likelihood_field(cfg.coarse_factor), pred, sp, self._search, sw)
             pose, score, _ = refine_pose(
                 fld, coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
             )
