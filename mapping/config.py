@@ -89,13 +89,25 @@ BACKENDS = ("auto", "slam", "filter")
 # ---------------------------------------------------------------------- configuration
 @dataclass
 class PerturbationConfig:
-    """The noise added to the log's increments in ``--odometry perturbed`` (std per step)."""
+    """The error added to the log's increments in ``--odometry perturbed``
+    (:func:`mapping.estimation.kiss_odometry.perturb_increments`): random per step, and systematic.
+
+    The log's poses on Intel and the corrected Radish logs are a SLAM-corrected trajectory, so
+    ``log`` and ``perturbed`` start from near-perfect motion; the lidar-only figure is the headline.
+    """
 
     trans_frac: float = 0.05  # std of the noise on dx and on dy, fraction of the step length
-    rot_deg_per_m: float = 2.0  # std of the noise on dtheta, degrees per metre of step length
+    rot_deg_per_m: float = 2.0  # std of the noise on dtheta from translation, degrees per metre of step length
+    rot_frac: float = 0.05  # std of the noise on dtheta from rotation, fraction of the turn (Thrun's alpha1)
+    scale_error: float = 0.01  # systematic wheel-scale error: every step is 1 % too long
+    drift_deg_per_m: float = 0.2  # systematic heading drift, degrees per metre
 
     def __post_init__(self) -> None:
-        for name in ("trans_frac", "rot_deg_per_m"):
+        if not (math.isfinite(self.scale_error) and abs(self.scale_error) < 1.0):
+            raise ConfigError(f"perturbation.scale_error={self.scale_error!r}: must be in (-1, 1)")
+        if not math.isfinite(self.drift_deg_per_m):
+            raise ConfigError(f"perturbation.drift_deg_per_m={self.drift_deg_per_m!r}: must be finite")
+        for name in ("trans_frac", "rot_deg_per_m", "rot_frac"):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"perturbation.{name}={value!r}: must be a finite number >= 0")

@@ -116,7 +116,7 @@ def test_perturbed_motion_input_is_the_documented_noise(synthetic):
     u = pose_increments(scans.poses)
     cfg = LogRunConfig(odometry="perturbed", seed=3)
     got = motion_input(scans, cfg)
-    want = perturb_increments(u, np.random.default_rng(3), 0.05, 2.0)
+    want = perturb_increments(u, np.random.default_rng(3), 0.05, 2.0, 0.05, 0.01, 0.2)
     np.testing.assert_array_equal(got.increments[1:], want[1:])
     assert np.all(got.increments[0] == 0.0)
     np.testing.assert_allclose(got.poses, integrate(scans.poses[0], got.increments))
@@ -127,6 +127,17 @@ def test_perturbed_motion_input_is_the_documented_noise(synthetic):
     exact = motion_input(scans, LogRunConfig(odometry="log"))
     np.testing.assert_allclose(exact.poses, truth, atol=1e-5)
     assert motion_input(scans, LogRunConfig(odometry="none")).increments is None
+
+
+def test_perturbation_turns_on_the_spot_are_noisy_and_the_systematic_part_is_a_bias():
+    rng = np.random.default_rng(7)
+    spin = np.tile([0.0, 0.0, math.radians(30.0)], (20000, 1))  # turns on the spot
+    got = perturb_increments(spin, rng, 0.05, 2.0, rot_frac=0.1)
+    assert np.std(got[:, 2] - spin[:, 2]) == pytest.approx(0.1 * math.radians(30.0), rel=0.03)
+    straight = np.tile([1.0, 0.0, 0.0], (20000, 1))
+    got = perturb_increments(straight, rng, 0.05, 2.0, scale_error=0.02, drift_deg_per_m=0.5)
+    assert np.mean(got[:, 0]) == pytest.approx(1.02, abs=0.002)  # 3 sigma of the mean: 0.0011
+    assert np.degrees(np.mean(got[:, 2])) == pytest.approx(0.5, abs=0.05)
 
 
 def test_grid_frame_covers_the_poses_and_the_longest_return():

@@ -15,7 +15,10 @@ Odometry modes (the motion input of the UKF prediction and of the Euclidean gate
   (:class:`LocalMap`) before the ICP.
 - ``perturbed``: the log's increments corrupted by documented noise
   (:func:`mapping.estimation.kiss_odometry.perturb_increments`: std ``trans_frac`` of the step length on dx
-  and dy, ``rot_deg_per_m`` degrees per metre on dtheta; defaults 5 % and 2 deg/m), with ``--seed``.
+  and dy, ``rot_deg_per_m`` degrees per metre and ``rot_frac`` of the turn on dtheta; defaults 5 %,
+  2 deg/m and 5 %), plus a systematic wheel-scale error (1 %) and heading drift (0.2 deg/m), with
+  ``--seed``. The log's own poses are SLAM-corrected: ``log`` and ``perturbed`` start from
+  near-perfect motion.
 - ``kiss-icp``: KISS-ICP lidar odometry run on the scans themselves (its own constant-velocity
   prediction, no wheel odometry), whose increments are the motion input.
 
@@ -188,7 +191,15 @@ def motion_input(scans, config: LogRunConfig) -> MotionInput:
     u = pose_increments(scans.poses)
     if mode == "perturbed":
         p = config.perturbation
-        u = perturb_increments(u, np.random.default_rng(config.seed), p.trans_frac, p.rot_deg_per_m)
+        u = perturb_increments(
+            u,
+            np.random.default_rng(config.seed),
+            p.trans_frac,
+            p.rot_deg_per_m,
+            p.rot_frac,
+            p.scale_error,
+            p.drift_deg_per_m,
+        )
         u[0] = 0.0
     return MotionInput(u, integrate(start, u), time.perf_counter() - t0)
 

@@ -141,8 +141,11 @@ def perturb_increments(
     rng: np.random.Generator,
     trans_frac: float = 0.05,
     rot_deg_per_m: float = 2.0,
+    rot_frac: float = 0.0,
+    scale_error: float = 0.0,
+    drift_deg_per_m: float = 0.0,
 ) -> NDArray[np.float64]:
-    """Add distance-proportional Gaussian noise to odometry increments.
+    """Corrupt odometry increments as wheel odometry is: random noise plus a systematic error.
 
     Parameters
     ----------
@@ -154,26 +157,41 @@ def perturb_increments(
         Standard deviation of the noise on ``dx`` and on ``dy``, as a fraction of the step
         length ``d = hypot(dx, dy)``.
     rot_deg_per_m : float
-        Standard deviation of the noise on ``dtheta``, degrees per metre of ``d``.
+        Standard deviation of the noise on ``dtheta`` from translation, degrees per metre of ``d``
+        (Thrun's ``alpha2``).
+    rot_frac : float
+        Standard deviation of the noise on ``dtheta`` from rotation, as a fraction of ``|dtheta|``
+        (Thrun's ``alpha1``): a turn on the spot is noisy too.
+    scale_error : float
+        Systematic wheel-scale error: every ``(dx, dy)`` is multiplied by ``1 + scale_error``.
+    drift_deg_per_m : float
+        Systematic heading drift, degrees per metre of ``d`` (unequal wheel radii).
 
     Returns
     -------
     (T, 3) ndarray
-        ``dx + trans_frac d n_x``, ``dy + trans_frac d n_y``, ``wrap(dtheta + rad(rot_deg_per_m) d n_theta)``
-        with ``n ~ N(0, 1)``; the odometry error model grows with distance travelled as in
-        Thrun, Burgard and Fox, *Probabilistic Robotics* (2005), sec. 5.4.
+        ``(1 + s) dx + trans_frac d n_x``, ``(1 + s) dy + trans_frac d n_y``,
+        ``wrap(dtheta + rad(drift) d + sqrt((rad(rot_deg_per_m) d)^2 + (rot_frac dtheta)^2) n_theta)``
+        with ``n ~ N(0, 1)`` (Thrun, Burgard and Fox, *Probabilistic Robotics*, 2005, Sec. 5.4,
+        Table 5.6, the odometry motion model's variances, and Borenstein and Feng, "Measurement
+        and correction of systematic odometry errors in mobile robots", IEEE TRA 12(6), 1996,
+        for the scale and drift). With the last three 0 the draws are those of the plain model.
     """
     u = np.asarray(increments, dtype=np.float64)
     if u.ndim != 2 or u.shape[1] != 3:
         raise DataFormatError(f"increments must be (T, 3) (got {u.shape}); pass one (dx, dy, dtheta) per step")
-    if not (np.isfinite(trans_frac) and trans_frac >= 0 and np.isfinite(rot_deg_per_m) and rot_deg_per_m >= 0):
-        raise ConfigError(f"trans_frac and rot_deg_per_m must be >= 0 (got {trans_frac!r}, {rot_deg_per_m!r})")
+    for name, value in (("trans_frac", trans_frac), ("rot_deg_per_m", rot_deg_per_m), ("rot_frac", rot_frac)):
+        if not (np.isfinite(value) and value >= 0):
+            raise ConfigError(f"{name} must be a finite number >= 0 (got {value!r})")
+    if not (np.isfinite(scale_error) and abs(scale_error) < 1.0 and np.isfinite(drift_deg_per_m)):
+        raise ConfigError(f"scale_error must be in (-1, 1) and drift_deg_per_m finite (got {scale_error!r}, {drift_deg_per_m!r})")
     n = rng.standard_normal(u.shape)
     d = np.hypot(u[:, 0], u[:, 1])
     out = u.copy()
-    out[:, 0] += trans_frac * d * n[:, 0]
-    out[:, 1] += trans_frac * d * n[:, 1]
-    out[:, 2] = wrap_angle(u[:, 2] + np.radians(rot_deg_per_m) * d * n[:, 2])
+    out[:, 0] = (1.0 + scale_error) * u[:, 0] + trans_frac * d * n[:, 0]
+    out[:, 1] = (1.0 + scale_error) * u[:, 1] + trans_frac * d * n[:, 1]
+    sigma_rot = np.hypot(np.radians(rot_deg_per_m) * d, rot_frac * np.abs(u[:, 2]))
+    out[:, 2] = wrap_angle(u[:, 2] + np.radians(drift_deg_per_m) * d + sigma_rot * n[:, 2])
     return out
 
 
