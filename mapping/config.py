@@ -208,7 +208,8 @@ def mode_defaults(odometry: str, perturbation: PerturbationConfig | None = None)
     The assumed motion noise (:class:`~mapping.estimation.scan_filter.FilterNoise`, Thrun et al. 2005,
     Table 5.6) covers the error of the motion input: for ``perturbed`` the configured perturbation
     (a lateral error of ``trans_frac`` of the step is a rotation of about ``trans_frac`` rad of the
-    direction of travel, hence ``alpha1``); for ``none`` the change of velocity between scans; for
+    direction of travel, hence ``alpha1``, with ``rot_frac`` of the turn; the scale error and the
+    drift as variances of their size); for ``none`` the change of velocity between scans; for
     ``kiss-icp`` a few centimetres and a degree. The gate's ``epsilon`` grows with that
     uncertainty. The association cut-off stays narrow (0.15 m): the coarse part of the match is
     the pre-alignment's (:class:`PrealignConfig`); a wide cut-off in the mapper's own update lets
@@ -222,10 +223,11 @@ def mode_defaults(odometry: str, perturbation: PerturbationConfig | None = None)
     elif odometry == "perturbed":
         lateral = max(p.trans_frac, 1e-3)
         rot = max(math.radians(p.rot_deg_per_m), 1e-3)
+        # the systematic parts enter as variances of their size: the filter cannot know their sign
         noise = FilterNoise(
-            alpha1=lateral**2,
-            alpha2=rot**2 + lateral**2,
-            alpha3=2.0 * p.trans_frac**2 + 1e-4,
+            alpha1=lateral**2 + p.rot_frac**2,
+            alpha2=rot**2 + lateral**2 + math.radians(p.drift_deg_per_m) ** 2,
+            alpha3=2.0 * p.trans_frac**2 + p.scale_error**2 + 1e-4,
             alpha4=0.02**2,
             rot_floor=0.005,
             trans_floor=0.01,

@@ -192,6 +192,8 @@ def correlative_match(
     if pts.shape[0] > cfg.max_points:
         sel = np.linspace(0, pts.shape[0] - 1, int(cfg.max_points)).round().astype(np.int64)
         pts, w = pts[sel], w[sel]
+    order = np.argsort(w <= 0.0, kind="stable")  # the positive weights first: the bound sums only those
+    pts, w = pts[order], w[order]
     positive = np.maximum(w, 0.0).sum()
     if pts.shape[0] < 3 or not positive > 0.0:
         return pose, 0.0
@@ -211,7 +213,7 @@ def correlative_match(
         pts[:, 0].copy(),
         pts[:, 1].copy(),
         w,
-        np.maximum(w, 0.0),
+        int(np.count_nonzero(w > 0.0)),
         thetas,
         base_x,
         base_y,
@@ -251,7 +253,7 @@ def _sum(G, ix, iy, w, di, dj):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _search(L, C, f, px, py, w, w_bound, thetas, base_x, base_y, res, n, m, step, wt, wr):  # pragma: no cover - compiled
+def _search(L, C, f, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, wt, wr):  # pragma: no cover - compiled
     N = px.shape[0]
     K = thetas.shape[0]
     span = 2 * n + 1
@@ -271,7 +273,7 @@ def _search(L, C, f, px, py, w, w_bound, thetas, base_x, base_y, res, n, m, step
                 lo2, hi2 = b * f, min(b * f + f - 1, span - 1)
                 ey = 0.0 if lo2 <= n <= hi2 else min(abs(lo2 - n), abs(hi2 - n)) * res
                 prior = math.exp(-rot_prior - 0.5 * wt * (ex * ex + ey * ey))
-                bounds[(k * nb + a) * nb + b] = _sum(C, ix_all[k], iy_all[k], w_bound, a * f, b * f) * prior
+                bounds[(k * nb + a) * nb + b] = _sum(C, ix_all[k][:n_pos], iy_all[k][:n_pos], w, a * f, b * f) * prior
     order = np.argsort(-bounds)
     best = -1.0
     bk, bi, bj = m, n, n

@@ -100,7 +100,7 @@ class LidarSlamConfig:
     odom_sigma_theta_deg: float = 0.5  # deg; heading std of a front-end step
     # loop closure
     loop_closure: bool = True
-    loop_every: int = 1  # scans between loop searches
+    loop_every: int = 2  # scans between loop searches
     loop_min_separation: int = 60  # scans; a submap is searched only when its last scan is this many scans back
     loop_max_distance_m: float = 15.0  # m; submaps whose centre lies farther from the scan are not searched
     loop_max_candidates: int = 3  # nearest finished submaps searched per scan
@@ -115,7 +115,7 @@ class LidarSlamConfig:
     loop_sigma_xy_m: float = 0.05  # m; position std of a loop edge
     loop_sigma_theta_deg: float = 1.0  # deg; heading std of a loop edge
     cauchy_scale: float = 3.0  # the loop kernel's scale, sigmas
-    optimize_every: int = 5  # accepted closures between two solves of the graph (and once at the end)
+    optimize_every: int = 20  # accepted closures between two solves of the graph (and once at the end)
 
     def __post_init__(self) -> None:
         positive = (

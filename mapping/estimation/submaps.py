@@ -217,6 +217,31 @@ def _interp(M, ox, oy, res, x, y, out):  # pragma: no cover - compiled
         out[p, 2] = gy / res
 
 
+@njit(cache=True)
+def _misfit(M, ox, oy, res, px, py, sw, x, y, th, r, J):  # pragma: no cover - compiled
+    """Residuals ``sw (1 - M(T p))`` and their Jacobian in ``(x, y, theta)``; returns the weighted mean of M."""
+    c = math.cos(th)
+    s = math.sin(th)
+    n = px.shape[0]
+    wx = np.empty(n)
+    wy = np.empty(n)
+    for p in range(n):
+        wx[p] = x + c * px[p] - s * py[p]
+        wy[p] = y + s * px[p] + c * py[p]
+    v = np.empty((n, 3))
+    _interp(M, ox, oy, res, wx, wy, v)
+    score = 0.0
+    for p in range(n):
+        r[p] = (1.0 - v[p, 0]) * sw[p]
+        dtx = -s * px[p] - c * py[p]
+        dty = c * px[p] - s * py[p]
+        J[p, 0] = -v[p, 1] * sw[p]
+        J[p, 1] = -v[p, 2] * sw[p]
+        J[p, 2] = -(v[p, 1] * dtx + v[p, 2] * dty) * sw[p]
+        score += sw[p] * sw[p] * v[p, 0]
+    return score
+
+
 def field_values(field: SmoothField, xy: NDArray[np.float64]) -> NDArray[np.float64]:
     """``(N, 3)``: the bicubic value of the field and its gradient (per metre) at world points ``(N, 2)``."""
     out = np.empty((xy.shape[0], 3))
@@ -232,7 +257,7 @@ def refine_pose(
     translation_weight: float = 0.0,
     rotation_weight: float = 0.0,
     max_iterations: int = 100,
-    tolerance: float = 1e-10,
+    tolerance: float = 1e-7,
     weights: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
     """The pose near ``pose`` that minimises ``sum_i w_i (1 - M(T p_i))^2 / sum w`` plus a prior, by Levenberg-Marquardt.
@@ -261,19 +286,16 @@ def refine_pose(
     sw = np.sqrt(w / w.sum())  # residuals of a weighted mean
     wt, wr = float(translation_weight), float(rotation_weight)
 
+    px, py = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
+    r = np.empty(n)
+    J = np.empty((n, 3))
+    Jp = np.diag([wt, wt, wr])
+
     def terms(x):
-        c, s = math.cos(x[2]), math.sin(x[2])
-        wx = x[0] + c * pts[:, 0] - s * pts[:, 1]
-        wy = x[1] + s * pts[:, 0] + c * pts[:, 1]
-        v = field_values(field, np.column_stack([wx, wy]))
-        r = (1.0 - v[:, 0]) * sw
-        dth_x = -s * pts[:, 0] - c * pts[:, 1]
-        dth_y = c * pts[:, 0] - s * pts[:, 1]
-        J = -np.column_stack([v[:, 1], v[:, 2], v[:, 1] * dth_x + v[:, 2] * dth_y]) * sw[:, None]
+        score = _misfit(field.M, field.origin[0], field.origin[1], field.resolution, px, py, sw, x[0], x[1], x[2], r, J)
         dth = math.atan2(math.sin(x[2] - prior[2]), math.cos(x[2] - prior[2]))
         rp = np.array([wt * (x[0] - prior[0]), wt * (x[1] - prior[1]), wr * dth])
-        Jp = np.diag([wt, wt, wr])
-        return r, J, rp, Jp, float(sw**2 @ v[:, 0])
+        return r.copy(), J.copy(), rp, Jp, score
 
     lam = 1e-3
     r, J, rp, Jp, score = terms(x)
