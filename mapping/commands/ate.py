@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mapping.core.errors import ConfigError, DataFormatError
-from mapping.evaluation.trajectory_metrics import aligned_ate
+from mapping.evaluation.trajectory_metrics import aligned_ate, pair_by_time
 from mapping.outputs.export import read_tum
 
 
@@ -42,28 +42,13 @@ def _reference(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     return lidar_log.scans.times, lidar_log.scans.poses
 
 
-def pair_poses(
-    t_est: NDArray[np.float64], est: NDArray[np.float64], t_ref: NDArray[np.float64], ref: NDArray[np.float64], tol: float
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The estimate's and the reference's poses at common times (nearest within ``tol``), or in order."""
-    if len(t_est) == len(t_ref) and (np.ptp(t_ref) == 0.0 or np.array_equal(t_est, t_ref)):
-        return est, ref
-    order = np.argsort(t_est, kind="stable")
-    ts, es = t_est[order], est[order]
-    idx = np.clip(np.searchsorted(ts, t_ref), 0, len(ts) - 1)
-    prev = np.clip(idx - 1, 0, len(ts) - 1)
-    idx = np.where(np.abs(ts[prev] - t_ref) < np.abs(ts[idx] - t_ref), prev, idx)
-    ok = np.abs(ts[idx] - t_ref) <= tol
-    return es[idx[ok]], ref[ok]
-
-
 def run(args: argparse.Namespace) -> int:
     """Pair, align, print; returns the exit code."""
     if not args.tolerance >= 0.0:
         raise ConfigError(f"--tolerance={args.tolerance}: give seconds >= 0")
     t_est, est = read_tum(args.estimate)
     t_ref, ref = _reference(args.reference)
-    e, r = pair_poses(t_est, est, t_ref, ref, args.tolerance)
+    e, r = pair_by_time(t_est, est, t_ref, ref, args.tolerance)
     if e.shape[0] < 2:
         raise DataFormatError(
             f"{args.estimate} and {args.reference}: {e.shape[0]} poses pair by time; "

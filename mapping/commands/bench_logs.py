@@ -42,6 +42,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--sweep", action="store_true", help="also the sensitivity sweep of --odometry none")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the table as JSON")
+    parser.add_argument(
+        "--slam",
+        action="store_true",
+        help="instead, lidar SLAM (submaps, loop closure, pose graph) with its one default on every shared log",
+    )
 
 
 def _none_profile(local_scans: int, prior_sigma_m: float) -> dict[str, Any]:
@@ -105,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
     """Run every map-log variant, score it, print the table and write the JSON if asked."""
     from mapping.sources.logreader import read_relations
 
+    if args.slam:
+        return _run_slam_table(args)
     for name in (INTEL, INTEL_RELATIONS, CSAIL):
         if not (args.data / name).is_file():
             raise ConfigError(f"{args.data / name}: not found; give --data the folder of the real logs")
@@ -151,3 +158,101 @@ def _line(row: dict[str, Any]) -> str:
             parts.append(f"{label} {r['mean_m']:.3f} m (max {r['max_m']:.3f})")
     parts.append(f"{row['wall_s']:.1f} s")
     return " | ".join(parts)
+
+
+# ---------------------------------------------------------------------- lidar SLAM on every shared log
+# (log, motion input, metric, target): the lidar alone everywhere, and CSAIL also with its raw odometry
+SLAM_RUNS = (
+    (INTEL, "none", "relations_mean_m", 0.126),
+    (CSAIL, "none", "gmapping_mean_m", 0.30),
+    (CSAIL, "log", "gmapping_mean_m", 0.15),
+    ("seattle-corrected.log.gz", "none", "aligned_rmse_m", 0.10),
+    ("orebro-corrected.log.gz", "none", "aligned_rmse_m", 0.10),
+    ("belgioioso-corrected.log.gz", "none", "aligned_rmse_m", 0.10),
+    ("fhw-corrected.log.gz", "none", "aligned_rmse_m", 0.10),
+    ("acapulco-corrected.log.gz", "none", "aligned_rmse_m", 0.10),
+)
+
+
+def slam_log_row(path: Path, odometry: str, metric: str, relations=None) -> dict[str, Any]:
+    """Map one log with :class:`~mapping.estimation.lidar_slam.LidarSlam` (its default) and score it.
+
+    Intel: the Freiburg relations; a ``.gfs`` log: the aligned mean distance to GMapping's best
+    particle at its ``SM_UPDATE`` times; a corrected Radish log: the aligned RMSE against its own
+    corrected poses, paired in scan order. Every accepted loop closure is checked against the
+    reference's relative pose where the log's poses are a corrected trajectory.
+    """
+    import numpy as np
+
+    from mapping.estimation.kiss_odometry import pose_increments
+    from mapping.estimation.lidar_slam import LidarSlam, LidarSlamConfig
+    from mapping.evaluation.relations import relations_error
+    from mapping.evaluation.trajectory_metrics import aligned_ate, pair_by_time
+    from mapping.sources.logreader import read_log
+
+    lidar_log = read_log(path)
+    scans = lidar_log.scans
+    u = pose_increments(scans.poses) if odometry == "log" else None
+    t0 = time.perf_counter()
+    slam = LidarSlam(LidarSlamConfig(), scans.poses[0])
+    for k in range(len(scans)):
+        slam.step(scans.ranges[k], scans.angles, u[k] if (u is not None and k) else None)
+    res = slam.finish()
+    wall = time.perf_counter() - t0
+    row: dict[str, Any] = {"log": path.name, "odometry": odometry, "scans": len(scans), "wall_s": wall}
+    if metric == "relations_mean_m":
+        r = relations_error(scans.times, res.poses, relations, time_offset=INTEL_TIME_OFFSET)
+        row.update(value=r.trans_mean_m, max_m=r.trans_max_m)
+    elif metric == "gmapping_mean_m":
+        e, g = pair_by_time(scans.times, res.poses, lidar_log.reference.times, lidar_log.reference.poses)
+        a = aligned_ate(e, g)
+        row.update(value=a["mean_m"], max_m=a["max_m"])
+    else:
+        a = aligned_ate(res.poses, scans.poses)
+        row.update(value=a["rmse_m"], max_m=a["max_m"])
+    off = []
+    if lidar_log.format == "carmen":
+        from mapping.core.se2 import relative
+
+        for e in res.loops:
+            expect = relative(scans.poses[e.i], scans.poses[e.j])
+            off.append(float(np.hypot(*(e.relative[:2] - expect[:2]))))
+    row.update(
+        metric=metric,
+        loops=len(res.loops),
+        rejected=int(res.rejected),
+        closures_over_0_5m=int(sum(d > 0.5 for d in off)) if off or lidar_log.format == "carmen" else None,
+        front_ms=float(res.front_ms.mean()),
+        back_ms=float(res.back_ms.mean()),
+    )
+    return row
+
+
+def _run_slam_table(args: argparse.Namespace) -> int:
+    from mapping.sources.logreader import read_relations
+
+    for name in {r[0] for r in SLAM_RUNS} | {INTEL_RELATIONS}:
+        if not (args.data / name).is_file():
+            raise ConfigError(f"{args.data / name}: not found; give --data the folder of the real logs")
+    relations = read_relations(args.data / INTEL_RELATIONS)
+    rows = []
+    print(
+        f"{'log':<30}{'odometry':>9}{'metric':>18}{'value':>9}{'target':>8}{'max':>8}"
+        f"{'loops':>7}{'rej.':>7}{'>0.5m':>6}{'front ms':>9}{'back ms':>8}{'wall s':>8}"
+    )
+    for name, odometry, metric, target in SLAM_RUNS:
+        row = slam_log_row(args.data / name, odometry, metric, relations)
+        row["target"] = target
+        rows.append(row)
+        bad = "-" if row["closures_over_0_5m"] is None else str(row["closures_over_0_5m"])
+        print(
+            f"{name:<30}{odometry:>9}{metric:>18}{row['value']:9.4f}{target:8.3f}{row['max_m']:8.3f}"
+            f"{row['loops']:7d}{row['rejected']:7d}{bad:>6}{row['front_ms']:9.1f}{row['back_ms']:8.1f}{row['wall_s']:8.1f}",
+            flush=True,
+        )
+    if args.json:
+        with atomic_write(args.json) as fh:
+            json.dump(rows, fh, indent=2)
+            fh.write("\n")
+        print(f"wrote {args.json}")
+    return 0

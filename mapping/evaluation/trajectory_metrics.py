@@ -28,6 +28,7 @@ __all__ = [
     "heading_errors",
     "iae",
     "landmark_map_rmse",
+    "pair_by_time",
     "position_errors",
 ]
 
@@ -215,6 +216,25 @@ def gate_precision_recall(
     """
     c = gate_counts(flagged, moving, judged)
     return c.precision, c.recall
+
+
+def pair_by_time(
+    t_est: ArrayLike, est: ArrayLike, t_ref: ArrayLike, ref: ArrayLike, tolerance: float = 1e-3
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The estimate's and the reference's poses at common times: for each reference time, the nearest
+    estimate within ``tolerance`` seconds. Two trajectories of equal length whose reference times
+    are all equal (a log without time stamps) or equal to the estimate's are paired in order."""
+    te, e = np.asarray(t_est, dtype=np.float64), np.asarray(est, dtype=np.float64)
+    tr, r = np.asarray(t_ref, dtype=np.float64), np.asarray(ref, dtype=np.float64)
+    if len(te) == len(tr) and (np.ptp(tr) == 0.0 or np.array_equal(te, tr)):
+        return e, r
+    order = np.argsort(te, kind="stable")
+    ts, es = te[order], e[order]
+    idx = np.clip(np.searchsorted(ts, tr), 0, len(ts) - 1)
+    prev = np.clip(idx - 1, 0, len(ts) - 1)
+    idx = np.where(np.abs(ts[prev] - tr) < np.abs(ts[idx] - tr), prev, idx)
+    ok = np.abs(ts[idx] - tr) <= tolerance
+    return es[idx[ok]], r[ok]
 
 
 def aligned_ate(est: ArrayLike, ref: ArrayLike) -> dict[str, float | int]:
