@@ -115,6 +115,7 @@ class LidarSlamConfig:
     loop_sigma_xy_m: float = 0.05  # m; position std of a loop edge
     loop_sigma_theta_deg: float = 1.0  # deg; heading std of a loop edge
     cauchy_scale: float = 3.0  # the loop kernel's scale, sigmas
+    odometry_kernel_scale: float = 0.0  # > 0: front-end edges under a Huber kernel of this scale (sigmas)
     optimize_every: int = 20  # accepted closures between two solves of the graph (and once at the end)
 
     def __post_init__(self) -> None:
@@ -148,7 +149,7 @@ class LidarSlamConfig:
                 raise ConfigError(f"slam.{name}={value!r}: must be a positive finite number")
         if not all(0.0 < f < 1.0 for f in self.free_space_fractions):
             raise ConfigError(f"slam.free_space_fractions={self.free_space_fractions!r}: give fractions in (0, 1)")
-        for name in ("free_space_weight", "free_space_clearance_m", "range_weight_power", "surface_jump_m", "surface_jump_rel", "min_range_m", "translation_weight", "rotation_weight", "odom_sigma_xy_per_m"):
+        for name in ("odometry_kernel_scale", "free_space_weight", "free_space_clearance_m", "range_weight_power", "surface_jump_m", "surface_jump_rel", "min_range_m", "translation_weight", "rotation_weight", "odom_sigma_xy_per_m"):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"slam.{name}={value!r}: must be a finite number >= 0")
@@ -208,7 +209,7 @@ class LidarSlam:
         self.labels: list[NDArray[np.int8]] = []
         self.submaps: list[Submap] = []
         self.active: list[Submap] = []
-        self.graph = PoseGraph(cauchy_scale=config.cauchy_scale)
+        self.graph = PoseGraph(cauchy_scale=config.cauchy_scale, odometry_scale=config.odometry_kernel_scale)
         self.correction = np.zeros(3)  # global = correction * local, from the last solve
         self.travelled = 0.0  # m since the last accepted closure
         self.rejected = 0

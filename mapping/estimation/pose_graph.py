@@ -40,6 +40,7 @@ class PoseGraph:
     """Nodes per scan, odometry edges from the front end and robust loop edges."""
 
     cauchy_scale: float = 3.0  # the Cauchy kernel's scale on the whitened loop residual (sigmas)
+    odometry_scale: float = 0.0  # > 0: odometry edges under a Huber kernel of this scale (sigmas); 0: Gaussian
     max_iterations: int = 100
     poses: list[NDArray[np.float64]] = field(default_factory=list)  # initial guesses (front end, then optimised)
     odometry: list[tuple[int, int, NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=list)
@@ -67,8 +68,12 @@ class PoseGraph:
                 0, gtsam.Pose2(*p0), gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-4, 1e-4, 1e-5]))
             )
         )
+        huber = gtsam.noiseModel.mEstimator.Huber.Create(float(self.odometry_scale)) if self.odometry_scale else None
         for i, j, rel, cov in self.odometry:
-            g.add(gtsam.BetweenFactorPose2(i, j, gtsam.Pose2(*rel), gtsam.noiseModel.Gaussian.Covariance(cov)))
+            noise = gtsam.noiseModel.Gaussian.Covariance(cov)
+            if huber is not None:  # a wrong front-end step can give way to the loops around it
+                noise = gtsam.noiseModel.Robust.Create(huber, noise)
+            g.add(gtsam.BetweenFactorPose2(i, j, gtsam.Pose2(*rel), noise))
         kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(float(self.cauchy_scale))
         for e in self.loops:
             noise = gtsam.noiseModel.Robust.Create(kernel, gtsam.noiseModel.Gaussian.Covariance(e.covariance))
