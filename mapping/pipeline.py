@@ -268,7 +268,7 @@ def run_slam(
     trajectory before and after optimisation.
     """
     slam = LidarSlam(slam_config, source.start_pose)
-    S, B = source.ranges.shape
+    S = source.ranges.shape[0]
     angles = source.angles
     cos_a, sin_a = np.cos(angles), np.sin(angles)
     odo = integrate(source.start_pose, source.increments) if source.increments is not None else None

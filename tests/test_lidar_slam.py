@@ -28,7 +28,7 @@ def test_refinement_converges_to_the_pose_a_scan_was_placed_with():
     world = truth[:2] + pts @ np.array([[c, s], [-s, c]])
     field = smooth_field(world, 0.05, 0.04, 1.0, w)
     scan = np.column_stack([r * np.cos(a), r * np.sin(a)])
-    got, score, H = refine_pose(field, truth + [0.06, -0.05, math.radians(2.0)], scan)
+    got, score, H = refine_pose(field, truth + np.array([0.06, -0.05, math.radians(2.0)]), scan)
     assert np.hypot(*(got[:2] - truth[:2])) < 0.01 and abs(got[2] - truth[2]) < math.radians(0.3)
     assert score > 0.8 and np.all(np.linalg.eigvalsh(H) > 0)
 
@@ -39,8 +39,8 @@ def test_field_gradient_is_the_derivative_of_its_value(rng):
     q = rng.uniform(-1.5, 1.5, size=(50, 2))
     v = field_values(field, q)
     h = 1e-6
-    gx = (field_values(field, q + [h, 0])[:, 0] - field_values(field, q - [h, 0])[:, 0]) / (2 * h)
-    gy = (field_values(field, q + [0, h])[:, 0] - field_values(field, q - [0, h])[:, 0]) / (2 * h)
+    gx = (field_values(field, q + np.array([h, 0]))[:, 0] - field_values(field, q - np.array([h, 0]))[:, 0]) / (2 * h)
+    gy = (field_values(field, q + np.array([0, h]))[:, 0] - field_values(field, q - np.array([0, h]))[:, 0]) / (2 * h)
     np.testing.assert_allclose(v[:, 1], gx, atol=1e-5)
     np.testing.assert_allclose(v[:, 2], gy, atol=1e-5)
 
@@ -107,7 +107,9 @@ def _umeyama_svd(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def test_ate_command_agrees_with_an_independent_umeyama(tmp_path, rng, capsys):
     t = np.arange(50.0)
-    ref = np.column_stack([np.cumsum(rng.normal(0.3, 0.1, 50)), np.cumsum(rng.normal(0, 0.1, 50)), rng.normal(0, 1, 50)])
+    ref = np.column_stack(
+        [np.cumsum(rng.normal(0.3, 0.1, 50)), np.cumsum(rng.normal(0, 0.1, 50)), rng.normal(0, 1, 50)]
+    )
     c, s = math.cos(0.7), math.sin(0.7)
     est = ref.copy()
     est[:, :2] = ref[:, :2] @ np.array([[c, s], [-s, c]]) + [4.0, -2.0] + rng.normal(0, 0.05, (50, 2))

@@ -184,7 +184,9 @@ def perturb_increments(
         if not (np.isfinite(value) and value >= 0):
             raise ConfigError(f"{name} must be a finite number >= 0 (got {value!r})")
     if not (np.isfinite(scale_error) and abs(scale_error) < 1.0 and np.isfinite(drift_deg_per_m)):
-        raise ConfigError(f"scale_error must be in (-1, 1) and drift_deg_per_m finite (got {scale_error!r}, {drift_deg_per_m!r})")
+        raise ConfigError(
+            f"scale_error must be in (-1, 1) and drift_deg_per_m finite (got {scale_error!r}, {drift_deg_per_m!r})"
+        )
     n = rng.standard_normal(u.shape)
     d = np.hypot(u[:, 0], u[:, 1])
     out = u.copy()

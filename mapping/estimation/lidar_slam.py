@@ -39,7 +39,6 @@ from mapping.core.errors import ConfigError
 from mapping.core.se2 import compose, relative
 from mapping.estimation.correlative import CorrelativeConfig, correlative_match
 from mapping.estimation.gate import (
-    MOVING,
     NO_RETURN,
     STATIC,
     beam_layout,
@@ -149,7 +148,18 @@ class LidarSlamConfig:
                 raise ConfigError(f"slam.{name}={value!r}: must be a positive finite number")
         if not all(0.0 < f < 1.0 for f in self.free_space_fractions):
             raise ConfigError(f"slam.free_space_fractions={self.free_space_fractions!r}: give fractions in (0, 1)")
-        for name in ("odometry_kernel_scale", "free_space_weight", "free_space_clearance_m", "range_weight_power", "surface_jump_m", "surface_jump_rel", "min_range_m", "translation_weight", "rotation_weight", "odom_sigma_xy_per_m"):
+        for name in (
+            "odometry_kernel_scale",
+            "free_space_weight",
+            "free_space_clearance_m",
+            "range_weight_power",
+            "surface_jump_m",
+            "surface_jump_rel",
+            "min_range_m",
+            "translation_weight",
+            "rotation_weight",
+            "odom_sigma_xy_per_m",
+        ):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"slam.{name}={value!r}: must be a finite number >= 0")
@@ -305,9 +315,7 @@ class LidarSlam:
             w = self._weights(pts)
             sp, sw = self._search_points(pts, w)
             coarse, _ = correlative_match(fld.likelihood_field(cfg.coarse_factor), pred, sp, self._search, sw)
-            pose, score, _ = refine_pose(
-                fld, coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
-            )
+            pose, score, _ = refine_pose(fld, coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w)
         motion = relative(self.local[-1], pose) if k else np.zeros(3)
         labels = self._gate(r, a, motion)
         self._prev = (r, labels)

@@ -86,4 +86,3 @@ def match_against_submap(
 def angular_window(travelled_m: float, base_deg: float, per_m_deg: float, max_deg: float) -> float:
     """The half width of the loop search's rotation window, degrees (as :func:`search_window`)."""
     return float(min(max_deg, base_deg + per_m_deg * max(travelled_m, 0.0)))
-

@@ -64,9 +64,7 @@ class PoseGraph:
         v = gtsam.Values()
         p0 = self.poses[0]
         g.add(
-            gtsam.PriorFactorPose2(
-                0, gtsam.Pose2(*p0), gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-4, 1e-4, 1e-5]))
-            )
+            gtsam.PriorFactorPose2(0, gtsam.Pose2(*p0), gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-4, 1e-4, 1e-5])))
         )
         huber = gtsam.noiseModel.mEstimator.Huber.Create(float(self.odometry_scale)) if self.odometry_scale else None
         for i, j, rel, cov in self.odometry:

@@ -67,11 +67,11 @@ def smooth_field(
         return SmoothField(np.zeros((1, 1)), (0.0, 0.0), res)
     lo = np.floor((pts.min(axis=0) - margin) / res) * res
     hi = pts.max(axis=0) + margin
-    W, H = (int(v) for v in np.ceil((hi - lo) / res) + 1)
+    W, H = (int(v) + 1 for v in np.ceil((hi - lo) / res))
     D = np.zeros((H, W), dtype=np.float64)
     _splat(pts[:, 0].copy(), pts[:, 1].copy(), w.copy(), float(lo[0]), float(lo[1]), res, D)
     s = sigma / res
-    k = 2 * int(math.ceil(4.0 * s)) + 1
+    k = 2 * math.ceil(4.0 * s) + 1
     occupied = 1.0 - np.exp(-D)  # per cell: about 0.63 for one point, towards 1 for many
     D = cv2.GaussianBlur(occupied, (k, k), s, borderType=cv2.BORDER_CONSTANT)
     D *= math.sqrt(2.0 * math.pi) * s  # a unit-sum kernel times its width: a line of full cells peaks at 1
