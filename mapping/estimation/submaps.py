@@ -105,29 +105,35 @@ def surface_points(
     spacing: float,
     jump_abs: float,
     jump_rel: float,
-    per_segment: int = 8,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """A scan's kept returns (robot frame) and points along the surfaces between beam neighbours, with weights.
 
     Two neighbouring returns are one surface when their ranges differ by less than
-    ``jump = jump_abs + jump_rel * min(r_i, r_i+1)``. Each segment gets ``per_segment`` points at
-    fixed fractions of it, weighted so that they carry ``gap / spacing - 1`` in all (with its two
-    returns, ``gap / spacing``: a segment weighs its length), and the weight fades linearly to 0 as
-    the range difference goes from ``0.8 jump`` to ``jump``. Points at fixed fractions, a weight
-    proportional to the length and the fade keep the field continuous in the ranges (a count of
-    points that grows with the gap, or a hard surface test, would add or drop points at a
-    threshold). Each return has weight 1.
+    ``jump = jump_abs + jump_rel * min(r_i, r_i+1)``; the points between them are weighted so that
+    a segment carries ``gap / spacing`` in total whatever the number of points, and the weight
+    fades linearly to 0 as the range difference goes from ``0.8 jump`` to ``jump``. Both keep the
+    field continuous in the ranges (a hard count or a hard surface test would add or drop points
+    at a threshold). Each return has weight 1.
     """
     r = np.ascontiguousarray(ranges, dtype=np.float64)
     a = np.ascontiguousarray(angles, dtype=np.float64)
     k = np.ascontiguousarray(np.asarray(keep, dtype=np.bool_) & np.isfinite(r))
-    return _surface_points(r, a, k, float(spacing), float(jump_abs), float(jump_rel), int(per_segment))
+    return _surface_points(r, a, k, float(spacing), float(jump_abs), float(jump_rel))
 
 
 @njit(cache=True)
-def _surface_points(r, a, keep, spacing, jump_abs, jump_rel, per_segment):  # pragma: no cover - compiled
+def _surface_points(r, a, keep, spacing, jump_abs, jump_rel):  # pragma: no cover - compiled
     B = r.shape[0]
-    cap = B * (1 + per_segment)
+    cap = 0
+    for i in range(B):
+        if keep[i]:
+            cap += 1
+            if i + 1 < B and keep[i + 1]:
+                gap = math.hypot(
+                    r[i + 1] * math.cos(a[i + 1]) - r[i] * math.cos(a[i]),
+                    r[i + 1] * math.sin(a[i + 1]) - r[i] * math.sin(a[i]),
+                )
+                cap += int(gap / spacing) + 1
     out = np.empty((cap, 2))
     w = np.empty(cap)
     m = 0
@@ -149,11 +155,13 @@ def _surface_points(r, a, keep, spacing, jump_abs, jump_rel, per_segment):  # pr
         qx = r[i + 1] * math.cos(a[i + 1])
         qy = r[i + 1] * math.sin(a[i + 1])
         gap = math.hypot(qx - px, qy - py)
-        wt = fade * max(gap / spacing - 1.0, 0.0) / per_segment
-        if wt <= 0.0:
+        n = int(gap / spacing)
+        if n < 1:
             continue
-        for t in range(1, per_segment + 1):
-            f = t / (per_segment + 1.0)
+        # n points between the two returns carry (gap / spacing - 1) in all: with the returns, gap / spacing
+        wt = fade * (gap / spacing - 1.0) / n
+        for t in range(1, n + 1):
+            f = t / (n + 1.0)
             out[m, 0] = px + f * (qx - px)
             out[m, 1] = py + f * (qy - py)
             w[m] = wt
