@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from floorplans.floorplan import FREE, OCCUPIED, UNKNOWN, Floorplan
 from mapping.cli import main
@@ -16,6 +17,8 @@ from mapping.core.errors import ConfigError, DataFormatError
 from mapping.evaluation.map_compare import LEGEND, compare_maps, comparison_image
 from mapping.outputs.export import write_map
 from tests.conftest import REPO, box_world, with_unknown_border
+
+INTERIOR = next(name for name in LEGEND if name.startswith("wall interior"))
 
 BOXES = ((30, 20, 40, 30), (55, 35, 60, 50))
 
@@ -214,5 +217,24 @@ def test_empty_constructed_map(plan):
     d = r.to_dict()
     assert d["chamfer_mean_m"] is None and d["notes"]
     json.dumps(d, allow_nan=False)
-    img = comparison_image(empty, plan)
-    assert (img[::-1][plan.occupied] == LEGEND["missed wall (true wall, no constructed wall within tolerance)"]).all()
+    img = comparison_image(empty, plan)[::-1]
+    missed = (img == LEGEND["missed wall (true wall, no constructed wall within tolerance)"]).all(axis=2)
+    interior = (img == LEGEND[INTERIOR]).all(axis=2)
+    # every true wall cell is missed or, deeper than tolerance + 1 cells from free space, interior
+    assert (missed | interior)[plan.occupied].all() and not (missed | interior)[~plan.occupied].any()
+    depth = ndimage.distance_transform_edt(~plan.free)
+    np.testing.assert_array_equal(interior, plan.occupied & (depth > 3.0))
+    assert interior.any() and missed.any()
+
+
+def test_solid_block_interior_is_not_missed_when_its_surface_is_mapped(plan):
+    """A lidar sees only the surface of a solid obstacle: its inside is "interior", never "missed"."""
+    occ = plan.occupancy.copy()
+    solid = plan.occupied & (ndimage.distance_transform_edt(~plan.free) > 1.0)
+    occ[solid] = FREE  # the constructed map has only the one-cell surface of every wall
+    img = comparison_image(edited(plan, occ), plan, tolerance_cells=1)[::-1]
+    missed = (img == LEGEND["missed wall (true wall, no constructed wall within tolerance)"]).all(axis=2)
+    interior = (img == LEGEND[INTERIOR]).all(axis=2)
+    assert not missed.any()
+    deep = plan.occupied & (ndimage.distance_transform_edt(~plan.free) > 2.0)
+    assert deep.any() and interior[deep].all()

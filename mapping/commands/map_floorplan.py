@@ -41,10 +41,17 @@ class RecordingConfig:
 
     enabled: bool = True
     occupancy_every_s: float = 1.0  # s of robot time between occupancy-grid snapshots in the recording
+    # scans recorded in full (about 5.5 kB each); after them only every thin_every-th scan (null: all)
+    full_detail_scans: int | None = 10_000
+    thin_every: int = 10
 
     def __post_init__(self) -> None:
         if not self.occupancy_every_s > 0:
             raise ConfigError(f"recording.occupancy_every_s must be > 0 s, got {self.occupancy_every_s}")
+        if self.full_detail_scans is not None and self.full_detail_scans < 0:
+            raise ConfigError(f"recording.full_detail_scans must be >= 0 or null, got {self.full_detail_scans}")
+        if self.thin_every < 1:
+            raise ConfigError(f"recording.thin_every must be >= 1, got {self.thin_every}")
 
 
 @dataclass
@@ -503,7 +510,12 @@ def run(args: argparse.Namespace) -> int:
         # Only the run with the chosen gate is recorded; the others are for the side-by-side table.
         recorder = (
             RerunRecorder(
-                out / "recording.rrd", recording_name=f"{plan.name} ({name})", occupancy_every=every, spawn=args.spawn
+                out / "recording.rrd",
+                recording_name=f"{plan.name} ({name})",
+                occupancy_every=every,
+                spawn=args.spawn,
+                full_detail_scans=config.recording.full_detail_scans,
+                thin_every=config.recording.thin_every,
             )
             if record and name == main_gate
             else NullRecorder()

@@ -677,6 +677,8 @@ def run(args: argparse.Namespace) -> int:
             recording_name=f"{Path(args.log).name} ({config.odometry}, {config.mapper.gate.name})",
             occupancy_every=every,
             spawn=args.spawn,
+            full_detail_scans=config.recording.full_detail_scans,
+            thin_every=config.recording.thin_every,
         )
         if record
         else NullRecorder()

@@ -37,10 +37,29 @@ LEGEND: dict[str, tuple[int, int, int]] = {
     "true free space, unknown in the constructed map": (200, 200, 200),
     "true free space, free in the constructed map": (255, 255, 255),
     "missed wall (true wall, no constructed wall within tolerance)": (220, 40, 40),
+    "wall interior (true wall deeper than the tolerance from free space: no lidar sees it)": (95, 105, 150),
     "matched wall (within tolerance of both maps)": (0, 150, 0),
     "spurious wall outside true free space": (255, 150, 0),
     "ghost (constructed wall in true free space, beyond tolerance)": (200, 0, 200),
 }
+
+# Short names of the LEGEND entries, for a legend drawn beside the image (same order).
+LEGEND_SHORT: dict[str, str] = dict(
+    zip(
+        LEGEND,
+        (
+            "outside the plan",
+            "free, unexplored",
+            "free, mapped",
+            "missed wall",
+            "wall interior",
+            "matched wall",
+            "wall off free space",
+            "ghost",
+        ),
+        strict=True,
+    )
+)
 
 # rotations tried before ICP, smallest first so that ties (symmetric rooms) keep the smaller motion
 _COARSE_ROTATIONS_DEG = sorted(np.arange(-10.0, 10.01, 2.0), key=abs)
@@ -182,7 +201,10 @@ def comparison_image(
     The image is top row first (the top of the map at the top, as in image files). Colours are in
     :data:`LEGEND`: matched walls green, missed true walls red, ghosts magenta, constructed walls
     off true free space orange, free space white, true free space still unknown light grey,
-    outside the true map dark grey. ``transform`` (constructed -> true, as found by
+    outside the true map dark grey. The inside of a solid obstacle (a true wall cell more than
+    ``tolerance_cells + 1`` cells from true free space, with no constructed wall near it) is drawn
+    near-black as "wall interior": a lidar only ever sees a wall's surface, so those cells are not
+    a failure of the map. ``transform`` (constructed -> true, as found by
     ``compare_maps(..., align=True).transform``) is applied first.
     """
     tol = _check_tolerance(tolerance_cells)
@@ -190,11 +212,15 @@ def comparison_image(
     C, T = state.C, state.T
     near_true = state.d_true <= tol
     near_con = state.d_con <= tol
+    # a surface wall cell is 1 cell from free space; a constructed wall on the surface matches
+    # true cells up to tol + 1 cells deep
+    interior = T & ~near_con & (_distance_to(true.free) > tol + 1.0)
     layers = (
         true.unknown,
         true.free & (state.con == UNKNOWN),
         true.free & (state.con != UNKNOWN),
-        T & ~near_con,
+        T & ~near_con & ~interior,
+        interior,
         (C & near_true) | (T & near_con),
         C & ~near_true & ~true.free,
         state.ghost,

@@ -20,41 +20,74 @@ name (:func:`mapping.core.fileio.atomic_path`).
 
 How the map is drawn
 --------------------
-rerun 0.41's 2D view has its y axis pointing *down* (screen convention) and this SDK version has
-no archetype to flip it, so a floor plan drawn there would be mirrored relative to the world. The "map" view is therefore a
-3D view of the plane z = 0, looked at from above with +y up on the screen, and every world-frame
-primitive is logged as its 3D counterpart at z = 0 (``Points3D``, ``LineStrips3D``, ``Arrows3D``):
-metres in, metres shown, x to the right and y up.
+Every map view is a rerun *2D* view, so that its visual bounds (``rrb.VisualBounds2D``) fit the
+whole plan or log extent into the panel whatever its aspect ratio. A 2D view has its y axis
+pointing down (screen convention), so :data:`ENTITY_WORLD` carries a static
+``Transform3D(scale=[1, -1, 1])``: below it every position is in world metres, x to the right and
+y up on the screen, and hovering shows world coordinates. The layers, bottom to top
+(``draw_order``):
 
-The plan, the live occupancy grid and the final map are ``rr.GridMap`` layers: raw 8-bit grey
-images with ``cell_size`` = resolution and ``translation`` = the world position of the map's
-bottom-left corner. ``GridMap`` draws the image's row 0 at the *top* edge (like a picture seen from
-above; the viewer's ``grid_map.rs`` puts texture row 0 at ``(0, height * cell_size)`` of the grid
-frame and runs the rows towards -y), while :class:`floorplans.Floorplan` stores row 0 at the bottom, so the rows are flipped
-before logging. The layers sit a few millimetres below z = 0 (plan lowest) so that they do not
-z-fight with each other or with the points.
+- the true plan (static ``Image``, grey), and above it the live occupancy grid (an ``Image``
+  every ``occupancy_every`` scans) and the final map (at the last scan), all in greys: free white,
+  unknown grey, occupied black. An image's row 0 is its top row, so each image entity has a
+  ``Transform3D`` with ``translation`` = the world position of its *top-left* corner and
+  ``scale = (resolution, -resolution)``;
+- the true plan's walls as a thin green outline (``LineStrips2D`` of the wall contours), on top
+  of the maps, so the plan can be seen against the map;
+- the three trajectories (truth wide and translucent green, odometry orange, estimate blue on
+  top), the true movers (translucent magenta discs of their size), the scan coloured by gate label
+  (moving points also get a large red halo), the 2-sigma covariance ellipse (magnified by
+  ``covariance_scale``, stated in the legend: a lab run's is a few millimetres) and the three
+  robot markers with heading arrows;
+- a legend row below the map (static ``Points2D`` with labels).
+
+The "Follow robot" view has its origin at :data:`ENTITY_FOLLOW_SCREEN`, a frame that moves with
+the estimated position (north up), so the view shows a few metres around the robot at true scale.
 
 Entities and timelines
 ----------------------
 Every entity path is a module constant (``ENTITY_*``); the timelines are :data:`TIMELINE_SCAN`
-(sequence, the scan index) and :data:`TIMELINE_TIME` (duration, seconds of simulated time).
+(sequence, the scan index) and :data:`TIMELINE_TIME` (duration, seconds of run time).
 Trajectories are appended incrementally: each scan logs only the newest segment (previous pose to
 current pose), and the blueprint gives those entities a visible time range from the beginning to
-the time cursor, so the viewer accumulates them into the full path.
+the time cursor, so the viewer accumulates them into the full path. Static context (plan, outline,
+legend, styles) is logged once as static data; the final products (final map, static point cloud,
+comparison image) are logged at the last scan, so scrubbing back shows the run as it was.
+
+The blueprint is sent by :meth:`RerunRecorder.close`, when the extent, the series that were logged
+and the timing range are known (and also at :meth:`RerunRecorder.log_plan` when a viewer is
+spawned, so it has a layout while the run streams in). rerun 0.46's time panel blueprint cannot
+place the time cursor, and a viewer opening a file starts playing from the first scan; the
+blueprint therefore sets the ``scan`` timeline's frame rate so that the run plays through in about
+:data:`REPLAY_SECONDS` and stops at the last scan (set FPS in the time panel to replay slower).
 
 Scalars
 -------
 ``log_scan(..., scalars={...})`` takes names ``"<group>/<name>"``; the groups :data:`SCALAR_GROUPS`
 each have a time-series panel (``errors``, ``counts``, ``timing``), anything else goes to
-``plots/other``. The per-label point counts are computed by the recorder from the gate labels.
+``plots/other`` (a panel only when something was logged there). The per-label point counts are
+computed by the recorder from the gate labels unless the caller passes ``counts/<label>`` itself.
 The standard names are :data:`SCALAR_POSITION_ERROR`, :data:`SCALAR_HEADING_ERROR` and
-:data:`SCALAR_MS_PER_SCAN`.
+:data:`SCALAR_MS_PER_SCAN`. The timing plot's y range is set from the scans after the first
+(the first carries numba's compilation, thousands of ms); slower scans are logged, off scale,
+and counted in the plot's title.
 
-Batching
---------
+Pose graph
+----------
+:meth:`RerunRecorder.log_pose_graph` is the hook for a pose-graph back end: the trajectory before
+and after optimisation, the loop-closure edges and the submap bounds, under
+:data:`ENTITY_GRAPH` (drawn in the map views, hidden until first logged).
+
+Batching and long runs
+----------------------
 A single ``rr.log`` call costs 0.1-0.4 ms on the 2-core test machine, and a scan needs about 15
 entities, so :meth:`RerunRecorder.log_scan` only buffers numpy arrays; every ``batch_scans`` scans
 (and on close) each entity's rows go out in one ``send_columns`` call, on both timelines.
+A scan at full detail costs about 5.5 kB of file. With ``full_detail_scans`` set, scans after
+the first ``full_detail_scans`` are recorded only every ``thin_every`` scans (scan points, poses,
+ellipse, movers and plot values alike), which divides the growth of the file by ``thin_every``:
+the viewer then steps in strides of ``thin_every`` scans over that part of the run and the plots
+there hold every ``thin_every``-th value.
 
 Occupancy cadence
 -----------------
@@ -89,15 +122,27 @@ __all__ = [
     "APPLICATION_ID",
     "ENTITY_CLOUD",
     "ENTITY_COMPARISON",
+    "ENTITY_COMPARISON_LEGEND",
     "ENTITY_COUNTS",
     "ENTITY_COVARIANCE",
     "ENTITY_ERRORS",
+    "ENTITY_FOLLOW",
+    "ENTITY_FOLLOW_SCREEN",
+    "ENTITY_GRAPH",
+    "ENTITY_GRAPH_AFTER",
+    "ENTITY_GRAPH_BEFORE",
+    "ENTITY_GRAPH_LOOPS",
+    "ENTITY_GRAPH_SUBMAPS",
+    "ENTITY_LEGEND",
     "ENTITY_MAP",
     "ENTITY_MOVERS",
+    "ENTITY_MOVING",
     "ENTITY_OCCUPANCY",
     "ENTITY_OTHER",
     "ENTITY_PLAN",
+    "ENTITY_PLAN_OUTLINE",
     "ENTITY_POSE_EST",
+    "ENTITY_POSE_ODOM",
     "ENTITY_POSE_TRUE",
     "ENTITY_SCAN",
     "ENTITY_TIMING",
@@ -105,6 +150,7 @@ __all__ = [
     "ENTITY_TRAJ_ODOM",
     "ENTITY_TRAJ_TRUE",
     "ENTITY_WORLD",
+    "REPLAY_SECONDS",
     "SCALAR_HEADING_ERROR",
     "SCALAR_MS_PER_SCAN",
     "SCALAR_POSITION_ERROR",
@@ -116,7 +162,9 @@ __all__ = [
     "build_blueprint",
     "covariance_ellipse",
     "grid_image",
+    "plan_outline",
     "probability_image",
+    "timing_range",
 ]
 
 logger = logging.getLogger(__name__)
@@ -125,30 +173,43 @@ APPLICATION_ID = "euclid-slam"
 
 # ---------------------------------------------------------------------------------------- timelines
 TIMELINE_SCAN = "scan"  # sequence: the scan index
-TIMELINE_TIME = "time"  # duration: simulated time in seconds
+TIMELINE_TIME = "time"  # duration: run time in seconds
 
 # ---------------------------------------------------------------------------------------- entities
-ENTITY_WORLD = "world"  # the map frame: metres, z up, plan in the z = 0 plane
-ENTITY_PLAN = "world/plan"  # the true floor plan (static GridMap)
-ENTITY_OCCUPANCY = "world/occupancy"  # the live occupancy grid (GridMap every occupancy_every scans)
-ENTITY_MAP = "world/map"  # the constructed map (GridMap, at the last scan)
+ENTITY_WORLD = "world"  # the map frame: metres, y up (a static y flip for the 2D views)
+ENTITY_PLAN = "world/plan"  # the true floor plan (static grey Image)
+ENTITY_PLAN_OUTLINE = "world/plan_outline"  # the true plan's wall contours (static LineStrips2D)
+ENTITY_OCCUPANCY = "world/occupancy"  # the live occupancy grid (grey Image every occupancy_every scans)
+ENTITY_MAP = "world/map"  # the constructed map (grey Image, at the last scan)
 ENTITY_SCAN = "world/scan"  # the scan points in the world frame, class_id = gate label
-ENTITY_MOVERS = "world/movers"  # the true mover positions
-ENTITY_POSE_EST = "world/robot/estimate"  # the estimated pose (arrow)
-ENTITY_POSE_TRUE = "world/robot/truth"  # the true pose (arrow)
+ENTITY_MOVING = "world/scan_moving"  # the moving-labelled points again, as large red halos
+ENTITY_MOVERS = "world/movers"  # the true mover positions (discs of the mover size)
+ENTITY_POSE_EST = "world/robot/estimate"  # the estimated position (marker); heading arrow below
+ENTITY_POSE_TRUE = "world/robot/truth"  # the true position (marker); heading arrow below
+ENTITY_POSE_ODOM = "world/robot/odometry"  # the dead-reckoned position (marker)
 ENTITY_COVARIANCE = "world/robot/covariance"  # the 2-sigma xy ellipse of the estimate
 ENTITY_TRAJ_TRUE = "world/trajectory/truth"  # one segment per scan
 ENTITY_TRAJ_ODOM = "world/trajectory/odometry"  # one segment per scan (dead reckoning)
 ENTITY_TRAJ_EST = "world/trajectory/estimate"  # one segment per scan
+ENTITY_CLOUD = "world/static_points"  # the final static point cloud (Points2D, at the last scan)
+ENTITY_LEGEND = "world/legend"  # the colour key below the map (static Points2D with labels)
+ENTITY_FOLLOW = "world/follow"  # Transform3D to the estimated position, every scan
+ENTITY_FOLLOW_SCREEN = "world/follow/screen"  # the follow view's origin (y flipped back)
+ENTITY_GRAPH = "world/graph"  # the pose graph (log_pose_graph)
+ENTITY_GRAPH_BEFORE = "world/graph/before"  # node positions before optimisation (LineStrips2D)
+ENTITY_GRAPH_AFTER = "world/graph/after"  # node positions after optimisation (LineStrips2D)
+ENTITY_GRAPH_LOOPS = "world/graph/loops"  # loop-closure edges between optimised nodes
+ENTITY_GRAPH_SUBMAPS = "world/graph/submaps"  # submap bounds (Boxes2D)
 ENTITY_PLOTS = "plots"
 ENTITY_ERRORS = "plots/errors"
 ENTITY_COUNTS = "plots/counts"
 ENTITY_TIMING = "plots/timing"
 ENTITY_OTHER = "plots/other"
-ENTITY_CLOUD = "cloud/static_points"  # the final static point cloud (Points3D, z = 0)
-ENTITY_COMPARISON = "comparison"  # the map comparison image
+ENTITY_COMPARISON = "comparison/image"  # the map comparison image (at the last scan)
+ENTITY_COMPARISON_LEGEND = "comparison/legend"  # its colour key (Points2D with labels, pixel units)
 
 TRAJECTORY_ENTITIES = (ENTITY_TRAJ_TRUE, ENTITY_TRAJ_ODOM, ENTITY_TRAJ_EST)
+_HEADING = "heading"  # child of a pose marker entity holding its Arrows2D
 
 # ---------------------------------------------------------------------------------------- scalars
 SCALAR_GROUPS = ("errors", "counts", "timing")
@@ -156,32 +217,55 @@ SCALAR_POSITION_ERROR = "errors/position_m"
 SCALAR_HEADING_ERROR = "errors/heading_rad"
 SCALAR_MS_PER_SCAN = "timing/ms_per_scan"
 
-# The gate labels' names and colours (the legend). NO_RETURN is fully transparent: not drawn.
+# ---------------------------------------------------------------------------------------- style
+# The gate labels' names and colours (the legend). NO_RETURN beams are not drawn in the map.
 LABEL_NAMES = {STATIC: "static", MOVING: "moving", UNCONFIRMED: "unconfirmed", NO_RETURN: "no_return"}
 LABEL_COLORS = {
-    STATIC: (70, 110, 230, 255),
-    MOVING: (230, 30, 30, 255),
-    UNCONFIRMED: (240, 200, 0, 255),
-    NO_RETURN: (0, 0, 0, 0),
+    STATIC: (0, 190, 235, 255),  # cyan: static returns lie on the black walls
+    MOVING: (255, 20, 40, 255),
+    UNCONFIRMED: (255, 210, 0, 255),
+    NO_RETURN: (170, 170, 170, 255),  # only in the counts plot
 }
 N_LABELS = 4
 
-COLOR_TRUTH = (30, 170, 60, 255)
-COLOR_ODOM = (150, 150, 150, 255)
-COLOR_EST = (40, 80, 230, 255)
-COLOR_MOVERS = (200, 0, 200, 255)
-COLOR_COVARIANCE = (40, 80, 230, 255)
-COLOR_CLOUD = (70, 110, 230, 255)
+COLOR_TRUTH = (20, 175, 60, 255)
+COLOR_TRUTH_PATH = (20, 175, 60, 200)  # drawn wide under the estimate, so both stay visible
+COLOR_PLAN_OUTLINE = (40, 200, 90, 210)
+COLOR_ODOM = (255, 140, 0, 255)
+COLOR_EST = (40, 90, 255, 255)
+COLOR_COVARIANCE = (130, 0, 210, 255)
+COLOR_MOVERS = (255, 0, 255, 110)
+COLOR_MOVING_HALO = (255, 20, 40, 90)
+COLOR_CLOUD = (0, 110, 230, 255)
+COLOR_GRAPH_BEFORE = (150, 150, 150, 255)
+COLOR_GRAPH_AFTER = (0, 160, 160, 255)
+COLOR_GRAPH_LOOPS = (255, 60, 200, 255)
+COLOR_GRAPH_SUBMAPS = (120, 120, 255, 200)
+COLOR_POSITION_ERROR = (90, 170, 255, 255)
+COLOR_HEADING_ERROR = (255, 170, 60, 255)
+COLOR_TIMING = (220, 220, 220, 255)
 
-# Heights of the map layers below the z = 0 plane of the points (metres), lowest first.
-Z_PLAN = -0.03
-Z_OCCUPANCY = -0.02
-Z_MAP = -0.01
+# Drawing order in the 2D views (higher on top).
+DRAW_PLAN, DRAW_OCCUPANCY, DRAW_MAP = -30.0, -20.0, -10.0
+DRAW_OUTLINE, DRAW_GRAPH, DRAW_SUBMAPS = 5.0, 7.0, 6.0
+DRAW_TRAJ = {ENTITY_TRAJ_ODOM: 10.0, ENTITY_TRAJ_TRUE: 11.0, ENTITY_TRAJ_EST: 12.0}
+DRAW_MOVERS, DRAW_MOVING, DRAW_SCAN, DRAW_CLOUD = 14.0, 19.0, 20.0, 20.0
+DRAW_COVARIANCE = 25.0
+DRAW_POSE = {ENTITY_POSE_ODOM: 26.0, ENTITY_POSE_TRUE: 27.0, ENTITY_POSE_EST: 28.0}
+DRAW_LEGEND = 40.0
 
 GREY_UNKNOWN = 205  # map_server's trinary grey for unknown cells
-ARROW_LENGTH_M = 0.4
+ARROW_LENGTH_M = 0.6  # heading arrows, metres
+MOVER_RADIUS_M = 0.3  # drawn radius of a true mover, metres
+MARKER_POINTS = {ENTITY_POSE_EST: 4.5, ENTITY_POSE_TRUE: 6.5, ENTITY_POSE_ODOM: 4.0}  # UI points
+FOLLOW_HALF_WIDTH_M = 4.0  # the follow view shows +-4 m x +-3 m around the robot
+FOLLOW_HALF_HEIGHT_M = 3.0
+MAP_MARGIN = 0.03  # fraction of the extent added around the map in its view
+LEGEND_BAND = 0.13  # fraction of the extent's height below the map holding the legend row
+REPLAY_SECONDS = 3.0  # the blueprint's frame rate plays the whole run through in about this long
 VIEWER_FLUSH_TIMEOUT_S = 10.0  # how long close() waits for a spawned viewer before giving up on it
 ELLIPSE_POINTS = 49
+ELLIPSE_SHOWN_M = 0.25  # an automatic covariance_scale draws the typical 2-sigma semi-major axis near this
 
 
 # ============================================================================================ helpers
@@ -253,28 +337,57 @@ def grid_image(image: NDArray[np.uint8], factor: int) -> NDArray[np.uint8]:
     h, w = image.shape
     H, W = -(-h // factor) * factor, -(-w // factor) * factor
     padded = np.full((H, W), GREY_UNKNOWN, dtype=np.uint8)
-    # Pad at the bottom of the picture (the last rows) so the bottom-left corner moves by whole cells
+    # Pad at the top of the picture (the first rows) so the bottom-left corner moves by whole cells
     padded[H - h :, :w] = image
     return padded.reshape(H // factor, factor, W // factor, factor).min(axis=(1, 3))
 
 
-def _gridmap(image: NDArray[np.uint8], cell_size: float, origin_xy: tuple[float, float], z: float) -> rr.GridMap:
-    """A GridMap of a grey image (row 0 at the top) whose bottom-left corner is at ``origin_xy``."""
-    img = np.ascontiguousarray(image, dtype=np.uint8)
-    h, w = img.shape
-    return rr.GridMap(
-        data=img.tobytes(),
-        format=rr.components.ImageFormat(width=w, height=h, color_model="L", channel_datatype="U8"),
-        cell_size=float(cell_size),
-        translation=[float(origin_xy[0]), float(origin_xy[1]), z],
-    )
+def plan_outline(plan: Floorplan) -> list[NDArray[np.float32]]:
+    """The boundaries of the plan's occupied regions as closed polylines in world metres.
+
+    OpenCV's border following (``cv2.findContours``, Suzuki and Abe, CVGIP 1985) on the occupied
+    mask, with straight runs compressed to their end points; each vertex is the centre of a
+    boundary cell, so the outline runs half a cell inside the wall's edge.
+    """
+    import cv2
+
+    contours, _ = cv2.findContours(plan.occupied.astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_SIMPLE)
+    ox, oy = float(plan.origin[0]), float(plan.origin[1])
+    strips = []
+    for c in contours:
+        cells = c.reshape(-1, 2).astype(np.float64)  # (col, row), row 0 at the bottom
+        cells = np.vstack([cells, cells[:1]])
+        strips.append(
+            np.column_stack(
+                [ox + (cells[:, 0] + 0.5) * plan.resolution, oy + (cells[:, 1] + 0.5) * plan.resolution]
+            ).astype(np.float32)
+        )
+    return strips
 
 
-def _xyz(points: NDArray[np.float64]) -> NDArray[np.float32]:
-    """``(N, 2)`` metres -> ``(N, 3)`` float32 at z = 0."""
-    out = np.zeros((points.shape[0], 3), dtype=np.float32)
-    out[:, :2] = points
-    return out
+def timing_range(ms: ArrayLike) -> tuple[float, float, int]:
+    """The y range of the time-per-scan plot and the number of scans above it.
+
+    The first scan carries the compilation of the numba kernels (thousands of ms against a median
+    below 1 ms), so the range is set by the later scans: ``[0, 1.3 q]`` with ``q`` the 99th
+    percentile of scans 1 onwards. Scans above the range (the first, and any later compilation)
+    are counted, so the plot can say how many are off scale.
+    """
+    a = np.asarray(ms, dtype=np.float64).reshape(-1)
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return 0.0, 1.0, 0
+    rest = a[1:] if a.size > 1 else a
+    top = 1.3 * float(np.quantile(rest, 0.99))
+    top = top if top > 0.0 else 1.0
+    return 0.0, top, int(np.count_nonzero(a > top))
+
+
+def _image_transform(origin_xy: tuple[float, float], resolution: float, height: int) -> rr.Transform3D:
+    """Place an image (row 0 at the top) with its bottom-left corner at ``origin_xy``, in metres."""
+    x0, y0 = float(origin_xy[0]), float(origin_xy[1])
+    r = float(resolution)
+    return rr.Transform3D(translation=[x0, y0 + height * r, 0.0], scale=[r, -r, 1.0])
 
 
 def _as_points(name: str, value: ArrayLike) -> NDArray[np.float64]:
@@ -283,6 +396,15 @@ def _as_points(name: str, value: ArrayLike) -> NDArray[np.float64]:
         return np.zeros((0, 2))
     if a.ndim != 2 or a.shape[1] != 2:
         raise ConfigError(f"{name}: expected an (N, 2) array of points in metres, got shape {a.shape}")
+    return a
+
+
+def _as_poses(name: str, value: ArrayLike) -> NDArray[np.float64]:
+    a = np.asarray(value, dtype=np.float64)
+    if a.size == 0:
+        return np.zeros((0, 3))
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ConfigError(f"{name}: expected an (N, 3) array of poses (x, y, theta), got shape {a.shape}")
     return a
 
 
@@ -329,77 +451,195 @@ class _Series:
         self.steps, self.times, self.values = [], [], []
 
 
+def _lengths(values: list[Any], index: int | None = None) -> NDArray[np.int64]:
+    rows = values if index is None else [v[index] for v in values]
+    return np.fromiter((v.shape[0] for v in rows), dtype=np.int64, count=len(rows))
+
+
 def _point_columns(values: list[NDArray[np.float32]]) -> rr.ComponentColumnList:
-    lengths = np.fromiter((v.shape[0] for v in values), dtype=np.int64, count=len(values))
-    return rr.Points3D.columns(positions=np.concatenate(values)).partition(lengths)
+    return rr.Points2D.columns(positions=np.concatenate(values)).partition(_lengths(values))
 
 
 def _labelled_point_columns(values: list[tuple[NDArray[np.float32], NDArray[np.uint16]]]) -> rr.ComponentColumnList:
-    lengths = np.fromiter((v[0].shape[0] for v in values), dtype=np.int64, count=len(values))
     positions = np.concatenate([v[0] for v in values])
     class_ids = np.concatenate([v[1] for v in values])
-    return rr.Points3D.columns(positions=positions, class_ids=class_ids).partition(lengths)
+    return rr.Points2D.columns(positions=positions, class_ids=class_ids).partition(_lengths(values, 0))
+
+
+def _marker_columns(values: list[NDArray[np.float32]]) -> rr.ComponentColumnList:
+    return rr.Points2D.columns(positions=np.stack(values))  # one point per row
 
 
 def _arrow_columns(values: list[NDArray[np.float32]]) -> rr.ComponentColumnList:
-    a = np.stack(values)  # (n, 6): origin xyz, vector xyz
-    return rr.Arrows3D.columns(origins=a[:, :3], vectors=a[:, 3:])
+    a = np.stack(values)  # (n, 4): origin xy, vector xy
+    return rr.Arrows2D.columns(origins=a[:, :2], vectors=a[:, 2:])
 
 
 def _strip_columns(values: list[NDArray[np.float32]]) -> rr.ComponentColumnList:
-    return rr.LineStrips3D.columns(strips=np.stack(values))  # (n, vertices, 3): one strip per row
+    return rr.LineStrips2D.columns(strips=np.stack(values))  # (n, vertices, 2): one strip per row
+
+
+def _follow_columns(values: list[NDArray[np.float32]]) -> rr.ComponentColumnList:
+    xy = np.stack(values)
+    return rr.Transform3D.columns(translation=np.column_stack([xy, np.zeros(len(xy), dtype=np.float32)]))
 
 
 def _scalar_columns(values: list[float]) -> rr.ComponentColumnList:
     return rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64))
 
 
-def build_blueprint(extent: tuple[float, float, float, float] | None = None) -> rrb.Blueprint:
-    """The layout the recording opens with.
+# ============================================================================================ blueprint
+def _map_bounds(extent: tuple[float, float, float, float]) -> rrb.VisualBounds2D:
+    """Visual bounds (in the flipped screen frame) holding the extent, a margin and the legend band."""
+    xmin, xmax, ymin, ymax = extent
+    w, h = max(xmax - xmin, 1e-3), max(ymax - ymin, 1e-3)
+    m = MAP_MARGIN * max(w, h)
+    return rrb.VisualBounds2D(x_range=[xmin - m, xmax + m], y_range=[-(ymax + m), -(ymin - LEGEND_BAND * h - m)])
 
-    A top-down 3D view of the map plane (plan, occupancy, scan, trajectories, poses, movers) on
-    the left; the error, point-count and timing plots in the middle; the final static point cloud
-    (3D) and the map comparison image on the right. ``extent`` = ``(xmin, xmax, ymin, ymax)`` of
-    the plan in metres places the camera above its centre.
+
+def _legend_positions(extent: tuple[float, float, float, float], n: int) -> NDArray[np.float32]:
+    """``n`` legend markers in two rows below the extent."""
+    xmin, xmax, ymin, ymax = extent
+    w, h = xmax - xmin, ymax - ymin
+    per_row = -(-n // 2)
+    row, col = np.divmod(np.arange(n), per_row)
+    x = xmin + w * (col + 0.5) / per_row
+    y = ymin - LEGEND_BAND * h * (0.25 + 0.45 * row)
+    return np.column_stack([x, y]).astype(np.float32)
+
+
+def _comparison_rows() -> int:
+    from mapping.evaluation.map_compare import LEGEND
+
+    return -(-len(LEGEND) // 2)
+
+
+def _comparison_step(h: int, w: int) -> float:
+    """Row spacing of the comparison legend, in image pixels."""
+    return 0.1 * max(h, 0.6 * w)
+
+
+def build_blueprint(
+    extent: tuple[float, float, float, float] | None = None,
+    *,
+    truth: bool = True,
+    comparison: bool = True,
+    comparison_size: tuple[int, int] | None = None,
+    other: bool = False,
+    timing: tuple[float, float, int] | None = None,
+    counts_max: float | None = None,
+    n_scans: int | None = None,
+) -> rrb.Blueprint:
+    """The layout the recording opens with (rerun 0.46 blueprint API).
+
+    Left, the map (a 2D view fitted to ``extent`` = ``(xmin, xmax, ymin, ymax)`` of the plan or
+    the log in metres, plus the legend band below it); in the middle, a view following the robot,
+    the final map with the static point cloud and (``comparison``) the map comparison; right, the
+    plots: position and heading error (only with ``truth``), points per gate label and time per
+    scan (``timing`` = :func:`timing_range`), plus ``Other`` when ``other`` scalars were logged.
+    Every plot shows the whole run (``TimeAxis`` view range from the first to the last scan).
+    ``n_scans`` sets the ``scan`` timeline's frame rate (see the module docstring).
     """
-    eye = None
-    if extent is not None:
-        xmin, xmax, ymin, ymax = extent
-        cx, cy = 0.5 * (xmin + xmax), 0.5 * (ymin + ymax)
-        height = 1.1 * max(xmax - xmin, ymax - ymin, 1.0)
-        eye = rrb.EyeControls3D(
-            kind=rrb.Eye3DKind.Orbital,
-            position=[cx, cy, height],
-            look_target=[cx, cy, 0.0],
-            eye_up=[0.0, 1.0, 0.0],
-        )
     history = rrb.VisibleTimeRanges(
         timeline=TIMELINE_SCAN,
         start=rrb.TimeRangeBoundary.infinite(),
         end=rrb.TimeRangeBoundary.cursor_relative(),
     )
-    map_view = rrb.Spatial3DView(
-        name="Map (top-down, metres)",
-        origin=ENTITY_WORLD,
-        line_grid=False,
-        eye_controls=eye,
-        overrides={f"/{path}": history for path in TRAJECTORY_ENTITIES},
+    trails = {f"/{path}": history for path in TRAJECTORY_ENTITIES}
+    bounds = _map_bounds(extent) if extent is not None else None
+    map_view = rrb.Spatial2DView(
+        name="Map: occupancy (greys), true plan (green outline)" if truth else "Map: occupancy (greys)",
+        origin="/",
+        contents=[f"+ /{ENTITY_WORLD}/**", f"- /{ENTITY_CLOUD}"],
+        visual_bounds=bounds,
+        overrides=trails,
     )
-    plots = rrb.Vertical(
-        rrb.TimeSeriesView(name="Pose error", origin=ENTITY_ERRORS),
-        rrb.TimeSeriesView(name="Points per gate label", origin=ENTITY_COUNTS),
-        rrb.Tabs(
-            rrb.TimeSeriesView(name="Timing", origin=ENTITY_TIMING),
-            rrb.TimeSeriesView(name="Other", origin=ENTITY_OTHER),
+    follow_view = rrb.Spatial2DView(
+        name="Follow robot (true scale)",
+        origin=f"/{ENTITY_FOLLOW_SCREEN}",
+        contents=[f"+ /{ENTITY_WORLD}/**", f"- /{ENTITY_CLOUD}", f"- /{ENTITY_LEGEND}"],
+        visual_bounds=rrb.VisualBounds2D(
+            x_range=[-FOLLOW_HALF_WIDTH_M, FOLLOW_HALF_WIDTH_M], y_range=[-FOLLOW_HALF_HEIGHT_M, FOLLOW_HALF_HEIGHT_M]
         ),
+        overrides=trails,
     )
-    final = rrb.Vertical(
-        rrb.Spatial3DView(name="Static point cloud", origin=ENTITY_CLOUD.split("/")[0]),
-        rrb.Spatial2DView(name="Map comparison", origin=ENTITY_COMPARISON),
+    final_view = rrb.Spatial2DView(
+        name="Final map and static points (last scan)",
+        origin="/",
+        contents=[f"+ /{ENTITY_MAP}", f"+ /{ENTITY_CLOUD}", f"+ /{ENTITY_PLAN_OUTLINE}"],
+        visual_bounds=bounds,
     )
+    middle = [follow_view, final_view]
+    if comparison:
+        comparison_bounds = None
+        if comparison_size is not None:
+            h, w = comparison_size
+            bottom = h + _comparison_step(h, w) * (_comparison_rows() + 0.9)
+            comparison_bounds = rrb.VisualBounds2D(x_range=[-0.02 * w, 1.02 * w], y_range=[-0.02 * h, bottom])
+        middle.append(
+            rrb.Spatial2DView(name="Map comparison (last scan)", origin="/comparison", visual_bounds=comparison_bounds)
+        )
+    whole_run = rrb.TimeAxis(
+        view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite()),
+        link="Independent",
+    )
+    no_legend = rrb.PlotLegend(visible=False)
+    plots: list[rrb.TimeSeriesView] = []
+    if truth:
+        plots.append(
+            rrb.TimeSeriesView(
+                name="Position error (m)",
+                origin=f"/{ENTITY_ERRORS}",
+                contents=f"/{_scalar_entity(SCALAR_POSITION_ERROR)}",
+                axis_x=whole_run,
+                plot_legend=no_legend,
+            )
+        )
+        plots.append(
+            rrb.TimeSeriesView(
+                name="Heading error (rad)",
+                origin=f"/{ENTITY_ERRORS}",
+                contents=f"/{_scalar_entity(SCALAR_HEADING_ERROR)}",
+                axis_x=whole_run,
+                plot_legend=no_legend,
+            )
+        )
+    counts_axis = None
+    if counts_max is not None and counts_max > 0:
+        counts_axis = rrb.ScalarAxis(range=(0.0, 1.9 * counts_max))  # headroom for the legend at the top
+    plots.append(
+        rrb.TimeSeriesView(
+            name="Points per gate label",
+            origin=f"/{ENTITY_COUNTS}",
+            axis_x=whole_run,
+            axis_y=counts_axis,
+            plot_legend=rrb.PlotLegend("RightTop"),
+        )
+    )
+    timing_name, timing_axis = "Time per scan (ms)", None
+    if timing is not None:
+        lo, hi, off = timing
+        timing_axis = rrb.ScalarAxis(range=(lo, hi))
+        if off:
+            timing_name = f"Time per scan (ms), {off} off scale (scan 0: JIT)"
+    plots.append(
+        rrb.TimeSeriesView(
+            name=timing_name, origin=f"/{ENTITY_TIMING}", axis_x=whole_run, axis_y=timing_axis, plot_legend=no_legend
+        )
+    )
+    if other:
+        plots.append(rrb.TimeSeriesView(name="Other", origin=f"/{ENTITY_OTHER}", axis_x=whole_run))
+    fps = max(10.0, n_scans / REPLAY_SECONDS) if n_scans else None
     return rrb.Blueprint(
-        rrb.Horizontal(map_view, plots, final, column_shares=[3, 2, 2]),
-        collapse_panels=False,
+        rrb.Horizontal(
+            map_view,
+            rrb.Vertical(*middle, row_shares=[35, 25, 40][: len(middle)]),
+            rrb.Vertical(*plots),
+            column_shares=[48, 24, 28],
+        ),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline=TIMELINE_SCAN, fps=fps, loop_mode="off"),
     )
 
 
@@ -432,6 +672,16 @@ class Recorder(Protocol):
         probability: ArrayLike | Callable[[], ArrayLike],
         resolution: float,
         origin: ArrayLike,
+    ) -> None: ...
+
+    def log_pose_graph(
+        self,
+        step: int,
+        time: float,
+        poses_after: ArrayLike,
+        loop_edges: ArrayLike = (),
+        poses_before: ArrayLike | None = None,
+        submap_bounds: ArrayLike | None = None,
     ) -> None: ...
 
     def log_final(
@@ -479,6 +729,15 @@ class RerunRecorder:
         0.1 ms per scan in all). A viewer (``spawn``) therefore sees the scans in bursts.
     spawn
         Also start a rerun viewer and stream to it. Never needed for the file.
+    full_detail_scans
+        Record every scan up to this many; after it only every ``thin_every``-th scan (None:
+        every scan, the file grows by about 5.5 kB per scan).
+    thin_every
+        The stride after ``full_detail_scans``.
+    covariance_scale
+        The covariance ellipse is drawn magnified by this factor (the legend says so). None picks
+        a power of ten from the first ``batch_scans`` scans that draws their median 2-sigma
+        semi-major axis near :data:`ELLIPSE_SHOWN_M` (a lab run's is about 2 mm: x100).
     """
 
     def __init__(
@@ -490,21 +749,34 @@ class RerunRecorder:
         occupancy_max_cells: int = 250_000,
         batch_scans: int = 100,
         spawn: bool = False,
+        full_detail_scans: int | None = None,
+        thin_every: int = 10,
+        covariance_scale: float | None = None,
     ) -> None:
+        if covariance_scale is not None and not (math.isfinite(covariance_scale) and covariance_scale > 0):
+            raise ConfigError(
+                f"covariance_scale = {covariance_scale}: must be a positive factor, or None for automatic"
+            )
         if batch_scans < 1:
             raise ConfigError(f"batch_scans = {batch_scans}: must be at least 1 (scans buffered per send)")
         if occupancy_every < 1:
             raise ConfigError(f"occupancy_every = {occupancy_every}: must be at least 1 (log every n-th scan)")
         if occupancy_max_cells < 1:
             raise ConfigError(f"occupancy_max_cells = {occupancy_max_cells}: must be at least 1")
+        if full_detail_scans is not None and full_detail_scans < 0:
+            raise ConfigError(f"full_detail_scans = {full_detail_scans}: must be >= 0, or None to keep every scan")
+        if thin_every < 1:
+            raise ConfigError(f"thin_every = {thin_every}: must be at least 1 (keep every n-th scan)")
         self.path = Path(path)
         self._spawn = bool(spawn)
         self.occupancy_every = int(occupancy_every)
         self.occupancy_max_cells = int(occupancy_max_cells)
+        self.full_detail_scans = None if full_detail_scans is None else int(full_detail_scans)
+        self.thin_every = int(thin_every)
+        self.covariance_scale = covariance_scale
         self._atomic = atomic_path(self.path)
         self._tmp = self._atomic.__enter__()
         self._open = True
-        self._blueprint_sent = False
         self.batch_scans = int(batch_scans)
         self._buffers: dict[str, _Series] = {}
         self._pending = 0
@@ -512,7 +784,16 @@ class RerunRecorder:
         self._scalar_paths: dict[str, str] = {}
         self._last_step = 0
         self._last_time = 0.0
-        self.n_scans = 0
+        self._extent: tuple[float, float, float, float] | None = None  # the plan's, else the log's
+        self._bbox = [math.inf, -math.inf, math.inf, -math.inf]  # of the positions logged
+        self._ms: list[float] = []  # SCALAR_MS_PER_SCAN values, for the timing plot's range
+        self._counts_max = 0.0
+        self._truth = False
+        self._other = False
+        self._comparison = False
+        self._comparison_size: tuple[int, int] | None = None
+        self.n_scans = 0  # scans passed to log_scan
+        self.n_recorded = 0  # scans written (fewer than n_scans when thinned)
         self.seconds_logging = 0.0  # wall time spent inside log_scan, for the caller's summary
         try:
             self.rec = rr.RecordingStream(application_id)
@@ -542,14 +823,14 @@ class RerunRecorder:
             self._discard()
 
     def close(self) -> None:
-        """Flush everything, finish the file and rename it to its final name (idempotent)."""
+        """Flush everything, send the blueprint, finish the file and rename it (idempotent)."""
         if not self._open:
             return
-        if not self._blueprint_sent:
-            self._send_blueprint(None)
         self._open = False
         try:
             self.flush()
+            self._log_legend()
+            self._send_blueprint()
             try:
                 self.rec.flush(timeout_sec=VIEWER_FLUSH_TIMEOUT_S if self._spawn else 1e38)
             except RuntimeError as exc:
@@ -562,7 +843,7 @@ class RerunRecorder:
             self._atomic.__exit__(_DiscardError, _DiscardError(), None)
             raise
         self._atomic.__exit__(None, None, None)
-        logger.info("wrote %s (%d scans)", self.path, self.n_scans)
+        logger.info("wrote %s (%d of %d scans)", self.path, self.n_recorded, self.n_scans)
 
     def _discard(self) -> None:
         """Stop writing and delete the temporary file; the final name is left untouched."""
@@ -580,8 +861,8 @@ class RerunRecorder:
     # ------------------------------------------------------------------ static content
     def _log_static_styles(self) -> None:
         rec = self.rec
-        rec.log(ENTITY_WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        rec.log(ENTITY_CLOUD.split("/")[0], rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log(ENTITY_WORLD, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+        rec.log(ENTITY_FOLLOW_SCREEN, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
         rec.log(
             ENTITY_WORLD,
             rr.AnnotationContext(
@@ -592,45 +873,139 @@ class RerunRecorder:
             ),
             static=True,
         )
-        rec.log(ENTITY_SCAN, rr.Points3D.from_fields(radii=rr.Radius.ui_points(2.0)), static=True)
+        ui = rr.Radius.ui_points
+        rec.log(ENTITY_SCAN, rr.Points2D.from_fields(radii=ui(2.0), draw_order=DRAW_SCAN), static=True)
+        rec.log(
+            ENTITY_MOVING,
+            rr.Points2D.from_fields(radii=ui(7.0), colors=COLOR_MOVING_HALO, draw_order=DRAW_MOVING),
+            static=True,
+        )
         rec.log(
             ENTITY_MOVERS,
-            rr.Points3D.from_fields(colors=COLOR_MOVERS, radii=rr.Radius.ui_points(6.0)),
+            rr.Points2D.from_fields(radii=MOVER_RADIUS_M, colors=COLOR_MOVERS, draw_order=DRAW_MOVERS),
             static=True,
         )
-        for path, color in ((ENTITY_POSE_EST, COLOR_EST), (ENTITY_POSE_TRUE, COLOR_TRUTH)):
-            rec.log(path, rr.Arrows3D.from_fields(colors=color, radii=0.03), static=True)
+        for path, color in (
+            (ENTITY_POSE_EST, COLOR_EST),
+            (ENTITY_POSE_TRUE, COLOR_TRUTH),
+            (ENTITY_POSE_ODOM, COLOR_ODOM),
+        ):
+            rec.log(
+                path,
+                rr.Points2D.from_fields(radii=ui(MARKER_POINTS[path]), colors=color, draw_order=DRAW_POSE[path]),
+                static=True,
+            )
+            rec.log(
+                f"{path}/{_HEADING}",
+                rr.Arrows2D.from_fields(radii=ui(1.5), colors=color, draw_order=DRAW_POSE[path]),
+                static=True,
+            )
         rec.log(
             ENTITY_COVARIANCE,
-            rr.LineStrips3D.from_fields(colors=COLOR_COVARIANCE, radii=rr.Radius.ui_points(1.5)),
+            rr.LineStrips2D.from_fields(colors=COLOR_COVARIANCE, radii=ui(1.5), draw_order=DRAW_COVARIANCE),
             static=True,
         )
-        for path, color in zip(TRAJECTORY_ENTITIES, (COLOR_TRUTH, COLOR_ODOM, COLOR_EST), strict=True):
-            rec.log(path, rr.LineStrips3D.from_fields(colors=color, radii=rr.Radius.ui_points(1.5)), static=True)
+        widths = {ENTITY_TRAJ_TRUE: 5.0, ENTITY_TRAJ_ODOM: 1.5, ENTITY_TRAJ_EST: 1.5}
+        colors = {ENTITY_TRAJ_TRUE: COLOR_TRUTH_PATH, ENTITY_TRAJ_ODOM: COLOR_ODOM, ENTITY_TRAJ_EST: COLOR_EST}
+        for path in TRAJECTORY_ENTITIES:
+            rec.log(
+                path,
+                rr.LineStrips2D.from_fields(colors=colors[path], radii=ui(widths[path]), draw_order=DRAW_TRAJ[path]),
+                static=True,
+            )
+        rec.log(
+            ENTITY_CLOUD,
+            rr.Points2D.from_fields(colors=COLOR_CLOUD, radii=ui(1.2), draw_order=DRAW_CLOUD),
+            static=True,
+        )
+        series = {
+            SCALAR_POSITION_ERROR: ("position error (m)", COLOR_POSITION_ERROR),
+            SCALAR_HEADING_ERROR: ("heading error (rad)", COLOR_HEADING_ERROR),
+            SCALAR_MS_PER_SCAN: ("ms per scan", COLOR_TIMING),
+        }
+        for key, (name, color) in series.items():
+            rec.log(_scalar_entity(key), rr.SeriesLines(colors=color, names=name, widths=1.5), static=True)
         for label in (STATIC, MOVING, UNCONFIRMED, NO_RETURN):
-            color = LABEL_COLORS[label] if label != NO_RETURN else (0, 0, 0, 255)
             rec.log(
                 f"{ENTITY_COUNTS}/{LABEL_NAMES[label]}",
-                rr.SeriesLines(colors=color, names=LABEL_NAMES[label]),
+                rr.SeriesLines(colors=LABEL_COLORS[label], names=LABEL_NAMES[label], widths=1.5),
                 static=True,
             )
 
-    def _send_blueprint(self, extent: tuple[float, float, float, float] | None) -> None:
-        self.rec.send_blueprint(build_blueprint(extent), make_active=True, make_default=True)
-        self._blueprint_sent = True
+    def _log_legend(self) -> None:
+        """The colour key below the map (static), for what was actually logged."""
+        extent = self._view_extent()
+        if extent is None:
+            return
+        scale = self.covariance_scale or 1.0
+        items = [("estimate", COLOR_EST)]
+        if self._truth:
+            items += [("truth", COLOR_TRUTH)]
+        if ENTITY_TRAJ_ODOM in self._last_xy:
+            items += [("odometry", COLOR_ODOM)]
+        items += [("2-sigma ellipse" + (f" x{scale:g}" if scale != 1.0 else ""), COLOR_COVARIANCE)]
+        items += [("static return", LABEL_COLORS[STATIC]), ("moving", LABEL_COLORS[MOVING])]
+        items += [("unconfirmed", LABEL_COLORS[UNCONFIRMED])]
+        if ENTITY_MOVERS in self._buffers or self._truth:
+            items += [("true mover", (*COLOR_MOVERS[:3], 255))]
+        self.rec.log(
+            ENTITY_LEGEND,
+            rr.Points2D(
+                _legend_positions(extent, len(items)),
+                colors=[c for _, c in items],
+                labels=[name for name, _ in items],
+                radii=rr.Radius.ui_points(5.0),
+                show_labels=True,
+                draw_order=DRAW_LEGEND,
+            ),
+            static=True,
+        )
+
+    def _view_extent(self) -> tuple[float, float, float, float] | None:
+        if self._extent is not None:
+            return self._extent
+        xmin, xmax, ymin, ymax = self._bbox
+        return (xmin, xmax, ymin, ymax) if math.isfinite(xmin + xmax + ymin + ymax) else None
+
+    def _send_blueprint(self) -> None:
+        blueprint = build_blueprint(
+            self._view_extent(),
+            truth=self._truth,
+            comparison=self._comparison,
+            comparison_size=self._comparison_size,
+            other=self._other,
+            timing=timing_range(self._ms) if self._ms else None,
+            counts_max=self._counts_max,
+            n_scans=self._last_step + 1 if self.n_recorded else None,
+        )
+        self.rec.send_blueprint(blueprint, make_active=True, make_default=True)
 
     def log_plan(self, plan: Floorplan) -> None:
-        """Log the true floor plan once, as static data, placed in metres; send the blueprint."""
+        """Log the true floor plan and its outline once, as static data, placed in metres."""
         self._check_open()
-        self.rec.log(ENTITY_PLAN, _gridmap(plan.to_image(), plan.resolution, plan.origin[:2], Z_PLAN), static=True)
-        if not self._blueprint_sent:
-            self._send_blueprint(plan.extent)
+        rec = self.rec
+        self._extent = tuple(float(v) for v in plan.extent)  # type: ignore[assignment]
+        self._truth = True
+        rec.log(ENTITY_PLAN, _image_transform(plan.origin[:2], plan.resolution, plan.height), static=True)
+        rec.log(ENTITY_PLAN, rr.Image(plan.to_image(), color_model="L", draw_order=DRAW_PLAN), static=True)
+        rec.log(
+            ENTITY_PLAN_OUTLINE,
+            rr.LineStrips2D(
+                plan_outline(plan),
+                colors=COLOR_PLAN_OUTLINE,
+                radii=rr.Radius.ui_points(0.9),
+                draw_order=DRAW_OUTLINE,
+            ),
+            static=True,
+        )
+        if self._spawn:  # a layout for the live stream; close() sends the final one
+            self._log_legend()
+            self._send_blueprint()
 
     # ------------------------------------------------------------------ per scan
     def _set_time(self, step: int, time: float) -> None:
         self.rec.set_time(TIMELINE_SCAN, sequence=int(step))
         self.rec.set_time(TIMELINE_TIME, duration=float(time))
-        self._last_step, self._last_time = int(step), float(time)
 
     def _series(self, path: str, build: Callable[[list[Any]], rr.ComponentColumnList]) -> _Series:
         series = self._buffers.get(path)
@@ -640,11 +1015,42 @@ class RerunRecorder:
 
     def _segment(self, path: str, step: int, time: float, pose: NDArray[np.float64]) -> None:
         x, y = float(pose[0]), float(pose[1])
+        if not math.isfinite(x + y):
+            return
         prev = self._last_xy.get(path)
         self._last_xy[path] = (x, y)
-        if prev is not None and math.isfinite(prev[0] + prev[1] + x + y):
-            segment = np.array([[prev[0], prev[1], 0.0], [x, y, 0.0]], dtype=np.float32)
+        if prev is not None:
+            segment = np.array([[prev[0], prev[1]], [x, y]], dtype=np.float32)
             self._series(path, _strip_columns).add(step, time, segment)
+
+    def _marker(self, path: str, step: int, time: float, pose: NDArray[np.float64]) -> None:
+        if not np.isfinite(pose).all():
+            return
+        x, y, th = (float(v) for v in pose)
+        self._series(path, _marker_columns).add(step, time, np.array([x, y], dtype=np.float32))
+        arrow = np.array([x, y, ARROW_LENGTH_M * math.cos(th), ARROW_LENGTH_M * math.sin(th)], dtype=np.float32)
+        self._series(f"{path}/{_HEADING}", _arrow_columns).add(step, time, arrow)
+
+    def _grow_bbox(self, xy: NDArray[np.float64]) -> None:
+        if xy.size:
+            lo, hi = xy.min(axis=0), xy.max(axis=0)
+            b = self._bbox
+            b[0], b[1] = min(b[0], float(lo[0])), max(b[1], float(hi[0]))
+            b[2], b[3] = min(b[2], float(lo[1])), max(b[3], float(hi[1]))
+
+    def _ellipse_columns(self, values: list[tuple[NDArray[np.float64], NDArray[np.float64]]]) -> rr.ComponentColumnList:
+        """Ellipse strips ``mean + scale * offsets``; the first call fixes an automatic scale."""
+        if self.covariance_scale is None:
+            semi_major = np.median([np.max(np.hypot(o[:, 0], o[:, 1])) for _, o in values])
+            exponent = round(math.log10(ELLIPSE_SHOWN_M / semi_major)) if semi_major > 0 else 0
+            self.covariance_scale = float(10.0 ** min(3, max(0, exponent)))
+        scale = self.covariance_scale
+        return _strip_columns([(mean + scale * offsets).astype(np.float32) for mean, offsets in values])
+
+    def _keeps(self, step: int) -> bool:
+        """Whether a scan is recorded (every scan up to ``full_detail_scans``, then every ``thin_every``-th)."""
+        n = self.full_detail_scans
+        return n is None or step < n or (step - n) % self.thin_every == 0
 
     def flush(self) -> None:
         """Send the buffered scans to the sinks (done every ``batch_scans`` scans and on close)."""
@@ -670,7 +1076,7 @@ class RerunRecorder:
         Parameters
         ----------
         step, time
-            Scan index (``scan`` timeline) and simulated time in seconds (``time`` timeline).
+            Scan index (``scan`` timeline) and run time in seconds (``time`` timeline).
         points_world
             ``(B, 2)`` beam end points in the world frame, metres; NaN rows (no return) are skipped.
         gate_labels
@@ -679,7 +1085,8 @@ class RerunRecorder:
             Estimated pose ``(x, y, theta)`` and its ``(3, 3)`` covariance (the xy block is drawn as
             the 2-sigma ellipse).
         pose_true, pose_odom
-            True and dead-reckoned poses ``(3,)``.
+            True and dead-reckoned poses ``(3,)``; all-NaN when there is none (real logs): nothing
+            is drawn for them, and without truth the error plots are left out.
         mover_positions
             ``(K, 2)`` true mover positions in metres (``K`` may be 0).
         scalars
@@ -701,22 +1108,33 @@ class RerunRecorder:
             raise ConfigError(f"cov_est: expected a (3, 3) covariance, got shape {P.shape}")
         movers = _as_points("mover_positions", mover_positions)
         k, t = int(step), float(time)
+        self.n_scans += 1
+        if SCALAR_MS_PER_SCAN in scalars:
+            self._ms.append(float(scalars[SCALAR_MS_PER_SCAN]))
+        if not self._keeps(k):
+            self.seconds_logging += _time.perf_counter() - t0
+            return
         self._last_step, self._last_time = k, t
+        self.n_recorded += 1
 
         drawn = (labels != NO_RETURN) & np.isfinite(pts).all(axis=1)
+        xy = pts[drawn]
+        self._grow_bbox(xy)
         self._series(ENTITY_SCAN, _labelled_point_columns).add(
-            k, t, (_xyz(pts[drawn]), labels[drawn].astype(np.uint16))
+            k, t, (xy.astype(np.float32), labels[drawn].astype(np.uint16))
         )
-        self._series(ENTITY_MOVERS, _point_columns).add(k, t, _xyz(movers))
-        for path, x in ((ENTITY_POSE_EST, x_est), (ENTITY_POSE_TRUE, x_true)):
-            arrow = np.array(
-                [x[0], x[1], 0.0, ARROW_LENGTH_M * math.cos(x[2]), ARROW_LENGTH_M * math.sin(x[2]), 0.0],
-                dtype=np.float32,
-            )
-            self._series(path, _arrow_columns).add(k, t, arrow)
+        self._series(ENTITY_MOVING, _point_columns).add(k, t, pts[drawn & (labels == MOVING)].astype(np.float32))
+        if movers.shape[0] or ENTITY_MOVERS in self._buffers:
+            self._series(ENTITY_MOVERS, _point_columns).add(k, t, movers.astype(np.float32))
+        self._marker(ENTITY_POSE_EST, k, t, x_est)
+        self._marker(ENTITY_POSE_TRUE, k, t, x_true)
+        self._marker(ENTITY_POSE_ODOM, k, t, x_odom)
+        if np.isfinite(x_est[:2]).all():
+            self._series(ENTITY_FOLLOW, _follow_columns).add(k, t, x_est[:2].astype(np.float32))
         if np.isfinite(P[:2, :2]).all() and np.isfinite(x_est[:2]).all():
-            ring = covariance_ellipse(x_est[:2], P[:2, :2], n_sigma=2.0)
-            self._series(ENTITY_COVARIANCE, _strip_columns).add(k, t, _xyz(ring))
+            offsets = covariance_ellipse(np.zeros(2), P[:2, :2], n_sigma=2.0)
+            self._series(ENTITY_COVARIANCE, self._ellipse_columns).add(k, t, (x_est[:2].copy(), offsets))
+        self._truth = self._truth or bool(np.isfinite(x_true).all())
         self._segment(ENTITY_TRAJ_TRUE, k, t, x_true)
         self._segment(ENTITY_TRAJ_ODOM, k, t, x_odom)
         self._segment(ENTITY_TRAJ_EST, k, t, x_est)
@@ -724,14 +1142,19 @@ class RerunRecorder:
         valid = labels[(labels >= 0) & (labels < N_LABELS)].astype(np.int64)
         counts = np.bincount(valid, minlength=N_LABELS)
         for label in (STATIC, MOVING, UNCONFIRMED, NO_RETURN):
-            self._series(f"{ENTITY_COUNTS}/{LABEL_NAMES[label]}", _scalar_columns).add(k, t, float(counts[label]))
+            name = LABEL_NAMES[label]
+            if f"counts/{name}" not in scalars:  # the caller's own count wins
+                self._series(f"{ENTITY_COUNTS}/{name}", _scalar_columns).add(k, t, float(counts[label]))
+                self._counts_max = max(self._counts_max, float(counts[label]))
         for key, value in scalars.items():
             entity = self._scalar_paths.get(key)
             if entity is None:
                 entity = self._scalar_paths[key] = _scalar_entity(key)
+                self._other = self._other or entity.startswith(ENTITY_OTHER)
+            if entity.startswith(ENTITY_COUNTS) and math.isfinite(value):
+                self._counts_max = max(self._counts_max, float(value))
             self._series(entity, _scalar_columns).add(k, t, float(value))
 
-        self.n_scans += 1
         self._pending += 1
         if self._pending >= self.batch_scans:
             self.flush()
@@ -771,8 +1194,85 @@ class RerunRecorder:
         img = grid_image(img, factor)
         o = np.asarray(origin, dtype=np.float64).reshape(-1)
         self._set_time(step, time)
-        self.rec.log(ENTITY_OCCUPANCY, _gridmap(img, float(resolution) * factor, (o[0], o[1]), Z_OCCUPANCY))
+        self.rec.log(
+            ENTITY_OCCUPANCY,
+            _image_transform((o[0], o[1]), float(resolution) * factor, img.shape[0]),
+            rr.Image(img, color_model="L", draw_order=DRAW_OCCUPANCY),
+        )
         self.seconds_logging += _time.perf_counter() - t0
+
+    # ------------------------------------------------------------------ pose graph
+    def log_pose_graph(
+        self,
+        step: int,
+        time: float,
+        poses_after: ArrayLike,
+        loop_edges: ArrayLike = (),
+        poses_before: ArrayLike | None = None,
+        submap_bounds: ArrayLike | None = None,
+    ) -> None:
+        """Log a pose graph after an optimisation (the hook for a pose-graph back end).
+
+        Call it after each optimisation (or once at the end); the newest call is what the viewer
+        shows from ``step`` on. Drawn in the map views: the nodes before optimisation (grey line),
+        after it (purple line), each loop-closure edge as a pink segment between the optimised
+        nodes, and each submap's bounding box.
+
+        Parameters
+        ----------
+        step, time
+            Scan index and run time at which the graph is logged.
+        poses_after
+            ``(N, 3)`` optimised node poses ``(x, y, theta)`` in the map frame, metres/radians.
+        loop_edges
+            ``(M, 2)`` integer node indices ``(i, j)`` of the loop-closure constraints.
+        poses_before
+            ``(N, 3)`` the same nodes before optimisation, or None.
+        submap_bounds
+            ``(K, 4)`` submap extents ``(xmin, xmax, ymin, ymax)`` in metres, or None.
+        """
+        self._check_open()
+        after = _as_poses("poses_after", poses_after)
+        edges = np.asarray(loop_edges, dtype=np.int64).reshape(-1, 2) if np.size(loop_edges) else np.zeros((0, 2), int)
+        if edges.size and (edges.min() < 0 or edges.max() >= after.shape[0]):
+            raise ConfigError(
+                f"loop_edges: node indices must be in [0, {after.shape[0]}); got {edges.min()}..{edges.max()}"
+            )
+        self.flush()  # keep the per-scan data ahead of the graph in the file
+        self._set_time(step, time)
+        ui = rr.Radius.ui_points
+        rec = self.rec
+        rec.log(
+            ENTITY_GRAPH_AFTER,
+            rr.LineStrips2D([after[:, :2]], colors=COLOR_GRAPH_AFTER, radii=ui(1.5), draw_order=DRAW_GRAPH + 1),
+        )
+        if poses_before is not None:
+            before = _as_poses("poses_before", poses_before)
+            rec.log(
+                ENTITY_GRAPH_BEFORE,
+                rr.LineStrips2D([before[:, :2]], colors=COLOR_GRAPH_BEFORE, radii=ui(1.2), draw_order=DRAW_GRAPH),
+            )
+        rec.log(
+            ENTITY_GRAPH_LOOPS,
+            rr.LineStrips2D(
+                np.stack([after[edges[:, 0], :2], after[edges[:, 1], :2]], axis=1) if edges.size else [],
+                colors=COLOR_GRAPH_LOOPS,
+                radii=ui(1.2),
+                draw_order=DRAW_GRAPH + 2,
+            ),
+        )
+        if submap_bounds is not None:
+            b = np.asarray(submap_bounds, dtype=np.float64).reshape(-1, 4)
+            rec.log(
+                ENTITY_GRAPH_SUBMAPS,
+                rr.Boxes2D(
+                    mins=b[:, [0, 2]],
+                    sizes=np.column_stack([b[:, 1] - b[:, 0], b[:, 3] - b[:, 2]]),
+                    colors=COLOR_GRAPH_SUBMAPS,
+                    radii=ui(0.8),
+                    draw_order=DRAW_SUBMAPS,
+                ),
+            )
 
     # ------------------------------------------------------------------ end of run
     def log_final(
@@ -783,7 +1283,7 @@ class RerunRecorder:
         static_points: ArrayLike,
         comparison_image: ArrayLike | None,
     ) -> None:
-        """Log the results at the last logged scan.
+        """Log the results at the last recorded scan (the end of the timeline).
 
         Parameters
         ----------
@@ -793,29 +1293,64 @@ class RerunRecorder:
         map_resolution, map_origin
             Cell size in metres and world position ``(x, y[, yaw])`` of the bottom-left corner.
         static_points
-            ``(N, 2)`` points kept as static, metres; shown as ``Points3D`` at z = 0 in the 3D view.
+            ``(N, 2)`` points kept as static, metres.
         comparison_image
-            ``(H, W, 3)`` uint8 RGB image comparing the map with the plan, or None.
+            ``(H, W, 3)`` uint8 RGB image comparing the map with the plan (top row first,
+            coloured as :data:`mapping.evaluation.map_compare.LEGEND`), or None.
         """
         self._check_open()
         img = np.asarray(map_image)
         if img.ndim != 2:
             raise ConfigError(f"map_image: expected an (H, W) grey image, got shape {img.shape}")
-        o = np.asarray(map_origin, dtype=np.float64).reshape(-1)
-        self._set_time(self._last_step, self._last_time)
-        self.rec.log(ENTITY_MAP, _gridmap(img.astype(np.uint8), map_resolution, (o[0], o[1]), Z_MAP))
-        cloud = _as_points("static_points", static_points)
-        cloud = cloud[np.isfinite(cloud).all(axis=1)]
-        self.rec.log(
-            ENTITY_CLOUD,
-            rr.Points3D(_xyz(cloud), colors=COLOR_CLOUD, radii=rr.Radius.ui_points(1.5)),
-            static=True,
-        )
+        comp = None
         if comparison_image is not None:
             comp = np.asarray(comparison_image)
             if comp.ndim != 3 or comp.shape[2] != 3:
                 raise ConfigError(f"comparison_image: expected an (H, W, 3) RGB image, got shape {comp.shape}")
-            self.rec.log(ENTITY_COMPARISON, rr.Image(comp.astype(np.uint8), color_model="RGB"), static=True)
+        o = np.asarray(map_origin, dtype=np.float64).reshape(-1)
+        cloud = _as_points("static_points", static_points)
+        cloud = cloud[np.isfinite(cloud).all(axis=1)]
+        self.flush()
+        self._set_time(self._last_step, self._last_time)
+        rec = self.rec
+        rec.log(
+            ENTITY_MAP,
+            _image_transform((o[0], o[1]), map_resolution, img.shape[0]),
+            rr.Image(img.astype(np.uint8), color_model="L", draw_order=DRAW_MAP),
+        )
+        if self._extent is None:  # a real log: fit the views to the known part of the final map
+            known = np.argwhere(img != GREY_UNKNOWN)
+            if known.size:
+                r = float(map_resolution)
+                (r0, c0), (r1, c1) = known.min(axis=0), known.max(axis=0) + 1
+                top = o[1] + img.shape[0] * r
+                self._extent = (o[0] + c0 * r, o[0] + c1 * r, top - r1 * r, top - r0 * r)
+        rec.log(ENTITY_CLOUD, rr.Points2D(cloud.astype(np.float32)))
+        if comp is not None:
+            self._comparison = True
+            self._log_comparison(comp.astype(np.uint8))
+
+    def _log_comparison(self, comp: NDArray[np.uint8]) -> None:
+        """The comparison image and its colour key below it, in two columns (pixel units)."""
+        from mapping.evaluation.map_compare import LEGEND, LEGEND_SHORT
+
+        h, w = comp.shape[:2]
+        self.rec.log(ENTITY_COMPARISON, rr.Image(comp, color_model="RGB"))
+        names = list(LEGEND)
+        rows, step = _comparison_rows(), _comparison_step(h, w)
+        self._comparison_size = (h, w)
+        col, row = np.divmod(np.arange(len(names)), rows)
+        xy = np.column_stack([(0.25 + 0.5 * col) * w, h + step * (0.45 + row)])
+        self.rec.log(
+            ENTITY_COMPARISON_LEGEND,
+            rr.Points2D(
+                xy.astype(np.float32),
+                colors=[LEGEND[n] for n in names],
+                labels=[LEGEND_SHORT[n] for n in names],
+                radii=rr.Radius.ui_points(4.0),
+                show_labels=True,
+            ),
+        )
 
     def _check_open(self) -> None:
         if not self._open:
@@ -826,6 +1361,7 @@ class NullRecorder:
     """A recorder that records nothing: the same methods as :class:`RerunRecorder`."""
 
     n_scans = 0
+    n_recorded = 0
     seconds_logging = 0.0
 
     def __enter__(self) -> NullRecorder:
@@ -864,6 +1400,17 @@ class NullRecorder:
         probability: ArrayLike | Callable[[], ArrayLike],
         resolution: float,
         origin: ArrayLike,
+    ) -> None:
+        return None
+
+    def log_pose_graph(
+        self,
+        step: int,
+        time: float,
+        poses_after: ArrayLike,
+        loop_edges: ArrayLike = (),
+        poses_before: ArrayLike | None = None,
+        submap_bounds: ArrayLike | None = None,
     ) -> None:
         return None
 
