@@ -14,22 +14,32 @@ from rerun.chunk import RrdReader
 
 from mapping.core.errors import ConfigError, OutputError
 from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
+from mapping.evaluation.map_compare import LEGEND
 from mapping.outputs.recording import (
     ENTITY_CLOUD,
     ENTITY_COMPARISON,
+    ENTITY_COMPARISON_LEGEND,
     ENTITY_COUNTS,
     ENTITY_COVARIANCE,
+    ENTITY_GRAPH_AFTER,
+    ENTITY_GRAPH_BEFORE,
+    ENTITY_GRAPH_LOOPS,
+    ENTITY_GRAPH_SUBMAPS,
+    ENTITY_LEGEND,
     ENTITY_MAP,
     ENTITY_MOVERS,
+    ENTITY_MOVING,
     ENTITY_OCCUPANCY,
     ENTITY_OTHER,
     ENTITY_PLAN,
+    ENTITY_PLAN_OUTLINE,
     ENTITY_POSE_EST,
     ENTITY_POSE_TRUE,
     ENTITY_SCAN,
     ENTITY_TRAJ_EST,
     ENTITY_TRAJ_ODOM,
     ENTITY_TRAJ_TRUE,
+    ENTITY_WORLD,
     SCALAR_HEADING_ERROR,
     SCALAR_MS_PER_SCAN,
     SCALAR_POSITION_ERROR,
@@ -39,7 +49,9 @@ from mapping.outputs.recording import (
     RerunRecorder,
     covariance_ellipse,
     grid_image,
+    plan_outline,
     probability_image,
+    timing_range,
 )
 from tests.conftest import box_world
 
@@ -160,12 +172,17 @@ def test_scan_points_and_counts_match_the_inputs(recording) -> None:
     rows = {s: i for i, s in enumerate(table.column(TIMELINE_SCAN).to_pylist()) if s is not None}
     for s in scans:
         i = rows[s["step"]]
-        positions = np.asarray(table.column("Points3D:positions")[i].as_py(), dtype=np.float64)
-        class_ids = np.asarray(table.column("Points3D:class_ids")[i].as_py())
+        positions = np.asarray(table.column("Points2D:positions")[i].as_py(), dtype=np.float64)
+        class_ids = np.asarray(table.column("Points2D:class_ids")[i].as_py())
         keep = s["gate_labels"] != NO_RETURN
-        np.testing.assert_allclose(positions[:, :2], s["points_world"][keep], atol=1e-5)
-        assert np.all(positions[:, 2] == 0.0)
+        np.testing.assert_allclose(positions, s["points_world"][keep], atol=1e-5)
         np.testing.assert_array_equal(class_ids, s["gate_labels"][keep])
+    # the moving-labelled points again, as halos
+    halos = tables[ENTITY_MOVING]
+    rows = {s: i for i, s in enumerate(halos.column(TIMELINE_SCAN).to_pylist()) if s is not None}
+    for s in scans:
+        moving = np.asarray(halos.column("Points2D:positions")[rows[s["step"]]].as_py(), dtype=np.float64)
+        np.testing.assert_allclose(moving.reshape(-1, 2), s["points_world"][s["gate_labels"] == MOVING], atol=1e-5)
     moving = tables[f"{ENTITY_COUNTS}/moving"]
     values = dict(
         zip(moving.column(TIMELINE_SCAN).to_pylist(), moving.column("Scalars:scalars").to_pylist(), strict=True)
@@ -174,17 +191,48 @@ def test_scan_points_and_counts_match_the_inputs(recording) -> None:
         assert values[s["step"]] == [float(np.sum(s["gate_labels"] == MOVING))]
 
 
-def test_plan_is_flipped_and_placed_in_metres(recording) -> None:
+def _image(table: pa.Table, row: int, shape: tuple[int, int]) -> np.ndarray:
+    return np.frombuffer(bytes(table.column("Image:buffer")[row].as_py()[0]), dtype=np.uint8).reshape(shape)
+
+
+def _first(table: pa.Table, column: str) -> list:
+    return next(v for v in table.column(column).to_pylist() if v is not None)
+
+
+def _place(table: pa.Table, ij: np.ndarray) -> np.ndarray:
+    """World xy of image pixel centres ``ij = (col, row)`` through the entity's Transform3D."""
+    t = np.asarray(_first(table, "Transform3D:translation")[0])
+    scale = np.asarray(_first(table, "Transform3D:scale")[0])
+    return t[:2] + (np.asarray(ij, dtype=np.float64) + 0.5) * scale[:2]
+
+
+def test_plan_image_is_grey_and_placed_in_metres(recording) -> None:
     _, _, _, tables = recording
     plan = box_world()
     table = tables[ENTITY_PLAN]
-    data = np.frombuffer(bytes(table.column("GridMap:data")[0].as_py()[0]), dtype=np.uint8)
-    image = data.reshape(plan.height, plan.width)
-    # Row 0 of the logged image is the top of the map (the plan's last row).
-    np.testing.assert_array_equal(image, plan.to_image())
-    assert table.column("GridMap:cell_size")[0].as_py() == [pytest.approx(plan.resolution)]
-    tx, ty, tz = table.column("GridMap:translation")[0].as_py()[0]
-    assert (tx, ty) == pytest.approx(plan.origin[:2]) and tz < 0.0
+    row = next(i for i, v in enumerate(table.column("Image:buffer").to_pylist()) if v is not None)
+    # Row 0 of the logged image is the top of the map (the plan's last row), in map_server greys.
+    np.testing.assert_array_equal(_image(table, row, (plan.height, plan.width)), plan.to_image())
+    # pixel (col 0, row 0) is the top-left cell, pixel (W-1, H-1) the bottom-right one
+    corners = _place(table, [[0, 0], [plan.width - 1, plan.height - 1]])
+    expected = plan.cell_to_world([[0, plan.height - 1], [plan.width - 1, 0]])
+    np.testing.assert_allclose(corners, expected, atol=1e-6)
+    # the world frame flips y once for the 2D views
+    assert _first(tables[ENTITY_WORLD], "Transform3D:scale")[0] == [1.0, -1.0, 1.0]
+
+
+def test_plan_outline_runs_along_the_walls(recording) -> None:
+    _, _, _, tables = recording
+    plan = box_world()
+    strips = _first(tables[ENTITY_PLAN_OUTLINE], "LineStrips2D:strips")
+    assert len(strips) == 3  # the outer wall's outside and inside edges, and the box ...
+    for strip in strips:
+        xy = np.asarray(strip, dtype=np.float64)
+        np.testing.assert_allclose(xy[0], xy[-1])  # closed
+        cells = plan.world_to_cell(xy)[:, ::-1]  # (row, col)
+        assert plan.occupied[cells[:, 0], cells[:, 1]].all()  # ... through wall cells only
+    outline = plan_outline(plan)
+    assert sum(len(s) for s in outline) == sum(len(s) for s in strips)
 
 
 def test_occupancy_is_logged_every_n_scans_and_computed_only_then(recording) -> None:
@@ -195,8 +243,7 @@ def test_occupancy_is_logged_every_n_scans_and_computed_only_then(recording) -> 
     assert _steps(table) == kept
     plan = box_world()
     last = table.column(TIMELINE_SCAN).to_pylist().index(kept[-1])
-    image = np.frombuffer(bytes(table.column("GridMap:data")[last].as_py()[0]), dtype=np.uint8)
-    image = image.reshape(plan.height, plan.width)
+    image = _image(table, last, (plan.height, plan.width))
     # probability 0.2 on the bottom kept[-1] + 1 rows (at the bottom of the picture), unknown above
     assert np.all(image[-(kept[-1] + 1) :] == round(255 * 0.8))
     assert np.all(image[: -(kept[-1] + 1)] == 205)
@@ -301,3 +348,117 @@ def test_bad_parameters_raise_project_errors_and_leave_no_file(tmp_path: Path) -
         s = _scan(0, np.random.default_rng(0))
         s["gate_labels"] = s["gate_labels"][:-1]
         rec.log_scan(**s)
+
+
+def _blueprint_names(path: Path) -> list[str]:
+    """The display names of the views in the file's (single) blueprint."""
+    reader = RrdReader(path)
+    (store,) = reader.blueprints()
+    names = []
+    for chunk in reader.stream(store=store).to_chunks():
+        batch = chunk.to_record_batch()
+        if "ViewBlueprint:display_name" in batch.schema.names:
+            names += [v[0] for v in batch.column("ViewBlueprint:display_name").to_pylist() if v]
+    return names
+
+
+def test_final_products_are_at_the_last_scan_not_static(recording) -> None:
+    _, _, _, tables = recording
+    for entity in (ENTITY_MAP, ENTITY_CLOUD, ENTITY_COMPARISON, ENTITY_COMPARISON_LEGEND):
+        assert _steps(tables[entity]) == [N_SCANS - 1], entity
+    labels = _first(tables[ENTITY_COMPARISON_LEGEND], "Points2D:labels")
+    assert len(labels) == len(LEGEND) and "wall interior" in labels and "missed wall" in labels
+
+
+def test_blueprint_has_the_views_of_a_simulated_run(recording) -> None:
+    names = _blueprint_names(recording[0])
+    for expected in ("Position error (m)", "Heading error (rad)", "Points per gate label", "Follow robot (true scale)"):
+        assert expected in names
+    assert any(n.startswith("Map comparison") for n in names) and any(n.startswith("Time per scan") for n in names)
+    assert "Other" in names  # the test logs a "misc" scalar
+
+
+def test_real_log_recording_has_no_truth_views_and_fits_the_map(tmp_path: Path) -> None:
+    """map-log style: no plan, NaN truth, no comparison: no error plots, no empty Other view."""
+    path = tmp_path / "log.rrd"
+    rng = np.random.default_rng(2)
+    with RerunRecorder(path) as rec:
+        for k in range(6):
+            s = _scan(k, rng)
+            s.update(pose_true=np.full(3, np.nan), mover_positions=np.zeros((0, 2)), scalars={SCALAR_MS_PER_SCAN: 1.0})
+            rec.log_scan(**s)
+        img = np.full((40, 60), 205, dtype=np.uint8)
+        img[10:30, 5:25] = 254
+        rec.log_final(img, 0.1, (-1.0, -2.0, 0.0), np.zeros((0, 2)), None)
+    names = _blueprint_names(path)
+    assert not any("error" in n for n in names) and "Other" not in names
+    assert not any(n.startswith("Map comparison") for n in names)
+    assert "Points per gate label" in names and any(n.startswith("Map: occupancy") for n in names)
+    tables = _read(path)
+    for entity in (ENTITY_TRAJ_TRUE, ENTITY_POSE_TRUE, ENTITY_MOVERS):  # styles only, no data
+        assert _steps(tables[entity]) == [], entity
+    legend = _first(tables[ENTITY_LEGEND], "Points2D:labels")
+    assert "truth" not in legend and "estimate" in legend
+
+
+def test_timing_range_keeps_the_jit_scan_off_scale() -> None:
+    ms = np.r_[7000.0, np.full(999, 0.6), 3.0]
+    lo, hi, off = timing_range(ms)
+    assert lo == 0.0 and 0.6 < hi < 100.0 and off >= 1
+    assert timing_range(np.full(10, 2.0)) == (0.0, pytest.approx(2.6), 0)
+
+
+def test_thinned_recording_keeps_every_nth_scan_after_the_threshold(tmp_path: Path) -> None:
+    path = tmp_path / "thin.rrd"
+    rng = np.random.default_rng(4)
+    with RerunRecorder(path, full_detail_scans=5, thin_every=4, batch_scans=3) as rec:
+        for k in range(N_SCANS):
+            rec.log_scan(**_scan(k, rng))
+    assert rec.n_scans == N_SCANS and rec.n_recorded == 9
+    tables = _read(path)
+    kept = [0, 1, 2, 3, 4, 5, 9, 13, 17]
+    for entity in (ENTITY_SCAN, ENTITY_POSE_EST, "plots/errors/position_m"):
+        assert _steps(tables[entity]) == kept, entity
+    assert _steps(tables[ENTITY_TRAJ_EST]) == kept[1:]  # the path stays connected over the gaps
+
+
+def test_covariance_ellipse_is_magnified_by_the_stated_factor(tmp_path: Path) -> None:
+    path = tmp_path / "cov.rrd"
+    P = np.diag([1e-6, 1e-6, 1e-6])  # 2-sigma radius 2 mm
+    with RerunRecorder(path, batch_scans=2) as rec:
+        for k in range(3):
+            s = _scan(k, np.random.default_rng(k))
+            s["cov_est"] = P
+            rec.log_scan(**s)
+    assert rec.covariance_scale == 100.0
+    tables = _read(path)
+    ring = np.asarray(_first(tables[ENTITY_COVARIANCE], "LineStrips2D:strips")[0], dtype=np.float64)
+    centre = _scan(0, np.random.default_rng(0))["pose_est"][:2]
+    np.testing.assert_allclose(np.hypot(*(ring - centre).T), 0.2, rtol=1e-4)
+    assert "2-sigma ellipse x100" in _first(tables[ENTITY_LEGEND], "Points2D:labels")
+
+
+def test_caller_counts_replace_the_recorders_own(tmp_path: Path) -> None:
+    path = tmp_path / "counts.rrd"
+    with RerunRecorder(path) as rec:
+        for k in range(4):
+            s = _scan(k, np.random.default_rng(k))
+            s["scalars"] = {"counts/static": 7.0}
+            rec.log_scan(**s)
+    values = _read(path)[f"{ENTITY_COUNTS}/static"].column("Scalars:scalars").to_pylist()
+    assert [v for v in values if v is not None] == [[7.0]] * 4
+
+
+def test_pose_graph_is_logged_under_the_graph_entities(tmp_path: Path) -> None:
+    path = tmp_path / "graph.rrd"
+    after = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.1], [1.0, 1.0, 0.2], [0.1, 0.9, 0.3]])
+    with RerunRecorder(path) as rec:
+        rec.log_scan(**_scan(0, np.random.default_rng(0)))
+        with pytest.raises(ConfigError, match="loop_edges"):
+            rec.log_pose_graph(0, 0.0, after, loop_edges=[[0, 4]])
+        rec.log_pose_graph(0, 0.0, after, loop_edges=[[3, 0]], poses_before=after + 0.05, submap_bounds=[[0, 1, 0, 1]])
+    tables = _read(path)
+    loops = np.asarray(_first(tables[ENTITY_GRAPH_LOOPS], "LineStrips2D:strips"), dtype=np.float64)
+    np.testing.assert_allclose(loops, [[[0.1, 0.9], [0.0, 0.0]]])
+    np.testing.assert_allclose(np.asarray(_first(tables[ENTITY_GRAPH_AFTER], "LineStrips2D:strips")[0]), after[:, :2])
+    assert ENTITY_GRAPH_BEFORE in tables and ENTITY_GRAPH_SUBMAPS in tables
