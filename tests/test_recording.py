@@ -396,7 +396,7 @@ def test_real_log_recording_has_no_truth_views_and_fits_the_map(tmp_path: Path) 
     assert "Points per gate label" in names and any(n.startswith("Map: occupancy") for n in names)
     tables = _read(path)
     for entity in (ENTITY_TRAJ_TRUE, ENTITY_POSE_TRUE, ENTITY_MOVERS):  # styles only, no data
-        assert _steps(tables[entity]) == [], entity
+        assert TIMELINE_SCAN not in tables[entity].schema.names, entity
     legend = _first(tables[ENTITY_LEGEND], "Points2D:labels")
     assert "truth" not in legend and "estimate" in legend
 
