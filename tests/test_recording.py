@@ -243,10 +243,14 @@ def test_occupancy_is_logged_every_n_scans_and_computed_only_then(recording) -> 
     assert _steps(table) == kept
     plan = box_world()
     last = table.column(TIMELINE_SCAN).to_pylist().index(kept[-1])
-    image = _image(table, last, (plan.height, plan.width))
-    # probability 0.2 on the bottom kept[-1] + 1 rows (at the bottom of the picture), unknown above
-    assert np.all(image[-(kept[-1] + 1) :] == round(255 * 0.8))
-    assert np.all(image[: -(kept[-1] + 1)] == 205)
+    # probability 0.2 on the bottom kept[-1] + 1 rows; the unknown rows above are cropped to a 2-row margin
+    known_rows = kept[-1] + 1
+    image = _image(table, last, (known_rows + 2, plan.width))
+    assert np.all(image[2:] == round(255 * 0.8)) and np.all(image[:2] == 205)
+    # the cropped image still starts at the grid's bottom-left corner
+    t = table.column("Transform3D:translation")[last].as_py()[0]
+    scale = table.column("Transform3D:scale")[last].as_py()[0]
+    assert t[0] == pytest.approx(plan.origin[0]) and t[1] + (known_rows + 2) * scale[1] == pytest.approx(plan.origin[1])
 
 
 def test_rrd_verify_accepts_the_file(recording) -> None:

@@ -501,7 +501,11 @@ def _run_mapper(scans, motion: MotionInput, config: LogRunConfig, recorder, prog
         if recorder.wants_occupancy(k):
             grid = mapper.occupancy_grid()
             recorder.log_occupancy(
-                k, float(scans.times[k] - scans.times[0]), grid.probability, grid.resolution, grid.origin
+                k,
+                float(scans.times[k] - scans.times[0]),
+                lambda g=grid: np.where(g.observed(), g.probability(), np.nan),  # unknown drawn as unknown
+                grid.resolution,
+                grid.origin,
             )
         bar.update(1)
     bar.close()

@@ -243,7 +243,7 @@ COLOR_GRAPH_LOOPS = (255, 60, 200, 255)
 COLOR_GRAPH_SUBMAPS = (120, 120, 255, 200)
 COLOR_POSITION_ERROR = (90, 170, 255, 255)
 COLOR_HEADING_ERROR = (255, 170, 60, 255)
-COLOR_TIMING = (220, 220, 220, 255)
+COLOR_TIMING = (120, 220, 120, 255)
 
 # Drawing order in the 2D views (higher on top).
 DRAW_PLAN, DRAW_OCCUPANCY, DRAW_MAP = -30.0, -20.0, -10.0
@@ -381,6 +381,26 @@ def timing_range(ms: ArrayLike) -> tuple[float, float, int]:
     top = 1.3 * float(np.quantile(rest, 0.99))
     top = top if top > 0.0 else 1.0
     return 0.0, top, int(np.count_nonzero(a > top))
+
+
+def _crop_unknown(
+    image: NDArray[np.uint8], origin_xy: tuple[float, float], resolution: float, pad: int = 2
+) -> tuple[NDArray[np.uint8], tuple[float, float]]:
+    """Crop a grey map image (row 0 at the top) to its known cells plus ``pad`` cells.
+
+    Returns the cropped image and the world position of its bottom-left corner. An image with no
+    known cell is returned whole. Cropping keeps the views fitted to what was mapped (a real log's
+    grid is allocated much larger than the building) and the file smaller.
+    """
+    known = image != GREY_UNKNOWN
+    rows, cols = np.flatnonzero(known.any(axis=1)), np.flatnonzero(known.any(axis=0))
+    if rows.size == 0:
+        return image, (float(origin_xy[0]), float(origin_xy[1]))
+    h, w = image.shape
+    r0, r1 = max(0, rows[0] - pad), min(h, rows[-1] + 1 + pad)
+    c0, c1 = max(0, cols[0] - pad), min(w, cols[-1] + 1 + pad)
+    r = float(resolution)
+    return np.ascontiguousarray(image[r0:r1, c0:c1]), (float(origin_xy[0]) + c0 * r, float(origin_xy[1]) + (h - r1) * r)
 
 
 def _image_transform(origin_xy: tuple[float, float], resolution: float, height: int) -> rr.Transform3D:
@@ -1193,10 +1213,11 @@ class RerunRecorder:
         factor = max(1, math.ceil(math.sqrt(img.size / self.occupancy_max_cells)))
         img = grid_image(img, factor)
         o = np.asarray(origin, dtype=np.float64).reshape(-1)
+        img, corner = _crop_unknown(img, (o[0], o[1]), float(resolution) * factor)
         self._set_time(step, time)
         self.rec.log(
             ENTITY_OCCUPANCY,
-            _image_transform((o[0], o[1]), float(resolution) * factor, img.shape[0]),
+            _image_transform(corner, float(resolution) * factor, img.shape[0]),
             rr.Image(img, color_model="L", draw_order=DRAW_OCCUPANCY),
         )
         self.seconds_logging += _time.perf_counter() - t0
@@ -1313,18 +1334,15 @@ class RerunRecorder:
         self.flush()
         self._set_time(self._last_step, self._last_time)
         rec = self.rec
+        img, corner = _crop_unknown(img.astype(np.uint8), (o[0], o[1]), float(map_resolution))
         rec.log(
             ENTITY_MAP,
-            _image_transform((o[0], o[1]), map_resolution, img.shape[0]),
-            rr.Image(img.astype(np.uint8), color_model="L", draw_order=DRAW_MAP),
+            _image_transform(corner, map_resolution, img.shape[0]),
+            rr.Image(img, color_model="L", draw_order=DRAW_MAP),
         )
-        if self._extent is None:  # a real log: fit the views to the known part of the final map
-            known = np.argwhere(img != GREY_UNKNOWN)
-            if known.size:
-                r = float(map_resolution)
-                (r0, c0), (r1, c1) = known.min(axis=0), known.max(axis=0) + 1
-                top = o[1] + img.shape[0] * r
-                self._extent = (o[0] + c0 * r, o[0] + c1 * r, top - r1 * r, top - r0 * r)
+        if self._extent is None and (img != GREY_UNKNOWN).any():  # a real log: fit the views to the map
+            r = float(map_resolution)
+            self._extent = (corner[0], corner[0] + img.shape[1] * r, corner[1], corner[1] + img.shape[0] * r)
         rec.log(ENTITY_CLOUD, rr.Points2D(cloud.astype(np.float32)))
         if comp is not None:
             self._comparison = True
