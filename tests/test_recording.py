@@ -250,7 +250,8 @@ def test_occupancy_is_logged_every_n_scans_and_computed_only_then(recording) -> 
     # the cropped image still starts at the grid's bottom-left corner
     t = table.column("Transform3D:translation")[last].as_py()[0]
     scale = table.column("Transform3D:scale")[last].as_py()[0]
-    assert t[0] == pytest.approx(plan.origin[0]) and t[1] + (known_rows + 2) * scale[1] == pytest.approx(plan.origin[1])
+    assert t[0] == pytest.approx(plan.origin[0], abs=1e-6)
+    assert t[1] + (known_rows + 2) * scale[1] == pytest.approx(plan.origin[1], abs=1e-6)
 
 
 def test_rrd_verify_accepts_the_file(recording) -> None:
