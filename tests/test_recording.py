@@ -243,15 +243,16 @@ def test_occupancy_is_logged_every_n_scans_and_computed_only_then(recording) -> 
     assert _steps(table) == kept
     plan = box_world()
     last = table.column(TIMELINE_SCAN).to_pylist().index(kept[-1])
-    # probability 0.2 on the bottom kept[-1] + 1 rows; the unknown rows above are cropped to a 2-row margin
+    # probability 0.2 on the bottom kept[-1] + 1 rows; no walls, so the unknown rows above are
+    # cropped to a 5-row margin around the known ones
     known_rows = kept[-1] + 1
-    image = _image(table, last, (known_rows + 2, plan.width))
-    assert np.all(image[2:] == round(255 * 0.8)) and np.all(image[:2] == 205)
+    image = _image(table, last, (known_rows + 5, plan.width))
+    assert np.all(image[5:] == round(255 * 0.8)) and np.all(image[:5] == 205)
     # the cropped image still starts at the grid's bottom-left corner
     t = table.column("Transform3D:translation")[last].as_py()[0]
     scale = table.column("Transform3D:scale")[last].as_py()[0]
     assert t[0] == pytest.approx(plan.origin[0], abs=1e-6)
-    assert t[1] + (known_rows + 2) * scale[1] == pytest.approx(plan.origin[1], abs=1e-6)
+    assert t[1] + (known_rows + 5) * scale[1] == pytest.approx(plan.origin[1], abs=1e-6)
 
 
 def test_rrd_verify_accepts_the_file(recording) -> None:
@@ -404,6 +405,23 @@ def test_real_log_recording_has_no_truth_views_and_fits_the_map(tmp_path: Path) 
         assert TIMELINE_SCAN not in tables[entity].schema.names, entity
     legend = _first(tables[ENTITY_LEGEND], "Points2D:labels")
     assert "truth" not in legend and "estimate" in legend
+
+
+def test_real_log_map_is_cropped_to_its_walls(tmp_path: Path) -> None:
+    """Free fringes out to the grid's border (rays without a return) do not stretch the view."""
+    path = tmp_path / "crop.rrd"
+    img = np.full((200, 300), 205, dtype=np.uint8)
+    img[0, :] = img[:, 0] = 254  # free cells along the grid's border
+    img[50:60, 100:180] = 0  # the building's walls
+    img[60:100, 100:180] = 254
+    with RerunRecorder(path) as rec:
+        rec.log_scan(**_scan(0, np.random.default_rng(0)))
+        rec.log_final(img, 0.1, (-10.0, -5.0, 0.0), np.zeros((0, 2)), None)
+    table = _read(path)[ENTITY_MAP]
+    row = next(i for i, v in enumerate(table.column("Image:buffer").to_pylist()) if v is not None)
+    np.testing.assert_array_equal(_image(table, row, (20, 90)), img[45:65, 95:185])
+    t = _first(table, "Transform3D:translation")[0]
+    assert t[:2] == pytest.approx([-10.0 + 95 * 0.1, -5.0 + (200 - 45) * 0.1])
 
 
 def test_timing_range_keeps_the_jit_scan_off_scale() -> None:

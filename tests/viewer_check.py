@@ -84,6 +84,40 @@ def _free_display() -> int:
     raise RuntimeError("no free X display number in :90-:199")
 
 
+def park_pointer(display: str, x: int, y: int) -> bool:
+    """Move the X pointer to ``(x, y)`` (libX11's XWarpPointer), off the views so no tooltip shows.
+
+    Xvfb starts with the pointer in the middle of the screen, where the viewer would show the
+    hover tooltip of whatever lies under it. Returns False when libX11 cannot be loaded.
+    """
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("X11") or "libX11.so.6"
+    try:
+        x11 = ctypes.cdll.LoadLibrary(name)
+    except OSError:
+        return False
+    x11.XOpenDisplay.restype = ctypes.c_void_p
+    x11.XOpenDisplay.argtypes = [ctypes.c_char_p]
+    x11.XDefaultRootWindow.restype = ctypes.c_ulong
+    x11.XDefaultRootWindow.argtypes = [ctypes.c_void_p]
+    x11.XWarpPointer.argtypes = (
+        [ctypes.c_void_p, ctypes.c_ulong, ctypes.c_ulong]
+        + [ctypes.c_int] * 2
+        + [ctypes.c_uint] * 2
+        + [ctypes.c_int] * 2
+    )
+    x11.XFlush.argtypes = x11.XCloseDisplay.argtypes = [ctypes.c_void_p]
+    dpy = x11.XOpenDisplay(display.encode())
+    if not dpy:
+        return False
+    x11.XWarpPointer(dpy, 0, x11.XDefaultRootWindow(dpy), 0, 0, 0, 0, int(x), int(y))
+    x11.XFlush(dpy)
+    x11.XCloseDisplay(dpy)
+    return True
+
+
 def _stop(proc: subprocess.Popen | None) -> None:
     if proc is None or proc.poll() is not None:
         return
@@ -163,6 +197,7 @@ class ViewerSession:
                 time.sleep(0.3)
                 state = self.viewer.get_state()
             self.load_s = time.monotonic() - t0
+            park_pointer(display, int(0.3 * w), 8)  # on the empty top bar
         except BaseException:
             self.__exit__(None, None, None)
             raise

@@ -250,7 +250,7 @@ DRAW_PLAN, DRAW_OCCUPANCY, DRAW_MAP = -30.0, -20.0, -10.0
 DRAW_OUTLINE, DRAW_GRAPH, DRAW_SUBMAPS = 5.0, 7.0, 6.0
 DRAW_TRAJ = {ENTITY_TRAJ_ODOM: 10.0, ENTITY_TRAJ_TRUE: 11.0, ENTITY_TRAJ_EST: 12.0}
 DRAW_MOVERS, DRAW_MOVING, DRAW_SCAN, DRAW_CLOUD = 14.0, 19.0, 20.0, 20.0
-DRAW_COVARIANCE = 25.0
+DRAW_COVARIANCE = 30.0  # above the robot markers, so it rings them
 DRAW_POSE = {ENTITY_POSE_ODOM: 26.0, ENTITY_POSE_TRUE: 27.0, ENTITY_POSE_EST: 28.0}
 DRAW_LEGEND = 40.0
 
@@ -384,16 +384,21 @@ def timing_range(ms: ArrayLike) -> tuple[float, float, int]:
 
 
 def _crop_unknown(
-    image: NDArray[np.uint8], origin_xy: tuple[float, float], resolution: float, pad: int = 2
+    image: NDArray[np.uint8], origin_xy: tuple[float, float], resolution: float, pad: int = 5
 ) -> tuple[NDArray[np.uint8], tuple[float, float]]:
-    """Crop a grey map image (row 0 at the top) to its known cells plus ``pad`` cells.
+    """Crop a grey map image (row 0 at the top) to its walls plus ``pad`` cells.
 
-    Returns the cropped image and the world position of its bottom-left corner. An image with no
-    known cell is returned whole. Cropping keeps the views fitted to what was mapped (a real log's
-    grid is allocated much larger than the building) and the file smaller.
+    The box is that of the occupied cells (darker than mid-grey), grown by ``pad`` cells and kept
+    within the known cells; without occupied cells, that of the known cells. Returns the cropped
+    image and the world position of its bottom-left corner (the whole image when nothing is
+    known). A real log's grid is allocated far larger than the building, and rays that end
+    without a return mark free cells out to its border, so the walls are what says where the
+    building is; what is cut is free space seen beyond the outermost walls.
     """
     known = image != GREY_UNKNOWN
-    rows, cols = np.flatnonzero(known.any(axis=1)), np.flatnonzero(known.any(axis=0))
+    walls = image < 128
+    mask = walls if walls.any() else known
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     if rows.size == 0:
         return image, (float(origin_xy[0]), float(origin_xy[1]))
     h, w = image.shape
