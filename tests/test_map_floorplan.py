@@ -14,6 +14,8 @@ import yaml
 from floorplans import load_floorplan
 from mapping.cli import main
 
+pytestmark = pytest.mark.simd  # re-run with numpy's AVX-512 paths off (scripts/run_tests.sh)
+
 REPO = Path(__file__).resolve().parent.parent
 SCRIPT = REPO / "scripts" / "map_floorplan.py"
 
@@ -23,9 +25,7 @@ def office_run(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("office")
     cfg = out / "cfg.yaml"
     cfg.write_text("simulation:\n  trajectory:\n    waypoints: 6\n")
-    code = main(
-        ["map", "office.png", "--out", str(out), "--steps", "300", "--seed", "3", "--config", str(cfg), "--no-progress"]
-    )
+    code = main(["map", "office.png", "--out", str(out), "--steps", "300", "--seed", "3", "--config", str(cfg)])
     assert code == 0
     return out
 
@@ -42,6 +42,7 @@ def test_every_output_exists_and_parses(office_run):
         "groundtruth.tum",
         "metrics.json",
         "comparison.png",
+        "observed.png",
         "config.yaml",
     ):
         assert (out / name).is_file(), name
@@ -186,7 +187,7 @@ def test_ctrl_c_leaves_no_partial_file_under_a_final_name(tmp_path):
     code = (
         "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         "from mapping.cli import script_main\n"
-        f"sys.exit(script_main('mapping.commands.map_floorplan', ['lab.png', '--out', {str(out)!r}, '--no-progress']))\n"
+        f"sys.exit(script_main('mapping.commands.map_floorplan', ['lab.png', '--out', {str(out)!r}]))\n"
     )
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     # wait until the mapper is running (the output folder exists), then interrupt
@@ -214,7 +215,7 @@ def test_auto_waypoints_in_a_small_plan_say_how_many_and_replay_from_config_yaml
 
     plan = tmp_path / "box.png"  # the 4 m x 3 m conftest room: 20 waypoints do not fit
     Image.fromarray(np.where(box_world().occupancy == FREE, 254, 0).astype(np.uint8)).save(plan)
-    common = ["--steps", "30", "--beams", "60", "--no-record", "--no-progress"]
+    common = ["--steps", "30", "--beams", "60", "--no-record"]
     assert main(["map", str(plan), "--out", str(tmp_path / "a"), *common]) == 0
     notes = [line for line in capsys.readouterr().out.splitlines() if line.startswith("note:")]
     assert len(notes) == 1 and notes[0].startswith("note: 20 waypoints do not fit in plan 'box'; using ")
@@ -239,3 +240,44 @@ def test_auto_waypoints_in_a_small_plan_say_how_many_and_replay_from_config_yaml
     err = captured.err.strip()
     assert "TrajectoryConfig.waypoints=20" in err and len(err.splitlines()) == 1
     assert "note:" not in captured.out
+
+
+def test_compare_with_the_runs_observed_mask_reproduces_its_f1(office_run, capsys):
+    """`compare OUT/map.yaml PLAN --observed OUT/observed.png` gives metrics.json's F1 (the same walls scored)."""
+    metrics = json.loads((office_run / "metrics.json").read_text())
+    capsys.readouterr()
+    json_out = office_run / "compare.json"
+    observed = str(office_run / "observed.png")
+    code = main(
+        ["compare", str(office_run / "map.yaml"), "office.png", "--observed", observed, "--json", str(json_out)]
+    )
+    assert code == 0
+    assert "scored against the true walls in" in capsys.readouterr().out
+    assert abs(json.loads(json_out.read_text())["f1"] - metrics["map"]["f1"]) <= 0.005
+    assert main(["compare", str(office_run / "map.yaml"), "office.png"]) == 0
+    assert "bordering free space" in capsys.readouterr().out
+
+
+def test_metrics_say_the_ate_is_unaligned_and_give_the_aligned_one(office_run):
+    from mapping.evaluation.trajectory_metrics import aligned_ate
+
+    metrics = json.loads((office_run / "metrics.json").read_text())
+    assert metrics["ate_aligned"] is False
+    est = np.loadtxt(office_run / "estimate.tum")
+    gt = np.loadtxt(office_run / "groundtruth.tum")
+    # the aligned figure from the written files (translation columns) equals the run's
+    again = aligned_ate(
+        np.column_stack([est[:, 1:3], np.zeros(len(est))]), np.column_stack([gt[:, 1:3], np.zeros(len(gt))])
+    )
+    assert abs(again["rmse_m"] - metrics["ate_rmse_aligned_m"]) < 1e-6
+    assert metrics["ate_rmse_aligned_m"] <= metrics["ate_rmse_m"] + 1e-12
+
+
+def test_help_names_each_default_once(capsys):
+    """No option's help says its default twice (the formatter adds one only where the text has none)."""
+    for command in ("map", "map-log", "experiments", "simulate", "compare", "evaluate-gates"):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        for chunk in text.split(" -"):
+            assert chunk.count("default") <= 1, f"{command}: {chunk}"
