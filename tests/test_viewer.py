@@ -37,7 +37,7 @@ def viewer_ready() -> None:
 
 
 def _record(out: Path, *args: str) -> Path:
-    assert main(["map", "lab.png", "--out", str(out), "--no-progress", *args]) == 0
+    assert main(["map", "lab.png", "--out", str(out), "-q", *args]) == 0
     return out / "recording.rrd"
 
 
@@ -91,7 +91,7 @@ def test_intel_map_log_in_the_viewer(viewer_ready, tmp_path: Path) -> None:
     if not log.exists():
         pytest.skip("../shared/data/lidar/intel.gfs.log is absent")
     out = tmp_path / "intel"
-    assert main(["map-log", str(log), "--out", str(out), "--no-progress"]) == 0
+    assert main(["map-log", str(log), "--out", str(out), "-q"]) == 0
     result = check_recording(out / "recording.rrd", tmp_path / "shots")
     print(_report(result))
     # a real log has no plan: its "outer walls" are the building's, which a lidar sees only in parts

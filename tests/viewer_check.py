@@ -145,6 +145,8 @@ class ViewerSession:
     def __enter__(self) -> ViewerSession:
         import rerun as rr
 
+        if not self.rrd.is_file():
+            raise FileNotFoundError(f"{self.rrd}: no such recording")
         try:
             display = f":{_free_display()}"
             w, h = self.window

@@ -87,7 +87,7 @@ A scan at full detail costs about 5.5 kB of file. With ``full_detail_scans`` set
 the first ``full_detail_scans`` are recorded only every ``thin_every`` scans (scan points, poses,
 ellipse, movers and plot values alike), which divides the growth of the file by ``thin_every``:
 the viewer then steps in strides of ``thin_every`` scans over that part of the run and the plots
-there hold every ``thin_every``-th value.
+there hold every ``thin_every``-th value; the occupancy snapshots are thinned by the same factor.
 
 Occupancy cadence
 -----------------
@@ -255,6 +255,7 @@ DRAW_POSE = {ENTITY_POSE_ODOM: 26.0, ENTITY_POSE_TRUE: 27.0, ENTITY_POSE_EST: 28
 DRAW_LEGEND = 40.0
 
 GREY_UNKNOWN = 205  # map_server's trinary grey for unknown cells
+WALL_QUANTILE = 0.005  # maps are cropped to this quantile range of their wall cells (plus a margin)
 ARROW_LENGTH_M = 0.6  # heading arrows, metres
 MOVER_RADIUS_M = 0.3  # drawn radius of a true mover, metres
 MARKER_POINTS = {ENTITY_POSE_EST: 4.5, ENTITY_POSE_TRUE: 6.5, ENTITY_POSE_ODOM: 4.0}  # UI points
@@ -388,22 +389,23 @@ def _crop_unknown(
 ) -> tuple[NDArray[np.uint8], tuple[float, float]]:
     """Crop a grey map image (row 0 at the top) to its walls plus ``pad`` cells.
 
-    The box is that of the occupied cells (darker than mid-grey), grown by ``pad`` cells and kept
-    within the known cells; without occupied cells, that of the known cells. Returns the cropped
+    The box is that of the occupied cells (darker than mid-grey) between their 0.5th and 99.5th
+    percentiles in each direction, grown by ``pad`` cells; without occupied cells, that of the
+    known cells. Returns the cropped
     image and the world position of its bottom-left corner (the whole image when nothing is
     known). A real log's grid is allocated far larger than the building, and rays that end
     without a return mark free cells out to its border, so the walls are what says where the
     building is; what is cut is free space seen beyond the outermost walls.
     """
-    known = image != GREY_UNKNOWN
     walls = image < 128
-    mask = walls if walls.any() else known
-    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    rows, cols = np.nonzero(walls if walls.any() else image != GREY_UNKNOWN)
     if rows.size == 0:
         return image, (float(origin_xy[0]), float(origin_xy[1]))
+    # a few stray occupied cells far out (spurious returns) must not set the box
+    (ra, rb), (ca, cb) = (np.quantile(v, [WALL_QUANTILE, 1.0 - WALL_QUANTILE]) for v in (rows, cols))
     h, w = image.shape
-    r0, r1 = max(0, rows[0] - pad), min(h, rows[-1] + 1 + pad)
-    c0, c1 = max(0, cols[0] - pad), min(w, cols[-1] + 1 + pad)
+    r0, r1 = max(0, int(ra) - pad), min(h, int(rb) + 1 + pad)
+    c0, c1 = max(0, int(ca) - pad), min(w, int(cb) + 1 + pad)
     r = float(resolution)
     return np.ascontiguousarray(image[r0:r1, c0:c1]), (float(origin_xy[0]) + c0 * r, float(origin_xy[1]) + (h - r1) * r)
 
@@ -1187,8 +1189,15 @@ class RerunRecorder:
 
     # ------------------------------------------------------------------ occupancy
     def wants_occupancy(self, step: int) -> bool:
-        """Whether :meth:`log_occupancy` would keep a call for this step."""
-        return self._open and int(step) % self.occupancy_every == 0
+        """Whether :meth:`log_occupancy` would keep a call for this step.
+
+        Every ``occupancy_every``-th step; after ``full_detail_scans``, every
+        ``occupancy_every * thin_every``-th.
+        """
+        k, n = int(step), self.full_detail_scans
+        if not self._open or k % self.occupancy_every:
+            return False
+        return n is None or k < n or (k // self.occupancy_every) % self.thin_every == 0
 
     def log_occupancy(
         self,
