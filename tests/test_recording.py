@@ -240,7 +240,12 @@ def test_occupancy_is_logged_every_n_scans_and_computed_only_then(recording) -> 
     kept = list(range(0, N_SCANS, OCC_EVERY))
     assert computed == kept
     table = tables[ENTITY_OCCUPANCY]
-    assert _steps(table) == kept
+    images = [
+        st
+        for st, b in zip(table.column(TIMELINE_SCAN).to_pylist(), table.column("Image:buffer").to_pylist(), strict=True)
+        if b
+    ]
+    assert images == kept
     plan = box_world()
     last = table.column(TIMELINE_SCAN).to_pylist().index(kept[-1])
     # probability 0.2 on the bottom kept[-1] + 1 rows; no walls, so the unknown rows above are
@@ -372,6 +377,16 @@ def test_final_products_are_at_the_last_scan_not_static(recording) -> None:
     _, _, _, tables = recording
     for entity in (ENTITY_MAP, ENTITY_CLOUD, ENTITY_COMPARISON, ENTITY_COMPARISON_LEGEND):
         assert _steps(tables[entity]) == [N_SCANS - 1], entity
+    # the final map replaces the live grid at the last scan
+    occupancy = tables[ENTITY_OCCUPANCY]
+    cleared = [
+        st
+        for st, c in zip(
+            occupancy.column(TIMELINE_SCAN).to_pylist(), occupancy.column("Clear:is_recursive").to_pylist(), strict=True
+        )
+        if c
+    ]
+    assert cleared == [N_SCANS - 1]
     labels = _first(tables[ENTITY_COMPARISON_LEGEND], "Points2D:labels")
     assert len(labels) == len(LEGEND) and "wall interior" in labels and "missed wall" in labels
 

@@ -1320,6 +1320,8 @@ class RerunRecorder:
     ) -> None:
         """Log the results at the last recorded scan (the end of the timeline).
 
+        The final map takes the place of the live occupancy grid there (the grid is cleared).
+
         Parameters
         ----------
         map_image
@@ -1348,6 +1350,7 @@ class RerunRecorder:
         self.flush()
         self._set_time(self._last_step, self._last_time)
         rec = self.rec
+        rec.log(ENTITY_OCCUPANCY, rr.Clear(recursive=False))  # the final map replaces the last snapshot
         img, corner = _crop_unknown(img.astype(np.uint8), (o[0], o[1]), float(map_resolution))
         rec.log(
             ENTITY_MAP,
