@@ -94,6 +94,6 @@ def test_intel_map_log_in_the_viewer(viewer_ready, tmp_path: Path) -> None:
     assert main(["map-log", str(log), "--out", str(out), "-q"]) == 0
     result = check_recording(out / "recording.rrd", tmp_path / "shots")
     print(_report(result))
-    # a real log has no plan: its "outer walls" are the building's, which a lidar sees only in parts
-    assert problems(result, min_wall_fraction=0.15) == []
+    # a real log has no plan outline: its outer walls are the building's, which a lidar sees only in parts
+    assert problems(result, min_wall_fraction=0.5) == []
     assert not result.truth
