@@ -31,7 +31,8 @@ y up on the screen, and hovering shows world coordinates. The layers, bottom to 
   every ``occupancy_every`` scans) and the final map (at the last scan), all in greys: free white,
   unknown grey, occupied black. An image's row 0 is its top row, so each image entity has a
   ``Transform3D`` with ``translation`` = the world position of its *top-left* corner and
-  ``scale = (resolution, -resolution)``;
+  ``scale = (resolution, -resolution)``. Maps are cropped to their walls plus a margin
+  (:func:`_crop_unknown`), and at the last scan the final map replaces the live grid;
 - the true plan's walls as a thin green outline (``LineStrips2D`` of the wall contours), on top
   of the maps, so the plan can be seen against the map;
 - the three trajectories (truth wide and translucent green, odometry orange, estimate blue on
