@@ -19,6 +19,7 @@ from mapping.core.errors import ConfigError
 __all__ = [
     "angle_residual",
     "check_poses",
+    "cos_sin",
     "circular_mean",
     "compose",
     "integrate",
@@ -60,8 +61,25 @@ def wrap_angle(a: ArrayLike) -> NDArray[np.float64] | float:
 
 @njit(cache=True, nogil=True, inline="always")
 def wrap_angle_jit(a: float) -> float:  # pragma: no cover - compiled
-    """:func:`wrap_angle` of one float, callable from numba kernels (same formula, same bits)."""
-    return math.pi - (math.pi - a) % (2.0 * math.pi)
+    """:func:`wrap_angle` of one float, callable from numba kernels (same formula, same bits).
+
+    When ``pi - a`` already lies in [0, 2 pi) the modulo returns it unchanged, so it is skipped.
+    """
+    y = math.pi - a
+    if 0.0 <= y < 2.0 * math.pi:
+        return math.pi - y
+    return math.pi - y % (2.0 * math.pi)
+
+
+@njit(cache=True, nogil=True)
+def cos_sin(a):  # pragma: no cover - compiled
+    """``(cos a, sin a)`` of an array of angles, element by element (the kernels' own values)."""
+    c = np.empty(a.shape[0])
+    s = np.empty(a.shape[0])
+    for i in range(a.shape[0]):
+        c[i] = math.cos(a[i])
+        s[i] = math.sin(a[i])
+    return c, s
 
 
 def angle_residual(a: ArrayLike, b: ArrayLike) -> NDArray[np.float64] | float:

@@ -40,6 +40,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from mapping.core.errors import ConfigError
+from mapping.core.se2 import cos_sin
 
 __all__ = [
     "GATES",
@@ -326,22 +327,20 @@ def _render(
 
 @njit(cache=True, nogil=True)
 def _predict(
-    r, a, moving, d_now, tx, ty, dth, jump_abs, jump_rel, a0, da, full, max_span, d_hat, slope, d_front, src_moving
+    r, ca, sa, moving, d_now, tx, ty, dth, jump_abs, jump_rel, a0, da, full, max_span, d_hat, slope, d_front, src_moving
 ):  # pragma: no cover
-    """Move the previous returns into the current frame, find surfaces, and render them."""
+    """Move the previous returns into the current frame, find surfaces, and render them.
+
+    ``ca, sa`` are the cosines and sines of the beam angles (:func:`mapping.core.se2.cos_sin`).
+    """
     B = r.shape[0]
     valid = np.empty(B, dtype=np.bool_)
     qx = np.empty(B)
     qy = np.empty(B)
     u = np.empty(B)
     dq = np.empty(B)
-    ca = np.empty(B)
-    sa = np.empty(B)
     c = math.cos(dth)
     s = math.sin(dth)
-    for i in range(B):
-        ca[i] = math.cos(a[i])
-        sa[i] = math.sin(a[i])
     for i in range(B):
         valid[i] = math.isfinite(r[i])
         ri = r[i] if valid[i] else 0.0
@@ -454,9 +453,11 @@ def predict_scan(
     d_front = np.empty(B)
     slope = np.empty(B)
     src_moving = np.empty(B, dtype=np.bool_)
+    ca, sa = cos_sin(a)
     _predict(
         r,
-        a,
+        ca,
+        sa,
         lab == MOVING,
         d_now,
         float(u[0]),
@@ -522,7 +523,7 @@ def _classify(d, d_hat, d_front, source_moving, eps, out):  # pragma: no cover -
 
 
 @njit(cache=True, nogil=True)
-def _propagate(r, a, labels, full, jump_abs, jump_rel, max_extent, min_fraction, out):  # pragma: no cover
+def _propagate(r, ca, sa, labels, full, jump_abs, jump_rel, max_extent, min_fraction, out):  # pragma: no cover
     B = r.shape[0]
     for i in range(B):
         out[i] = labels[i]
@@ -557,8 +558,8 @@ def _propagate(r, a, labels, full, jump_abs, jump_rel, max_extent, min_fraction,
                 moving += 1
             n += 1
         j1 = (start + i + n - 1) % B
-        ex = r[j1] * math.cos(a[j1]) - r[j0] * math.cos(a[j0])
-        ey = r[j1] * math.sin(a[j1]) - r[j0] * math.sin(a[j0])
+        ex = r[j1] * ca[j1] - r[j0] * ca[j0]
+        ey = r[j1] * sa[j1] - r[j0] * sa[j0]
         if moving >= 2 and moving >= min_fraction * n and math.hypot(ex, ey) <= max_extent:
             for t in range(n):
                 out[(start + i + t) % B] = 1
@@ -611,7 +612,10 @@ def propagate_to_objects(
     lab = np.ascontiguousarray(labels, dtype=np.int8)
     out = np.empty_like(lab)
     full = (beam_layout(a) if layout is None else layout)[2]
-    _propagate(r, a, lab, bool(full), float(jump_abs), float(jump_rel), float(max_extent), float(min_fraction), out)
+    ca, sa = cos_sin(a)
+    _propagate(
+        r, ca, sa, lab, bool(full), float(jump_abs), float(jump_rel), float(max_extent), float(min_fraction), out
+    )
     return out
 
 
@@ -656,15 +660,16 @@ def adaptive_threshold(
     a = np.ascontiguousarray(angles, dtype=np.float64)
     Q = np.ascontiguousarray(Q, dtype=np.float64)
     out = np.empty(d.shape[0])
-    _threshold(d, a, prediction.slope, Q, 2.0 * sigma_range**2 + sigma_model**2, float(chi2), out)
+    ca, sa = cos_sin(a)
+    _threshold(d, ca, sa, prediction.slope, Q, 2.0 * sigma_range**2 + sigma_model**2, float(chi2), out)
     return out
 
 
 @njit(cache=True, nogil=True)
-def _threshold(d, a, slope, Q, var0, chi2, out):  # pragma: no cover - compiled
+def _threshold(d, ca, sa, slope, Q, var0, chi2, out):  # pragma: no cover - compiled
     for j in range(d.shape[0]):
-        ex = math.cos(a[j])
-        ey = math.sin(a[j])
+        ex = ca[j]
+        ey = sa[j]
         var_along = ex * ex * Q[0, 0] + 2.0 * ex * ey * Q[0, 1] + ey * ey * Q[1, 1]
         var_normal = ey * ey * Q[0, 0] - 2.0 * ex * ey * Q[0, 1] + ex * ex * Q[1, 1]
         dd = d[j] if (math.isfinite(d[j]) and d[j] > 0.0) else 1.0

@@ -27,7 +27,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from floorplans.floorplan import Floorplan
 from mapping.core.errors import ConfigError, DataFormatError, EstimationError
-from mapping.core.se2 import angle_residual
+from mapping.core.se2 import angle_residual, cos_sin
 from mapping.estimation.gate import (
     MOVING,
     NO_RETURN,
@@ -42,8 +42,20 @@ from mapping.estimation.gate import (
     predict_scan,
     propagate_to_objects,
 )
+from mapping.estimation.compiled_step import (
+    DIVERGED,
+    FALLBACK_PREDICT,
+    FALLBACK_UPDATE,
+    GATE_CODES,
+    NEED_CAPACITY,
+    StepBuffers,
+    StepParams,
+    free_at,
+    map_evidence,
+    mapper_step,
+)
 from mapping.estimation.occupancy import OccupancyConfig, OccupancyGrid
-from mapping.estimation.scan_filter import FilterNoise, ScanFilterConfig, ScanPoseFilter, _nearest_two
+from mapping.estimation.scan_filter import FilterNoise, ScanFilterConfig, ScanPoseFilter
 
 __all__ = ["GridSpec", "Mapper", "MapperConfig", "StepResult"]
 
@@ -104,9 +116,14 @@ class Mapper:
         A floor plan is used for its frame only, never for its contents.
     start_pose : array_like, shape (3,)
         The known start pose ``(x, y, theta)``.
+    compiled : bool
+        Run each scan after the first as one compiled call (the default), or stage by stage from
+        Python (the reference the tests compare it with; same operations, same bits).
     """
 
-    def __init__(self, config: MapperConfig, grid_like: Floorplan | GridSpec, start_pose: ArrayLike) -> None:
+    def __init__(
+        self, config: MapperConfig, grid_like: Floorplan | GridSpec, start_pose: ArrayLike, compiled: bool = True
+    ) -> None:
         self.config = config
         if isinstance(grid_like, Floorplan):
             self.grid = OccupancyGrid.like(grid_like, config.occupancy)
@@ -124,6 +141,13 @@ class Mapper:
         self._x_prev = self.filter.x.copy()
         self._layout: tuple[float, float, bool] | None = None
         self.steps = 0
+        self.compiled = bool(compiled)
+        self._buf: StepBuffers | None = None
+        self._buf_angles = np.empty(0)
+        self._params: StepParams | None = None
+        self._times = np.zeros(5, dtype=np.int64)
+        self._info = np.zeros(4, dtype=np.int64)
+        self._nl = np.zeros(2, dtype=np.int64)
 
     # -------------------------------------------------------------- accessors
     @property
@@ -183,38 +207,71 @@ class Mapper:
         a = np.ascontiguousarray(angles, dtype=np.float64).reshape(-1)
         if r.shape != a.shape:
             raise DataFormatError(f"Mapper.step: {r.shape[0]} ranges for {a.shape[0]} angles; give one angle per beam")
-        finite = np.isfinite(r)
-        flt = self.filter
         if self._prev is None:
-            labels = np.where(finite, STATIC, NO_RETURN).astype(np.int8)
-            tp = t1 = time.perf_counter()
-            flt.insert(r, a, finite, self.steps)
-            t2 = time.perf_counter()
+            res = self._first(r, a, t0)
+        elif self.compiled:
+            res = self._step_compiled(r, a, odometry_increment, compass, t0)
         else:
-            flt.predict(odometry_increment)
-            if compass is not None:
-                flt.update_compass(float(compass))
-            tp = time.perf_counter()
-            labels = self._gate(r, a)
-            t1 = time.perf_counter()
-            use = labels == STATIC
-            if self.config.use_unconfirmed:
-                use |= labels == UNCONFIRMED
-            info = flt.update_scan(r, a, use)
-            flt.insert(r, a, labels == STATIC, self.steps)
-            if self.config.prune_every and self.steps % self.config.prune_every == 0:
-                self._prune()
-            t2 = time.perf_counter()
-            if not (np.isfinite(flt.x).all() and np.isfinite(flt.P).all()):
-                raise EstimationError(
-                    f"the pose estimate diverged at scan {self.steps} (non-finite); "
-                    "check the odometry input and the assumed noise levels"
-                )
-        self.grid.update(flt.x, r, a, finite & (labels != MOVING))
-        t3 = time.perf_counter()
-        self._prev = (r, labels, a)
-        self._x_prev = flt.x.copy()
+            res = self._step_staged(r, a, odometry_increment, compass, t0, self.grid._begin_scan())
+        self._x_prev = self.filter.x.copy()
         self.steps += 1
+        return res
+
+    def _first(self, r: NDArray[np.float64], a: NDArray[np.float64], t0: float) -> StepResult:
+        """The first scan, at the known start pose: every return initialises both maps."""
+        flt = self.filter
+        finite = np.isfinite(r)
+        labels = np.where(finite, STATIC, NO_RETURN).astype(np.int8)
+        t1 = time.perf_counter()
+        flt.insert(r, a, finite, self.steps)
+        t2 = time.perf_counter()
+        self.grid.update(flt.x, r, a, finite)
+        t3 = time.perf_counter()
+        self._remember(r, labels, a)
+        return StepResult(
+            pose=flt.x.copy(),
+            covariance=flt.P.copy(),
+            labels=labels,
+            gate_ms=0.0,
+            update_ms=1e3 * (t2 - t1),
+            occupancy_ms=1e3 * (t3 - t2),
+            total_ms=1e3 * (t3 - t0),
+            points_used=0,
+        )
+
+    def _remember(self, r: NDArray[np.float64], labels: NDArray[np.int8], a: NDArray[np.float64]) -> None:
+        """Keep a copy of this scan for the next scan's gate."""
+        self._prev = (r.copy(), labels.copy(), a)
+
+    def _check_layout(self, a: NDArray[np.float64]) -> None:
+        prev_a = self._prev[2]
+        if prev_a is not a and (prev_a.shape != a.shape or not np.array_equal(prev_a, a)):
+            raise DataFormatError("Mapper.step: the beam angles changed between scans; the dense gate needs one layout")
+        if self._layout is None:
+            self._layout = beam_layout(a)
+
+    def _step_staged(
+        self,
+        r: NDArray[np.float64],
+        a: NDArray[np.float64],
+        odometry_increment: ArrayLike,
+        compass: float | None,
+        t0: float,
+        slot: int,
+    ) -> StepResult:
+        """A scan after the first, stage by stage from Python (the reference of :meth:`_step_compiled`)."""
+        flt = self.filter
+        flt.predict(odometry_increment)
+        if compass is not None:
+            flt.update_compass(float(compass))
+        tp = time.perf_counter()
+        labels = self._gate(r, a)
+        t1 = time.perf_counter()
+        used = self._update_insert_prune(r, a, labels)
+        t2 = time.perf_counter()
+        self.grid._integrate(flt.x, r, a, np.isfinite(r) & (labels != MOVING), slot)
+        t3 = time.perf_counter()
+        self._remember(r, labels, a)
         return StepResult(
             pose=flt.x.copy(),
             covariance=flt.P.copy(),
@@ -223,7 +280,192 @@ class Mapper:
             update_ms=1e3 * ((tp - t0) + (t2 - t1)),
             occupancy_ms=1e3 * (t3 - t2),
             total_ms=1e3 * (t3 - t0),
-            points_used=0 if self.steps == 1 else info.used,
+            points_used=used,
+        )
+
+    def _update_insert_prune(self, r: NDArray[np.float64], a: NDArray[np.float64], labels: NDArray[np.int8]) -> int:
+        """The scan update with the gated points, their insertion and the periodic prune; points used."""
+        flt = self.filter
+        use = labels == STATIC
+        if self.config.use_unconfirmed:
+            use |= labels == UNCONFIRMED
+        info = flt.update_scan(r, a, use)
+        self._check_finite()
+        flt.insert(r, a, labels == STATIC, self.steps)
+        if self.config.prune_every and self.steps % self.config.prune_every == 0:
+            self._prune()
+        return info.used
+
+    def _check_finite(self) -> None:
+        flt = self.filter
+        if not (np.isfinite(flt.x).all() and np.isfinite(flt.P).all()):
+            raise EstimationError(
+                f"the pose estimate diverged at scan {self.steps} (non-finite); "
+                "check the odometry input and the assumed noise levels"
+            )
+
+    def _step_compiled(
+        self,
+        r: NDArray[np.float64],
+        a: NDArray[np.float64],
+        odometry_increment: ArrayLike,
+        compass: float | None,
+        t0: float,
+    ) -> StepResult:
+        """A scan after the first in one compiled call (:func:`~mapping.estimation.compiled_step.mapper_step`)."""
+        if self.gate.name != "none":
+            self._check_layout(a)
+        B = r.shape[0]
+        if self._buf is None or not (a is self._buf_angles or np.array_equal(a, self._buf_angles)):
+            self._buf = StepBuffers.allocate(a)
+            self._buf_angles = a.copy()
+            self._params = self._step_params()
+        flt, pm, grid = self.filter, self.filter.map, self.grid
+        for name in ("x", "P"):  # the kernel updates them in place
+            v = getattr(flt, name)
+            if not (v.flags.c_contiguous and v.flags.writeable and v.dtype == np.float64):
+                setattr(flt, name, np.array(v, dtype=np.float64))
+        if not flt.Q.flags.writeable:
+            flt.Q = flt.Q.copy()
+        u = np.ascontiguousarray(odometry_increment, dtype=np.float64).reshape(3)
+        heading = math.nan if compass is None else float(compass)
+        prev_r, prev_labels, _ = self._prev
+        labels = np.empty(B, dtype=np.int8)
+        times = self._times
+        info = self._info
+        nl = self._nl
+        slot = grid._begin_scan()
+        Wm, Wc = flt._weights
+        while True:
+            nl[0], nl[1] = pm._n, pm._live
+            status = mapper_step(
+                self._params,
+                flt.x,
+                flt.P,
+                flt.Q,
+                self._x_prev,
+                r,
+                a,
+                u,
+                heading,
+                prev_r,
+                prev_labels,
+                self.steps,
+                pm._index,
+                pm._sums,
+                pm._counts,
+                pm._cells,
+                pm._means,
+                pm._born,
+                nl,
+                grid.log_odds,
+                grid._mark,
+                slot,
+                Wm,
+                Wc,
+                self._buf,
+                labels,
+                times,
+                info,
+            )
+            pm._n, pm._live = int(nl[0]), int(nl[1])
+            if status != NEED_CAPACITY:
+                break
+            pm.reserve(int(info[3]))
+        if status == FALLBACK_PREDICT:  # P needs the repaired Cholesky factor: this scan goes stage by stage
+            return self._step_staged(r, a, u, compass, t0, slot)
+        if status == DIVERGED:
+            self._check_finite()
+        if status == FALLBACK_UPDATE:
+            tu = time.perf_counter()
+            used = self._update_insert_prune(r, a, labels)
+            t2 = time.perf_counter()
+            grid._integrate(flt.x, r, a, np.isfinite(r) & (labels != MOVING), slot)
+            t3 = time.perf_counter()
+            gate_ms = 1e-6 * (times[2] - times[1])
+            update_ms = 1e-6 * (times[1] - times[0]) + 1e3 * (t2 - tu)
+            occupancy_ms = 1e3 * (t3 - t2)
+        else:
+            used = int(info[1])
+            gate_ms = 1e-6 * (times[2] - times[1])
+            update_ms = 1e-6 * ((times[1] - times[0]) + (times[3] - times[2]))
+            occupancy_ms = 1e-6 * (times[4] - times[3])
+        self._remember(r, labels, a)
+        return StepResult(
+            pose=flt.x.copy(),
+            covariance=flt.P.copy(),
+            labels=labels,
+            gate_ms=gate_ms,
+            update_ms=update_ms,
+            occupancy_ms=occupancy_ms,
+            total_ms=1e3 * (time.perf_counter() - t0),
+            points_used=used,
+        )
+
+    def _step_params(self) -> StepParams:
+        """The constants of :func:`~mapping.estimation.compiled_step.mapper_step`, from the configs."""
+        cfg, g, flt, grid = self.config, self.gate, self.filter, self.grid
+        n, fc, pm = flt.noise, flt.config, flt.map
+        a0, da, full = self._layout if self._layout is not None else (0.0, 1.0, False)
+        clear, l_hit, l_miss, l_min, l_max = grid._model
+        return StepParams(
+            alpha1=float(n.alpha1),
+            alpha2=float(n.alpha2),
+            alpha3=float(n.alpha3),
+            alpha4=float(n.alpha4),
+            rot_var0=float(n.rot_floor**2),
+            trans_var0=float(n.trans_floor**2),
+            sigma_scale=float(flt._scale),
+            compass_var=float(n.compass_sigma**2),
+            use_compass=bool(fc.use_compass),
+            gate=GATE_CODES[g.name],
+            epsilon=math.nan if g.epsilon is None else float(g.epsilon),
+            eps_c4=float(4.0 * np.sqrt((4.0 - np.pi) / 2.0)),
+            eps_range3=float(3.0 * n.range_sigma),
+            jump_abs=float(g.jump_abs),
+            jump_rel=float(g.jump_rel),
+            max_span=int(g.max_span_beams),
+            a0=float(a0),
+            da=float(da),
+            full=bool(full),
+            threshold_var0=float(2.0 * n.range_sigma**2 + g.sigma_model**2),
+            chi2=float(g.chi2),
+            map_near=float(g.map_near),
+            map_far=float(g.map_far),
+            free_logodds=float(g.free_logodds),
+            free_logodds_strict=float(g.free_logodds_strict),
+            map_established=float(g.map_established),
+            map_age=int(g.map_age),
+            object_extent=float(g.object_extent),
+            object_fraction=float(g.object_fraction),
+            use_unconfirmed=bool(cfg.use_unconfirmed),
+            max_points=int(fc.max_points),
+            var_r=float(fc.r_inflation * (n.range_sigma**2 + flt._map_var)),
+            r_inflation=float(fc.r_inflation),
+            bearing_var=float(n.bearing_sigma**2),
+            map_var=float(flt._map_var),
+            max_correspondence=float(fc.max_correspondence),
+            iterations=int(fc.iterations),
+            huber_k=float(fc.huber_k),
+            chi2_cut=float(fc.chi2_cut),
+            coarse_stride=int(fc.coarse_stride),
+            pm_ox=float(pm.origin[0]),
+            pm_oy=float(pm.origin[1]),
+            pm_inv=float(1.0 / pm.voxel_size),
+            pm_voxel=float(pm.voxel_size),
+            densify_spacing=float(fc.densify_spacing * fc.voxel_size),
+            densify_jump_abs=float(fc.densify_jump_abs),
+            densify_jump_rel=float(fc.densify_jump_rel),
+            prune_every=int(cfg.prune_every),
+            g_ox=float(grid.origin[0]),
+            g_oy=float(grid.origin[1]),
+            g_inv=float(1.0 / grid.resolution),
+            g_res=float(grid.resolution),
+            clear=float(clear),
+            l_hit=float(l_hit),
+            l_miss=float(l_miss),
+            l_min=float(l_min),
+            l_max=float(l_max),
         )
 
     def _gate(self, r: NDArray[np.float64], a: NDArray[np.float64]) -> NDArray[np.int8]:
@@ -231,14 +473,11 @@ class Mapper:
         name = self.gate.name
         if name == "none":
             return np.where(finite, STATIC, NO_RETURN).astype(np.int8)
-        prev_r, prev_labels, prev_a = self._prev
-        if prev_a is not a and (prev_a.shape != a.shape or not np.array_equal(prev_a, a)):
-            raise DataFormatError("Mapper.step: the beam angles changed between scans; the dense gate needs one layout")
+        self._check_layout(a)
+        prev_r, prev_labels, _ = self._prev
         flt = self.filter
         motion = _relative(self._x_prev, flt.x)
         g = self.gate
-        if self._layout is None:
-            self._layout = beam_layout(a)
         pred = predict_scan(prev_r, prev_labels, motion, a, r, g.jump_abs, g.jump_rel, g.max_span_beams, self._layout)
         if name == "euclidean":
             return euclidean_labels(r, pred, self.epsilon(flt.Q))
@@ -251,10 +490,10 @@ class Mapper:
         established = np.empty(r.shape[0], dtype=np.bool_)
         free = np.empty(r.shape[0], dtype=np.bool_)
         stale = np.full(r.shape[0], -1, dtype=np.int64)
-        _map_evidence(
+        map_evidence(
             flt.x,
             r,
-            a,
+            *cos_sin(a),
             pm.origin[0],
             pm.origin[1],
             1.0 / pm.voxel_size,
@@ -305,83 +544,10 @@ class Mapper:
 
 
 @njit(cache=True, nogil=True)
-def _free_at(L, gx, gy, reach, below):  # pragma: no cover - compiled
-    """Cell ``(gx, gy)`` (continuous cell units) and its neighbours within ``reach`` all below ``below``."""
-    H, W = L.shape
-    ix = math.floor(gx)
-    iy = math.floor(gy)
-    if ix < reach or iy < reach or ix >= W - reach or iy >= H - reach:
-        return False
-    for dy in range(-reach, reach + 1):
-        for dx in range(-reach, reach + 1):
-            if not L[iy + dy, ix + dx] < below:
-                return False
-    return True
-
-
-@njit(cache=True, nogil=True)
 def _free_mask(L, px, py, ox, oy, res, reach, below, out):  # pragma: no cover - compiled
     """``out[i]``: point ``i`` lies in free space (:func:`_free_at` at its cell)."""
     for i in range(px.shape[0]):
-        out[i] = _free_at(L, (px[i] - ox) / res, (py[i] - oy) / res, reach, below)
-
-
-@njit(cache=True, nogil=True)
-def _map_evidence(
-    x,
-    r,
-    a,
-    mox,
-    moy,
-    minv,
-    voxel,
-    index,
-    means,
-    counts,
-    born,
-    L,
-    gox,
-    goy,
-    ginv,
-    map_far,
-    free_l,
-    strict_l,
-    min_count,
-    born_before,
-    dist,
-    established,
-    free,
-    stale,
-):  # pragma: no cover - compiled
-    """Per beam: distance to the nearest static-map point (within ``map_far``), whether that point
-    is established (enough points averaged, or born at or before ``born_before``), whether the
-    beam's point lies in known free space, and the index of a nearest map point found in free
-    space (stale, to remove; -1 otherwise)."""
-    c = math.cos(x[2])
-    s = math.sin(x[2])
-    for j in range(r.shape[0]):
-        dist[j] = np.inf
-        established[j] = False
-        free[j] = False
-        stale[j] = -1
-        if not math.isfinite(r[j]):
-            continue
-        lx = r[j] * math.cos(a[j])
-        ly = r[j] * math.sin(a[j])
-        px = x[0] + c * lx - s * ly
-        py = x[1] + s * lx + c * ly
-        j1, _ = _nearest_two(px, py, mox, moy, minv, voxel, index, means, map_far)
-        if j1 >= 0:
-            mx = means[j1, 0]
-            my = means[j1, 1]
-            if _free_at(L, (mx - gox) * ginv, (my - goy) * ginv, 1, free_l):
-                stale[j] = j1
-            else:
-                dist[j] = math.hypot(mx - px, my - py)
-                established[j] = counts[j1] >= min_count or born[j1] <= born_before
-        gx = (px - gox) * ginv
-        gy = (py - goy) * ginv
-        free[j] = _free_at(L, gx, gy, 1, free_l) or _free_at(L, gx, gy, 0, strict_l)
+        out[i] = free_at(L, (px[i] - ox) / res, (py[i] - oy) / res, reach, below)
 
 
 def _relative(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -193,22 +193,32 @@ class OccupancyGrid:
         px, py, ptheta = float(x[0]), float(x[1]), float(x[2])
         if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(ptheta)):
             raise DataFormatError("OccupancyGrid.update: the pose is not finite; skip the scan or fix the estimate")
+        self._integrate(x, r, a, hit, self._begin_scan())
+
+    def _begin_scan(self) -> int:
+        """Count a scan and return its mark slot (the marks restart every ``_MAX_SLOT`` scans)."""
         self.scans += 1
         self._slot += 1
         if self._slot > _MAX_SLOT:
             np.minimum(self._mark, 1, out=self._mark)
             self._slot = 1
+        return self._slot
+
+    def _integrate(
+        self, x: NDArray[np.float64], r: NDArray[np.float64], a: NDArray[np.float64], hit: NDArray[np.bool_], slot: int
+    ) -> None:
+        """The compiled update of :meth:`update` for checked, contiguous inputs and the scan's ``slot``."""
         inv_res = 1.0 / self.resolution
         _integrate_scan(
             self.log_odds,
             self._mark,
-            self._slot,
-            (px - self.origin[0]) * inv_res,
-            (py - self.origin[1]) * inv_res,
-            ptheta,
-            r,
-            a,
-            hit,
+            slot,
+            (float(x[0]) - self.origin[0]) * inv_res,
+            (float(x[1]) - self.origin[1]) * inv_res,
+            float(x[2]),
+            np.ascontiguousarray(r, dtype=np.float64),
+            np.ascontiguousarray(a, dtype=np.float64),
+            np.ascontiguousarray(hit, dtype=np.bool_),
             inv_res,
             *self._model,
         )

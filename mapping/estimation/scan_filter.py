@@ -35,7 +35,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from mapping.core.errors import ConfigError, EstimationError
-from mapping.core.se2 import wrap_angle, wrap_angle_jit
+from mapping.core.se2 import cos_sin, wrap_angle, wrap_angle_jit
 from mapping.estimation.ukf import MerweScaledSigmaPoints, make_residual_fn
 
 __all__ = [
@@ -324,10 +324,46 @@ def _insert(px, py, ox, oy, inv, index, sums, counts, cells, means, born, stamp,
 
 
 @njit(cache=True, nogil=True)
-def _nearest(px, py, ox, oy, inv, voxel, index, means, max_dist, out_idx, out_dist):  # pragma: no cover - compiled
-    """Nearest map mean within ``max_dist`` by rings of voxels (stop once no closer voxel remains)."""
+def _nearest_one(x, y, ox, oy, inv, voxel, index, means, max_dist):  # pragma: no cover - compiled
+    """Index of the nearest map mean to ``(x, y)`` within ``max_dist``, -1 if none, and its squared distance.
+
+    Rings of voxels around the query's voxel, nearest ring first; the search stops once the next
+    ring's nearest possible point, ``(ring - 1) voxel`` away, is no closer than the best so far.
+    Of equally distant means the last one visited is returned.
+    """
     H, W = index.shape
     rings = math.ceil(max_dist * inv) + 1
+    cx = math.floor((x - ox) * inv)
+    cy = math.floor((y - oy) * inv)
+    best = max_dist * max_dist
+    bj = -1
+    for ring in range(rings + 1):
+        if bj >= 0 and (ring - 1) * voxel > 0.0 and ((ring - 1) * voxel) ** 2 >= best:
+            break
+        for dy in range(-ring, ring + 1):
+            iy = cy + dy
+            if iy < 0 or iy >= H:
+                continue
+            step = 1 if (dy == -ring or dy == ring or ring == 0) else 2 * ring
+            dx = -ring
+            while dx <= ring:
+                ix = cx + dx
+                if 0 <= ix < W:
+                    j = index[iy, ix]
+                    if j >= 0:
+                        ex = means[j, 0] - x
+                        ey = means[j, 1] - y
+                        d2 = ex * ex + ey * ey
+                        if d2 <= best:
+                            best = d2
+                            bj = j
+                dx += step
+    return bj, best
+
+
+@njit(cache=True, nogil=True)
+def _nearest(px, py, ox, oy, inv, voxel, index, means, max_dist, out_idx, out_dist):  # pragma: no cover - compiled
+    """:func:`_nearest_one` of each query point (index -1 and distance inf where none is in reach)."""
     for i in range(px.shape[0]):
         x = px[i]
         y = py[i]
@@ -335,34 +371,7 @@ def _nearest(px, py, ox, oy, inv, voxel, index, means, max_dist, out_idx, out_di
         out_dist[i] = np.inf
         if not (math.isfinite(x) and math.isfinite(y)):
             continue
-        cx = math.floor((x - ox) * inv)
-        cy = math.floor((y - oy) * inv)
-        best = max_dist * max_dist
-        bj = -1
-        for ring in range(rings + 1):
-            if bj >= 0 and (ring - 1) * voxel > 0.0 and ((ring - 1) * voxel) ** 2 >= best:
-                break
-            for dy in range(-ring, ring + 1):
-                iy = cy + dy
-                if iy < 0 or iy >= H:
-                    continue
-                edge = dy == -ring or dy == ring
-                step = 1 if edge else 2 * ring
-                if ring == 0:
-                    step = 1
-                dx = -ring
-                while dx <= ring:
-                    ix = cx + dx
-                    if 0 <= ix < W:
-                        j = index[iy, ix]
-                        if j >= 0:
-                            ex = means[j, 0] - x
-                            ey = means[j, 1] - y
-                            d2 = ex * ex + ey * ey
-                            if d2 <= best:
-                                best = d2
-                                bj = j
-                    dx += step
+        bj, best = _nearest_one(x, y, ox, oy, inv, voxel, index, means, max_dist)
         if bj >= 0:
             out_idx[i] = bj
             out_dist[i] = math.sqrt(best)
@@ -408,8 +417,7 @@ class PointMap:
         ``stamp`` (e.g. the scan number) is recorded as the birth of the voxels this creates.
         """
         p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        while self._n + p.shape[0] > self._counts.shape[0]:
-            self._grow()
+        self.reserve(p.shape[0])
         n = _insert(
             np.ascontiguousarray(p[:, 0]),
             np.ascontiguousarray(p[:, 1]),
@@ -427,6 +435,34 @@ class PointMap:
         )
         self._live += n - self._n
         self._n = n
+
+    def reserve(self, extra: int) -> None:
+        """Make room for ``extra`` more voxels.
+
+        Removed voxels leave unused slots behind; when they are a quarter of the capacity or more
+        the live voxels are moved down over them, in order (so :meth:`points` keeps its order and
+        the memory stays bounded by the live map on a run of any length). Otherwise the arrays
+        double until ``extra`` fits.
+        """
+        cap = self._counts.shape[0]
+        if self._n + extra <= cap:
+            return
+        if self._n - self._live >= cap // 4:
+            self._compact()
+        while self._n + extra > self._counts.shape[0]:
+            self._grow()
+
+    def _compact(self) -> None:
+        n = self._n
+        live = np.flatnonzero(self._counts[:n] > 0)
+        k = live.size
+        for name in ("_sums", "_counts", "_cells", "_means", "_born"):
+            arr = getattr(self, name)
+            arr[:k] = arr[live]
+            arr[k:n] = 0
+        self._index[self._cells[:k, 0], self._cells[:k, 1]] = np.arange(k, dtype=self._index.dtype)
+        self._n = k
+        self._live = k
 
     def _grow(self) -> None:
         cap = 2 * self._counts.shape[0]
@@ -581,46 +617,6 @@ def _scan_terms(
 
 
 @njit(cache=True, nogil=True)
-def _nearest_two(x, y, ox, oy, inv, voxel, index, means, max_dist):  # pragma: no cover - compiled
-    """The two nearest map means to ``(x, y)`` within ``max_dist`` (ring search); -1 if none."""
-    H, W = index.shape
-    rings = math.ceil(max_dist * inv) + 1
-    cx = math.floor((x - ox) * inv)
-    cy = math.floor((y - oy) * inv)
-    best = max_dist * max_dist
-    second = best
-    bj = -1
-    sj = -1
-    for ring in range(rings + 1):
-        if sj >= 0 and ring >= 2 and ((ring - 1) * voxel) ** 2 >= second:
-            break
-        for dy in range(-ring, ring + 1):
-            iy = cy + dy
-            if iy < 0 or iy >= H:
-                continue
-            step = 1 if (dy == -ring or dy == ring or ring == 0) else 2 * ring
-            dx = -ring
-            while dx <= ring:
-                ix = cx + dx
-                if 0 <= ix < W:
-                    j = index[iy, ix]
-                    if j >= 0:
-                        ex = means[j, 0] - x
-                        ey = means[j, 1] - y
-                        d2 = ex * ex + ey * ey
-                        if d2 <= best:
-                            second = best
-                            sj = bj
-                            best = d2
-                            bj = j
-                        elif d2 <= second:
-                            second = d2
-                            sj = j
-                dx += step
-    return bj, sj
-
-
-@njit(cache=True, nogil=True)
 def _iterated_update(
     sigmas,
     Wm,
@@ -629,6 +625,8 @@ def _iterated_update(
     x_pred,
     r,
     b,
+    cb,
+    sb,
     var_r,
     var_b,
     ox,
@@ -647,7 +645,8 @@ def _iterated_update(
 ):  # pragma: no cover - compiled
     """All passes of :meth:`ScanPoseFilter.update_scan` in one compiled loop.
 
-    Passes before the last use every ``coarse_stride``-th point (they only steer the
+    ``cb, sb`` are the cosines and sines of the bearings ``b``. Passes before the last use every
+    ``coarse_stride``-th point (they only steer the
     re-association); the last pass uses every point and gives the result. Returns
     ``(passes, associated, used)``; ``out_x`` and ``out_dP`` receive the final state and
     ``K S K^T`` (Woodbury, see :func:`woodbury_update`).
@@ -658,8 +657,6 @@ def _iterated_update(
     mx = np.empty(N)
     my = np.empty(N)
     ok = np.empty(N, dtype=np.int64)
-    cb = np.cos(b)
-    sb = np.sin(b)
     x_it = x_pred.copy()
     passes = 0
     associated = 0
@@ -676,7 +673,7 @@ def _iterated_update(
         for j in range(0, N, stride):
             wx = x_it[0] + r[j] * (c * cb[j] - s * sb[j])
             wy = x_it[1] + r[j] * (s * cb[j] + c * sb[j])
-            jj, _ = _nearest_two(wx, wy, ox, oy, inv, voxel, index, means, max_dist)
+            jj, _ = _nearest_one(wx, wy, ox, oy, inv, voxel, index, means, max_dist)
             if jj >= 0:
                 ok[m] = j
                 mx[m] = means[jj, 0]
@@ -878,6 +875,7 @@ class ScanPoseFilter:
             x_pred,
             r,
             b,
+            *cos_sin(b),
             var_r_all,
             var_b_all,
             pm.origin[0],
@@ -916,16 +914,16 @@ class ScanPoseFilter:
 
 
 @njit(cache=True, nogil=True)
-def _densified_points(x, y, th, r, a, keep, spacing, jump_abs, jump_rel):  # pragma: no cover - compiled
-    """World points of the kept returns plus points every ``spacing`` between surface neighbours."""
+def _densified_points(x, y, th, r, ca, sa, keep, spacing, jump_abs, jump_rel):  # pragma: no cover - compiled
+    """World points of the kept returns plus points every ``spacing`` between surface neighbours.
+
+    ``ca, sa`` are the cosines and sines of the beam angles (:func:`mapping.core.se2.cos_sin`).
+    """
     B = r.shape[0]
     n_extra = 0
     for i in range(B - 1):
         if keep[i] and keep[i + 1] and abs(r[i] - r[i + 1]) <= jump_abs + jump_rel * min(r[i], r[i + 1]):
-            gap = math.hypot(
-                r[i + 1] * math.cos(a[i + 1]) - r[i] * math.cos(a[i]),
-                r[i + 1] * math.sin(a[i + 1]) - r[i] * math.sin(a[i]),
-            )
+            gap = math.hypot(r[i + 1] * ca[i + 1] - r[i] * ca[i], r[i + 1] * sa[i + 1] - r[i] * sa[i])
             n_extra += max(int(gap / spacing), 0)
     out = np.empty((B + n_extra, 2))
     c = math.cos(th)
@@ -934,14 +932,14 @@ def _densified_points(x, y, th, r, a, keep, spacing, jump_abs, jump_rel):  # pra
     for i in range(B):
         if not keep[i]:
             continue
-        px = r[i] * math.cos(a[i])
-        py = r[i] * math.sin(a[i])
+        px = r[i] * ca[i]
+        py = r[i] * sa[i]
         out[m, 0] = x + c * px - s * py
         out[m, 1] = y + s * px + c * py
         m += 1
         if i + 1 < B and keep[i + 1] and abs(r[i] - r[i + 1]) <= jump_abs + jump_rel * min(r[i], r[i + 1]):
-            qx = r[i + 1] * math.cos(a[i + 1])
-            qy = r[i + 1] * math.sin(a[i + 1])
+            qx = r[i + 1] * ca[i + 1]
+            qy = r[i + 1] * sa[i + 1]
             gap = math.hypot(qx - px, qy - py)
             k = max(int(gap / spacing), 0)
             for t in range(1, k + 1):
@@ -963,8 +961,9 @@ def densified_scan_points(
     a = np.ascontiguousarray(angles, dtype=np.float64)
     keep = np.ascontiguousarray(np.asarray(mask, dtype=bool) & np.isfinite(r))
     c = config
+    ca, sa = cos_sin(a)
     return _densified_points(
-        x[0], x[1], x[2], r, a, keep, c.densify_spacing * c.voxel_size, c.densify_jump_abs, c.densify_jump_rel
+        x[0], x[1], x[2], r, ca, sa, keep, c.densify_spacing * c.voxel_size, c.densify_jump_abs, c.densify_jump_rel
     )
 
 
