@@ -173,65 +173,95 @@ class StepParams(NamedTuple):
     l_max: float
 
 
-class StepBuffers(NamedTuple):
-    """Per-beam work arrays of :func:`mapper_step`, allocated once for a beam count."""
+FLOAT_PARAMS: tuple[str, ...] = (
+    "alpha1",
+    "alpha2",
+    "alpha3",
+    "alpha4",
+    "rot_var0",
+    "trans_var0",
+    "sigma_scale",
+    "compass_var",
+    "epsilon",
+    "eps_c4",
+    "eps_range3",
+    "jump_abs",
+    "jump_rel",
+    "a0",
+    "da",
+    "threshold_var0",
+    "chi2",
+    "map_near",
+    "map_far",
+    "free_logodds",
+    "free_logodds_strict",
+    "map_established",
+    "object_extent",
+    "object_fraction",
+    "var_r",
+    "r_inflation",
+    "bearing_var",
+    "map_var",
+    "max_correspondence",
+    "huber_k",
+    "chi2_cut",
+    "pm_ox",
+    "pm_oy",
+    "pm_inv",
+    "pm_voxel",
+    "densify_spacing",
+    "densify_jump_abs",
+    "densify_jump_rel",
+    "g_ox",
+    "g_oy",
+    "g_inv",
+    "g_res",
+    "clear",
+    "l_hit",
+    "l_miss",
+    "l_min",
+    "l_max",
+)
+INT_PARAMS: tuple[str, ...] = (
+    "use_compass",
+    "gate",
+    "max_span",
+    "full",
+    "map_age",
+    "use_unconfirmed",
+    "max_points",
+    "iterations",
+    "coarse_stride",
+    "prune_every",
+)
 
-    moving_prev: NDArray[np.bool_]
-    d_hat: NDArray[np.float64]
-    slope: NDArray[np.float64]
-    d_front: NDArray[np.float64]
-    src_moving: NDArray[np.bool_]
-    thr: NDArray[np.float64]
-    dist: NDArray[np.float64]
-    established: NDArray[np.bool_]
-    free: NDArray[np.bool_]
-    stale: NDArray[np.int64]
-    lab0: NDArray[np.int8]
-    keep: NDArray[np.bool_]
-    r_sel: NDArray[np.float64]
-    b_sel: NDArray[np.float64]
-    cb_sel: NDArray[np.float64]
-    sb_sel: NDArray[np.float64]
-    var_r: NDArray[np.float64]
-    var_b: NDArray[np.float64]
-    sel: NDArray[np.int64]
-    x_new: NDArray[np.float64]
-    dP: NDArray[np.float64]
-    ca: NDArray[np.float64]  # cos and sin of the beam angles
-    sa: NDArray[np.float64]
 
-    @classmethod
-    def allocate(cls, angles: NDArray[np.float64]) -> StepBuffers:
-        """Buffers for scans with these beam angles."""
+def pack_params(params: StepParams) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """``params`` as the two arrays :func:`mapper_step` reads (arrays pass into a kernel faster than a tuple)."""
+    pf = np.array([getattr(params, n) for n in FLOAT_PARAMS], dtype=np.float64)
+    pi = np.array([int(getattr(params, n)) for n in INT_PARAMS], dtype=np.int64)
+    return pf, pi
+
+
+class StepBuffers:
+    """Per-beam work arrays of :func:`mapper_step`, allocated once for a beam layout.
+
+    ``fb`` rows: d_hat, slope, d_front, thr, dist, r_sel, b_sel, cb_sel, sb_sel, var_r_sel, var_b_sel, ca, sa; ``bb`` rows: moving_prev, src_moving, established, free, keep; ``ib`` rows: stale, sel.
+    """
+
+    def __init__(self, angles: NDArray[np.float64]) -> None:
         B = int(angles.shape[0])
+        self.fb = np.zeros((13, B))
+        self.bb = np.zeros((5, B), dtype=np.bool_)
+        self.ib = np.zeros((2, B), dtype=np.int64)
+        self.lab0 = np.zeros(B, dtype=np.int8)
         ca, sa = cos_sin(np.ascontiguousarray(angles, dtype=np.float64))
-        f = lambda: np.zeros(B)  # noqa: E731
-        b = lambda: np.zeros(B, dtype=np.bool_)  # noqa: E731
-        return cls(
-            moving_prev=b(),
-            d_hat=f(),
-            slope=f(),
-            d_front=f(),
-            src_moving=b(),
-            thr=f(),
-            dist=f(),
-            established=b(),
-            free=b(),
-            stale=np.zeros(B, dtype=np.int64),
-            lab0=np.zeros(B, dtype=np.int8),
-            keep=b(),
-            r_sel=f(),
-            b_sel=f(),
-            cb_sel=f(),
-            sb_sel=f(),
-            var_r=f(),
-            var_b=f(),
-            sel=np.zeros(B, dtype=np.int64),
-            x_new=np.zeros(3),
-            dP=np.zeros((3, 3)),
-            ca=ca,
-            sa=sa,
-        )
+        self.fb[11] = ca
+        self.fb[12] = sa
+
+    @property
+    def beams(self) -> int:
+        return int(self.fb.shape[1])
 
 
 # ---------------------------------------------------------------------------------- pieces
@@ -376,7 +406,8 @@ def _keep_pd3(P, P_prior):  # pragma: no cover - compiled
 # ---------------------------------------------------------------------------------- the step
 @njit(cache=True, nogil=True)
 def mapper_step(
-    p,
+    pf,
+    pi,
     x,
     P,
     Q,
@@ -400,7 +431,10 @@ def mapper_step(
     slot,
     Wm,
     Wc,
-    buf,
+    fb,
+    bb,
+    ib,
+    lab0,
     labels,
     times,
     info,
@@ -409,7 +443,7 @@ def mapper_step(
 
     Parameters
     ----------
-    p : StepParams
+    pf, pi : the float and integer parameters (:func:`pack_params`)
     x, P, Q : (3,), (3, 3), (3, 3)
         The filter's state and covariance (updated) and the process noise of this prediction (written).
     x_prev : (3,)
@@ -429,7 +463,7 @@ def mapper_step(
         The point map's used slots and live voxels (updated).
     L, mark : the occupancy grid's log odds and scan marks; slot : its mark slot for this scan
     Wm, Wc : the sigma points' weights
-    buf : StepBuffers
+    fb, bb, ib, lab0 : the work arrays of a :class:`StepBuffers`
     labels : (B,) int8
         Receives the gate labels.
     times : (5,) int64
@@ -444,27 +478,102 @@ def mapper_step(
         :data:`OK` or one of the hand-back codes.
     """
     times[0] = clock_ns()
+    alpha1 = pf[0]
+    alpha2 = pf[1]
+    alpha3 = pf[2]
+    alpha4 = pf[3]
+    rot_var0 = pf[4]
+    trans_var0 = pf[5]
+    sigma_scale = pf[6]
+    compass_var = pf[7]
+    epsilon = pf[8]
+    eps_c4 = pf[9]
+    eps_range3 = pf[10]
+    jump_abs = pf[11]
+    jump_rel = pf[12]
+    a0 = pf[13]
+    da = pf[14]
+    threshold_var0 = pf[15]
+    chi2 = pf[16]
+    map_near = pf[17]
+    map_far = pf[18]
+    free_logodds = pf[19]
+    free_logodds_strict = pf[20]
+    map_established = pf[21]
+    object_extent = pf[22]
+    object_fraction = pf[23]
+    var_r = pf[24]
+    r_inflation = pf[25]
+    bearing_var = pf[26]
+    map_var = pf[27]
+    max_correspondence = pf[28]
+    huber_k = pf[29]
+    chi2_cut = pf[30]
+    pm_ox = pf[31]
+    pm_oy = pf[32]
+    pm_inv = pf[33]
+    pm_voxel = pf[34]
+    densify_spacing = pf[35]
+    densify_jump_abs = pf[36]
+    densify_jump_rel = pf[37]
+    g_ox = pf[38]
+    g_oy = pf[39]
+    g_inv = pf[40]
+    g_res = pf[41]
+    clear = pf[42]
+    l_hit = pf[43]
+    l_miss = pf[44]
+    l_min = pf[45]
+    l_max = pf[46]
+    use_compass = pi[0] != 0
+    gate = pi[1]
+    max_span = pi[2]
+    full = pi[3] != 0
+    map_age = pi[4]
+    use_unconfirmed = pi[5] != 0
+    max_points = pi[6]
+    iterations = pi[7]
+    coarse_stride = pi[8]
+    prune_every = pi[9]
+    d_hat = fb[0]
+    slope = fb[1]
+    d_front = fb[2]
+    thr = fb[3]
+    dist = fb[4]
+    r_sel = fb[5]
+    b_sel = fb[6]
+    cb_sel = fb[7]
+    sb_sel = fb[8]
+    var_r_sel = fb[9]
+    var_b_sel = fb[10]
+    ca = fb[11]
+    sa = fb[12]
+    moving_prev = bb[0]
+    src_moving = bb[1]
+    established = bb[2]
+    free = bb[3]
+    keep = bb[4]
+    stale = ib[0]
+    sel = ib[1]
     B = r.shape[0]
     info[0] = 0
     info[1] = 0
     info[2] = 0
     info[3] = 0
-    ca = buf.ca
-    sa = buf.sa
-    need = _densify_bound(r, ca, sa, p.densify_spacing, p.densify_jump_abs, p.densify_jump_rel)
+    need = _densify_bound(r, ca, sa, densify_spacing, densify_jump_abs, densify_jump_rel)
     if nl[0] + need > counts.shape[0]:
         info[3] = need
         return NEED_CAPACITY
 
     # ---- prediction (ScanPoseFilter.predict) and compass (update_compass)
-    Qn = _odometry_q(x[2], u[0], u[1], u[2], p.alpha1, p.alpha2, p.alpha3, p.alpha4, p.rot_var0, p.trans_var0)
-    ok, sig = _try_sigmas(x, P, p.sigma_scale)
+    Qn = _odometry_q(x[2], u[0], u[1], u[2], alpha1, alpha2, alpha3, alpha4, rot_var0, trans_var0)
+    ok, sig = _try_sigmas(x, P, sigma_scale)
     if not ok:
         return FALLBACK_PREDICT
     xn, Pn = _predict_fast(sig, u, Qn, Wm, Wc)
     xn[2] = wrap_angle_jit(xn[2])
-    if p.use_compass and math.isfinite(compass):
-        xn, Pn = _compass_update(xn, Pn, compass, p.compass_var)
+    if use_compass and math.isfinite(compass):
+        xn, Pn = _compass_update(xn, Pn, compass, compass_var)
     for q in range(3):
         x[q] = xn[q]
         for s in range(3):
@@ -473,7 +582,7 @@ def mapper_step(
     times[1] = clock_ns()
 
     # ---- gate (Mapper._gate)
-    if p.gate == 0:
+    if gate == 0:
         for j in range(B):
             labels[j] = STATIC if math.isfinite(r[j]) else NO_RETURN
     else:
@@ -486,151 +595,147 @@ def mapper_step(
         m1 = -s * ddx + c * ddy
         m2 = wrap_angle_jit(x[2] - x_prev[2])
         for j in range(B):
-            buf.moving_prev[j] = prev_labels[j] == MOVING
+            moving_prev[j] = prev_labels[j] == MOVING
         _predict(
             prev_r,
             ca,
             sa,
-            buf.moving_prev,
+            moving_prev,
             r,
             m0,
             m1,
             m2,
-            p.jump_abs,
-            p.jump_rel,
-            p.a0,
-            p.da,
-            p.full,
-            p.max_span,
-            buf.d_hat,
-            buf.slope,
-            buf.d_front,
-            buf.src_moving,
+            jump_abs,
+            jump_rel,
+            a0,
+            da,
+            full,
+            max_span,
+            d_hat,
+            slope,
+            d_front,
+            src_moving,
         )
-        if p.gate == 1:
-            eps = p.epsilon
+        if gate == 1:
+            eps = epsilon
             if math.isnan(eps):
                 sx = math.sqrt(max(Q[0, 0], Q[1, 1], 0.0))
-                eps = p.eps_c4 * sx + p.eps_range3
+                eps = eps_c4 * sx + eps_range3
             for j in range(B):
-                buf.thr[j] = eps
-            _classify(r, buf.d_hat, buf.d_front, buf.src_moving, buf.thr, labels)
+                thr[j] = eps
+            _classify(r, d_hat, d_front, src_moving, thr, labels)
         else:
             # Q in the previous robot frame: R(-theta_prev) Q R(-theta_prev)^T
             cr = math.cos(-x_prev[2])
             sr = math.sin(-x_prev[2])
             Rm = np.array([[cr, -sr, 0.0], [sr, cr, 0.0], [0.0, 0.0, 1.0]])
             Q_rel = Rm @ Q @ Rm.T
-            _threshold(r, ca, sa, buf.slope, Q_rel, p.threshold_var0, p.chi2, buf.thr)
+            _threshold(r, ca, sa, slope, Q_rel, threshold_var0, chi2, thr)
             map_evidence(
                 x,
                 r,
                 ca,
                 sa,
-                p.pm_ox,
-                p.pm_oy,
-                p.pm_inv,
-                p.pm_voxel,
+                pm_ox,
+                pm_oy,
+                pm_inv,
+                pm_voxel,
                 index,
                 means,
                 counts,
                 born,
                 L,
-                p.g_ox,
-                p.g_oy,
-                p.g_inv,
-                p.map_far,
-                p.free_logodds,
-                p.free_logodds_strict,
-                p.map_established,
-                step_index - p.map_age,
-                buf.dist,
-                buf.established,
-                buf.free,
-                buf.stale,
+                g_ox,
+                g_oy,
+                g_inv,
+                map_far,
+                free_logodds,
+                free_logodds_strict,
+                map_established,
+                step_index - map_age,
+                dist,
+                established,
+                free,
+                stale,
             )
             for j in range(B):  # map points in known free space: a mover once taken for static
-                if buf.stale[j] >= 0:
-                    nl[1] -= _remove_voxel(buf.stale[j], index, sums, counts, cells)
-            _classify(r, buf.d_hat, buf.d_front, buf.src_moving, buf.thr, buf.lab0)
-            _map_rules(buf.lab0, buf.dist, buf.free, buf.established, p.map_near, p.map_far)
-            _propagate(
-                r, ca, sa, buf.lab0, p.full, p.jump_abs, p.jump_rel, p.object_extent, p.object_fraction, labels
-            )
+                if stale[j] >= 0:
+                    nl[1] -= _remove_voxel(stale[j], index, sums, counts, cells)
+            _classify(r, d_hat, d_front, src_moving, thr, lab0)
+            _map_rules(lab0, dist, free, established, map_near, map_far)
+            _propagate(r, ca, sa, lab0, full, jump_abs, jump_rel, object_extent, object_fraction, labels)
     times[2] = clock_ns()
 
     # ---- scan update (ScanPoseFilter.update_scan)
     m = 0
     for j in range(B):
-        use = labels[j] == STATIC or (p.use_unconfirmed and labels[j] == UNCONFIRMED)
+        use = labels[j] == STATIC or (use_unconfirmed and labels[j] == UNCONFIRMED)
         if use and math.isfinite(r[j]) and r[j] > 0.0:
-            buf.sel[m] = j
+            sel[m] = j
             m += 1
-    if p.max_points > 0 and m > p.max_points:
+    if max_points > 0 and m > max_points:
         # numpy.linspace(0, m - 1, max_points).astype(int64), element by element
-        num = p.max_points
+        num = max_points
         if num == 1:
-            buf.sel[0] = buf.sel[0]
+            sel[0] = sel[0]
         else:
             step = (m - 1.0) / (num - 1)
             for t in range(num - 1):
-                buf.sel[t] = buf.sel[int(t * step + 0.0)]
-            buf.sel[num - 1] = buf.sel[m - 1]
+                sel[t] = sel[int(t * step + 0.0)]
+            sel[num - 1] = sel[m - 1]
         m = num
     info[0] = m
     if m > 0 and nl[1] > 0:
         for t in range(m):
-            rj = r[buf.sel[t]]
-            buf.r_sel[t] = rj
-            buf.b_sel[t] = a[buf.sel[t]]
-            buf.cb_sel[t] = ca[buf.sel[t]]
-            buf.sb_sel[t] = sa[buf.sel[t]]
-            buf.var_r[t] = p.var_r
-            buf.var_b[t] = p.r_inflation * (p.bearing_var + p.map_var / (rj * rj))
+            rj = r[sel[t]]
+            r_sel[t] = rj
+            b_sel[t] = a[sel[t]]
+            cb_sel[t] = ca[sel[t]]
+            sb_sel[t] = sa[sel[t]]
+            var_r_sel[t] = var_r
+            var_b_sel[t] = r_inflation * (bearing_var + map_var / (rj * rj))
         x_pred = x.copy()
         P_pred = P.copy()
-        ok, sig = _try_sigmas(x_pred, P_pred, p.sigma_scale)
+        ok, sig = _try_sigmas(x_pred, P_pred, sigma_scale)
         if not ok:
             return FALLBACK_UPDATE
         Xc = sig - x_pred
         for i in range(Xc.shape[0]):
             Xc[i, 2] = wrap_angle_jit(Xc[i, 2])
-        for q in range(3):
-            buf.x_new[q] = x_pred[q]
-            for s in range(3):
-                buf.dP[q, s] = 0.0
+        x_new = x_pred.copy()
+        dP = np.zeros((3, 3))
         passes, _, used = _iterated_update(
             sig,
             Wm,
             Wc,
             Xc,
             x_pred,
-            buf.r_sel[:m],
-            buf.b_sel[:m],
-            buf.cb_sel[:m],
-            buf.sb_sel[:m],
-            buf.var_r[:m],
-            buf.var_b[:m],
-            p.pm_ox,
-            p.pm_oy,
-            p.pm_inv,
-            p.pm_voxel,
+            r_sel[:m],
+            b_sel[:m],
+            cb_sel[:m],
+            sb_sel[:m],
+            var_r_sel[:m],
+            var_b_sel[:m],
+            pm_ox,
+            pm_oy,
+            pm_inv,
+            pm_voxel,
             index,
             means,
-            p.max_correspondence,
-            p.iterations,
-            p.huber_k,
-            p.chi2_cut,
-            p.coarse_stride,
-            buf.x_new,
-            buf.dP,
+            max_correspondence,
+            iterations,
+            huber_k,
+            chi2_cut,
+            coarse_stride,
+            x_new,
+            dP,
         )
         info[1] = used
         info[2] = passes
         if passes:
-            Pk = _keep_pd3(P_pred - buf.dP, P_pred)
+            Pk = _keep_pd3(P_pred - dP, P_pred)
             for q in range(3):
-                x[q] = buf.x_new[q]
+                x[q] = x_new[q]
                 for s in range(3):
                     P[q, s] = Pk[q, s]
     for q in range(3):
@@ -642,17 +747,15 @@ def mapper_step(
 
     # ---- insertion of the static points (ScanPoseFilter.insert) and pruning (Mapper._prune)
     for j in range(B):
-        buf.keep[j] = labels[j] == STATIC and math.isfinite(r[j])
-    pts = _densified_points(
-        x[0], x[1], x[2], r, ca, sa, buf.keep, p.densify_spacing, p.densify_jump_abs, p.densify_jump_rel
-    )
+        keep[j] = labels[j] == STATIC and math.isfinite(r[j])
+    pts = _densified_points(x[0], x[1], x[2], r, ca, sa, keep, densify_spacing, densify_jump_abs, densify_jump_rel)
     n0 = nl[0]
     n1 = _insert(
         np.ascontiguousarray(pts[:, 0]),
         np.ascontiguousarray(pts[:, 1]),
-        p.pm_ox,
-        p.pm_oy,
-        p.pm_inv,
+        pm_ox,
+        pm_oy,
+        pm_inv,
         index,
         sums,
         counts,
@@ -664,33 +767,33 @@ def mapper_step(
     )
     nl[0] = n1
     nl[1] += n1 - n0
-    if p.prune_every > 0 and step_index % p.prune_every == 0:
+    if prune_every > 0 and step_index % prune_every == 0:
         for j in range(nl[0]):
             if counts[j] > 0 and free_at(
-                L, (means[j, 0] - p.g_ox) / p.g_res, (means[j, 1] - p.g_oy) / p.g_res, 1, p.free_logodds
+                L, (means[j, 0] - g_ox) / g_res, (means[j, 1] - g_oy) / g_res, 1, free_logodds
             ):
                 nl[1] -= _remove_voxel(j, index, sums, counts, cells)
     times[3] = clock_ns()
 
     # ---- occupancy (OccupancyGrid.update)
     for j in range(B):
-        buf.keep[j] = math.isfinite(r[j]) and labels[j] != MOVING
+        keep[j] = math.isfinite(r[j]) and labels[j] != MOVING
     _integrate_scan(
         L,
         mark,
         slot,
-        (x[0] - p.g_ox) * p.g_inv,
-        (x[1] - p.g_oy) * p.g_inv,
+        (x[0] - g_ox) * g_inv,
+        (x[1] - g_oy) * g_inv,
         x[2],
         r,
         a,
-        buf.keep,
-        p.g_inv,
-        p.clear,
-        p.l_hit,
-        p.l_miss,
-        p.l_min,
-        p.l_max,
+        keep,
+        g_inv,
+        clear,
+        l_hit,
+        l_miss,
+        l_min,
+        l_max,
     )
     times[4] = clock_ns()
     return OK

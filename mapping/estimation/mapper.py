@@ -28,6 +28,19 @@ from numpy.typing import ArrayLike, NDArray
 from floorplans.floorplan import Floorplan
 from mapping.core.errors import ConfigError, DataFormatError, EstimationError
 from mapping.core.se2 import angle_residual, cos_sin
+from mapping.estimation.compiled_step import (
+    DIVERGED,
+    FALLBACK_PREDICT,
+    FALLBACK_UPDATE,
+    GATE_CODES,
+    NEED_CAPACITY,
+    StepBuffers,
+    StepParams,
+    free_at,
+    map_evidence,
+    mapper_step,
+    pack_params,
+)
 from mapping.estimation.gate import (
     MOVING,
     NO_RETURN,
@@ -41,18 +54,6 @@ from mapping.estimation.gate import (
     euclidean_labels,
     predict_scan,
     propagate_to_objects,
-)
-from mapping.estimation.compiled_step import (
-    DIVERGED,
-    FALLBACK_PREDICT,
-    FALLBACK_UPDATE,
-    GATE_CODES,
-    NEED_CAPACITY,
-    StepBuffers,
-    StepParams,
-    free_at,
-    map_evidence,
-    mapper_step,
 )
 from mapping.estimation.occupancy import OccupancyConfig, OccupancyGrid
 from mapping.estimation.scan_filter import FilterNoise, ScanFilterConfig, ScanPoseFilter
@@ -144,7 +145,7 @@ class Mapper:
         self.compiled = bool(compiled)
         self._buf: StepBuffers | None = None
         self._buf_angles = np.empty(0)
-        self._params: StepParams | None = None
+        self._params: tuple[NDArray[np.float64], NDArray[np.int64]] | None = None
         self._times = np.zeros(5, dtype=np.int64)
         self._info = np.zeros(4, dtype=np.int64)
         self._nl = np.zeros(2, dtype=np.int64)
@@ -317,9 +318,9 @@ class Mapper:
             self._check_layout(a)
         B = r.shape[0]
         if self._buf is None or not (a is self._buf_angles or np.array_equal(a, self._buf_angles)):
-            self._buf = StepBuffers.allocate(a)
+            self._buf = StepBuffers(a)
             self._buf_angles = a.copy()
-            self._params = self._step_params()
+            self._params = pack_params(self._step_params())
         flt, pm, grid = self.filter, self.filter.map, self.grid
         for name in ("x", "P"):  # the kernel updates them in place
             v = getattr(flt, name)
@@ -336,10 +337,11 @@ class Mapper:
         nl = self._nl
         slot = grid._begin_scan()
         Wm, Wc = flt._weights
+        buf = self._buf
         while True:
             nl[0], nl[1] = pm._n, pm._live
             status = mapper_step(
-                self._params,
+                *self._params,
                 flt.x,
                 flt.P,
                 flt.Q,
@@ -363,7 +365,10 @@ class Mapper:
                 slot,
                 Wm,
                 Wc,
-                self._buf,
+                buf.fb,
+                buf.bb,
+                buf.ib,
+                buf.lab0,
                 labels,
                 times,
                 info,
