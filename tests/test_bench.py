@@ -15,6 +15,8 @@ from mapping.commands.bench import TARGETS, grid_plan, spread, targets
 HEADLINE = (
     "raycast_mrays_per_s",
     "raycast_mover_mrays_per_s",
+    "raycast_over_open3d",
+    "open3d_mrays_per_s",
     "mapper_ms_per_scan_360",
     "mapper_ms_per_scan_1080",
     "ours_ate_m",
@@ -50,6 +52,8 @@ def test_quick_run_writes_every_figure_as_a_positive_finite_number(tmp_path, cap
     # the 1000 x 1000 plan and the lab, both beam counts, static and with movers
     cases = {(r["plan"], r["beams"], r["kind"]) for r in data["raycast"]}
     assert cases == {(p, b, k) for p in ("lab", "grid1000") for b in (360, 1080) for k in ("static", "movers")}
+    # open3d casts the same rays against the extruded walls and finds the same ranges
+    assert data["raycast_open3d_agree"] > 0.999 and data["raycast_open3d_agree_lab"] > 0.999
     printed = capsys.readouterr().out
     assert printed.count("PASS") + printed.count("MISS") >= len(TARGETS)
 
@@ -77,14 +81,34 @@ def test_spread_and_target_verdicts():
         "ours_over_kiss_ms": 1.2,
         "ours_over_kiss_cpu_ms": 0.8,
         "ours_over_kiss_best_ate": 2.0,
-        "ours_over_kiss_best_ms": 0.5,
+        "ours_over_kiss_best_ms": 0.5,  # exactly the bound 0.5: pass
         "ours_over_kiss_best_cpu_ms": 1.5,
+        "raycast_over_open3d": 1.3,  # at least 1.2: pass
+        "raycast_over_open3d_cpu": 1.1,
+        "map_floorplan_wall_s": 3.0,  # at most 4 s: pass
+        "map_floorplan_cpu_s": 5.0,
         "ukf_slam_step_ms_conventional": 0.05,  # exactly the bound: pass
         "ukf_slam_cpu_ms_per_step_conventional": 0.04,
         "ukf_slam_step_ms_proposed": 0.06,
         "ukf_slam_cpu_ms_per_step_proposed": 0.03,
     }
     rows = targets(flat)
-    assert [r["pass"] for r in rows] == [True, False, True, False, False, True, True, False]
-    assert [r["cpu_pass"] for r in rows] == [False, True, True, True, False, False, True, True]
+    assert [r["pass"] for r in rows] == [True, False, True, False, False, True, True, True, True, False]
+    assert [r["cpu_pass"] for r in rows] == [False, True, True, True, False, False, False, False, True, True]
     assert rows[1]["ratio"] == 1.5 and rows[0]["ratio"] == 1.2
+
+
+def test_extruded_mesh_has_two_triangles_per_exposed_cell_side():
+    from floorplans.floorplan import OCCUPIED, Floorplan
+    from mapping.commands.bench import extruded_mesh
+
+    occ = np.full((5, 6), FREE, dtype=np.int8)
+    occ[2, 2] = OCCUPIED  # a lone cell: 4 sides
+    occ[1, 4] = occ[2, 4] = OCCUPIED  # two stacked cells: 6 exposed sides (the shared one is inside)
+    plan = Floorplan(occupancy=occ, resolution=0.5, origin=(1.0, -2.0, 0.0), name="t")
+    vertices, triangles = extruded_mesh(plan, height=1.0)
+    assert triangles.shape == (2 * 10, 3) and vertices.shape == (4 * 10, 3)
+    # the lone cell spans x in [2, 2.5], y in [-1, -0.5]: its sides' vertices lie on that square
+    xy = vertices[:, :2]
+    on_lone = (np.isclose(xy[:, 0], 2.0) | np.isclose(xy[:, 0], 2.5)) & (xy[:, 1] >= -1.0) & (xy[:, 1] <= -0.5)
+    assert on_lone.sum() >= 16 and set(np.unique(vertices[:, 2])) == {-1.0, 1.0}

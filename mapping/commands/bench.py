@@ -3,7 +3,8 @@
 Every figure is the median over repeated runs, reported with the minimum and maximum of those
 runs (the machine is shared, so single timings are noisy). The steps, as a flat list:
 ``bench_raycast`` (static and with movers, 360 and 1080 beams, the bundled lab and a generated
-1000 x 1000 plan), ``bench_mapper`` (cost per scan by stage on a simulated lab run with one mover,
+1000 x 1000 plan), ``bench_raycast_open3d`` (ours beside open3d's ``RaycastingScene`` on the same
+plans, walls extruded to a mesh, and the same rays), ``bench_mapper`` (cost per scan by stage on a simulated lab run with one mover,
 at 360 and 1080 beams), ``bench_kiss`` (KISS-ICP on the same runs, with and without a mover, beside
 ours), ``bench_landmark_slam`` (the landmark UKF-SLAM step with 10 landmarks), and
 ``bench_end_to_end`` (wall time and peak memory of ``scripts/map_floorplan.py lab.png`` and, with
@@ -44,6 +45,10 @@ PLAN = "lab.png"  # the bundled plan every run-based figure uses
 TARGET_MRAYS = 10.0  # M rays/s, static plan, at least
 TARGET_MAPPER_MS = 1.0  # ms per 360-beam scan, at most
 TARGET_SLAM_MS = 0.05  # ms per landmark SLAM step (10 landmarks), at most
+TARGET_BEST_ATE_RATIO = 0.2  # ours / KISS-ICP at its best voxel, ATE, at most (issue 15)
+TARGET_BEST_MS_RATIO = 0.5  # ours / KISS-ICP at its best voxel, ms per frame, at most (issue 15)
+TARGET_OPEN3D_RATIO = 1.2  # our static ray casting / open3d's, rays per second, at least (issue 15)
+TARGET_MAP_WALL_S = 4.0  # s, map_floorplan.py lab.png end to end, at most (issue 15)
 KISS_VOXELS = (0.1, 0.2, 0.3, 0.5)  # m, the KISS-ICP voxel sizes also tried (one pass each)
 PAPER_SLAM_MS = {"conventional": 0.04, "proposed": 0.05}  # the paper's reported times (sec. "Timing")
 
@@ -199,6 +204,112 @@ def _cast_static(caster, poses: NDArray[np.float64], angles: NDArray[np.float64]
 def _cast_with_movers(caster, poses, angles, max_range: float, movers) -> None:
     for i in range(poses.shape[0]):
         caster.cast(poses[i, :2], angles + poses[i, 2], max_range, movers[i])
+
+
+def extruded_mesh(plan: Floorplan, height: float = 1.0) -> tuple[NDArray[np.float64], NDArray[np.int32]]:
+    """The plan's occupied cells as walls: a triangle mesh of every cell side between an occupied
+    cell and a free, unknown or outside one, extruded from ``z = -height`` to ``+height`` metres.
+
+    Returns ``(vertices (V, 3), triangles (T, 3))``; two triangles per cell side. The walls are the
+    closed squares :class:`sim_lidar.raycast.Raycaster` casts against, so a ray in the plane z = 0
+    meets the mesh where it meets the grid.
+    """
+    occ = np.pad(plan.occupied, 1, constant_values=False)
+    res = plan.resolution
+    ox, oy = plan.origin[0], plan.origin[1]
+    # sides between rows (horizontal segments) and between columns (vertical segments), in padded cells
+    iy, ix = np.nonzero(occ[1:, 1:-1] != occ[:-1, 1:-1])  # boundary at y = iy (grid row index), x from ix to ix+1
+    h_segments = np.column_stack([ix, iy, ix + 1, iy])
+    iy, ix = np.nonzero(occ[1:-1, 1:] != occ[1:-1, :-1])  # boundary at x = ix, y from iy to iy+1
+    v_segments = np.column_stack([ix, iy, ix, iy + 1])
+    seg = np.vstack([h_segments, v_segments]).astype(np.float64)
+    x0, y0 = ox + seg[:, 0] * res, oy + seg[:, 1] * res
+    x1, y1 = ox + seg[:, 2] * res, oy + seg[:, 3] * res
+    lo, hi = np.full(len(seg), -height), np.full(len(seg), height)
+    vertices = np.stack(
+        [
+            np.column_stack([x0, y0, lo]),
+            np.column_stack([x1, y1, lo]),
+            np.column_stack([x1, y1, hi]),
+            np.column_stack([x0, y0, hi]),
+        ],
+        axis=1,
+    ).reshape(-1, 3)
+    base = 4 * np.arange(len(seg), dtype=np.int32)[:, None]
+    triangles = np.concatenate([base + np.array([0, 1, 2]), base + np.array([0, 2, 3])], axis=1).reshape(-1, 3)
+    return vertices, triangles.astype(np.int32)
+
+
+def _open3d_scene(plan: Floorplan):
+    import open3d as o3d
+
+    vertices, triangles = extruded_mesh(plan)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(triangles.astype(np.uint32)))
+    return scene
+
+
+def _open3d_rays(poses: NDArray[np.float64], angles: NDArray[np.float64]):
+    """The same rays as ``cast_batch(poses[:, :2], angles, poses[:, 2])``: ``(N B, 6)`` float32 rays in z = 0."""
+    import open3d as o3d
+
+    h = poses[:, 2:3] + angles[None, :]
+    n = h.size
+    rays = np.zeros((n, 6), dtype=np.float32)
+    rays[:, 0] = np.repeat(poses[:, 0], angles.shape[0])
+    rays[:, 1] = np.repeat(poses[:, 1], angles.shape[0])
+    rays[:, 3] = np.cos(h).reshape(-1)
+    rays[:, 4] = np.sin(h).reshape(-1)
+    return o3d.core.Tensor(rays)
+
+
+def bench_raycast_open3d(plans: dict[str, Floorplan], sizes: Sizes, max_range: float = 12.0) -> list[dict[str, Any]]:
+    """Ours (``cast_batch``) and open3d's ``RaycastingScene.cast_rays`` on the same plans and rays.
+
+    The plan's walls are extruded to a mesh (:func:`extruded_mesh`); open3d casts the rays of the
+    same random poses and beam angles in the plane z = 0, in float32 on all cores, without a range
+    limit (every plan here is closed, so every ray hits). The two are timed alternately, each
+    repeat, so load on the machine hits both alike. ``agree`` is the fraction of our returns that
+    open3d puts within 1 mm.
+    """
+    from sim_lidar.raycast import Raycaster
+
+    rows = []
+    for name, plan in plans.items():
+        caster = Raycaster(plan)
+        scene = _open3d_scene(plan)
+        poses = _free_poses(plan, sizes.ray_scans, np.random.default_rng(1))
+        angles = -math.pi + (2.0 * math.pi / 360) * np.arange(360)
+        rays = _open3d_rays(poses, angles)
+        n_rays = poses.shape[0] * angles.shape[0]
+        ours_fn = partial(caster.cast_batch, poses[:, :2], angles, poses[:, 2], max_range)
+        theirs_fn = partial(scene.cast_rays, rays)
+        ours_r, theirs = ours_fn(), theirs_fn()  # warm-up, and the agreement check
+        t_hit = theirs["t_hit"].numpy().reshape(ours_r.shape)
+        ok = np.isfinite(ours_r)
+        agree = float(np.mean(np.abs(t_hit[ok] - ours_r[ok]) < 1e-3)) if ok.any() else math.nan
+        rates: dict[str, list[float]] = {"ours": [], "open3d": []}
+        cpu_rates: dict[str, list[float]] = {"ours": [], "open3d": []}
+        for _ in range(sizes.repeats):
+            for key, fn in (("ours", ours_fn), ("open3d", theirs_fn)):
+                wall, cpu = timed(fn)
+                rates[key].append(n_rays / wall / 1e6)
+                cpu_rates[key].append(n_rays / cpu / 1e6)
+        ratio = [a / b for a, b in zip(rates["ours"], rates["open3d"], strict=True)]
+        rows.append(
+            {
+                "plan": name,
+                "beams": 360,
+                "scans": int(poses.shape[0]),
+                "ours_mrays_per_s": spread(rates["ours"]),
+                "open3d_mrays_per_s": spread(rates["open3d"]),
+                "ours_mrays_per_cpu_s": spread(cpu_rates["ours"]),
+                "open3d_mrays_per_cpu_s": spread(cpu_rates["open3d"]),
+                "ours_over_open3d": spread(ratio),
+                "agree": agree,
+            }
+        )
+    return rows
 
 
 def bench_raycast(plans: dict[str, Floorplan], sizes: Sizes, max_range: float = 12.0) -> list[dict[str, Any]]:
@@ -503,6 +614,15 @@ def headline(results: dict[str, Any]) -> dict[str, float]:
     cores = results["machine"]["usable_cores"]
     flat["raycast_mrays_per_s_all_cores_free"] = flat["raycast_mrays_per_cpu_s"] * cores
     put("raycast_mover_mrays_per_cpu_s", rays[("grid1000", 360, "movers")]["mrays_per_cpu_s"])
+    if "raycast_open3d" in results:
+        peer = {r["plan"]: r for r in results["raycast_open3d"]}
+        for plan, suffix in (("grid1000", ""), ("lab", "_lab")):
+            put(f"raycast_over_open3d{suffix}", peer[plan]["ours_over_open3d"])
+            put(f"open3d_mrays_per_s{suffix}", peer[plan]["open3d_mrays_per_s"])
+            flat[f"raycast_over_open3d_cpu{suffix}"] = (
+                peer[plan]["ours_mrays_per_cpu_s"]["median"] / peer[plan]["open3d_mrays_per_cpu_s"]["median"]
+            )
+            flat[f"raycast_open3d_agree{suffix}"] = peer[plan]["agree"]
     mapper, kiss = results["mapper"], results["kiss_icp"]
     for beams in (360, 1080):
         m = mapper[f"{beams}_mover"]
@@ -539,6 +659,7 @@ def headline(results: dict[str, Any]) -> dict[str, float]:
     e2e = results["end_to_end"]
     put("map_floorplan_wall_s", e2e["map_floorplan"]["wall_s"])
     put("map_floorplan_peak_mb", e2e["map_floorplan"]["peak_mb"])
+    put("map_floorplan_cpu_s", e2e["map_floorplan"]["cpu_s"])
     if "experiments" in e2e:
         put("experiments_wall_s", e2e["experiments"]["wall_s"])
         put("experiments_peak_mb", e2e["experiments"]["peak_mb"])
@@ -554,10 +675,14 @@ TARGETS = (
     ("ATE below KISS-ICP's with a mover (ours / KISS < 1)", "ours_over_kiss_ate", "ours_over_kiss_ate", 1.0, True, ""),
     ("cost per frame below KISS-ICP's with a mover (ours / KISS < 1)",
      "ours_over_kiss_ms", "ours_over_kiss_cpu_ms", 1.0, True, ""),
-    ("the same against KISS-ICP at its best voxel size: ATE (ours / KISS < 1)",
-     "ours_over_kiss_best_ate", "ours_over_kiss_best_ate", 1.0, True, ""),
-    ("the same against KISS-ICP at its best voxel size: cost per frame (ours / KISS < 1)",
-     "ours_over_kiss_best_ms", "ours_over_kiss_best_cpu_ms", 1.0, True, ""),
+    ("the same against KISS-ICP at its best voxel size: ATE (ours / KISS <= 0.2)",
+     "ours_over_kiss_best_ate", "ours_over_kiss_best_ate", TARGET_BEST_ATE_RATIO, True, ""),
+    ("the same against KISS-ICP at its best voxel size: cost per frame (ours / KISS <= 0.5)",
+     "ours_over_kiss_best_ms", "ours_over_kiss_best_cpu_ms", TARGET_BEST_MS_RATIO, True, ""),
+    ("static ray casting against open3d's RaycastingScene, same plan and rays (ours / open3d >= 1.2)",
+     "raycast_over_open3d", "raycast_over_open3d_cpu", TARGET_OPEN3D_RATIO, False, ""),
+    ("map_floorplan.py lab.png end to end <= 4 s wall",
+     "map_floorplan_wall_s", "map_floorplan_cpu_s", TARGET_MAP_WALL_S, True, "s"),
     ("landmark SLAM step <= 0.05 ms, conventional",
      "ukf_slam_step_ms_conventional", "ukf_slam_cpu_ms_per_step_conventional", TARGET_SLAM_MS, True, "ms"),
     ("landmark SLAM step <= 0.05 ms, proposed",
@@ -602,6 +727,11 @@ def _table(results: dict[str, Any]) -> str:
             "M rays/s",
             r["mrays_per_cpu_s"],
         )
+    for r in results.get("raycast_open3d", []):
+        label = f"ray casting {r['plan']}, {r['beams']} beams, static"
+        add(f"{label}: ours (beside open3d)", r["ours_mrays_per_s"], "M rays/s", r["ours_mrays_per_cpu_s"])
+        add(f"{label}: open3d RaycastingScene", r["open3d_mrays_per_s"], "M rays/s", r["open3d_mrays_per_cpu_s"])
+        add(f"{label}: ours / open3d (agree {r['agree']:.4f})", r["ours_over_open3d"], "")
     for m in results["mapper"].values():
         label = f"mapper {m['beams']} beams, {m['movers']} mover(s){'' if m['compass'] else ', no compass'}, {m['scans']} scans"
         for stage in ("gate", "update", "occupancy"):
@@ -697,7 +827,10 @@ def collect(args: argparse.Namespace, say: Callable[[str], None] = print) -> dic
     }
     lab = load_floorplan(PLAN)
     say("ray casting ...")
-    results["raycast"] = bench_raycast({"lab": lab, "grid1000": grid_plan(1000)}, sizes)
+    plans = {"lab": lab, "grid1000": grid_plan(1000)}
+    results["raycast"] = bench_raycast(plans, sizes)
+    say("ray casting beside open3d ...")
+    results["raycast_open3d"] = bench_raycast_open3d(plans, sizes)
     say("simulating the lab runs ...")
     runs = _simulated_runs(lab, sizes)
     _warm_up(lab, runs)
