@@ -94,7 +94,8 @@ def write_map_png(path: str | Path, source: OccupancyGrid | Floorplan, probabili
 
 
 def write_point_cloud(path: str | Path, points: ArrayLike, colors: ArrayLike | None = None) -> Path:
-    """Write points as a binary ``.ply`` point cloud with open3d.
+    """Write points as a binary little-endian ``.ply`` point cloud (the format open3d, CloudCompare
+    and PCL read: double ``x y z`` and, with colours, uchar ``red green blue`` per vertex).
 
     Parameters
     ----------
@@ -104,32 +105,43 @@ def write_point_cloud(path: str | Path, points: ArrayLike, colors: ArrayLike | N
         ``(N, 2)`` (z = 0 is added) or ``(N, 3)`` points in metres.
     colors
         Optional ``(N, 3)`` RGB colours, floats in [0, 1] or uint8 0..255.
-    """
-    import open3d as o3d
 
+    Notes
+    -----
+    The PLY header and one packed record per vertex are written with numpy; importing open3d for
+    this alone would add about 2 s and 50 MB to every run.
+    """
     final = Path(path)
     if final.suffix.lower() != ".ply":
         raise OutputError(f"{final}: point clouds are written as PLY; give a file name ending in .ply")
     xyz = np.asarray(points, dtype=np.float64)
     if xyz.ndim != 2 or xyz.shape[1] not in (2, 3):
         raise OutputError(f"{final}: points must have shape (N, 2) or (N, 3), got {xyz.shape}")
-    if xyz.shape[1] == 2:
-        xyz = np.column_stack([xyz, np.zeros(len(xyz))])
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(xyz)))
+    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    rgb = None
     if colors is not None:
         rgb = np.asarray(colors)
         if rgb.shape != (len(xyz), 3):
             raise OutputError(f"{final}: colors must have shape ({len(xyz)}, 3), got {rgb.shape}")
-        rgb = rgb / 255.0 if rgb.dtype == np.uint8 else rgb.astype(np.float64)
-        cloud.colors = o3d.utility.Vector3dVector(np.ascontiguousarray(np.clip(rgb, 0.0, 1.0)))
+        if rgb.dtype != np.uint8:
+            rgb = np.round(np.clip(rgb.astype(np.float64), 0.0, 1.0) * 255.0).astype(np.uint8)
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
     if len(xyz) == 0:
-        # open3d refuses to write an empty cloud; an empty map is still a valid output
         with atomic_write(final, "wb") as fh:
             fh.write(_EMPTY_PLY)
         return final
-    with atomic_path(final) as tmp:
-        if not o3d.io.write_point_cloud(str(tmp), cloud, write_ascii=False):
-            raise OutputError(f"{final}: open3d could not write the point cloud; check the folder and disk space")
+    record = np.zeros(len(xyz), dtype=fields)
+    record["x"], record["y"] = xyz[:, 0], xyz[:, 1]
+    if xyz.shape[1] == 3:
+        record["z"] = xyz[:, 2]
+    if rgb is not None:
+        record["red"], record["green"], record["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    kinds = {"<f8": "double", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(xyz)}"]
+    header += [f"property {kinds[t]} {name}" for name, t in fields] + ["end_header"]
+    with atomic_write(final, "wb") as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        fh.write(record.tobytes())
     return final
 
 
