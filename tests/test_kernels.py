@@ -19,7 +19,7 @@ import pytest
 
 from floorplans.loader import load_floorplan
 from mapping.core.se2 import wrap_angle
-from mapping.estimation.compiled_step import free_at, map_evidence
+from mapping.estimation.compiled_step import _try_sigmas, free_at, map_evidence
 from mapping.estimation.gate import GateConfig, _propagate, _threshold
 from mapping.estimation.mapper import Mapper, MapperConfig
 from mapping.estimation.scan_filter import (
@@ -283,9 +283,10 @@ def test_compiled_step_hands_a_broken_covariance_back_to_the_repaired_path(short
     slow = Mapper(config, plan, run.poses[0], compiled=False)
     for m in (fast, slow):
         m.step(run.ranges[0], run.angles, run.odometry[0])
-        # indefinite by rounding: the plain Cholesky factor fails, the repaired one does not
+        # slightly indefinite (eigenvalue -1e-9): the plain Cholesky factor fails, the repaired one does not
         m.filter.P = np.diag([1e-6, 1e-6, 1e-6])
-        m.filter.P[0, 1] = m.filter.P[1, 0] = 1e-6
+        m.filter.P[0, 1] = m.filter.P[1, 0] = 1.001e-6
+    assert not _try_sigmas(fast.filter.x, fast.filter.P, fast.filter._scale)[0]
     a = fast.step(run.ranges[1], run.angles, run.odometry[1])
     b = slow.step(run.ranges[1], run.angles, run.odometry[1])
     assert np.array_equal(a.pose, b.pose) and np.array_equal(a.covariance, b.covariance)
