@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up (or refresh) the project's virtual environment in .venv.
-# Re-running is cheap: nothing is reinstalled unless pyproject.toml changed.
+# Re-running is cheap: nothing is reinstalled unless pyproject.toml changed, and the kernels are
+# compiled again only when the sources changed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -51,4 +52,19 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     exit 1
   fi
   echo "$want" > "$stamp"
+fi
+
+# Compile the numba kernels into their cache now, so that no first run waits for the JIT: after
+# an install, and whenever the sources changed since the last warm-up.
+warm_stamp=.venv/.euclid-slam-warm
+src=$(find mapping sim_lidar floorplans -name '*.py' -print0 | sort -z | xargs -0 cat | sha256sum | cut -d' ' -f1)
+if [ ! -f "$warm_stamp" ] || [ "$(cat "$warm_stamp")" != "$want $src" ]; then
+  echo "setup: compiling the numba kernels into their cache (once after a change, about 30 s)"
+  log=.venv/warm-up.log
+  if ! .venv/bin/python scripts/warm_up.py >"$log" 2>&1; then
+    tail -n 30 "$log" >&2
+    echo "setup: the warm-up run failed; the full log is in $log" >&2
+    exit 1
+  fi
+  echo "$want $src" > "$warm_stamp"
 fi
