@@ -1,0 +1,27 @@
+"""Start-up cost: the heavy optional libraries are imported only by the code that uses them."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+PROBE = """
+import importlib, pkgutil, sys
+import mapping.commands, mapping.estimation, mapping.evaluation
+heavy = ("open3d", "kiss_icp", "matplotlib", "rerun")
+for pkg in (mapping.estimation, mapping.evaluation):
+    for m in pkgutil.iter_modules(pkg.__path__):
+        importlib.import_module(pkg.__name__ + "." + m.name)
+importlib.import_module("mapping.outputs.export")
+print("core", *sorted(h for h in heavy if h in sys.modules))
+for m in pkgutil.iter_modules(mapping.commands.__path__):
+    importlib.import_module("mapping.commands." + m.name)
+print("commands", *sorted(h for h in heavy if h in sys.modules and h != "rerun"))
+"""
+
+
+def test_heavy_libraries_are_imported_only_where_used():
+    out = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, check=True).stdout.split("\n")
+    # the estimators, the evaluation and the file export import none of open3d, KISS-ICP,
+    # matplotlib or rerun; the commands import none of the first three until they run
+    assert out[0].split() == ["core"] and out[1].split() == ["commands"], out
