@@ -13,6 +13,8 @@ from mapping.estimation.correlative import CorrelativeConfig, _block_max, correl
 from mapping.estimation.prealign import PrealignConfig, prealign
 from mapping.estimation.scan_filter import PointMap, ScanFilterConfig
 
+pytestmark = pytest.mark.simd  # re-run with numpy's AVX-512 paths off (scripts/run_tests.sh)
+
 
 def _segments(*corners: tuple[float, float], spacing: float = 0.02) -> np.ndarray:
     """Points every ``spacing`` metres along the polyline through ``corners``."""
@@ -115,7 +117,7 @@ def test_prealign_with_the_correlative_search_reaches_icp_precision(rng):
 
 
 def test_local_map_keeps_only_the_last_scans():
-    from mapping.commands.map_log import LocalMap
+    from mapping.estimation.prealign import LocalMap
 
     angles = np.radians(np.arange(-90.0, 90.0))
     local = LocalMap(3, ScanFilterConfig(densify_jump_abs=0.0, densify_jump_rel=0.0))  # no densifying
