@@ -20,7 +20,7 @@ from mapping.cli import script_main
 def main() -> int:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as out:
-        argv = ["lab.png", "--steps", "30", "--compare-gates", "--no-record", "--no-progress", "--out", out]
+        argv = ["lab.png", "--steps", "30", "--compare-gates", "--no-record", "--quiet", "--out", out]
         code = script_main("mapping.commands.map_floorplan", argv)
     if code != 0:
         return code
