@@ -27,12 +27,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "map": ("mapping.commands.map_floorplan", "simulate a lidar run through a floor plan and map it"),
     "compare": ("mapping.commands.compare_maps", "compare a constructed map with the true one"),
     "simulate": ("mapping.commands.simulate", "simulate a lidar run through a floor plan and save it"),
+    "convert": ("mapping.commands.convert", "convert a CARMEN or .gfs log into a ROS bag"),
     "evaluate-gates": ("mapping.commands.evaluate_gates", "score every gate on the same simulated runs"),
     "dataset": ("mapping.commands.dataset", "generate the paper's landmark benchmark datasets"),
     "experiments": ("mapping.commands.run_experiments", "run the paper's four landmark experiments"),
-    "map-log": ("mapping.commands.map_log", "map a real lidar log (CARMEN or GMapping .gfs)"),
+    "map-log": ("mapping.commands.map_log", "map a real lidar log (CARMEN, GMapping .gfs or a ROS bag)"),
     "relations": ("mapping.commands.relations_error", "score a trajectory with the Freiburg relations metric"),
     "bench": ("mapping.commands.bench", "run the benchmark suite"),
+    "bench-rosbag": ("mapping.commands.bench_rosbag", "time reading ROS bags against the CARMEN reader"),
     "bench-logs": ("mapping.commands.bench_logs", "reproduce the real-log tables (Intel and CSAIL through map-log)"),
 }
 
