@@ -557,6 +557,7 @@ def build_blueprint(
     timing: tuple[float, float, int] | None = None,
     counts_max: float | None = None,
     n_scans: int | None = None,
+    first_off_scale: bool = False,
 ) -> rrb.Blueprint:
     """The layout the recording opens with (rerun 0.46 blueprint API).
 
@@ -564,7 +565,8 @@ def build_blueprint(
     the log in metres, plus the legend band below it); in the middle, a view following the robot,
     the final map with the static point cloud and (``comparison``) the map comparison; right, the
     plots: position and heading error (only with ``truth``), points per gate label and time per
-    scan (``timing`` = :func:`timing_range`), plus ``Other`` when ``other`` scalars were logged.
+    scan (``timing`` = :func:`timing_range`; ``first_off_scale``: the first scan is above its range,
+    which the title says), plus ``Other`` when ``other`` scalars were logged.
     Every plot shows the whole run (``TimeAxis`` view range from the first to the last scan).
     ``n_scans`` sets the ``scan`` timeline's frame rate (see the module docstring).
     """
@@ -649,7 +651,7 @@ def build_blueprint(
         lo, hi, off = timing
         timing_axis = rrb.ScalarAxis(range=(lo, hi))
         if off:
-            timing_name = f"Time per scan (ms), {off} off scale (scan 0: JIT)"
+            timing_name = f"Time per scan (ms), {off} off scale" + (" (scan 0: JIT warm-up)" if first_off_scale else "")
     plots.append(
         rrb.TimeSeriesView(
             name=timing_name, origin=f"/{ENTITY_TIMING}", axis_x=whole_run, axis_y=timing_axis, plot_legend=no_legend
@@ -996,13 +998,15 @@ class RerunRecorder:
         return (xmin, xmax, ymin, ymax) if math.isfinite(xmin + xmax + ymin + ymax) else None
 
     def _send_blueprint(self) -> None:
+        timing = timing_range(self._ms) if self._ms else None
         blueprint = build_blueprint(
             self._view_extent(),
             truth=self._truth,
             comparison=self._comparison,
             comparison_size=self._comparison_size,
             other=self._other,
-            timing=timing_range(self._ms) if self._ms else None,
+            timing=timing,
+            first_off_scale=bool(self._ms) and timing is not None and self._ms[0] > timing[1],
             counts_max=self._counts_max,
             n_scans=self._last_step + 1 if self.n_recorded else None,
         )
