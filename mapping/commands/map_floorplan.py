@@ -398,7 +398,12 @@ def run(args: argparse.Namespace) -> int:
         # Only the run with the chosen gate is recorded; the others are for the side-by-side table.
         recorder = (
             RerunRecorder(
-                out / "recording.rrd", recording_name=f"{plan.name} ({name})", occupancy_every=every, spawn=args.spawn
+                out / "recording.rrd",
+                recording_name=f"{plan.name} ({name})",
+                occupancy_every=every,
+                spawn=args.spawn,
+                full_detail_scans=config.recording.full_detail_scans,
+                thin_every=config.recording.thin_every,
             )
             if record and name == main_gate
             else NullRecorder()

@@ -1,0 +1,799 @@
+"""The mapper's per-scan step as one compiled call: prediction, gate, UKF update, point map, grid.
+
+:meth:`mapping.estimation.mapper.Mapper.step` calls :func:`mapper_step` once per scan. It runs the
+same stages, in the same order and with the same floating-point operations, as the staged path
+(:meth:`~mapping.estimation.mapper.Mapper.step` with ``compiled=False``, which calls each stage's
+own kernel from Python): the odometry prediction and compass correction
+(:class:`~mapping.estimation.scan_filter.ScanPoseFilter`), the gate
+(:mod:`mapping.estimation.gate`), the iterated scan-to-map update, the insertion of the static
+points into the point map and its pruning, and the occupancy update
+(:mod:`mapping.estimation.occupancy`). Every per-beam array lives in a :class:`StepBuffers`
+allocated once per beam count. Python is left only at the edges: converting the input, and the
+rare cases the kernel hands back (:data:`NEED_CAPACITY`, :data:`FALLBACK_PREDICT`,
+:data:`FALLBACK_UPDATE`, :data:`DIVERGED`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import NamedTuple
+
+import numpy as np
+from numba import config as numba_config
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
+from numpy.typing import NDArray
+
+from mapping.core.se2 import cos_sin, wrap_angle_jit
+from mapping.estimation.gate import (
+    MOVING,
+    NO_RETURN,
+    STATIC,
+    UNCONFIRMED,
+    _classify,
+    _map_rules,
+    _predict,
+    _propagate,
+    _threshold,
+)
+from mapping.estimation.occupancy import _integrate_scan
+from mapping.estimation.scan_filter import (
+    _compass_update,
+    _densified_points,
+    _insert,
+    _iterated_update,
+    _nearest_one,
+    _odometry_q,
+    _predict_fast,
+    _sigmas_fast,
+)
+
+__all__ = [
+    "DIVERGED",
+    "FALLBACK_PREDICT",
+    "FALLBACK_UPDATE",
+    "NEED_CAPACITY",
+    "OK",
+    "StepBuffers",
+    "StepParams",
+    "free_at",
+    "map_evidence",
+    "mapper_step",
+]
+
+# what mapper_step returns
+OK = 0
+NEED_CAPACITY = 1  # the point map needs room for info[3] more points; nothing was changed
+FALLBACK_PREDICT = 2  # the prediction's sigma points need the repaired Cholesky; nothing was changed
+FALLBACK_UPDATE = 3  # the update's sigma points need it; prediction and gate are done (x, P, Q, labels)
+DIVERGED = 4  # the posterior is not finite
+
+GATE_CODES = {"none": 0, "euclidean": 1, "adaptive": 2}
+
+
+# ---------------------------------------------------------------------------------- clock
+if numba_config.DISABLE_JIT:  # the kernels run as Python: the clock is Python's
+
+    def clock_ns() -> int:
+        """Monotonic clock, nanoseconds."""
+        return time.monotonic_ns()
+
+else:
+
+    @intrinsic
+    def clock_ns(typingctx):  # pragma: no cover - compiled
+        """Monotonic clock in nanoseconds inside a kernel: libc ``clock_gettime(CLOCK_MONOTONIC)``.
+
+        A libc symbol (not a ctypes pointer), so the kernels that call it stay cacheable.
+        """
+        from llvmlite import ir
+
+        def codegen(context, builder, signature, args):
+            i32 = ir.IntType(32)
+            i64 = ir.IntType(64)
+            timespec = ir.LiteralStructType([i64, i64])
+            fnty = ir.FunctionType(i32, [i32, timespec.as_pointer()])
+            fn = cgutils.get_or_insert_function(builder.module, fnty, "clock_gettime")
+            ts = cgutils.alloca_once(builder, timespec)
+            builder.call(fn, [ir.Constant(i32, 1), ts])  # CLOCK_MONOTONIC = 1 on Linux
+            sec = builder.load(cgutils.gep_inbounds(builder, ts, 0, 0))
+            nsec = builder.load(cgutils.gep_inbounds(builder, ts, 0, 1))
+            return builder.add(builder.mul(sec, ir.Constant(i64, 1_000_000_000)), nsec)
+
+        return types.int64(), codegen
+
+
+# ---------------------------------------------------------------------------------- inputs
+class StepParams(NamedTuple):
+    """Every constant of the step, read once from the configs (units as in the configs)."""
+
+    # motion model (FilterNoise) and sigma points
+    alpha1: float
+    alpha2: float
+    alpha3: float
+    alpha4: float
+    rot_var0: float  # rot_floor^2
+    trans_var0: float  # trans_floor^2
+    sigma_scale: float  # n + lambda
+    compass_var: float  # compass_sigma^2
+    use_compass: bool
+    # gate (GateConfig)
+    gate: int  # GATE_CODES
+    epsilon: float  # the fixed Euclidean threshold, or NaN: default_epsilon of Q
+    eps_c4: float  # 4 sqrt((4 - pi) / 2), default_epsilon's factor of sigma_X
+    eps_range3: float  # 3 sigma_M
+    jump_abs: float
+    jump_rel: float
+    max_span: int
+    a0: float  # beam layout: first angle, spacing, full circle
+    da: float
+    full: bool
+    threshold_var0: float  # 2 sigma_range^2 + sigma_model^2
+    chi2: float
+    map_near: float
+    map_far: float
+    free_logodds: float
+    free_logodds_strict: float
+    map_established: float
+    map_age: int
+    object_extent: float
+    object_fraction: float
+    # scan update (ScanFilterConfig)
+    use_unconfirmed: bool
+    max_points: int
+    var_r: float  # r_inflation (sigma_r^2 + sigma_map^2)
+    r_inflation: float
+    bearing_var: float  # sigma_b^2
+    map_var: float  # sigma_map^2
+    max_correspondence: float
+    iterations: int
+    huber_k: float
+    chi2_cut: float
+    coarse_stride: int
+    # point map and its densified insertion
+    pm_ox: float
+    pm_oy: float
+    pm_inv: float
+    pm_voxel: float
+    densify_spacing: float  # m
+    densify_jump_abs: float
+    densify_jump_rel: float
+    prune_every: int
+    # occupancy grid
+    g_ox: float
+    g_oy: float
+    g_inv: float  # cells per metre
+    g_res: float  # metres per cell
+    clear: float  # no-return clearing distance, cells
+    l_hit: float
+    l_miss: float
+    l_min: float
+    l_max: float
+
+
+FLOAT_PARAMS: tuple[str, ...] = (
+    "alpha1",
+    "alpha2",
+    "alpha3",
+    "alpha4",
+    "rot_var0",
+    "trans_var0",
+    "sigma_scale",
+    "compass_var",
+    "epsilon",
+    "eps_c4",
+    "eps_range3",
+    "jump_abs",
+    "jump_rel",
+    "a0",
+    "da",
+    "threshold_var0",
+    "chi2",
+    "map_near",
+    "map_far",
+    "free_logodds",
+    "free_logodds_strict",
+    "map_established",
+    "object_extent",
+    "object_fraction",
+    "var_r",
+    "r_inflation",
+    "bearing_var",
+    "map_var",
+    "max_correspondence",
+    "huber_k",
+    "chi2_cut",
+    "pm_ox",
+    "pm_oy",
+    "pm_inv",
+    "pm_voxel",
+    "densify_spacing",
+    "densify_jump_abs",
+    "densify_jump_rel",
+    "g_ox",
+    "g_oy",
+    "g_inv",
+    "g_res",
+    "clear",
+    "l_hit",
+    "l_miss",
+    "l_min",
+    "l_max",
+)
+INT_PARAMS: tuple[str, ...] = (
+    "use_compass",
+    "gate",
+    "max_span",
+    "full",
+    "map_age",
+    "use_unconfirmed",
+    "max_points",
+    "iterations",
+    "coarse_stride",
+    "prune_every",
+)
+
+
+def pack_params(params: StepParams) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """``params`` as the two arrays :func:`mapper_step` reads (arrays pass into a kernel faster than a tuple)."""
+    pf = np.array([getattr(params, n) for n in FLOAT_PARAMS], dtype=np.float64)
+    pi = np.array([int(getattr(params, n)) for n in INT_PARAMS], dtype=np.int64)
+    return pf, pi
+
+
+class StepBuffers:
+    """Per-beam work arrays of :func:`mapper_step`, allocated once for a beam layout.
+
+    ``fb`` rows: d_hat, slope, d_front, thr, dist, r_sel, b_sel, cb_sel, sb_sel, var_r_sel, var_b_sel, ca, sa; ``bb`` rows: moving_prev, src_moving, established, free, keep; ``ib`` rows: stale, sel.
+    """
+
+    def __init__(self, angles: NDArray[np.float64]) -> None:
+        B = int(angles.shape[0])
+        self.fb = np.zeros((13, B))
+        self.bb = np.zeros((5, B), dtype=np.bool_)
+        self.ib = np.zeros((2, B), dtype=np.int64)
+        self.lab0 = np.zeros(B, dtype=np.int8)
+        ca, sa = cos_sin(np.ascontiguousarray(angles, dtype=np.float64))
+        self.fb[11] = ca
+        self.fb[12] = sa
+
+    @property
+    def beams(self) -> int:
+        return int(self.fb.shape[1])
+
+
+# ---------------------------------------------------------------------------------- pieces
+@njit(cache=True, nogil=True)
+def free_at(L, gx, gy, reach, below):  # pragma: no cover - compiled
+    """Cell ``(gx, gy)`` (continuous cell units) and its neighbours within ``reach`` all below ``below``."""
+    H, W = L.shape
+    ix = math.floor(gx)
+    iy = math.floor(gy)
+    if ix < reach or iy < reach or ix >= W - reach or iy >= H - reach:
+        return False
+    for dy in range(-reach, reach + 1):
+        for dx in range(-reach, reach + 1):
+            if not L[iy + dy, ix + dx] < below:
+                return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def map_evidence(
+    x,
+    r,
+    ca,
+    sa,
+    mox,
+    moy,
+    minv,
+    voxel,
+    index,
+    means,
+    counts,
+    born,
+    L,
+    gox,
+    goy,
+    ginv,
+    map_far,
+    free_l,
+    strict_l,
+    min_count,
+    born_before,
+    dist,
+    established,
+    free,
+    stale,
+):  # pragma: no cover - compiled
+    """The adaptive gate's evidence from the maps built so far, per beam.
+
+    For the beam's point placed with the pose ``x``: the distance to the nearest static-map point
+    within ``map_far`` (inf if none), whether that point is established (``counts >= min_count``
+    or born at or before ``born_before``), whether the point lies in known free space (its cell
+    and 8 neighbours below ``free_l``, or its own cell below ``strict_l``), and the index of a
+    nearest map point that itself lies in free space (stale, to remove; -1 otherwise). ``ca, sa``
+    are the cosines and sines of the beam angles.
+    """
+    c = math.cos(x[2])
+    s = math.sin(x[2])
+    for j in range(r.shape[0]):
+        dist[j] = np.inf
+        established[j] = False
+        free[j] = False
+        stale[j] = -1
+        if not math.isfinite(r[j]):
+            continue
+        lx = r[j] * ca[j]
+        ly = r[j] * sa[j]
+        px = x[0] + c * lx - s * ly
+        py = x[1] + s * lx + c * ly
+        j1, _ = _nearest_one(px, py, mox, moy, minv, voxel, index, means, map_far)
+        if j1 >= 0:
+            mx = means[j1, 0]
+            my = means[j1, 1]
+            if free_at(L, (mx - gox) * ginv, (my - goy) * ginv, 1, free_l):
+                stale[j] = j1
+            else:
+                dist[j] = math.hypot(mx - px, my - py)
+                established[j] = counts[j1] >= min_count or born[j1] <= born_before
+        gx = (px - gox) * ginv
+        gy = (py - goy) * ginv
+        free[j] = free_at(L, gx, gy, 1, free_l) or free_at(L, gx, gy, 0, strict_l)
+
+
+@njit(cache=True, nogil=True)
+def _try_sigmas(x, P, scale):  # pragma: no cover - compiled
+    """:func:`_sigmas_fast`, or ``(False, zeros)`` where the Cholesky factor fails."""
+    try:
+        return True, _sigmas_fast(x, P, scale)
+    except Exception:
+        return False, np.zeros((2 * x.shape[0] + 1, x.shape[0]))
+
+
+@njit(cache=True, nogil=True)
+def _densify_bound(r, ca, sa, spacing, jump_abs, jump_rel):  # pragma: no cover - compiled
+    """Most points :func:`_densified_points` can return for any subset of this scan's returns."""
+    B = r.shape[0]
+    total = 0
+    for i in range(B):
+        if math.isfinite(r[i]):
+            total += 1
+    for i in range(B - 1):
+        if (
+            math.isfinite(r[i])
+            and math.isfinite(r[i + 1])
+            and abs(r[i] - r[i + 1]) <= jump_abs + jump_rel * min(r[i], r[i + 1])
+        ):
+            gap = math.hypot(r[i + 1] * ca[i + 1] - r[i] * ca[i], r[i + 1] * sa[i + 1] - r[i] * sa[i])
+            total += max(int(gap / spacing), 0)
+    return total
+
+
+@njit(cache=True, nogil=True)
+def _remove_voxel(j, index, sums, counts, cells):  # pragma: no cover - compiled
+    """Remove live voxel ``j`` of the point map; returns 1 if it was live."""
+    if counts[j] > 0:
+        index[cells[j, 0], cells[j, 1]] = -1
+        counts[j] = 0.0
+        sums[j, 0] = 0.0
+        sums[j, 1] = 0.0
+        return 1
+    return 0
+
+
+@njit(cache=True, nogil=True)
+def _keep_pd3(P, P_prior):  # pragma: no cover - compiled
+    """:func:`mapping.estimation.scan_filter._keep_positive_definite` for a 3 x 3 ``P``."""
+    S = 0.5 * (P + P.T)
+    a = S[0, 0]
+    b = S[0, 1]
+    c = S[0, 2]
+    e = S[1, 1]
+    f = S[1, 2]
+    i = S[2, 2]
+    m2 = a * e - b * b
+    det = a * (e * i - f * f) - b * (b * i - f * c) + c * (b * f - e * c)
+    if a > 0.0 and m2 > 0.0 and det > 0.0:
+        return S
+    w, V = np.linalg.eigh(S)
+    floor = 1e-9 * max(np.trace(P_prior), 1e-12)
+    return (V * np.maximum(w, floor)) @ V.T
+
+
+# ---------------------------------------------------------------------------------- the step
+@njit(cache=True, nogil=True)
+def mapper_step(
+    pf,
+    pi,
+    x,
+    P,
+    Q,
+    x_prev,
+    r,
+    a,
+    u,
+    compass,
+    prev_r,
+    prev_labels,
+    step_index,
+    index,
+    sums,
+    counts,
+    cells,
+    means,
+    born,
+    nl,
+    L,
+    mark,
+    slot,
+    Wm,
+    Wc,
+    fb,
+    bb,
+    ib,
+    lab0,
+    labels,
+    times,
+    info,
+):  # pragma: no cover - compiled
+    """One scan after the first: predict, gate, update, insert, prune, occupancy (in place).
+
+    Parameters
+    ----------
+    pf, pi : the float and integer parameters (:func:`pack_params`)
+    x, P, Q : (3,), (3, 3), (3, 3)
+        The filter's state and covariance (updated) and the process noise of this prediction (written).
+    x_prev : (3,)
+        The posterior of the previous scan (the gate's motion estimate starts there).
+    r, a : (B,)
+        Ranges (NaN for no return) and beam angles.
+    u : (3,)
+        Odometry increment.
+    compass : float
+        Measured heading, NaN for none.
+    prev_r, prev_labels : (B,)
+        The previous scan's ranges and gate labels.
+    step_index : int
+        The scan number (the birth stamp of new map voxels, the prune schedule).
+    index, sums, counts, cells, means, born : the point map's arrays
+    nl : (2,) int64
+        The point map's used slots and live voxels (updated).
+    L, mark : the occupancy grid's log odds and scan marks; slot : its mark slot for this scan
+    Wm, Wc : the sigma points' weights
+    fb, bb, ib, lab0 : the work arrays of a :class:`StepBuffers`
+    labels : (B,) int8
+        Receives the gate labels.
+    times : (5,) int64
+        Receives clock readings (ns) at the start and after prediction, gate, update and occupancy.
+    info : (4,) int64
+        Receives points offered, points used, update passes, and for :data:`NEED_CAPACITY` the
+        room needed.
+
+    Returns
+    -------
+    int
+        :data:`OK` or one of the hand-back codes.
+    """
+    times[0] = clock_ns()
+    alpha1 = pf[0]
+    alpha2 = pf[1]
+    alpha3 = pf[2]
+    alpha4 = pf[3]
+    rot_var0 = pf[4]
+    trans_var0 = pf[5]
+    sigma_scale = pf[6]
+    compass_var = pf[7]
+    epsilon = pf[8]
+    eps_c4 = pf[9]
+    eps_range3 = pf[10]
+    jump_abs = pf[11]
+    jump_rel = pf[12]
+    a0 = pf[13]
+    da = pf[14]
+    threshold_var0 = pf[15]
+    chi2 = pf[16]
+    map_near = pf[17]
+    map_far = pf[18]
+    free_logodds = pf[19]
+    free_logodds_strict = pf[20]
+    map_established = pf[21]
+    object_extent = pf[22]
+    object_fraction = pf[23]
+    var_r = pf[24]
+    r_inflation = pf[25]
+    bearing_var = pf[26]
+    map_var = pf[27]
+    max_correspondence = pf[28]
+    huber_k = pf[29]
+    chi2_cut = pf[30]
+    pm_ox = pf[31]
+    pm_oy = pf[32]
+    pm_inv = pf[33]
+    pm_voxel = pf[34]
+    densify_spacing = pf[35]
+    densify_jump_abs = pf[36]
+    densify_jump_rel = pf[37]
+    g_ox = pf[38]
+    g_oy = pf[39]
+    g_inv = pf[40]
+    g_res = pf[41]
+    clear = pf[42]
+    l_hit = pf[43]
+    l_miss = pf[44]
+    l_min = pf[45]
+    l_max = pf[46]
+    use_compass = pi[0] != 0
+    gate = pi[1]
+    max_span = pi[2]
+    full = pi[3] != 0
+    map_age = pi[4]
+    use_unconfirmed = pi[5] != 0
+    max_points = pi[6]
+    iterations = pi[7]
+    coarse_stride = pi[8]
+    prune_every = pi[9]
+    d_hat = fb[0]
+    slope = fb[1]
+    d_front = fb[2]
+    thr = fb[3]
+    dist = fb[4]
+    r_sel = fb[5]
+    b_sel = fb[6]
+    cb_sel = fb[7]
+    sb_sel = fb[8]
+    var_r_sel = fb[9]
+    var_b_sel = fb[10]
+    ca = fb[11]
+    sa = fb[12]
+    moving_prev = bb[0]
+    src_moving = bb[1]
+    established = bb[2]
+    free = bb[3]
+    keep = bb[4]
+    stale = ib[0]
+    sel = ib[1]
+    B = r.shape[0]
+    info[0] = 0
+    info[1] = 0
+    info[2] = 0
+    info[3] = 0
+    need = _densify_bound(r, ca, sa, densify_spacing, densify_jump_abs, densify_jump_rel)
+    if nl[0] + need > counts.shape[0]:
+        info[3] = need
+        return NEED_CAPACITY
+
+    # ---- prediction (ScanPoseFilter.predict) and compass (update_compass)
+    Qn = _odometry_q(x[2], u[0], u[1], u[2], alpha1, alpha2, alpha3, alpha4, rot_var0, trans_var0)
+    ok, sig = _try_sigmas(x, P, sigma_scale)
+    if not ok:
+        return FALLBACK_PREDICT
+    xn, Pn = _predict_fast(sig, u, Qn, Wm, Wc)
+    xn[2] = wrap_angle_jit(xn[2])
+    if use_compass and math.isfinite(compass):
+        xn, Pn = _compass_update(xn, Pn, compass, compass_var)
+    for q in range(3):
+        x[q] = xn[q]
+        for s in range(3):
+            P[q, s] = Pn[q, s]
+            Q[q, s] = Qn[q, s]
+    times[1] = clock_ns()
+
+    # ---- gate (Mapper._gate)
+    if gate == 0:
+        for j in range(B):
+            labels[j] = STATIC if math.isfinite(r[j]) else NO_RETURN
+    else:
+        # the motion estimate from the previous posterior to this prediction, in the previous frame
+        c = math.cos(x_prev[2])
+        s = math.sin(x_prev[2])
+        ddx = x[0] - x_prev[0]
+        ddy = x[1] - x_prev[1]
+        m0 = c * ddx + s * ddy
+        m1 = -s * ddx + c * ddy
+        m2 = wrap_angle_jit(x[2] - x_prev[2])
+        for j in range(B):
+            moving_prev[j] = prev_labels[j] == MOVING
+        _predict(
+            prev_r,
+            ca,
+            sa,
+            moving_prev,
+            r,
+            m0,
+            m1,
+            m2,
+            jump_abs,
+            jump_rel,
+            a0,
+            da,
+            full,
+            max_span,
+            d_hat,
+            slope,
+            d_front,
+            src_moving,
+        )
+        if gate == 1:
+            eps = epsilon
+            if math.isnan(eps):
+                sx = math.sqrt(max(Q[0, 0], Q[1, 1], 0.0))
+                eps = eps_c4 * sx + eps_range3
+            for j in range(B):
+                thr[j] = eps
+            _classify(r, d_hat, d_front, src_moving, thr, labels)
+        else:
+            # Q in the previous robot frame: R(-theta_prev) Q R(-theta_prev)^T
+            cr = math.cos(-x_prev[2])
+            sr = math.sin(-x_prev[2])
+            Rm = np.array([[cr, -sr, 0.0], [sr, cr, 0.0], [0.0, 0.0, 1.0]])
+            Q_rel = Rm @ Q @ Rm.T
+            _threshold(r, ca, sa, slope, Q_rel, threshold_var0, chi2, thr)
+            map_evidence(
+                x,
+                r,
+                ca,
+                sa,
+                pm_ox,
+                pm_oy,
+                pm_inv,
+                pm_voxel,
+                index,
+                means,
+                counts,
+                born,
+                L,
+                g_ox,
+                g_oy,
+                g_inv,
+                map_far,
+                free_logodds,
+                free_logodds_strict,
+                map_established,
+                step_index - map_age,
+                dist,
+                established,
+                free,
+                stale,
+            )
+            for j in range(B):  # map points in known free space: a mover once taken for static
+                if stale[j] >= 0:
+                    nl[1] -= _remove_voxel(stale[j], index, sums, counts, cells)
+            _classify(r, d_hat, d_front, src_moving, thr, lab0)
+            _map_rules(lab0, dist, free, established, map_near, map_far)
+            _propagate(r, ca, sa, lab0, full, jump_abs, jump_rel, object_extent, object_fraction, labels)
+    times[2] = clock_ns()
+
+    # ---- scan update (ScanPoseFilter.update_scan)
+    m = 0
+    for j in range(B):
+        use = labels[j] == STATIC or (use_unconfirmed and labels[j] == UNCONFIRMED)
+        if use and math.isfinite(r[j]) and r[j] > 0.0:
+            sel[m] = j
+            m += 1
+    if max_points > 0 and m > max_points:
+        # numpy.linspace(0, m - 1, max_points).astype(int64), element by element
+        num = max_points
+        if num == 1:
+            sel[0] = sel[0]
+        else:
+            step = (m - 1.0) / (num - 1)
+            for t in range(num - 1):
+                sel[t] = sel[int(t * step + 0.0)]
+            sel[num - 1] = sel[m - 1]
+        m = num
+    info[0] = m
+    if m > 0 and nl[1] > 0:
+        for t in range(m):
+            rj = r[sel[t]]
+            r_sel[t] = rj
+            b_sel[t] = a[sel[t]]
+            cb_sel[t] = ca[sel[t]]
+            sb_sel[t] = sa[sel[t]]
+            var_r_sel[t] = var_r
+            var_b_sel[t] = r_inflation * (bearing_var + map_var / (rj * rj))
+        x_pred = x.copy()
+        P_pred = P.copy()
+        ok, sig = _try_sigmas(x_pred, P_pred, sigma_scale)
+        if not ok:
+            return FALLBACK_UPDATE
+        Xc = sig - x_pred
+        for i in range(Xc.shape[0]):
+            Xc[i, 2] = wrap_angle_jit(Xc[i, 2])
+        x_new = x_pred.copy()
+        dP = np.zeros((3, 3))
+        passes, _, used = _iterated_update(
+            sig,
+            Wm,
+            Wc,
+            Xc,
+            x_pred,
+            r_sel[:m],
+            b_sel[:m],
+            cb_sel[:m],
+            sb_sel[:m],
+            var_r_sel[:m],
+            var_b_sel[:m],
+            pm_ox,
+            pm_oy,
+            pm_inv,
+            pm_voxel,
+            index,
+            means,
+            max_correspondence,
+            iterations,
+            huber_k,
+            chi2_cut,
+            coarse_stride,
+            x_new,
+            dP,
+        )
+        info[1] = used
+        info[2] = passes
+        if passes:
+            Pk = _keep_pd3(P_pred - dP, P_pred)
+            for q in range(3):
+                x[q] = x_new[q]
+                for s in range(3):
+                    P[q, s] = Pk[q, s]
+    for q in range(3):
+        if not math.isfinite(x[q]):
+            return DIVERGED
+        for s in range(3):
+            if not math.isfinite(P[q, s]):
+                return DIVERGED
+
+    # ---- insertion of the static points (ScanPoseFilter.insert) and pruning (Mapper._prune)
+    for j in range(B):
+        keep[j] = labels[j] == STATIC and math.isfinite(r[j])
+    pts = _densified_points(x[0], x[1], x[2], r, ca, sa, keep, densify_spacing, densify_jump_abs, densify_jump_rel)
+    n0 = nl[0]
+    n1 = _insert(
+        np.ascontiguousarray(pts[:, 0]),
+        np.ascontiguousarray(pts[:, 1]),
+        pm_ox,
+        pm_oy,
+        pm_inv,
+        index,
+        sums,
+        counts,
+        cells,
+        means,
+        born,
+        step_index,
+        n0,
+    )
+    nl[0] = n1
+    nl[1] += n1 - n0
+    if prune_every > 0 and step_index % prune_every == 0:
+        for j in range(nl[0]):
+            if counts[j] > 0 and free_at(
+                L, (means[j, 0] - g_ox) / g_res, (means[j, 1] - g_oy) / g_res, 1, free_logodds
+            ):
+                nl[1] -= _remove_voxel(j, index, sums, counts, cells)
+    times[3] = clock_ns()
+
+    # ---- occupancy (OccupancyGrid.update)
+    for j in range(B):
+        keep[j] = math.isfinite(r[j]) and labels[j] != MOVING
+    _integrate_scan(
+        L,
+        mark,
+        slot,
+        (x[0] - g_ox) * g_inv,
+        (x[1] - g_oy) * g_inv,
+        x[2],
+        r,
+        a,
+        keep,
+        g_inv,
+        clear,
+        l_hit,
+        l_miss,
+        l_min,
+        l_max,
+    )
+    times[4] = clock_ns()
+    return OK
