@@ -250,6 +250,23 @@ def rebuild_maps(
     return RebuiltMap(grid, points)
 
 
+def submap_bounds(res: SlamResult) -> NDArray[np.float64]:
+    """``(K, 4)`` each submap's extent ``(xmin, xmax, ymin, ymax)`` in the map frame, placed by the optimised
+    pose of its anchor scan (the submap's points are rigid relative to it)."""
+    out = np.zeros((len(res.submaps), 4))
+    for k, sm in enumerate(res.submaps):
+        pts = sm.points()
+        if pts.shape[0] == 0:
+            out[k] = (*res.poses[sm.anchor, :1].repeat(2), *res.poses[sm.anchor, 1:2].repeat(2))
+            continue
+        frame = compose(res.poses[sm.anchor], relative(sm.anchor_pose, np.zeros(3)))
+        c, s = math.cos(frame[2]), math.sin(frame[2])
+        x = frame[0] + c * pts[:, 0] - s * pts[:, 1]
+        y = frame[1] + s * pts[:, 0] + c * pts[:, 1]
+        out[k] = (x.min(), x.max(), y.min(), y.max())
+    return out
+
+
 def run_slam(
     source: ScanSource,
     slam_config: LidarSlamConfig,
@@ -263,9 +280,9 @@ def run_slam(
 
     The source's increments, when it has them, are the front end's prediction; without them it
     predicts by constant velocity. The recorder draws each scan at its front-end pose; the maps
-    are rebuilt from the optimised poses at the end (:func:`rebuild_maps`), and when the recorder
-    can draw the pose graph (``log_pose_graph``) it gets the submaps, the loop edges and the
-    trajectory before and after optimisation.
+    are rebuilt from the optimised poses at the end (:func:`rebuild_maps`), and the recorder gets
+    the pose graph (``log_pose_graph``): the submaps' extents, the loop edges and the trajectory
+    before (the front end's) and after optimisation.
     """
     slam = LidarSlam(slam_config, source.start_pose)
     S = source.ranges.shape[0]
@@ -306,9 +323,14 @@ def run_slam(
     t0 = time.perf_counter()
     maps = rebuild_maps(res.poses, source, res.labels, mapper_config, resolution, margin_m)
     rebuild_ms = 1e3 * (time.perf_counter() - t0)
-    log_graph = getattr(recorder, "log_pose_graph", None)
-    if log_graph is not None:
-        log_graph(res)
+    recorder.log_pose_graph(
+        S - 1,
+        float(source.times[-1]) - t0_run,
+        res.poses,
+        np.array([(e.i, e.j) for e in res.loops], dtype=np.int64).reshape(-1, 2),
+        res.front_end_poses,
+        submap_bounds(res),
+    )
     total = res.front_ms + res.back_ms
     total[-1] += rebuild_ms
     stages = {"front_end": res.front_ms, "back_end": res.back_ms}
