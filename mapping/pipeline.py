@@ -35,12 +35,12 @@ from mapping.estimation.kiss_odometry import scan_points
 from mapping.estimation.mapper import GridSpec, Mapper, MapperConfig
 from mapping.estimation.prealign import LocalMap, PrealignConfig, clip_increment, prealign
 from mapping.evaluation.trajectory_metrics import heading_errors, position_errors
-from mapping.outputs.recording import SCALAR_HEADING_ERROR, SCALAR_MS_PER_SCAN, SCALAR_POSITION_ERROR
+from mapping.outputs.recorder import SCALAR_HEADING_ERROR, SCALAR_MS_PER_SCAN, SCALAR_POSITION_ERROR
 from mapping.sources.scan_source import ScanSource, ScanTruth
 
 if TYPE_CHECKING:
     from floorplans.floorplan import Floorplan
-    from mapping.outputs.recording import Recorder
+    from mapping.outputs.recorder import Recorder
 
 __all__ = ["FrontEndConfig", "ScanRunResult", "grid_spec", "run_scans"]
 

@@ -13,15 +13,18 @@ for pkg in (mapping.estimation, mapping.evaluation):
     for m in pkgutil.iter_modules(pkg.__path__):
         importlib.import_module(pkg.__name__ + "." + m.name)
 importlib.import_module("mapping.outputs.export")
+importlib.import_module("mapping.pipeline")
+importlib.import_module("mapping.outputs.recorder")
 print("core", *sorted(h for h in heavy if h in sys.modules))
 for m in pkgutil.iter_modules(mapping.commands.__path__):
     importlib.import_module("mapping.commands." + m.name)
-print("commands", *sorted(h for h in heavy if h in sys.modules and h != "rerun"))
+print("commands", *sorted(h for h in heavy if h in sys.modules))
 """
 
 
 def test_heavy_libraries_are_imported_only_where_used():
     out = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, check=True).stdout.split("\n")
-    # the estimators, the evaluation and the file export import none of open3d, KISS-ICP,
-    # matplotlib or rerun; the commands import none of the first three until they run
+    # the estimators, the evaluation, the file export, the scan loop and the null recorder import
+    # none of open3d, KISS-ICP, matplotlib or rerun, and the commands none of them until they run
+    # (a run with --no-record never loads rerun)
     assert out[0].split() == ["core"] and out[1].split() == ["commands"], out

@@ -378,7 +378,7 @@ def _simulated_runs(plan: Floorplan, sizes: Sizes) -> dict[str, tuple[Any, Any]]
 def _ours(plan: Floorplan, config, sim) -> tuple[dict[str, float], float]:
     """One mapper pass: per-stage median ms per scan, mean CPU ms per scan, and the ATE RMSE."""
     from mapping.evaluation.trajectory_metrics import ate_rmse
-    from mapping.outputs.recording import NullRecorder
+    from mapping.outputs.recorder import NullRecorder
     from mapping.pipeline import run_scans
     from mapping.sources.scan_source import ScanSource
 

@@ -27,7 +27,7 @@ from mapping.core.fileio import atomic_write
 from mapping.estimation.gate import GATES, MOVING, GateConfig
 from mapping.estimation.mapper import MapperConfig
 from mapping.evaluation.trajectory_metrics import GateCounts, ate_rmse, gate_counts
-from mapping.outputs.recording import NullRecorder
+from mapping.outputs.recorder import NullRecorder
 from mapping.pipeline import run_scans
 from mapping.sources.scan_source import ScanSource
 

@@ -370,7 +370,8 @@ def _fmt(v: Any, fmt: str = ".3f") -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run the whole pipeline; returns the exit code."""
-    from mapping.outputs.recording import NullRecorder, RerunRecorder
+    from mapping.outputs.recorder import NullRecorder
+    from mapping.outputs.recording import RerunRecorder
 
     t_start = time.perf_counter()
     plan = load_floorplan(args.plan, resolution=args.resolution)

@@ -361,7 +361,8 @@ def _summary(metrics: dict) -> str:
 def run(args: argparse.Namespace) -> int:
     """Map one log; returns the exit code."""
     from mapping.outputs.export import map_image
-    from mapping.outputs.recording import NullRecorder, RerunRecorder
+    from mapping.outputs.recorder import NullRecorder
+    from mapping.outputs.recording import RerunRecorder
 
     t_start = time.perf_counter()
     config = build_config(args)

@@ -107,56 +107,105 @@ import time as _time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 from numpy.typing import ArrayLike, NDArray
 
 from floorplans.floorplan import Floorplan
 from mapping.core.errors import ConfigError
 from mapping.core.fileio import atomic_path
 from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
+from mapping.outputs.blueprint import (
+    build_blueprint,
+    comparison_rows,
+    comparison_step,
+    legend_positions,
+    scalar_entity,
+)
+from mapping.outputs.recorder import (
+    _HEADING,
+    APPLICATION_ID,
+    ARROW_LENGTH_M,
+    COLOR_CLOUD,
+    COLOR_COVARIANCE,
+    COLOR_EST,
+    COLOR_GRAPH_AFTER,
+    COLOR_GRAPH_BEFORE,
+    COLOR_GRAPH_LOOPS,
+    COLOR_GRAPH_SUBMAPS,
+    COLOR_HEADING_ERROR,
+    COLOR_MOVERS,
+    COLOR_MOVING_HALO,
+    COLOR_ODOM,
+    COLOR_PLAN_OUTLINE,
+    COLOR_POSITION_ERROR,
+    COLOR_TIMING,
+    COLOR_TRUTH,
+    COLOR_TRUTH_PATH,
+    DRAW_CLOUD,
+    DRAW_COVARIANCE,
+    DRAW_GRAPH,
+    DRAW_LEGEND,
+    DRAW_MAP,
+    DRAW_MOVERS,
+    DRAW_MOVING,
+    DRAW_OCCUPANCY,
+    DRAW_OUTLINE,
+    DRAW_PLAN,
+    DRAW_POSE,
+    DRAW_SCAN,
+    DRAW_SUBMAPS,
+    DRAW_TRAJ,
+    ELLIPSE_POINTS,
+    ELLIPSE_SHOWN_M,
+    ENTITY_CLOUD,
+    ENTITY_COMPARISON,
+    ENTITY_COMPARISON_LEGEND,
+    ENTITY_COUNTS,
+    ENTITY_COVARIANCE,
+    ENTITY_FOLLOW,
+    ENTITY_FOLLOW_SCREEN,
+    ENTITY_GRAPH_AFTER,
+    ENTITY_GRAPH_BEFORE,
+    ENTITY_GRAPH_LOOPS,
+    ENTITY_GRAPH_SUBMAPS,
+    ENTITY_LEGEND,
+    ENTITY_MAP,
+    ENTITY_MOVERS,
+    ENTITY_MOVING,
+    ENTITY_OCCUPANCY,
+    ENTITY_OTHER,
+    ENTITY_PLAN,
+    ENTITY_PLAN_OUTLINE,
+    ENTITY_POSE_EST,
+    ENTITY_POSE_ODOM,
+    ENTITY_POSE_TRUE,
+    ENTITY_SCAN,
+    ENTITY_TRAJ_EST,
+    ENTITY_TRAJ_ODOM,
+    ENTITY_TRAJ_TRUE,
+    ENTITY_WORLD,
+    GREY_UNKNOWN,
+    LABEL_COLORS,
+    LABEL_NAMES,
+    MARKER_POINTS,
+    MOVER_RADIUS_M,
+    N_LABELS,
+    SCALAR_HEADING_ERROR,
+    SCALAR_MS_PER_SCAN,
+    SCALAR_POSITION_ERROR,
+    TIMELINE_SCAN,
+    TIMELINE_TIME,
+    TRAJECTORY_ENTITIES,
+    VIEWER_FLUSH_TIMEOUT_S,
+    WALL_QUANTILE,
+    NullRecorder,
+    Recorder,
+)
 
 __all__ = [
-    "APPLICATION_ID",
-    "ENTITY_CLOUD",
-    "ENTITY_COMPARISON",
-    "ENTITY_COMPARISON_LEGEND",
-    "ENTITY_COUNTS",
-    "ENTITY_COVARIANCE",
-    "ENTITY_ERRORS",
-    "ENTITY_FOLLOW",
-    "ENTITY_FOLLOW_SCREEN",
-    "ENTITY_GRAPH",
-    "ENTITY_GRAPH_AFTER",
-    "ENTITY_GRAPH_BEFORE",
-    "ENTITY_GRAPH_LOOPS",
-    "ENTITY_GRAPH_SUBMAPS",
-    "ENTITY_LEGEND",
-    "ENTITY_MAP",
-    "ENTITY_MOVERS",
-    "ENTITY_MOVING",
-    "ENTITY_OCCUPANCY",
-    "ENTITY_OTHER",
-    "ENTITY_PLAN",
-    "ENTITY_PLAN_OUTLINE",
-    "ENTITY_POSE_EST",
-    "ENTITY_POSE_ODOM",
-    "ENTITY_POSE_TRUE",
-    "ENTITY_SCAN",
-    "ENTITY_TIMING",
-    "ENTITY_TRAJ_EST",
-    "ENTITY_TRAJ_ODOM",
-    "ENTITY_TRAJ_TRUE",
-    "ENTITY_WORLD",
-    "REPLAY_SECONDS",
-    "SCALAR_HEADING_ERROR",
-    "SCALAR_MS_PER_SCAN",
-    "SCALAR_POSITION_ERROR",
-    "TIMELINE_SCAN",
-    "TIMELINE_TIME",
     "NullRecorder",
     "Recorder",
     "RerunRecorder",
@@ -169,105 +218,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
-
-APPLICATION_ID = "euclid-slam"
-
-# ---------------------------------------------------------------------------------------- timelines
-TIMELINE_SCAN = "scan"  # sequence: the scan index
-TIMELINE_TIME = "time"  # duration: run time in seconds
-
-# ---------------------------------------------------------------------------------------- entities
-ENTITY_WORLD = "world"  # the map frame: metres, y up (a static y flip for the 2D views)
-ENTITY_PLAN = "world/plan"  # the true floor plan (static grey Image)
-ENTITY_PLAN_OUTLINE = "world/plan_outline"  # the true plan's wall contours (static LineStrips2D)
-ENTITY_OCCUPANCY = "world/occupancy"  # the live occupancy grid (grey Image every occupancy_every scans)
-ENTITY_MAP = "world/map"  # the constructed map (grey Image, at the last scan)
-ENTITY_SCAN = "world/scan"  # the scan points in the world frame, class_id = gate label
-ENTITY_MOVING = "world/scan_moving"  # the moving-labelled points again, as large red halos
-ENTITY_MOVERS = "world/movers"  # the true mover positions (discs of the mover size)
-ENTITY_POSE_EST = "world/robot/estimate"  # the estimated position (marker); heading arrow below
-ENTITY_POSE_TRUE = "world/robot/truth"  # the true position (marker); heading arrow below
-ENTITY_POSE_ODOM = "world/robot/odometry"  # the dead-reckoned position (marker)
-ENTITY_COVARIANCE = "world/robot/covariance"  # the 2-sigma xy ellipse of the estimate
-ENTITY_TRAJ_TRUE = "world/trajectory/truth"  # one segment per scan
-ENTITY_TRAJ_ODOM = "world/trajectory/odometry"  # one segment per scan (dead reckoning)
-ENTITY_TRAJ_EST = "world/trajectory/estimate"  # one segment per scan
-ENTITY_CLOUD = "world/static_points"  # the final static point cloud (Points2D, at the last scan)
-ENTITY_LEGEND = "world/legend"  # the colour key below the map (static Points2D with labels)
-ENTITY_FOLLOW = "world/follow"  # Transform3D to the estimated position, every scan
-ENTITY_FOLLOW_SCREEN = "world/follow/screen"  # the follow view's origin (y flipped back)
-ENTITY_GRAPH = "world/graph"  # the pose graph (log_pose_graph)
-ENTITY_GRAPH_BEFORE = "world/graph/before"  # node positions before optimisation (LineStrips2D)
-ENTITY_GRAPH_AFTER = "world/graph/after"  # node positions after optimisation (LineStrips2D)
-ENTITY_GRAPH_LOOPS = "world/graph/loops"  # loop-closure edges between optimised nodes
-ENTITY_GRAPH_SUBMAPS = "world/graph/submaps"  # submap bounds (Boxes2D)
-ENTITY_PLOTS = "plots"
-ENTITY_ERRORS = "plots/errors"
-ENTITY_COUNTS = "plots/counts"
-ENTITY_TIMING = "plots/timing"
-ENTITY_OTHER = "plots/other"
-ENTITY_COMPARISON = "comparison/image"  # the map comparison image (at the last scan)
-ENTITY_COMPARISON_LEGEND = "comparison/legend"  # its colour key (Points2D with labels, pixel units)
-
-TRAJECTORY_ENTITIES = (ENTITY_TRAJ_TRUE, ENTITY_TRAJ_ODOM, ENTITY_TRAJ_EST)
-_HEADING = "heading"  # child of a pose marker entity holding its Arrows2D
-
-# ---------------------------------------------------------------------------------------- scalars
-SCALAR_GROUPS = ("errors", "counts", "timing")
-SCALAR_POSITION_ERROR = "errors/position_m"
-SCALAR_HEADING_ERROR = "errors/heading_rad"
-SCALAR_MS_PER_SCAN = "timing/ms_per_scan"
-
-# ---------------------------------------------------------------------------------------- style
-# The gate labels' names and colours (the legend). NO_RETURN beams are not drawn in the map.
-LABEL_NAMES = {STATIC: "static", MOVING: "moving", UNCONFIRMED: "unconfirmed", NO_RETURN: "no_return"}
-LABEL_COLORS = {
-    STATIC: (0, 190, 235, 255),  # cyan: static returns lie on the black walls
-    MOVING: (255, 20, 40, 255),
-    UNCONFIRMED: (255, 210, 0, 255),
-    NO_RETURN: (170, 170, 170, 255),  # only in the counts plot
-}
-N_LABELS = 4
-
-COLOR_TRUTH = (20, 175, 60, 255)
-COLOR_TRUTH_PATH = (20, 175, 60, 200)  # drawn wide under the estimate, so both stay visible
-COLOR_PLAN_OUTLINE = (40, 200, 90, 210)
-COLOR_ODOM = (255, 140, 0, 255)
-COLOR_EST = (40, 90, 255, 255)
-COLOR_COVARIANCE = (130, 0, 210, 255)
-COLOR_MOVERS = (255, 0, 255, 110)
-COLOR_MOVING_HALO = (255, 20, 40, 90)
-COLOR_CLOUD = (0, 110, 230, 255)
-COLOR_GRAPH_BEFORE = (150, 150, 150, 255)
-COLOR_GRAPH_AFTER = (0, 160, 160, 255)
-COLOR_GRAPH_LOOPS = (255, 60, 200, 255)
-COLOR_GRAPH_SUBMAPS = (120, 120, 255, 200)
-COLOR_POSITION_ERROR = (90, 170, 255, 255)
-COLOR_HEADING_ERROR = (255, 170, 60, 255)
-COLOR_TIMING = (120, 220, 120, 255)
-
-# Drawing order in the 2D views (higher on top).
-DRAW_PLAN, DRAW_OCCUPANCY, DRAW_MAP = -30.0, -20.0, -10.0
-DRAW_OUTLINE, DRAW_GRAPH, DRAW_SUBMAPS = 5.0, 7.0, 6.0
-DRAW_TRAJ = {ENTITY_TRAJ_ODOM: 10.0, ENTITY_TRAJ_TRUE: 11.0, ENTITY_TRAJ_EST: 12.0}
-DRAW_MOVERS, DRAW_MOVING, DRAW_SCAN, DRAW_CLOUD = 14.0, 19.0, 20.0, 20.0
-DRAW_COVARIANCE = 30.0  # above the robot markers, so it rings them
-DRAW_POSE = {ENTITY_POSE_ODOM: 26.0, ENTITY_POSE_TRUE: 27.0, ENTITY_POSE_EST: 28.0}
-DRAW_LEGEND = 40.0
-
-GREY_UNKNOWN = 205  # map_server's trinary grey for unknown cells
-WALL_QUANTILE = 0.005  # maps are cropped to this quantile range of their wall cells (plus a margin)
-ARROW_LENGTH_M = 0.6  # heading arrows, metres
-MOVER_RADIUS_M = 0.3  # drawn radius of a true mover, metres
-MARKER_POINTS = {ENTITY_POSE_EST: 4.5, ENTITY_POSE_TRUE: 6.5, ENTITY_POSE_ODOM: 4.0}  # UI points
-FOLLOW_HALF_WIDTH_M = 4.0  # the follow view shows +-4 m x +-3 m around the robot
-FOLLOW_HALF_HEIGHT_M = 3.0
-MAP_MARGIN = 0.03  # fraction of the extent added around the map in its view
-LEGEND_BAND = 0.13  # fraction of the extent's height below the map holding the legend row
-REPLAY_SECONDS = 3.0  # the blueprint's frame rate plays the whole run through in about this long
-VIEWER_FLUSH_TIMEOUT_S = 10.0  # how long close() waits for a spawned viewer before giving up on it
-ELLIPSE_POINTS = 49
-ELLIPSE_SHOWN_M = 0.25  # an automatic covariance_scale draws the typical 2-sigma semi-major axis near this
 
 
 # ============================================================================================ helpers
@@ -443,15 +393,6 @@ def _as_pose(name: str, value: ArrayLike) -> NDArray[np.float64]:
     return a
 
 
-def _scalar_entity(key: str) -> str:
-    group, sep, rest = key.partition("/")
-    if sep and group in SCALAR_GROUPS and rest:
-        parts = [ENTITY_PLOTS, group, *(rr.escape_entity_path_part(p) for p in rest.split("/") if p)]
-    else:
-        parts = [ENTITY_OTHER, *(rr.escape_entity_path_part(p) for p in key.split("/") if p)]
-    return "/".join(parts)
-
-
 class _Series:
     """Rows of one entity waiting to be sent with ``send_columns``: index values and payloads."""
 
@@ -514,222 +455,6 @@ def _follow_columns(values: list[NDArray[np.float32]]) -> rr.ComponentColumnList
 
 def _scalar_columns(values: list[float]) -> rr.ComponentColumnList:
     return rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64))
-
-
-# ============================================================================================ blueprint
-def _map_bounds(extent: tuple[float, float, float, float]) -> rrb.VisualBounds2D:
-    """Visual bounds (in the flipped screen frame) holding the extent, a margin and the legend band."""
-    xmin, xmax, ymin, ymax = extent
-    w, h = max(xmax - xmin, 1e-3), max(ymax - ymin, 1e-3)
-    m = MAP_MARGIN * max(w, h)
-    return rrb.VisualBounds2D(x_range=[xmin - m, xmax + m], y_range=[-(ymax + m), -(ymin - LEGEND_BAND * h - m)])
-
-
-def _legend_positions(extent: tuple[float, float, float, float], n: int) -> NDArray[np.float32]:
-    """``n`` legend markers in two rows below the extent."""
-    xmin, xmax, ymin, ymax = extent
-    w, h = xmax - xmin, ymax - ymin
-    per_row = -(-n // 2)
-    row, col = np.divmod(np.arange(n), per_row)
-    x = xmin + w * (col + 0.5) / per_row
-    y = ymin - LEGEND_BAND * h * (0.25 + 0.45 * row)
-    return np.column_stack([x, y]).astype(np.float32)
-
-
-def _comparison_rows() -> int:
-    from mapping.evaluation.map_compare import LEGEND
-
-    return -(-len(LEGEND) // 2)
-
-
-def _comparison_step(h: int, w: int) -> float:
-    """Row spacing of the comparison legend, in image pixels."""
-    return 0.1 * max(h, 0.6 * w)
-
-
-def build_blueprint(
-    extent: tuple[float, float, float, float] | None = None,
-    *,
-    truth: bool = True,
-    comparison: bool = True,
-    comparison_size: tuple[int, int] | None = None,
-    other: bool = False,
-    timing: tuple[float, float, int] | None = None,
-    counts_max: float | None = None,
-    n_scans: int | None = None,
-    first_off_scale: bool = False,
-) -> rrb.Blueprint:
-    """The layout the recording opens with (rerun 0.46 blueprint API).
-
-    Left, the map (a 2D view fitted to ``extent`` = ``(xmin, xmax, ymin, ymax)`` of the plan or
-    the log in metres, plus the legend band below it); in the middle, a view following the robot,
-    the final map with the static point cloud and (``comparison``) the map comparison; right, the
-    plots: position and heading error (only with ``truth``), points per gate label and time per
-    scan (``timing`` = :func:`timing_range`; ``first_off_scale``: the first scan is above its range,
-    which the title says), plus ``Other`` when ``other`` scalars were logged.
-    Every plot shows the whole run (``TimeAxis`` view range from the first to the last scan).
-    ``n_scans`` sets the ``scan`` timeline's frame rate (see the module docstring).
-    """
-    history = rrb.VisibleTimeRanges(
-        timeline=TIMELINE_SCAN,
-        start=rrb.TimeRangeBoundary.infinite(),
-        end=rrb.TimeRangeBoundary.cursor_relative(),
-    )
-    trails = {f"/{path}": history for path in TRAJECTORY_ENTITIES}
-    bounds = _map_bounds(extent) if extent is not None else None
-    map_view = rrb.Spatial2DView(
-        name="Map: occupancy (greys), true plan (green outline)" if truth else "Map: occupancy (greys)",
-        origin="/",
-        contents=[f"+ /{ENTITY_WORLD}/**", f"- /{ENTITY_CLOUD}"],
-        visual_bounds=bounds,
-        overrides=trails,
-    )
-    follow_view = rrb.Spatial2DView(
-        name="Follow robot (true scale)",
-        origin=f"/{ENTITY_FOLLOW_SCREEN}",
-        contents=[f"+ /{ENTITY_WORLD}/**", f"- /{ENTITY_CLOUD}", f"- /{ENTITY_LEGEND}"],
-        visual_bounds=rrb.VisualBounds2D(
-            x_range=[-FOLLOW_HALF_WIDTH_M, FOLLOW_HALF_WIDTH_M], y_range=[-FOLLOW_HALF_HEIGHT_M, FOLLOW_HALF_HEIGHT_M]
-        ),
-        overrides=trails,
-    )
-    final_view = rrb.Spatial2DView(
-        name="Final map and static points (last scan)",
-        origin="/",
-        contents=[f"+ /{ENTITY_MAP}", f"+ /{ENTITY_CLOUD}", f"+ /{ENTITY_PLAN_OUTLINE}"],
-        visual_bounds=bounds,
-    )
-    middle = [follow_view, final_view]
-    if comparison:
-        comparison_bounds = None
-        if comparison_size is not None:
-            h, w = comparison_size
-            bottom = h + _comparison_step(h, w) * (_comparison_rows() + 0.9)
-            comparison_bounds = rrb.VisualBounds2D(x_range=[-0.02 * w, 1.02 * w], y_range=[-0.02 * h, bottom])
-        middle.append(
-            rrb.Spatial2DView(name="Map comparison (last scan)", origin="/comparison", visual_bounds=comparison_bounds)
-        )
-    whole_run = rrb.TimeAxis(
-        view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite()),
-        link="Independent",
-    )
-    no_legend = rrb.PlotLegend(visible=False)
-    plots: list[rrb.TimeSeriesView] = []
-    if truth:
-        plots.append(
-            rrb.TimeSeriesView(
-                name="Position error (m)",
-                origin=f"/{ENTITY_ERRORS}",
-                contents=f"/{_scalar_entity(SCALAR_POSITION_ERROR)}",
-                axis_x=whole_run,
-                plot_legend=no_legend,
-            )
-        )
-        plots.append(
-            rrb.TimeSeriesView(
-                name="Heading error (rad)",
-                origin=f"/{ENTITY_ERRORS}",
-                contents=f"/{_scalar_entity(SCALAR_HEADING_ERROR)}",
-                axis_x=whole_run,
-                plot_legend=no_legend,
-            )
-        )
-    counts_axis = None
-    if counts_max is not None and counts_max > 0:
-        counts_axis = rrb.ScalarAxis(range=(0.0, 1.9 * counts_max))  # headroom for the legend at the top
-    plots.append(
-        rrb.TimeSeriesView(
-            name="Points per gate label",
-            origin=f"/{ENTITY_COUNTS}",
-            axis_x=whole_run,
-            axis_y=counts_axis,
-            plot_legend=rrb.PlotLegend("RightTop"),
-        )
-    )
-    timing_name, timing_axis = "Time per scan (ms)", None
-    if timing is not None:
-        lo, hi, off = timing
-        timing_axis = rrb.ScalarAxis(range=(lo, hi))
-        if off:
-            timing_name = f"Time per scan (ms), {off} off scale" + (" (scan 0: JIT warm-up)" if first_off_scale else "")
-    plots.append(
-        rrb.TimeSeriesView(
-            name=timing_name, origin=f"/{ENTITY_TIMING}", axis_x=whole_run, axis_y=timing_axis, plot_legend=no_legend
-        )
-    )
-    if other:
-        plots.append(rrb.TimeSeriesView(name="Other", origin=f"/{ENTITY_OTHER}", axis_x=whole_run))
-    fps = max(10.0, n_scans / REPLAY_SECONDS) if n_scans else None
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            map_view,
-            rrb.Vertical(*middle, row_shares=[35, 25, 40][: len(middle)]),
-            rrb.Vertical(*plots),
-            column_shares=[48, 24, 28],
-        ),
-        rrb.BlueprintPanel(state="collapsed"),
-        rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(state="collapsed", timeline=TIMELINE_SCAN, fps=fps, loop_mode="off"),
-    )
-
-
-# ============================================================================================ recorders
-class Recorder(Protocol):
-    """The methods both recorders have (for type hints)."""
-
-    def log_plan(self, plan: Floorplan) -> None: ...
-
-    def log_scan(
-        self,
-        step: int,
-        time: float,
-        points_world: ArrayLike,
-        gate_labels: ArrayLike,
-        pose_est: ArrayLike,
-        cov_est: ArrayLike,
-        pose_true: ArrayLike,
-        pose_odom: ArrayLike,
-        mover_positions: ArrayLike,
-        scalars: Mapping[str, float],
-    ) -> None: ...
-
-    def wants_occupancy(self, step: int) -> bool: ...
-
-    def log_occupancy(
-        self,
-        step: int,
-        time: float,
-        probability: ArrayLike | Callable[[], ArrayLike],
-        resolution: float,
-        origin: ArrayLike,
-    ) -> None: ...
-
-    def log_pose_graph(
-        self,
-        step: int,
-        time: float,
-        poses_after: ArrayLike,
-        loop_edges: ArrayLike = (),
-        poses_before: ArrayLike | None = None,
-        submap_bounds: ArrayLike | None = None,
-    ) -> None: ...
-
-    def log_final(
-        self,
-        map_image: ArrayLike,
-        map_resolution: float,
-        map_origin: ArrayLike,
-        static_points: ArrayLike,
-        comparison_image: ArrayLike | None,
-    ) -> None: ...
-
-    def close(self) -> None: ...
-
-    def __enter__(self) -> Recorder: ...
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None: ...
 
 
 class _DiscardError(Exception):
@@ -954,7 +679,7 @@ class RerunRecorder:
             SCALAR_MS_PER_SCAN: ("ms per scan", COLOR_TIMING),
         }
         for key, (name, color) in series.items():
-            rec.log(_scalar_entity(key), rr.SeriesLines(colors=color, names=name, widths=1.5), static=True)
+            rec.log(scalar_entity(key), rr.SeriesLines(colors=color, names=name, widths=1.5), static=True)
         for label in (STATIC, MOVING, UNCONFIRMED, NO_RETURN):
             rec.log(
                 f"{ENTITY_COUNTS}/{LABEL_NAMES[label]}",
@@ -981,7 +706,7 @@ class RerunRecorder:
         self.rec.log(
             ENTITY_LEGEND,
             rr.Points2D(
-                _legend_positions(extent, len(items)),
+                legend_positions(extent, len(items)),
                 colors=[c for _, c in items],
                 labels=[name for name, _ in items],
                 radii=rr.Radius.ui_points(5.0),
@@ -1181,7 +906,7 @@ class RerunRecorder:
         for key, value in scalars.items():
             entity = self._scalar_paths.get(key)
             if entity is None:
-                entity = self._scalar_paths[key] = _scalar_entity(key)
+                entity = self._scalar_paths[key] = scalar_entity(key)
                 self._other = self._other or entity.startswith(ENTITY_OTHER)
             if entity.startswith(ENTITY_COUNTS) and math.isfinite(value):
                 self._counts_max = max(self._counts_max, float(value))
@@ -1377,7 +1102,7 @@ class RerunRecorder:
         h, w = comp.shape[:2]
         self.rec.log(ENTITY_COMPARISON, rr.Image(comp, color_model="RGB"))
         names = list(LEGEND)
-        rows, step = _comparison_rows(), _comparison_step(h, w)
+        rows, step = comparison_rows(), comparison_step(h, w)
         self._comparison_size = (h, w)
         col, row = np.divmod(np.arange(len(names)), rows)
         xy = np.column_stack([(0.25 + 0.5 * col) * w, h + step * (0.45 + row)])
@@ -1395,74 +1120,3 @@ class RerunRecorder:
     def _check_open(self) -> None:
         if not self._open:
             raise ConfigError(f"{self.path}: the recorder is closed; log before close()")
-
-
-class NullRecorder:
-    """A recorder that records nothing: the same methods as :class:`RerunRecorder`."""
-
-    n_scans = 0
-    n_recorded = 0
-    seconds_logging = 0.0
-
-    def __enter__(self) -> NullRecorder:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        return None
-
-    def log_plan(self, plan: Floorplan) -> None:
-        return None
-
-    def log_scan(
-        self,
-        step: int,
-        time: float,
-        points_world: ArrayLike,
-        gate_labels: ArrayLike,
-        pose_est: ArrayLike,
-        cov_est: ArrayLike,
-        pose_true: ArrayLike,
-        pose_odom: ArrayLike,
-        mover_positions: ArrayLike,
-        scalars: Mapping[str, float],
-    ) -> None:
-        return None
-
-    def wants_occupancy(self, step: int) -> bool:
-        return False
-
-    def log_occupancy(
-        self,
-        step: int,
-        time: float,
-        probability: ArrayLike | Callable[[], ArrayLike],
-        resolution: float,
-        origin: ArrayLike,
-    ) -> None:
-        return None
-
-    def log_pose_graph(
-        self,
-        step: int,
-        time: float,
-        poses_after: ArrayLike,
-        loop_edges: ArrayLike = (),
-        poses_before: ArrayLike | None = None,
-        submap_bounds: ArrayLike | None = None,
-    ) -> None:
-        return None
-
-    def log_final(
-        self,
-        map_image: ArrayLike,
-        map_resolution: float,
-        map_origin: ArrayLike,
-        static_points: ArrayLike,
-        comparison_image: ArrayLike | None,
-    ) -> None:
-        return None
-
-    def close(self) -> None:
-        return None
