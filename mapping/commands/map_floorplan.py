@@ -370,7 +370,8 @@ def _fmt(v: Any, fmt: str = ".3f") -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run the whole pipeline; returns the exit code."""
-    from mapping.outputs.recording import NullRecorder, RerunRecorder
+    from mapping.outputs.recorder import NullRecorder
+    from mapping.outputs.recording import RerunRecorder
 
     t_start = time.perf_counter()
     plan = load_floorplan(args.plan, resolution=args.resolution)
@@ -398,7 +399,12 @@ def run(args: argparse.Namespace) -> int:
         # Only the run with the chosen gate is recorded; the others are for the side-by-side table.
         recorder = (
             RerunRecorder(
-                out / "recording.rrd", recording_name=f"{plan.name} ({name})", occupancy_every=every, spawn=args.spawn
+                out / "recording.rrd",
+                recording_name=f"{plan.name} ({name})",
+                occupancy_every=every,
+                spawn=args.spawn,
+                full_detail_scans=config.recording.full_detail_scans,
+                thin_every=config.recording.thin_every,
             )
             if record and name == main_gate
             else NullRecorder()
