@@ -15,6 +15,7 @@ Conventions (the ROS ``nav_msgs/OccupancyGrid`` ones):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -45,6 +46,10 @@ class Floorplan:
         A short name (the file stem for loaded plans).
     source
         The file the plan was read from, if any.
+    dark
+        ``(height, width)`` bool mask of cells whose surface is dark or glass (a lidar often gets
+        no return from them), or None for none. Marked by a plan colour or a YAML key
+        (:mod:`floorplans.loader`).
     """
 
     occupancy: NDArray[np.int8]
@@ -52,6 +57,7 @@ class Floorplan:
     origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
     name: str = "plan"
     source: Path | None = field(default=None)
+    dark: NDArray[np.bool_] | None = field(default=None)
 
     # ------------------------------------------------------------------ shape and masks
     @property
@@ -196,3 +202,65 @@ class Floorplan:
         )
 
     __repr__ = __str__
+
+    def with_occupied(self, mask: ArrayLike, name: str | None = None) -> Floorplan:
+        """A copy of the plan with the cells of ``mask`` (``(height, width)`` bool) made occupied."""
+        m = np.asarray(mask, dtype=bool)
+        if m.shape != self.occupancy.shape:
+            raise ValueError(f"mask has shape {m.shape}, the plan {self.occupancy.shape}")
+        occ = self.occupancy.copy()
+        occ[m] = OCCUPIED
+        return Floorplan(occ, self.resolution, self.origin, name or self.name, self.source, self.dark)
+
+
+def footprint_mask(
+    plan: Floorplan,
+    centres: ArrayLike,
+    sizes: ArrayLike,
+    is_box: ArrayLike,
+    yaws: ArrayLike,
+) -> NDArray[np.bool_]:
+    """Cells of ``plan`` whose centre lies inside any of the given discs or oriented boxes.
+
+    Parameters
+    ----------
+    plan
+        The grid to rasterise onto.
+    centres
+        ``(N, 2)`` shape centres, metres.
+    sizes
+        ``(N, 2)`` box length (along its yaw) and width, or a disc's diameter twice, metres.
+    is_box
+        ``(N,)`` True for a box, False for a disc.
+    yaws
+        ``(N,)`` box headings, radians (ignored for discs).
+
+    Returns
+    -------
+    ``(height, width)`` bool mask. A shape thinner than a cell still marks the cell holding its centre.
+    """
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
+    sz = np.asarray(sizes, dtype=np.float64).reshape(-1, 2)
+    box = np.asarray(is_box, dtype=bool).reshape(-1)
+    yaw = np.asarray(yaws, dtype=np.float64).reshape(-1)
+    out = np.zeros(plan.occupancy.shape, dtype=bool)
+    res = plan.resolution
+    for i in range(c.shape[0]):
+        reach = 0.5 * float(np.hypot(*sz[i])) + res
+        lo = plan.world_to_cell(c[i] - reach)
+        hi = plan.world_to_cell(c[i] + reach)
+        x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
+        x1, y1 = min(int(hi[0]), plan.width - 1), min(int(hi[1]), plan.height - 1)
+        if x1 < x0 or y1 < y0:
+            continue
+        ix, iy = np.meshgrid(np.arange(x0, x1 + 1), np.arange(y0, y1 + 1))
+        pts = plan.cell_to_world(np.column_stack([ix.ravel(), iy.ravel()])) - c[i]
+        if box[i]:
+            cs, sn = math.cos(yaw[i]), math.sin(yaw[i])
+            u = cs * pts[:, 0] + sn * pts[:, 1]
+            v = -sn * pts[:, 0] + cs * pts[:, 1]
+            inside = (np.abs(u) <= max(0.5 * sz[i, 0], 0.5 * res)) & (np.abs(v) <= max(0.5 * sz[i, 1], 0.5 * res))
+        else:
+            inside = np.hypot(pts[:, 0], pts[:, 1]) <= max(0.5 * sz[i, 0], 0.5 * res)
+        out[iy.ravel()[inside], ix.ravel()[inside]] = True
+    return out

@@ -11,6 +11,11 @@ An image without YAML is classified as either
   with the map_server rule and its default thresholds (0.65, 0.196); or
 - a *drawing* (an architectural plan: thin dark or coloured strokes on white or transparent),
   where every stroke is a wall and everything else is free.
+
+Dark or glass surfaces (which a lidar often fails to return from) are marked either by colour -
+wall pixels of a clear blue (blue channel at least 0.25 above red and green) - or, in a YAML, by
+the key ``dark_regions: [[x0, y0, x1, y1], ...]``: world rectangles in metres whose wall cells are
+dark. They set :attr:`Floorplan.dark`; the walls stay walls.
 """
 
 from __future__ import annotations
@@ -116,7 +121,7 @@ def load_floorplan(
     pixels = _read_image(path, max_cells)
     res = DEFAULT_RESOLUTION if resolution is None else float(resolution)
     occupancy = _classify_plain_image(pixels, path)
-    return _finish(occupancy, res, (0.0, 0.0, 0.0), path)
+    return _finish(occupancy, res, (0.0, 0.0, 0.0), path, _dark_colour(pixels))
 
 
 # ---------------------------------------------------------------------- YAML
@@ -181,7 +186,38 @@ def _load_yaml(path: Path, max_cells: int) -> Floorplan:
     occupancy = _threshold_map_server(
         pixels, thresholds["occupied_thresh"], thresholds["free_thresh"], bool(negate), mode
     )
-    return _finish(occupancy, res, origin_t, path)
+    plan = _finish(occupancy, res, origin_t, path, _dark_colour(pixels))
+    regions = meta.get("dark_regions")
+    if regions is None:
+        return plan
+    return _with_dark_regions(plan, regions, path)
+
+
+def _with_dark_regions(plan: Floorplan, regions: Any, path: Path) -> Floorplan:
+    """Mark the wall cells inside the YAML's ``dark_regions`` rectangles as dark."""
+    try:
+        rects = [tuple(float(v) for v in r) for r in regions]
+    except (TypeError, ValueError):
+        raise FloorplanError(f"{path}: dark_regions must be a list of [x0, y0, x1, y1] in metres") from None
+    if any(len(r) != 4 or not all(math.isfinite(v) for v in r) for r in rects):
+        raise FloorplanError(f"{path}: dark_regions must be a list of [x0, y0, x1, y1] of finite numbers")
+    dark = np.zeros(plan.occupancy.shape, dtype=bool) if plan.dark is None else plan.dark.copy()
+    iy, ix = np.mgrid[0 : plan.height, 0 : plan.width]
+    xy = plan.cell_to_world(np.column_stack([ix.ravel(), iy.ravel()])).reshape(plan.height, plan.width, 2)
+    for x0, y0, x1, y1 in rects:
+        inside = (xy[..., 0] >= min(x0, x1)) & (xy[..., 0] <= max(x0, x1))
+        inside &= (xy[..., 1] >= min(y0, y1)) & (xy[..., 1] <= max(y0, y1))
+        dark |= inside & plan.occupied
+    return Floorplan(plan.occupancy, plan.resolution, plan.origin, plan.name, plan.source, dark)
+
+
+def _dark_colour(pixels: NDArray[np.float64]) -> NDArray[np.bool_] | None:
+    """Top-first mask of clear blue pixels (dark or glass walls), None when there are none."""
+    if pixels.shape[2] < 3:
+        return None
+    r, g, b = pixels[:, :, 0], pixels[:, :, 1], pixels[:, :, 2]
+    blue = (b - np.maximum(r, g)) >= 0.25
+    return blue if blue.any() else None
 
 
 # ---------------------------------------------------------------------- images
@@ -283,9 +319,17 @@ def _classify_plain_image(pixels: NDArray[np.float64], path: Path) -> NDArray[np
 
 
 def _finish(
-    occupancy_top_first: NDArray[np.int8], resolution: float, origin: tuple[float, ...], path: Path
+    occupancy_top_first: NDArray[np.int8],
+    resolution: float,
+    origin: tuple[float, ...],
+    path: Path,
+    dark_top_first: NDArray[np.bool_] | None = None,
 ) -> Floorplan:
     occupancy = np.ascontiguousarray(occupancy_top_first[::-1])
+    dark = None
+    if dark_top_first is not None:
+        dark = np.ascontiguousarray(dark_top_first[::-1]) & (occupancy == OCCUPIED)
+        dark = dark if dark.any() else None
     if not (occupancy == FREE).any():
         raise FloorplanError(f"{path}: the plan has no free cells; check the thresholds or negate in its YAML")
     if not (occupancy == OCCUPIED).any():
@@ -297,4 +341,5 @@ def _finish(
         origin=(float(origin[0]), float(origin[1]), float(origin[2])),
         name=name,
         source=path.resolve(),
+        dark=dark,
     )

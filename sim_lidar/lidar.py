@@ -22,6 +22,17 @@ Sensor model (:func:`measure`), per beam, with every draw from the ``Generator``
 The draws are made in a fixed order - ``B`` normal variates for the noise, then ``B`` uniform
 variates for the dropout - whatever the parameter values, so the same seed gives the same arrays.
 
+Faults of real surfaces (:func:`surface_faults`, applied to the true ranges before the model
+above, from a generator of their own so that turning them on changes no other draw):
+
+- **mixed pixels** (Hebert & Krotkov 1992, "3-D measurements from imaging laser radars", Image
+  and Vision Computing 10(3)): where two neighbouring beams' true ranges differ by more than
+  ``mixed_pixel_min_jump_m`` (a depth edge), the first of the pair returns, with probability
+  ``mixed_pixel_prob``, a range ``r_b + w (r_{b+1} - r_b)`` with ``w ~ U(0, 1)``: a point in
+  the free space between the two surfaces;
+- **dark or glass surfaces**: a beam whose true hit is a wall cell marked dark
+  (:attr:`floorplans.Floorplan.dark`) returns nothing with probability ``dark_dropout``.
+
 Angular jitter (:func:`jittered_angles`) perturbs the directions used for *casting* by
 ``N(0, angular_jitter_deg^2)`` per beam, while the scan reports the nominal angles: the error
 shows up as range error, as with a real scanner's encoder jitter.
@@ -53,8 +64,19 @@ class LidarConfig:
     range_noise: float = 0.01  # m, standard deviation of the Gaussian range noise, >= 0
     angular_jitter_deg: float = 0.0  # degrees, standard deviation of each beam's angle error, >= 0
     dropout: float = 0.0  # probability that a beam returns nothing, in [0, 1)
+    dark_dropout: float = 0.0  # probability that a beam on a dark or glass wall returns nothing, in [0, 1]
+    mixed_pixel_prob: float = 0.0  # probability that a beam at a depth edge returns a mixed range, in [0, 1]
+    mixed_pixel_min_jump_m: float = 0.3  # m, range difference of neighbouring beams that makes a depth edge
 
     def __post_init__(self) -> None:
+        for name in ("dark_dropout", "mixed_pixel_prob"):
+            value = float(getattr(self, name))
+            if not 0.0 <= value <= 1.0:
+                raise ConfigError(f"LidarConfig.{name} must be a probability in [0, 1] (got {value!r})")
+            setattr(self, name, value)
+        if not (math.isfinite(float(self.mixed_pixel_min_jump_m)) and float(self.mixed_pixel_min_jump_m) > 0.0):
+            raise ConfigError(f"LidarConfig.mixed_pixel_min_jump_m must be > 0 m (got {self.mixed_pixel_min_jump_m!r})")
+        self.mixed_pixel_min_jump_m = float(self.mixed_pixel_min_jump_m)
         if isinstance(self.beams, bool) or not isinstance(self.beams, (int, np.integer)) or self.beams < 1:
             raise ConfigError(f"LidarConfig.beams must be an integer >= 1 (got {self.beams!r})")
         self.beams = int(self.beams)
@@ -121,6 +143,59 @@ def jittered_angles(angles: ArrayLike, config: LidarConfig, rng: np.random.Gener
     """
     a = np.asarray(angles, dtype=np.float64).reshape(-1)
     return a + rng.normal(0.0, math.radians(config.angular_jitter_deg), a.shape[0])
+
+
+def surface_faults(
+    true_ranges: ArrayLike,
+    labels: ArrayLike,
+    dark: ArrayLike | None,
+    config: LidarConfig,
+    rng: np.random.Generator,
+    full_turn: bool = True,
+) -> tuple[NDArray[np.float64], NDArray[np.int16]]:
+    """Mixed pixels at depth edges and dropouts on dark surfaces (module docstring).
+
+    Parameters
+    ----------
+    true_ranges
+        ``(B,)`` ray-cast ranges in metres, NaN for no hit.
+    labels
+        ``(B,)`` ground-truth labels.
+    dark
+        ``(B,)`` bool: the beam's true hit is a dark wall cell (None: none is).
+    config
+        Uses ``mixed_pixel_prob``, ``mixed_pixel_min_jump_m`` and ``dark_dropout``.
+    rng
+        Source of ``3 B`` uniform draws (always made): mixed-pixel choice, mix weight, dark dropout.
+    full_turn
+        The last beam neighbours the first (a 360-degree scan).
+
+    Returns
+    -------
+    ranges
+        ``(B,)`` ranges with the faults (NaN where a dark surface gave nothing).
+    labels
+        ``(B,)`` labels, :data:`~sim_lidar.raycast.NO_RETURN` where a dark surface gave nothing.
+    """
+    r = np.array(true_ranges, dtype=np.float64).reshape(-1)
+    lab = np.asarray(labels).reshape(-1).astype(np.int16)
+    B = r.shape[0]
+    pick = rng.random(B)
+    w = rng.random(B)
+    gone = rng.random(B)
+    if B > 1 and config.mixed_pixel_prob > 0.0:
+        nxt = np.roll(r, -1)
+        with np.errstate(invalid="ignore"):
+            edge = np.isfinite(r) & np.isfinite(nxt) & (np.abs(nxt - r) > config.mixed_pixel_min_jump_m)
+        if not full_turn:
+            edge[-1] = False
+        mix = edge & (pick < config.mixed_pixel_prob)
+        r[mix] = r[mix] + w[mix] * (nxt[mix] - r[mix])
+    if dark is not None and config.dark_dropout > 0.0:
+        drop = np.asarray(dark, dtype=bool).reshape(-1) & (gone < config.dark_dropout)
+        r[drop] = np.nan
+        lab[drop] = NO_RETURN
+    return r, lab
 
 
 def measure(

@@ -12,6 +12,13 @@ step) through the free space of the plan, given the robot's whole trajectory in 
   constant distance ``circle_radius`` from the robot and travels around it. Where the circle is
   blocked the mover reverses; only when no point of the circle within reach is free does its
   distance change.
+- ``stop_and_go``: a random walk in which a mover that reaches its goal stands there for a time
+  drawn uniformly from ``[stand_min_s, stand_max_s]`` (at most 30 s by default), then walks on. A
+  standing mover still gives way to the robot (below), which ends its stand.
+- ``crowd``: random walkers, some in groups of 2 to ``group_max`` that walk together: the first of
+  a group leads (a random walk), the others keep a fixed offset beside or behind the leader (in
+  the leader's frame), catching up at up to 1.5 times the speed, and walk on their own while the
+  offset is blocked. ``group_fraction`` of the walkers start a group.
 
 Hard constraints at every step (checked against the footprint radius: the disc radius, or the
 half diagonal of a box): the mover's cell lies on a navigation grid whose cells have at least the
@@ -46,7 +53,9 @@ from mapping.core.errors import ConfigError, EstimationError
 from sim_lidar.trajectory import NavigationGrid, densify
 
 SHAPES = ("disc", "box")
-MODES = ("random_walk", "crossing", "circling")
+MODES = ("random_walk", "crossing", "circling", "stop_and_go", "crowd")
+# offsets (m, in the leader's frame: x ahead, y to the left) of the 2nd, 3rd and 4th member of a group
+_GROUP_OFFSETS = ((0.0, 0.65), (-0.65, 0.0), (-0.65, 0.65))
 GAP = 0.05  # m, free space kept between a mover and the robot or another mover
 _WALL_MARGIN = 0.02  # m, clearance beyond the footprint radius (plus half a cell diagonal) on the movers' grid
 _ESCAPE_DIRECTIONS = 16
@@ -69,6 +78,10 @@ class MoverConfig:
     circle_radius: float = 2.0  # m, distance kept from the robot in 'circling' mode
     near_robot: float = 4.0  # m, random-walk goals and crossings lie this close to the robot's route
     crossing_half_width: float = 2.5  # m, how far a crossing mover goes either side of the route
+    stand_min_s: float = 5.0  # s, shortest stand of a 'stop_and_go' mover at a goal
+    stand_max_s: float = 30.0  # s, longest stand of a 'stop_and_go' mover at a goal
+    group_max: int = 4  # largest group of a 'crowd' (2..4 walkers walking together)
+    group_fraction: float = 0.5  # probability that a 'crowd' walker starts a group, in [0, 1]
 
     def __post_init__(self) -> None:
         if isinstance(self.count, bool) or not isinstance(self.count, (int, np.integer)) or self.count < 0:
@@ -94,6 +107,20 @@ class MoverConfig:
         if len(size) != 2 or not all(math.isfinite(v) and v > 0.0 for v in size):
             raise ConfigError(f"MoverConfig.box_size must be two positive lengths in metres (got {self.box_size!r})")
         self.box_size = size
+        if not 0.0 < float(self.stand_min_s) <= float(self.stand_max_s) or not math.isfinite(float(self.stand_max_s)):
+            raise ConfigError(
+                f"MoverConfig stand times must satisfy 0 < stand_min_s <= stand_max_s, finite "
+                f"(got {self.stand_min_s!r} s, {self.stand_max_s!r} s)"
+            )
+        self.stand_min_s, self.stand_max_s = float(self.stand_min_s), float(self.stand_max_s)
+        if isinstance(self.group_max, bool) or not isinstance(self.group_max, (int, np.integer)):
+            raise ConfigError(f"MoverConfig.group_max must be an integer in 2..4 (got {self.group_max!r})")
+        if not 2 <= int(self.group_max) <= 1 + len(_GROUP_OFFSETS):
+            raise ConfigError(f"MoverConfig.group_max must be an integer in 2..4 (got {self.group_max!r})")
+        self.group_max = int(self.group_max)
+        if not 0.0 <= float(self.group_fraction) <= 1.0:
+            raise ConfigError(f"MoverConfig.group_fraction must lie in [0, 1] (got {self.group_fraction!r})")
+        self.group_fraction = float(self.group_fraction)
 
     @property
     def footprint_radius(self) -> float:
@@ -105,7 +132,7 @@ class MoverConfig:
 
 @dataclass
 class MoverTracks:
-    """Where every mover is at every step.
+    """Where every object that can move (movers, doors, furniture) is at every step.
 
     Attributes
     ----------
@@ -114,11 +141,19 @@ class MoverTracks:
     headings
         ``(T, N)`` direction of travel in radians (a box's yaw).
     shape
-        ``'disc'`` or ``'box'``.
+        ``'disc'`` or ``'box'``: the movers' shape (the default of ``is_box``).
     radius
         Disc radius in metres.
     box_size
         Box length and width in metres.
+    is_box
+        ``(N,)`` per object: a box (True) or a disc; default from ``shape``.
+    sizes
+        ``(N, 2)`` per object: box length and width, or a disc's diameter twice (metres).
+    present
+        ``(T, N)`` whether the object is there at step ``k`` (an open door is absent); default all.
+    fixture
+        ``(N,)`` doors and furniture (True): part of the layout wherever they stand; people False.
     """
 
     positions: NDArray[np.float64]
@@ -126,14 +161,32 @@ class MoverTracks:
     shape: str = "disc"
     radius: float = 0.25
     box_size: tuple[float, float] = (0.6, 0.4)
+    is_box: NDArray[np.bool_] | None = None
+    sizes: NDArray[np.float64] | None = None
+    present: NDArray[np.bool_] | None = None
+    fixture: NDArray[np.bool_] | None = None
     _ids: NDArray[np.int64] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        self._ids = np.arange(self.positions.shape[1], dtype=np.int64)
+        T, n = self.positions.shape[:2]
+        self._ids = np.arange(n, dtype=np.int64)
+        if self.is_box is None:
+            self.is_box = np.full(n, self.shape == "box")
+        if self.sizes is None:
+            one = self.box_size if self.shape == "box" else (2.0 * self.radius, 2.0 * self.radius)
+            self.sizes = np.tile(np.asarray(one, dtype=np.float64), (n, 1))
+        if self.present is None:
+            self.present = np.ones((T, n), dtype=bool)
+        if self.fixture is None:
+            self.fixture = np.zeros(n, dtype=bool)
+        self.is_box = np.asarray(self.is_box, dtype=bool).reshape(n)
+        self.sizes = np.asarray(self.sizes, dtype=np.float64).reshape(n, 2)
+        self.present = np.asarray(self.present, dtype=bool).reshape(T, n)
+        self.fixture = np.asarray(self.fixture, dtype=bool).reshape(n)
 
     @property
     def count(self) -> int:
-        """Number of movers."""
+        """Number of objects."""
         return int(self.positions.shape[1])
 
     @property
@@ -142,17 +195,52 @@ class MoverTracks:
         return self.radius if self.shape == "disc" else 0.5 * math.hypot(*self.box_size)
 
     def shapes_at(self, k: int):
-        """The movers' shapes at step ``k`` as :class:`sim_lidar.raycast.MoverShapes`."""
+        """The objects present at step ``k`` as :class:`sim_lidar.raycast.MoverShapes`."""
         from sim_lidar.raycast import MoverShapes
 
         p = self.positions[k]
-        n = p.shape[0]
-        if self.shape == "disc":
-            discs = np.column_stack([p, np.full(n, self.radius)])
-            return MoverShapes(discs=discs, disc_ids=self._ids.copy())
-        hx, hy = 0.5 * self.box_size[0], 0.5 * self.box_size[1]
-        boxes = np.column_stack([p, np.full(n, hx), np.full(n, hy), self.headings[k]])
-        return MoverShapes(boxes=boxes, box_ids=self._ids.copy())
+        here = self.present[k]
+        disc = here & ~self.is_box
+        box = here & self.is_box
+        discs = np.column_stack([p[disc], 0.5 * self.sizes[disc, 0]])
+        boxes = np.column_stack([p[box], 0.5 * self.sizes[box], self.headings[k, box]])
+        return MoverShapes(discs=discs, disc_ids=self._ids[disc], boxes=boxes, box_ids=self._ids[box])
+
+    def moving_now(self, dt: float, window_s: float = 0.5) -> NDArray[np.bool_]:
+        """``(T, N)``: the object moved more than 2 cm, or appeared or vanished, within ``window_s``
+        either side of step ``k`` (a walker held up for a moment still counts as moving)."""
+        T, n = self.positions.shape[:2]
+        w = max(1, round(window_s / dt))
+        out = np.zeros((T, n), dtype=bool)
+        for k in range(T):
+            lo, hi = max(0, k - w), min(T - 1, k + w)
+            seg = self.positions[lo : hi + 1]
+            span = np.max(np.linalg.norm(seg - self.positions[k], axis=2), axis=0)
+            flips = self.present[lo : hi + 1].any(axis=0) != self.present[lo : hi + 1].all(axis=0)
+            out[k] = (span > 0.02) | flips
+        return out
+
+    def ever_changes(self) -> NDArray[np.bool_]:
+        """``(N,)``: the object moves or appears/vanishes at some time of the run."""
+        if self.positions.shape[0] == 0:
+            return np.zeros(self.count, dtype=bool)
+        moved = np.max(np.linalg.norm(self.positions - self.positions[0], axis=2), axis=0) > 0.02
+        return moved | (self.present.any(axis=0) != self.present.all(axis=0))
+
+    @staticmethod
+    def concat(a: MoverTracks, b: MoverTracks) -> MoverTracks:
+        """The objects of ``a`` followed by those of ``b`` (same steps)."""
+        return MoverTracks(
+            np.concatenate([a.positions, b.positions], axis=1),
+            np.concatenate([a.headings, b.headings], axis=1),
+            a.shape,
+            a.radius,
+            a.box_size,
+            np.concatenate([a.is_box, b.is_box]),
+            np.concatenate([a.sizes, b.sizes]),
+            np.concatenate([a.present, b.present], axis=1),
+            np.concatenate([a.fixture, b.fixture]),
+        )
 
 
 # ---------------------------------------------------------------------- simulation
@@ -171,6 +259,10 @@ class _Mover:
         self.direction = 1.0
         self.evading = False
         self.blocker: NDArray[np.float64] | None = None  # where the mover that last blocked this one was
+        self.goal_route = False  # the route leads to a drawn goal (not an evasion)
+        self.stand_until = -1  # 'stop_and_go': the step at which a stand ends
+        self.leader = -1  # 'crowd': index of the group's leader (-1: walks alone or leads)
+        self.offset = np.zeros(2)  # 'crowd': place in the leader's frame, metres
 
 
 class _Simulator:
@@ -232,17 +324,52 @@ class _Simulator:
         return self.grid.contains(xy) & self._robot_ok(xy, k, ahead) & self._movers_ok(xy, me, others)
 
     # ------------------------------------------------------------------ placement
+    def _groups(self) -> list[int]:
+        """'crowd': the leader index of every walker (its own index for a leader or a lone walker).
+
+        Groups of 2..group_max are formed in index order; the first group always has at least 2.
+        """
+        cfg = self.cfg
+        leaders: list[int] = []
+        i = 0
+        while i < cfg.count:
+            start_group = i == 0 or self.rng.random() < cfg.group_fraction
+            size = int(self.rng.integers(2, cfg.group_max + 1)) if start_group else 1
+            size = min(size, cfg.count - i)
+            leaders += [i] * size
+            i += size
+        return leaders
+
     def place(self) -> None:
         cfg = self.cfg
         placed = np.zeros((0, 2))
+        leaders = self._groups() if cfg.mode == "crowd" else list(range(cfg.count))
         for i in range(cfg.count):
-            xy = self._initial_position(i, placed)
+            xy = None
+            lead = leaders[i]
+            if lead != i:
+                rank = i - lead - 1
+                offset = np.asarray(_GROUP_OFFSETS[rank], dtype=np.float64)
+                lm = self.movers[lead]
+                c, s = math.cos(lm.heading), math.sin(lm.heading)
+                cand = lm.xy + np.array([c * offset[0] - s * offset[1], s * offset[0] + c * offset[1]])
+                ok = self.grid.contains(cand[None]) & self._robot_ok(cand[None], 0)
+                if placed.shape[0]:
+                    ok &= np.min(np.hypot(*(placed - cand).T)) >= self.d_mover
+                if ok[0]:
+                    xy = cand
+            if xy is None:
+                xy = self._initial_position(i, placed)
             if xy is None:
                 raise ConfigError(
                     f"MoverConfig.count={cfg.count}: only {i} movers of radius {self.R:.2f} m fit near the robot's "
                     "start without overlapping; use fewer or smaller movers"
                 )
             m = _Mover(xy, float(self.rng.uniform(-math.pi, math.pi)))
+            if lead != i:
+                m.leader = lead
+                m.offset = np.asarray(_GROUP_OFFSETS[i - lead - 1], dtype=np.float64)
+                m.heading = self.movers[lead].heading
             if cfg.mode == "circling":
                 d = xy - self.robot[0]
                 m.phi = math.atan2(d[1], d[0])
@@ -305,6 +432,7 @@ class _Simulator:
             if route is not None and route.shape[0] > 1:
                 m.route = route
                 m.blocker = None
+                m.goal_route = True
                 return
         m.blocker = None
 
@@ -370,6 +498,7 @@ class _Simulator:
         cells = self.grid.path_points(pred[0], src, int(best))
         cells[0] = m.xy
         m.route, m.route_i, m.blocked, m.evading = densify(cells, 0.05), 0, 0, True
+        m.goal_route, m.stand_until = False, -1
         return True
 
     def _detour(self, m: _Mover, k: int, me: int, others: NDArray[np.float64], i: int) -> NDArray[np.float64] | None:
@@ -393,6 +522,14 @@ class _Simulator:
             m.evading = False
             m.route = None
         if (m.route is None or m.route_i >= m.route.shape[0] - 1) and self.cfg.mode != "circling":
+            if self.cfg.mode == "stop_and_go" and m.goal_route:
+                # arrived: stand for a drawn time, then walk on
+                m.goal_route = False
+                m.stand_until = k + round(self.rng.uniform(self.cfg.stand_min_s, self.cfg.stand_max_s) / self.dt)
+            if k < m.stand_until:
+                if self._valid(m.xy[None], k, me, others, ahead=3)[0]:
+                    return m.xy
+                m.stand_until = -1
             self._new_route(m, k)
             if m.route is None:
                 return self._escape(m, k, me, others) if not self._valid(m.xy[None], k, me, others)[0] else m.xy
@@ -463,6 +600,20 @@ class _Simulator:
         m.phi = math.atan2(off[1], off[0])
         return pos
 
+    def _advance_follower(self, m: _Mover, k: int, me: int, others: NDArray[np.float64]) -> NDArray[np.float64]:
+        """'crowd': keep the offset from the leader (already stepped), else walk alone this step."""
+        lm = self.movers[m.leader]
+        c, s = math.cos(lm.heading), math.sin(lm.heading)
+        goal = lm.xy + np.array([c * m.offset[0] - s * m.offset[1], s * m.offset[0] + c * m.offset[1]])
+        d = goal - m.xy
+        dist = float(np.hypot(*d))
+        reach = 1.5 * self.step
+        pos = goal if dist <= reach else m.xy + d * (reach / dist)
+        if self._valid(pos[None], k, me, others)[0]:
+            m.route, m.evading = None, False
+            return pos
+        return self._advance_route(m, k, me, others)
+
     def run(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         n = len(self.movers)
         positions = np.zeros((self.T, n, 2))
@@ -476,6 +627,8 @@ class _Simulator:
             for i, m in enumerate(self.movers):
                 if self.cfg.mode == "circling":
                     new = self._advance_circle(m, k, i, current)
+                elif m.leader >= 0:
+                    new = self._advance_follower(m, k, i, current)
                 else:
                     new = self._advance_route(m, k, i, current)
                 move = new - m.xy

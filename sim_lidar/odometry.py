@@ -14,6 +14,13 @@ a first rotation ``delta_rot1``, a translation ``delta_trans`` and a second rota
 
 plus a small floor variance (``rot_floor^2``, ``trans_floor^2``) so that a stationary robot's
 odometry is not exact either.
+
+Systematic errors, which no zero-mean model covers (Borenstein & Feng 1996, "Measurement and
+correction of systematic odometry errors in mobile robots", IEEE T-RA 12(6)): a wheel-scale error
+multiplies every measured translation by ``1 + wheel_scale_error``, and unequal wheel diameters
+add ``heading_drift_deg_per_m`` degrees of rotation per metre driven. The compass reads the true
+heading plus a constant ``compass_bias_deg``, a slow random-walk drift of
+``compass_drift_deg_per_sqrt_s`` degrees per square-root second, and white noise.
 """
 
 from __future__ import annotations
@@ -48,9 +55,31 @@ class OdometryConfig:
     trans_floor: float = 1e-4  # m, standard deviation added to the translation every step
     compass: bool = True  # whether the robot has a compass (absolute heading sensor)
     compass_sigma_deg: float = 1.0  # degrees, standard deviation of a compass reading
+    wheel_scale_error: float = 0.0  # fraction added to every measured translation (0.015 = 1.5 % too long)
+    heading_drift_deg_per_m: float = 0.0  # degrees of rotation the odometry adds per metre driven
+    compass_bias_deg: float = 0.0  # degrees, constant compass offset
+    compass_drift_deg_per_sqrt_s: float = 0.0  # degrees per sqrt(second), random-walk drift of the compass
 
     def __post_init__(self) -> None:
-        for name in ("alpha1", "alpha2", "alpha3", "alpha4", "rot_floor", "trans_floor", "compass_sigma_deg"):
+        for name in ("wheel_scale_error", "heading_drift_deg_per_m", "compass_bias_deg"):
+            value = getattr(self, name)
+            try:
+                value = float(value)
+            except (TypeError, ValueError):
+                raise ConfigError(f"OdometryConfig.{name} must be a number (got {value!r})") from None
+            if not math.isfinite(value) or abs(value) > (0.5 if name == "wheel_scale_error" else 90.0):
+                raise ConfigError(f"OdometryConfig.{name} = {value!r} is not a plausible systematic error")
+            setattr(self, name, value)
+        for name in (
+            "alpha1",
+            "alpha2",
+            "alpha3",
+            "alpha4",
+            "rot_floor",
+            "trans_floor",
+            "compass_sigma_deg",
+            "compass_drift_deg_per_sqrt_s",
+        ):
             value = getattr(self, name)
             try:
                 value = float(value)
@@ -108,14 +137,17 @@ def corrupt_odometry(poses: ArrayLike, cfg: OdometryConfig, rng: np.random.Gener
     rot1_hat = rot1 + sd_rot1 * eps[:, 0]
     trans_hat = trans + sd_trans * eps[:, 1]
     rot2_hat = rot2 + sd_rot2 * eps[:, 2]
+    trans_hat = trans_hat * (1.0 + cfg.wheel_scale_error)
     out[1:, 0] = trans_hat * np.cos(rot1_hat)
     out[1:, 1] = trans_hat * np.sin(rot1_hat)
-    out[1:, 2] = wrap_angle(rot1_hat + rot2_hat)
+    out[1:, 2] = wrap_angle(rot1_hat + rot2_hat + math.radians(cfg.heading_drift_deg_per_m) * trans)
     return out
 
 
-def compass_readings(poses: ArrayLike, cfg: OdometryConfig, rng: np.random.Generator) -> NDArray[np.float64]:
-    """Compass: the true heading plus ``N(0, compass_sigma_deg^2)``, wrapped to (-pi, pi].
+def compass_readings(
+    poses: ArrayLike, cfg: OdometryConfig, rng: np.random.Generator, dt: float = 0.1
+) -> NDArray[np.float64]:
+    """Compass: the true heading plus bias, drift and ``N(0, compass_sigma_deg^2)``, wrapped to (-pi, pi].
 
     Parameters
     ----------
@@ -124,8 +156,10 @@ def compass_readings(poses: ArrayLike, cfg: OdometryConfig, rng: np.random.Gener
     cfg
         Uses ``compass`` and ``compass_sigma_deg``.
     rng
-        Source of the ``T`` normal draws (drawn even without a compass, so enabling it does not
-        shift later draws).
+        Source of the ``T`` normal draws of the white noise, then ``T`` of the drift's steps (all
+        drawn even without a compass or drift, so enabling them does not shift other draws).
+    dt
+        Seconds per step (the drift's random walk has variance ``drift^2 dt`` per step).
 
     Returns
     -------
@@ -133,6 +167,10 @@ def compass_readings(poses: ArrayLike, cfg: OdometryConfig, rng: np.random.Gener
     """
     p = check_poses(poses)
     noise = rng.normal(0.0, math.radians(cfg.compass_sigma_deg), p.shape[0])
+    steps = rng.standard_normal(p.shape[0])
     if not cfg.compass:
         return np.full(p.shape[0], np.nan)
-    return wrap_angle(p[:, 2] + noise)
+    offset = math.radians(cfg.compass_bias_deg)
+    if cfg.compass_drift_deg_per_sqrt_s > 0.0:
+        offset = offset + np.cumsum(steps) * math.radians(cfg.compass_drift_deg_per_sqrt_s) * math.sqrt(dt)
+    return wrap_angle(p[:, 2] + offset + noise)

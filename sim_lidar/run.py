@@ -6,10 +6,17 @@
 1. trajectory (:func:`sim_lidar.trajectory.plan_trajectory`),
 2. odometry (:func:`sim_lidar.odometry.corrupt_odometry`),
 3. compass (:func:`sim_lidar.odometry.compass_readings`),
-4. movers (:func:`sim_lidar.movers.simulate_movers`),
-5. lidar: per step ``k``, cast from the robot's pose at ``k`` against the plan and the movers at
+4. movers (:func:`sim_lidar.movers.simulate_movers`), walking around the furniture,
+5. lidar: per step ``k``, cast from the robot's pose at ``k`` against the plan and the objects at
    ``k`` along jittered beam angles (:func:`sim_lidar.lidar.jittered_angles`), then apply the
-   sensor model (:func:`sim_lidar.lidar.measure`).
+   surface faults (:func:`sim_lidar.lidar.surface_faults`, own generator) and the sensor model
+   (:func:`sim_lidar.lidar.measure`),
+6. scenery: doors and furniture (:func:`sim_lidar.scenarios.simulate_scenery`, simulated before
+   the movers but drawn from a generator spawned after the original five, so that adding it
+   changed no earlier draw), and the surface faults' generator.
+
+The objects of a run are the movers (ids ``0..N-1``) followed by the fixtures; every beam has its
+mover label and its class (:func:`sim_lidar.scenarios.beam_classes`).
 
 A :class:`SimulatedRun` is saved as one compressed ``.npz`` with the configuration as JSON inside
 and a format version; :meth:`SimulatedRun.load` refuses other versions and damaged files with a
@@ -32,17 +39,19 @@ from numpy.typing import NDArray
 from floorplans.floorplan import Floorplan
 from mapping.core.errors import ConfigError, DataFormatError
 from mapping.core.fileio import atomic_path
-from sim_lidar.lidar import LidarConfig, beam_angles, jittered_angles, measure
+from sim_lidar.lidar import LidarConfig, beam_angles, jittered_angles, measure, surface_faults
 from sim_lidar.movers import MoverConfig, MoverTracks, simulate_movers
 from sim_lidar.odometry import OdometryConfig, compass_readings, corrupt_odometry
-from sim_lidar.raycast import Raycaster
+from sim_lidar.raycast import STATIC, Raycaster
+from sim_lidar.scenarios import SceneryConfig, beam_classes, fixture_plan, simulate_scenery
 from sim_lidar.trajectory import TrajectoryConfig, plan_trajectory
 
 log = logging.getLogger(__name__)
 
 FORMAT = "euclid-slam simulated run"
-FORMAT_VERSION = 1
-_STAGES = ("trajectory", "odometry", "compass", "movers", "lidar")
+FORMAT_VERSION = 2
+_READS_VERSIONS = (1, 2)  # version 1 runs have no fixtures: every labelled object moves
+_STAGES = ("trajectory", "odometry", "compass", "movers", "lidar", "scenery", "faults")
 _ARRAYS = (
     "times",
     "poses",
@@ -56,6 +65,7 @@ _ARRAYS = (
     "mover_headings",
     "waypoints",
 )
+_ARRAYS_V2 = ("classes", "object_is_box", "object_sizes", "object_present", "object_fixture")
 
 
 @dataclass
@@ -66,6 +76,7 @@ class SimulationConfig:
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
     movers: MoverConfig = field(default_factory=MoverConfig)
+    scenery: SceneryConfig = field(default_factory=SceneryConfig)
     seed: int = 0  # seed of numpy.random.default_rng; each stage gets its own spawned generator
 
     def __post_init__(self) -> None:
@@ -77,6 +88,7 @@ class SimulationConfig:
             ("odometry", OdometryConfig),
             ("lidar", LidarConfig),
             ("movers", MoverConfig),
+            ("scenery", SceneryConfig),
         ):
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"SimulationConfig.{name} must be a {cls.__name__}")
@@ -94,14 +106,16 @@ class SimulationConfig:
             ("odometry", OdometryConfig),
             ("lidar", LidarConfig),
             ("movers", MoverConfig),
+            ("scenery", SceneryConfig),
         ):
             values = dict(data.get(name, {}))
             known = {f.name for f in dataclasses.fields(sub)}
             extra = sorted(set(values) - known)
             if extra:
                 raise ConfigError(f"SimulationConfig.{name}: unknown keys {', '.join(extra)}")
-            if name == "movers" and "box_size" in values:
-                values["box_size"] = tuple(values["box_size"])
+            for key in ("box_size", "door_period_s", "furniture_size"):
+                if key in values and isinstance(values[key], list):
+                    values[key] = tuple(values[key])
             parts[name] = sub(**values)
         return cls(**parts, seed=data.get("seed", 0))
 
@@ -131,15 +145,20 @@ class SimulatedRun:
     ranges
         ``(T, B)`` float64 measured ranges in metres, NaN for no return.
     labels
-        ``(T, B)`` int16 true beam labels (NO_RETURN -1, STATIC 0, mover k is k + 1).
+        ``(T, B)`` int16 true beam labels (NO_RETURN -1, STATIC 0, object k is k + 1).
     mover_positions
-        ``(T, N, 2)`` mover centres.
+        ``(T, N, 2)`` object centres (movers, then fixtures).
     mover_headings
-        ``(T, N)`` mover headings (a box's yaw).
+        ``(T, N)`` object headings (a box's yaw).
     mover_shape
         ``'disc'`` or ``'box'``; with ``mover_radius`` or ``mover_box_size`` (metres).
     waypoints
         ``(M, 2)`` the robot's waypoints in tour order.
+    classes
+        ``(T, B)`` int8 beam classes (:mod:`sim_lidar.scenarios`: -1 no return, 0 static,
+        1 moving, 2 semi-static).
+    object_is_box, object_sizes, object_present, object_fixture
+        Per object: box or disc, ``(N, 2)`` size, ``(T, N)`` presence, fixture (door, furniture).
     """
 
     config: dict[str, Any]
@@ -159,6 +178,22 @@ class SimulatedRun:
     mover_radius: float
     mover_box_size: tuple[float, float]
     waypoints: NDArray[np.float64]
+    classes: NDArray[np.int8] | None = None
+    object_is_box: NDArray[np.bool_] | None = None
+    object_sizes: NDArray[np.float64] | None = None
+    object_present: NDArray[np.bool_] | None = None
+    object_fixture: NDArray[np.bool_] | None = None
+
+    def __post_init__(self) -> None:
+        if self.object_is_box is None:
+            tracks = MoverTracks(
+                self.mover_positions, self.mover_headings, self.mover_shape, self.mover_radius, self.mover_box_size
+            )
+            self.object_is_box, self.object_sizes = tracks.is_box, tracks.sizes
+            self.object_present, self.object_fixture = tracks.present, tracks.fixture
+        if self.classes is None:
+            # no fixtures: every labelled object is taken as moving (the meaning of version 1)
+            self.classes = np.where(self.labels < 0, -1, np.where(self.labels > 0, 1, 0)).astype(np.int8)
 
     @property
     def steps(self) -> int:
@@ -175,7 +210,15 @@ class SimulatedRun:
     def movers(self) -> MoverTracks:
         """The movers as :class:`~sim_lidar.movers.MoverTracks` (``shapes_at(k)`` for ray casting)."""
         return MoverTracks(
-            self.mover_positions, self.mover_headings, self.mover_shape, self.mover_radius, self.mover_box_size
+            self.mover_positions,
+            self.mover_headings,
+            self.mover_shape,
+            self.mover_radius,
+            self.mover_box_size,
+            self.object_is_box,
+            self.object_sizes,
+            self.object_present,
+            self.object_fixture,
         )
 
     # ------------------------------------------------------------------ I/O
@@ -192,7 +235,7 @@ class SimulatedRun:
             "mover_radius": self.mover_radius,
             "mover_box_size": list(self.mover_box_size),
         }
-        arrays = {name: getattr(self, name) for name in _ARRAYS}
+        arrays = {name: getattr(self, name) for name in _ARRAYS + _ARRAYS_V2}
         with atomic_path(final) as tmp:
             with open(tmp, "wb") as fh:
                 np.savez_compressed(fh, meta=np.array(json.dumps(meta)), **arrays)
@@ -219,7 +262,7 @@ class SimulatedRun:
                 meta = json.loads(str(data["meta"][()]))
                 if not isinstance(meta, dict) or meta.get("format") != FORMAT:
                     raise DataFormatError(f"{p}: not a simulated run (format {meta.get('format')!r}); pass a run .npz")
-                if meta.get("version") != FORMAT_VERSION:
+                if meta.get("version") not in _READS_VERSIONS:
                     raise DataFormatError(
                         f"{p}: simulated-run format version {meta.get('version')!r}, this program reads version "
                         f"{FORMAT_VERSION}; simulate the run again"
@@ -228,6 +271,11 @@ class SimulatedRun:
                 if missing:
                     raise DataFormatError(f"{p}: the run lacks {', '.join(missing)}; simulate the run again")
                 arrays = {name: data[name] for name in _ARRAYS}
+                if meta["version"] >= 2:
+                    missing = [name for name in _ARRAYS_V2 if name not in data.files]
+                    if missing:
+                        raise DataFormatError(f"{p}: the run lacks {', '.join(missing)}; simulate the run again")
+                    arrays.update({name: data[name] for name in _ARRAYS_V2})
         except DataFormatError:
             raise
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
@@ -287,25 +335,33 @@ def simulate(plan: Floorplan, config: SimulationConfig) -> SimulatedRun:
     """
     rngs = dict(zip(_STAGES, np.random.default_rng(config.seed).spawn(len(_STAGES)), strict=True))
     traj = plan_trajectory(plan, config.trajectory, rngs["trajectory"])
+    dt = float(traj.times[1] - traj.times[0]) if traj.times.shape[0] > 1 else 0.1
     odometry = corrupt_odometry(traj.poses, config.odometry, rngs["odometry"])
-    compass = compass_readings(traj.poses, config.odometry, rngs["compass"])
-    movers = simulate_movers(
-        plan, traj.poses, traj.times, config.movers, rngs["movers"], robot_radius=config.trajectory.robot_radius
+    compass = compass_readings(traj.poses, config.odometry, rngs["compass"], dt)
+    robot_radius = config.trajectory.robot_radius
+    scenery = simulate_scenery(plan, traj.poses, traj.times, config.scenery, rngs["scenery"], robot_radius)
+    people = simulate_movers(
+        fixture_plan(plan, scenery), traj.poses, traj.times, config.movers, rngs["movers"], robot_radius=robot_radius
     )
+    movers = MoverTracks.concat(people, scenery) if scenery.count else people
     lidar = config.lidar
     angles = beam_angles(lidar)
     caster = Raycaster(plan)
     T, B = traj.poses.shape[0], angles.shape[0]
     ranges = np.empty((T, B), dtype=np.float64)
     labels = np.empty((T, B), dtype=np.int16)
-    rng_lidar = rngs["lidar"]
+    rng_lidar, rng_faults = rngs["lidar"], rngs["faults"]
+    full_turn = lidar.fov_deg >= 360.0
     for k in range(T):
         x, y, theta = traj.poses[k]
         cast_angles = jittered_angles(angles, lidar, rng_lidar) + theta
         shapes = movers.shapes_at(k) if movers.count else None
         r_true, lab = caster.cast((x, y), cast_angles, lidar.max_range, shapes)
+        dark = _dark_hits(plan, x, y, cast_angles, r_true, lab)
+        r_true, lab = surface_faults(r_true, lab, dark, lidar, rng_faults, full_turn)
         ranges[k], labels[k] = measure(r_true, lab, lidar, rng_lidar)
-    log.info("simulated %d steps (%.1f m) with %d movers on '%s'", T, traj.distance, movers.count, plan.name)
+    classes = beam_classes(labels, movers, dt)
+    log.info("simulated %d steps (%.1f m) with %d objects on '%s'", T, traj.distance, movers.count, plan.name)
     return SimulatedRun(
         config=config.to_dict(),
         plan_name=plan.name,
@@ -324,4 +380,34 @@ def simulate(plan: Floorplan, config: SimulationConfig) -> SimulatedRun:
         mover_radius=float(movers.radius),
         mover_box_size=tuple(float(v) for v in movers.box_size),
         waypoints=traj.waypoints,
+        classes=classes,
+        object_is_box=movers.is_box,
+        object_sizes=movers.sizes,
+        object_present=movers.present,
+        object_fixture=movers.fixture,
     )
+
+
+def _dark_hits(
+    plan: Floorplan,
+    x: float,
+    y: float,
+    world_angles: NDArray[np.float64],
+    r_true: NDArray[np.float64],
+    labels: NDArray[np.int16],
+) -> NDArray[np.bool_] | None:
+    """Beams whose true hit is a wall cell marked dark (None when the plan marks none)."""
+    if plan.dark is None:
+        return None
+    ok = (labels == STATIC) & np.isfinite(r_true)
+    out = np.zeros(r_true.shape[0], dtype=bool)
+    if not ok.any():
+        return out
+    r = r_true[ok] + 0.25 * plan.resolution  # a quarter cell past the boundary: inside the hit cell
+    a = world_angles[ok]
+    ij = plan.world_to_cell(np.column_stack([x + r * np.cos(a), y + r * np.sin(a)]))
+    inside = plan.in_bounds(ij)
+    hit = np.zeros(ij.shape[0], dtype=bool)
+    hit[inside] = plan.dark[ij[inside, 1], ij[inside, 0]]
+    out[ok] = hit
+    return out
