@@ -27,6 +27,16 @@ from mapping.core.fileio import atomic_write
 from mapping.estimation.gate import GATES, MOVING, GateConfig
 from mapping.estimation.mapper import Mapper, MapperConfig
 from mapping.estimation.scan_filter import FilterNoise
+from mapping.evaluation.dynamics import (
+    CLASS_MOVING,
+    CLASS_STATIC,
+    ForgetTracker,
+    final_layout,
+    gate_label_scores,
+    leave_events,
+    observable_walls,
+)
+from mapping.evaluation.map_compare import compare_maps
 from mapping.evaluation.trajectory_metrics import GateCounts, ate_rmse, gate_counts
 
 log = logging.getLogger(__name__)
@@ -49,10 +59,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def map_run(plan: Any, run: Any, gate: str, noise: FilterNoise, config: MapperConfig | None = None) -> dict[str, Any]:
-    """Map one simulated run with one gate and score it against the simulator's truth."""
+    """Map one simulated run with one gate and score it against the simulator's truth.
+
+    The map is scored against the final true layout (:mod:`mapping.evaluation.dynamics`): ghost
+    cells, F1 on the observable walls, the forget times of objects that left; the gate per beam
+    class, and ``gate_counts`` over moving (positive) and static beams (semi-static beams aside).
+    """
     base = config or MapperConfig()
     cfg = replace(base, gate=replace(base.gate, name=gate), noise=noise)
     mapper = Mapper(cfg, plan, run.poses[0])
+    layout = final_layout(plan, run)
+    dt = float(run.times[1] - run.times[0]) if run.times.shape[0] > 1 else 0.1
+    tracker = ForgetTracker(leave_events(layout, run), dt)
     T = run.poses.shape[0]
     est = np.empty((T, 3))
     labels = np.empty(run.ranges.shape, dtype=np.int8)
@@ -65,10 +83,21 @@ def map_run(plan: Any, run: Any, gate: str, noise: FilterNoise, config: MapperCo
         labels[k] = res.labels
         total[k] = res.total_ms
         parts[k] = (res.gate_ms, res.update_ms, res.occupancy_ms)
+        tracker.step(k, mapper.grid)
+    cmp_ = compare_maps(
+        mapper.occupancy_grid().to_floorplan("constructed"), layout, tolerance_cells=2, observed=observable_walls(layout, run)
+    )
+    classes = run.classes
     return {
         "ate_rmse_m": ate_rmse(est, run.poses),
-        # returned beams only (label >= 0): mover beams (label >= 1) and static beams (label 0)
-        "gate_counts": gate_counts(labels == MOVING, run.labels > 0, judged=run.labels >= 0),
+        # returned beams of objects moving now (positive) and of static walls; semi-static aside
+        "gate_counts": gate_counts(
+            labels == MOVING, classes == CLASS_MOVING, judged=(classes == CLASS_MOVING) | (classes == CLASS_STATIC)
+        ),
+        "gate_per_label": gate_label_scores(labels, classes),
+        "map_f1": cmp_.f1,
+        "ghost_cells": cmp_.ghost_cells,
+        "forget": tracker.summary(),
         "ms_per_scan_median": float(np.median(total[1:])),
         "ms_stage_median": [float(v) for v in np.median(parts[1:], axis=0)],
         "scans": T,

@@ -1,0 +1,251 @@
+"""A changing world: scenarios, beam classes, the final layout, forgetting, and the per-class gate scores."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from floorplans.floorplan import footprint_mask
+from floorplans.loader import load_floorplan
+from mapping.core.errors import ConfigError
+from mapping.estimation.gate import GateConfig
+from mapping.estimation.mapper import Mapper, MapperConfig
+from mapping.estimation.occupancy import logit
+from mapping.evaluation.dynamics import (
+    ForgetTracker,
+    final_layout,
+    gate_label_scores,
+    leave_events,
+    observable_walls,
+)
+from sim_lidar.lidar import LidarConfig, beam_angles
+from sim_lidar.movers import MoverConfig, MoverTracks
+from sim_lidar.raycast import MoverShapes, Raycaster
+from sim_lidar.run import SimulatedRun, SimulationConfig, simulate
+from sim_lidar.scenarios import (
+    CLASS_MOVING,
+    CLASS_SEMI_STATIC,
+    CLASS_STATIC,
+    SCENARIOS,
+    SceneryConfig,
+    scenario_overrides,
+)
+from tests.conftest import box_world
+
+DT = 0.1
+
+
+def _stand_then_walk(stand_s: float, after_s: float):
+    """Robot pacing slowly in a 10 m x 8 m room; a person walks in, stands ``stand_s`` at (6.5, 5),
+    walks on to (8.5, 1.5) and stays there ``after_s``. Returns the plan, poses, person track and
+    the step at which the person walks on."""
+    plan = box_world(200, 160, boxes=((60, 100, 80, 120),))
+    walk_in = np.linspace([8.5, 6.5], [6.5, 5.0], 25)
+    stand = np.repeat([[6.5, 5.0]], round(stand_s / DT), axis=0)
+    walk_on = np.linspace([6.5, 5.0], [8.5, 1.5], 40)[1:]
+    stay = np.repeat([[8.5, 1.5]], round(after_s / DT), axis=0)
+    person = np.vstack([walk_in, stand, walk_on, stay])
+    T = person.shape[0]
+    t = np.arange(T) * DT
+    x = 2.5 + 0.5 * np.sin(2 * math.pi * t / 20.0)  # +-0.5 m along x, 20 s period
+    poses = np.column_stack([x, np.full(T, 3.0), np.zeros(T)])
+    return plan, poses, person, walk_in.shape[0] + stand.shape[0]
+
+
+@pytest.mark.parametrize("gate", ["none", "adaptive"])
+def test_a_person_who_stood_20_s_leaves_no_ghost_10_s_after_walking_on(gate: str) -> None:
+    plan, poses, person, leave = _stand_then_walk(20.0, 10.0)
+    caster = Raycaster(plan)
+    angles = beam_angles(LidarConfig())
+    rng = np.random.default_rng(4)
+    mapper = Mapper(MapperConfig(gate=GateConfig(name=gate)), plan, poses[0])
+    spot = footprint_mask(plan, [[6.5, 5.0]], [[0.5, 0.5]], [False], [0.0])
+    spot = np.asarray(np.nonzero(spot)).T
+    thr = logit(mapper.grid.config.occupied_thresh)
+    held_while_standing = 0
+    for k in range(poses.shape[0]):
+        shapes = MoverShapes(discs=[[*person[k], 0.25]], disc_ids=[0])
+        r, _ = caster.cast(poses[k, :2], angles + poses[k, 2], 12.0, shapes)
+        r = r + rng.normal(0.0, 0.01, r.shape)
+        inc = np.zeros(3) if k == 0 else np.array([poses[k, 0] - poses[k - 1, 0], 0.0, 0.0])
+        mapper.step(r, angles, inc, None)
+        L = mapper.grid.log_odds[spot[:, 0], spot[:, 1]]
+        if k == leave - 1:
+            held_while_standing = int((L > thr).sum())
+    L = mapper.grid.log_odds[spot[:, 0], spot[:, 1]]
+    # the last scan is 10 s after the person walked on: nothing of it is left in the map
+    assert poses.shape[0] - leave >= round(10.0 / DT)
+    assert int((L > thr).sum()) == 0
+    if gate == "none":
+        assert held_while_standing > 0  # it was in the map while it stood (so the map did forget it)
+
+
+def test_forget_tracker_times_the_clearing() -> None:
+    plan, poses, person, leave = _stand_then_walk(20.0, 10.0)
+    T = poses.shape[0]
+    run = _fake_run(plan, poses, person)
+    events = leave_events(plan, run)
+    assert [e.step for e in events] == [leave]
+    caster = Raycaster(plan)
+    angles = beam_angles(LidarConfig())
+    mapper = Mapper(MapperConfig(gate=GateConfig(name="none")), plan, poses[0])
+    tracker = ForgetTracker(events, DT)
+    for k in range(T):
+        r, _ = caster.cast(poses[k, :2], angles, 12.0, MoverShapes(discs=[[*person[k], 0.25]], disc_ids=[0]))
+        inc = np.zeros(3) if k == 0 else np.array([poses[k, 0] - poses[k - 1, 0], 0.0, 0.0])
+        mapper.step(r, angles, inc, None)
+        tracker.step(k, mapper.grid)
+    s = tracker.summary()
+    assert s["events"] == 1 and s["mapped"] == 1 and s["forgotten"] == 1
+    # clamped at logit(0.97) = 3.5, misses of logit(0.4) each: about 8 scans once the beams cross
+    # it, and the person needs a second or two to get out of the line of sight
+    assert 0.5 < s["forget_s_median"] <= 4.0
+
+
+def _fake_run(plan, poses, person) -> SimulatedRun:
+    T = poses.shape[0]
+    return SimulatedRun(
+        config={},
+        plan_name=plan.name,
+        plan_source="",
+        times=np.arange(T) * DT,
+        poses=poses,
+        controls=np.zeros((T, 2)),
+        odometry=np.zeros((T, 3)),
+        compass=np.full(T, np.nan),
+        angles=beam_angles(LidarConfig()),
+        ranges=np.full((T, 360), np.nan),
+        labels=np.full((T, 360), -1, dtype=np.int16),
+        mover_positions=person[:, None, :],
+        mover_headings=np.zeros((T, 1)),
+        mover_shape="disc",
+        mover_radius=0.25,
+        mover_box_size=(0.6, 0.4),
+        waypoints=np.zeros((0, 2)),
+    )
+
+
+@pytest.fixture(scope="module")
+def lab():
+    return load_floorplan("lab.png")
+
+
+def _short(name: str, seed: int = 0, steps: int = 400) -> SimulationConfig:
+    d = scenario_overrides(name)
+    d["trajectory"] = {"steps": steps}
+    d["seed"] = seed
+    return SimulationConfig.from_dict(d)
+
+
+@pytest.mark.parametrize("name", ["stop_and_go", "crowd"])
+def test_mover_scenarios(lab, name: str) -> None:
+    run = simulate(lab, _short(name, steps=300 if name == "crowd" else 600))
+    n = run.mover_positions.shape[1]
+    moved = np.linalg.norm(np.diff(run.mover_positions, axis=0), axis=2) > 1e-9
+    if name == "crowd":
+        assert n >= 10
+        # at least one pair walks together: a near-constant distance below 1 m most of the run
+        d = np.linalg.norm(run.mover_positions[:, :, None] - run.mover_positions[:, None], axis=3)
+        close = (d < 1.0).mean(axis=0)
+        np.fill_diagonal(close, 0.0)
+        assert close.max() >= 0.7
+    else:
+        # someone stands at least 5 s (stand times are drawn in [5, 30] s) and walks again
+        longest = 0
+        for i in range(n):
+            run_len = 0
+            for k in range(moved.shape[0]):
+                run_len = 0 if moved[k, i] else run_len + 1
+                longest = max(longest, run_len)
+        assert 5.0 / DT <= longest <= 30.0 / DT + 1
+    assert (run.classes == CLASS_MOVING).any()
+    assert ((run.classes == CLASS_MOVING) <= (run.labels > 0)).all()
+
+
+def test_doors_open_and_close_and_are_semi_static(lab) -> None:
+    run = simulate(lab, _short("doors", steps=900))
+    fix = np.flatnonzero(run.object_fixture)
+    assert fix.size >= 1
+    present = run.object_present[:, fix]
+    assert (present.any(axis=0) & ~present.all(axis=0)).any()  # some door changes state
+    door_beams = (run.labels - 1)[:, :, None] == fix[None, None, :]
+    hit = door_beams.any(axis=2)
+    assert hit.any()
+    assert set(np.unique(run.classes[hit])) <= {CLASS_MOVING, CLASS_SEMI_STATIC}
+    # the robot never passes a closed door: no pose inside a present door's box
+    for j, i in enumerate(fix):
+        cx, cy = run.mover_positions[0, i]
+        yaw = run.mover_headings[0, i]
+        u = np.cos(yaw) * (run.poses[:, 0] - cx) + np.sin(yaw) * (run.poses[:, 1] - cy)
+        v = -np.sin(yaw) * (run.poses[:, 0] - cx) + np.cos(yaw) * (run.poses[:, 1] - cy)
+        inside = (np.abs(u) < run.object_sizes[i, 0] / 2 + 0.2) & (np.abs(v) < run.object_sizes[i, 1] / 2 + 0.2)
+        assert not (inside & present[:, j]).any()
+
+
+def test_moved_furniture_changes_place_once_after_the_pass(lab) -> None:
+    run = simulate(lab, SimulationConfig.from_dict({**scenario_overrides("moved_furniture"), "seed": 1}))
+    fix = np.flatnonzero(run.object_fixture)
+    assert fix.size >= 1
+    for i in fix:
+        p = run.mover_positions[:, i]
+        jumps = np.flatnonzero(np.linalg.norm(np.diff(p, axis=0), axis=1) > 0)
+        assert jumps.size == 1
+        k = jumps[0] + 1
+        assert 1.0 <= np.linalg.norm(p[k] - p[0]) <= 3.0
+        d = np.linalg.norm(run.poses[: k + 1, :2] - p[0], axis=1)
+        assert d.min() <= 3.0 and d[-1] > 5.0  # the robot came by and went on before it moved
+    layout = final_layout(lab, run)
+    assert layout.occupied.sum() > lab.occupied.sum()
+    obs = observable_walls(layout, run)
+    assert (obs & ~lab.occupied).any()  # furniture in its final place was seen
+
+
+def test_default_run_has_no_fixtures_and_static_walls(lab) -> None:
+    run = simulate(lab, SimulationConfig.from_dict({"trajectory": {"steps": 100}}))
+    assert not run.object_fixture.any()
+    assert final_layout(lab, run) is lab
+    assert ((run.classes == CLASS_STATIC) == (run.labels == 0)).all()
+
+
+def test_version_1_runs_still_load(tmp_path, lab) -> None:
+    run = simulate(lab, SimulationConfig.from_dict({"trajectory": {"steps": 20}}))
+    path = run.save(tmp_path / "run.npz")
+    # write a version-1 file: the same arrays without the version 2 ones
+    import json
+
+    with np.load(path) as data:
+        meta = json.loads(str(data["meta"][()]))
+        arrays = {k: data[k] for k in data.files if k not in ("meta", "classes") and not k.startswith("object_")}
+    meta["version"] = 1
+    old = tmp_path / "old.npz"
+    np.savez_compressed(old, meta=np.array(json.dumps(meta)), **arrays)
+    back = SimulatedRun.load(old)
+    assert ((back.classes == CLASS_MOVING) == (back.labels > 0)).all()
+    np.testing.assert_array_equal(back.ranges, run.ranges)
+
+
+def test_gate_label_scores() -> None:
+    classes = np.array([[0, 0, 1, 1, 2, 2, -1]])
+    gate = np.array([[0, 1, 1, 0, 0, 1, 3]])  # MOVING = 1
+    s = gate_label_scores(gate, classes)
+    assert s["moving"]["recall"] == pytest.approx(0.5)
+    assert s["moving"]["precision"] == pytest.approx(1 / 3)
+    assert s["static"]["recall"] == pytest.approx(0.5)
+    assert s["semi_static"]["flagged_fraction"] == pytest.approx(0.5)
+    assert s["static"]["precision"] == pytest.approx(2 / 3)  # kept: static, semi-static, moving
+
+
+def test_scenario_presets_and_errors() -> None:
+    assert set(SCENARIOS) >= {"random_walk", "crossing", "circling", "stop_and_go", "crowd", "doors", "moved_furniture"}
+    with pytest.raises(ConfigError):
+        scenario_overrides("stampede")
+    with pytest.raises(ConfigError):
+        MoverConfig(stand_min_s=10.0, stand_max_s=5.0)
+    with pytest.raises(ConfigError):
+        MoverConfig(group_max=7)
+    with pytest.raises(ConfigError):
+        SceneryConfig(doors=-1)
+    t = MoverTracks(np.zeros((3, 2, 2)), np.zeros((3, 2)), present=np.array([[1, 0]] * 3, dtype=bool))
+    assert len(t.shapes_at(0)) == 1
