@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "compare": ("mapping.commands.compare_maps", "compare a constructed map with the true one"),
     "simulate": ("mapping.commands.simulate", "simulate a lidar run through a floor plan and save it"),
     "evaluate-gates": ("mapping.commands.evaluate_gates", "score every gate on the same simulated runs"),
+    "generate-plans": ("mapping.commands.generate_plans", "write a seeded set of varied floor plans"),
     "dataset": ("mapping.commands.dataset", "generate the paper's landmark benchmark datasets"),
     "experiments": ("mapping.commands.run_experiments", "run the paper's four landmark experiments"),
     "map-log": ("mapping.commands.map_log", "map a real lidar log (CARMEN or GMapping .gfs)"),

@@ -12,7 +12,8 @@ them):
 - **furniture**: boxes of ``furniture_size`` beside the robot's route (within ``furniture_near_m``
   of it, never closer than the robot's radius plus the box's half diagonal plus 0.3 m). Each stays
   put until the robot has passed it once (come within ``furniture_near_m + 1`` m and then gone
-  more than 5 m away) and is then moved, at once, to another free place 1 to 3 m away.
+  more than 5 m away) and is then moved, at once, to another free place 1 to 3 m away. Only places
+  the robot comes back to after the move are used (so that the change can be seen).
 
 Scenarios (:data:`SCENARIOS`, :func:`scenario_overrides`) are named presets of
 :class:`~sim_lidar.run.SimulationConfig` keys: the three original mover modes, ``stop_and_go``
@@ -221,6 +222,8 @@ def _furniture(
             if later.size == 0:
                 continue
             k_move = int(later[0])
+            if not (d_all[k_move:] <= cfg.furniture_near_m + 1.0).any():
+                continue  # the robot never comes back: the move could not be seen
             shift = np.hypot(*(cand - a).T)
             b_pool = np.flatnonzero((shift >= max(1.0, 2.0 * half_diag + 0.1)) & (shift <= 3.0))
             for b_i in rng.permutation(b_pool)[:50]:

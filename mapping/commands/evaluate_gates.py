@@ -7,6 +7,14 @@ recall of mover points (fraction of the simulator's mover beams labelled moving)
 false-positive rate (fraction of static beams labelled moving) and the median milliseconds per
 scan of gate + pose update + occupancy update. The filter gets only the simulated measurements
 and its configured noise levels; the simulator's truth only scores.
+
+With ``--scenario`` (one or more of :data:`sim_lidar.scenarios.SCENARIOS`, or ``all``) and/or
+several plans (positional, or ``--plans DIR`` or a comma-separated list; ``euclid-slam
+generate-plans`` writes a set), the study crosses plans x scenarios x seeds and reports per
+scenario and gate the means of ghost cells and map F1 against the final true layout, the ATE, the
+pooled recall of moving beams and false-positive rate of static beams, the gate per beam class,
+the forget times and the fraction of runs with map F1 >= 0.97. ``--out DIR`` writes
+``summary.json``, ``runs.csv``, ``table.md`` and one ``gates_<scenario>.png`` per scenario.
 """
 
 from __future__ import annotations
@@ -21,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from floorplans.loader import load_floorplan
-from mapping.core.errors import ConfigError
+from floorplans.loader import IMAGE_SUFFIXES, YAML_SUFFIXES, load_floorplan
+from mapping.core.errors import ConfigError, FloorplanError
 from mapping.core.fileio import atomic_write
 from mapping.estimation.gate import GATES, MOVING, GateConfig
 from mapping.estimation.mapper import Mapper, MapperConfig
@@ -35,7 +43,9 @@ from mapping.evaluation.dynamics import (
     gate_label_scores,
     leave_events,
     observable_walls,
+    pool_label_scores,
 )
+from sim_lidar.scenarios import SCENARIOS, scenario_overrides
 from mapping.evaluation.map_compare import compare_maps
 from mapping.evaluation.trajectory_metrics import GateCounts, ate_rmse, gate_counts
 
@@ -44,11 +54,22 @@ log = logging.getLogger(__name__)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``euclid-slam evaluate-gates``."""
-    parser.add_argument("plan", metavar="PLAN", help="floor plan (image, map_server YAML or a bundled plan name)")
+    parser.add_argument(
+        "plan", metavar="PLAN", nargs="*", help="floor plan(s): image, map_server YAML or a bundled name (lab.png)"
+    )
+    parser.add_argument(
+        "--plans", default=None, help="a folder of plans (its .yaml files, else its images) or a comma-separated list"
+    )
+    parser.add_argument(
+        "--scenario",
+        default=None,
+        help=f"comma-separated scenarios or 'all' ({', '.join(SCENARIOS)}); crosses plans x scenarios x seeds",
+    )
+    parser.add_argument("--out", default=None, help="folder for summary.json, runs.csv, table.md and the plots")
     parser.add_argument("--seeds", type=int, default=10, help="number of simulated runs (seeds 0..N-1)")
     parser.add_argument("--distance", type=float, default=100.0, help="metres driven per run")
     parser.add_argument("--beams", type=int, default=360, help="lidar beams per 360-degree scan")
-    parser.add_argument("--movers", type=int, default=1, help="number of movers")
+    parser.add_argument("--movers", type=int, default=None, help="number of movers (default 1, or the scenario's)")
     parser.add_argument("--mover-speed", type=float, default=1.0, help="mover speed, m/s")
     parser.add_argument(
         "--mover-mode", default="random_walk", help="mover behaviour: random_walk, crossing or circling"
@@ -145,6 +166,8 @@ def evaluate(
         ate = np.array([r[g]["ate_rmse_m"] for r in per_seed])
         counts = GateCounts.pooled(r[g]["gate_counts"] for r in per_seed)
         entry: dict[str, Any] = {
+            "ghost_cells_mean": float(np.mean([r[g].get("ghost_cells", np.nan) for r in per_seed])),
+            "map_f1_mean": float(np.mean([r[g].get("map_f1", np.nan) for r in per_seed])),
             "ate_rmse_m_mean": float(ate.mean()),
             "ate_rmse_m_max": float(ate.max()),
             "recall": counts.recall,
@@ -160,6 +183,198 @@ def evaluate(
     return summary
 
 
+F1_GOOD = 0.97  # map F1 a run must reach to count as good (issue acceptance)
+
+
+def plan_sources(positional: list[str], plans: str | None) -> list[str]:
+    """The plans to study: the positional ones, then ``--plans`` (a folder or a comma-separated list)."""
+    out = list(positional)
+    if plans:
+        from pathlib import Path
+
+        folder = Path(plans)
+        if folder.is_dir():
+            found = sorted(p for p in folder.iterdir() if p.suffix.lower() in YAML_SUFFIXES)
+            if not found:
+                found = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+            if not found:
+                raise FloorplanError(f"{folder}: no plans (.yaml or images) in the folder; pass another --plans")
+            out += [str(p) for p in found]
+        else:
+            out += [p.strip() for p in plans.split(",") if p.strip()]
+    return out or ["lab.png"]
+
+
+def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
+    for k, v in extra.items():
+        out[k] = {**out.get(k, {}), **v} if isinstance(v, dict) else v
+    return out
+
+
+def _one_run(job: tuple[str, str, int, dict[str, Any], tuple[str, ...]]) -> dict[str, Any]:
+    """Simulate one (plan, scenario, seed) and map it with every gate."""
+    from sim_lidar.run import SimulationConfig, simulate
+
+    plan_source, scenario, seed, user, gates = job
+    plan = load_floorplan(plan_source)
+    sim_cfg = SimulationConfig.from_dict({**_merge(scenario_overrides(scenario), user), "seed": seed})
+    t0 = time.perf_counter()
+    run = simulate(plan, sim_cfg)
+    log.info("%s %s seed %d: %d scans in %.1f s", plan.name, scenario, seed, run.steps, time.perf_counter() - t0)
+    noise = FilterNoise()
+    return {"plan": plan.name, "scenario": scenario, "seed": seed, "gates": {g: map_run(plan, run, g, noise) for g in gates}}
+
+
+def study(
+    plans: list[str],
+    scenarios: tuple[str, ...],
+    seeds: int,
+    user: dict[str, Any],
+    gates: tuple[str, ...],
+    workers: int,
+) -> tuple[dict[str, dict[str, dict[str, Any]]], list[dict[str, Any]]]:
+    """Plans x scenarios x seeds, each mapped with every gate: the summary per scenario and gate, and the runs."""
+    jobs = [(p, sc, s, user, gates) for sc in scenarios for p in plans for s in range(seeds)]
+    if workers > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            runs = list(pool.map(_one_run, jobs))
+    else:
+        runs = [_one_run(j) for j in jobs]
+    summary: dict[str, dict[str, dict[str, Any]]] = {}
+    for sc in scenarios:
+        mine = [r for r in runs if r["scenario"] == sc]
+        summary[sc] = {}
+        for g in gates:
+            rows = [r["gates"][g] for r in mine]
+            counts = GateCounts.pooled(x["gate_counts"] for x in rows)
+            f1 = np.array([x["map_f1"] for x in rows])
+            forget = [x["forget"] for x in rows]
+            medians = [f["forget_s_median"] for f in forget if np.isfinite(f["forget_s_median"])]
+            summary[sc][g] = {
+                "runs": len(rows),
+                "ghost_cells_mean": float(np.mean([x["ghost_cells"] for x in rows])),
+                "ghost_cells_max": int(np.max([x["ghost_cells"] for x in rows])),
+                "map_f1_mean": float(f1.mean()),
+                "map_f1_min": float(f1.min()),
+                "map_f1_good_fraction": float(np.mean(f1 >= F1_GOOD)),
+                "ate_rmse_m_mean": float(np.mean([x["ate_rmse_m"] for x in rows])),
+                "ate_rmse_m_max": float(np.max([x["ate_rmse_m"] for x in rows])),
+                "recall": counts.recall,
+                "false_positive_rate": counts.false_positive_rate,
+                "gate_per_label": pool_label_scores([x["gate_per_label"] for x in rows]),
+                "forget": {
+                    "events_mapped": int(sum(f["mapped"] for f in forget)),
+                    "events_forgotten": int(sum(f["forgotten"] for f in forget)),
+                    "forget_s_median": float(np.median(medians)) if medians else float("nan"),
+                    "forget_s_max": float(np.nanmax([f["forget_s_max"] for f in forget]))
+                    if any(np.isfinite(f["forget_s_max"]) for f in forget)
+                    else float("nan"),
+                },
+                "ms_per_scan_median": float(np.median([x["ms_per_scan_median"] for x in rows])),
+            }
+    return summary, runs
+
+
+def _study_table(summary: dict[str, dict[str, dict[str, Any]]]) -> str:
+    lines = [
+        "| scenario | gate | runs | ghost cells (mean) | map F1 (mean) | F1 >= 0.97 | ATE mean (m) | recall | FPR | "
+        "forgotten / mapped | forget median (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for sc, per_gate in summary.items():
+        for g, e in per_gate.items():
+            f = e["forget"]
+            lines.append(
+                f"| {sc} | {g} | {e['runs']} | {e['ghost_cells_mean']:.1f} | {e['map_f1_mean']:.3f} | "
+                f"{100 * e['map_f1_good_fraction']:.0f} % | {e['ate_rmse_m_mean']:.4f} | {e['recall']:.3f} | "
+                f"{e['false_positive_rate']:.4f} | {f['events_forgotten']} / {f['events_mapped']} | "
+                f"{f['forget_s_median']:.1f} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def _write_study(out: str, summary: dict, runs: list[dict[str, Any]], gates: tuple[str, ...]) -> list[str]:
+    """summary.json, runs.csv, table.md and a box plot per scenario (ghost cells, map F1, ATE per gate)."""
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mapping.core.fileio import atomic_path, ensure_dir
+
+    folder = ensure_dir(Path(out))
+    written = [folder / "summary.json", folder / "runs.csv", folder / "table.md"]
+    with atomic_write(written[0]) as fh:
+        json.dump(_json_safe(summary), fh, indent=2)
+    with atomic_write(written[1]) as fh:
+        fh.write("plan,scenario,seed,gate,ate_rmse_m,map_f1,ghost_cells,recall,false_positive_rate,forget_s_median\n")
+        for r in runs:
+            for g, x in r["gates"].items():
+                c = x["gate_counts"]
+                fh.write(
+                    f"{r['plan']},{r['scenario']},{r['seed']},{g},{x['ate_rmse_m']:.6f},{x['map_f1']:.6f},"
+                    f"{x['ghost_cells']},{c.recall:.6f},{c.false_positive_rate:.6f},{x['forget']['forget_s_median']:.3f}\n"
+                )
+    with atomic_write(written[2]) as fh:
+        fh.write(_study_table(summary))
+    for sc in summary:
+        mine = [r for r in runs if r["scenario"] == sc]
+        fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), constrained_layout=True)
+        for ax, key, title in zip(
+            axes, ("ghost_cells", "map_f1", "ate_rmse_m"), ("ghost cells", "map F1", "ATE RMSE (m)"), strict=True
+        ):
+            ax.boxplot([[r["gates"][g][key] for r in mine] for g in gates], tick_labels=list(gates))
+            ax.set_title(f"{sc}: {title}")
+            if key == "ghost_cells":
+                ax.set_yscale("symlog")
+        path = folder / f"gates_{sc}.png"
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=100, format="png")
+        plt.close(fig)
+        written.append(path)
+    return [str(p) for p in written]
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    return value
+
+
+def _run_study(args: argparse.Namespace, gates: tuple[str, ...]) -> int:
+    names = SCENARIOS if args.scenario in (None, "all") else tuple(s.strip() for s in args.scenario.split(",") if s.strip())
+    for name in names:
+        scenario_overrides(name)  # validates the name
+    plans = plan_sources(args.plan, args.plans)
+    user: dict[str, Any] = {"trajectory": {"distance_m": float(args.distance)}, "lidar": {"beams": int(args.beams)}}
+    user["movers"] = {"speed": float(args.mover_speed)}
+    if args.movers is not None:
+        user["movers"]["count"] = int(args.movers)
+    t0 = time.perf_counter()
+    n_runs = len(plans) * len(names) * args.seeds
+    summary, runs = study(plans, names, args.seeds, user, gates, min(args.workers, n_runs))
+    print(
+        f"{len(plans)} plan(s) x {len(names)} scenario(s) x {args.seeds} seed(s) = {n_runs} runs, "
+        f"{args.distance:g} m each; {time.perf_counter() - t0:.0f} s"
+    )
+    print(_study_table(summary), end="")
+    if args.out:
+        for p in _write_study(args.out, summary, runs, gates):
+            print(f"wrote {p}")
+    if args.json:
+        with atomic_write(args.json) as fh:
+            json.dump(_json_safe(summary), fh, indent=2)
+        print(f"wrote {args.json}")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``euclid-slam evaluate-gates``."""
     gates = tuple(g.strip() for g in args.gates.split(",") if g.strip())
@@ -169,6 +384,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--seeds={args.seeds}: give at least 1 seed")
     if args.workers < 1:
         raise ConfigError(f"--workers={args.workers}: give at least 1 process")
+    if args.scenario is not None or args.plans is not None or len(args.plan) > 1 or args.out is not None:
+        return _run_study(args, gates)
+    args.plan = args.plan[0] if args.plan else "lab.png"
+    args.movers = 1 if args.movers is None else args.movers
     t0 = time.perf_counter()
     summary = evaluate(
         args.plan,
@@ -197,6 +416,6 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.json:
         with atomic_write(args.json) as fh:
-            json.dump(summary, fh, indent=2)
+            json.dump(_json_safe(summary), fh, indent=2)
         print(f"wrote {args.json}")
     return 0

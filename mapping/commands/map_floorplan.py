@@ -89,6 +89,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=positive_int, default=None, help="number of scans (default: one closed tour)")
     parser.add_argument("--distance", type=float_in(0, 1e6, True), default=None, help="m; stop after this distance")
     parser.add_argument("--movers", type=nonneg_int, default=None, help="number of moving objects (default 1)")
+    add_world_arguments(parser)
     parser.add_argument("--mover-speed", type=float_in(0, 10, True), default=None, help="m/s (default 1.0)")
     parser.add_argument("--beams", type=positive_int, default=None, help="beams per scan (default 360)")
     parser.add_argument("--fov", type=float_in(0, 360, True), default=None, help="deg, field of view (default 360)")
@@ -120,6 +121,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_output_arguments(parser)
 
 
+def add_world_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--scenario``, ``--realistic`` and ``--no-compass``: the simulated world (shared with ``simulate``)."""
+    from sim_lidar.scenarios import SCENARIOS
+
+    parser.add_argument(
+        "--scenario", choices=SCENARIOS, default=None, help="a dynamic scenario preset (default: random_walk movers)"
+    )
+    parser.add_argument(
+        "--realistic",
+        action="store_true",
+        help="systematic odometry error, compass bias and drift, beam jitter, dropouts, dark surfaces, mixed pixels",
+    )
+    parser.add_argument("--no-compass", action="store_true", help="the robot has no compass")
+
+
+def world_presets(args: argparse.Namespace) -> dict[str, Any]:
+    """The simulation keys ``--scenario`` and ``--realistic`` set, nested by section (``{}`` for neither)."""
+    from sim_lidar.scenarios import realistic_overrides, scenario_overrides
+
+    out: dict[str, Any] = {}
+    for preset in (
+        scenario_overrides(args.scenario) if getattr(args, "scenario", None) else {},
+        realistic_overrides() if getattr(args, "realistic", False) else {},
+    ):
+        out = merge(out, preset)
+    if getattr(args, "no_compass", False):
+        out = merge(out, {"odometry": {"compass": False}})
+    return out
+
+
 def add_output_arguments(parser: argparse.ArgumentParser) -> None:
     """The recording and terminal options every mapping command shares."""
     parser.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
@@ -137,6 +168,7 @@ def build_config(args: argparse.Namespace, user: dict[str, Any] | None = None):
     user = user_config(args) if user is None else user
     data = to_dict(RunConfig())
     data["mapper"]["gate"]["name"] = DEFAULT_GATE
+    data = merge(data, {"simulation": world_presets(args)})  # presets, then the YAML, then the options
     data = merge(data, user)
     sim = data["simulation"]
     overrides: list[tuple[tuple[str, ...], Any]] = [
@@ -183,6 +215,7 @@ class MapRun:
     total_ms: NDArray[np.float64]  # (T,) mapper wall time per scan
     stage_ms: dict[str, NDArray[np.float64]]  # per-stage wall time per scan
     mapper: Any  # the Mapper, holding the occupancy grid and the static point map
+    forget: dict[str, Any] = field(default_factory=dict)  # ForgetTracker.summary() of objects that left
 
 
 def _simulate(plan: Floorplan, config, dataset: Path | None):
@@ -220,6 +253,10 @@ def _run_mapper(plan: Floorplan, run, mapper_config, recorder, progress: bool, g
     odo = integrate(start, run.odometry)
     compass = run.compass if run.compass is not None else np.full(T, np.nan)
     bar = _progress(T, f"mapping ({gate_name})", progress)
+    from mapping.evaluation.dynamics import ForgetTracker, final_layout, leave_events
+
+    dt = float(run.times[1] - run.times[0]) if T > 1 else 0.1
+    tracker = ForgetTracker(leave_events(final_layout(plan, run), run), dt)
     angles = run.angles
     cos_a, sin_a = np.cos(angles), np.sin(angles)
     for k in range(T):
@@ -228,6 +265,7 @@ def _run_mapper(plan: Floorplan, run, mapper_config, recorder, progress: bool, g
         poses[k], covs[k], labels[k] = res.pose, res.covariance, res.labels
         total[k] = res.total_ms
         stages["gate"][k], stages["update"][k], stages["occupancy"][k] = res.gate_ms, res.update_ms, res.occupancy_ms
+        tracker.step(k, mapper.grid)
         if recorder is not None:
             r = run.ranges[k]
             c, s = np.cos(res.pose[2]), np.sin(res.pose[2])
@@ -258,7 +296,7 @@ def _run_mapper(plan: Floorplan, run, mapper_config, recorder, progress: bool, g
                 )
         bar.update(1)
     bar.close()
-    return MapRun(gate_name, poses, covs, labels, total, stages, mapper)
+    return MapRun(gate_name, poses, covs, labels, total, stages, mapper, tracker.summary())
 
 
 def _probability_or_nan(grid) -> NDArray[np.float64]:
@@ -273,48 +311,34 @@ def _progress(total: int, desc: str, enabled: bool):
 
 
 def observable_walls(plan: Floorplan, run) -> NDArray[np.bool_]:
-    """True wall cells that some beam of the true run hit (scoring only: uses the true poses).
+    """True wall cells of the final layout that some beam of the true run hit (scoring only: uses
+    the true poses); :func:`mapping.evaluation.dynamics.observable_walls`."""
+    from mapping.evaluation.dynamics import final_layout
+    from mapping.evaluation.dynamics import observable_walls as layout_walls
 
-    Each static-labelled return is placed at the true pose; the true occupied cells within one cell
-    of those endpoints are the observable walls.
-    """
-    import cv2
-
-    from sim_lidar.raycast import STATIC
-
-    hit = np.zeros(plan.occupancy.shape, dtype=np.uint8)
-    angles = run.angles
-    for k in range(run.ranges.shape[0]):
-        ok = run.labels[k] == STATIC
-        if not ok.any():
-            continue
-        x, y, th = run.poses[k]
-        r = run.ranges[k, ok]
-        a = angles[ok] + th
-        pts = np.column_stack([x + r * np.cos(a), y + r * np.sin(a)])
-        ij = plan.world_to_cell(pts)
-        inside = plan.in_bounds(ij)
-        hit[ij[inside, 1], ij[inside, 0]] = 1
-    near = cv2.dilate(hit, np.ones((3, 3), np.uint8)).astype(bool)
-    return near & plan.occupied
+    return layout_walls(final_layout(plan, run), run)
 
 
-def gate_scores(gate_labels: NDArray[np.int8], truth_labels: NDArray[np.int16]) -> dict[str, float]:
-    """Precision, recall and false-positive rate of the gate on returned beams.
+def gate_scores(gate_labels: NDArray[np.int8], truth_classes: NDArray[np.int8]) -> dict[str, Any]:
+    """Precision, recall and false-positive rate of the gate on returned beams, and per beam class.
 
-    A beam is *flagged* when its gate label is MOVING; it is *moving* when the simulator says it hit
-    a mover (label >= 1). Beams with no return are not counted.
+    A beam is *flagged* when its gate label is MOVING; it is *moving* when the simulator's class says
+    it hit an object moving now. Precision, recall and FPR count moving and static beams; semi-static
+    beams (standing objects that move at another time) are scored in ``per_label`` only.
     """
     from mapping.estimation.gate import MOVING
+    from mapping.evaluation.dynamics import CLASS_MOVING, CLASS_STATIC, gate_label_scores
     from mapping.evaluation.trajectory_metrics import gate_counts
 
-    c = gate_counts(gate_labels == MOVING, truth_labels >= 1, judged=truth_labels >= 0)
+    moving = truth_classes == CLASS_MOVING
+    c = gate_counts(gate_labels == MOVING, moving, judged=moving | (truth_classes == CLASS_STATIC))
     return {
         "precision": c.precision,
         "recall": c.recall,
         "false_positive_rate": c.false_positive_rate,
         "moving_points": c.moving,
         "static_points": c.static,
+        "per_label": gate_label_scores(gate_labels, truth_classes),
     }
 
 
@@ -322,14 +346,17 @@ def _evaluate(plan: Floorplan, run, result: MapRun, observed: NDArray[np.bool_],
     from mapping.evaluation.map_compare import compare_maps
     from mapping.evaluation.trajectory_metrics import ate_rmse, final_error, iae
 
+    from mapping.evaluation.dynamics import final_layout
+
     constructed = result.mapper.occupancy_grid().to_floorplan(f"{plan.name}_constructed")
-    cmp_ = compare_maps(constructed, plan, tolerance_cells=tolerance, observed=observed)
+    cmp_ = compare_maps(constructed, final_layout(plan, run), tolerance_cells=tolerance, observed=observed)
     steps = np.linalg.norm(np.diff(run.poses[:, :2], axis=0), axis=1)
     return {
         "ate_rmse_m": ate_rmse(result.poses, run.poses),
         "iae_m_s": iae(run.times, result.poses, run.poses),
         "final_error_m": final_error(result.poses, run.poses),
-        "gate": {"name": result.gate, **gate_scores(result.gate_labels, run.labels)},
+        "gate": {"name": result.gate, **gate_scores(result.gate_labels, run.classes)},
+        "forget": result.forget,
         "map": {
             "precision": cmp_.precision,
             "recall": cmp_.recall,
@@ -418,6 +445,17 @@ def _summary(metrics: dict) -> str:
             f"mean {m['chamfer_mean_m']:.3f} m, p95 {m['chamfer_p95_m']:.3f} m, ghost cells {m['ghost_cells']}",
         ),
         ("time per scan", f"median {t['median']:.3f} ms, p95 {t['p95']:.3f} ms"),
+        *(
+            [
+                (
+                    "forgetting",
+                    f"{metrics['forget']['forgotten']} of {metrics['forget']['mapped']} objects that left cleared, "
+                    f"median {f(metrics['forget']['forget_s_median'], '.1f')} s",
+                )
+            ]
+            if metrics.get("forget", {}).get("events")
+            else []
+        ),
     ]
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)

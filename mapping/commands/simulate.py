@@ -15,8 +15,8 @@ import numpy as np
 from floorplans.loader import load_floorplan
 from sim_lidar.lidar import LidarConfig
 from sim_lidar.movers import MODES, MoverConfig
-from sim_lidar.odometry import OdometryConfig
 from sim_lidar.run import SimulationConfig, simulate
+from sim_lidar.scenarios import SCENARIOS, realistic_overrides, scenario_overrides
 from sim_lidar.trajectory import TrajectoryConfig
 
 _LIDAR = LidarConfig()
@@ -58,9 +58,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=_TRAJ.waypoints,
         help="waypoints of the robot's closed tour: a number, or auto (20, or as many as fit, at least 3)",
     )
-    parser.add_argument("--movers", type=int, default=_MOVERS.count, help="number of moving obstacles")
+    parser.add_argument("--movers", type=int, default=None, help="number of moving obstacles (default 1, or the scenario's)")
     parser.add_argument("--mover-speed", type=float, default=_MOVERS.speed, metavar="M_S", help="mover speed in m/s")
-    parser.add_argument("--mover-mode", choices=MODES, default=_MOVERS.mode, help="how the movers move")
+    parser.add_argument("--mover-mode", choices=MODES, default=None, help="how the movers move (default random_walk)")
+    parser.add_argument("--scenario", choices=SCENARIOS, default=None, help="a dynamic scenario preset")
+    parser.add_argument(
+        "--realistic",
+        action="store_true",
+        help="systematic odometry error, compass bias and drift, beam jitter, dropouts, dark surfaces, mixed pixels",
+    )
+    parser.add_argument("--no-compass", action="store_true", help="the robot has no compass")
     parser.add_argument("--beams", type=int, default=_LIDAR.beams, help="beams per scan")
     parser.add_argument("--fov", type=float, default=_LIDAR.fov_deg, metavar="DEG", help="field of view in degrees")
     parser.add_argument(
@@ -83,14 +90,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace) -> SimulationConfig:
-    """The :class:`SimulationConfig` the options describe (ConfigError for impossible values)."""
-    return SimulationConfig(
-        trajectory=TrajectoryConfig(waypoints=args.waypoints, steps=args.steps, distance_m=args.distance),
-        odometry=OdometryConfig(),
-        lidar=LidarConfig(beams=args.beams, fov_deg=args.fov, max_range=args.max_range, range_noise=args.range_noise),
-        movers=MoverConfig(count=args.movers, speed=args.mover_speed, mode=args.mover_mode),
-        seed=args.seed,
-    )
+    """The :class:`SimulationConfig` the options describe: defaults <- ``--scenario`` <- ``--realistic``
+    <- ``--no-compass`` <- the other options (ConfigError for impossible values)."""
+    data: dict = {"trajectory": {}, "odometry": {}, "lidar": {}, "movers": {}}
+    presets = [scenario_overrides(args.scenario) if args.scenario else {}]
+    presets.append(realistic_overrides() if args.realistic else {})
+    presets.append({"odometry": {"compass": False}} if args.no_compass else {})
+    for preset in presets:
+        for section, keys in preset.items():
+            data.setdefault(section, {}).update(keys)
+    data["trajectory"].update(waypoints=args.waypoints, steps=args.steps, distance_m=args.distance)
+    data["lidar"].update(beams=args.beams, fov_deg=args.fov, max_range=args.max_range, range_noise=args.range_noise)
+    data["movers"]["speed"] = args.mover_speed
+    if args.movers is not None:
+        data["movers"]["count"] = args.movers
+    if args.mover_mode is not None:
+        data["movers"]["mode"] = args.mover_mode
+    return SimulationConfig.from_dict({**data, "seed": args.seed})
 
 
 def run(args: argparse.Namespace) -> int:
@@ -109,7 +125,8 @@ def run(args: argparse.Namespace) -> int:
         ("beams", f"{sim.angles.size} per scan, {100 * returns.mean():.1f} % returns"),
         (
             "movers",
-            f"{sim.mover_positions.shape[1]} ({config.movers.mode}), {100 * (sim.labels > 0).mean():.2f} % of beams",
+            f"{sim.mover_positions.shape[1]} objects ({config.movers.mode}, {int(sim.object_fixture.sum())} doors "
+            f"or furniture), {100 * (sim.labels > 0).mean():.2f} % of beams",
         ),
         ("seed", str(config.seed)),
         ("time", f"{elapsed:.1f} s"),

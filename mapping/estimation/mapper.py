@@ -58,10 +58,59 @@ class MapperConfig:
     noise: FilterNoise = field(default_factory=FilterNoise)
     use_unconfirmed: bool = False  # let unconfirmed points (no counterpart yet) into the pose update
     prune_every: int = 10  # scans between removals of static-map points in known free space (0: never)
+    veil_angle_deg: float = 0.0  # degrees; drop veiled points (see veiled_points) from the maps and update (0: keep)
 
     def __post_init__(self) -> None:
         if int(self.prune_every) < 0:
             raise ConfigError(f"MapperConfig.prune_every={self.prune_every}: use 0 (never) or a positive scan count")
+        if not 0.0 <= float(self.veil_angle_deg) < 90.0:
+            raise ConfigError(f"MapperConfig.veil_angle_deg={self.veil_angle_deg}: use an angle in [0, 90) degrees")
+
+
+def veiled_points(ranges: ArrayLike, angles: ArrayLike, veil_angle_deg: float) -> NDArray[np.bool_]:
+    """Beams whose point is *veiled*: the segment to a neighbouring beam's point lies within
+    ``veil_angle_deg`` of the beam's own line.
+
+    This is the shadow-point test of laser filtering (the ``ScanShadowsFilter`` of ROS
+    ``laser_filters``; Tuley, Vandapel & Hebert, "Analysis and removal of artifacts in 3-D LADAR
+    data", ICRA 2005): a mixed pixel at a depth edge lies on its beam between the near and the far
+    surface, so the lines to both neighbours run almost along the beam; points on a surface seen at
+    a grazing incidence below the angle go too. Neighbours wrap round when the beams span a full turn.
+
+    Parameters
+    ----------
+    ranges : array_like, shape (B,)
+        Metres, NaN for no return.
+    angles : array_like, shape (B,)
+        Beam angles in the robot frame, radians, in scan order.
+    veil_angle_deg : float
+        The angle; 0 veils nothing.
+
+    Returns
+    -------
+    ``(B,)`` bool.
+    """
+    r = np.asarray(ranges, dtype=np.float64)
+    a = np.asarray(angles, dtype=np.float64)
+    out = np.zeros(r.shape[0], dtype=bool)
+    if veil_angle_deg <= 0.0 or r.shape[0] < 3:
+        return out
+    ux, uy = np.cos(a), np.sin(a)
+    px, py = r * ux, r * uy
+    step = float(np.median(np.abs(np.diff(a))))
+    full = abs(float(a[-1] - a[0]) + step - 2.0 * math.pi) < 0.5 * step
+    cos_max = math.cos(math.radians(veil_angle_deg))
+    for shift in (1, -1):
+        qx, qy, rq = np.roll(px, shift), np.roll(py, shift), np.roll(r, shift)
+        dx, dy = qx - px, qy - py
+        norm = np.hypot(dx, dy)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            along = np.abs(ux * dx + uy * dy) / norm
+            bad = np.isfinite(r) & np.isfinite(rq) & (norm > 1e-9) & (along > cos_max)
+        if not full:
+            bad[0 if shift == 1 else -1] = False
+        out |= bad
+    return out
 
 
 @dataclass(frozen=True)
@@ -185,10 +234,11 @@ class Mapper:
             raise DataFormatError(f"Mapper.step: {r.shape[0]} ranges for {a.shape[0]} angles; give one angle per beam")
         finite = np.isfinite(r)
         flt = self.filter
+        veiled = veiled_points(r, a, self.config.veil_angle_deg)
         if self._prev is None:
             labels = np.where(finite, STATIC, NO_RETURN).astype(np.int8)
             tp = t1 = time.perf_counter()
-            flt.insert(r, a, finite, self.steps)
+            flt.insert(r, a, finite & ~veiled, self.steps)
             t2 = time.perf_counter()
         else:
             flt.predict(odometry_increment)
@@ -200,8 +250,8 @@ class Mapper:
             use = labels == STATIC
             if self.config.use_unconfirmed:
                 use |= labels == UNCONFIRMED
-            info = flt.update_scan(r, a, use)
-            flt.insert(r, a, labels == STATIC, self.steps)
+            info = flt.update_scan(r, a, use & ~veiled)
+            flt.insert(r, a, (labels == STATIC) & ~veiled, self.steps)
             if self.config.prune_every and self.steps % self.config.prune_every == 0:
                 self._prune()
             t2 = time.perf_counter()
@@ -210,7 +260,9 @@ class Mapper:
                     f"the pose estimate diverged at scan {self.steps} (non-finite); "
                     "check the odometry input and the assumed noise levels"
                 )
-        self.grid.update(flt.x, r, a, finite & (labels != MOVING))
+        # a veiled beam neither marks nor clears cells (range 0 is skipped by the grid)
+        r_grid = np.where(veiled, 0.0, r) if veiled.any() else r
+        self.grid.update(flt.x, r_grid, a, finite & (labels != MOVING) & ~veiled)
         t3 = time.perf_counter()
         self._prev = (r, labels, a)
         self._x_prev = flt.x.copy()

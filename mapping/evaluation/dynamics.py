@@ -199,8 +199,31 @@ def gate_label_scores(gate_labels: NDArray[np.integer], classes: NDArray[np.inte
         given = int(answer.sum())
         out[name] = {
             "beams": n,
+            "given": given,
             "flagged_fraction": float((flagged & mine).sum() / n) if n else math.nan,
             "recall": float((answer & mine).sum() / n) if n else math.nan,
             "precision": float((answer & right).sum() / given) if given else math.nan,
+        }
+    return out
+
+
+def pool_label_scores(per_run: list[dict[str, dict[str, Any]]]) -> dict[str, dict[str, Any]]:
+    """Pool :func:`gate_label_scores` of several runs (fractions weighted by their beam counts)."""
+    out: dict[str, dict[str, Any]] = {}
+    for name in _CLASS_NAMES.values():
+        rows = [r[name] for r in per_run if name in r]
+        beams = sum(r["beams"] for r in rows)
+        given = sum(r["given"] for r in rows)
+
+        def mean(key: str, weight: str, rows=rows) -> float:
+            w = sum(r[weight] for r in rows if r[weight])
+            return sum(r[key] * r[weight] for r in rows if r[weight]) / w if w else math.nan
+
+        out[name] = {
+            "beams": beams,
+            "given": given,
+            "flagged_fraction": mean("flagged_fraction", "beams"),
+            "recall": mean("recall", "beams"),
+            "precision": mean("precision", "given"),
         }
     return out
