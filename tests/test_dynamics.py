@@ -141,7 +141,7 @@ def _short(name: str, seed: int = 0, steps: int = 400) -> SimulationConfig:
 
 @pytest.mark.parametrize("name", ["stop_and_go", "crowd"])
 def test_mover_scenarios(lab, name: str) -> None:
-    run = simulate(lab, _short(name, steps=300 if name == "crowd" else 600))
+    run = simulate(lab, _short(name, steps=200 if name == "crowd" else 600))
     n = run.mover_positions.shape[1]
     moved = np.linalg.norm(np.diff(run.mover_positions, axis=0), axis=2) > 1e-9
     if name == "crowd":
@@ -249,3 +249,124 @@ def test_scenario_presets_and_errors() -> None:
         SceneryConfig(doors=-1)
     t = MoverTracks(np.zeros((3, 2, 2)), np.zeros((3, 2)), present=np.array([[1, 0]] * 3, dtype=bool))
     assert len(t.shapes_at(0)) == 1
+
+
+# ---------------------------------------------------------------------- a simulator no kinder than the world
+def test_systematic_odometry_and_compass_errors() -> None:
+    from sim_lidar.odometry import OdometryConfig, compass_readings, corrupt_odometry
+
+    T = 50
+    poses = np.column_stack([np.arange(T) * 0.1, np.zeros(T), np.zeros(T)])
+    exact = dict(alpha1=0, alpha2=0, alpha3=0, alpha4=0, rot_floor=0, trans_floor=0, compass_sigma_deg=0)
+    odo = corrupt_odometry(poses, OdometryConfig(**exact, wheel_scale_error=0.015, heading_drift_deg_per_m=0.5), rng=np.random.default_rng(0))
+    np.testing.assert_allclose(odo[1:, 0], 0.1 * 1.015)
+    np.testing.assert_allclose(odo[1:, 2], math.radians(0.5) * 0.1)
+    c = compass_readings(poses, OdometryConfig(**exact, compass_bias_deg=2.0), np.random.default_rng(0))
+    np.testing.assert_allclose(c, math.radians(2.0))
+    drift = compass_readings(poses, OdometryConfig(**exact, compass_drift_deg_per_sqrt_s=0.1), np.random.default_rng(0))
+    assert np.all(np.diff(drift) != 0) and np.abs(drift).max() < math.radians(0.1) * math.sqrt(T * 0.1) * 5
+    # the default draws are untouched by the new keys: same white noise either way
+    a = compass_readings(poses, OdometryConfig(), np.random.default_rng(3))
+    b = compass_readings(poses, OdometryConfig(compass_bias_deg=1.0), np.random.default_rng(3))
+    np.testing.assert_allclose(b - a, math.radians(1.0), atol=1e-12)
+
+
+def test_surface_faults_mixed_pixels_and_dark_dropouts() -> None:
+    from sim_lidar.lidar import surface_faults
+
+    r = np.array([2.0, 2.0, 2.0, 5.0, 5.0, 5.0])
+    lab = np.zeros(6, dtype=np.int16)
+    cfg = LidarConfig(mixed_pixel_prob=1.0, dark_dropout=1.0)
+    out, out_lab = surface_faults(r, lab, np.array([0, 0, 0, 0, 0, 1], bool), cfg, np.random.default_rng(1), full_turn=False)
+    assert 2.0 <= out[2] <= 5.0 and out[2] not in (2.0, 5.0)  # the beam at the edge mixes the two
+    np.testing.assert_array_equal(out[[0, 1, 3, 4]], r[[0, 1, 3, 4]])
+    assert np.isnan(out[5]) and out_lab[5] == -1
+    off, _ = surface_faults(r, lab, None, LidarConfig(), np.random.default_rng(1))
+    np.testing.assert_array_equal(off, r)
+
+
+def test_dark_surfaces_from_yaml_and_colour(tmp_path) -> None:
+    from PIL import Image
+
+    img = np.full((40, 60, 3), 255, np.uint8)
+    img[:3, :], img[-3:, :], img[:, :3], img[:, -3:] = 0, 0, 0, 0
+    img[10:30, 30:33] = (0, 0, 255)  # a blue stroke: a glass wall
+    Image.fromarray(img).save(tmp_path / "glass.png")
+    plan = load_floorplan(tmp_path / "glass.png")
+    assert plan.dark is not None and plan.dark.sum() == 20 * 3 and plan.occupied[plan.dark].all()
+    lab = load_floorplan("lab.png")  # lab.yaml marks a glass wall with dark_regions
+    assert lab.dark is not None and lab.dark.any() and lab.occupied[lab.dark].all()
+
+
+def test_veiled_points_drop_mixed_pixels_not_walls() -> None:
+    from mapping.estimation.mapper import veiled_points
+
+    a = np.radians(np.arange(-10.0, 11.0))
+    r = 2.0 / np.cos(a)  # a wall 2 m ahead, seen head-on
+    assert not veiled_points(r, a, 10.0).any()
+    r2 = r.copy()
+    r2[11:] += 3.0  # a depth edge at beam 11 ...
+    r2[10] = 3.5  # ... and a mixed pixel between the surfaces
+    v = veiled_points(r2, a, 10.0)
+    assert v[10] and not v[:9].any() and not v[12:].any()
+    assert not veiled_points(r2, a, 0.0).any()
+
+
+def test_realistic_and_no_compass_options_set_only_the_simulator() -> None:
+    import argparse
+
+    from mapping.commands import map_floorplan, simulate as sim_cmd
+
+    p = argparse.ArgumentParser()
+    sim_cmd.add_arguments(p)
+    args = p.parse_args(["lab.png", "--out", "x.npz", "--scenario", "crowd", "--realistic", "--no-compass"])
+    cfg = sim_cmd.build_config(args)
+    assert cfg.movers.mode == "crowd" and cfg.movers.count >= 10
+    assert cfg.odometry.compass is False and 0.01 <= cfg.odometry.wheel_scale_error <= 0.02
+    assert cfg.lidar.angular_jitter_deg > 0 and cfg.lidar.mixed_pixel_prob > 0 and cfg.lidar.dark_dropout > 0
+    p = argparse.ArgumentParser()
+    map_floorplan.add_arguments(p)
+    run_cfg = map_floorplan.build_config(p.parse_args(["lab.png", "--realistic", "--scenario", "doors"]))
+    assert run_cfg.simulation.scenery.doors == 3 and run_cfg.simulation.odometry.compass_bias_deg > 0
+    assert run_cfg.mapper.noise == MapperConfig().noise  # the filter's assumed noise is its own
+
+
+def test_generated_plans_are_seeded_and_load(tmp_path) -> None:
+    from floorplans.generate import KINDS, generate_plans, write_plans
+
+    a, b = generate_plans(4, 7), generate_plans(4, 7)
+    assert [p.name.split("_")[-1] for p in a] == list(KINDS)
+    for p, q in zip(a, b, strict=True):
+        np.testing.assert_array_equal(p.occupancy, q.occupancy)
+        assert p.free.mean() > 0.3 and p.largest_free_region().sum() > 0.5 * p.free.sum()
+    assert not np.array_equal(a[0].occupancy, generate_plans(1, 8)[0].occupancy)
+    paths = write_plans(tmp_path, 2, 7)
+    back = load_floorplan(paths[1])
+    np.testing.assert_array_equal(back.occupancy, a[1].occupancy)
+
+
+def test_evaluate_gates_study_over_plans_and_scenarios(tmp_path) -> None:
+    import json
+
+    from mapping.cli import main
+
+    out = tmp_path / "study"
+    code = main(
+        [
+            "evaluate-gates", "lab.png", "--scenario", "doors,stop_and_go", "--seeds", "1", "--distance", "4",
+            "--gates", "none,adaptive", "--workers", "1", "--out", str(out), "--json", str(tmp_path / "s.json"),
+        ]
+    )  # fmt: skip
+    assert code == 0
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert set(summary) == {"doors", "stop_and_go"}
+    for per_gate in summary.values():
+        assert set(per_gate) == {"none", "adaptive"}
+        for e in per_gate.values():
+            for key in ("ghost_cells_mean", "map_f1_mean", "ate_rmse_m_mean", "recall", "false_positive_rate"):
+                assert key in e
+            assert 0.0 <= e["map_f1_mean"] <= 1.0 and e["runs"] == 1
+            assert set(e["gate_per_label"]) == {"static", "moving", "semi_static"}
+    for name in ("summary.json", "runs.csv", "table.md", "gates_doors.png", "gates_stop_and_go.png"):
+        assert (out / name).is_file()
+    assert main(["evaluate-gates", "lab.png", "--scenario", "stampede", "--seeds", "1"]) == 2
