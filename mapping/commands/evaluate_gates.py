@@ -33,8 +33,7 @@ from floorplans.loader import IMAGE_SUFFIXES, YAML_SUFFIXES, load_floorplan
 from mapping.core.errors import ConfigError, FloorplanError
 from mapping.core.fileio import atomic_write
 from mapping.estimation.gate import GATES, MOVING, GateConfig
-from mapping.estimation.mapper import Mapper, MapperConfig
-from mapping.estimation.scan_filter import FilterNoise
+from mapping.estimation.mapper import MapperConfig
 from mapping.evaluation.dynamics import (
     CLASS_MOVING,
     CLASS_STATIC,
@@ -45,9 +44,12 @@ from mapping.evaluation.dynamics import (
     observable_walls,
     pool_label_scores,
 )
-from sim_lidar.scenarios import SCENARIOS, scenario_overrides
 from mapping.evaluation.map_compare import compare_maps
 from mapping.evaluation.trajectory_metrics import GateCounts, ate_rmse, gate_counts
+from mapping.outputs.recording import ForgetRecorder, NullRecorder
+from mapping.pipeline import run_scans
+from mapping.sources.scan_source import ScanSource
+from sim_lidar.scenarios import SCENARIOS, scenario_overrides
 
 log = logging.getLogger(__name__)
 
@@ -79,49 +81,43 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", metavar="FILE", default=None, help="write the per-gate summary as JSON here")
 
 
-def map_run(plan: Any, run: Any, gate: str, noise: FilterNoise, config: MapperConfig | None = None) -> dict[str, Any]:
-    """Map one simulated run with one gate and score it against the simulator's truth.
+def map_run(plan: Any, run: Any, gate: str, config: MapperConfig | None = None) -> dict[str, Any]:
+    """Map one simulated run with one gate through the scan loop and score it against the simulator's truth.
 
     The map is scored against the final true layout (:mod:`mapping.evaluation.dynamics`): ghost
     cells, F1 on the observable walls, the forget times of objects that left; the gate per beam
     class, and ``gate_counts`` over moving (positive) and static beams (semi-static beams aside).
     """
     base = config or MapperConfig()
-    cfg = replace(base, gate=replace(base.gate, name=gate), noise=noise)
-    mapper = Mapper(cfg, plan, run.poses[0])
+    cfg = replace(base, gate=replace(base.gate, name=gate))
     layout = final_layout(plan, run)
     dt = float(run.times[1] - run.times[0]) if run.times.shape[0] > 1 else 0.1
     tracker = ForgetTracker(leave_events(layout, run), dt)
-    T = run.poses.shape[0]
-    est = np.empty((T, 3))
-    labels = np.empty(run.ranges.shape, dtype=np.int8)
-    total = np.empty(T)
-    parts = np.empty((T, 3))
-    angles = np.ascontiguousarray(run.angles, dtype=np.float64)
-    for k in range(T):
-        res = mapper.step(run.ranges[k], angles, run.odometry[k], run.compass[k])
-        est[k] = res.pose
-        labels[k] = res.labels
-        total[k] = res.total_ms
-        parts[k] = (res.gate_ms, res.update_ms, res.occupancy_ms)
-        tracker.step(k, mapper.grid)
+    recorder = ForgetRecorder(NullRecorder(), tracker, cfg.occupancy.occupied_thresh)
+    res = run_scans(ScanSource.from_simulated_run(run), cfg, plan, recorder)
+    parts = np.column_stack([res.stage_ms["gate"], res.stage_ms["update"], res.stage_ms["occupancy"]])
     cmp_ = compare_maps(
-        mapper.occupancy_grid().to_floorplan("constructed"), layout, tolerance_cells=2, observed=observable_walls(layout, run)
+        res.mapper.occupancy_grid().to_floorplan("constructed"),
+        layout,
+        tolerance_cells=2,
+        observed=observable_walls(layout, run),
     )
     classes = run.classes
     return {
-        "ate_rmse_m": ate_rmse(est, run.poses),
+        "ate_rmse_m": ate_rmse(res.poses, run.poses),
         # returned beams of objects moving now (positive) and of static walls; semi-static aside
         "gate_counts": gate_counts(
-            labels == MOVING, classes == CLASS_MOVING, judged=(classes == CLASS_MOVING) | (classes == CLASS_STATIC)
+            res.gate_labels == MOVING,
+            classes == CLASS_MOVING,
+            judged=(classes == CLASS_MOVING) | (classes == CLASS_STATIC),
         ),
-        "gate_per_label": gate_label_scores(labels, classes),
+        "gate_per_label": gate_label_scores(res.gate_labels, classes),
         "map_f1": cmp_.f1,
         "ghost_cells": cmp_.ghost_cells,
         "forget": tracker.summary(),
-        "ms_per_scan_median": float(np.median(total[1:])),
+        "ms_per_scan_median": float(np.median(res.total_ms[1:])),
         "ms_stage_median": [float(v) for v in np.median(parts[1:], axis=0)],
-        "scans": T,
+        "scans": int(run.poses.shape[0]),
     }
 
 
@@ -134,8 +130,7 @@ def _one_seed(job: tuple[str, int, dict[str, Any], tuple[str, ...]]) -> dict[str
     t0 = time.perf_counter()
     run = simulate(plan, sim_cfg)
     log.info("seed %d: simulated %d scans in %.1f s", seed, run.poses.shape[0], time.perf_counter() - t0)
-    noise = FilterNoise()
-    return {g: map_run(plan, run, g, noise) for g in gates}
+    return {g: map_run(plan, run, g) for g in gates}
 
 
 def evaluate(
@@ -222,8 +217,7 @@ def _one_run(job: tuple[str, str, int, dict[str, Any], tuple[str, ...]]) -> dict
     t0 = time.perf_counter()
     run = simulate(plan, sim_cfg)
     log.info("%s %s seed %d: %d scans in %.1f s", plan.name, scenario, seed, run.steps, time.perf_counter() - t0)
-    noise = FilterNoise()
-    return {"plan": plan.name, "scenario": scenario, "seed": seed, "gates": {g: map_run(plan, run, g, noise) for g in gates}}
+    return {"plan": plan.name, "scenario": scenario, "seed": seed, "gates": {g: map_run(plan, run, g) for g in gates}}
 
 
 def study(

@@ -16,7 +16,7 @@ from floorplans.loader import load_floorplan
 from sim_lidar.lidar import LidarConfig
 from sim_lidar.movers import MODES, MoverConfig
 from sim_lidar.run import SimulationConfig, simulate
-from sim_lidar.scenarios import SCENARIOS, realistic_overrides, scenario_overrides
+from mapping.commands.common import add_world_arguments, world_presets
 from sim_lidar.trajectory import TrajectoryConfig
 
 _LIDAR = LidarConfig()
@@ -61,13 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--movers", type=int, default=None, help="number of moving obstacles (default 1, or the scenario's)")
     parser.add_argument("--mover-speed", type=float, default=_MOVERS.speed, metavar="M_S", help="mover speed in m/s")
     parser.add_argument("--mover-mode", choices=MODES, default=None, help="how the movers move (default random_walk)")
-    parser.add_argument("--scenario", choices=SCENARIOS, default=None, help="a dynamic scenario preset")
-    parser.add_argument(
-        "--realistic",
-        action="store_true",
-        help="systematic odometry error, compass bias and drift, beam jitter, dropouts, dark surfaces, mixed pixels",
-    )
-    parser.add_argument("--no-compass", action="store_true", help="the robot has no compass")
+    add_world_arguments(parser)
     parser.add_argument("--beams", type=int, default=_LIDAR.beams, help="beams per scan")
     parser.add_argument("--fov", type=float, default=_LIDAR.fov_deg, metavar="DEG", help="field of view in degrees")
     parser.add_argument(
@@ -93,12 +87,8 @@ def build_config(args: argparse.Namespace) -> SimulationConfig:
     """The :class:`SimulationConfig` the options describe: defaults <- ``--scenario`` <- ``--realistic``
     <- ``--no-compass`` <- the other options (ConfigError for impossible values)."""
     data: dict = {"trajectory": {}, "odometry": {}, "lidar": {}, "movers": {}}
-    presets = [scenario_overrides(args.scenario) if args.scenario else {}]
-    presets.append(realistic_overrides() if args.realistic else {})
-    presets.append({"odometry": {"compass": False}} if args.no_compass else {})
-    for preset in presets:
-        for section, keys in preset.items():
-            data.setdefault(section, {}).update(keys)
+    for section, keys in world_presets(args).items():
+        data.setdefault(section, {}).update(keys)
     data["trajectory"].update(waypoints=args.waypoints, steps=args.steps, distance_m=args.distance)
     data["lidar"].update(beams=args.beams, fov_deg=args.fov, max_range=args.max_range, range_noise=args.range_noise)
     data["movers"]["speed"] = args.mover_speed

@@ -158,16 +158,21 @@ class ForgetTracker:
 
     def step(self, k: int, grid: OccupancyGrid) -> None:
         """Record the event cells the map holds at their departure and which of them cleared."""
-        thr = logit(grid.config.occupied_thresh)
-        L = grid.log_odds
+        self._step(k, grid.log_odds, logit(grid.config.occupied_thresh))
+
+    def step_probability(self, k: int, probability: NDArray[np.float64], occupied_thresh: float) -> None:
+        """:meth:`step` from the grid's occupancy probabilities (NaN: never observed)."""
+        self._step(k, probability, occupied_thresh)
+
+    def _step(self, k: int, value: NDArray[np.float64], above: float) -> None:
         for e_i, e in enumerate(self.events):
             if e.step == k:
-                occ = L[e.cells[:, 0], e.cells[:, 1]] > thr
+                occ = value[e.cells[:, 0], e.cells[:, 1]] > above
                 if occ.any():
                     self.watched[e_i] = e.cells[occ]
             if e_i in self.watched and e_i not in self.forget_s and k >= e.step:
                 c = self.watched[e_i]
-                if not (L[c[:, 0], c[:, 1]] > thr).any():
+                if not (value[c[:, 0], c[:, 1]] > above).any():
                     self.forget_s[e_i] = (k - e.step) * self.dt
 
     def summary(self) -> dict[str, Any]:
