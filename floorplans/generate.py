@@ -137,7 +137,9 @@ def generate_plans(count: int, seed: int) -> list[Floorplan]:
     if count < 1:
         raise ConfigError(f"count={count}: generate at least 1 plan")
     rngs = np.random.default_rng(seed).spawn(count)
-    return [generate_plan(rngs[i], KINDS[i % len(KINDS)], f"plan_{i:03d}_{KINDS[i % len(KINDS)]}") for i in range(count)]
+    return [
+        generate_plan(rngs[i], KINDS[i % len(KINDS)], f"plan_{i:03d}_{KINDS[i % len(KINDS)]}") for i in range(count)
+    ]
 
 
 def write_plans(out: str | Path, count: int, seed: int) -> list[Path]:

@@ -180,13 +180,18 @@ def _doors(
         closed = np.mod(t + phase, period) >= cfg.door_open_fraction * period
         near = np.hypot(*(poses[:, :2] - c).T) < 0.5 * length + robot_radius + cfg.door_clear_m
         present[:, i] = closed & ~near
-    return MoverTracks(positions, headings, "box", is_box=np.ones(n_doors, bool), sizes=sizes, present=present,
-                       fixture=np.ones(n_doors, bool))
+    return MoverTracks(
+        positions,
+        headings,
+        "box",
+        is_box=np.ones(n_doors, bool),
+        sizes=sizes,
+        present=present,
+        fixture=np.ones(n_doors, bool),
+    )
 
 
-def _furniture(
-    plan: Floorplan, poses: NDArray[np.float64], cfg: SceneryConfig, rng, robot_radius
-) -> MoverTracks:
+def _furniture(plan: Floorplan, poses: NDArray[np.float64], cfg: SceneryConfig, rng, robot_radius) -> MoverTracks:
     T = poses.shape[0]
     half_diag = 0.5 * math.hypot(*cfg.furniture_size)
     clear_robot = robot_radius + half_diag + 0.3
@@ -308,7 +313,10 @@ def fixture_plan(plan: Floorplan, tracks: MoverTracks) -> Floorplan:
         changes = np.flatnonzero(np.any(np.diff(tracks.positions[:, i], axis=0) != 0, axis=1)) + 1
         for k in np.concatenate([[0], changes]):
             mask |= footprint_mask(
-                plan, tracks.positions[k, i][None], tracks.sizes[i][None], tracks.is_box[i : i + 1],
+                plan,
+                tracks.positions[k, i][None],
+                tracks.sizes[i][None],
+                tracks.is_box[i : i + 1],
                 tracks.headings[k, i : i + 1],
             )
     return plan.with_occupied(mask, plan.name)

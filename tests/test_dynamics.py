@@ -258,7 +258,11 @@ def test_systematic_odometry_and_compass_errors() -> None:
     T = 50
     poses = np.column_stack([np.arange(T) * 0.1, np.zeros(T), np.zeros(T)])
     exact = dict(alpha1=0, alpha2=0, alpha3=0, alpha4=0, rot_floor=0, trans_floor=0, compass_sigma_deg=0)
-    odo = corrupt_odometry(poses, OdometryConfig(**exact, wheel_scale_error=0.015, heading_drift_deg_per_m=0.5), rng=np.random.default_rng(0))
+    odo = corrupt_odometry(
+        poses,
+        OdometryConfig(**exact, wheel_scale_error=0.015, heading_drift_deg_per_m=0.5),
+        rng=np.random.default_rng(0),
+    )
     np.testing.assert_allclose(odo[1:, 0], 0.1 * 1.015)
     np.testing.assert_allclose(odo[1:, 2], math.radians(0.5) * 0.1)
     c = compass_readings(poses, OdometryConfig(**exact, compass_bias_deg=2.0), np.random.default_rng(0))
@@ -277,7 +281,9 @@ def test_surface_faults_mixed_pixels_and_dark_dropouts() -> None:
     r = np.array([2.0, 2.0, 2.0, 5.0, 5.0, 5.0])
     lab = np.zeros(6, dtype=np.int16)
     cfg = LidarConfig(mixed_pixel_prob=1.0, dark_dropout=1.0)
-    out, out_lab = surface_faults(r, lab, np.array([0, 0, 0, 0, 0, 1], bool), cfg, np.random.default_rng(1), full_turn=False)
+    out, out_lab = surface_faults(
+        r, lab, np.array([0, 0, 0, 0, 0, 1], bool), cfg, np.random.default_rng(1), full_turn=False
+    )
     assert 2.0 <= out[2] <= 5.0 and out[2] not in (2.0, 5.0)  # the beam at the edge mixes the two
     np.testing.assert_array_equal(out[[0, 1, 3, 4]], r[[0, 1, 3, 4]])
     assert np.isnan(out[5]) and out_lab[5] == -1
@@ -315,7 +321,8 @@ def test_veiled_points_drop_mixed_pixels_not_walls() -> None:
 def test_realistic_and_no_compass_options_set_only_the_simulator() -> None:
     import argparse
 
-    from mapping.commands import map_floorplan, simulate as sim_cmd
+    from mapping.commands import map_floorplan
+    from mapping.commands import simulate as sim_cmd
 
     p = argparse.ArgumentParser()
     sim_cmd.add_arguments(p)

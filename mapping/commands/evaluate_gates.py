@@ -343,7 +343,9 @@ def _json_safe(value: Any) -> Any:
 
 
 def _run_study(args: argparse.Namespace, gates: tuple[str, ...]) -> int:
-    names = SCENARIOS if args.scenario in (None, "all") else tuple(s.strip() for s in args.scenario.split(",") if s.strip())
+    names = (
+        SCENARIOS if args.scenario in (None, "all") else tuple(s.strip() for s in args.scenario.split(",") if s.strip())
+    )
     for name in names:
         scenario_overrides(name)  # validates the name
     plans = plan_sources(args.plan, args.plans)

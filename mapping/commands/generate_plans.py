@@ -16,7 +16,9 @@ from mapping.commands.argtypes import nonneg_int, positive_int
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``euclid-slam generate-plans``."""
     parser.add_argument("--out", type=Path, required=True, help="folder to write the plans into")
-    parser.add_argument("--count", type=positive_int, default=50, help=f"number of plans (kinds in turn: {', '.join(KINDS)})")
+    parser.add_argument(
+        "--count", type=positive_int, default=50, help=f"number of plans (kinds in turn: {', '.join(KINDS)})"
+    )
     parser.add_argument("--seed", type=nonneg_int, default=0, help="random seed; same seed, same plans")
 
 

@@ -217,8 +217,8 @@ def gate_scores(gate_labels: NDArray[np.int8], truth_classes: NDArray[np.int8]) 
 def _evaluate(
     plan: Floorplan, run, result: ScanRunResult, observed: NDArray[np.bool_], tolerance: int
 ) -> dict[str, Any]:
-    from mapping.evaluation.map_compare import compare_maps
     from mapping.evaluation.dynamics import final_layout
+    from mapping.evaluation.map_compare import compare_maps
     from mapping.evaluation.trajectory_metrics import aligned_ate, ate_rmse, final_error, iae
 
     constructed = result.mapper.occupancy_grid().to_floorplan(f"{plan.name}_constructed")

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 
 from floorplans.loader import load_floorplan
+from mapping.commands.common import add_world_arguments, world_presets
 from sim_lidar.lidar import LidarConfig
 from sim_lidar.movers import MODES, MoverConfig
 from sim_lidar.run import SimulationConfig, simulate
-from mapping.commands.common import add_world_arguments, world_presets
 from sim_lidar.trajectory import TrajectoryConfig
 
 _LIDAR = LidarConfig()
@@ -58,7 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=_TRAJ.waypoints,
         help="waypoints of the robot's closed tour: a number, or auto (20, or as many as fit, at least 3)",
     )
-    parser.add_argument("--movers", type=int, default=None, help="number of moving obstacles (default 1, or the scenario's)")
+    parser.add_argument(
+        "--movers", type=int, default=None, help="number of moving obstacles (default 1, or the scenario's)"
+    )
     parser.add_argument("--mover-speed", type=float, default=_MOVERS.speed, metavar="M_S", help="mover speed in m/s")
     parser.add_argument("--mover-mode", choices=MODES, default=None, help="how the movers move (default random_walk)")
     add_world_arguments(parser)
