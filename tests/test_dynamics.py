@@ -360,7 +360,7 @@ def test_evaluate_gates_study_over_plans_and_scenarios(tmp_path) -> None:
     out = tmp_path / "study"
     code = main(
         [
-            "evaluate-gates", "lab.png", "--scenario", "doors,stop_and_go", "--seeds", "1", "--distance", "4",
+            "evaluate-gates", "lab.png", "--scenario", "doors,stop_and_go", "--seeds", "1", "--distance", "2",
             "--gates", "none,adaptive", "--workers", "1", "--out", str(out), "--json", str(tmp_path / "s.json"),
         ]
     )  # fmt: skip
