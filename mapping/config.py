@@ -52,10 +52,17 @@ class RecordingConfig:
 
     enabled: bool = True
     occupancy_every_s: float = 1.0  # s of robot time between occupancy-grid snapshots in the recording
+    # scans recorded in full (about 5.5 kB each); after them only every thin_every-th scan (null: all)
+    full_detail_scans: int | None = 10_000
+    thin_every: int = 10
 
     def __post_init__(self) -> None:
         if not self.occupancy_every_s > 0:
             raise ConfigError(f"recording.occupancy_every_s must be > 0 s, got {self.occupancy_every_s}")
+        if self.full_detail_scans is not None and self.full_detail_scans < 0:
+            raise ConfigError(f"recording.full_detail_scans must be >= 0 or null, got {self.full_detail_scans}")
+        if self.thin_every < 1:
+            raise ConfigError(f"recording.thin_every must be >= 1, got {self.thin_every}")
 
 
 @dataclass

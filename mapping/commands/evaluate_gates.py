@@ -46,7 +46,7 @@ from mapping.evaluation.dynamics import (
 )
 from mapping.evaluation.map_compare import compare_maps
 from mapping.evaluation.trajectory_metrics import GateCounts, ate_rmse, gate_counts
-from mapping.outputs.recording import ForgetRecorder, NullRecorder
+from mapping.outputs.recorder import ForgetRecorder, NullRecorder
 from mapping.pipeline import run_scans
 from mapping.sources.scan_source import ScanSource
 from sim_lidar.scenarios import SCENARIOS, scenario_overrides

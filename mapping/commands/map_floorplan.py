@@ -170,7 +170,7 @@ def _run_mapper(
     """The scan loop over the simulated run with gate ``gate_name``; the truth only reaches the recorder."""
     cfg = dataclasses.replace(mapper_config, gate=dataclasses.replace(mapper_config.gate, name=gate_name))
     from mapping.evaluation.dynamics import ForgetTracker, final_layout, leave_events
-    from mapping.outputs.recording import ForgetRecorder
+    from mapping.outputs.recorder import ForgetRecorder
 
     dt = float(run.times[1] - run.times[0]) if run.times.shape[0] > 1 else 0.1
     tracker = ForgetTracker(leave_events(final_layout(plan, run), run), dt)
@@ -376,7 +376,8 @@ def _fmt(v: Any, fmt: str = ".3f") -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run the whole pipeline; returns the exit code."""
-    from mapping.outputs.recording import NullRecorder, RerunRecorder
+    from mapping.outputs.recorder import NullRecorder
+    from mapping.outputs.recording import RerunRecorder
 
     t_start = time.perf_counter()
     plan = load_floorplan(args.plan, resolution=args.resolution)
@@ -404,7 +405,12 @@ def run(args: argparse.Namespace) -> int:
         # Only the run with the chosen gate is recorded; the others are for the side-by-side table.
         recorder = (
             RerunRecorder(
-                out / "recording.rrd", recording_name=f"{plan.name} ({name})", occupancy_every=every, spawn=args.spawn
+                out / "recording.rrd",
+                recording_name=f"{plan.name} ({name})",
+                occupancy_every=every,
+                spawn=args.spawn,
+                full_detail_scans=config.recording.full_detail_scans,
+                thin_every=config.recording.thin_every,
             )
             if record and name == main_gate
             else NullRecorder()
