@@ -23,6 +23,7 @@ from mapping.estimation import gate as gate_mod
 from mapping.estimation.correlative import CorrelativeConfig
 from mapping.estimation.gate import GateConfig
 from mapping.estimation.kiss_odometry import KissOdometryConfig
+from mapping.estimation.lidar_slam import LidarSlamConfig
 from mapping.estimation.mapper import MapperConfig
 from mapping.estimation.occupancy import OccupancyConfig
 from mapping.estimation.prealign import PrealignConfig
@@ -33,6 +34,7 @@ from sim_lidar.run import SimulationConfig
 log = logging.getLogger(__name__)
 
 __all__ = [
+    "BACKENDS",
     "DEFAULT_ODOMETRY",
     "ODOMETRY_MODES",
     "ComparisonConfig",
@@ -88,18 +90,31 @@ class RunConfig:
 
 ODOMETRY_MODES = ("log", "none", "perturbed", "kiss-icp")
 DEFAULT_ODOMETRY = "log"
+BACKENDS = ("auto", "slam", "filter")
 
 
 # ---------------------------------------------------------------------- configuration
 @dataclass
 class PerturbationConfig:
-    """The noise added to the log's increments in ``--odometry perturbed`` (std per step)."""
+    """The error added to the log's increments in ``--odometry perturbed``
+    (:func:`mapping.estimation.kiss_odometry.perturb_increments`): random per step, and systematic.
+
+    The log's poses on Intel and the corrected Radish logs are a SLAM-corrected trajectory, so
+    ``log`` and ``perturbed`` start from near-perfect motion; the lidar-only figure is the headline.
+    """
 
     trans_frac: float = 0.05  # std of the noise on dx and on dy, fraction of the step length
-    rot_deg_per_m: float = 2.0  # std of the noise on dtheta, degrees per metre of step length
+    rot_deg_per_m: float = 2.0  # std of the noise on dtheta from translation, degrees per metre of step length
+    rot_frac: float = 0.05  # std of the noise on dtheta from rotation, fraction of the turn (Thrun's alpha1)
+    scale_error: float = 0.01  # systematic wheel-scale error: every step is 1 % too long
+    drift_deg_per_m: float = 0.2  # systematic heading drift, degrees per metre
 
     def __post_init__(self) -> None:
-        for name in ("trans_frac", "rot_deg_per_m"):
+        if not (math.isfinite(self.scale_error) and abs(self.scale_error) < 1.0):
+            raise ConfigError(f"perturbation.scale_error={self.scale_error!r}: must be in (-1, 1)")
+        if not math.isfinite(self.drift_deg_per_m):
+            raise ConfigError(f"perturbation.drift_deg_per_m={self.drift_deg_per_m!r}: must be finite")
+        for name in ("trans_frac", "rot_deg_per_m", "rot_frac"):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"perturbation.{name}={value!r}: must be a finite number >= 0")
@@ -150,6 +165,10 @@ class LogRunConfig:
             local_scans=20,
         )
     )
+    # the estimator: "slam" (submaps, loop closure, pose graph: mapping.estimation.lidar_slam), "filter"
+    # (the UKF mapper of the paper), or "auto": slam without odometry, the filter with a motion input
+    backend: str = "auto"
+    slam: LidarSlamConfig = field(default_factory=LidarSlamConfig)
     perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
     kiss: KissOdometryConfig = field(
         default_factory=lambda: KissOdometryConfig(voxel_size=0.2, max_range=80.0, fixed_threshold=0.3)
@@ -164,7 +183,13 @@ class LogRunConfig:
         """The scan loop's motion prediction and pre-alignment for this run."""
         return FrontEndConfig(self.prealign, self.velocity_factor, self.max_step_m, self.max_turn_deg)
 
+    def uses_slam(self) -> bool:
+        """Whether this run maps with lidar SLAM (``backend``) rather than the filter."""
+        return self.backend == "slam" or (self.backend == "auto" and self.odometry == "none")
+
     def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"backend={self.backend!r}: choose one of {', '.join(BACKENDS)}")
         if self.odometry not in ODOMETRY_MODES:
             raise ConfigError(f"odometry={self.odometry!r}: choose one of {', '.join(ODOMETRY_MODES)}")
         if int(self.seed) < 0:
@@ -190,7 +215,8 @@ def mode_defaults(odometry: str, perturbation: PerturbationConfig | None = None)
     The assumed motion noise (:class:`~mapping.estimation.scan_filter.FilterNoise`, Thrun et al. 2005,
     Table 5.6) covers the error of the motion input: for ``perturbed`` the configured perturbation
     (a lateral error of ``trans_frac`` of the step is a rotation of about ``trans_frac`` rad of the
-    direction of travel, hence ``alpha1``); for ``none`` the change of velocity between scans; for
+    direction of travel, hence ``alpha1``, with ``rot_frac`` of the turn; the scale error and the
+    drift as variances of their size); for ``none`` the change of velocity between scans; for
     ``kiss-icp`` a few centimetres and a degree. The gate's ``epsilon`` grows with that
     uncertainty. The association cut-off stays narrow (0.15 m): the coarse part of the match is
     the pre-alignment's (:class:`PrealignConfig`); a wide cut-off in the mapper's own update lets
@@ -204,10 +230,11 @@ def mode_defaults(odometry: str, perturbation: PerturbationConfig | None = None)
     elif odometry == "perturbed":
         lateral = max(p.trans_frac, 1e-3)
         rot = max(math.radians(p.rot_deg_per_m), 1e-3)
+        # the systematic parts enter as variances of their size: the filter cannot know their sign
         noise = FilterNoise(
-            alpha1=lateral**2,
-            alpha2=rot**2 + lateral**2,
-            alpha3=2.0 * p.trans_frac**2 + 1e-4,
+            alpha1=lateral**2 + p.rot_frac**2,
+            alpha2=rot**2 + lateral**2 + math.radians(p.drift_deg_per_m) ** 2,
+            alpha3=2.0 * p.trans_frac**2 + p.scale_error**2 + 1e-4,
             alpha4=0.02**2,
             rot_floor=0.005,
             trans_floor=0.01,

@@ -161,8 +161,14 @@ def correlative_match(
     pose: NDArray[np.float64],
     points_xy: NDArray[np.float64],
     cfg: CorrelativeConfig,
+    weights: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], float]:
     """The pose in the window around ``pose`` that best explains the scan points (robot frame).
+
+    ``weights`` (one per point, default equal) make the score a weighted mean instead; negative
+    weights (points that must *not* lie on the map, such as samples along a beam before its return)
+    subtract, and the bound counts only the positive ones (a field is never negative, so the
+    bound stays an upper bound). The weights are normalised by the sum of the positive ones.
 
     Maximises ``s(x) = mean_i L(T_x p_i) * exp(-|t - t0|^2 / 2 sigma_t^2 - (theta - theta0)^2 / 2 sigma_r^2)``
     over translations on the field's cells within ``linear_window_m`` and rotations in
@@ -180,12 +186,18 @@ def correlative_match(
     """
     pose = np.asarray(pose, dtype=np.float64)
     pts = np.asarray(points_xy, dtype=np.float64)
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    w = np.ones(pts.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
+    ok = np.all(np.isfinite(pts), axis=1)
+    pts, w = pts[ok], w[ok]
     if pts.shape[0] > cfg.max_points:
-        pts = pts[np.linspace(0, pts.shape[0] - 1, int(cfg.max_points)).round().astype(np.int64)]
-    if pts.shape[0] < 3:
+        sel = np.linspace(0, pts.shape[0] - 1, int(cfg.max_points)).round().astype(np.int64)
+        pts, w = pts[sel], w[sel]
+    order = np.argsort(w <= 0.0, kind="stable")  # the positive weights first: the bound sums only those
+    pts, w = pts[order], w[order]
+    positive = np.maximum(w, 0.0).sum()
+    if pts.shape[0] < 3 or not positive > 0.0:
         return pose, 0.0
-    w = np.full(pts.shape[0], 1.0 / pts.shape[0])  # the score is the mean likelihood
+    w = w / positive  # the score is the (weighted) mean likelihood
     res = field.resolution
     n = math.ceil(cfg.linear_window_m / res)
     step = math.radians(cfg.angular_step_deg)
@@ -201,6 +213,7 @@ def correlative_match(
         pts[:, 0].copy(),
         pts[:, 1].copy(),
         w,
+        int(np.count_nonzero(w > 0.0)),
         thetas,
         base_x,
         base_y,
@@ -240,7 +253,7 @@ def _sum(G, ix, iy, w, di, dj):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _search(L, C, f, px, py, w, thetas, base_x, base_y, res, n, m, step, wt, wr):  # pragma: no cover - compiled
+def _search(L, C, f, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, wt, wr):  # pragma: no cover - compiled
     N = px.shape[0]
     K = thetas.shape[0]
     span = 2 * n + 1
@@ -260,7 +273,7 @@ def _search(L, C, f, px, py, w, thetas, base_x, base_y, res, n, m, step, wt, wr)
                 lo2, hi2 = b * f, min(b * f + f - 1, span - 1)
                 ey = 0.0 if lo2 <= n <= hi2 else min(abs(lo2 - n), abs(hi2 - n)) * res
                 prior = math.exp(-rot_prior - 0.5 * wt * (ex * ex + ey * ey))
-                bounds[(k * nb + a) * nb + b] = _sum(C, ix_all[k], iy_all[k], w, a * f, b * f) * prior
+                bounds[(k * nb + a) * nb + b] = _sum(C, ix_all[k][:n_pos], iy_all[k][:n_pos], w, a * f, b * f) * prior
     order = np.argsort(-bounds)
     best = -1.0
     bk, bi, bj = m, n, n
