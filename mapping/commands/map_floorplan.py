@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from floorplans import Floorplan, load_floorplan
 from mapping.commands.argtypes import float_in, nonneg_int, positive_int
-from mapping.commands.common import add_output_arguments, progress_bar, write_json
+from mapping.commands.common import add_output_arguments, add_world_arguments, progress_bar, world_presets, write_json
 from mapping.config import RunConfig
 from mapping.core.errors import ConfigError, DataFormatError
 from mapping.core.fileio import atomic_write, ensure_dir
@@ -59,6 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--movers", type=nonneg_int, default=None, help=f"number of moving objects (default {_SIM.movers.count})"
     )
+    add_world_arguments(parser)
     parser.add_argument(
         "--mover-speed", type=float_in(0, 10, True), default=None, help=f"m/s (default {_SIM.movers.speed:g})"
     )
@@ -110,6 +111,7 @@ def build_config(args: argparse.Namespace, user: dict[str, Any] | None = None):
     """Defaults <- ``--config`` YAML (``user``, read from ``args.config`` when None) <- command-line options."""
     user = user_config(args) if user is None else user
     data = to_dict(RunConfig())
+    data = merge(data, {"simulation": world_presets(args)})  # presets, then the YAML, then the options
     data = merge(data, user)
     sim = data["simulation"]
     overrides: list[tuple[tuple[str, ...], Any]] = [
@@ -167,67 +169,60 @@ def _run_mapper(
 ) -> ScanRunResult:
     """The scan loop over the simulated run with gate ``gate_name``; the truth only reaches the recorder."""
     cfg = dataclasses.replace(mapper_config, gate=dataclasses.replace(mapper_config.gate, name=gate_name))
+    from mapping.evaluation.dynamics import ForgetTracker, final_layout, leave_events
+    from mapping.outputs.recorder import ForgetRecorder
+
+    dt = float(run.times[1] - run.times[0]) if run.times.shape[0] > 1 else 0.1
+    tracker = ForgetTracker(leave_events(final_layout(plan, run), run), dt)
+    watching = ForgetRecorder(recorder, tracker, cfg.occupancy.occupied_thresh)
     source = ScanSource.from_simulated_run(run, name=plan.name)
     bar = progress_bar(len(source), f"mapping ({gate_name})", args)
-    result = run_scans(source, cfg, plan, recorder, truth=ScanTruth.from_simulated_run(run), progress=bar.update)
+    result = run_scans(source, cfg, plan, watching, truth=ScanTruth.from_simulated_run(run), progress=bar.update)
     bar.close()
-    return result
+    return result, tracker.summary()
 
 
 def observable_walls(plan: Floorplan, run) -> NDArray[np.bool_]:
-    """True wall cells that some beam of the true run hit (scoring only: uses the true poses).
+    """True wall cells of the final layout that some beam of the true run hit (scoring only: uses
+    the true poses); :func:`mapping.evaluation.dynamics.observable_walls`."""
+    from mapping.evaluation.dynamics import final_layout
+    from mapping.evaluation.dynamics import observable_walls as layout_walls
 
-    Each static-labelled return is placed at the true pose; the true occupied cells within one cell
-    of those endpoints are the observable walls.
-    """
-    import cv2
-
-    from sim_lidar.raycast import STATIC
-
-    hit = np.zeros(plan.occupancy.shape, dtype=np.uint8)
-    angles = run.angles
-    for k in range(run.ranges.shape[0]):
-        ok = run.labels[k] == STATIC
-        if not ok.any():
-            continue
-        x, y, th = run.poses[k]
-        r = run.ranges[k, ok]
-        a = angles[ok] + th
-        pts = np.column_stack([x + r * np.cos(a), y + r * np.sin(a)])
-        ij = plan.world_to_cell(pts)
-        inside = plan.in_bounds(ij)
-        hit[ij[inside, 1], ij[inside, 0]] = 1
-    near = cv2.dilate(hit, np.ones((3, 3), np.uint8)).astype(bool)
-    return near & plan.occupied
+    return layout_walls(final_layout(plan, run), run)
 
 
-def gate_scores(gate_labels: NDArray[np.int8], truth_labels: NDArray[np.int16]) -> dict[str, float]:
-    """Precision, recall and false-positive rate of the gate on returned beams.
+def gate_scores(gate_labels: NDArray[np.int8], truth_classes: NDArray[np.int8]) -> dict[str, Any]:
+    """Precision, recall and false-positive rate of the gate on returned beams, and per beam class.
 
-    A beam is *flagged* when its gate label is MOVING; it is *moving* when the simulator says it hit
-    a mover (label >= 1). Beams with no return are not counted.
+    A beam is *flagged* when its gate label is MOVING; it is *moving* when the simulator's class says
+    it hit an object moving now. Precision, recall and FPR count moving and static beams; semi-static
+    beams (standing objects that move at another time) are scored in ``per_label`` only.
     """
     from mapping.estimation.gate import MOVING
+    from mapping.evaluation.dynamics import CLASS_MOVING, CLASS_STATIC, gate_label_scores
     from mapping.evaluation.trajectory_metrics import gate_counts
 
-    c = gate_counts(gate_labels == MOVING, truth_labels >= 1, judged=truth_labels >= 0)
+    moving = truth_classes == CLASS_MOVING
+    c = gate_counts(gate_labels == MOVING, moving, judged=moving | (truth_classes == CLASS_STATIC))
     return {
         "precision": c.precision,
         "recall": c.recall,
         "false_positive_rate": c.false_positive_rate,
         "moving_points": c.moving,
         "static_points": c.static,
+        "per_label": gate_label_scores(gate_labels, truth_classes),
     }
 
 
 def _evaluate(
     plan: Floorplan, run, result: ScanRunResult, observed: NDArray[np.bool_], tolerance: int
 ) -> dict[str, Any]:
+    from mapping.evaluation.dynamics import final_layout
     from mapping.evaluation.map_compare import compare_maps
     from mapping.evaluation.trajectory_metrics import aligned_ate, ate_rmse, final_error, iae
 
     constructed = result.mapper.occupancy_grid().to_floorplan(f"{plan.name}_constructed")
-    cmp_ = compare_maps(constructed, plan, tolerance_cells=tolerance, observed=observed)
+    cmp_ = compare_maps(constructed, final_layout(plan, run), tolerance_cells=tolerance, observed=observed)
     steps = np.linalg.norm(np.diff(run.poses[:, :2], axis=0), axis=1)
     aligned = aligned_ate(result.poses, run.poses)
     return {
@@ -236,7 +231,7 @@ def _evaluate(
         "ate_rmse_aligned_m": aligned["rmse_m"],  # after the best SE(2) motion (evo_ape -a)
         "iae_m_s": iae(run.times, result.poses, run.poses),
         "final_error_m": final_error(result.poses, run.poses),
-        "gate": {"name": result.mapper.config.gate.name, **gate_scores(result.gate_labels, run.labels)},
+        "gate": {"name": result.mapper.config.gate.name, **gate_scores(result.gate_labels, run.classes)},
         "map": {
             "precision": cmp_.precision,
             "recall": cmp_.recall,
@@ -314,6 +309,17 @@ def _summary(metrics: dict) -> str:
             f"mean {m['chamfer_mean_m']:.3f} m, p95 {m['chamfer_p95_m']:.3f} m, ghost cells {m['ghost_cells']}",
         ),
         ("time per scan", f"median {t['median']:.3f} ms, p95 {t['p95']:.3f} ms"),
+        *(
+            [
+                (
+                    "forgetting",
+                    f"{metrics['forget']['forgotten']} of {metrics['forget']['mapped']} objects that left cleared, "
+                    f"median {f(metrics['forget']['forget_s_median'], '.1f')} s",
+                )
+            ]
+            if metrics.get("forget", {}).get("events")
+            else []
+        ),
     ]
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
@@ -411,8 +417,9 @@ def run(args: argparse.Namespace) -> int:
         )
         with recorder:
             recorder.log_plan(plan)
-            result = _run_mapper(plan, sim, config.mapper, recorder, args, name)
+            result, forget = _run_mapper(plan, sim, config.mapper, recorder, args, name)
             metrics = _evaluate(plan, sim, result, observed, tolerance)
+            metrics["forget"] = forget
             if name == main_gate:
                 from mapping.evaluation.map_compare import comparison_image
                 from mapping.outputs.export import map_image

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from floorplans.loader import load_floorplan
+from mapping.commands.common import add_world_arguments, world_presets
 from mapping.outputs.rosbag_writer import (
     BAG_FORMATS,
     DEFAULT_BAG_FORMAT,
@@ -23,7 +24,6 @@ from mapping.outputs.rosbag_writer import (
 )
 from sim_lidar.lidar import LidarConfig
 from sim_lidar.movers import MODES, MoverConfig
-from sim_lidar.odometry import OdometryConfig
 from sim_lidar.run import SimulationConfig, simulate
 from sim_lidar.trajectory import TrajectoryConfig
 
@@ -66,9 +66,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=_TRAJ.waypoints,
         help="waypoints of the robot's closed tour: a number, or auto (20, or as many as fit, at least 3)",
     )
-    parser.add_argument("--movers", type=int, default=_MOVERS.count, help="number of moving obstacles")
+    parser.add_argument(
+        "--movers", type=int, default=None, help="number of moving obstacles (default 1, or the scenario's)"
+    )
     parser.add_argument("--mover-speed", type=float, default=_MOVERS.speed, metavar="M_S", help="mover speed in m/s")
-    parser.add_argument("--mover-mode", choices=MODES, default=_MOVERS.mode, help="how the movers move")
+    parser.add_argument("--mover-mode", choices=MODES, default=None, help="how the movers move (default random_walk)")
+    add_world_arguments(parser)
     parser.add_argument("--beams", type=int, default=_LIDAR.beams, help="beams per scan")
     parser.add_argument("--fov", type=float, default=_LIDAR.fov_deg, metavar="DEG", help="field of view in degrees")
     parser.add_argument(
@@ -105,14 +108,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_config(args: argparse.Namespace) -> SimulationConfig:
-    """The :class:`SimulationConfig` the options describe (ConfigError for impossible values)."""
-    return SimulationConfig(
-        trajectory=TrajectoryConfig(waypoints=args.waypoints, steps=args.steps, distance_m=args.distance),
-        odometry=OdometryConfig(),
-        lidar=LidarConfig(beams=args.beams, fov_deg=args.fov, max_range=args.max_range, range_noise=args.range_noise),
-        movers=MoverConfig(count=args.movers, speed=args.mover_speed, mode=args.mover_mode),
-        seed=args.seed,
-    )
+    """The :class:`SimulationConfig` the options describe: defaults <- ``--scenario`` <- ``--realistic``
+    <- ``--no-compass`` <- the other options (ConfigError for impossible values)."""
+    data: dict = {"trajectory": {}, "odometry": {}, "lidar": {}, "movers": {}}
+    for section, keys in world_presets(args).items():
+        data.setdefault(section, {}).update(keys)
+    data["trajectory"].update(waypoints=args.waypoints, steps=args.steps, distance_m=args.distance)
+    data["lidar"].update(beams=args.beams, fov_deg=args.fov, max_range=args.max_range, range_noise=args.range_noise)
+    data["movers"]["speed"] = args.mover_speed
+    if args.movers is not None:
+        data["movers"]["count"] = args.movers
+    if args.mover_mode is not None:
+        data["movers"]["mode"] = args.mover_mode
+    return SimulationConfig.from_dict({**data, "seed": args.seed})
 
 
 def run(args: argparse.Namespace) -> int:
@@ -143,7 +151,8 @@ def run(args: argparse.Namespace) -> int:
         ("beams", f"{sim.angles.size} per scan, {100 * returns.mean():.1f} % returns"),
         (
             "movers",
-            f"{sim.mover_positions.shape[1]} ({config.movers.mode}), {100 * (sim.labels > 0).mean():.2f} % of beams",
+            f"{sim.mover_positions.shape[1]} objects ({config.movers.mode}, {int(sim.object_fixture.sum())} doors "
+            f"or furniture), {100 * (sim.labels > 0).mean():.2f} % of beams",
         ),
         ("seed", str(config.seed)),
         ("time", f"{elapsed:.1f} s"),

@@ -11,8 +11,9 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from types import TracebackType
-from typing import Protocol
+from typing import Any, Protocol
 
+import numpy as np
 from numpy.typing import ArrayLike
 
 from floorplans.floorplan import Floorplan
@@ -94,6 +95,7 @@ __all__ = [
     "TRAJECTORY_ENTITIES",
     "VIEWER_FLUSH_TIMEOUT_S",
     "WALL_QUANTILE",
+    "ForgetRecorder",
     "NullRecorder",
     "Recorder",
 ]
@@ -326,3 +328,45 @@ class NullRecorder:
 
     def close(self) -> None:
         return None
+
+
+class ForgetRecorder:
+    """Wraps a recorder: hands every scan's occupancy to a forget tracker, passes the rest on.
+
+    ``tracker`` has ``step_probability(step, probability, occupied_thresh)``
+    (:class:`mapping.evaluation.dynamics.ForgetTracker`); the wrapped recorder still gets only
+    the occupancy snapshots it wants.
+    """
+
+    def __init__(self, inner: Any, tracker: Any, occupied_thresh: float) -> None:
+        self._inner = inner
+        self._tracker = tracker
+        self._thresh = float(occupied_thresh)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+    def __enter__(self) -> ForgetRecorder:
+        self._inner.__enter__()
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        return self._inner.__exit__(exc_type, exc, tb)
+
+    def wants_occupancy(self, step: int) -> bool:
+        return True
+
+    def log_occupancy(
+        self,
+        step: int,
+        time: float,
+        probability: ArrayLike | Callable[[], ArrayLike],
+        resolution: float,
+        origin: tuple[float, float, float],
+    ) -> None:
+        p = np.asarray(probability() if callable(probability) else probability)
+        self._tracker.step_probability(step, p, self._thresh)
+        if self._inner.wants_occupancy(step):
+            self._inner.log_occupancy(step, time, p, resolution, origin)
