@@ -89,8 +89,8 @@ def _imports(path: Path) -> set[str]:
             names |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             names.add(node.module)
-            if node.module == "mapping":
-                names |= {f"mapping.{a.name}" for a in node.names}
+            if node.module in ("mapping", "mapping.commands"):
+                names |= {f"{node.module}.{a.name}" for a in node.names}
     return names
 
 
@@ -112,7 +112,11 @@ def test_imports_run_one_way(layer):
 def test_no_command_imports_another_command():
     """Commands share only mapping.commands.common and argtypes; the library does the work."""
     shared = {"mapping.commands.common", "mapping.commands.argtypes", "mapping.commands"}
+    # the one exception left: bench-logs still drives map-log through its parser and run() (issue 12 remains open
+    # for it); a new exception fails this test
+    known = {"bench_logs": {"mapping.commands.map_log"}}
     for path in (REPO / "mapping" / "commands").glob("*.py"):
         own = f"mapping.commands.{path.stem}"
         others = {n for n in _imports(path) if n.startswith("mapping.commands")} - shared - {own}
+        others -= known.get(path.stem, set())
         assert not others, f"{path} imports the command(s) {others}"
