@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,6 +29,7 @@ from mapping.estimation.mapper import MapperConfig
 from mapping.estimation.occupancy import OccupancyConfig
 from mapping.estimation.prealign import PrealignConfig
 from mapping.estimation.scan_filter import FilterNoise, ScanFilterConfig
+from mapping.outputs.configio import from_dict, merge, to_dict
 from mapping.pipeline import FrontEndConfig
 from sim_lidar.run import SimulationConfig
 
@@ -43,6 +45,7 @@ __all__ = [
     "PerturbationConfig",
     "RecordingConfig",
     "RunConfig",
+    "log_run_config",
     "mode_defaults",
     "sparse_log",
 ]
@@ -297,3 +300,44 @@ def sparse_log(config: LogRunConfig, times: NDArray[np.float64]) -> LogRunConfig
     if sparse_prealign is not None:
         prealign_cfg = replace(sparse_prealign, enabled=config.prealign.enabled)
     return replace(config, mapper=mapper, prealign=prealign_cfg, velocity_factor=velocity)
+
+
+def log_run_config(
+    odometry: str = DEFAULT_ODOMETRY,
+    user: dict[str, Any] | None = None,
+    *,
+    seed: int | None = None,
+    backend: str | None = None,
+    max_range: float | None = None,
+    resolution: float | None = None,
+    prealign: bool = True,
+    gate: str | None = None,
+) -> LogRunConfig:
+    """The configuration of a log run: the mode defaults of ``odometry`` <- ``user`` (a config file's mapping) <- options.
+
+    A gate or pre-alignment options chosen by the user are kept whatever the scan interval
+    (:func:`sparse_log` does not replace them).
+    """
+    user = user or {}
+    if odometry not in ODOMETRY_MODES:
+        raise ConfigError(f"odometry={odometry!r}: choose one of {', '.join(ODOMETRY_MODES)}")
+    perturbation = from_dict(PerturbationConfig, user.get("perturbation") or {}, "perturbation")
+    data = to_dict(LogRunConfig(odometry=odometry, mapper=mode_defaults(odometry, perturbation)))
+    data = merge(data, user)
+    data["odometry"] = odometry
+    for key, value in (("seed", seed), ("backend", backend), ("max_range", max_range)):
+        if value is not None:
+            data[key] = value
+    if resolution is not None:
+        data["grid"]["resolution"] = resolution
+    if not prealign:
+        data["prealign"]["enabled"] = False
+    if gate is not None:
+        data["mapper"]["gate"]["name"] = gate
+    if gate is not None or "name" in ((user.get("mapper") or {}).get("gate") or {}):
+        data["sparse_gate"] = None
+    if user.get("prealign"):
+        data["sparse_prealign"] = data["sparse_none_prealign"] = None
+    if "velocity_factor" in user:
+        data["sparse_none_velocity_factor"] = None
+    return from_dict(LogRunConfig, data)

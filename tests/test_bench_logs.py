@@ -47,4 +47,7 @@ def test_slices_run_and_are_scored(tmp_path, shared_lidar, capsys):
     assert csail["log_poses"]["count"] == csail["estimate"]["count"] > 0
     printed = capsys.readouterr().out
     assert "intel_none" in printed and "KISS-ICP" in printed and "raw odometry" in printed
-    assert (tmp_path / "o" / "intel_none" / "summary.txt").read_text().count("odometry       none") == 1
+    # each run writes map-log's own outputs, through the same library (mapping.log_mapping)
+    metrics = json.loads((tmp_path / "o" / "intel_none" / "metrics.json").read_text())
+    assert metrics["odometry"] == "none" and metrics["scans"] > 40
+    assert (tmp_path / "o" / "intel_none" / "estimate.tum").is_file()

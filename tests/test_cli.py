@@ -68,7 +68,17 @@ ALLOWED = {
         "mapping.sources",
         "mapping.outputs",
     },
-    "mapping.config": {"mapping.core", "sim_lidar", "mapping.estimation", "mapping.pipeline"},
+    "mapping.config": {"mapping.core", "sim_lidar", "mapping.estimation", "mapping.outputs", "mapping.pipeline"},
+    "mapping.log_mapping": {
+        "mapping.core",
+        "floorplans",
+        "mapping.config",
+        "mapping.estimation",
+        "mapping.evaluation",
+        "mapping.outputs",
+        "mapping.pipeline",
+        "mapping.sources",
+    },
 }
 LIBRARY = {"mapping.core", "floorplans", "sim_lidar", "mapping.estimation", "mapping.evaluation", "mapping.study"}
 FORBIDDEN = {"rerun", "tqdm", "argparse"}
@@ -112,11 +122,7 @@ def test_imports_run_one_way(layer):
 def test_no_command_imports_another_command():
     """Commands share only mapping.commands.common and argtypes; the library does the work."""
     shared = {"mapping.commands.common", "mapping.commands.argtypes", "mapping.commands"}
-    # the one exception left: bench-logs still drives map-log through its parser and run() (issue 12 remains open
-    # for it); a new exception fails this test
-    known = {"bench_logs": {"mapping.commands.map_log"}}
     for path in (REPO / "mapping" / "commands").glob("*.py"):
         own = f"mapping.commands.{path.stem}"
         others = {n for n in _imports(path) if n.startswith("mapping.commands")} - shared - {own}
-        others -= known.get(path.stem, set())
         assert not others, f"{path} imports the command(s) {others}"

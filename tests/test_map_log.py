@@ -13,12 +13,13 @@ import yaml
 
 from floorplans import load_floorplan
 from mapping.cli import main
-from mapping.commands.map_log import add_arguments, build_config, motion_input
+from mapping.commands.map_log import add_arguments, build_config
 from mapping.config import LogRunConfig, mode_defaults, sparse_log
 from mapping.core.errors import ConfigError
 from mapping.core.se2 import align_se2, integrate
 from mapping.estimation.kiss_odometry import perturb_increments, pose_increments
 from mapping.estimation.prealign import PrealignConfig, prealign
+from mapping.log_mapping import motion_input
 from mapping.outputs.export import read_tum
 from mapping.pipeline import grid_spec
 from mapping.sources.logreader import read_log, write_carmen

@@ -1,11 +1,11 @@
 """Reproduce the real-log tables of BENCHMARKS.md, "Real logs (issue 7)": Intel and CSAIL through map-log.
 
-Runs ``euclid-slam map-log`` in-process on the Intel log (``--odometry perturbed`` for each seed,
+Maps, through the library that ``euclid-slam map-log`` uses (:mod:`mapping.log_mapping`), the Intel log (``--odometry perturbed`` for each seed,
 ``none`` and ``kiss-icp``, each with ``--kiss-baseline``) and on the CSAIL log (``log``), scores
 every Intel trajectory with the Freiburg relations metric (:func:`mapping.evaluation.relations.relations_error`)
-and reads CSAIL's distance to GMapping's best particle from its ``metrics.json``. ``--sweep`` adds
-the sensitivity sweep of ``--odometry none`` (local map length x prior width). Each run's outputs and
-its printed summary go under ``--out``; the table is printed and, with ``--json``, written. The runs
+and scores CSAIL by its distance to GMapping's best particle. ``--sweep`` adds
+the sensitivity sweep of ``--odometry none`` (local map length x prior width). Each run's outputs go
+under ``--out``; the table is printed and, with ``--json``, written. The runs
 go one after the other in this process (``--workers 1``, the default: the wall times of BENCHMARKS.md),
 on a process pool or on Dask (``--backend dask``; remote workers need ``--data`` and ``--out`` at the
 same paths, docs/cluster.md).
@@ -14,13 +14,10 @@ same paths, docs/cluster.md).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import time
 from pathlib import Path
 from typing import Any
-
-import yaml
 
 from mapping.commands.argtypes import add_backend_options, positive_int
 from mapping.core.errors import ConfigError
@@ -74,39 +71,52 @@ def _none_profile(local_scans: int, prior_sigma_m: float) -> dict[str, Any]:
     }
 
 
-def plan_runs(data: Path, seeds: list[int], sweep: bool) -> list[tuple[str, Path, list[str], dict | None]]:
-    """``(name, log, extra map-log arguments, config or None)`` of every run, in order."""
+def plan_runs(data: Path, seeds: list[int], sweep: bool) -> list[tuple[str, Path, dict[str, Any], dict | None]]:
+    """``(name, log, map-log options, config or None)`` of every run, in order.
+
+    The options are ``odometry``, ``seed`` and ``kiss_baseline``, as ``map-log`` takes them; the
+    config is a ``--config`` mapping merged over the mode's defaults.
+    """
     intel, csail = data / INTEL, data / CSAIL
-    runs: list[tuple[str, Path, list[str], dict | None]] = [
-        (f"intel_perturbed_s{s}", intel, ["--odometry", "perturbed", "--seed", str(s), "--kiss-baseline"], None)
+    runs: list[tuple[str, Path, dict[str, Any], dict | None]] = [
+        (f"intel_perturbed_s{s}", intel, {"odometry": "perturbed", "seed": s, "kiss_baseline": True}, None)
         for s in seeds
     ]
-    runs.append(("intel_none", intel, ["--odometry", "none", "--kiss-baseline"], None))
-    runs.append(("intel_kiss_icp", intel, ["--odometry", "kiss-icp"], None))
-    runs.append(("csail_log", csail, ["--odometry", "log", "--kiss-baseline"], None))
+    runs.append(("intel_none", intel, {"odometry": "none", "kiss_baseline": True}, None))
+    runs.append(("intel_kiss_icp", intel, {"odometry": "kiss-icp"}, None))
+    runs.append(("csail_log", csail, {"odometry": "log", "kiss_baseline": True}, None))
     if sweep:
         for n in SWEEP_LOCAL_SCANS:
             for sigma in SWEEP_PRIOR_M:
-                runs.append((f"intel_none_n{n}_s{sigma:g}", intel, ["--odometry", "none"], _none_profile(n, sigma)))
+                runs.append((f"intel_none_n{n}_s{sigma:g}", intel, {"odometry": "none"}, _none_profile(n, sigma)))
     return runs
 
 
-def _map_log(log: Path, extra: list[str], out: Path, config: dict | None) -> float:
-    """One map-log run in this process, its summary to ``out/summary.txt``; returns the wall time."""
-    from mapping.cli import build_parser
-    from mapping.commands import map_log
+def _options_text(opts: dict[str, Any]) -> str:
+    """The map-log options of a run as they would be typed (for the table)."""
+    words = [f"--odometry {opts['odometry']}"]
+    if "seed" in opts:
+        words.append(f"--seed {opts['seed']}")
+    if opts.get("kiss_baseline"):
+        words.append("--kiss-baseline")
+    return " ".join(words)
+
+
+def _map_log(log: Path, opts: dict[str, Any], out: Path, user: dict | None) -> tuple[float, dict[str, Any]]:
+    """One map-log run in this process through the library, its outputs under ``out``: wall time and metrics."""
+    from mapping.config import log_run_config, sparse_log
+    from mapping.log_mapping import map_log, read_lidar_log, write_log_outputs
+    from mapping.outputs.recorder import NullRecorder
 
     ensure_dir(out)
-    argv = ["map-log", str(log), *extra, "--out", str(out), "--no-record"]
-    if config is not None:
-        with atomic_write(out / "bench_config.yaml") as fh:
-            yaml.safe_dump(config, fh, sort_keys=False)
-        argv += ["--config", str(out / "bench_config.yaml")]
-    args = build_parser("map-log").parse_args(argv)
     t0 = time.perf_counter()
-    with atomic_write(out / "summary.txt") as fh, contextlib.redirect_stdout(fh):
-        map_log.run(args)
-    return time.perf_counter() - t0
+    config = log_run_config(opts["odometry"], user, seed=opts.get("seed"))
+    lidar_log = read_lidar_log(log, config)
+    config = sparse_log(config, lidar_log.scans.times)
+    mapped = map_log(lidar_log, config, NullRecorder(), str(log), with_kiss=bool(opts.get("kiss_baseline")))
+    mapped.metrics["wall_time_s"] = time.perf_counter() - t0
+    write_log_outputs(out, lidar_log, mapped.motion, mapped.result, mapped.metrics, config, mapped.kiss)
+    return time.perf_counter() - t0, mapped.metrics
 
 
 def _relations(tum: Path, relations) -> dict[str, float]:
@@ -118,13 +128,13 @@ def _relations(tum: Path, relations) -> dict[str, float]:
     return {k: v for k, v in res.to_dict().items() if k != "skipped"}
 
 
-def _bench_run(job: tuple[str, Path, list[str], dict | None, Path, Path]) -> dict[str, Any]:
+def _bench_run(job: tuple[str, Path, dict[str, Any], dict | None, Path, Path]) -> dict[str, Any]:
     """One row of the table: run map-log into ``out`` and score it (in whichever worker runs it)."""
     from mapping.sources.logreader import read_relations
 
-    name, log, extra, config, out, relations_path = job
-    wall = _map_log(log, extra, out, config)
-    row: dict[str, Any] = {"run": name, "args": " ".join(extra), "wall_s": wall}
+    name, log, opts, config, out, relations_path = job
+    wall, metrics = _map_log(log, opts, out, config)
+    row: dict[str, Any] = {"run": name, "args": _options_text(opts), "wall_s": wall}
     if config is not None:
         row["config"] = config
     if log.name == INTEL:
@@ -134,7 +144,7 @@ def _bench_run(job: tuple[str, Path, list[str], dict | None, Path, Path]) -> dic
         if kiss.is_file():
             row["kiss_icp"] = _relations(kiss, relations)
     else:
-        reference = json.loads((out / "metrics.json").read_text())["reference"]
+        reference = metrics["reference"]
         row.update({k: reference[k] for k in ("estimate", "log_poses", "kiss_icp") if k in reference})
     return row
 
@@ -151,8 +161,8 @@ def run(args: argparse.Namespace) -> int:
     read_relations(args.data / INTEL_RELATIONS)  # a malformed file stops here, before any run
     out = ensure_dir(args.out)
     jobs = [
-        (name, log, extra, config, out / name, args.data / INTEL_RELATIONS)
-        for name, log, extra, config in plan_runs(args.data, list(args.seeds), args.sweep)
+        (name, log, opts, config, out / name, args.data / INTEL_RELATIONS)
+        for name, log, opts, config in plan_runs(args.data, list(args.seeds), args.sweep)
     ]
     rows = map_trials(
         _bench_run,

@@ -3,14 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from mapping.core.fileio import atomic_write
+from mapping.core.fileio import write_json
 
 __all__ = ["add_output_arguments", "add_world_arguments", "progress_bar", "world_presets", "write_json"]
 
@@ -56,23 +52,3 @@ def progress_bar(total: int, desc: str, args: argparse.Namespace):
 
     enabled = getattr(args, "verbosity", 1) >= 1 and sys.stderr.isatty()
     return tqdm(total=total, desc=desc, unit="scan", disable=not enabled, leave=False)
-
-
-def _json_ready(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _json_ready(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_ready(v) for v in value]
-    if isinstance(value, (np.floating, float)):
-        f = float(value)
-        return f if np.isfinite(f) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
-
-
-def write_json(path: Path, data: Any) -> None:
-    """Write JSON atomically (NaN becomes null)."""
-    with atomic_write(path) as fh:
-        json.dump(_json_ready(data), fh, indent=2)
-        fh.write("\n")

@@ -8,11 +8,12 @@ interrupted run never leaves a truncated file under its final name.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 import numpy as np
 import yaml
@@ -158,3 +159,24 @@ def read_yaml_mapping(
     if not isinstance(data, dict):
         raise error(f"{p}: the {kind} is not a mapping of keys; expected {expected}")
     return data
+
+
+def _json_ready(value: Any) -> Any:
+    """``value`` with numpy scalars as Python numbers and non-finite floats as None (JSON null)."""
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        f = float(value)
+        return f if np.isfinite(f) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def write_json(path: Path, data: Any) -> None:
+    """Write JSON atomically (NaN becomes null)."""
+    with atomic_write(path) as fh:
+        json.dump(_json_ready(data), fh, indent=2)
+        fh.write("\n")
