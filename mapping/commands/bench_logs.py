@@ -14,14 +14,13 @@ same paths, docs/cluster.md).
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 from typing import Any
 
 from mapping.commands.argtypes import add_backend_options, positive_int
 from mapping.core.errors import ConfigError
-from mapping.core.fileio import atomic_write, ensure_dir
+from mapping.core.fileio import ensure_dir, write_json
 from mapping.evaluation.relations import INTEL_TIME_OFFSET
 from mapping.study.backend import map_trials
 
@@ -173,9 +172,7 @@ def run(args: argparse.Namespace) -> int:
         on_result=lambda _i, row: print(_line(row), flush=True),
     )
     if args.json:
-        with atomic_write(args.json) as fh:
-            json.dump(rows, fh, indent=2)
-            fh.write("\n")
+        write_json(args.json, rows)
         print(f"wrote {args.json}")
     return 0
 
@@ -290,8 +287,6 @@ def _run_slam_table(args: argparse.Namespace) -> int:
             flush=True,
         )
     if args.json:
-        with atomic_write(args.json) as fh:
-            json.dump(rows, fh, indent=2)
-            fh.write("\n")
+        write_json(args.json, rows)
         print(f"wrote {args.json}")
     return 0

@@ -20,7 +20,6 @@ the forget times and the fraction of runs with map F1 >= 0.97. ``--out DIR`` wri
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import time
 from dataclasses import replace
@@ -31,7 +30,7 @@ import numpy as np
 from floorplans.loader import IMAGE_SUFFIXES, YAML_SUFFIXES, load_floorplan
 from mapping.commands.argtypes import add_backend_options
 from mapping.core.errors import ConfigError, FloorplanError
-from mapping.core.fileio import atomic_write
+from mapping.core.fileio import atomic_write, write_json
 from mapping.estimation.gate import GATES, MOVING, GateConfig
 from mapping.estimation.mapper import MapperConfig
 from mapping.evaluation.dynamics import (
@@ -299,8 +298,7 @@ def _write_study(out: str, summary: dict, runs: list[dict[str, Any]], gates: tup
 
     folder = ensure_dir(Path(out))
     written = [folder / "summary.json", folder / "runs.csv", folder / "table.md"]
-    with atomic_write(written[0]) as fh:
-        json.dump(_json_safe(summary), fh, indent=2)
+    write_json(written[0], summary)
     with atomic_write(written[1]) as fh:
         fh.write("plan,scenario,seed,gate,ate_rmse_m,map_f1,ghost_cells,recall,false_positive_rate,forget_s_median\n")
         for r in runs:
@@ -330,16 +328,6 @@ def _write_study(out: str, summary: dict, runs: list[dict[str, Any]], gates: tup
     return [str(p) for p in written]
 
 
-def _json_safe(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, float):
-        return value if np.isfinite(value) else None
-    return value
-
-
 def _run_study(args: argparse.Namespace, gates: tuple[str, ...]) -> int:
     names = (
         SCENARIOS if args.scenario in (None, "all") else tuple(s.strip() for s in args.scenario.split(",") if s.strip())
@@ -365,8 +353,7 @@ def _run_study(args: argparse.Namespace, gates: tuple[str, ...]) -> int:
         for p in _write_study(args.out, summary, runs, gates):
             print(f"wrote {p}")
     if args.json:
-        with atomic_write(args.json) as fh:
-            json.dump(_json_safe(summary), fh, indent=2)
+        write_json(args.json, summary)
         print(f"wrote {args.json}")
     return 0
 
@@ -413,7 +400,6 @@ def run(args: argparse.Namespace) -> int:
             f"{e['false_positive_rate']:>8.4f} {e['ms_per_scan_median']:>8.3f}  {beats}"
         )
     if args.json:
-        with atomic_write(args.json) as fh:
-            json.dump(_json_safe(summary), fh, indent=2)
+        write_json(args.json, summary)
         print(f"wrote {args.json}")
     return 0
