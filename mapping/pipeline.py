@@ -169,38 +169,41 @@ def run_scans(
         total[k], used[k] = res.total_ms + stages["prealign"][k], res.points_used
         stages["gate"][k], stages["update"][k], stages["occupancy"][k] = res.gate_ms, res.update_ms, res.occupancy_ms
 
-        ok = np.isfinite(ranges)
-        lab = res.labels[ok]
-        scalars = {
-            "counts/static": float(np.count_nonzero(lab == STATIC)),
-            "counts/moving": float(np.count_nonzero(lab == MOVING)),
-            "counts/unconfirmed": float(np.count_nonzero(lab == UNCONFIRMED)),
-            "counts/no_return": float(np.count_nonzero(res.labels == NO_RETURN)),
-            "counts/points_used": float(res.points_used),
-            SCALAR_MS_PER_SCAN: res.total_ms,
-        }
-        true_pose, movers = no_pose, no_movers
-        if truth is not None:
-            true_pose = truth.poses[k]
-            movers = truth.mover_positions[k] if truth.mover_positions.size else no_movers
-            scalars[SCALAR_POSITION_ERROR] = float(position_errors(res.pose[None], true_pose[None])[0])
-            scalars[SCALAR_HEADING_ERROR] = float(heading_errors(res.pose[None], true_pose[None])[0])
-        t_k = float(source.times[k]) - t0_run
-        recorder.log_scan(
-            k,
-            t_k,
-            _scan_world(res.pose, ranges[ok], cos_a[ok], sin_a[ok]),
-            lab,
-            res.pose,
-            res.covariance,
-            true_pose,
-            odo[k] if odo is not None else no_pose,
-            movers,
-            scalars,
-        )
+        if recorder.draws_scans:  # what a NullRecorder would discard is not built
+            ok = np.isfinite(ranges)
+            lab = res.labels[ok]
+            scalars = {
+                "counts/static": float(np.count_nonzero(lab == STATIC)),
+                "counts/moving": float(np.count_nonzero(lab == MOVING)),
+                "counts/unconfirmed": float(np.count_nonzero(lab == UNCONFIRMED)),
+                "counts/no_return": float(np.count_nonzero(res.labels == NO_RETURN)),
+                "counts/points_used": float(res.points_used),
+                SCALAR_MS_PER_SCAN: res.total_ms,
+            }
+            true_pose, movers = no_pose, no_movers
+            if truth is not None:
+                true_pose = truth.poses[k]
+                movers = truth.mover_positions[k] if truth.mover_positions.size else no_movers
+                scalars[SCALAR_POSITION_ERROR] = float(position_errors(res.pose[None], true_pose[None])[0])
+                scalars[SCALAR_HEADING_ERROR] = float(heading_errors(res.pose[None], true_pose[None])[0])
+            t_k = float(source.times[k]) - t0_run
+            recorder.log_scan(
+                k,
+                t_k,
+                _scan_world(res.pose, ranges[ok], cos_a[ok], sin_a[ok]),
+                lab,
+                res.pose,
+                res.covariance,
+                true_pose,
+                odo[k] if odo is not None else no_pose,
+                movers,
+                scalars,
+            )
         if recorder.wants_occupancy(k):
             grid = mapper.occupancy_grid()
-            recorder.log_occupancy(k, t_k, lambda g=grid: probability_or_nan(g), grid.resolution, grid.origin)
+            recorder.log_occupancy(
+                k, float(source.times[k]) - t0_run, lambda g=grid: probability_or_nan(g), grid.resolution, grid.origin
+            )
         if progress is not None:
             progress(1)
     return ScanRunResult(poses, covs, labels, total, stages, used, odo, mapper)
@@ -297,26 +300,27 @@ def run_slam(
         u = source.increments[k] if (source.increments is not None and k > 0) else None
         pose = slam.step(ranges, angles, u)
         lab = slam.labels[-1]
-        ok = np.isfinite(ranges)
-        scalars = {
-            "counts/static": float(np.count_nonzero(lab[ok] == STATIC)),
-            "counts/moving": float(np.count_nonzero(lab[ok] == MOVING)),
-            "slam/match_score": float(slam.scores[-1]),
-            "slam/loops": float(len(slam.graph.loops)),
-            SCALAR_MS_PER_SCAN: slam.front_ms[-1] + slam.back_ms[-1],
-        }
-        recorder.log_scan(
-            k,
-            float(source.times[k]) - t0_run,
-            _scan_world(pose, ranges[ok], cos_a[ok], sin_a[ok]),
-            lab[ok],
-            pose,
-            np.zeros((3, 3)),
-            no_pose,
-            odo[k] if odo is not None else no_pose,
-            no_movers,
-            scalars,
-        )
+        if recorder.draws_scans:  # what a NullRecorder would discard is not built
+            ok = np.isfinite(ranges)
+            scalars = {
+                "counts/static": float(np.count_nonzero(lab[ok] == STATIC)),
+                "counts/moving": float(np.count_nonzero(lab[ok] == MOVING)),
+                "slam/match_score": float(slam.scores[-1]),
+                "slam/loops": float(len(slam.graph.loops)),
+                SCALAR_MS_PER_SCAN: slam.front_ms[-1] + slam.back_ms[-1],
+            }
+            recorder.log_scan(
+                k,
+                float(source.times[k]) - t0_run,
+                _scan_world(pose, ranges[ok], cos_a[ok], sin_a[ok]),
+                lab[ok],
+                pose,
+                np.zeros((3, 3)),
+                no_pose,
+                odo[k] if odo is not None else no_pose,
+                no_movers,
+                scalars,
+            )
         if progress is not None:
             progress(1)
     res = slam.finish()

@@ -204,6 +204,8 @@ ELLIPSE_SHOWN_M = 0.25  # an automatic covariance_scale draws the typical 2-sigm
 class Recorder(Protocol):
     """The methods both recorders have (for type hints)."""
 
+    draws_scans: bool  # False: log_scan discards what it is given, so the caller need not build it
+
     def log_plan(self, plan: Floorplan) -> None: ...
 
     def log_scan(
@@ -262,6 +264,7 @@ class Recorder(Protocol):
 class NullRecorder:
     """A recorder that records nothing: the same methods as :class:`RerunRecorder`."""
 
+    draws_scans = False
     n_scans = 0
     n_recorded = 0
     seconds_logging = 0.0

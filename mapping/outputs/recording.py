@@ -495,6 +495,8 @@ class RerunRecorder:
         semi-major axis near :data:`ELLIPSE_SHOWN_M` (a lab run's is about 2 mm: x100).
     """
 
+    draws_scans = True
+
     def __init__(
         self,
         path: str | Path,
