@@ -144,9 +144,11 @@ class LogRunConfig:
     odometry: str = DEFAULT_ODOMETRY  # one of ODOMETRY_MODES
     seed: int = 0  # seed of the perturbation noise (--odometry perturbed)
     max_range: float | None = None  # m; readings at or beyond are no returns; None: the log's own
-    velocity_factor: float = 1.0  # --odometry none: the prediction is this times the previous increment
-    max_step_m: float = 2.0  # m; --odometry none: the constant-velocity step is clipped to this length
-    max_turn_deg: float = 60.0  # deg; --odometry none: and its rotation to this angle
+    # --odometry none: the prediction is velocity_factor times the previous increment, its step clipped to
+    # max_step_m (m) and its rotation to max_turn_deg (deg); the defaults and checks are FrontEndConfig's
+    velocity_factor: float = FrontEndConfig.velocity_factor
+    max_step_m: float = FrontEndConfig.max_step_m
+    max_turn_deg: float = FrontEndConfig.max_turn_deg
     # scans farther apart than sparse_interval_s (median) get sparse_gate and sparse_prealign, unless
     # --gate / the config file chose a gate / prealign options; None: keep (see sparse_log)
     sparse_interval_s: float = 2.0  # s
@@ -199,17 +201,14 @@ class LogRunConfig:
             raise ConfigError(f"seed={self.seed}: use a whole number >= 0")
         if self.max_range is not None and not (math.isfinite(self.max_range) and self.max_range > 0.0):
             raise ConfigError(f"max_range={self.max_range!r}: give metres > 0, or null for the log's own")
-        if not (math.isfinite(self.velocity_factor) and 0.0 <= self.velocity_factor <= 1.0):
-            raise ConfigError(f"velocity_factor={self.velocity_factor!r}: must be in [0, 1] (1: constant velocity)")
+        self.front_end()  # checks velocity_factor, max_step_m and max_turn_deg
         if self.sparse_gate is not None and self.sparse_gate not in gate_mod.GATES:
             raise ConfigError(f"sparse_gate={self.sparse_gate!r}: choose one of {', '.join(gate_mod.GATES)}, or null")
         v = self.sparse_none_velocity_factor
         if v is not None and not (math.isfinite(v) and 0.0 <= v <= 1.0):
             raise ConfigError(f"sparse_none_velocity_factor={v!r}: must be in [0, 1], or null")
-        for name in ("max_step_m", "max_turn_deg", "sparse_interval_s"):
-            value = float(getattr(self, name))
-            if not (math.isfinite(value) and value > 0.0):
-                raise ConfigError(f"{name}={value!r}: must be a positive finite number")
+        if not (math.isfinite(self.sparse_interval_s) and self.sparse_interval_s > 0.0):
+            raise ConfigError(f"sparse_interval_s={self.sparse_interval_s!r}: must be a positive finite number")
 
 
 def mode_defaults(odometry: str, perturbation: PerturbationConfig | None = None) -> MapperConfig:
