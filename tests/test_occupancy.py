@@ -172,6 +172,8 @@ def test_trinary_floorplan_and_points():
         {"occupied_thresh": 0.4},
         {"free_thresh": 0.5},
         {"no_return_clear_m": -1.0},
+        {"surface_jump_abs_m": -0.1},
+        {"surface_jump_rel": math.nan},
     ],
 )
 def test_config_rejects_impossible_values(bad):
@@ -250,3 +252,29 @@ def test_map_of_exact_scans_matches_the_plan_and_movers_leave_no_ghost():
     # had the gate let the person through as static, it would have left a ghost
     ghosted = compare_maps(build(label_mover_static=True).to_floorplan(), plan, tolerance_cells=1)
     assert ghosted.ghost_cells > 5
+
+
+def _grazing_wall(config: OccupancyConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The trinary map after 50 scans along a wall (row 20, y in [1.0, 1.05) m) from 0.26 m above
+    it, 1-degree beams meeting it at 2-30 degrees; and the cell centres' x."""
+    grid = OccupancyGrid((60, 240), 0.05, config=config)
+    angles = np.deg2rad(np.arange(-30.0, -1.9, 1.0))
+    for k in range(50):
+        sy = 1.3
+        ranges = (sy - 1.04) / np.sin(-angles)  # exact returns from the wall's face inside row 20
+        grid.update([0.5 + 0.02 * k, sy, 0.0], ranges, angles, np.ones_like(ranges, dtype=bool))
+    xs = (np.arange(240) + 0.5) * 0.05
+    return grid.to_trinary(), xs
+
+
+def test_a_wall_seen_at_grazing_incidence_is_not_cleared_by_its_own_scan():
+    # incidence 5-30 degrees on x in [1.0, 3.4] m; a ray ending farther along crosses the wall's own
+    # cells before its endpoint, and without the spared surface those misses clear the wall
+    trinary, xs = _grazing_wall(OccupancyConfig())
+    seen = (xs > 1.0) & (xs < 3.4)
+    assert np.all(trinary[20, seen] == OCCUPIED)
+    # the free side is still cleared, and nothing off the wall is marked
+    assert np.all(trinary[21:25, seen] == FREE)
+    assert not (trinary[21:] == OCCUPIED).any()
+    off, _ = _grazing_wall(OccupancyConfig(surface_jump_abs_m=0.0, surface_jump_rel=0.0))
+    assert np.mean(off[20, seen] == OCCUPIED) < 0.85

@@ -171,6 +171,8 @@ class StepParams(NamedTuple):
     l_miss: float
     l_min: float
     l_max: float
+    surface_jump: float  # cells; neighbouring returns of one surface (OccupancyConfig.surface_jump_abs_m)
+    surface_jump_rel: float
 
 
 FLOAT_PARAMS: tuple[str, ...] = (
@@ -221,6 +223,8 @@ FLOAT_PARAMS: tuple[str, ...] = (
     "l_miss",
     "l_min",
     "l_max",
+    "surface_jump",
+    "surface_jump_rel",
 )
 INT_PARAMS: tuple[str, ...] = (
     "use_compass",
@@ -525,6 +529,8 @@ def mapper_step(
     l_miss = pf[44]
     l_min = pf[45]
     l_max = pf[46]
+    surface_jump = pf[47]
+    surface_jump_rel = pf[48]
     use_compass = pi[0] != 0
     gate = pi[1]
     max_span = pi[2]
@@ -794,6 +800,8 @@ def mapper_step(
         l_miss,
         l_min,
         l_max,
+        surface_jump,
+        surface_jump_rel,
     )
     times[4] = clock_ns()
     return OK

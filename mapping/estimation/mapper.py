@@ -471,7 +471,7 @@ class Mapper:
         cfg, g, flt, grid = self.config, self.gate, self.filter, self.grid
         n, fc, pm = flt.noise, flt.config, flt.map
         a0, da, full = self._layout if self._layout is not None else (0.0, 1.0, False)
-        clear, l_hit, l_miss, l_min, l_max = grid._model
+        clear, l_hit, l_miss, l_min, l_max, surface_jump, surface_jump_rel = grid._model
         return StepParams(
             alpha1=float(n.alpha1),
             alpha2=float(n.alpha2),
@@ -530,6 +530,8 @@ class Mapper:
             l_miss=float(l_miss),
             l_min=float(l_min),
             l_max=float(l_max),
+            surface_jump=float(surface_jump),
+            surface_jump_rel=float(surface_jump_rel),
         )
 
     def _gate(self, r: NDArray[np.float64], a: NDArray[np.float64]) -> NDArray[np.int8]:

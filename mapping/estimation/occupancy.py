@@ -50,6 +50,8 @@ class OccupancyConfig:
     occupied_thresh: float = 0.65  # export: probability above which a cell is OCCUPIED, in (0.5, 1)
     free_thresh: float = 0.25  # export: probability below which a cell is FREE, in (0, 0.5)
     no_return_clear_m: float = 4.0  # m; free space cleared along a no-return beam (0 disables)
+    surface_jump_abs_m: float = 0.1  # m; neighbouring returns closer in range than this + surface_jump_rel
+    surface_jump_rel: float = 0.2  # * range are one surface, whose cells the scan does not clear (0, 0: off)
 
     def __post_init__(self) -> None:
         checks = (
@@ -63,6 +65,16 @@ class OccupancyConfig:
                 "no_return_clear_m",
                 math.isfinite(self.no_return_clear_m) and self.no_return_clear_m >= 0.0,
                 "a finite distance >= 0 in metres (0 disables)",
+            ),
+            (
+                "surface_jump_abs_m",
+                math.isfinite(self.surface_jump_abs_m) and self.surface_jump_abs_m >= 0.0,
+                "a finite distance >= 0 in metres",
+            ),
+            (
+                "surface_jump_rel",
+                math.isfinite(self.surface_jump_rel) and self.surface_jump_rel >= 0.0,
+                "a finite fraction >= 0",
             ),
         )
         for name, ok, what in checks:
@@ -121,8 +133,17 @@ class OccupancyGrid:
             raise ConfigError(f"OccupancyGrid origin yaw {origin[2]!r}: only yaw 0 is supported; rotate the world")
         self.config = OccupancyConfig() if config is None else config
         cfg = self.config
-        # (clear distance in cells, l_hit, l_miss, clamp_min, clamp_max), read once from the config
-        self._model = (cfg.no_return_clear_m / resolution, cfg.l_hit, cfg.l_miss, cfg.clamp_min, cfg.clamp_max)
+        # (clear distance in cells, l_hit, l_miss, clamp_min, clamp_max, surface jump in cells and
+        # relative), read once from the config
+        self._model = (
+            cfg.no_return_clear_m / resolution,
+            cfg.l_hit,
+            cfg.l_miss,
+            cfg.clamp_min,
+            cfg.clamp_max,
+            cfg.surface_jump_abs_m / resolution,
+            cfg.surface_jump_rel,
+        )
         self.resolution = float(resolution)
         self.origin = (float(origin[0]), float(origin[1]), float(origin[2]))
         self.log_odds = np.zeros((height, width), dtype=np.float64)  # l[iy, ix], 0 = prior p 0.5
@@ -179,6 +200,14 @@ class OccupancyGrid:
         an ``occupied`` beam adds ``logit(p_hit)`` to its endpoint cell. A no-return beam adds
         ``logit(p_miss)`` to every cell up to ``no_return_clear_m``. Within one scan a cell gets at
         most one hit and at most one miss, and a hit cancels the miss. Rays are clipped to the grid.
+
+        Cells on the scan's own surface get no miss from it: two neighbouring ``occupied`` beams
+        whose ranges differ by at most ``surface_jump_abs_m + surface_jump_rel * range`` see one
+        surface, and the cells on the segment between their endpoints are spared. A beam that meets
+        a wall at a grazing angle ``alpha`` crosses the wall's own cells for about
+        ``0.5 / tan(alpha)`` cells before its endpoint (the ray runs inside the wall's row of cells);
+        without the spared segment those misses outnumber the one hit a wall cell gets from a
+        sparse grazing scan, and the wall is cleared.
         """
         x = np.asarray(pose, dtype=np.float64).reshape(-1)
         r = np.ascontiguousarray(ranges, dtype=np.float64).reshape(-1)
@@ -291,15 +320,18 @@ def _clip_segment(x0, y0, x1, y1, W, H):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def _integrate_scan(
-    L, mark, k, sx, sy, theta, ranges, angles, hit, inv_res, clear, l_hit, l_miss, lmin, lmax
+    L, mark, k, sx, sy, theta, ranges, angles, hit, inv_res, clear, l_hit, l_miss, lmin, lmax, jump_abs, jump_rel
 ):  # pragma: no cover - compiled
     """Apply one scan to the log odds ``L`` in place.
 
     Coordinates are continuous cell units: ``sx, sy`` the sensor, ``clear`` the no-return
-    clearing distance; ``ranges`` are metres, scaled by ``inv_res`` (cells per metre). Pass 1
-    adds ``l_hit`` to the endpoint cell of every ``hit`` beam, pass 2 traverses every ray with
-    Bresenham's line (Bresenham 1965) and adds ``l_miss`` to each crossed cell not hit or already
-    missed in this scan (mark ``2k+1`` = hit, ``2k`` = missed in slot ``k``).
+    clearing distance and ``jump_abs`` the surface jump; ``ranges`` are metres, scaled by
+    ``inv_res`` (cells per metre). Pass 1 adds ``l_hit`` to the endpoint cell of every ``hit``
+    beam; pass 1b marks the cells between the endpoints of neighbouring ``hit`` beams on one
+    surface (range jump at most ``jump_abs + jump_rel * range``) as missed without changing them,
+    so that no ray of this scan clears them; pass 2 traverses every ray with Bresenham's line
+    (Bresenham 1965) and adds ``l_miss`` to each crossed cell not hit or already missed in this
+    scan (mark ``2k+1`` = hit, ``2k`` = missed in slot ``k``).
     """
     H, W = L.shape
     B = ranges.shape[0]
@@ -323,6 +355,27 @@ def _integrate_scan(
             mark[iy, ix] = hit_mark
             v = L[iy, ix] + l_hit
             L[iy, ix] = lmax if v > lmax else v
+    # pass 1b: the surface between neighbouring endpoints is spared by this scan's misses
+    if jump_abs > 0.0 or jump_rel > 0.0:
+        for b in range(B - 1):
+            r0 = ranges[b] * inv_res
+            r1 = ranges[b + 1] * inv_res
+            if not (hit[b] and hit[b + 1] and np.isfinite(r0) and np.isfinite(r1) and r0 > 0.0 and r1 > 0.0):
+                continue
+            if abs(r0 - r1) > jump_abs + jump_rel * min(r0, r1):
+                continue
+            ix = int(np.floor(sx + r0 * ux[b]))
+            iy = int(np.floor(sy + r0 * uy[b]))
+            jx = int(np.floor(sx + r1 * ux[b + 1]))
+            jy = int(np.floor(sy + r1 * uy[b + 1]))
+            n = max(abs(jx - ix), abs(jy - iy))
+            gx = (jx - ix) / n if n > 0 else 0.0
+            gy = (jy - iy) / n if n > 0 else 0.0
+            for m in range(1, n):
+                cx = int(ix + 0.5 + m * gx)
+                cy = int(iy + 0.5 + m * gy)
+                if cx >= 0 and cy >= 0 and cx < W and cy < H and mark[cy, cx] < miss_mark:
+                    mark[cy, cx] = miss_mark
     # pass 2: free space along each ray
     for b in range(B):
         rb = ranges[b] * inv_res
