@@ -546,17 +546,20 @@ class _Simulator:
                 pos = pos + (nxt - pos) * (remaining / d)
                 remaining = 0.0
         if self._valid(pos[None], k, me, others)[0]:
+            if i > m.route_i:
+                m.blocked = 0  # progress along the route; a step back onto it after a detour is not
             m.route_i = i
-            m.blocked = 0
             return pos
         m.blocked += 1
         if not self._movers_ok(pos[None], me, others)[0]:
             o = others[np.arange(others.shape[0]) != me]
             m.blocker = o[int(np.argmin(np.hypot(*(o - pos).T)))].copy()
-        detour = self._detour(m, k, me, others, i)
-        if detour is not None:
-            return detour
-        if m.blocked >= _REPLAN_AFTER:
+        if m.blocked < _REPLAN_AFTER:
+            detour = self._detour(m, k, me, others, i)
+            if detour is not None:
+                return detour
+        else:
+            # blocked for a while, detours included (two people side-stepping each other): re-plan
             m.route, m.evading = None, False
             m.crossings_left = 0 if self.cfg.mode == "crossing" else m.crossings_left
         if self._valid(m.xy[None], k, me, others)[0]:

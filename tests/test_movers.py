@@ -178,3 +178,16 @@ def test_movers_on_a_coarse_real_map(shared_floorplans) -> None:
     cfg = MoverConfig(count=2, mode="crossing")
     tracks = simulate_movers(plan, traj.poses, traj.times, cfg, np.random.default_rng(0))
     _check_tracks(plan, traj.poses, tracks, cfg)
+
+
+@pytest.mark.parametrize("mode", ["stop_and_go", "random_walk"])
+def test_two_blocked_movers_do_not_side_step_each_other_for_ever(mode) -> None:
+    # four walkers on the lab: a mover blocked by another used to detour sideways and step back
+    # for hundreds of steps (positions A, B, A, ...); a blocked mover now re-plans its route
+    plan = load_floorplan("lab.png")
+    traj = plan_trajectory(plan, TrajectoryConfig(waypoints=12, steps=1500), np.random.default_rng(1))
+    tracks = simulate_movers(plan, traj.poses, traj.times, MoverConfig(count=4, mode=mode), np.random.default_rng(1))
+    p = tracks.positions
+    back = np.linalg.norm(p[2:] - p[:-2], axis=2) < 1e-9
+    moved = np.linalg.norm(p[2:] - p[1:-1], axis=2) > 1e-9
+    assert (back & moved).sum(axis=0).max() <= 0.05 * p.shape[0]
