@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from floorplans.floorplan import footprint_mask
+from floorplans.floorplan import OCCUPIED, footprint_mask
 from floorplans.loader import load_floorplan
 from mapping.core.errors import ConfigError
 from mapping.estimation.gate import GateConfig
@@ -15,8 +16,10 @@ from mapping.estimation.mapper import Mapper, MapperConfig
 from mapping.estimation.occupancy import logit
 from mapping.evaluation.dynamics import (
     ForgetTracker,
+    LeaveEvent,
     final_layout,
     gate_label_scores,
+    ghost_mask,
     leave_events,
     observable_walls,
 )
@@ -377,3 +380,44 @@ def test_evaluate_gates_study_over_plans_and_scenarios(tmp_path) -> None:
     for name in ("summary.json", "runs.csv", "table.md", "gates_doors.png", "gates_stop_and_go.png"):
         assert (out / name).is_file()
     assert main(["evaluate-gates", "lab.png", "--scenario", "stampede", "--seeds", "1"]) == 2
+
+
+def test_a_person_standing_at_the_end_is_part_of_the_final_layout() -> None:
+    plan = box_world(boxes=())
+    T = 40
+    pos = np.zeros((T, 2, 2))
+    pos[:, 0] = (1.0, 1.0)  # stands the whole run
+    pos[:, 1, 0] = 2.0 + 0.02 * np.arange(T)  # walks until the end, to (2.78, 1.5)
+    pos[:, 1, 1] = 1.5
+    run = SimpleNamespace(
+        mover_positions=pos,
+        mover_headings=np.zeros((T, 2)),
+        object_present=np.ones((T, 2), dtype=bool),
+        object_fixture=np.zeros(2, dtype=bool),
+        object_sizes=np.full((2, 2), 0.25),
+        object_is_box=np.zeros(2, dtype=bool),
+        times=np.arange(T) * DT,
+    )
+    layout = final_layout(plan, run)
+    assert layout.occupied[20, 20]  # the cell of (1.0, 1.0)
+    assert not layout.occupied[30, 55]  # the walker's last place stays free
+    # a map holding the standing person has no ghost there; holding the walker's place is one
+    trinary = plan.occupancy.copy()
+    trinary[19:22, 19:22] = OCCUPIED
+    trinary[29:32, 54:57] = OCCUPIED
+    mask = ghost_mask(trinary, layout)
+    assert not mask[19:22, 19:22].any() and mask[29:32, 54:57].all()
+
+
+def test_forget_tracker_counts_cells_no_beam_crossed_after_the_departure() -> None:
+    cells = np.array([[5, 5], [5, 6], [5, 7]])
+    tracker = ForgetTracker([LeaveEvent(0, 2, cells)], DT)
+    p = np.full((10, 10), 0.9)
+    for k in range(6):
+        if k >= 3:
+            p[5, 5] -= 0.05  # crossed: a miss each scan, still occupied
+            p[5, 6] = 0.2  # crossed and cleared
+        tracker.step_probability(k, p.copy(), 0.65)
+    # [5, 7] kept its value since the departure at step 2: never seen again
+    assert tracker.unseen_cells(0.65).tolist() == [[5, 7]]
+    assert tracker.summary()["forgotten"] == 0

@@ -39,6 +39,7 @@ from mapping.evaluation.dynamics import (
     ForgetTracker,
     final_layout,
     gate_label_scores,
+    ghost_mask,
     leave_events,
     observable_walls,
     pool_label_scores,
@@ -103,6 +104,11 @@ def map_run(plan: Any, run: Any, gate: str, config: MapperConfig | None = None) 
         tolerance_cells=2,
         observed=observable_walls(layout, run),
     )
+    # ghost cells of objects that left a place the robot never saw again (no beam crossed them since)
+    con = res.mapper.occupancy_grid().to_trinary()
+    unseen = tracker.unseen_cells(cfg.occupancy.occupied_thresh)
+    far = ghost_mask(con, layout)
+    ghost_unseen = int(far[unseen[:, 0], unseen[:, 1]].sum()) if unseen.size else 0
     classes = run.classes
     return {
         "ate_rmse_m": ate_rmse(res.poses, run.poses),
@@ -115,6 +121,7 @@ def map_run(plan: Any, run: Any, gate: str, config: MapperConfig | None = None) 
         "gate_per_label": gate_label_scores(res.gate_labels, classes),
         "map_f1": cmp_.f1,
         "ghost_cells": cmp_.ghost_cells,
+        "ghost_cells_unseen": ghost_unseen,
         "forget": tracker.summary(),
         "ms_per_scan_median": float(np.median(res.total_ms[1:])),
         "ms_stage_median": [float(v) for v in np.median(parts[1:], axis=0)],
@@ -246,6 +253,7 @@ def study(
                 "runs": len(rows),
                 "ghost_cells_mean": float(np.mean([x["ghost_cells"] for x in rows])),
                 "ghost_cells_max": int(np.max([x["ghost_cells"] for x in rows])),
+                "ghost_cells_unseen_mean": float(np.mean([x["ghost_cells_unseen"] for x in rows])),
                 "map_f1_mean": float(f1.mean()),
                 "map_f1_min": float(f1.min()),
                 "map_f1_good_fraction": float(np.mean(f1 >= F1_GOOD)),
@@ -269,15 +277,16 @@ def study(
 
 def _study_table(summary: dict[str, dict[str, dict[str, Any]]]) -> str:
     lines = [
-        "| scenario | gate | runs | ghost cells (mean) | map F1 (mean) | F1 >= 0.97 | ATE mean (m) | recall | FPR | "
-        "forgotten / mapped | forget median (s) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| scenario | gate | runs | ghost cells (mean) | of them never seen again | map F1 (mean) | F1 >= 0.97 | "
+        "ATE mean (m) | recall | FPR | forgotten / mapped | forget median (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for sc, per_gate in summary.items():
         for g, e in per_gate.items():
             f = e["forget"]
             lines.append(
-                f"| {sc} | {g} | {e['runs']} | {e['ghost_cells_mean']:.1f} | {e['map_f1_mean']:.3f} | "
+                f"| {sc} | {g} | {e['runs']} | {e['ghost_cells_mean']:.1f} | {e['ghost_cells_unseen_mean']:.1f} | "
+                f"{e['map_f1_mean']:.3f} | "
                 f"{100 * e['map_f1_good_fraction']:.0f} % | {e['ate_rmse_m_mean']:.4f} | {e['recall']:.3f} | "
                 f"{e['false_positive_rate']:.4f} | {f['events_forgotten']} / {f['events_mapped']} | "
                 f"{f['forget_s_median']:.1f} |"
@@ -300,13 +309,16 @@ def _write_study(out: str, summary: dict, runs: list[dict[str, Any]], gates: tup
     written = [folder / "summary.json", folder / "runs.csv", folder / "table.md"]
     write_json(written[0], summary)
     with atomic_write(written[1]) as fh:
-        fh.write("plan,scenario,seed,gate,ate_rmse_m,map_f1,ghost_cells,recall,false_positive_rate,forget_s_median\n")
+        fh.write(
+            "plan,scenario,seed,gate,ate_rmse_m,map_f1,ghost_cells,ghost_cells_unseen,recall,false_positive_rate,"
+            "forget_s_median\n"
+        )
         for r in runs:
             for g, x in r["gates"].items():
                 c = x["gate_counts"]
                 fh.write(
                     f"{r['plan']},{r['scenario']},{r['seed']},{g},{x['ate_rmse_m']:.6f},{x['map_f1']:.6f},"
-                    f"{x['ghost_cells']},{c.recall:.6f},{c.false_positive_rate:.6f},{x['forget']['forget_s_median']:.3f}\n"
+                    f"{x['ghost_cells']},{x['ghost_cells_unseen']},{c.recall:.6f},{c.false_positive_rate:.6f},{x['forget']['forget_s_median']:.3f}\n"
                 )
     with atomic_write(written[2]) as fh:
         fh.write(_study_table(summary))

@@ -5,7 +5,8 @@ passed in as arrays or as a run object with the attributes of ``sim_lidar.run.Si
 mapper never sees them.
 
 - **Final layout** (:func:`final_layout`): the plan's walls plus every fixture (door, furniture)
-  present at the last step, in its last place. Ghost cells and map F1 are scored against it
+  present at the last step, in its last place, and every person standing still (for at least a
+  second) at the last step. Ghost cells and map F1 are scored against it
   (:func:`mapping.evaluation.map_compare.compare_maps`); objects that left are ghosts if the map
   still holds them.
 - **Observable walls** (:func:`observable_walls`): the layout's occupied cells within one cell of a
@@ -14,7 +15,10 @@ mapper never sees them.
   least ``min_stand_s`` and then moves away or vanishes (a person walking on, a door opening,
   furniture moved). The cells of its footprint there (less the final layout's walls) that the map
   holds occupied at that step are watched; the forget time is the time until none of them reads
-  occupied (log odds above ``logit(occupied_thresh)``), NaN if some still do at the end.
+  occupied (log odds above ``logit(occupied_thresh)``), NaN if some still do at the end. A watched
+  cell is *seen again* once its occupancy drops at some scan after the departure (a beam crossed
+  it: a miss). Cells still occupied at the end that were never seen again are the ghosts no map
+  update can clear (:meth:`ForgetTracker.unseen_cells`, ``ghost_cells_unseen``).
 - **Gate per class** (:func:`gate_label_scores`): for moving beams the gate should flag them
   (``MOVING``); for static and semi-static beams it should keep them (anything else: an object
   standing now is static to every gate, and the map must forget it once it leaves). Per class,
@@ -32,7 +36,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from floorplans.floorplan import Floorplan, footprint_mask
+from floorplans.floorplan import OCCUPIED, Floorplan, footprint_mask
 from mapping.estimation.gate import MOVING
 from mapping.estimation.occupancy import OccupancyGrid, logit
 
@@ -55,9 +59,29 @@ def _fixture_final(run: Any) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
     return final, at_final
 
 
-def final_layout(plan: Floorplan, run: Any) -> Floorplan:
-    """The plan with the fixtures present at the run's last step rasterised as occupied."""
+def _standing_at_end(run: Any, min_stand_s: float) -> NDArray[np.int64]:
+    """Objects that are not fixtures, present at the last step and unmoved for its last ``min_stand_s``."""
+    pos = np.asarray(run.mover_positions)
+    T = pos.shape[0]
+    if pos.shape[1] == 0 or T < 2:
+        return np.zeros(0, dtype=np.int64)
+    dt = float(run.times[1] - run.times[0])
+    m = min(T, max(2, math.ceil(min_stand_s / dt) + 1))
+    present = np.asarray(run.object_present, dtype=bool)[-m:].all(axis=0)
+    still = (np.linalg.norm(pos[-m:] - pos[-1], axis=2) <= 1e-9).all(axis=0)
+    return np.flatnonzero(present & still & ~np.asarray(run.object_fixture, dtype=bool))
+
+
+def final_layout(plan: Floorplan, run: Any, min_stand_s: float = 1.0) -> Floorplan:
+    """The plan with the objects standing at the run's last step rasterised as occupied.
+
+    Those are the fixtures present at the last step, in their last place, and the people who have
+    stood still for at least ``min_stand_s`` at its end: a map that holds a person standing there
+    is right, not haunted. Only the fixtures count among the walls the map should find
+    (:func:`observable_walls`); a mapped standing person is neither a ghost nor required.
+    """
     final, _ = _fixture_final(run)
+    final = np.union1d(final, _standing_at_end(run, min_stand_s)).astype(np.int64)
     if final.size == 0:
         return plan
     k = -1
@@ -100,6 +124,18 @@ def observable_walls(layout: Floorplan, run: Any) -> NDArray[np.bool_]:
         hit[ij[inside, 1], ij[inside, 0]] = 1
     near = cv2.dilate(hit, np.ones((3, 3), np.uint8)).astype(bool)
     return near & layout.occupied
+
+
+def ghost_mask(constructed: NDArray[np.integer], layout: Floorplan, tolerance_cells: float = 2) -> NDArray[np.bool_]:
+    """Ghost cells of a trinary map on ``layout``'s grid: occupied, in the layout's free space and
+    farther than ``tolerance_cells`` from its walls (as :func:`mapping.evaluation.map_compare.compare_maps`
+    counts them for a map in the layout's frame)."""
+    occupied = np.asarray(constructed) == OCCUPIED
+    walls = layout.occupied
+    if not walls.any():
+        return occupied & layout.free
+    d = cv2.distanceTransform(np.where(walls, 0, 1).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return occupied & (d > tolerance_cells) & layout.free
 
 
 @dataclass
@@ -155,6 +191,8 @@ class ForgetTracker:
     dt: float
     watched: dict[int, NDArray[np.int64]] = field(default_factory=dict)
     forget_s: dict[int, float] = field(default_factory=dict)
+    seen: dict[int, NDArray[np.bool_]] = field(default_factory=dict)  # watched cell crossed after leaving
+    last: dict[int, NDArray[np.float64]] = field(default_factory=dict)  # watched cells' last value
 
     def step(self, k: int, grid: OccupancyGrid) -> None:
         """Record the event cells the map holds at their departure and which of them cleared."""
@@ -170,10 +208,22 @@ class ForgetTracker:
                 occ = value[e.cells[:, 0], e.cells[:, 1]] > above
                 if occ.any():
                     self.watched[e_i] = e.cells[occ]
-            if e_i in self.watched and e_i not in self.forget_s and k >= e.step:
+                    self.seen[e_i] = np.zeros(int(occ.sum()), dtype=bool)
+                    self.last[e_i] = value[e.cells[occ, 0], e.cells[occ, 1]].astype(np.float64)
+                    continue
+            if e_i in self.watched and k > e.step:
                 c = self.watched[e_i]
-                if not (value[c[:, 0], c[:, 1]] > above).any():
+                now = value[c[:, 0], c[:, 1]]
+                self.seen[e_i] |= now < self.last[e_i]
+                self.last[e_i] = now.astype(np.float64)
+                if e_i not in self.forget_s and not (now > above).any():
                     self.forget_s[e_i] = (k - e.step) * self.dt
+
+    def unseen_cells(self, above: float) -> NDArray[np.int64]:
+        """``(M, 2)`` (iy, ix): watched cells whose last value is above ``above`` and that no beam
+        crossed after their object left (``above`` on the scale :meth:`_step` was given)."""
+        parts = [c[~self.seen[i] & (self.last[i] > above)] for i, c in self.watched.items()]
+        return np.unique(np.concatenate(parts), axis=0) if parts else np.zeros((0, 2), dtype=np.int64)
 
     def summary(self) -> dict[str, Any]:
         """Events seen in the map, how many were forgotten, and the median and worst forget time (s)."""
