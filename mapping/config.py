@@ -155,7 +155,7 @@ class LogRunConfig:
     sparse_gate: str | None = "none"
     sparse_prealign: PrealignConfig | None = field(
         default_factory=lambda: PrealignConfig(
-            cutoffs_m=(1.0, 0.5, 0.3, 0.2, 0.12, 0.08, 0.06), prior_weight=0.0, point_to_line_m=0.12
+            cutoffs_m=(1.0, 0.5, 0.3, 0.2, 0.12, 0.08, 0.06), prior_weight=0.0, point_to_line_m=0.12, kernel="tukey"
         )
     )
     # --odometry none on sparse scans: constant velocity, a correlative search of +-1.2 m and

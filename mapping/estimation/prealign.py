@@ -28,7 +28,11 @@ __all__ = [
     "correlative_start",
     "prealign",
     "scan_normals",
+    "tukey_weights",
 ]
+
+
+KERNELS = ("cut", "tukey")  # the association weights of PrealignConfig.kernel
 
 
 @dataclass
@@ -40,10 +44,22 @@ class PrealignConfig:
     lets wrong associations pull the match off; a narrow one is precise but has a narrow basin.
     This stage bridges the two: starting from the prediction, it tries ``headings_deg`` offsets,
     keeps the one with the most points within the first cut-off, then runs point-to-point ICP
-    (:func:`align_se2` on nearest-neighbour pairs) with each cut-off of ``cutoffs_m`` in turn.
+    (:func:`align_se2`) with each cut-off of ``cutoffs_m`` in turn, ``iterations`` steps each
+    and no early stop. With ``kernel="cut"`` each step pairs every point with its nearest map
+    point within the cut-off, weight 1. With ``kernel="tukey"`` (the sparse profile,
+    :func:`mapping.config.sparse_log`) it pairs it with its soft association target
+    (:meth:`~mapping.estimation.scan_filter.PointMap.soft_nearest`: the nearest map points
+    blended, so the target slides along a surface instead of jumping between map points) and
+    weighs it by Tukey's biweight of its distance to the nearest map point at that cut-off
+    (:func:`tukey_weights`): no association enters or leaves with a jump and the number of steps
+    is fixed, so a last-bit change of the input (float32 ranges) changes the aligned pose by
+    about as much, instead of flipping an association or an early stop (BENCHMARKS.md, "Where
+    the float32 difference first grows"). On the dense CSAIL log the Tukey kernel loses the
+    match (2.37 m mean to GMapping's best particle against 0.22 m with the cut), so the dense
+    default keeps the cut.
     The increment from the previous estimate to the aligned pose becomes the motion input.
     Four anchor points 1 m around the robot, placed with the prediction, join every ICP step with
-    a total weight of ``prior_weight`` times the associated points: a weak pull towards the
+    a total weight of ``prior_weight`` times the points' summed weight: a weak pull towards the
     prediction that keeps the match from sliding along a featureless corridor. At the cut-offs up
     to ``point_to_line_m`` the steps minimise point-to-line distances instead (normals from the
     scan's beam neighbours, :func:`scan_normals`). With several ``forward_m`` / ``lateral_m``
@@ -67,6 +83,9 @@ class PrealignConfig:
     point_to_line_m: float = 0.0  # m; cut-offs at or below this minimise point-to-line distances; 0: never
     correlative: CorrelativeConfig = field(default_factory=CorrelativeConfig)  # search before ICP (off)
     local_scans: int = 0  # >0: align to the points of the last this many scans (a local map); 0: the static map
+    kernel: str = (
+        "cut"  # "tukey": soft targets, Tukey weights; "cut": the nearest map point, weight 1 within the cut-off
+    )
 
     def __post_init__(self) -> None:
         if not self.cutoffs_m or not all(math.isfinite(c) and c > 0.0 for c in self.cutoffs_m):
@@ -88,6 +107,8 @@ class PrealignConfig:
             raise ConfigError(f"prealign.point_to_line_m={self.point_to_line_m!r}: give metres >= 0 (0: off)")
         if int(self.min_points) < 3:
             raise ConfigError(f"prealign.min_points={self.min_points}: use at least 3 points")
+        if self.kernel not in KERNELS:
+            raise ConfigError(f"prealign.kernel={self.kernel!r}: choose one of {', '.join(KERNELS)}")
         if not 0 <= int(self.local_scans) <= 100_000:
             raise ConfigError(f"prealign.local_scans={self.local_scans}: use 0 (the static map) or a scan count")
 
@@ -111,9 +132,10 @@ def prealign(point_map, pose: NDArray[np.float64], points_xy: NDArray[np.float64
 
     Returns ``(pose, associated)``: the aligned pose and the number of points within the last
     cut-off, or the input pose and 0 when too few points found a neighbour. See
-    :class:`PrealignConfig`; each ICP step is the least-squares rigid motion of the associated
-    pairs (:func:`align_se2`; Besl and McKay, "A method for registration of 3-D shapes", IEEE
-    TPAMI 14(2), 1992).
+    :class:`PrealignConfig`; each ICP step is the weighted least-squares rigid motion of the
+    points and their soft targets (:func:`align_se2`; Besl and McKay, "A method for registration
+    of 3-D shapes", IEEE TPAMI 14(2), 1992), an iteratively reweighted least-squares step of
+    Tukey's biweight loss (Holland and Welsch 1977).
     """
     if points_xy.shape[0] < cfg.min_points or len(point_map) == 0:
         return pose, 0
@@ -136,25 +158,38 @@ def prealign(point_map, pose: NDArray[np.float64], points_xy: NDArray[np.float64
     for cut in cfg.cutoffs_m:
         for _ in range(int(cfg.iterations)):
             p = world(x)
-            idx, _ = point_map.nearest(p, cut)
-            ok = idx >= 0
+            if cfg.kernel == "tukey":
+                q, d = point_map.soft_nearest(p, cut)
+            else:
+                idx, d = point_map.nearest(p, cut)
+                q = point_map.means(np.maximum(idx, 0))
+            ok = np.isfinite(d)
             n = int(np.count_nonzero(ok))
             if n < cfg.min_points:
                 return pose, 0
+            wp = tukey_weights(d[ok], cut) if cfg.kernel == "tukey" else np.ones(n)
             c, s = math.cos(x[2]), math.sin(x[2])
             anchors = x[:2] + anchors_robot @ np.array([[c, s], [-s, c]])
-            w = np.concatenate([np.ones(n), np.full(4, cfg.prior_weight * n / 4.0)])
+            w = np.concatenate([wp, np.full(4, cfg.prior_weight * float(wp.sum()) / 4.0)])
             if cut <= cfg.point_to_line_m:
                 if normals is None:
                     normals = scan_normals(points_xy)
                 nw = normals[ok] @ np.array([[c, s], [-s, c]])  # normals in the world frame
-                T = _point_to_line_step(x, p[ok], point_map.means(idx[ok]), nw, anchors, anchors_target, w[-1])
+                T = _point_to_line_step(x, p[ok], q[ok], nw, anchors, anchors_target, wp, w[-1])
             else:
-                T = align_se2(np.vstack([p[ok], anchors]), np.vstack([point_map.means(idx[ok]), anchors_target]), w)
+                T = align_se2(np.vstack([p[ok], anchors]), np.vstack([q[ok], anchors_target]), w)
             x = apply_transform(T, x[None])[0]
-            if abs(T[0]) < 1e-4 and abs(T[1]) < 1e-4 and abs(T[2]) < 1e-5:
-                break
     return x, n
+
+
+def tukey_weights(d: NDArray[np.float64], c: float) -> NDArray[np.float64]:
+    """Tukey's biweight ``(1 - (d / c)^2)^2`` of distances ``d`` below ``c``, 0 beyond (Beaton and Tukey 1974).
+
+    The weight of an association falls smoothly to zero at the cut-off ``c``, so a point that
+    crosses it changes the fit by nothing rather than by a whole point.
+    """
+    t = np.minimum((d / c) ** 2, 1.0)
+    return (1.0 - t) ** 2
 
 
 def _offset_search(point_map, world, pose: NDArray[np.float64], cfg: PrealignConfig) -> NDArray[np.float64]:
@@ -244,11 +279,11 @@ def scan_normals(points_xy: NDArray[np.float64], max_gap_m: float = 0.3) -> NDAr
     return normals
 
 
-def _point_to_line_step(x, p, q, nw, anchors, anchors_target, anchor_w: float) -> NDArray[np.float64]:
+def _point_to_line_step(x, p, q, nw, anchors, anchors_target, wp, anchor_w: float) -> NDArray[np.float64]:
     """One Gauss-Newton step of point-to-line ICP (Chen and Medioni 1992; Censi 2008, in 2D).
 
-    Minimises sum (n.(p' - q))^2 over the points with a normal (the others count both axes),
-    plus the anchors' point-to-point terms of weight ``anchor_w``, for a small rotation
+    Minimises sum w_i (n.(p' - q))^2 over the points with a normal (the others count both axes),
+    ``w_i`` the points' weights ``wp``, plus the anchors' point-to-point terms of weight ``anchor_w``, for a small rotation
     ``dtheta`` about the robot's position and a translation ``d``; returns the world-frame rigid
     motion of the step.
     """
@@ -257,15 +292,15 @@ def _point_to_line_step(x, p, q, nw, anchors, anchors_target, anchor_w: float) -
     has = np.all(np.isfinite(nw), axis=1)
     rows = [np.column_stack([nw[has], np.sum(nw[has] * perp[has], axis=1)])]
     rhs = [-np.sum(nw[has] * (p[has] - q[has]), axis=1)]
-    wts = [np.ones(int(has.sum()))]
-    for extra, target, wt in ((p[~has], q[~has], 1.0), (anchors, anchors_target, anchor_w)):
+    wts = [wp[has]]
+    for extra, target, wt in ((p[~has], q[~has], wp[~has]), (anchors, anchors_target, anchor_w)):
         va = extra - x[:2]
         for axis in (0, 1):
             e = np.zeros((extra.shape[0], 2))
             e[:, axis] = 1.0
             rows.append(np.column_stack([e, -va[:, 1] if axis == 0 else va[:, 0]]))
             rhs.append(-(extra[:, axis] - target[:, axis]))
-            wts.append(np.full(extra.shape[0], wt))
+            wts.append(np.broadcast_to(wt, (extra.shape[0],)))
     A, b, w = np.vstack(rows), np.concatenate(rhs), np.concatenate(wts)
     H = (A * w[:, None]).T @ A + 1e-9 * np.eye(3)
     d = np.linalg.solve(H, (A * w[:, None]).T @ b)

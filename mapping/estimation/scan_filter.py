@@ -4,10 +4,13 @@ Prediction uses the odometry increment with the process noise ``Q`` of the odome
 model (Thrun, Burgard and Fox, *Probabilistic Robotics*, 2005, sec. 5.4, Table 5.6), computed
 from the *configured* noise levels; an optional compass reading corrects the heading. The update
 treats every gated static point of a scan as a landmark of the static point map built so far:
-each point is associated with its nearest map point (within a cut-off) and the measurement model
-is the paper's range and bearing from the pose (Thrun et al. 2005, eq. 6.40). The update is
-iterated with re-association; each pass restarts from the predicted ``(x, P)`` (so information is
-not counted twice) and down-weights outliers with Huber weights after a chi-square cut.
+each point is associated with a soft target on the map near it (the nearest map points within a
+cut-off, blended: :func:`_soft_nearest_one`) and the measurement model is the paper's range and
+bearing from the pose (Thrun et al. 2005, eq. 6.40). The update is iterated with re-association,
+a fixed number of passes; each pass restarts from the predicted ``(x, P)`` (so information is
+not counted twice) and down-weights outliers with Huber weights and Tukey's biweight, which falls
+smoothly to zero at the association cut-off and at a chi-square bound. No weight jumps and no
+early stop flips, so a last-bit change of the input moves the estimate by about as much.
 
 With ``m`` scalar measurements and a diagonal ``R`` the innovation covariance
 ``S = Zc^T W Zc + R`` (``Zc`` the ``(2n+1, m)`` centred measurement sigma points, ``W = diag(Wc)``)
@@ -53,6 +56,9 @@ Array = NDArray[np.float64]
 
 _pose_residual = make_residual_fn((2,))
 
+# the along-surface window of a soft association target, in voxels (:func:`_soft_nearest_one`)
+SOFT_WINDOW_VOXELS = 1.0
+
 
 # ---------------------------------------------------------------------------------- config
 @dataclass
@@ -88,11 +94,11 @@ class ScanFilterConfig:
     """Parameters of the scan-to-map UKF."""
 
     voxel_size: float = 0.05  # m, side of a static-map voxel (one mean point per voxel)
-    max_correspondence: float = 0.30  # m, nearest-neighbour association cut-off
+    max_correspondence: float = 0.30  # m, association cut-off (the weight falls smoothly to zero there)
     iterations: int = 3  # update passes with re-association, 1..10
     coarse_stride: int = 3  # passes before the last use every coarse_stride-th point
     huber_k: float = 2.0  # normalised residual beyond which Huber down-weights a point
-    chi2_cut: float = 16.0  # 2-dof chi-square bound above which a point is dropped (~99.97 %)
+    chi2_cut: float = 16.0  # 2-dof chi-square bound where a point's Tukey weight reaches zero (~99.97 %)
     map_sigma: float | None = None  # m, std of a map point's position; None: voxel_size / sqrt(6)
     r_inflation: float = 1.0  # R is multiplied by this (> 1 when scan points' errors are correlated)
     densify_jump_abs: float = 0.10  # m; neighbouring returns closer than this + densify_jump_rel * range
@@ -362,6 +368,61 @@ def _nearest_one(x, y, ox, oy, inv, voxel, index, means, max_dist):  # pragma: n
 
 
 @njit(cache=True, nogil=True)
+def _soft_nearest_one(x, y, ox, oy, inv, voxel, index, means, max_dist):  # pragma: no cover - compiled
+    """A target on the map near ``(x, y)`` that moves continuously with the query.
+
+    Returns ``(found, tx, ty, d2)``: ``d2`` the squared distance of the nearest map mean (within
+    ``max_dist``) and ``(tx, ty)`` the mean of the map means ``j`` whose squared distance
+    ``d2_j`` exceeds ``d2`` by less than ``h^2`` (``h`` = :data:`SOFT_WINDOW_VOXELS` voxels),
+    weighted by ``(1 - (d2_j - d2) / h^2)^2``. The nearest mean has weight 1, and a mean that
+    ties with it weighs 1 as well, so where the nearest neighbour switches the target does not
+    jump: it is a smooth interpolation along the surface, where the nearest mean alone would
+    move in steps of the map's spacing (the knife-edge of nearest-neighbour association).
+    """
+    j0, d2 = _nearest_one(x, y, ox, oy, inv, voxel, index, means, max_dist)
+    if j0 < 0:
+        return False, 0.0, 0.0, d2
+    h2 = (SOFT_WINDOW_VOXELS * voxel) ** 2
+    reach2 = d2 + h2
+    H, W = index.shape
+    rings = math.ceil(math.sqrt(reach2) * inv) + 1
+    cx = math.floor((x - ox) * inv)
+    cy = math.floor((y - oy) * inv)
+    sw = 0.0
+    sx = 0.0
+    sy = 0.0
+    for iy in range(max(cy - rings, 0), min(cy + rings + 1, H)):
+        for ix in range(max(cx - rings, 0), min(cx + rings + 1, W)):
+            j = index[iy, ix]
+            if j >= 0:
+                ex = means[j, 0] - x
+                ey = means[j, 1] - y
+                e = (ex * ex + ey * ey - d2) / h2
+                if e < 1.0:
+                    w = (1.0 - max(e, 0.0)) ** 2
+                    sw += w
+                    sx += w * means[j, 0]
+                    sy += w * means[j, 1]
+    return True, sx / sw, sy / sw, d2
+
+
+@njit(cache=True, nogil=True)
+def _soft_nearest(px, py, ox, oy, inv, voxel, index, means, max_dist, out, out_dist):  # pragma: no cover - compiled
+    """:func:`_soft_nearest_one` of each query point (target NaN and distance inf where none is in reach)."""
+    for i in range(px.shape[0]):
+        out[i, 0] = np.nan
+        out[i, 1] = np.nan
+        out_dist[i] = np.inf
+        if not (math.isfinite(px[i]) and math.isfinite(py[i])):
+            continue
+        found, tx, ty, d2 = _soft_nearest_one(px[i], py[i], ox, oy, inv, voxel, index, means, max_dist)
+        if found:
+            out[i, 0] = tx
+            out[i, 1] = ty
+            out_dist[i] = math.sqrt(d2)
+
+
+@njit(cache=True, nogil=True)
 def _nearest(px, py, ox, oy, inv, voxel, index, means, max_dist, out_idx, out_dist):  # pragma: no cover - compiled
     """:func:`_nearest_one` of each query point (index -1 and distance inf where none is in reach)."""
     for i in range(px.shape[0]):
@@ -495,6 +556,30 @@ class PointMap:
         )
         return idx, dist
 
+    def soft_nearest(self, points: ArrayLike, max_dist: float) -> tuple[Array, Array]:
+        """Soft association targets of ``(N, 2)`` queries (:func:`_soft_nearest_one`) within ``max_dist``.
+
+        Returns ``(targets (N, 2), distance (N,))``, ``distance`` that of the nearest map mean;
+        NaN targets and distance inf where no map mean is in reach.
+        """
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        out = np.empty((p.shape[0], 2))
+        dist = np.empty(p.shape[0])
+        _soft_nearest(
+            np.ascontiguousarray(p[:, 0]),
+            np.ascontiguousarray(p[:, 1]),
+            self.origin[0],
+            self.origin[1],
+            1.0 / self.voxel_size,
+            self.voxel_size,
+            self._index,
+            self._means,
+            float(max_dist),
+            out,
+            dist,
+        )
+        return out, dist
+
     def means(self, index: NDArray[np.int64]) -> Array:
         """The mean points of voxels ``index``, ``(N, 2)``."""
         return self._means[index]
@@ -551,16 +636,19 @@ class ScanUpdateInfo:
 
 @njit(cache=True, nogil=True)
 def _scan_terms(
-    sigmas, Wm, Wc, x_it, r, b, mx, my, var_r, var_b, huber_k, chi2_cut, A, g
+    sigmas, Wm, Wc, x_it, r, b, mx, my, wd, var_r, var_b, huber_k, chi2_cut, A, g
 ):  # pragma: no cover - compiled
     """Accumulate ``A = Zc R^-1 Zc^T`` and ``g = Zc R^-1 nu`` over associated points.
 
     For point ``j`` with measured range ``r_j`` and bearing ``b_j`` and map point ``m_j``: the
     sigma points' range ``|m_j - p_i|`` and bearing ``atan2(m_j - p_i) - theta_i`` (taken relative
     to ``b_j`` and wrapped, so their weighted mean is the circular mean for a tight spread).
-    The robust weight of the point comes from its residual at the current iterate ``x_it``:
-    dropped above ``chi2_cut``, Huber-weighted above ``huber_k`` (R divided by the weight).
-    Returns the number of points used.
+    The robust weight of the point comes from its squared normalised residual ``m2`` at the
+    current iterate ``x_it``: Huber's weight above ``huber_k`` times Tukey's biweight
+    ``(1 - m2 / chi2_cut)^2``, which reaches zero at the chi-square bound ``chi2_cut``, times the
+    point's association weight ``wd`` (R divided by the product). Every weight falls smoothly to
+    zero, so no point enters or leaves the update with a jump. Returns the number of points with
+    a positive weight.
     """
     k = sigmas.shape[0]
     N = r.shape[0]
@@ -595,12 +683,12 @@ def _scan_terms(
         s_rr = max(s_rr, 0.0) + var_r[j]
         s_bb = max(s_bb, 0.0) + var_b[j]
         m2 = er * er / s_rr + eb * eb / s_bb
-        if m2 > chi2_cut:
+        if m2 >= chi2_cut or wd[j] <= 0.0:
             continue
-        w = 1.0
+        w = wd[j] * (1.0 - m2 / chi2_cut) ** 2
         m = math.sqrt(m2)
         if m > huber_k:
-            w = huber_k / m
+            w *= huber_k / m
         ir = w / var_r[j]
         ib = w / var_b[j]
         nr = r[j] - zr_mean
@@ -645,9 +733,11 @@ def _iterated_update(
 ):  # pragma: no cover - compiled
     """All passes of :meth:`ScanPoseFilter.update_scan` in one compiled loop.
 
-    ``cb, sb`` are the cosines and sines of the bearings ``b``. Passes before the last use every
-    ``coarse_stride``-th point (they only steer the
-    re-association); the last pass uses every point and gives the result. Returns
+    ``cb, sb`` are the cosines and sines of the bearings ``b``. All ``iterations`` passes run
+    (no early stop, whose flip between two nearly equal inputs would part them). Passes before
+    the last use every ``coarse_stride``-th point (they only steer the re-association); the last
+    pass uses every point and gives the result. A point's association weight is Tukey's
+    biweight of its nearest map point's distance at ``max_dist``. Returns
     ``(passes, associated, used)``; ``out_x`` and ``out_dP`` receive the final state and
     ``K S K^T`` (Woodbury, see :func:`woodbury_update`).
     """
@@ -664,6 +754,8 @@ def _iterated_update(
     I = np.eye(k)
     Wd = np.diag(Wc)
     it = 0
+    wd = np.empty(N)
+    max2 = max_dist * max_dist
     while it < iterations:
         last = it == iterations - 1
         stride = 1 if last else coarse_stride
@@ -673,11 +765,12 @@ def _iterated_update(
         for j in range(0, N, stride):
             wx = x_it[0] + r[j] * (c * cb[j] - s * sb[j])
             wy = x_it[1] + r[j] * (s * cb[j] + c * sb[j])
-            jj, _ = _nearest_one(wx, wy, ox, oy, inv, voxel, index, means, max_dist)
-            if jj >= 0:
+            found, tx, ty, d2 = _soft_nearest_one(wx, wy, ox, oy, inv, voxel, index, means, max_dist)
+            if found:
                 ok[m] = j
-                mx[m] = means[jj, 0]
-                my[m] = means[jj, 1]
+                mx[m] = tx
+                my[m] = ty
+                wd[m] = (1.0 - min(d2 / max2, 1.0)) ** 2  # Tukey's biweight on the association distance
                 m += 1
         associated = m
         if m < 3:
@@ -689,7 +782,21 @@ def _iterated_update(
         A = np.zeros((k, k))
         g = np.zeros(k)
         used = _scan_terms(
-            sigmas, Wm, Wc, x_it, r[sel], b[sel], mx[:m], my[:m], var_r[sel], var_b[sel], huber_k, chi2_cut, A, g
+            sigmas,
+            Wm,
+            Wc,
+            x_it,
+            r[sel],
+            b[sel],
+            mx[:m],
+            my[:m],
+            wd[:m],
+            var_r[sel],
+            var_b[sel],
+            huber_k,
+            chi2_cut,
+            A,
+            g,
         )
         if used < 3:
             if last:
@@ -705,9 +812,6 @@ def _iterated_update(
         t = x_new[2]
         x_new[2] = wrap_angle_jit(t)
         passes += 1
-        e0 = abs(x_new[0] - x_it[0])
-        e1 = abs(x_new[1] - x_it[1])
-        e2 = abs(x_new[2] - x_it[2])
         x_it = x_new
         if last:
             for q in range(n):
@@ -716,8 +820,6 @@ def _iterated_update(
                     out_dP[q, p] = 0.5 * (dP[q, p] + dP[p, q])
             break
         it += 1
-        if e0 < 1e-4 and e1 < 1e-4 and e2 < 1e-4:
-            it = iterations - 1  # converged: the full final pass
     return passes, associated, used
 
 
@@ -840,7 +942,8 @@ class ScanPoseFilter:
         Notes
         -----
         Each pass ``it``: place the points with the current iterate ``x_it``, associate each with
-        its nearest map point within ``max_correspondence``, and run the Woodbury UKF update from
+        its soft target on the map (:meth:`PointMap.soft_nearest`) within ``max_correspondence``,
+        weighted by Tukey's biweight of the distance, and run the Woodbury UKF update from
         the *predicted* ``(x, P)`` with those associations; ``x_it`` becomes the result. The
         covariance of the last pass is kept. Measurement noise per point:
         ``var_r = c (sigma_r^2 + sigma_map^2)``, ``var_b = c (sigma_b^2 + sigma_map^2 / r^2)``.
