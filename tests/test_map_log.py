@@ -323,3 +323,31 @@ def test_sparse_scans_drop_the_gate_and_the_pull_unless_chosen(tmp_path):
     assert chosen.mapper.gate.name == "euclidean" and chosen.prealign.prior_weight == pytest.approx(0.05)
     with pytest.raises(ConfigError, match="sparse_gate"):
         LogRunConfig(sparse_gate="nope")
+
+
+def test_float32_scans_move_the_intel_estimate_by_under_a_centimetre(shared_lidar):
+    # issue 12/14: a LaserScan stores ranges and the beam layout as float32; over the first 120
+    # Intel scans that rounding moved the estimate by 2.6 cm when an early stop or a hard cut-off
+    # flipped (2.3 mm with smooth weights and fixed iterations)
+    from dataclasses import replace
+
+    from mapping.config import log_run_config
+    from mapping.log_mapping import map_log
+    from mapping.outputs.recorder import NullRecorder
+
+    lidar_log = read_log(shared_lidar / "intel.gfs.log")
+    s = lidar_log.scans
+    n = 120
+    s = replace(s, times=s.times[:n], ranges=s.ranges[:n], poses=s.poses[:n], odom_poses=s.odom_poses[:n])
+    config = sparse_log(log_run_config("log", backend="filter"), s.times)
+    step = np.float32(s.angles[1] - s.angles[0])
+    as_bag = replace(
+        s,
+        ranges=s.ranges.astype(np.float32).astype(np.float64),
+        angles=float(np.float32(s.angles[0])) + float(step) * np.arange(s.angles.shape[0], dtype=np.float64),
+    )
+    poses = [
+        map_log(replace(lidar_log, scans=scans), config, NullRecorder(), "intel").result.poses for scans in (s, as_bag)
+    ]
+    assert np.max(np.abs(as_bag.angles - s.angles)) > 1e-8  # the layout did change
+    assert np.max(np.hypot(*(poses[0][:, :2] - poses[1][:, :2]).T)) < 0.01

@@ -11,6 +11,11 @@ points into the point map and its pruning, and the occupancy update
 allocated once per beam count. Python is left only at the edges: converting the input, and the
 rare cases the kernel hands back (:data:`NEED_CAPACITY`, :data:`FALLBACK_PREDICT`,
 :data:`FALLBACK_UPDATE`, :data:`DIVERGED`).
+
+numba's on-disk cache of :func:`mapper_step` is checked against this file alone, though it compiles
+in the kernels it calls from other modules (``scan_filter._iterated_update`` among them): after
+changing one of those, change this file too or delete its ``__pycache__/compiled_step.*`` entries,
+or the step keeps running the old kernel.
 """
 
 from __future__ import annotations
