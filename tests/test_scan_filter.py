@@ -73,7 +73,11 @@ def test_woodbury_equals_direct_ukf_update(rng):
 
 
 def test_fused_scan_update_equals_woodbury(rng):
-    """One pass of update_scan (no robust weights) is the Woodbury update with the same associations."""
+    """One pass of update_scan is the Woodbury update with the same associations and their weights.
+
+    The residual weights are off (huge ``huber_k`` and ``chi2_cut``); each point keeps its
+    association weight, Tukey's biweight of its distance to its map point at ``max_correspondence``.
+    """
     # map points far apart so each scan point associates with its own landmark
     landmarks = np.array([[3.0, 0.2], [0.1, 2.5], [-2.7, 0.4], [0.3, -3.1], [2.2, 2.1], [-2.0, -1.9]])
     cfg = ScanFilterConfig(iterations=1, huber_k=1e9, chi2_cut=1e12, max_correspondence=0.5, voxel_size=0.05)
@@ -104,6 +108,11 @@ def test_fused_scan_update_equals_woodbury(rng):
     R_diag = np.empty_like(nu)
     R_diag[0::2] = noise.range_sigma**2 + map_var
     R_diag[1::2] = noise.bearing_sigma**2 + map_var / ranges**2
+    placed = x_pred[:2] + np.column_stack([ranges * np.cos(x_pred[2] + angles), ranges * np.sin(x_pred[2] + angles)])
+    d2 = np.sum((placed - stored) ** 2, axis=1)
+    w = (1.0 - d2 / cfg.max_correspondence**2) ** 2
+    assert 0.9 < w.min() < 1.0  # the weights are in play
+    R_diag /= np.repeat(w, 2)
     dx, dP = woodbury_update(x_pred, sigmas, Wc, Zc, nu, R_diag)
     np.testing.assert_allclose(flt.x, x_pred + dx, atol=1e-9, rtol=0)
     np.testing.assert_allclose(flt.P, P_pred - dP, atol=1e-9, rtol=0)
