@@ -159,7 +159,7 @@ class LogRunConfig:
         )
     )
     # --odometry none on sparse scans: constant velocity, a correlative search of +-1.2 m and
-    # +-60 deg around it on a local map of the last 20 scans, then the sparse ICP (Intel: 0.130 m)
+    # +-60 deg around it on a local map of the last 20 scans, then the sparse ICP (Intel: 0.140 m)
     sparse_none_velocity_factor: float | None = 1.0
     sparse_none_prealign: PrealignConfig | None = field(
         default_factory=lambda: PrealignConfig(
@@ -168,6 +168,7 @@ class LogRunConfig:
             point_to_line_m=0.12,
             correlative=CorrelativeConfig(enabled=True),
             local_scans=20,
+            kernel="tukey",
         )
     )
     # the estimator: "slam" (submaps, loop closure, pose graph: mapping.estimation.lidar_slam), "filter"
