@@ -161,13 +161,13 @@ def _is_float(token: str) -> bool:
     return True
 
 
-def _count(token: str, what: str) -> int:
+def _count(token: str, what: str, noun: str = "beam count", minimum: int = 1) -> int:
     try:
         n = int(token)
     except ValueError:
-        raise _MalformedError(f"{what}: the beam count {token!r} is not an integer") from None
-    if n < 1:
-        raise _MalformedError(f"{what}: the beam count is {n}, it must be >= 1")
+        raise _MalformedError(f"{what}: the {noun} {token!r} is not an integer") from None
+    if n < minimum:
+        raise _MalformedError(f"{what}: the {noun} is {n}, it must be >= {minimum}")
     return n
 
 
@@ -206,7 +206,7 @@ def _parse_robotlaser(tok: list[str]) -> _Scan:
     n = _count(tok[8], kind)
     if len(tok) < 10 + n:
         raise _MalformedError(f"{kind} line has {len(tok)} fields, too few for n = {n} beams")
-    k = _count_remissions(tok[9 + n], kind)
+    k = _count(tok[9 + n], kind, "remission count", minimum=0)
     expected = 24 + n + k
     if len(tok) != expected:
         raise _MalformedError(
@@ -220,16 +220,6 @@ def _parse_robotlaser(tok: list[str]) -> _Scan:
     return _Scan(
         time=float(tail[6]), ranges=ranges, pose=tail[0:3], odom_pose=tail[3:6], layout=(start, res, max_range)
     )
-
-
-def _count_remissions(token: str, what: str) -> int:
-    try:
-        k = int(token)
-    except ValueError:
-        raise _MalformedError(f"{what}: the remission count {token!r} is not an integer") from None
-    if k < 0:
-        raise _MalformedError(f"{what}: the remission count is {k}, it must be >= 0")
-    return k
 
 
 def _parse_laser_reading(tok: list[str]) -> _Scan:
