@@ -218,3 +218,20 @@ def test_posterior_covariance_is_kept_positive_definite():
         else:
             assert np.all(np.linalg.eigvalsh(out) > 0)
             assert np.allclose(out, out.T)
+
+
+def test_soft_target_slides_where_the_nearest_map_point_jumps():
+    # a wall along y = 0 sampled every 5 cm: a query moving along it switches its nearest map
+    # point halfway between two samples, where the nearest mean jumps by 5 cm; the soft target
+    # moves by about as much as the query
+    pm = PointMap((-1.0, 1.0, -1.0, 1.0), 0.05)
+    pm.insert(np.column_stack([np.arange(-0.5, 0.5, 0.05) + 0.025, np.zeros(20)]))
+    xs = np.linspace(0.02, 0.08, 601)  # crosses the boundary at x = 0.05
+    queries = np.column_stack([xs, np.full(xs.shape, 0.04)])
+    idx, _ = pm.nearest(queries, 0.15)
+    hard = pm.means(idx)
+    soft, d = pm.soft_nearest(queries, 0.15)
+    assert np.max(np.abs(np.diff(hard[:, 0]))) > 0.04  # the nearest mean jumps
+    assert np.max(np.abs(np.diff(soft[:, 0]))) < 5e-4  # 1e-4 m steps of the query
+    np.testing.assert_allclose(soft[:, 1], 0.0, atol=1e-12)  # on the wall
+    np.testing.assert_allclose(d, np.hypot(hard[:, 0] - xs, 0.04), atol=1e-12)  # the nearest's distance
