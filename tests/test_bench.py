@@ -9,8 +9,10 @@ import numpy as np
 from scipy import ndimage
 
 from floorplans.floorplan import FREE
+from mapping.benchmarks.common import spread
+from mapping.benchmarks.raycast import grid_plan
+from mapping.benchmarks.report import TARGETS, targets
 from mapping.cli import script_main
-from mapping.commands.bench import TARGETS, grid_plan, spread, targets
 
 HEADLINE = (
     "raycast_mrays_per_s",
@@ -100,7 +102,7 @@ def test_spread_and_target_verdicts():
 
 def test_extruded_mesh_has_two_triangles_per_exposed_cell_side():
     from floorplans.floorplan import OCCUPIED, Floorplan
-    from mapping.commands.bench import extruded_mesh
+    from mapping.benchmarks.raycast import extruded_mesh
 
     occ = np.full((5, 6), FREE, dtype=np.int8)
     occ[2, 2] = OCCUPIED  # a lone cell: 4 sides

@@ -79,6 +79,18 @@ ALLOWED = {
         "mapping.pipeline",
         "mapping.sources",
     },
+    "mapping.benchmarks": {
+        "mapping.core",
+        "floorplans",
+        "sim_lidar",
+        "mapping.config",
+        "mapping.estimation",
+        "mapping.evaluation",
+        "mapping.outputs",
+        "mapping.pipeline",
+        "mapping.sources",
+        "mapping.study",
+    },
 }
 LIBRARY = {"mapping.core", "floorplans", "sim_lidar", "mapping.estimation", "mapping.evaluation", "mapping.study"}
 FORBIDDEN = {"rerun", "tqdm", "argparse"}

@@ -92,7 +92,7 @@ def test_recording_reads_back_with_one_scan_step_per_scan(office_run):
     assert verify.returncode == 0, verify.stderr[-500:]
     from rerun.chunk import RrdReader
 
-    from mapping.outputs import recording
+    from mapping.outputs import recorder
 
     steps: set[int] = set()
     paths: set[str] = set()
@@ -100,17 +100,17 @@ def test_recording_reads_back_with_one_scan_step_per_scan(office_run):
         path = chunk.entity_path.lstrip("/")
         paths.add(path)
         table = chunk.to_record_batch()
-        if path == recording.ENTITY_SCAN and recording.TIMELINE_SCAN in table.schema.names:
-            steps.update(v for v in table.column(recording.TIMELINE_SCAN).to_pylist() if v is not None)
+        if path == recorder.ENTITY_SCAN and recorder.TIMELINE_SCAN in table.schema.names:
+            steps.update(v for v in table.column(recorder.TIMELINE_SCAN).to_pylist() if v is not None)
     assert steps == set(range(300))
     for entity in (
-        recording.ENTITY_PLAN,
-        recording.ENTITY_SCAN,
-        recording.ENTITY_POSE_EST,
-        recording.ENTITY_MAP,
-        recording.ENTITY_CLOUD,
-        recording.ENTITY_COMPARISON,
-        recording.ENTITY_TRAJ_EST,
+        recorder.ENTITY_PLAN,
+        recorder.ENTITY_SCAN,
+        recorder.ENTITY_POSE_EST,
+        recorder.ENTITY_MAP,
+        recorder.ENTITY_CLOUD,
+        recorder.ENTITY_COMPARISON,
+        recorder.ENTITY_TRAJ_EST,
     ):
         assert entity in paths, entity
 

@@ -15,7 +15,14 @@ from rerun.chunk import RrdReader
 from mapping.core.errors import ConfigError, OutputError
 from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
 from mapping.evaluation.map_compare import LEGEND
-from mapping.outputs.recording import (
+from mapping.outputs.map_images import (
+    covariance_ellipse,
+    grid_image,
+    plan_outline,
+    probability_image,
+    timing_range,
+)
+from mapping.outputs.recorder import (
     ENTITY_CLOUD,
     ENTITY_COMPARISON,
     ENTITY_COMPARISON_LEGEND,
@@ -46,13 +53,8 @@ from mapping.outputs.recording import (
     TIMELINE_SCAN,
     TIMELINE_TIME,
     NullRecorder,
-    RerunRecorder,
-    covariance_ellipse,
-    grid_image,
-    plan_outline,
-    probability_image,
-    timing_range,
 )
+from mapping.outputs.recording import RerunRecorder
 from tests.conftest import box_world
 
 N_SCANS = 20

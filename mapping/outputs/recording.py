@@ -1,4 +1,9 @@
-"""The rerun recording of a mapping run: the only module of the project that calls ``rr.*``.
+"""The rerun recording of a mapping run: the recorder that decides what is logged and when.
+
+With :mod:`mapping.outputs.rerun_scene` (the static scene, the plan, the legend, the pose graph and
+the final products) and :mod:`mapping.outputs.rerun_columns` (the per-scan rows sent as columns), it
+is the only code of the project that calls ``rr.*``; the pictures themselves are plain arrays made
+by :mod:`mapping.outputs.map_images`.
 
 Two recorders share one set of methods and are chosen once by the caller, so the mapping loop has
 no ``if record:`` branches (KISS-ICP does the same with its visualizer and stub)::
@@ -32,7 +37,7 @@ y up on the screen, and hovering shows world coordinates. The layers, bottom to 
   unknown grey, occupied black. An image's row 0 is its top row, so each image entity has a
   ``Transform3D`` with ``translation`` = the world position of its *top-left* corner and
   ``scale = (resolution, -resolution)``. Maps are cropped to their walls plus a margin
-  (:func:`_crop_unknown`), and at the last scan the final map replaces the live grid;
+  (:func:`mapping.outputs.map_images.crop_to_walls`), and at the last scan the final map replaces the live grid;
 - the true plan's walls as a thin green outline (``LineStrips2D`` of the wall contours), on top
   of the maps, so the plan can be seen against the map;
 - the three trajectories (truth wide and translucent green, odometry orange, estimate blue on
@@ -100,7 +105,6 @@ the same question for callers that prefer to ask.
 
 from __future__ import annotations
 
-import functools
 import logging
 import math
 import time as _time
@@ -117,68 +121,32 @@ from floorplans.floorplan import Floorplan
 from mapping.core.errors import ConfigError
 from mapping.core.fileio import atomic_path
 from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
-from mapping.outputs.blueprint import (
-    build_blueprint,
-    comparison_rows,
-    comparison_step,
-    legend_positions,
-    scalar_entity,
+from mapping.outputs import rerun_scene
+from mapping.outputs.blueprint import build_blueprint, scalar_entity
+from mapping.outputs.map_images import (
+    as_points,
+    as_pose,
+    as_poses,
+    covariance_ellipse,
+    crop_to_walls,
+    grid_image,
+    plan_outline,
+    probability_image,
+    timing_range,
 )
 from mapping.outputs.recorder import (
     _HEADING,
     APPLICATION_ID,
     ARROW_LENGTH_M,
-    COLOR_CLOUD,
-    COLOR_COVARIANCE,
-    COLOR_EST,
-    COLOR_GRAPH_AFTER,
-    COLOR_GRAPH_BEFORE,
-    COLOR_GRAPH_LOOPS,
-    COLOR_GRAPH_SUBMAPS,
-    COLOR_HEADING_ERROR,
-    COLOR_MOVERS,
-    COLOR_MOVING_HALO,
-    COLOR_ODOM,
-    COLOR_PLAN_OUTLINE,
-    COLOR_POSITION_ERROR,
-    COLOR_TIMING,
-    COLOR_TRUTH,
-    COLOR_TRUTH_PATH,
-    DRAW_CLOUD,
-    DRAW_COVARIANCE,
-    DRAW_GRAPH,
-    DRAW_LEGEND,
-    DRAW_MAP,
-    DRAW_MOVERS,
-    DRAW_MOVING,
     DRAW_OCCUPANCY,
-    DRAW_OUTLINE,
-    DRAW_PLAN,
-    DRAW_POSE,
-    DRAW_SCAN,
-    DRAW_SUBMAPS,
-    DRAW_TRAJ,
-    ELLIPSE_POINTS,
     ELLIPSE_SHOWN_M,
-    ENTITY_CLOUD,
-    ENTITY_COMPARISON,
-    ENTITY_COMPARISON_LEGEND,
     ENTITY_COUNTS,
     ENTITY_COVARIANCE,
     ENTITY_FOLLOW,
-    ENTITY_FOLLOW_SCREEN,
-    ENTITY_GRAPH_AFTER,
-    ENTITY_GRAPH_BEFORE,
-    ENTITY_GRAPH_LOOPS,
-    ENTITY_GRAPH_SUBMAPS,
-    ENTITY_LEGEND,
-    ENTITY_MAP,
     ENTITY_MOVERS,
     ENTITY_MOVING,
     ENTITY_OCCUPANCY,
     ENTITY_OTHER,
-    ENTITY_PLAN,
-    ENTITY_PLAN_OUTLINE,
     ENTITY_POSE_EST,
     ENTITY_POSE_ODOM,
     ENTITY_POSE_TRUE,
@@ -186,23 +154,26 @@ from mapping.outputs.recorder import (
     ENTITY_TRAJ_EST,
     ENTITY_TRAJ_ODOM,
     ENTITY_TRAJ_TRUE,
-    ENTITY_WORLD,
     GREY_UNKNOWN,
-    LABEL_COLORS,
     LABEL_NAMES,
-    MARKER_POINTS,
-    MOVER_RADIUS_M,
     N_LABELS,
-    SCALAR_HEADING_ERROR,
     SCALAR_MS_PER_SCAN,
-    SCALAR_POSITION_ERROR,
     TIMELINE_SCAN,
     TIMELINE_TIME,
-    TRAJECTORY_ENTITIES,
     VIEWER_FLUSH_TIMEOUT_S,
-    WALL_QUANTILE,
     NullRecorder,
     Recorder,
+)
+from mapping.outputs.rerun_columns import (
+    Series,
+    arrow_columns,
+    follow_columns,
+    image_transform,
+    labelled_point_columns,
+    marker_columns,
+    point_columns,
+    scalar_columns,
+    strip_columns,
 )
 
 __all__ = [
@@ -218,243 +189,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
-
-
-# ============================================================================================ helpers
-def covariance_ellipse(
-    mean: ArrayLike, P: ArrayLike, n_sigma: float = 2.0, n_points: int = ELLIPSE_POINTS
-) -> NDArray[np.float64]:
-    """Closed polyline of the ``n_sigma`` contour of a 2D Gaussian.
-
-    The contour is the set ``{x : (x - mean)^T P^-1 (x - mean) = n_sigma^2}``, drawn as
-    ``mean + n_sigma * V sqrt(Lambda) [cos t, sin t]^T`` with ``P = V Lambda V^T`` (Thrun, Burgard
-    and Fox, *Probabilistic Robotics*, 2005, §3.2, the multivariate normal). For two dimensions the
-    2-sigma ellipse holds ``1 - exp(-2) = 86.5 %`` of the probability.
-
-    Parameters
-    ----------
-    mean
-        ``(2,)`` centre in metres.
-    P
-        ``(2, 2)`` covariance in square metres; negative eigenvalues (round-off) are clipped to 0.
-    n_sigma
-        Mahalanobis radius of the contour.
-    n_points
-        Number of vertices; the first and last coincide, so the polyline is closed.
-
-    Returns
-    -------
-    ``(n_points, 2)`` float64 points in metres.
-    """
-    mu = np.asarray(mean, dtype=np.float64).reshape(2)
-    S = np.asarray(P, dtype=np.float64).reshape(2, 2)
-    S = 0.5 * (S + S.T)
-    lam, V = np.linalg.eigh(S)  # eigenvalues (ascending) and eigenvectors of the covariance
-    A = V * np.sqrt(np.clip(lam, 0.0, None))  # A A^T = P
-    return mu + n_sigma * (A @ _unit_circle(n_points)).T
-
-
-@functools.lru_cache(maxsize=8)
-def _unit_circle(n_points: int) -> NDArray[np.float64]:
-    """``(2, n_points)`` closed unit circle (read-only, shared)."""
-    t = np.linspace(0.0, 2.0 * np.pi, n_points)
-    circle = np.stack([np.cos(t), np.sin(t)])
-    circle.flags.writeable = False
-    return circle
-
-
-def probability_image(probability: ArrayLike) -> NDArray[np.uint8]:
-    """8-bit grey image of an occupancy probability grid, row 0 at the top.
-
-    ``probability[iy, ix]`` in [0, 1] with row 0 at the bottom (the Floorplan order); NaN marks an
-    unknown cell. Free cells are white (255), occupied black (0), unknown map_server grey (205).
-    """
-    p = np.asarray(probability, dtype=np.float64)
-    if p.ndim != 2:
-        raise ConfigError(f"probability: expected an (H, W) grid, got shape {p.shape}; pass one 2D array")
-    img = np.full(p.shape, GREY_UNKNOWN, dtype=np.uint8)
-    known = np.isfinite(p)
-    img[known] = np.rint(255.0 * (1.0 - np.clip(p[known], 0.0, 1.0))).astype(np.uint8)
-    return np.ascontiguousarray(img[::-1])
-
-
-def grid_image(image: NDArray[np.uint8], factor: int) -> NDArray[np.uint8]:
-    """Downsample a grey map image by an integer ``factor``, keeping the darkest cell of each block.
-
-    Taking the minimum keeps one-cell walls (black) visible at the coarser resolution. The image
-    is padded with unknown grey to a multiple of ``factor``.
-    """
-    if factor <= 1:
-        return image
-    h, w = image.shape
-    H, W = -(-h // factor) * factor, -(-w // factor) * factor
-    padded = np.full((H, W), GREY_UNKNOWN, dtype=np.uint8)
-    # Pad at the top of the picture (the first rows) so the bottom-left corner moves by whole cells
-    padded[H - h :, :w] = image
-    return padded.reshape(H // factor, factor, W // factor, factor).min(axis=(1, 3))
-
-
-def plan_outline(plan: Floorplan) -> list[NDArray[np.float32]]:
-    """The boundaries of the plan's occupied regions as closed polylines in world metres.
-
-    OpenCV's border following (``cv2.findContours``, Suzuki and Abe, CVGIP 1985) on the occupied
-    mask, with straight runs compressed to their end points; each vertex is the centre of a
-    boundary cell, so the outline runs half a cell inside the wall's edge.
-    """
-    import cv2
-
-    contours, _ = cv2.findContours(plan.occupied.astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_SIMPLE)
-    ox, oy = float(plan.origin[0]), float(plan.origin[1])
-    strips = []
-    for c in contours:
-        cells = c.reshape(-1, 2).astype(np.float64)  # (col, row), row 0 at the bottom
-        cells = np.vstack([cells, cells[:1]])
-        strips.append(
-            np.column_stack(
-                [ox + (cells[:, 0] + 0.5) * plan.resolution, oy + (cells[:, 1] + 0.5) * plan.resolution]
-            ).astype(np.float32)
-        )
-    return strips
-
-
-def timing_range(ms: ArrayLike) -> tuple[float, float, int]:
-    """The y range of the time-per-scan plot and the number of scans above it.
-
-    The first scan carries the compilation of the numba kernels (thousands of ms against a median
-    below 1 ms), so the range is set by the later scans: ``[0, 1.3 q]`` with ``q`` the 99th
-    percentile of scans 1 onwards. Scans above the range (the first, and any later compilation)
-    are counted, so the plot can say how many are off scale.
-    """
-    a = np.asarray(ms, dtype=np.float64).reshape(-1)
-    a = a[np.isfinite(a)]
-    if a.size == 0:
-        return 0.0, 1.0, 0
-    rest = a[1:] if a.size > 1 else a
-    top = 1.3 * float(np.quantile(rest, 0.99))
-    top = top if top > 0.0 else 1.0
-    return 0.0, top, int(np.count_nonzero(a > top))
-
-
-def _crop_unknown(
-    image: NDArray[np.uint8], origin_xy: tuple[float, float], resolution: float, pad: int = 5
-) -> tuple[NDArray[np.uint8], tuple[float, float]]:
-    """Crop a grey map image (row 0 at the top) to its walls plus ``pad`` cells.
-
-    The box is that of the occupied cells (darker than mid-grey) between their 0.5th and 99.5th
-    percentiles in each direction, grown by ``pad`` cells; without occupied cells, that of the
-    known cells. Returns the cropped
-    image and the world position of its bottom-left corner (the whole image when nothing is
-    known). A real log's grid is allocated far larger than the building, and rays that end
-    without a return mark free cells out to its border, so the walls are what says where the
-    building is; what is cut is free space seen beyond the outermost walls.
-    """
-    walls = image < 128
-    rows, cols = np.nonzero(walls if walls.any() else image != GREY_UNKNOWN)
-    if rows.size == 0:
-        return image, (float(origin_xy[0]), float(origin_xy[1]))
-    # a few stray occupied cells far out (spurious returns) must not set the box
-    (ra, rb), (ca, cb) = (np.quantile(v, [WALL_QUANTILE, 1.0 - WALL_QUANTILE]) for v in (rows, cols))
-    h, w = image.shape
-    r0, r1 = max(0, int(ra) - pad), min(h, int(rb) + 1 + pad)
-    c0, c1 = max(0, int(ca) - pad), min(w, int(cb) + 1 + pad)
-    r = float(resolution)
-    return np.ascontiguousarray(image[r0:r1, c0:c1]), (float(origin_xy[0]) + c0 * r, float(origin_xy[1]) + (h - r1) * r)
-
-
-def _image_transform(origin_xy: tuple[float, float], resolution: float, height: int) -> rr.Transform3D:
-    """Place an image (row 0 at the top) with its bottom-left corner at ``origin_xy``, in metres."""
-    x0, y0 = float(origin_xy[0]), float(origin_xy[1])
-    r = float(resolution)
-    return rr.Transform3D(translation=[x0, y0 + height * r, 0.0], scale=[r, -r, 1.0])
-
-
-def _as_points(name: str, value: ArrayLike) -> NDArray[np.float64]:
-    a = np.asarray(value, dtype=np.float64)
-    if a.size == 0:
-        return np.zeros((0, 2))
-    if a.ndim != 2 or a.shape[1] != 2:
-        raise ConfigError(f"{name}: expected an (N, 2) array of points in metres, got shape {a.shape}")
-    return a
-
-
-def _as_poses(name: str, value: ArrayLike) -> NDArray[np.float64]:
-    a = np.asarray(value, dtype=np.float64)
-    if a.size == 0:
-        return np.zeros((0, 3))
-    if a.ndim != 2 or a.shape[1] != 3:
-        raise ConfigError(f"{name}: expected an (N, 3) array of poses (x, y, theta), got shape {a.shape}")
-    return a
-
-
-def _as_pose(name: str, value: ArrayLike) -> NDArray[np.float64]:
-    a = np.asarray(value, dtype=np.float64).reshape(-1)
-    if a.shape != (3,):
-        raise ConfigError(f"{name}: expected a (3,) pose (x, y, theta), got shape {np.shape(value)}")
-    return a
-
-
-class _Series:
-    """Rows of one entity waiting to be sent with ``send_columns``: index values and payloads."""
-
-    __slots__ = ("build", "steps", "times", "values")
-
-    def __init__(self, build: Callable[[list[Any]], rr.ComponentColumnList]) -> None:
-        self.build = build  # payload list -> component columns
-        self.steps: list[int] = []
-        self.times: list[float] = []
-        self.values: list[Any] = []
-
-    def add(self, step: int, time: float, value: Any) -> None:
-        self.steps.append(step)
-        self.times.append(time)
-        self.values.append(value)
-
-    def send(self, rec: rr.RecordingStream, path: str) -> None:
-        if not self.steps:
-            return
-        indexes = [
-            rr.TimeColumn(TIMELINE_SCAN, sequence=np.asarray(self.steps, dtype=np.int64)),
-            rr.TimeColumn(TIMELINE_TIME, duration=np.asarray(self.times, dtype=np.float64)),
-        ]
-        rec.send_columns(path, indexes=indexes, columns=self.build(self.values))
-        self.steps, self.times, self.values = [], [], []
-
-
-def _lengths(values: list[Any], index: int | None = None) -> NDArray[np.int64]:
-    rows = values if index is None else [v[index] for v in values]
-    return np.fromiter((v.shape[0] for v in rows), dtype=np.int64, count=len(rows))
-
-
-def _point_columns(values: list[NDArray[np.float32]]) -> rr.ComponentColumnList:
-    return rr.Points2D.columns(positions=np.concatenate(values)).partition(_lengths(values))
-
-
-def _labelled_point_columns(values: list[tuple[NDArray[np.float32], NDArray[np.uint16]]]) -> rr.ComponentColumnList:
-    positions = np.concatenate([v[0] for v in values])
-    class_ids = np.concatenate([v[1] for v in values])
-    return rr.Points2D.columns(positions=positions, class_ids=class_ids).partition(_lengths(values, 0))
-
-
-def _marker_columns(values: list[NDArray[np.float32]]) -> rr.ComponentColumnList:
-    return rr.Points2D.columns(positions=np.stack(values))  # one point per row
-
-
-def _arrow_columns(values: list[NDArray[np.float32]]) -> rr.ComponentColumnList:
-    a = np.stack(values)  # (n, 4): origin xy, vector xy
-    return rr.Arrows2D.columns(origins=a[:, :2], vectors=a[:, 2:])
-
-
-def _strip_columns(values: list[NDArray[np.float32]]) -> rr.ComponentColumnList:
-    return rr.LineStrips2D.columns(strips=np.stack(values))  # (n, vertices, 2): one strip per row
-
-
-def _follow_columns(values: list[NDArray[np.float32]]) -> rr.ComponentColumnList:
-    xy = np.stack(values)
-    return rr.Transform3D.columns(translation=np.column_stack([xy, np.zeros(len(xy), dtype=np.float32)]))
-
-
-def _scalar_columns(values: list[float]) -> rr.ComponentColumnList:
-    return rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64))
 
 
 class _DiscardError(Exception):
@@ -535,7 +269,7 @@ class RerunRecorder:
         self._tmp = self._atomic.__enter__()
         self._open = True
         self.batch_scans = int(batch_scans)
-        self._buffers: dict[str, _Series] = {}
+        self._buffers: dict[str, Series] = {}
         self._pending = 0
         self._last_xy: dict[str, tuple[float, float]] = {}  # last pose of each trajectory
         self._scalar_paths: dict[str, str] = {}
@@ -562,7 +296,7 @@ class RerunRecorder:
                 self.rec.save(self._tmp)
             name = recording_name or self.path.resolve().parent.name or self.path.stem
             self.rec.send_recording_name(name)
-            self._log_static_styles()
+            rerun_scene.log_static_styles(self.rec)
         except BaseException:
             self._discard()
             raise
@@ -616,107 +350,18 @@ class RerunRecorder:
             self._atomic.__exit__(_DiscardError, _DiscardError(), None)
 
     # ------------------------------------------------------------------ static content
-    def _log_static_styles(self) -> None:
-        rec = self.rec
-        rec.log(ENTITY_WORLD, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
-        rec.log(ENTITY_FOLLOW_SCREEN, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
-        rec.log(
-            ENTITY_WORLD,
-            rr.AnnotationContext(
-                [
-                    rr.AnnotationInfo(id=label, label=LABEL_NAMES[label], color=LABEL_COLORS[label])
-                    for label in (STATIC, MOVING, UNCONFIRMED, NO_RETURN)
-                ]
-            ),
-            static=True,
-        )
-        ui = rr.Radius.ui_points
-        rec.log(ENTITY_SCAN, rr.Points2D.from_fields(radii=ui(2.0), draw_order=DRAW_SCAN), static=True)
-        rec.log(
-            ENTITY_MOVING,
-            rr.Points2D.from_fields(radii=ui(7.0), colors=COLOR_MOVING_HALO, draw_order=DRAW_MOVING),
-            static=True,
-        )
-        rec.log(
-            ENTITY_MOVERS,
-            rr.Points2D.from_fields(radii=MOVER_RADIUS_M, colors=COLOR_MOVERS, draw_order=DRAW_MOVERS),
-            static=True,
-        )
-        for path, color in (
-            (ENTITY_POSE_EST, COLOR_EST),
-            (ENTITY_POSE_TRUE, COLOR_TRUTH),
-            (ENTITY_POSE_ODOM, COLOR_ODOM),
-        ):
-            rec.log(
-                path,
-                rr.Points2D.from_fields(radii=ui(MARKER_POINTS[path]), colors=color, draw_order=DRAW_POSE[path]),
-                static=True,
-            )
-            rec.log(
-                f"{path}/{_HEADING}",
-                rr.Arrows2D.from_fields(radii=ui(1.5), colors=color, draw_order=DRAW_POSE[path]),
-                static=True,
-            )
-        rec.log(
-            ENTITY_COVARIANCE,
-            rr.LineStrips2D.from_fields(colors=COLOR_COVARIANCE, radii=ui(1.5), draw_order=DRAW_COVARIANCE),
-            static=True,
-        )
-        widths = {ENTITY_TRAJ_TRUE: 5.0, ENTITY_TRAJ_ODOM: 1.5, ENTITY_TRAJ_EST: 1.5}
-        colors = {ENTITY_TRAJ_TRUE: COLOR_TRUTH_PATH, ENTITY_TRAJ_ODOM: COLOR_ODOM, ENTITY_TRAJ_EST: COLOR_EST}
-        for path in TRAJECTORY_ENTITIES:
-            rec.log(
-                path,
-                rr.LineStrips2D.from_fields(colors=colors[path], radii=ui(widths[path]), draw_order=DRAW_TRAJ[path]),
-                static=True,
-            )
-        rec.log(
-            ENTITY_CLOUD,
-            rr.Points2D.from_fields(colors=COLOR_CLOUD, radii=ui(1.2), draw_order=DRAW_CLOUD),
-            static=True,
-        )
-        series = {
-            SCALAR_POSITION_ERROR: ("position error (m)", COLOR_POSITION_ERROR),
-            SCALAR_HEADING_ERROR: ("heading error (rad)", COLOR_HEADING_ERROR),
-            SCALAR_MS_PER_SCAN: ("ms per scan", COLOR_TIMING),
-        }
-        for key, (name, color) in series.items():
-            rec.log(scalar_entity(key), rr.SeriesLines(colors=color, names=name, widths=1.5), static=True)
-        for label in (STATIC, MOVING, UNCONFIRMED, NO_RETURN):
-            rec.log(
-                f"{ENTITY_COUNTS}/{LABEL_NAMES[label]}",
-                rr.SeriesLines(colors=LABEL_COLORS[label], names=LABEL_NAMES[label], widths=1.5),
-                static=True,
-            )
-
     def _log_legend(self) -> None:
         """The colour key below the map (static), for what was actually logged."""
         extent = self._view_extent()
         if extent is None:
             return
-        scale = self.covariance_scale or 1.0
-        items = [("estimate", COLOR_EST)]
-        if self._truth:
-            items += [("truth", COLOR_TRUTH)]
-        if ENTITY_TRAJ_ODOM in self._last_xy:
-            items += [("odometry", COLOR_ODOM)]
-        items += [("2-sigma ellipse" + (f" x{scale:g}" if scale != 1.0 else ""), COLOR_COVARIANCE)]
-        items += [("static return", LABEL_COLORS[STATIC]), ("moving", LABEL_COLORS[MOVING])]
-        items += [("unconfirmed", LABEL_COLORS[UNCONFIRMED])]
-        if ENTITY_MOVERS in self._buffers or self._truth:
-            items += [("true mover", (*COLOR_MOVERS[:3], 255))]
-        self.rec.log(
-            ENTITY_LEGEND,
-            rr.Points2D(
-                legend_positions(extent, len(items)),
-                colors=[c for _, c in items],
-                labels=[name for name, _ in items],
-                radii=rr.Radius.ui_points(5.0),
-                show_labels=True,
-                draw_order=DRAW_LEGEND,
-            ),
-            static=True,
+        items = rerun_scene.legend_items(
+            truth=self._truth,
+            odometry=ENTITY_TRAJ_ODOM in self._last_xy,
+            movers=ENTITY_MOVERS in self._buffers,
+            covariance_scale=self.covariance_scale or 1.0,
         )
+        rerun_scene.log_legend(self.rec, extent, items)
 
     def _view_extent(self) -> tuple[float, float, float, float] | None:
         if self._extent is not None:
@@ -742,21 +387,9 @@ class RerunRecorder:
     def log_plan(self, plan: Floorplan) -> None:
         """Log the true floor plan and its outline once, as static data, placed in metres."""
         self._check_open()
-        rec = self.rec
         self._extent = tuple(float(v) for v in plan.extent)  # type: ignore[assignment]
         self._truth = True
-        rec.log(ENTITY_PLAN, _image_transform(plan.origin[:2], plan.resolution, plan.height), static=True)
-        rec.log(ENTITY_PLAN, rr.Image(plan.to_image(), color_model="L", draw_order=DRAW_PLAN), static=True)
-        rec.log(
-            ENTITY_PLAN_OUTLINE,
-            rr.LineStrips2D(
-                plan_outline(plan),
-                colors=COLOR_PLAN_OUTLINE,
-                radii=rr.Radius.ui_points(0.9),
-                draw_order=DRAW_OUTLINE,
-            ),
-            static=True,
-        )
+        rerun_scene.log_plan(self.rec, plan)
         if self._spawn:  # a layout for the live stream; close() sends the final one
             self._log_legend()
             self._send_blueprint()
@@ -766,10 +399,10 @@ class RerunRecorder:
         self.rec.set_time(TIMELINE_SCAN, sequence=int(step))
         self.rec.set_time(TIMELINE_TIME, duration=float(time))
 
-    def _series(self, path: str, build: Callable[[list[Any]], rr.ComponentColumnList]) -> _Series:
+    def _series(self, path: str, build: Callable[[list[Any]], rr.ComponentColumnList]) -> Series:
         series = self._buffers.get(path)
         if series is None:
-            series = self._buffers[path] = _Series(build)
+            series = self._buffers[path] = Series(build)
         return series
 
     def _segment(self, path: str, step: int, time: float, pose: NDArray[np.float64]) -> None:
@@ -780,15 +413,15 @@ class RerunRecorder:
         self._last_xy[path] = (x, y)
         if prev is not None:
             segment = np.array([[prev[0], prev[1]], [x, y]], dtype=np.float32)
-            self._series(path, _strip_columns).add(step, time, segment)
+            self._series(path, strip_columns).add(step, time, segment)
 
     def _marker(self, path: str, step: int, time: float, pose: NDArray[np.float64]) -> None:
         if not np.isfinite(pose).all():
             return
         x, y, th = (float(v) for v in pose)
-        self._series(path, _marker_columns).add(step, time, np.array([x, y], dtype=np.float32))
+        self._series(path, marker_columns).add(step, time, np.array([x, y], dtype=np.float32))
         arrow = np.array([x, y, ARROW_LENGTH_M * math.cos(th), ARROW_LENGTH_M * math.sin(th)], dtype=np.float32)
-        self._series(f"{path}/{_HEADING}", _arrow_columns).add(step, time, arrow)
+        self._series(f"{path}/{_HEADING}", arrow_columns).add(step, time, arrow)
 
     def _grow_bbox(self, xy: NDArray[np.float64]) -> None:
         if xy.size:
@@ -804,7 +437,7 @@ class RerunRecorder:
             exponent = round(math.log10(ELLIPSE_SHOWN_M / semi_major)) if semi_major > 0 else 0
             self.covariance_scale = float(10.0 ** min(3, max(0, exponent)))
         scale = self.covariance_scale
-        return _strip_columns([(mean + scale * offsets).astype(np.float32) for mean, offsets in values])
+        return strip_columns([(mean + scale * offsets).astype(np.float32) for mean, offsets in values])
 
     def _keeps(self, step: int) -> bool:
         """Whether a scan is recorded (every scan up to ``full_detail_scans``, then every ``thin_every``-th)."""
@@ -853,19 +486,19 @@ class RerunRecorder:
         """
         self._check_open()
         t0 = _time.perf_counter()
-        pts = _as_points("points_world", points_world)
+        pts = as_points("points_world", points_world)
         labels = np.asarray(gate_labels).reshape(-1)
         if labels.shape[0] != pts.shape[0]:
             raise ConfigError(
                 f"gate_labels: {labels.shape[0]} labels for {pts.shape[0]} points; pass one label per beam"
             )
-        x_est = _as_pose("pose_est", pose_est)
-        x_true = _as_pose("pose_true", pose_true)
-        x_odom = _as_pose("pose_odom", pose_odom)
+        x_est = as_pose("pose_est", pose_est)
+        x_true = as_pose("pose_true", pose_true)
+        x_odom = as_pose("pose_odom", pose_odom)
         P = np.asarray(cov_est, dtype=np.float64)
         if P.shape != (3, 3):
             raise ConfigError(f"cov_est: expected a (3, 3) covariance, got shape {P.shape}")
-        movers = _as_points("mover_positions", mover_positions)
+        movers = as_points("mover_positions", mover_positions)
         k, t = int(step), float(time)
         self.n_scans += 1
         if SCALAR_MS_PER_SCAN in scalars:
@@ -879,17 +512,17 @@ class RerunRecorder:
         drawn = (labels != NO_RETURN) & np.isfinite(pts).all(axis=1)
         xy = pts[drawn]
         self._grow_bbox(xy)
-        self._series(ENTITY_SCAN, _labelled_point_columns).add(
+        self._series(ENTITY_SCAN, labelled_point_columns).add(
             k, t, (xy.astype(np.float32), labels[drawn].astype(np.uint16))
         )
-        self._series(ENTITY_MOVING, _point_columns).add(k, t, pts[drawn & (labels == MOVING)].astype(np.float32))
+        self._series(ENTITY_MOVING, point_columns).add(k, t, pts[drawn & (labels == MOVING)].astype(np.float32))
         if movers.shape[0] or ENTITY_MOVERS in self._buffers:
-            self._series(ENTITY_MOVERS, _point_columns).add(k, t, movers.astype(np.float32))
+            self._series(ENTITY_MOVERS, point_columns).add(k, t, movers.astype(np.float32))
         self._marker(ENTITY_POSE_EST, k, t, x_est)
         self._marker(ENTITY_POSE_TRUE, k, t, x_true)
         self._marker(ENTITY_POSE_ODOM, k, t, x_odom)
         if np.isfinite(x_est[:2]).all():
-            self._series(ENTITY_FOLLOW, _follow_columns).add(k, t, x_est[:2].astype(np.float32))
+            self._series(ENTITY_FOLLOW, follow_columns).add(k, t, x_est[:2].astype(np.float32))
         if np.isfinite(P[:2, :2]).all() and np.isfinite(x_est[:2]).all():
             offsets = covariance_ellipse(np.zeros(2), P[:2, :2], n_sigma=2.0)
             self._series(ENTITY_COVARIANCE, self._ellipse_columns).add(k, t, (x_est[:2].copy(), offsets))
@@ -903,7 +536,7 @@ class RerunRecorder:
         for label in (STATIC, MOVING, UNCONFIRMED, NO_RETURN):
             name = LABEL_NAMES[label]
             if f"counts/{name}" not in scalars:  # the caller's own count wins
-                self._series(f"{ENTITY_COUNTS}/{name}", _scalar_columns).add(k, t, float(counts[label]))
+                self._series(f"{ENTITY_COUNTS}/{name}", scalar_columns).add(k, t, float(counts[label]))
                 self._counts_max = max(self._counts_max, float(counts[label]))
         for key, value in scalars.items():
             entity = self._scalar_paths.get(key)
@@ -912,7 +545,7 @@ class RerunRecorder:
                 self._other = self._other or entity.startswith(ENTITY_OTHER)
             if entity.startswith(ENTITY_COUNTS) and math.isfinite(value):
                 self._counts_max = max(self._counts_max, float(value))
-            self._series(entity, _scalar_columns).add(k, t, float(value))
+            self._series(entity, scalar_columns).add(k, t, float(value))
 
         self._pending += 1
         if self._pending >= self.batch_scans:
@@ -959,11 +592,11 @@ class RerunRecorder:
         factor = max(1, math.ceil(math.sqrt(img.size / self.occupancy_max_cells)))
         img = grid_image(img, factor)
         o = np.asarray(origin, dtype=np.float64).reshape(-1)
-        img, corner = _crop_unknown(img, (o[0], o[1]), float(resolution) * factor)
+        img, corner = crop_to_walls(img, (o[0], o[1]), float(resolution) * factor)
         self._set_time(step, time)
         self.rec.log(
             ENTITY_OCCUPANCY,
-            _image_transform(corner, float(resolution) * factor, img.shape[0]),
+            image_transform(corner, float(resolution) * factor, img.shape[0]),
             rr.Image(img, color_model="L", draw_order=DRAW_OCCUPANCY),
         )
         self.seconds_logging += _time.perf_counter() - t0
@@ -999,7 +632,7 @@ class RerunRecorder:
             ``(K, 4)`` submap extents ``(xmin, xmax, ymin, ymax)`` in metres, or None.
         """
         self._check_open()
-        after = _as_poses("poses_after", poses_after)
+        after = as_poses("poses_after", poses_after)
         edges = np.asarray(loop_edges, dtype=np.int64).reshape(-1, 2) if np.size(loop_edges) else np.zeros((0, 2), int)
         if edges.size and (edges.min() < 0 or edges.max() >= after.shape[0]):
             raise ConfigError(
@@ -1007,39 +640,9 @@ class RerunRecorder:
             )
         self.flush()  # keep the per-scan data ahead of the graph in the file
         self._set_time(step, time)
-        ui = rr.Radius.ui_points
-        rec = self.rec
-        rec.log(
-            ENTITY_GRAPH_AFTER,
-            rr.LineStrips2D([after[:, :2]], colors=COLOR_GRAPH_AFTER, radii=ui(1.5), draw_order=DRAW_GRAPH + 1),
-        )
-        if poses_before is not None:
-            before = _as_poses("poses_before", poses_before)
-            rec.log(
-                ENTITY_GRAPH_BEFORE,
-                rr.LineStrips2D([before[:, :2]], colors=COLOR_GRAPH_BEFORE, radii=ui(1.2), draw_order=DRAW_GRAPH),
-            )
-        rec.log(
-            ENTITY_GRAPH_LOOPS,
-            rr.LineStrips2D(
-                np.stack([after[edges[:, 0], :2], after[edges[:, 1], :2]], axis=1) if edges.size else [],
-                colors=COLOR_GRAPH_LOOPS,
-                radii=ui(1.2),
-                draw_order=DRAW_GRAPH + 2,
-            ),
-        )
-        if submap_bounds is not None:
-            b = np.asarray(submap_bounds, dtype=np.float64).reshape(-1, 4)
-            rec.log(
-                ENTITY_GRAPH_SUBMAPS,
-                rr.Boxes2D(
-                    mins=b[:, [0, 2]],
-                    sizes=np.column_stack([b[:, 1] - b[:, 0], b[:, 3] - b[:, 2]]),
-                    colors=COLOR_GRAPH_SUBMAPS,
-                    radii=ui(0.8),
-                    draw_order=DRAW_SUBMAPS,
-                ),
-            )
+        before = None if poses_before is None else as_poses("poses_before", poses_before)
+        bounds = None if submap_bounds is None else np.asarray(submap_bounds, dtype=np.float64).reshape(-1, 4)
+        rerun_scene.log_pose_graph(self.rec, after, edges, before, bounds)
 
     # ------------------------------------------------------------------ end of run
     def log_final(
@@ -1077,47 +680,19 @@ class RerunRecorder:
             if comp.ndim != 3 or comp.shape[2] != 3:
                 raise ConfigError(f"comparison_image: expected an (H, W, 3) RGB image, got shape {comp.shape}")
         o = np.asarray(map_origin, dtype=np.float64).reshape(-1)
-        cloud = _as_points("static_points", static_points)
+        cloud = as_points("static_points", static_points)
         cloud = cloud[np.isfinite(cloud).all(axis=1)]
         self.flush()
         self._set_time(self._last_step, self._last_time)
-        rec = self.rec
-        rec.log(ENTITY_OCCUPANCY, rr.Clear(recursive=False))  # the final map replaces the last snapshot
-        img, corner = _crop_unknown(img.astype(np.uint8), (o[0], o[1]), float(map_resolution))
-        rec.log(
-            ENTITY_MAP,
-            _image_transform(corner, map_resolution, img.shape[0]),
-            rr.Image(img, color_model="L", draw_order=DRAW_MAP),
-        )
+        img, corner = crop_to_walls(img.astype(np.uint8), (o[0], o[1]), float(map_resolution))
+        rerun_scene.log_final_map(self.rec, img, corner, float(map_resolution))
         if self._extent is None and (img != GREY_UNKNOWN).any():  # a real log: fit the views to the map
             r = float(map_resolution)
             self._extent = (corner[0], corner[0] + img.shape[1] * r, corner[1], corner[1] + img.shape[0] * r)
-        rec.log(ENTITY_CLOUD, rr.Points2D(cloud.astype(np.float32)))
+        rerun_scene.log_cloud(self.rec, cloud)
         if comp is not None:
             self._comparison = True
-            self._log_comparison(comp.astype(np.uint8))
-
-    def _log_comparison(self, comp: NDArray[np.uint8]) -> None:
-        """The comparison image and its colour key below it, in two columns (pixel units)."""
-        from mapping.evaluation.map_compare import LEGEND, LEGEND_SHORT
-
-        h, w = comp.shape[:2]
-        self.rec.log(ENTITY_COMPARISON, rr.Image(comp, color_model="RGB"))
-        names = list(LEGEND)
-        rows, step = comparison_rows(), comparison_step(h, w)
-        self._comparison_size = (h, w)
-        col, row = np.divmod(np.arange(len(names)), rows)
-        xy = np.column_stack([(0.25 + 0.5 * col) * w, h + step * (0.45 + row)])
-        self.rec.log(
-            ENTITY_COMPARISON_LEGEND,
-            rr.Points2D(
-                xy.astype(np.float32),
-                colors=[LEGEND[n] for n in names],
-                labels=[LEGEND_SHORT[n] for n in names],
-                radii=rr.Radius.ui_points(4.0),
-                show_labels=True,
-            ),
-        )
+            self._comparison_size = rerun_scene.log_comparison(self.rec, comp.astype(np.uint8))
 
     def _check_open(self) -> None:
         if not self._open:

@@ -1,0 +1,1 @@
+"""The benchmark suite behind ``euclid-slam bench``: one module per benchmark family."""
