@@ -8,7 +8,7 @@ import sys
 PROBE = """
 import importlib, pkgutil, sys
 import mapping.commands, mapping.estimation, mapping.evaluation
-heavy = ("open3d", "kiss_icp", "matplotlib", "rerun")
+heavy = ("open3d", "kiss_icp", "matplotlib", "rerun", "gtsam")
 for pkg in (mapping.estimation, mapping.evaluation):
     for m in pkgutil.iter_modules(pkg.__path__):
         importlib.import_module(pkg.__name__ + "." + m.name)
@@ -25,6 +25,6 @@ print("commands", *sorted(h for h in heavy if h in sys.modules))
 def test_heavy_libraries_are_imported_only_where_used():
     out = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, check=True).stdout.split("\n")
     # the estimators, the evaluation, the file export, the scan loop and the null recorder import
-    # none of open3d, KISS-ICP, matplotlib or rerun, and the commands none of them until they run
+    # none of open3d, KISS-ICP, matplotlib, rerun or GTSAM, and the commands none of them until they run
     # (a run with --no-record never loads rerun)
     assert out[0].split() == ["core"] and out[1].split() == ["commands"], out

@@ -15,10 +15,13 @@ No input/output happens here.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
-import gtsam
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    import gtsam
 
 __all__ = ["LoopEdge", "PoseGraph"]
 
@@ -60,6 +63,8 @@ class PoseGraph:
         self.loops.append(edge)
 
     def _graph(self) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        import gtsam  # imported here: a run without lidar SLAM never loads it (0.4 s, 40 MB)
+
         g = gtsam.NonlinearFactorGraph()
         v = gtsam.Values()
         p0 = self.poses[0]
@@ -82,6 +87,8 @@ class PoseGraph:
 
     def optimize(self) -> NDArray[np.float64]:
         """Solve the graph from the current guesses; the guesses become the optimum. Returns ``(N, 3)`` poses."""
+        import gtsam  # lazily, as in _graph
+
         if len(self.poses) < 2:
             return np.array(self.poses).reshape(-1, 3)
         g, v = self._graph()
@@ -99,6 +106,8 @@ class PoseGraph:
 
     def loop_residuals(self) -> NDArray[np.float64]:
         """Per loop edge, the Mahalanobis norm of its residual at the current poses (sigmas)."""
+        import gtsam  # lazily, as in _graph
+
         out = np.empty(len(self.loops))
         for k, e in enumerate(self.loops):
             a, b = gtsam.Pose2(*self.poses[e.i]), gtsam.Pose2(*self.poses[e.j])
