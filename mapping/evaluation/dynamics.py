@@ -164,6 +164,14 @@ class ForgetTracker:
         """:meth:`step` from the grid's occupancy probabilities (NaN: never observed)."""
         self._step(k, probability, occupied_thresh)
 
+    def needs(self, k: int) -> bool:
+        """Whether :meth:`step` at scan ``k`` reads the grid: an event departs at ``k``, or one the map
+        still holds has not cleared yet (every other scan, the grid need not be computed)."""
+        return any(
+            e.step == k or (e_i in self.watched and e_i not in self.forget_s and k >= e.step)
+            for e_i, e in enumerate(self.events)
+        )
+
     def _step(self, k: int, value: NDArray[np.float64], above: float) -> None:
         for e_i, e in enumerate(self.events):
             if e.step == k:

@@ -359,7 +359,7 @@ class ForgetRecorder:
         return self._inner.__exit__(exc_type, exc, tb)
 
     def wants_occupancy(self, step: int) -> bool:
-        return True
+        return self._tracker.needs(step) or self._inner.wants_occupancy(step)
 
     def log_occupancy(
         self,
@@ -369,7 +369,11 @@ class ForgetRecorder:
         resolution: float,
         origin: tuple[float, float, float],
     ) -> None:
+        tracked, shown = self._tracker.needs(step), self._inner.wants_occupancy(step)
+        if not (tracked or shown):
+            return  # the grid is computed only for the scans that read it
         p = np.asarray(probability() if callable(probability) else probability)
-        self._tracker.step_probability(step, p, self._thresh)
-        if self._inner.wants_occupancy(step):
+        if tracked:
+            self._tracker.step_probability(step, p, self._thresh)
+        if shown:
             self._inner.log_occupancy(step, time, p, resolution, origin)
