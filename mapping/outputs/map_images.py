@@ -40,11 +40,16 @@ def covariance_ellipse(
     ``(n_points, 2)`` float64 points in metres.
     """
     mu = np.asarray(mean, dtype=np.float64).reshape(2)
-    S = np.asarray(P, dtype=np.float64).reshape(2, 2)
-    S = 0.5 * (S + S.T)
-    lam, V = np.linalg.eigh(S)  # eigenvalues (ascending) and eigenvectors of the covariance
-    A = V * np.sqrt(np.clip(lam, 0.0, None))  # A A^T = P
-    return mu + n_sigma * (A @ _unit_circle(n_points)).T
+    return mu + covariance_ellipses(np.asarray(P, dtype=np.float64).reshape(1, 2, 2), n_sigma, n_points)[0]
+
+
+def covariance_ellipses(P: ArrayLike, n_sigma: float = 2.0, n_points: int = ELLIPSE_POINTS) -> NDArray[np.float64]:
+    """:func:`covariance_ellipse` of a stack of ``(n, 2, 2)`` covariances about the origin: ``(n, n_points, 2)``."""
+    S = np.asarray(P, dtype=np.float64).reshape(-1, 2, 2)
+    S = 0.5 * (S + S.transpose(0, 2, 1))
+    lam, V = np.linalg.eigh(S)  # eigenvalues (ascending) and eigenvectors of each covariance
+    A = V * np.sqrt(np.clip(lam, 0.0, None))[:, None, :]  # A A^T = P
+    return n_sigma * np.matmul(A, _unit_circle(n_points)).transpose(0, 2, 1)
 
 
 @functools.lru_cache(maxsize=8)

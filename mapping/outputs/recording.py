@@ -127,10 +127,9 @@ from mapping.outputs.map_images import (
     as_points,
     as_pose,
     as_poses,
-    covariance_ellipse,
+    covariance_ellipses,
     crop_to_walls,
     grid_image,
-    plan_outline,
     probability_image,
     timing_range,
 )
@@ -173,20 +172,11 @@ from mapping.outputs.rerun_columns import (
     marker_columns,
     point_columns,
     scalar_columns,
+    send_rows,
     strip_columns,
 )
 
-__all__ = [
-    "NullRecorder",
-    "Recorder",
-    "RerunRecorder",
-    "build_blueprint",
-    "covariance_ellipse",
-    "grid_image",
-    "plan_outline",
-    "probability_image",
-    "timing_range",
-]
+__all__ = ["NullRecorder", "Recorder", "RerunRecorder"]
 
 logger = logging.getLogger(__name__)
 
@@ -272,6 +262,7 @@ class RerunRecorder:
         self._buffers: dict[str, Series] = {}
         self._pending = 0
         self._last_xy: dict[str, tuple[float, float]] = {}  # last pose of each trajectory
+        self._pose_rows: list[tuple[Any, ...]] = []  # (step, time, est, true, odom, xy covariance) per scan
         self._scalar_paths: dict[str, str] = {}
         self._last_step = 0
         self._last_time = 0.0
@@ -405,24 +396,6 @@ class RerunRecorder:
             series = self._buffers[path] = Series(build)
         return series
 
-    def _segment(self, path: str, step: int, time: float, pose: NDArray[np.float64]) -> None:
-        x, y = float(pose[0]), float(pose[1])
-        if not math.isfinite(x + y):
-            return
-        prev = self._last_xy.get(path)
-        self._last_xy[path] = (x, y)
-        if prev is not None:
-            segment = np.array([[prev[0], prev[1]], [x, y]], dtype=np.float32)
-            self._series(path, strip_columns).add(step, time, segment)
-
-    def _marker(self, path: str, step: int, time: float, pose: NDArray[np.float64]) -> None:
-        if not np.isfinite(pose).all():
-            return
-        x, y, th = (float(v) for v in pose)
-        self._series(path, marker_columns).add(step, time, np.array([x, y], dtype=np.float32))
-        arrow = np.array([x, y, ARROW_LENGTH_M * math.cos(th), ARROW_LENGTH_M * math.sin(th)], dtype=np.float32)
-        self._series(f"{path}/{_HEADING}", arrow_columns).add(step, time, arrow)
-
     def _grow_bbox(self, xy: NDArray[np.float64]) -> None:
         if xy.size:
             lo, hi = xy.min(axis=0), xy.max(axis=0)
@@ -430,14 +403,67 @@ class RerunRecorder:
             b[0], b[1] = min(b[0], float(lo[0])), max(b[1], float(hi[0]))
             b[2], b[3] = min(b[2], float(lo[1])), max(b[3], float(hi[1]))
 
-    def _ellipse_columns(self, values: list[tuple[NDArray[np.float64], NDArray[np.float64]]]) -> rr.ComponentColumnList:
-        """Ellipse strips ``mean + scale * offsets``; the first call fixes an automatic scale."""
+    def _ellipse_scale(self, offsets: NDArray[np.float64]) -> float:
+        """The covariance magnification; the first batch fixes an automatic one (``covariance_scale`` None)."""
         if self.covariance_scale is None:
-            semi_major = np.median([np.max(np.hypot(o[:, 0], o[:, 1])) for _, o in values])
+            semi_major = np.median(np.max(np.hypot(offsets[..., 0], offsets[..., 1]), axis=1))
             exponent = round(math.log10(ELLIPSE_SHOWN_M / semi_major)) if semi_major > 0 else 0
             self.covariance_scale = float(10.0 ** min(3, max(0, exponent)))
-        scale = self.covariance_scale
-        return strip_columns([(mean + scale * offsets).astype(np.float32) for mean, offsets in values])
+        return self.covariance_scale
+
+    def _send_pose_rows(self) -> None:
+        """The buffered poses as markers, heading arrows, the follow frame, ellipses and path segments.
+
+        Built for the whole batch at once (a scan's poses are a few numbers; per-scan numpy calls
+        cost more than the data): a pose is drawn where it is finite, a path segment joins each
+        finite position to the previous finite one of the same trajectory (across batches).
+        """
+        rows, self._pose_rows = self._pose_rows, []
+        if not rows:
+            return
+        rec = self.rec
+        steps = np.fromiter((r[0] for r in rows), dtype=np.int64, count=len(rows))
+        times = np.fromiter((r[1] for r in rows), dtype=np.float64, count=len(rows))
+        est, true, odom = (np.array([r[i] for r in rows]) for i in (2, 3, 4))
+        for path, X in ((ENTITY_POSE_EST, est), (ENTITY_POSE_TRUE, true), (ENTITY_POSE_ODOM, odom)):
+            keep = np.isfinite(X).all(axis=1)
+            if keep.any():
+                x = X[keep]
+                arrows = np.column_stack(
+                    [x[:, :2], ARROW_LENGTH_M * np.cos(x[:, 2]), ARROW_LENGTH_M * np.sin(x[:, 2])]
+                ).astype(np.float32)
+                send_rows(rec, path, steps[keep], times[keep], marker_columns(arrows[:, :2]))
+                send_rows(
+                    rec,
+                    f"{path}/{_HEADING}",
+                    steps[keep],
+                    times[keep],
+                    arrow_columns(arrows),
+                )
+        self._truth = self._truth or bool(np.isfinite(true).all(axis=1).any())
+        located = np.isfinite(est[:, :2]).all(axis=1)
+        if located.any():
+            xy = est[located, :2].astype(np.float32)
+            send_rows(rec, ENTITY_FOLLOW, steps[located], times[located], follow_columns(xy))
+        cov = np.array([r[5] for r in rows])
+        drawn = located & np.isfinite(cov).all(axis=(1, 2))
+        if drawn.any():
+            offsets = covariance_ellipses(cov[drawn], n_sigma=2.0)
+            strips = (est[drawn, None, :2] + self._ellipse_scale(offsets) * offsets).astype(np.float32)
+            send_rows(rec, ENTITY_COVARIANCE, steps[drawn], times[drawn], strip_columns(strips))
+        for path, X in ((ENTITY_TRAJ_TRUE, true), (ENTITY_TRAJ_ODOM, odom), (ENTITY_TRAJ_EST, est)):
+            keep = np.isfinite(X[:, 0] + X[:, 1])
+            ends, at, when = X[keep, :2], steps[keep], times[keep]
+            if not ends.shape[0]:
+                continue
+            prev = self._last_xy.get(path)
+            self._last_xy[path] = (float(ends[-1, 0]), float(ends[-1, 1]))
+            starts = ends[:-1] if prev is None else np.vstack([prev, ends[:-1]])
+            if prev is None:
+                ends, at, when = ends[1:], at[1:], when[1:]
+            if ends.shape[0]:
+                strips = np.stack([starts, ends], axis=1).astype(np.float32)
+                send_rows(rec, path, at, when, strip_columns(strips))
 
     def _keeps(self, step: int) -> bool:
         """Whether a scan is recorded (every scan up to ``full_detail_scans``, then every ``thin_every``-th)."""
@@ -446,6 +472,7 @@ class RerunRecorder:
 
     def flush(self) -> None:
         """Send the buffered scans to the sinks (done every ``batch_scans`` scans and on close)."""
+        self._send_pose_rows()
         for path, series in self._buffers.items():
             series.send(self.rec, path)
         self._pending = 0
@@ -518,18 +545,7 @@ class RerunRecorder:
         self._series(ENTITY_MOVING, point_columns).add(k, t, pts[drawn & (labels == MOVING)].astype(np.float32))
         if movers.shape[0] or ENTITY_MOVERS in self._buffers:
             self._series(ENTITY_MOVERS, point_columns).add(k, t, movers.astype(np.float32))
-        self._marker(ENTITY_POSE_EST, k, t, x_est)
-        self._marker(ENTITY_POSE_TRUE, k, t, x_true)
-        self._marker(ENTITY_POSE_ODOM, k, t, x_odom)
-        if np.isfinite(x_est[:2]).all():
-            self._series(ENTITY_FOLLOW, follow_columns).add(k, t, x_est[:2].astype(np.float32))
-        if np.isfinite(P[:2, :2]).all() and np.isfinite(x_est[:2]).all():
-            offsets = covariance_ellipse(np.zeros(2), P[:2, :2], n_sigma=2.0)
-            self._series(ENTITY_COVARIANCE, self._ellipse_columns).add(k, t, (x_est[:2].copy(), offsets))
-        self._truth = self._truth or bool(np.isfinite(x_true).all())
-        self._segment(ENTITY_TRAJ_TRUE, k, t, x_true)
-        self._segment(ENTITY_TRAJ_ODOM, k, t, x_odom)
-        self._segment(ENTITY_TRAJ_EST, k, t, x_est)
+        self._pose_rows.append((k, t, x_est, x_true, x_odom, P[:2, :2].copy()))
 
         valid = labels[(labels >= 0) & (labels < N_LABELS)].astype(np.int64)
         counts = np.bincount(valid, minlength=N_LABELS)

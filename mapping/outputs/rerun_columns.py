@@ -3,7 +3,7 @@ component columns built from them, and the transform that places an image in wor
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -39,12 +39,17 @@ class Series:
     def send(self, rec: rr.RecordingStream, path: str) -> None:
         if not self.steps:
             return
-        indexes = [
-            rr.TimeColumn(TIMELINE_SCAN, sequence=np.asarray(self.steps, dtype=np.int64)),
-            rr.TimeColumn(TIMELINE_TIME, duration=np.asarray(self.times, dtype=np.float64)),
-        ]
-        rec.send_columns(path, indexes=indexes, columns=self.build(self.values))
+        send_rows(rec, path, self.steps, self.times, self.build(self.values))
         self.steps, self.times, self.values = [], [], []
+
+
+def send_rows(rec: rr.RecordingStream, path: str, steps: Any, times: Any, columns: rr.ComponentColumnList) -> None:
+    """One ``send_columns`` call: rows at scan indices ``steps`` and run times ``times`` (seconds)."""
+    indexes = [
+        rr.TimeColumn(TIMELINE_SCAN, sequence=np.asarray(steps, dtype=np.int64)),
+        rr.TimeColumn(TIMELINE_TIME, duration=np.asarray(times, dtype=np.float64)),
+    ]
+    rec.send_columns(path, indexes=indexes, columns=columns)
 
 
 def _lengths(values: list[Any], index: int | None = None) -> NDArray[np.int64]:
@@ -62,20 +67,20 @@ def labelled_point_columns(values: list[tuple[NDArray[np.float32], NDArray[np.ui
     return rr.Points2D.columns(positions=positions, class_ids=class_ids).partition(_lengths(values, 0))
 
 
-def marker_columns(values: list[NDArray[np.float32]]) -> rr.ComponentColumnList:
+def marker_columns(values: Sequence[NDArray[np.float32]] | NDArray[np.float32]) -> rr.ComponentColumnList:
     return rr.Points2D.columns(positions=np.stack(values))  # one point per row
 
 
-def arrow_columns(values: list[NDArray[np.float32]]) -> rr.ComponentColumnList:
+def arrow_columns(values: Sequence[NDArray[np.float32]] | NDArray[np.float32]) -> rr.ComponentColumnList:
     a = np.stack(values)  # (n, 4): origin xy, vector xy
     return rr.Arrows2D.columns(origins=a[:, :2], vectors=a[:, 2:])
 
 
-def strip_columns(values: list[NDArray[np.float32]]) -> rr.ComponentColumnList:
+def strip_columns(values: Sequence[NDArray[np.float32]] | NDArray[np.float32]) -> rr.ComponentColumnList:
     return rr.LineStrips2D.columns(strips=np.stack(values))  # (n, vertices, 2): one strip per row
 
 
-def follow_columns(values: list[NDArray[np.float32]]) -> rr.ComponentColumnList:
+def follow_columns(values: Sequence[NDArray[np.float32]] | NDArray[np.float32]) -> rr.ComponentColumnList:
     xy = np.stack(values)
     return rr.Transform3D.columns(translation=np.column_stack([xy, np.zeros(len(xy), dtype=np.float32)]))
 
