@@ -377,7 +377,6 @@ def _fmt(v: Any, fmt: str = ".3f") -> str:
 def run(args: argparse.Namespace) -> int:
     """Run the whole pipeline; returns the exit code."""
     from mapping.outputs.recorder import NullRecorder
-    from mapping.outputs.recording import RerunRecorder
 
     t_start = time.perf_counter()
     plan = load_floorplan(args.plan, resolution=args.resolution)
@@ -395,6 +394,8 @@ def run(args: argparse.Namespace) -> int:
     tolerance = config.comparison.tolerance_cells
     gates = list(gate_mod.GATES) if args.compare_gates else [config.mapper.gate.name]
     record = config.recording.enabled and not args.no_record
+    if record:  # rerun (and pyarrow) cost about 1 s and 60 MB to import; a run without a recording never loads them
+        from mapping.outputs.recording import RerunRecorder
     dt = float(np.median(np.diff(sim.times))) if len(sim.times) > 1 else 0.1
     every = max(1, round(config.recording.occupancy_every_s / dt))
     written: list[Path] = []
