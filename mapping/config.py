@@ -57,7 +57,8 @@ class RecordingConfig:
 
     enabled: bool = True
     occupancy_every_s: float = 1.0  # s of robot time between occupancy-grid snapshots in the recording
-    # scans recorded in full (about 5.5 kB each); after them only every thin_every-th scan (null: all)
+    # scans recorded in full (about 5.5 kB each); then as many again at a stride of thin_every, then of
+    # thin_every**2, ...: the file grows with the log of the run (null: every scan)
     full_detail_scans: int | None = 10_000
     thin_every: int = 10
 

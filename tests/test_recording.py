@@ -502,3 +502,15 @@ def test_pose_graph_is_logged_under_the_graph_entities(tmp_path: Path) -> None:
     np.testing.assert_allclose(loops, [[[0.1, 0.9], [0.0, 0.0]]])
     np.testing.assert_allclose(np.asarray(_first(tables[ENTITY_GRAPH_AFTER], "LineStrips2D:strips")[0]), after[:, :2])
     assert ENTITY_GRAPH_BEFORE in tables and ENTITY_GRAPH_SUBMAPS in tables
+
+
+def test_thinning_stride_grows_by_level_so_the_recording_grows_with_the_log_of_the_run(tmp_path: Path) -> None:
+    rec = RerunRecorder(tmp_path / "levels.rrd", full_detail_scans=5, thin_every=4, occupancy_every=1)
+    with rec:
+        kept = [k for k in range(200) if rec._keeps(k)]
+        snapshots = [k for k in range(200) if rec.wants_occupancy(k)]
+    # level 0: scans 0-4; level 1: 5 scans at stride 4 (5..21); level 2: 5 at 16 (25..89); level 3: at 64
+    assert kept == [0, 1, 2, 3, 4, 5, 9, 13, 17, 21, 25, 41, 57, 73, 89, 105, 169]
+    assert snapshots[:7] == [0, 1, 2, 3, 4, 8, 12] and 32 in snapshots and 40 not in snapshots
+    # each level records full_detail_scans scans: a million scans keep fewer than 60 of them
+    assert sum(rec._keeps(k) for k in range(0, 10**6)) < 60

@@ -89,11 +89,13 @@ Batching and long runs
 A single ``rr.log`` call costs 0.1-0.4 ms on the 2-core test machine, and a scan needs about 15
 entities, so :meth:`RerunRecorder.log_scan` only buffers numpy arrays; every ``batch_scans`` scans
 (and on close) each entity's rows go out in one ``send_columns`` call, on both timelines.
-A scan at full detail costs about 5.5 kB of file. With ``full_detail_scans`` set, scans after
-the first ``full_detail_scans`` are recorded only every ``thin_every`` scans (scan points, poses,
-ellipse, movers and plot values alike), which divides the growth of the file by ``thin_every``:
-the viewer then steps in strides of ``thin_every`` scans over that part of the run and the plots
-there hold every ``thin_every``-th value; the occupancy snapshots are thinned by the same factor.
+A scan at full detail costs about 5.5 kB of file. With ``full_detail_scans`` set, the first
+``full_detail_scans`` scans are recorded in full, the next ``full_detail_scans`` recorded ones at a
+stride of ``thin_every`` scans, the next at ``thin_every**2``, and so on (scan points, poses,
+ellipse, movers and plot values alike; the occupancy snapshots are thinned by the same stride):
+each level spans ``thin_every`` times as many scans as the one before, so the file grows with the
+logarithm of the run's length. The viewer steps in the level's stride there, and the plots hold
+one value per stride.
 
 Occupancy cadence
 -----------------
@@ -209,10 +211,11 @@ class RerunRecorder:
     spawn
         Also start a rerun viewer and stream to it. Never needed for the file.
     full_detail_scans
-        Record every scan up to this many; after it only every ``thin_every``-th scan (None:
-        every scan, the file grows by about 5.5 kB per scan).
+        Record every scan up to this many; after it, this many more at a stride of
+        ``thin_every``, then this many at ``thin_every**2``, ... (None: every scan, the file grows
+        by about 5.5 kB per scan).
     thin_every
-        The stride after ``full_detail_scans``.
+        The factor by which the stride grows from one level to the next.
     covariance_scale
         The covariance ellipse is drawn magnified by this factor (the legend says so). None picks
         a power of ten from the first ``batch_scans`` scans that draws their median 2-sigma
@@ -465,10 +468,30 @@ class RerunRecorder:
                 strips = np.stack([starts, ends], axis=1).astype(np.float32)
                 send_rows(rec, path, at, when, strip_columns(strips))
 
+    def _level(self, step: int) -> tuple[int, int]:
+        """The first scan and the stride of the thinning level that holds ``step``.
+
+        Level 0 is the first ``full_detail_scans`` scans at stride 1; level ``L >= 1`` records
+        ``full_detail_scans`` scans at stride ``thin_every**L``, so it spans ``thin_every`` times
+        as many scans as the level before. A run of ``S`` scans then records about
+        ``full_detail_scans * (1 + log(S / full_detail_scans) / log(thin_every))`` of them: the
+        file grows with the logarithm of the run's length, not with the length.
+        """
+        n, m = self.full_detail_scans, self.thin_every
+        if n is None or m == 1:
+            return 0, 1
+        if n == 0:
+            return 0, m
+        start, stride = 0, 1
+        while step >= start + n * stride:
+            start += n * stride
+            stride *= m
+        return start, stride
+
     def _keeps(self, step: int) -> bool:
-        """Whether a scan is recorded (every scan up to ``full_detail_scans``, then every ``thin_every``-th)."""
-        n = self.full_detail_scans
-        return n is None or step < n or (step - n) % self.thin_every == 0
+        """Whether a scan is recorded (every scan of its level's stride, see :meth:`_level`)."""
+        start, stride = self._level(step)
+        return (step - start) % stride == 0
 
     def flush(self) -> None:
         """Send the buffered scans to the sinks (done every ``batch_scans`` scans and on close)."""
@@ -572,13 +595,13 @@ class RerunRecorder:
     def wants_occupancy(self, step: int) -> bool:
         """Whether :meth:`log_occupancy` would keep a call for this step.
 
-        Every ``occupancy_every``-th step; after ``full_detail_scans``, every
-        ``occupancy_every * thin_every``-th.
+        Every ``occupancy_every``-th step; in a thinned level of stride ``s`` (:meth:`_level`),
+        every ``occupancy_every * s``-th.
         """
-        k, n = int(step), self.full_detail_scans
+        k = int(step)
         if not self._open or k % self.occupancy_every:
             return False
-        return n is None or k < n or (k // self.occupancy_every) % self.thin_every == 0
+        return (k // self.occupancy_every) % self._level(k)[1] == 0
 
     def log_occupancy(
         self,
