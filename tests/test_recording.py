@@ -514,3 +514,20 @@ def test_thinning_stride_grows_by_level_so_the_recording_grows_with_the_log_of_t
     assert snapshots[:7] == [0, 1, 2, 3, 4, 8, 12] and 32 in snapshots and 40 not in snapshots
     # each level records full_detail_scans scans: a million scans keep fewer than 60 of them
     assert sum(rec._keeps(k) for k in range(0, 10**6)) < 60
+
+
+def test_poses_are_recorded_as_they_were_when_logged_not_when_sent(tmp_path: Path) -> None:
+    """The recorder draws a batch's poses at flush; a caller reusing its pose array must not change them."""
+    path = tmp_path / "reuse.rrd"
+    pose = np.zeros(3)
+    sent = []
+    with RerunRecorder(path, batch_scans=4) as rec:
+        for k in range(6):
+            s = _scan(k, np.random.default_rng(k))
+            pose[:] = s["pose_est"]  # one array, overwritten in place every scan
+            sent.append(pose[:2].copy())
+            s["pose_est"] = pose
+            rec.log_scan(**s)
+    table = _read(path)[ENTITY_POSE_EST]
+    got = [np.asarray(p, dtype=np.float64)[0] for p in table.column("Points2D:positions").to_pylist() if p]
+    np.testing.assert_allclose(got, np.asarray(sent), atol=1e-6)

@@ -568,7 +568,8 @@ class RerunRecorder:
         self._series(ENTITY_MOVING, point_columns).add(k, t, pts[drawn & (labels == MOVING)].astype(np.float32))
         if movers.shape[0] or ENTITY_MOVERS in self._buffers:
             self._series(ENTITY_MOVERS, point_columns).add(k, t, movers.astype(np.float32))
-        self._pose_rows.append((k, t, x_est, x_true, x_odom, P[:2, :2].copy()))
+        # copies: the caller may reuse its arrays before the batch is sent
+        self._pose_rows.append((k, t, x_est.copy(), x_true.copy(), x_odom.copy(), P[:2, :2].copy()))
 
         valid = labels[(labels >= 0) & (labels < N_LABELS)].astype(np.int64)
         counts = np.bincount(valid, minlength=N_LABELS)
