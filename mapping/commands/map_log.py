@@ -163,7 +163,6 @@ def _summary(metrics: dict) -> str:
 def run(args: argparse.Namespace) -> int:
     """Map one log; returns the exit code."""
     from mapping.outputs.recorder import NullRecorder
-    from mapping.outputs.recording import RerunRecorder
 
     t_start = time.perf_counter()
     config = build_config(args)
@@ -179,6 +178,8 @@ def run(args: argparse.Namespace) -> int:
     record = config.recording.enabled and not args.no_record
     dt = float(np.median(np.abs(np.diff(scans.times)))) or 1.0
     every = max(1, round(config.recording.occupancy_every_s / dt))
+    if record:  # rerun (and pyarrow) load only when a recording is written
+        from mapping.outputs.recording import RerunRecorder
     recorder = (
         RerunRecorder(
             out / "recording.rrd",
