@@ -15,7 +15,14 @@ from rerun.chunk import RrdReader
 from mapping.core.errors import ConfigError, OutputError
 from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
 from mapping.evaluation.map_compare import LEGEND
-from mapping.outputs.recording import (
+from mapping.outputs.map_images import (
+    covariance_ellipse,
+    grid_image,
+    plan_outline,
+    probability_image,
+    timing_range,
+)
+from mapping.outputs.recorder import (
     ENTITY_CLOUD,
     ENTITY_COMPARISON,
     ENTITY_COMPARISON_LEGEND,
@@ -46,13 +53,8 @@ from mapping.outputs.recording import (
     TIMELINE_SCAN,
     TIMELINE_TIME,
     NullRecorder,
-    RerunRecorder,
-    covariance_ellipse,
-    grid_image,
-    plan_outline,
-    probability_image,
-    timing_range,
 )
+from mapping.outputs.recording import RerunRecorder
 from tests.conftest import box_world
 
 N_SCANS = 20
@@ -500,3 +502,32 @@ def test_pose_graph_is_logged_under_the_graph_entities(tmp_path: Path) -> None:
     np.testing.assert_allclose(loops, [[[0.1, 0.9], [0.0, 0.0]]])
     np.testing.assert_allclose(np.asarray(_first(tables[ENTITY_GRAPH_AFTER], "LineStrips2D:strips")[0]), after[:, :2])
     assert ENTITY_GRAPH_BEFORE in tables and ENTITY_GRAPH_SUBMAPS in tables
+
+
+def test_thinning_stride_grows_by_level_so_the_recording_grows_with_the_log_of_the_run(tmp_path: Path) -> None:
+    rec = RerunRecorder(tmp_path / "levels.rrd", full_detail_scans=5, thin_every=4, occupancy_every=1)
+    with rec:
+        kept = [k for k in range(200) if rec._keeps(k)]
+        snapshots = [k for k in range(200) if rec.wants_occupancy(k)]
+    # level 0: scans 0-4; level 1: 5 scans at stride 4 (5..21); level 2: 5 at 16 (25..89); level 3: at 64
+    assert kept == [0, 1, 2, 3, 4, 5, 9, 13, 17, 21, 25, 41, 57, 73, 89, 105, 169]
+    assert snapshots[:7] == [0, 1, 2, 3, 4, 8, 12] and 32 in snapshots and 40 not in snapshots
+    # each level records full_detail_scans scans: a million scans keep fewer than 60 of them
+    assert sum(rec._keeps(k) for k in range(0, 10**6)) < 60
+
+
+def test_poses_are_recorded_as_they_were_when_logged_not_when_sent(tmp_path: Path) -> None:
+    """The recorder draws a batch's poses at flush; a caller reusing its pose array must not change them."""
+    path = tmp_path / "reuse.rrd"
+    pose = np.zeros(3)
+    sent = []
+    with RerunRecorder(path, batch_scans=4) as rec:
+        for k in range(6):
+            s = _scan(k, np.random.default_rng(k))
+            pose[:] = s["pose_est"]  # one array, overwritten in place every scan
+            sent.append(pose[:2].copy())
+            s["pose_est"] = pose
+            rec.log_scan(**s)
+    table = _read(path)[ENTITY_POSE_EST]
+    got = [np.asarray(p, dtype=np.float64)[0] for p in table.column("Points2D:positions").to_pylist() if p]
+    np.testing.assert_allclose(got, np.asarray(sent), atol=1e-6)
