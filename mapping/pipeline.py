@@ -35,8 +35,8 @@ from mapping.estimation.kiss_odometry import scan_points
 from mapping.estimation.lidar_slam import LidarSlam, LidarSlamConfig, SlamResult
 from mapping.estimation.mapper import GridSpec, Mapper, MapperConfig
 from mapping.estimation.occupancy import OccupancyGrid
+from mapping.estimation.point_map import PointMap, densified_scan_points
 from mapping.estimation.prealign import LocalMap, PrealignConfig, clip_increment, prealign
-from mapping.estimation.scan_filter import PointMap, densified_scan_points
 from mapping.evaluation.trajectory_metrics import heading_errors, position_errors
 from mapping.outputs.recorder import SCALAR_HEADING_ERROR, SCALAR_MS_PER_SCAN, SCALAR_POSITION_ERROR
 from mapping.sources.scan_source import ScanSource, ScanTruth

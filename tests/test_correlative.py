@@ -10,8 +10,9 @@ import pytest
 
 from mapping.core.errors import ConfigError
 from mapping.estimation.correlative import CorrelativeConfig, _block_max, correlative_match, likelihood_field
+from mapping.estimation.point_map import PointMap
 from mapping.estimation.prealign import PrealignConfig, prealign
-from mapping.estimation.scan_filter import PointMap, ScanFilterConfig
+from mapping.estimation.scan_filter import ScanFilterConfig
 
 pytestmark = pytest.mark.simd  # re-run with numpy's AVX-512 paths off (scripts/run_tests.sh)
 

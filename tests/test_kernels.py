@@ -22,9 +22,9 @@ from mapping.core.se2 import wrap_angle
 from mapping.estimation.compiled_step import _try_sigmas, free_at, map_evidence
 from mapping.estimation.gate import GateConfig, _propagate, _threshold
 from mapping.estimation.mapper import Mapper, MapperConfig
+from mapping.estimation.point_map import PointMap
 from mapping.estimation.scan_filter import (
     FilterNoise,
-    PointMap,
     ScanFilterConfig,
     _compass_update,
     _predict_fast,

@@ -179,7 +179,7 @@ def test_align_se2_recovers_a_rigid_motion(rng):
 
 
 def test_prealign_recovers_a_pose_error_beyond_the_mappers_cut_off():
-    from mapping.estimation.scan_filter import PointMap
+    from mapping.estimation.point_map import PointMap
 
     angles = np.radians(np.arange(181) - 90.0)
     truth = np.array([3.0, 2.5, 0.4])
@@ -266,7 +266,7 @@ def test_csail_slice_compares_with_the_gmapping_reference(tmp_path, shared_lidar
 
 
 def test_prealign_search_recovers_a_large_heading_and_step_error():
-    from mapping.estimation.scan_filter import PointMap
+    from mapping.estimation.point_map import PointMap
 
     angles = np.radians(np.arange(181) - 90.0)
     truth = np.array([3.0, 2.5, 0.4])

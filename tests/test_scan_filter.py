@@ -8,13 +8,12 @@ import numpy as np
 import pytest
 
 from mapping.core.errors import ConfigError
+from mapping.estimation.point_map import PointMap, scan_to_world
 from mapping.estimation.scan_filter import (
     FilterNoise,
-    PointMap,
     ScanFilterConfig,
     ScanPoseFilter,
     odometry_covariance,
-    scan_to_world,
     woodbury_update,
 )
 from mapping.estimation.ukf import MerweScaledSigmaPoints, UnscentedKalmanFilter, make_mean_fn, make_residual_fn

@@ -44,12 +44,10 @@ from mapping.estimation.gate import (
     _threshold,
 )
 from mapping.estimation.occupancy import _integrate_scan
+from mapping.estimation.point_map import _densified_points, _insert, _nearest_one
 from mapping.estimation.scan_filter import (
     _compass_update,
-    _densified_points,
-    _insert,
     _iterated_update,
-    _nearest_one,
     _odometry_q,
     _predict_fast,
     _sigmas_fast,

@@ -19,7 +19,8 @@ from numpy.typing import NDArray
 from mapping.core.errors import ConfigError
 from mapping.core.se2 import align_se2, apply_transform
 from mapping.estimation.correlative import CorrelativeConfig, correlative_match, likelihood_field
-from mapping.estimation.scan_filter import PointMap, ScanFilterConfig, densified_scan_points
+from mapping.estimation.point_map import PointMap, densified_scan_points
+from mapping.estimation.scan_filter import ScanFilterConfig
 
 __all__ = [
     "LocalMap",
@@ -48,7 +49,7 @@ class PrealignConfig:
     and no early stop. With ``kernel="cut"`` each step pairs every point with its nearest map
     point within the cut-off, weight 1. With ``kernel="tukey"`` (the sparse profile,
     :func:`mapping.config.sparse_log`) it pairs it with its soft association target
-    (:meth:`~mapping.estimation.scan_filter.PointMap.soft_nearest`: the nearest map points
+    (:meth:`~mapping.estimation.point_map.PointMap.soft_nearest`: the nearest map points
     blended, so the target slides along a surface instead of jumping between map points) and
     weighs it by Tukey's biweight of its distance to the nearest map point at that cut-off
     (:func:`tukey_weights`): no association enters or leaves with a jump and the number of steps
@@ -316,7 +317,7 @@ class LocalMap:
     Like KISS-ICP's local map: once the trajectory has drifted, a place seen again holds two
     copies of its walls in the static map, and a scan matched to both is pulled between them; a
     map of the recent scans alone holds one. Points are densified along surfaces as the static
-    map's (:func:`mapping.estimation.scan_filter.densified_scan_points`).
+    map's (:func:`mapping.estimation.point_map.densified_scan_points`).
     """
 
     def __init__(self, n: int, config: ScanFilterConfig) -> None:
@@ -328,7 +329,7 @@ class LocalMap:
         self.scans.append(densified_scan_points(pose, ranges, angles, mask, self.config))
 
     def point_map(self):
-        """A :class:`~mapping.estimation.scan_filter.PointMap` of the stored points (the static map's voxel)."""
+        """A :class:`~mapping.estimation.point_map.PointMap` of the stored points (the static map's voxel)."""
         pts = np.vstack(self.scans) if self.scans else np.zeros((0, 2))
         v = self.config.voxel_size
         lo = pts.min(axis=0) - 2 * v if len(pts) else np.zeros(2)
