@@ -26,7 +26,15 @@ from numpy.typing import NDArray
 
 from mapping.core.errors import ConfigError
 
-__all__ = ["CorrelativeConfig", "LikelihoodField", "correlative_match", "likelihood_field"]
+__all__ = [
+    "CorrelativeConfig",
+    "FieldPyramid",
+    "LikelihoodField",
+    "correlative_match",
+    "field_pyramid",
+    "likelihood_field",
+    "pyramid_match",
+]
 
 
 @dataclass
@@ -294,4 +302,225 @@ def _search(L, C, f, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, 
                 s = _sum(L, ix_all[k], iy_all[k], w, i, j) * prior
                 if s > best:
                     best, bk, bi, bj = s, k, i, j
+    return best, bk, bi, bj
+
+
+@dataclass
+class FieldPyramid:
+    """A field and its block maxima at every power of two (Hess et al. 2016, Sec. V-C, the precomputation grids).
+
+    ``levels[h][r, c]`` is the maximum of ``levels[0]`` over the ``2^h`` x ``2^h`` cells from
+    ``(r, c)`` upwards in row and column (cells past the edge count as 0), so one look-up bounds
+    the score of a whole ``2^h`` x ``2^h`` block of translations.
+    """
+
+    levels: NDArray[np.float32]  # (H + 1, rows, cols)
+    origin: tuple[float, float]  # m, world position of the corner of cell (0, 0)
+    resolution: float  # m per cell
+
+
+def field_pyramid(L: NDArray[np.floating], origin: tuple[float, float], resolution: float, depth: int) -> FieldPyramid:
+    """The :class:`FieldPyramid` of the field ``L`` (corner of cell (0, 0) at ``origin``) with ``depth + 1`` levels (level 0 is ``L``)."""
+    # padded by one top block of zeros below and left: a block that starts before the field's first
+    # cell still overlaps it, and its bound must see the cells it overlaps
+    pad = 1 << int(depth)
+    src = np.asarray(L, dtype=np.float32)
+    out = np.zeros((int(depth) + 1, src.shape[0] + pad, src.shape[1] + pad), dtype=np.float32)
+    out[0, pad:, pad:] = src
+    for h in range(1, int(depth) + 1):
+        s = 1 << (h - 1)
+        cur = out[h - 1].copy()
+        if s < cur.shape[0]:
+            np.maximum(cur[:-s], out[h - 1][s:], out=cur[:-s])
+        tmp = cur.copy()
+        if s < cur.shape[1]:
+            np.maximum(tmp[:, :-s], tmp[:, s:], out=cur[:, :-s])
+        out[h] = cur
+    return FieldPyramid(out, (float(origin[0]) - pad * resolution, float(origin[1]) - pad * resolution), float(resolution))
+
+
+def pyramid_depth(linear_window_m: float, resolution_m: float) -> int:
+    """The number of levels above the field that make one block cover the whole translation window."""
+    span = 2 * math.ceil(linear_window_m / resolution_m) + 1
+    return max(1, math.ceil(math.log2(span)))
+
+
+def pyramid_match(
+    pyramid: FieldPyramid,
+    pose: NDArray[np.float64],
+    points_xy: NDArray[np.float64],
+    cfg: CorrelativeConfig,
+    weights: NDArray[np.float64] | None = None,
+) -> tuple[NDArray[np.float64], float]:
+    """The same search as :func:`correlative_match` (same score, window and prior), by depth-first branch and bound on every level.
+
+    Each rotation starts from blocks that cover the window; a block's bound is the weighted sum
+    of its level's block maxima at the points (the positive weights only) times the prior's value
+    at the block's nearest translation, and the children of a block are opened best first, a
+    branch being cut when its bound does not beat the best pose found (Hess et al. 2016,
+    Algorithm 3). The result is exact: the best pose of the window, as the exhaustive search
+    would give it (up to ties). Its cost grows with the window far less than the two-level
+    search's, which is what lets the window cover a whole step of a log whose scans are a metre
+    or more apart.
+
+    Returns
+    -------
+    (pose, score)
+        As :func:`correlative_match` (``cfg.min_score`` keeps the prediction).
+    """
+    pose = np.asarray(pose, dtype=np.float64)
+    pts = np.asarray(points_xy, dtype=np.float64)
+    w = np.ones(pts.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
+    ok = np.all(np.isfinite(pts), axis=1)
+    pts, w = pts[ok], w[ok]
+    if pts.shape[0] > cfg.max_points:
+        sel = np.linspace(0, pts.shape[0] - 1, int(cfg.max_points)).round().astype(np.int64)
+        pts, w = pts[sel], w[sel]
+    order = np.argsort(w <= 0.0, kind="stable")
+    pts, w = pts[order], w[order]
+    positive = np.maximum(w, 0.0).sum()
+    if pts.shape[0] < 3 or not positive > 0.0:
+        return pose, 0.0
+    w = w / positive
+    res = pyramid.resolution
+    n = math.ceil(cfg.linear_window_m / res)
+    step = math.radians(cfg.angular_step_deg)
+    m = math.floor(math.radians(cfg.angular_window_deg) / step + 1e-9)
+    thetas = pose[2] + step * np.arange(-m, m + 1)
+    base_x = pose[0] - n * res - pyramid.origin[0]
+    base_y = pose[1] - n * res - pyramid.origin[1]
+    score, k, i, j = _dfs(
+        pyramid.levels,
+        pts[:, 0].copy(),
+        pts[:, 1].copy(),
+        w,
+        int(np.count_nonzero(w > 0.0)),
+        thetas,
+        base_x,
+        base_y,
+        res,
+        n,
+        m,
+        step,
+        1.0 / cfg.prior_sigma_m**2,
+        1.0 / math.radians(cfg.prior_sigma_deg) ** 2,
+    )
+    if score < cfg.min_score:
+        return pose, float(score)
+    out = np.array([pose[0] + (i - n) * res, pose[1] + (j - n) * res, thetas[int(k)]])
+    out[2] = math.atan2(math.sin(out[2]), math.cos(out[2]))
+    return out, float(score)
+
+
+@njit(cache=True)
+def _block_bound(G, ix, iy, w, n_pos, i, j):  # pragma: no cover - compiled
+    H, W = G.shape
+    total = 0.0
+    for p in range(n_pos):
+        r = iy[p] + j
+        c = ix[p] + i
+        if 0 <= r < H and 0 <= c < W:
+            total += w[p] * G[r, c]
+    return total
+
+
+@njit(cache=True)
+def _dfs(P, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, wt, wr):  # pragma: no cover - compiled
+    depth = P.shape[0] - 1
+    N = px.shape[0]
+    K = thetas.shape[0]
+    span = 2 * n + 1
+    top = 1 << depth
+    nb = (span + top - 1) // top
+    ix_all = np.empty((K, N), dtype=np.int64)
+    iy_all = np.empty((K, N), dtype=np.int64)
+    cap = K * nb * nb + 4 * (depth + 2) + 8
+    sk = np.empty(cap, dtype=np.int64)
+    sh = np.empty(cap, dtype=np.int64)
+    si = np.empty(cap, dtype=np.int64)
+    sj = np.empty(cap, dtype=np.int64)
+    sb = np.empty(cap)
+    top_b = np.empty(K * nb * nb)
+    top_k = np.empty(K * nb * nb, dtype=np.int64)
+    top_i = np.empty(K * nb * nb, dtype=np.int64)
+    top_j = np.empty(K * nb * nb, dtype=np.int64)
+    q = 0
+    for k in range(K):
+        _cells(px, py, thetas[k], base_x, base_y, res, ix_all[k], iy_all[k])
+        dr = (k - m) * step
+        rp = 0.5 * wr * dr * dr
+        for a in range(nb):
+            lo, hi = a * top, min(a * top + top - 1, span - 1)
+            ex = 0.0 if lo <= n <= hi else min(abs(lo - n), abs(hi - n)) * res
+            for b in range(nb):
+                lo2, hi2 = b * top, min(b * top + top - 1, span - 1)
+                ey = 0.0 if lo2 <= n <= hi2 else min(abs(lo2 - n), abs(hi2 - n)) * res
+                prior = math.exp(-rp - 0.5 * wt * (ex * ex + ey * ey))
+                top_b[q] = _block_bound(P[depth], ix_all[k], iy_all[k], w, n_pos, a * top, b * top) * prior
+                top_k[q] = k
+                top_i[q] = a * top
+                top_j[q] = b * top
+                q += 1
+    order = np.argsort(top_b)  # ascending: the best is pushed last and popped first
+    sp = 0
+    for t in range(q):
+        o = order[t]
+        sk[sp] = top_k[o]
+        sh[sp] = depth
+        si[sp] = top_i[o]
+        sj[sp] = top_j[o]
+        sb[sp] = top_b[o]
+        sp += 1
+    best = -1.0
+    bk, bi, bj = m, n, n
+    cb = np.empty(4)
+    ci = np.empty(4, dtype=np.int64)
+    cj = np.empty(4, dtype=np.int64)
+    while sp > 0:
+        sp -= 1
+        if sb[sp] <= best:
+            continue
+        k, h, i0, j0 = sk[sp], sh[sp], si[sp], sj[sp]
+        if h == 0:
+            best, bk, bi, bj = sb[sp], k, i0, j0
+            continue
+        dr = (k - m) * step
+        rp = 0.5 * wr * dr * dr
+        half = 1 << (h - 1)
+        c = 0
+        for da in range(2):
+            i = i0 + da * half
+            if i >= span:
+                continue
+            hi = min(i + half - 1, span - 1)
+            ex = 0.0 if i <= n <= hi else min(abs(i - n), abs(hi - n)) * res
+            for db in range(2):
+                j = j0 + db * half
+                if j >= span:
+                    continue
+                hj = min(j + half - 1, span - 1)
+                ey = 0.0 if j <= n <= hj else min(abs(j - n), abs(hj - n)) * res
+                prior = math.exp(-rp - 0.5 * wt * (ex * ex + ey * ey))
+                if h - 1 == 0:
+                    bnd = _block_bound(P[0], ix_all[k], iy_all[k], w, N, i, j) * prior  # exact: every point
+                else:
+                    bnd = _block_bound(P[h - 1], ix_all[k], iy_all[k], w, n_pos, i, j) * prior
+                if bnd > best:
+                    cb[c] = bnd
+                    ci[c] = i
+                    cj[c] = j
+                    c += 1
+        # push the children worst first, so that the best is opened next
+        for _ in range(c):
+            lo = 0
+            for t in range(1, c):
+                if cb[t] < cb[lo]:
+                    lo = t
+            sk[sp] = k
+            sh[sp] = h - 1
+            si[sp] = ci[lo]
+            sj[sp] = cj[lo]
+            sb[sp] = cb[lo]
+            sp += 1
+            cb[lo] = np.inf
     return best, bk, bi, bj

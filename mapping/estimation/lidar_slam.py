@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 
 from mapping.core.errors import ConfigError
 from mapping.core.se2 import compose, relative
-from mapping.estimation.correlative import CorrelativeConfig, correlative_match
+from mapping.estimation.correlative import CorrelativeConfig, field_pyramid, pyramid_depth, pyramid_match
 from mapping.estimation.gate import (
     NO_RETURN,
     STATIC,
@@ -84,6 +84,7 @@ class LidarSlamConfig:
     rotation_weight: float = 0.02  # 1/rad; and of the heading
     max_step_m: float = 2.0  # m; the constant-velocity prediction is clipped to this step
     max_turn_deg: float = 60.0  # deg; and to this turn
+    predict_turn: bool = True  # False: the prediction keeps the heading (turns come in bursts, not sustained)
     # submaps
     surface_spacing_m: float = 0.025  # m; spacing of the points added along a surface between beam neighbours
     surface_jump_m: float = 0.10  # m; neighbours whose ranges differ by less than this
@@ -279,7 +280,7 @@ class LidarSlam:
             if d > self.config.max_step_m:
                 v[:2] *= self.config.max_step_m / d
             lim = math.radians(self.config.max_turn_deg)
-            v[2] = min(max(v[2], -lim), lim)
+            v[2] = min(max(v[2], -lim), lim) if self.config.predict_turn else 0.0
             return compose(self.local[-1], v)
         return self.local[-1].copy()
 
@@ -314,7 +315,8 @@ class LidarSlam:
             fld = target.field()
             w = self._weights(pts)
             sp, sw = self._search_points(pts, w)
-            coarse, _ = correlative_match(fld.likelihood_field(cfg.coarse_factor), pred, sp, self._search, sw)
+            pyr = field_pyramid(fld.M, fld.origin, fld.resolution, pyramid_depth(cfg.linear_window_m, fld.resolution))
+            coarse, _ = pyramid_match(pyr, pred, sp, self._search, sw)
             pose, score, _ = refine_pose(fld, coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w)
         motion = relative(self.local[-1], pose) if k else np.zeros(3)
         labels = self._gate(r, a, motion)

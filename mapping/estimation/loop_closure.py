@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mapping.core.se2 import relative
-from mapping.estimation.correlative import CorrelativeConfig, correlative_match
+from mapping.estimation.correlative import CorrelativeConfig, field_pyramid, pyramid_depth, pyramid_match
 from mapping.estimation.pose_graph import LoopEdge
 from mapping.estimation.submaps import Submap, refine_pose
 
@@ -68,7 +68,8 @@ def match_against_submap(
         min_score=0.0,
     )
     field = submap.field()
-    coarse, score = correlative_match(field.likelihood_field(cfg.coarse_factor), guess, points_xy, cfg, weights)
+    pyramid = field_pyramid(field.M, field.origin, field.resolution, pyramid_depth(cfg.linear_window_m, field.resolution))
+    coarse, score = pyramid_match(pyramid, guess, points_xy, cfg, weights)
     if score < 0.5 * min_score:
         return None
     pose, score, H = refine_pose(field, coarse, points_xy, weights=weights)
