@@ -41,6 +41,7 @@ from mapping.estimation.correlative import CorrelativeConfig, field_pyramid, pyr
 from mapping.estimation.gate import (
     NO_RETURN,
     STATIC,
+    UNCONFIRMED,
     beam_layout,
     default_epsilon,
     euclidean_labels,
@@ -92,6 +93,7 @@ class LidarSlamConfig:
     scans_per_submap: int = 30  # scans in a finished submap (two active submaps, offset by half)
     # gate
     gate: str = "euclidean"  # "euclidean" (the paper's test against the previous scan) or "none"
+    insert_unconfirmed: bool = True  # unconfirmed returns (nothing of the previous scan on their beam) enter the submaps
     gate_sigma_x_m: float = 0.03  # m; position std of a matched scan, for the gate's epsilon
     range_sigma_m: float = 0.02  # m; range noise, for the gate's epsilon
     # odometry edges
@@ -227,6 +229,7 @@ class LidarSlam:
         self._pending = 0
         self._prev: tuple[NDArray[np.float64], NDArray[np.int8]] | None = None
         self._layout = None
+        self._inserted = np.array([STATIC, UNCONFIRMED] if config.insert_unconfirmed else [STATIC], dtype=np.int8)
         self.front_ms: list[float] = []
         self.back_ms: list[float] = []
 
@@ -321,7 +324,7 @@ class LidarSlam:
         motion = relative(self.local[-1], pose) if k else np.zeros(3)
         labels = self._gate(r, a, motion)
         self._prev = (r, labels)
-        keep = (labels == STATIC) & (r >= cfg.min_range_m) & (r <= cfg.max_range_m)
+        keep = np.isin(labels, self._inserted) & (r >= cfg.min_range_m) & (r <= cfg.max_range_m)
         surf, weights = surface_points(r, a, keep, cfg.surface_spacing_m, cfg.surface_jump_m, cfg.surface_jump_rel)
         static_pts = self._world(pose, surf)
         if k % max(1, cfg.scans_per_submap // 2) == 0:
