@@ -257,6 +257,7 @@ def slam_log_row(path: Path, odometry: str, metric: str, relations=None) -> dict
         metric=metric,
         loops=len(res.loops),
         rejected=int(res.rejected),
+        unconfirmed=int(res.unconfirmed),
         closures_over_0_5m=int(sum(d > 0.5 for d in off)) if off or lidar_log.format == "carmen" else None,
         front_ms=float(res.front_ms.mean()),
         back_ms=float(res.back_ms.mean()),
@@ -274,7 +275,7 @@ def _run_slam_table(args: argparse.Namespace) -> int:
     rows = []
     print(
         f"{'log':<30}{'odometry':>9}{'metric':>18}{'value':>9}{'target':>8}{'max':>8}"
-        f"{'loops':>7}{'rej.':>7}{'>0.5m':>6}{'front ms':>9}{'back ms':>8}{'wall s':>8}"
+        f"{'loops':>7}{'rej.':>7}{'unc.':>6}{'>0.5m':>6}{'front ms':>9}{'back ms':>8}{'wall s':>8}"
     )
     for name, odometry, metric, target in SLAM_RUNS:
         row = slam_log_row(args.data / name, odometry, metric, relations)
@@ -283,7 +284,7 @@ def _run_slam_table(args: argparse.Namespace) -> int:
         bad = "-" if row["closures_over_0_5m"] is None else str(row["closures_over_0_5m"])
         print(
             f"{name:<30}{odometry:>9}{metric:>18}{row['value']:9.4f}{target:8.3f}{row['max_m']:8.3f}"
-            f"{row['loops']:7d}{row['rejected']:7d}{bad:>6}{row['front_ms']:9.1f}{row['back_ms']:8.1f}{row['wall_s']:8.1f}",
+            f"{row['loops']:7d}{row['rejected']:7d}{row['unconfirmed']:6d}{bad:>6}{row['front_ms']:9.1f}{row['back_ms']:8.1f}{row['wall_s']:8.1f}",
             flush=True,
         )
     if args.json:

@@ -67,8 +67,8 @@ class LidarSlamConfig:
     max_range_m: float = 30.0  # m; farther returns are left out of matching (their angular error grows)
     min_range_m: float = 0.1  # m; nearer returns (the robot itself) are left out
     # front end: correlative search around the prediction
-    linear_window_m: float = 1.2  # m; +- on each axis around the prediction
-    angular_window_deg: float = 60.0  # deg; +- around the prediction
+    linear_window_m: float = 3.0  # m; +- on each axis around the prediction
+    angular_window_deg: float = 90.0  # deg; +- around the prediction
     angular_step_deg: float = 0.5  # deg between the rotations searched
     resolution_m: float = 0.05  # m; cell of the submaps' fields
     sigma_m: float = 0.04  # m; std of each point's Gaussian in the smooth field
@@ -85,14 +85,14 @@ class LidarSlamConfig:
     rotation_weight: float = 0.02  # 1/rad; and of the heading
     max_step_m: float = 2.0  # m; the constant-velocity prediction is clipped to this step
     max_turn_deg: float = 60.0  # deg; and to this turn
-    predict_turn: bool = True  # False: the prediction keeps the heading (turns come in bursts, not sustained)
+    predict_turn: bool = False  # False: the prediction keeps the heading (turns come in bursts, not sustained)
     # submaps
     surface_spacing_m: float = 0.025  # m; spacing of the points added along a surface between beam neighbours
     surface_jump_m: float = 0.10  # m; neighbours whose ranges differ by less than this
     surface_jump_rel: float = 0.10  # plus this fraction of the range are one surface
     scans_per_submap: int = 30  # scans in a finished submap (two active submaps, offset by half)
     # gate
-    gate: str = "euclidean"  # "euclidean" (the paper's test against the previous scan) or "none"
+    gate: str = "none"  # "euclidean" (the paper's test against the previous scan) or "none"
     insert_unconfirmed: bool = True  # unconfirmed returns (nothing of the previous scan on their beam) enter the submaps
     gate_sigma_x_m: float = 0.03  # m; position std of a matched scan, for the gate's epsilon
     range_sigma_m: float = 0.02  # m; range noise, for the gate's epsilon
@@ -116,6 +116,9 @@ class LidarSlamConfig:
     loop_min_information: float = 0.5  # smallest eigenvalue of the translation information per point (1/m^2)
     loop_sigma_xy_m: float = 0.05  # m; position std of a loop edge
     loop_sigma_theta_deg: float = 1.0  # deg; heading std of a loop edge
+    loop_confirm_scans: int = 40  # scans; a closure enters the graph only once another one within this many scans agrees with it
+    loop_agree_m: float = 0.15  # m; two closures agree when they place each other's scans within this
+    loop_agree_deg: float = 2.0  # deg; and this of heading (through the front end's short motion between them)
     cauchy_scale: float = 3.0  # the loop kernel's scale, sigmas
     odometry_kernel_scale: float = 0.0  # > 0: front-end edges under a Huber kernel of this scale (sigmas)
     optimize_every: int = 20  # accepted closures between two solves of the graph (and once at the end)
@@ -144,6 +147,8 @@ class LidarSlamConfig:
             "cauchy_scale",
             "loop_max_distance_m",
             "surface_spacing_m",
+            "loop_agree_m",
+            "loop_agree_deg",
         )
         for name in positive:
             value = float(getattr(self, name))
@@ -170,7 +175,7 @@ class LidarSlamConfig:
             raise ConfigError(f"slam.gate={self.gate!r}: choose euclidean or none")
         if int(self.scans_per_submap) < 2:
             raise ConfigError(f"slam.scans_per_submap={self.scans_per_submap}: use at least 2 scans")
-        for name in ("loop_every", "loop_max_candidates", "optimize_every", "max_points"):
+        for name in ("loop_every", "loop_max_candidates", "optimize_every", "max_points", "loop_confirm_scans"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"slam.{name}={getattr(self, name)}: use at least 1")
         if not 0.0 <= self.loop_min_score < 1.0:
@@ -204,6 +209,7 @@ class SlamResult:
     scores: NDArray[np.float64]  # (S,) mean field value of each scan's front-end match
     loops: list[LoopEdge]  # accepted closures
     rejected: int  # loop searches that found a match below the acceptance checks
+    unconfirmed: int  # matches that passed them but that no other closure agreed with
     submaps: list[Submap]
     front_ms: NDArray[np.float64]  # (S,) front end, ms per scan
     back_ms: NDArray[np.float64]  # (S,) loop search and optimisation, ms per scan
@@ -225,7 +231,9 @@ class LidarSlam:
         self.graph = PoseGraph(cauchy_scale=config.cauchy_scale, odometry_scale=config.odometry_kernel_scale)
         self.correction = np.zeros(3)  # global = correction * local, from the last solve
         self.travelled = 0.0  # m since the last accepted closure
-        self.rejected = 0
+        self.rejected = 0  # loop searches whose match failed the score or information checks
+        self.unconfirmed = 0  # closures that passed them but no other closure agreed with
+        self._candidates: list[LoopEdge] = []  # closures waiting for one that agrees
         self._pending = 0
         self._prev: tuple[NDArray[np.float64], NDArray[np.int8]] | None = None
         self._layout = None
@@ -389,13 +397,47 @@ class LidarSlam:
                 self.rejected += 1
                 continue
             edge.j = k
-            self.graph.add_loop(edge)
-            self._pending += 1
-            accepted = True
+            accepted |= self._confirm(edge)
+        horizon = k - cfg.loop_confirm_scans
+        self.unconfirmed += sum(1 for e in self._candidates if e.j < horizon and not e.confirmed)
+        self._candidates = [e for e in self._candidates if e.j >= horizon]
         if accepted:
             self.travelled = 0.0
         if self._pending >= cfg.optimize_every:
             self._solve()
+
+    def _agree(self, a: LoopEdge, b: LoopEdge) -> bool:
+        """Whether closures ``a`` and ``b`` place their scans consistently with the front end's motion between them.
+
+        ``a`` gives scan ``a.j`` in anchor ``a.i``'s frame, ``b`` scan ``b.j`` in ``b.i``'s; with the
+        front end's motion between the two anchors and between the two scans (both short: the
+        anchors of nearby submaps, the scans within ``loop_confirm_scans``), the loop
+        ``a^-1 * fe(a.i, b.i) * b * fe(a.j, b.j)^-1`` is the identity when both are right
+        (the pairwise consistency test of Olson, "Recognizing places using spectrally clustered
+        local matches", 2009, on two hypotheses).
+        """
+        cfg = self.config
+        fe = self.local
+        loop = compose(compose(relative(a.relative, np.zeros(3)), relative(fe[a.i], fe[b.i])), b.relative)
+        err = relative(relative(fe[a.j], fe[b.j]), loop)
+        dth = math.degrees(abs(math.atan2(math.sin(err[2]), math.cos(err[2]))))
+        return math.hypot(err[0], err[1]) <= cfg.loop_agree_m and dth <= cfg.loop_agree_deg
+
+    def _confirm(self, edge: LoopEdge) -> bool:
+        """Keep ``edge`` as a candidate; put it, and every candidate it agrees with, into the graph. True if any went in."""
+        span = 2 * self.config.scans_per_submap  # anchors this close: the front end's motion between them is short
+        added = False
+        for other in self._candidates:
+            if abs(other.i - edge.i) > span or not self._agree(other, edge):
+                continue
+            for e in (other, edge):
+                if not e.confirmed:
+                    e.confirmed = True
+                    self.graph.add_loop(e)
+                    self._pending += 1
+                    added = True
+        self._candidates.append(edge)
+        return added
 
     def _solve(self) -> None:
         poses = self.graph.optimize()
@@ -415,6 +457,7 @@ class LidarSlam:
             scores=np.array(self.scores),
             loops=list(self.graph.loops),
             rejected=self.rejected,
+            unconfirmed=self.unconfirmed + sum(1 for e in self._candidates if not e.confirmed),
             submaps=self.submaps,
             front_ms=np.array(self.front_ms),
             back_ms=np.array(self.back_ms),

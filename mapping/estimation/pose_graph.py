@@ -33,6 +33,7 @@ class LoopEdge:
     covariance: NDArray[np.float64]  # (3, 3)
     score: float  # mean field value of the matched scan on the submap
     submap: int = -1
+    confirmed: bool = False  # another closure agreed with it (lidar_slam's consistency check)
 
 
 @dataclass
