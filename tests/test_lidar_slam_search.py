@@ -1,0 +1,100 @@
+"""Lidar SLAM's search (the multi-level branch and bound) and its closure consistency check."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mapping.core.se2 import compose, relative
+from mapping.estimation.correlative import (
+    CorrelativeConfig,
+    LikelihoodField,
+    _block_max,
+    correlative_match,
+    field_pyramid,
+    pyramid_depth,
+    pyramid_match,
+)
+from mapping.estimation.lidar_slam import LidarSlam, LidarSlamConfig
+from mapping.estimation.pose_graph import LoopEdge
+
+pytestmark = pytest.mark.simd
+
+
+def test_pyramid_levels_are_block_maxima_and_see_blocks_that_start_before_the_field(rng):
+    L = rng.random((13, 19)).astype(np.float32)
+    P = field_pyramid(L, (1.0, -2.0), 0.1, 3)
+    pad = 8
+    assert P.levels.shape == (4, 13 + pad, 19 + pad)
+    assert P.origin == pytest.approx((1.0 - pad * 0.1, -2.0 - pad * 0.1))
+    padded = np.zeros((13 + pad, 19 + pad), np.float32)
+    padded[pad:, pad:] = L
+    for h in range(4):
+        assert np.array_equal(P.levels[h], _block_max(padded, 1 << h))
+
+
+@pytest.mark.parametrize("window_m", [0.3, 1.0, 2.5])
+def test_pyramid_search_finds_the_exhaustive_best_pose(rng, window_m):
+    # a random field (no structure: the bound is as loose as it gets) and points with some
+    # negative weights; the depth-first search must return the best score of the whole window
+    L = rng.random((120, 140)).astype(np.float32) ** 4
+    res = 0.05
+    pts = rng.uniform(-2.0, 2.0, (60, 2))
+    w = np.where(rng.random(60) < 0.2, -0.5, 1.0)
+    cfg = CorrelativeConfig(
+        enabled=True,
+        linear_window_m=window_m,
+        angular_window_deg=6.0,
+        angular_step_deg=2.0,
+        resolution_m=res,
+        prior_sigma_m=1.5,
+        prior_sigma_deg=20.0,
+        max_points=1000,
+        min_score=0.0,
+    )
+    pose = np.array([3.5, 3.0, 0.3])
+    got, score = pyramid_match(field_pyramid(L, (0.0, 0.0), res, pyramid_depth(window_m, res)), pose, pts, cfg, w)
+    two_level, s2 = correlative_match(LikelihoodField(L, _block_max(L, 8), (0.0, 0.0), res, 8), pose, pts, cfg, w)
+    assert score == pytest.approx(s2, abs=1e-12)
+    np.testing.assert_allclose(got, two_level, atol=1e-12)
+    # and by brute force over every rotation and cell of the window
+    n = math.ceil(window_m / res)
+    wn = w / w[w > 0].sum()
+    best = -np.inf
+    for th in pose[2] + np.radians(np.arange(-6.0, 6.0 + 1e-9, 2.0)):
+        c, s = math.cos(th), math.sin(th)
+        bx = np.floor((pose[0] - n * res + c * pts[:, 0] - s * pts[:, 1]) / res).astype(int)
+        by = np.floor((pose[1] - n * res + s * pts[:, 0] + c * pts[:, 1]) / res).astype(int)
+        for i in range(2 * n + 1):
+            for j in range(2 * n + 1):
+                r, cc = by + j, bx + i
+                ok = (r >= 0) & (r < L.shape[0]) & (cc >= 0) & (cc < L.shape[1])
+                v = float(np.sum(wn[ok] * L[r[ok], cc[ok]]))
+                dt = ((i - n) * res) ** 2 + ((j - n) * res) ** 2
+                v *= math.exp(-0.5 * dt / 1.5**2 - 0.5 * (th - pose[2]) ** 2 / math.radians(20.0) ** 2)
+                best = max(best, v)
+    assert score == pytest.approx(best, rel=1e-9)
+
+
+def test_two_closures_agree_only_when_they_fit_the_front_ends_motion_between_them():
+    slam = LidarSlam(LidarSlamConfig(), np.zeros(3))
+    # a front end's poses: a straight line, 1 m a scan, with a turn
+    slam.local = [np.array([float(k), 0.0, 0.02 * k]) for k in range(80)]
+    truth = slam.local
+
+    def edge(i, j, shift=(0.0, 0.0, 0.0)):
+        return LoopEdge(i, j, compose(relative(truth[i], truth[j]), np.array(shift)), np.eye(3), 0.9)
+
+    assert slam._agree(edge(0, 70), edge(15, 72))
+    assert slam._agree(edge(0, 70), edge(0, 74, (0.05, -0.05, 0.01)))
+    assert not slam._agree(edge(0, 70), edge(15, 72, (0.4, 0.0, 0.0)))
+    assert not slam._agree(edge(0, 70), edge(15, 72, (0.0, 0.0, math.radians(5.0))))
+    # a lone closure waits; the second that agrees brings both into the graph, a wrong one does not
+    for k in range(80):
+        slam.graph.add_node(truth[k])
+    assert not slam._confirm(edge(0, 70))
+    assert not slam._confirm(edge(15, 71, (0.6, 0.0, 0.0)))
+    assert slam._confirm(edge(15, 72))
+    assert sorted((e.i, e.j) for e in slam.graph.loops) == [(0, 70), (15, 72)]
