@@ -234,6 +234,7 @@ class LidarSlam:
         self.rejected = 0  # loop searches whose match failed the score or information checks
         self.unconfirmed = 0  # closures that passed them but no other closure agreed with
         self._candidates: list[LoopEdge] = []  # closures waiting for one that agrees
+        self._cached: list[int] = []  # submaps whose search pyramid is kept, least recently searched first
         self._pending = 0
         self._prev: tuple[NDArray[np.float64], NDArray[np.int8]] | None = None
         self._layout = None
@@ -379,6 +380,11 @@ class LidarSlam:
         ang = angular_window(self.travelled, cfg.loop_angle_deg, cfg.loop_angle_per_m_deg, cfg.loop_angle_max_deg)
         accepted = False
         for _, _, sm, frame in cands[: cfg.loop_max_candidates]:
+            if sm.index in self._cached:
+                self._cached.remove(sm.index)
+            self._cached.append(sm.index)  # most recently searched last
+            while len(self._cached) > 2 * cfg.loop_max_candidates:
+                self.submaps[self._cached.pop(0)].drop_pyramid()
             edge = match_against_submap(
                 sm,
                 frame,
@@ -397,7 +403,7 @@ class LidarSlam:
                 self.rejected += 1
                 continue
             edge.j = k
-            accepted |= self._confirm(edge)
+            accepted |= self._confirm(self._nearest_anchor(edge, sm))
         horizon = k - cfg.loop_confirm_scans
         self.unconfirmed += sum(1 for e in self._candidates if e.j < horizon and not e.confirmed)
         self._candidates = [e for e in self._candidates if e.j >= horizon]
@@ -405,6 +411,20 @@ class LidarSlam:
             self.travelled = 0.0
         if self._pending >= cfg.optimize_every:
             self._solve()
+
+    def _nearest_anchor(self, edge: LoopEdge, sm: Submap) -> LoopEdge:
+        """The closure re-expressed from the submap's scan nearest the matched pose.
+
+        A submap is rigid in the front end's frame, but the front end's small errors between its
+        first scan and the part of it the matched scan overlaps are baked into the edge from the
+        first scan; from the nearest scan (which saw much of what the matched scan sees) that
+        lever is shortest.
+        """
+        pose = compose(sm.anchor_pose, edge.relative)  # the matched pose, front end's frame
+        q = min(sm.scans, key=lambda s: (math.hypot(*(self.local[s][:2] - pose[:2])), s))
+        edge.i = q
+        edge.relative = relative(self.local[q], pose)
+        return edge
 
     def _agree(self, a: LoopEdge, b: LoopEdge) -> bool:
         """Whether closures ``a`` and ``b`` place their scans consistently with the front end's motion between them.

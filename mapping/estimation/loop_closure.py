@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mapping.core.se2 import relative
-from mapping.estimation.correlative import CorrelativeConfig, field_pyramid, pyramid_depth, pyramid_match
+from mapping.estimation.correlative import CorrelativeConfig, pyramid_depth, pyramid_match
 from mapping.estimation.pose_graph import LoopEdge
 from mapping.estimation.submaps import Submap, refine_pose
 
@@ -68,7 +68,7 @@ def match_against_submap(
         min_score=0.0,
     )
     field = submap.field()
-    pyramid = field_pyramid(field.M, field.origin, field.resolution, pyramid_depth(cfg.linear_window_m, field.resolution))
+    pyramid = submap.pyramid(pyramid_depth(search.linear_window_m, field.resolution))  # one depth: cached
     coarse, score = pyramid_match(pyramid, guess, points_xy, cfg, weights)
     if score < 0.5 * min_score:
         return None

@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from mapping.estimation.correlative import LikelihoodField, _block_max
+from mapping.estimation.correlative import FieldPyramid, LikelihoodField, _block_max, field_pyramid
 
 FIELD_CEILING = 1.0  # the field is linear in the blurred occupancy up to one wall's worth, then flat
 
@@ -340,6 +340,7 @@ class Submap:
         self._points: list[NDArray[np.float64]] = []
         self._weights: list[NDArray[np.float64]] = []
         self._field: SmoothField | None = None
+        self._pyramid: FieldPyramid | None = None
         self.finished = False
 
     def __len__(self) -> int:
@@ -351,6 +352,7 @@ class Submap:
         self._points.append(np.asarray(points_world, dtype=np.float64))
         self._weights.append(np.asarray(weights, dtype=np.float64))
         self._field = None
+        self._pyramid = None
 
     def points(self) -> NDArray[np.float64]:
         """``(N, 2)`` every inserted point, front end's frame."""
@@ -362,6 +364,17 @@ class Submap:
             w = np.concatenate(self._weights) if self._weights else np.zeros(0)
             self._field = smooth_field(self.points(), self.resolution, self.sigma, 4.0 * self.sigma + 1.0, w)
         return self._field
+
+    def drop_pyramid(self) -> None:
+        """Free the cached pyramid (it holds several copies of the field)."""
+        self._pyramid = None
+
+    def pyramid(self, depth: int) -> FieldPyramid:
+        """The field's :class:`~mapping.estimation.correlative.FieldPyramid` of ``depth`` levels above it (cached with the field)."""
+        if self._pyramid is None or self._pyramid.levels.shape[0] - 1 != int(depth):
+            f = self.field()
+            self._pyramid = field_pyramid(f.M, f.origin, f.resolution, int(depth))
+        return self._pyramid
 
     def centre(self) -> NDArray[np.float64]:
         """The mean position of the submap's scans' points, front end's frame (``(2,)``)."""
