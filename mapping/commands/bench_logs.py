@@ -55,6 +55,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="instead, lidar SLAM (submaps, loop closure, pose graph) with its one default on every shared log",
     )
+    parser.add_argument(
+        "--slam-stability",
+        action="store_true",
+        help="instead, lidar SLAM on the whole Intel log as read, with 1e-9 m added to every range and with float32 ranges",
+    )
 
 
 def _none_profile(local_scans: int, prior_sigma_m: float) -> dict[str, Any]:
@@ -152,6 +157,8 @@ def run(args: argparse.Namespace) -> int:
     """Run every map-log variant, score it, print the table and write the JSON if asked."""
     from mapping.sources.logreader import read_relations
 
+    if args.slam_stability:
+        return _run_slam_stability(args)
     if args.slam:
         return _run_slam_table(args)
     for name in (INTEL, INTEL_RELATIONS, CSAIL):
@@ -210,7 +217,7 @@ SLAM_RUNS = (
 )
 
 
-def slam_log_row(path: Path, odometry: str, metric: str, relations=None) -> dict[str, Any]:
+def slam_log_row(path: Path, odometry: str, metric: str, relations=None, nudge=None) -> dict[str, Any]:
     """Map one log with :class:`~mapping.estimation.lidar_slam.LidarSlam` (its default) and score it.
 
     Intel: the Freiburg relations; a ``.gfs`` log: the aligned mean distance to GMapping's best
@@ -229,10 +236,11 @@ def slam_log_row(path: Path, odometry: str, metric: str, relations=None) -> dict
     lidar_log = read_log(path)
     scans = lidar_log.scans
     u = pose_increments(scans.poses) if odometry == "log" else None
+    ranges = scans.ranges if nudge is None else nudge(scans.ranges)
     t0 = time.perf_counter()
     slam = LidarSlam(LidarSlamConfig(), scans.poses[0])
     for k in range(len(scans)):
-        slam.step(scans.ranges[k], scans.angles, u[k] if (u is not None and k) else None)
+        slam.step(ranges[k], scans.angles, u[k] if (u is not None and k) else None)
     res = slam.finish()
     wall = time.perf_counter() - t0
     row: dict[str, Any] = {"log": path.name, "odometry": odometry, "scans": len(scans), "wall_s": wall}
@@ -261,8 +269,39 @@ def slam_log_row(path: Path, odometry: str, metric: str, relations=None) -> dict
         closures_over_0_5m=int(sum(d > 0.5 for d in off)) if off or lidar_log.format == "carmen" else None,
         front_ms=float(res.front_ms.mean()),
         back_ms=float(res.back_ms.mean()),
+        poses=res.poses,
     )
     return row
+
+
+def _run_slam_stability(args: argparse.Namespace) -> int:
+    """The chaos check of lidar SLAM on the whole Intel log: a last-bit change of the ranges, the figure and the poses."""
+    import numpy as np
+
+    from mapping.sources.logreader import read_relations
+
+    relations = read_relations(args.data / INTEL_RELATIONS)
+    variants = (
+        ("as read", None),
+        ("+1e-9 m", lambda r: r + 1e-9),
+        ("float32", lambda r: r.astype(np.float32).astype(np.float64)),
+    )
+    rows, base = [], None
+    print(f"{'ranges':<10}{'relations mean':>16}{'max':>8}{'loops':>7}{'max |dp| to as read':>21}{'wall s':>8}")
+    for name, nudge in variants:
+        row = slam_log_row(args.data / INTEL, "none", "relations_mean_m", relations, nudge)
+        poses = row.pop("poses")
+        base = poses if base is None else base
+        row.update(ranges=name, max_shift_m=float(np.max(np.hypot(*(poses[:, :2] - base[:, :2]).T))))
+        rows.append(row)
+        print(
+            f"{name:<10}{row['value']:16.4f}{row['max_m']:8.3f}{row['loops']:7d}{row['max_shift_m']:21.4f}{row['wall_s']:8.1f}",
+            flush=True,
+        )
+    if args.json:
+        write_json(args.json, rows)
+        print(f"wrote {args.json}")
+    return 0
 
 
 def _run_slam_table(args: argparse.Namespace) -> int:
@@ -279,6 +318,7 @@ def _run_slam_table(args: argparse.Namespace) -> int:
     )
     for name, odometry, metric, target in SLAM_RUNS:
         row = slam_log_row(args.data / name, odometry, metric, relations)
+        row.pop("poses")
         row["target"] = target
         rows.append(row)
         bad = "-" if row["closures_over_0_5m"] is None else str(row["closures_over_0_5m"])

@@ -336,7 +336,9 @@ def field_pyramid(L: NDArray[np.floating], origin: tuple[float, float], resoluti
         if s < cur.shape[1]:
             np.maximum(tmp[:, :-s], tmp[:, s:], out=cur[:, :-s])
         out[h] = cur
-    return FieldPyramid(out, (float(origin[0]) - pad * resolution, float(origin[1]) - pad * resolution), float(resolution))
+    return FieldPyramid(
+        out, (float(origin[0]) - pad * resolution, float(origin[1]) - pad * resolution), float(resolution)
+    )
 
 
 def pyramid_depth(linear_window_m: float, resolution_m: float) -> int:

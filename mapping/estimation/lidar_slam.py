@@ -93,7 +93,9 @@ class LidarSlamConfig:
     scans_per_submap: int = 30  # scans in a finished submap (two active submaps, offset by half)
     # gate
     gate: str = "none"  # "euclidean" (the paper's test against the previous scan) or "none"
-    insert_unconfirmed: bool = True  # unconfirmed returns (nothing of the previous scan on their beam) enter the submaps
+    insert_unconfirmed: bool = (
+        True  # unconfirmed returns (nothing of the previous scan on their beam) enter the submaps
+    )
     gate_sigma_x_m: float = 0.03  # m; position std of a matched scan, for the gate's epsilon
     range_sigma_m: float = 0.02  # m; range noise, for the gate's epsilon
     # odometry edges
@@ -116,7 +118,9 @@ class LidarSlamConfig:
     loop_min_information: float = 0.5  # smallest eigenvalue of the translation information per point (1/m^2)
     loop_sigma_xy_m: float = 0.05  # m; position std of a loop edge
     loop_sigma_theta_deg: float = 1.0  # deg; heading std of a loop edge
-    loop_confirm_scans: int = 40  # scans; a closure enters the graph only once another one within this many scans agrees with it
+    loop_confirm_scans: int = (
+        40  # scans; a closure enters the graph only once another one within this many scans agrees with it
+    )
     loop_agree_m: float = 0.15  # m; two closures agree when they place each other's scans within this
     loop_agree_deg: float = 2.0  # deg; and this of heading (through the front end's short motion between them)
     cauchy_scale: float = 3.0  # the loop kernel's scale, sigmas
