@@ -223,6 +223,7 @@ def evaluate_log(lidar_log, motion: MotionInput, result: ScanRunResult, config: 
             "submaps": len(slam.submaps),
             "loop_closures_accepted": len(slam.loops),
             "loop_searches_rejected": int(slam.rejected),
+            "loop_matches_unconfirmed": int(slam.unconfirmed),
             "loop_residual_max_sigma": float(slam.loop_residuals.max()) if slam.loop_residuals.size else 0.0,
             "match_score_min": float(slam.scores[1:].min()) if len(slam.scores) > 1 else 1.0,
         }
