@@ -58,9 +58,12 @@ __all__ = ["LidarSlam", "LidarSlamConfig", "SlamResult"]
 class LidarSlamConfig:
     """Every setting of lidar SLAM, one default for every log (units in the comments).
 
-    The search window covers a walking-speed robot's change of velocity between scans about a
-    second apart (Radish logs: 0.45-1.05 m per scan; Intel 3.35 s apart and up to 1.11 m off a
-    constant-velocity prediction): it follows from the motion, not from a log.
+    The search window covers the motion between scans of a walking-speed robot that logs a scan
+    every metre or so (Radish logs: 0.45-1.05 m median step). The prediction keeps the heading,
+    because turns come in bursts and a constant-velocity turn overshoots after one (up to 95 deg
+    off on fhw), and the largest turn between scans on the shared logs is 81 deg: +-90 deg. It
+    repeats the last step's translation, which misses by at most 1.5 m, and by 2.9 m where a
+    log's correcting run dropped scans (orebro): +-3 m. See docs/real_logs.md, "Lidar SLAM".
     """
 
     # scan points
