@@ -353,8 +353,16 @@ def pyramid_match(
     points_xy: NDArray[np.float64],
     cfg: CorrelativeConfig,
     weights: NDArray[np.float64] | None = None,
+    across_sigma_m: float | None = None,
 ) -> tuple[NDArray[np.float64], float]:
     """The same search as :func:`correlative_match` (same score, window and prior), by depth-first branch and bound on every level.
+
+    With ``across_sigma_m`` the prior on the translation is anisotropic: ``cfg.prior_sigma_m``
+    along the predicted heading and ``across_sigma_m`` (at most that) across it, i.e.
+    ``exp(-a^2 / 2 sigma_along^2 - c^2 / 2 sigma_across^2)`` for the offset ``(a, c)`` from
+    ``pose`` in its own frame (a wheeled robot moves sideways only by turning while it drives).
+    The blocks' bounds keep the isotropic prior of ``sigma_along``, which is never smaller, so the
+    search stays exact.
 
     Each rotation starts from blocks that cover the window; a block's bound is the weighted sum
     of its level's block maxima at the points (the positive weights only) times the prior's value
@@ -384,6 +392,9 @@ def pyramid_match(
     if pts.shape[0] < 3 or not positive > 0.0:
         return pose, 0.0
     w = w / positive
+    if pyramid.levels.shape[0] < 2:
+        raise ValueError("pyramid_match: the pyramid needs at least one level above the field")
+    across = cfg.prior_sigma_m if across_sigma_m is None else min(float(across_sigma_m), cfg.prior_sigma_m)
     res = pyramid.resolution
     n = math.ceil(cfg.linear_window_m / res)
     step = math.radians(cfg.angular_step_deg)
@@ -406,6 +417,9 @@ def pyramid_match(
         step,
         1.0 / cfg.prior_sigma_m**2,
         1.0 / math.radians(cfg.prior_sigma_deg) ** 2,
+        1.0 / across**2,
+        math.cos(pose[2]),
+        math.sin(pose[2]),
     )
     if score < cfg.min_score:
         return pose, float(score)
@@ -427,7 +441,7 @@ def _block_bound(G, ix, iy, w, n_pos, i, j):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _dfs(P, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, wt, wr):  # pragma: no cover - compiled
+def _dfs(P, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, wt, wr, wc, ch, sh0):  # pragma: no cover - compiled
     depth = P.shape[0] - 1
     N = px.shape[0]
     K = thetas.shape[0]
@@ -503,8 +517,12 @@ def _dfs(P, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, wt, wr): 
                 hj = min(j + half - 1, span - 1)
                 ey = 0.0 if j <= n <= hj else min(abs(j - n), abs(hj - n)) * res
                 prior = math.exp(-rp - 0.5 * wt * (ex * ex + ey * ey))
-                if h - 1 == 0:
-                    bnd = _block_bound(P[0], ix_all[k], iy_all[k], w, N, i, j) * prior  # exact: every point
+                if h - 1 == 0:  # a single translation: its exact score, every point, the exact prior
+                    ox, oy = (i - n) * res, (j - n) * res
+                    al = ch * ox + sh0 * oy
+                    ac = -sh0 * ox + ch * oy
+                    prior = math.exp(-rp - 0.5 * (wt * al * al + wc * ac * ac))
+                    bnd = _block_bound(P[0], ix_all[k], iy_all[k], w, N, i, j) * prior
                 else:
                     bnd = _block_bound(P[h - 1], ix_all[k], iy_all[k], w, n_pos, i, j) * prior
                 if bnd > best:

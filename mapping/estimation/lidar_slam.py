@@ -76,7 +76,8 @@ class LidarSlamConfig:
     resolution_m: float = 0.05  # m; cell of the submaps' fields
     sigma_m: float = 0.04  # m; std of each point's Gaussian in the smooth field
     coarse_factor: int = 8  # cells per side of the branch-and-bound blocks
-    prior_sigma_m: float = 3.0  # m; the search's Gaussian prior on the distance from the prediction
+    prior_sigma_m: float = 3.0  # m; the search's Gaussian prior on the distance from the prediction, along its heading
+    prior_sigma_across_m: float = 1.0  # m; and across it (sideways only by turning while driving: <= 1.2 m on the logs)
     prior_sigma_deg: float = 180.0  # deg; and on the turn from it (180: next to none; the free-space test decides)
     range_weight_power: float = 1.0  # points weigh range^this (1: each beam counts the surface it spans)
     free_space_weight: float = 0.5  # weight of the beam samples that must not lie on a wall (0: off)
@@ -138,6 +139,7 @@ class LidarSlamConfig:
             "resolution_m",
             "sigma_m",
             "prior_sigma_m",
+            "prior_sigma_across_m",
             "prior_sigma_deg",
             "max_step_m",
             "max_turn_deg",
@@ -335,7 +337,7 @@ class LidarSlam:
             w = self._weights(pts)
             sp, sw = self._search_points(pts, w)
             pyr = field_pyramid(fld.M, fld.origin, fld.resolution, pyramid_depth(cfg.linear_window_m, fld.resolution))
-            coarse, _ = pyramid_match(pyr, pred, sp, self._search, sw)
+            coarse, _ = pyramid_match(pyr, pred, sp, self._search, sw, cfg.prior_sigma_across_m)
             pose, score, _ = refine_pose(fld, coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w)
         motion = relative(self.local[-1], pose) if k else np.zeros(3)
         labels = self._gate(r, a, motion)
