@@ -59,9 +59,18 @@ def test_pyramid_search_finds_the_exhaustive_best_pose(rng, window_m):
     two_level, s2 = correlative_match(LikelihoodField(L, _block_max(L, 8), (0.0, 0.0), res, 8), pose, pts, cfg, w)
     assert score == pytest.approx(s2, abs=1e-12)
     np.testing.assert_allclose(got, two_level, atol=1e-12)
-    # and by brute force over every rotation and cell of the window
+    # and by brute force over every rotation and cell of the window, with the isotropic prior and
+    # with the anisotropic one (0.4 m across the heading)
+    pyramid = field_pyramid(L, (0.0, 0.0), res, pyramid_depth(window_m, res))
+    _, aniso = pyramid_match(pyramid, pose, pts, cfg, w, across_sigma_m=0.4)
+    assert score == pytest.approx(_brute_force(L, res, pose, pts, w, window_m, 1.5, 1.5), rel=1e-9)
+    assert aniso == pytest.approx(_brute_force(L, res, pose, pts, w, window_m, 1.5, 0.4), rel=1e-9)
+
+
+def _brute_force(L, res, pose, pts, w, window_m, along, across):
     n = math.ceil(window_m / res)
     wn = w / w[w > 0].sum()
+    ch, sh = math.cos(pose[2]), math.sin(pose[2])
     best = -np.inf
     for th in pose[2] + np.radians(np.arange(-6.0, 6.0 + 1e-9, 2.0)):
         c, s = math.cos(th), math.sin(th)
@@ -72,10 +81,15 @@ def test_pyramid_search_finds_the_exhaustive_best_pose(rng, window_m):
                 r, cc = by + j, bx + i
                 ok = (r >= 0) & (r < L.shape[0]) & (cc >= 0) & (cc < L.shape[1])
                 v = float(np.sum(wn[ok] * L[r[ok], cc[ok]]))
-                dt = ((i - n) * res) ** 2 + ((j - n) * res) ** 2
-                v *= math.exp(-0.5 * dt / 1.5**2 - 0.5 * (th - pose[2]) ** 2 / math.radians(20.0) ** 2)
+                ox, oy = (i - n) * res, (j - n) * res
+                a, b = ch * ox + sh * oy, -sh * ox + ch * oy
+                v *= math.exp(
+                    -0.5 * (a / along) ** 2
+                    - 0.5 * (b / across) ** 2
+                    - 0.5 * (th - pose[2]) ** 2 / math.radians(20.0) ** 2
+                )
                 best = max(best, v)
-    assert score == pytest.approx(best, rel=1e-9)
+    return best
 
 
 def test_two_closures_agree_only_when_they_fit_the_front_ends_motion_between_them():
