@@ -441,7 +441,9 @@ def _block_bound(G, ix, iy, w, n_pos, i, j):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _dfs(P, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, wt, wr, wc, ch, sh0):  # pragma: no cover - compiled
+def _dfs(
+    P, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, wt, wr, wc, ch, sh0
+):  # pragma: no cover - compiled
     depth = P.shape[0] - 1
     N = px.shape[0]
     K = thetas.shape[0]

@@ -3,20 +3,25 @@
 Front end (local SLAM), per scan:
 
 1. The prediction: the previous pose composed with the motion input (odometry), or with the
-   previous increment (constant velocity, clipped to the robot's limits) when there is none.
+   previous step's translation (constant velocity, clipped to the robot's limits) and the same
+   heading when there is none (``predict_turn``).
 2. The correlative branch-and-bound search of a window around it on the active submap's field
-   (:func:`mapping.estimation.correlative.correlative_match`), then the refinement of the best
-   pose to convergence on the same field with a weak pull to the prediction
+   (:func:`mapping.estimation.correlative.pyramid_match`, exact on a pyramid of block maxima),
+   under a prior wider along the predicted heading than across it, then the refinement of the
+   best pose to convergence on the same field with a weak pull to the prediction
    (:func:`mapping.estimation.submaps.refine_pose`).
-3. The moving-object gate (the paper's Euclidean test against the previous scan,
-   :func:`mapping.estimation.gate.euclidean_labels`): only static points enter the submaps.
+3. Optionally (``gate="euclidean"``) the moving-object gate (the paper's Euclidean test against
+   the previous scan, :func:`mapping.estimation.gate.euclidean_labels`): then its moving returns
+   stay out of the submaps. Off by default: with a metre between scans, parallax makes the
+   previous scan a poor prediction of the next, and the gate would keep most new surfaces out.
 4. Insertion into the two active submaps. A submap holds ``scans_per_submap`` scans; a new one
    starts every half of that, so a scan is always matched against a submap that covers it.
 
 Back end: every scan is a node of the pose graph (:class:`mapping.estimation.pose_graph.PoseGraph`);
 consecutive nodes are joined by the front end's motion. Scans are matched against the finished
 submaps near them (:mod:`mapping.estimation.loop_closure`) with a window growing with the
-distance since the last closure; accepted closures join the graph under a Cauchy kernel and the
+distance since the last closure; a closure joins the graph, under a Cauchy kernel, only once a
+second closure agrees with it, and the
 graph is re-solved. The front end never sees the optimised poses: it runs in its own frame, and
 the back end's correction of that frame is only used to place the loop searches.
 
