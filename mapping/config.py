@@ -57,7 +57,8 @@ class RecordingConfig:
 
     enabled: bool = True
     occupancy_every_s: float = 1.0  # s of robot time between occupancy-grid snapshots in the recording
-    # scans recorded in full (about 5.5 kB each); after them only every thin_every-th scan (null: all)
+    # scans recorded in full (about 5.5 kB each); then as many again at a stride of thin_every, then of
+    # thin_every**2, ...: the file grows with the log of the run (null: every scan)
     full_detail_scans: int | None = 10_000
     thin_every: int = 10
 
@@ -155,11 +156,11 @@ class LogRunConfig:
     sparse_gate: str | None = "none"
     sparse_prealign: PrealignConfig | None = field(
         default_factory=lambda: PrealignConfig(
-            cutoffs_m=(1.0, 0.5, 0.3, 0.2, 0.12, 0.08, 0.06), prior_weight=0.0, point_to_line_m=0.12
+            cutoffs_m=(1.0, 0.5, 0.3, 0.2, 0.12, 0.08, 0.06), prior_weight=0.0, point_to_line_m=0.12, kernel="tukey"
         )
     )
     # --odometry none on sparse scans: constant velocity, a correlative search of +-1.2 m and
-    # +-60 deg around it on a local map of the last 20 scans, then the sparse ICP (Intel: 0.130 m)
+    # +-60 deg around it on a local map of the last 20 scans, then the sparse ICP (Intel: 0.140 m)
     sparse_none_velocity_factor: float | None = 1.0
     sparse_none_prealign: PrealignConfig | None = field(
         default_factory=lambda: PrealignConfig(
@@ -168,6 +169,7 @@ class LogRunConfig:
             point_to_line_m=0.12,
             correlative=CorrelativeConfig(enabled=True),
             local_scans=20,
+            kernel="tukey",
         )
     )
     # the estimator: "slam" (submaps, loop closure, pose graph: mapping.estimation.lidar_slam), "filter"
