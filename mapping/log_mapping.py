@@ -190,7 +190,7 @@ def evaluate_log(lidar_log, motion: MotionInput, result: ScanRunResult, config: 
         "laser": scans.kind,
         "odometry": config.odometry,
         "seed": int(config.seed) if config.odometry == "perturbed" else None,
-        "gate": config.mapper.gate.name,
+        "gate": config.slam.gate if result.slam is not None else config.mapper.gate.name,
         "scans": len(scans),
         "beams": int(scans.ranges.shape[1]),
         "returns": int(np.count_nonzero(np.isfinite(scans.ranges))),
