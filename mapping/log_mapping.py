@@ -190,7 +190,7 @@ def evaluate_log(lidar_log, motion: MotionInput, result: ScanRunResult, config: 
         "laser": scans.kind,
         "odometry": config.odometry,
         "seed": int(config.seed) if config.odometry == "perturbed" else None,
-        "gate": config.mapper.gate.name,
+        "gate": config.slam.gate if result.slam is not None else config.mapper.gate.name,
         "scans": len(scans),
         "beams": int(scans.ranges.shape[1]),
         "returns": int(np.count_nonzero(np.isfinite(scans.ranges))),
@@ -223,6 +223,7 @@ def evaluate_log(lidar_log, motion: MotionInput, result: ScanRunResult, config: 
             "submaps": len(slam.submaps),
             "loop_closures_accepted": len(slam.loops),
             "loop_searches_rejected": int(slam.rejected),
+            "loop_matches_unconfirmed": int(slam.unconfirmed),
             "loop_residual_max_sigma": float(slam.loop_residuals.max()) if slam.loop_residuals.size else 0.0,
             "match_score_min": float(slam.scores[1:].min()) if len(slam.scores) > 1 else 1.0,
         }

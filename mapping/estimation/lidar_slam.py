@@ -3,20 +3,25 @@
 Front end (local SLAM), per scan:
 
 1. The prediction: the previous pose composed with the motion input (odometry), or with the
-   previous increment (constant velocity, clipped to the robot's limits) when there is none.
+   previous step's translation (constant velocity, clipped to the robot's limits) and the same
+   heading when there is none (``predict_turn``).
 2. The correlative branch-and-bound search of a window around it on the active submap's field
-   (:func:`mapping.estimation.correlative.correlative_match`), then the refinement of the best
-   pose to convergence on the same field with a weak pull to the prediction
+   (:func:`mapping.estimation.correlative.pyramid_match`, exact on a pyramid of block maxima),
+   under a prior wider along the predicted heading than across it, then the refinement of the
+   best pose to convergence on the same field with a weak pull to the prediction
    (:func:`mapping.estimation.submaps.refine_pose`).
-3. The moving-object gate (the paper's Euclidean test against the previous scan,
-   :func:`mapping.estimation.gate.euclidean_labels`): only static points enter the submaps.
+3. Optionally (``gate="euclidean"``) the moving-object gate (the paper's Euclidean test against
+   the previous scan, :func:`mapping.estimation.gate.euclidean_labels`): then its moving returns
+   stay out of the submaps. Off by default: with a metre between scans, parallax makes the
+   previous scan a poor prediction of the next, and the gate would keep most new surfaces out.
 4. Insertion into the two active submaps. A submap holds ``scans_per_submap`` scans; a new one
    starts every half of that, so a scan is always matched against a submap that covers it.
 
 Back end: every scan is a node of the pose graph (:class:`mapping.estimation.pose_graph.PoseGraph`);
 consecutive nodes are joined by the front end's motion. Scans are matched against the finished
 submaps near them (:mod:`mapping.estimation.loop_closure`) with a window growing with the
-distance since the last closure; accepted closures join the graph under a Cauchy kernel and the
+distance since the last closure; a closure joins the graph, under a Cauchy kernel, only once a
+second closure agrees with it, and the
 graph is re-solved. The front end never sees the optimised poses: it runs in its own frame, and
 the back end's correction of that frame is only used to place the loop searches.
 
@@ -37,10 +42,11 @@ from numpy.typing import NDArray
 
 from mapping.core.errors import ConfigError
 from mapping.core.se2 import compose, relative
-from mapping.estimation.correlative import CorrelativeConfig, correlative_match
+from mapping.estimation.correlative import CorrelativeConfig, field_pyramid, pyramid_depth, pyramid_match
 from mapping.estimation.gate import (
     NO_RETURN,
     STATIC,
+    UNCONFIRMED,
     beam_layout,
     default_epsilon,
     euclidean_labels,
@@ -57,22 +63,26 @@ __all__ = ["LidarSlam", "LidarSlamConfig", "SlamResult"]
 class LidarSlamConfig:
     """Every setting of lidar SLAM, one default for every log (units in the comments).
 
-    The search window covers a walking-speed robot's change of velocity between scans about a
-    second apart (Radish logs: 0.45-1.05 m per scan; Intel 3.35 s apart and up to 1.11 m off a
-    constant-velocity prediction): it follows from the motion, not from a log.
+    The search window covers the motion between scans of a walking-speed robot that logs a scan
+    every metre or so (Radish logs: 0.45-1.05 m median step). The prediction keeps the heading,
+    because turns come in bursts and a constant-velocity turn overshoots after one (up to 95 deg
+    off on fhw), and the largest turn between scans on the shared logs is 81 deg: +-90 deg. It
+    repeats the last step's translation, which misses by at most 1.5 m, and by 2.9 m where a
+    log's correcting run dropped scans (orebro): +-3 m. See docs/real_logs.md, "Lidar SLAM".
     """
 
     # scan points
     max_range_m: float = 30.0  # m; farther returns are left out of matching (their angular error grows)
     min_range_m: float = 0.1  # m; nearer returns (the robot itself) are left out
     # front end: correlative search around the prediction
-    linear_window_m: float = 1.2  # m; +- on each axis around the prediction
-    angular_window_deg: float = 60.0  # deg; +- around the prediction
+    linear_window_m: float = 3.0  # m; +- on each axis around the prediction
+    angular_window_deg: float = 90.0  # deg; +- around the prediction
     angular_step_deg: float = 0.5  # deg between the rotations searched
     resolution_m: float = 0.05  # m; cell of the submaps' fields
     sigma_m: float = 0.04  # m; std of each point's Gaussian in the smooth field
     coarse_factor: int = 8  # cells per side of the branch-and-bound blocks
-    prior_sigma_m: float = 3.0  # m; the search's Gaussian prior on the distance from the prediction
+    prior_sigma_m: float = 3.0  # m; the search's Gaussian prior on the distance from the prediction, along its heading
+    prior_sigma_across_m: float = 1.0  # m; and across it (sideways only by turning while driving: <= 1.2 m on the logs)
     prior_sigma_deg: float = 180.0  # deg; and on the turn from it (180: next to none; the free-space test decides)
     range_weight_power: float = 1.0  # points weigh range^this (1: each beam counts the surface it spans)
     free_space_weight: float = 0.5  # weight of the beam samples that must not lie on a wall (0: off)
@@ -84,13 +94,17 @@ class LidarSlamConfig:
     rotation_weight: float = 0.02  # 1/rad; and of the heading
     max_step_m: float = 2.0  # m; the constant-velocity prediction is clipped to this step
     max_turn_deg: float = 60.0  # deg; and to this turn
+    predict_turn: bool = False  # False: the prediction keeps the heading (turns come in bursts, not sustained)
     # submaps
     surface_spacing_m: float = 0.025  # m; spacing of the points added along a surface between beam neighbours
     surface_jump_m: float = 0.10  # m; neighbours whose ranges differ by less than this
     surface_jump_rel: float = 0.10  # plus this fraction of the range are one surface
     scans_per_submap: int = 30  # scans in a finished submap (two active submaps, offset by half)
     # gate
-    gate: str = "euclidean"  # "euclidean" (the paper's test against the previous scan) or "none"
+    gate: str = "none"  # "euclidean" (the paper's test against the previous scan) or "none"
+    insert_unconfirmed: bool = (
+        True  # unconfirmed returns (nothing of the previous scan on their beam) enter the submaps
+    )
     gate_sigma_x_m: float = 0.03  # m; position std of a matched scan, for the gate's epsilon
     range_sigma_m: float = 0.02  # m; range noise, for the gate's epsilon
     # odometry edges
@@ -113,6 +127,11 @@ class LidarSlamConfig:
     loop_min_information: float = 0.5  # smallest eigenvalue of the translation information per point (1/m^2)
     loop_sigma_xy_m: float = 0.05  # m; position std of a loop edge
     loop_sigma_theta_deg: float = 1.0  # deg; heading std of a loop edge
+    loop_confirm_scans: int = (
+        40  # scans; a closure enters the graph only once another one within this many scans agrees with it
+    )
+    loop_agree_m: float = 0.15  # m; two closures agree when they place each other's scans within this
+    loop_agree_deg: float = 2.0  # deg; and this of heading (through the front end's short motion between them)
     cauchy_scale: float = 3.0  # the loop kernel's scale, sigmas
     odometry_kernel_scale: float = 0.0  # > 0: front-end edges under a Huber kernel of this scale (sigmas)
     optimize_every: int = 20  # accepted closures between two solves of the graph (and once at the end)
@@ -125,6 +144,7 @@ class LidarSlamConfig:
             "resolution_m",
             "sigma_m",
             "prior_sigma_m",
+            "prior_sigma_across_m",
             "prior_sigma_deg",
             "max_step_m",
             "max_turn_deg",
@@ -141,6 +161,8 @@ class LidarSlamConfig:
             "cauchy_scale",
             "loop_max_distance_m",
             "surface_spacing_m",
+            "loop_agree_m",
+            "loop_agree_deg",
         )
         for name in positive:
             value = float(getattr(self, name))
@@ -167,7 +189,7 @@ class LidarSlamConfig:
             raise ConfigError(f"slam.gate={self.gate!r}: choose euclidean or none")
         if int(self.scans_per_submap) < 2:
             raise ConfigError(f"slam.scans_per_submap={self.scans_per_submap}: use at least 2 scans")
-        for name in ("loop_every", "loop_max_candidates", "optimize_every", "max_points"):
+        for name in ("loop_every", "loop_max_candidates", "optimize_every", "max_points", "loop_confirm_scans"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"slam.{name}={getattr(self, name)}: use at least 1")
         if not 0.0 <= self.loop_min_score < 1.0:
@@ -201,6 +223,7 @@ class SlamResult:
     scores: NDArray[np.float64]  # (S,) mean field value of each scan's front-end match
     loops: list[LoopEdge]  # accepted closures
     rejected: int  # loop searches that found a match below the acceptance checks
+    unconfirmed: int  # matches that passed them but that no other closure agreed with
     submaps: list[Submap]
     front_ms: NDArray[np.float64]  # (S,) front end, ms per scan
     back_ms: NDArray[np.float64]  # (S,) loop search and optimisation, ms per scan
@@ -222,10 +245,14 @@ class LidarSlam:
         self.graph = PoseGraph(cauchy_scale=config.cauchy_scale, odometry_scale=config.odometry_kernel_scale)
         self.correction = np.zeros(3)  # global = correction * local, from the last solve
         self.travelled = 0.0  # m since the last accepted closure
-        self.rejected = 0
+        self.rejected = 0  # loop searches whose match failed the score or information checks
+        self.unconfirmed = 0  # closures that passed them but no other closure agreed with
+        self._candidates: list[LoopEdge] = []  # closures waiting for one that agrees
+        self._cached: list[int] = []  # submaps whose search pyramid is kept, least recently searched first
         self._pending = 0
         self._prev: tuple[NDArray[np.float64], NDArray[np.int8]] | None = None
         self._layout = None
+        self._inserted = np.array([STATIC, UNCONFIRMED] if config.insert_unconfirmed else [STATIC], dtype=np.int8)
         self.front_ms: list[float] = []
         self.back_ms: list[float] = []
 
@@ -279,7 +306,7 @@ class LidarSlam:
             if d > self.config.max_step_m:
                 v[:2] *= self.config.max_step_m / d
             lim = math.radians(self.config.max_turn_deg)
-            v[2] = min(max(v[2], -lim), lim)
+            v[2] = min(max(v[2], -lim), lim) if self.config.predict_turn else 0.0
             return compose(self.local[-1], v)
         return self.local[-1].copy()
 
@@ -314,12 +341,13 @@ class LidarSlam:
             fld = target.field()
             w = self._weights(pts)
             sp, sw = self._search_points(pts, w)
-            coarse, _ = correlative_match(fld.likelihood_field(cfg.coarse_factor), pred, sp, self._search, sw)
+            pyr = field_pyramid(fld.M, fld.origin, fld.resolution, pyramid_depth(cfg.linear_window_m, fld.resolution))
+            coarse, _ = pyramid_match(pyr, pred, sp, self._search, sw, cfg.prior_sigma_across_m)
             pose, score, _ = refine_pose(fld, coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w)
         motion = relative(self.local[-1], pose) if k else np.zeros(3)
         labels = self._gate(r, a, motion)
         self._prev = (r, labels)
-        keep = (labels == STATIC) & (r >= cfg.min_range_m) & (r <= cfg.max_range_m)
+        keep = np.isin(labels, self._inserted) & (r >= cfg.min_range_m) & (r <= cfg.max_range_m)
         surf, weights = surface_points(r, a, keep, cfg.surface_spacing_m, cfg.surface_jump_m, cfg.surface_jump_rel)
         static_pts = self._world(pose, surf)
         if k % max(1, cfg.scans_per_submap // 2) == 0:
@@ -366,6 +394,11 @@ class LidarSlam:
         ang = angular_window(self.travelled, cfg.loop_angle_deg, cfg.loop_angle_per_m_deg, cfg.loop_angle_max_deg)
         accepted = False
         for _, _, sm, frame in cands[: cfg.loop_max_candidates]:
+            if sm.index in self._cached:
+                self._cached.remove(sm.index)
+            self._cached.append(sm.index)  # most recently searched last
+            while len(self._cached) > 2 * cfg.loop_max_candidates:
+                self.submaps[self._cached.pop(0)].drop_pyramid()
             edge = match_against_submap(
                 sm,
                 frame,
@@ -384,13 +417,61 @@ class LidarSlam:
                 self.rejected += 1
                 continue
             edge.j = k
-            self.graph.add_loop(edge)
-            self._pending += 1
-            accepted = True
+            accepted |= self._confirm(self._nearest_anchor(edge, sm))
+        horizon = k - cfg.loop_confirm_scans
+        self.unconfirmed += sum(1 for e in self._candidates if e.j < horizon and not e.confirmed)
+        self._candidates = [e for e in self._candidates if e.j >= horizon]
         if accepted:
             self.travelled = 0.0
         if self._pending >= cfg.optimize_every:
             self._solve()
+
+    def _nearest_anchor(self, edge: LoopEdge, sm: Submap) -> LoopEdge:
+        """The closure re-expressed from the submap's scan nearest the matched pose.
+
+        A submap is rigid in the front end's frame, but the front end's small errors between its
+        first scan and the part of it the matched scan overlaps are baked into the edge from the
+        first scan; from the nearest scan (which saw much of what the matched scan sees) that
+        lever is shortest.
+        """
+        pose = compose(sm.anchor_pose, edge.relative)  # the matched pose, front end's frame
+        q = min(sm.scans, key=lambda s: (math.hypot(*(self.local[s][:2] - pose[:2])), s))
+        edge.i = q
+        edge.relative = relative(self.local[q], pose)
+        return edge
+
+    def _agree(self, a: LoopEdge, b: LoopEdge) -> bool:
+        """Whether closures ``a`` and ``b`` place their scans consistently with the front end's motion between them.
+
+        ``a`` gives scan ``a.j`` in anchor ``a.i``'s frame, ``b`` scan ``b.j`` in ``b.i``'s; with the
+        front end's motion between the two anchors and between the two scans (both short: the
+        anchors of nearby submaps, the scans within ``loop_confirm_scans``), the loop
+        ``a^-1 * fe(a.i, b.i) * b * fe(a.j, b.j)^-1`` is the identity when both are right
+        (the pairwise consistency test of Olson, "Recognizing places using spectrally clustered
+        local matches", 2009, on two hypotheses).
+        """
+        cfg = self.config
+        fe = self.local
+        loop = compose(compose(relative(a.relative, np.zeros(3)), relative(fe[a.i], fe[b.i])), b.relative)
+        err = relative(relative(fe[a.j], fe[b.j]), loop)
+        dth = math.degrees(abs(math.atan2(math.sin(err[2]), math.cos(err[2]))))
+        return math.hypot(err[0], err[1]) <= cfg.loop_agree_m and dth <= cfg.loop_agree_deg
+
+    def _confirm(self, edge: LoopEdge) -> bool:
+        """Keep ``edge`` as a candidate; put it, and every candidate it agrees with, into the graph. True if any went in."""
+        span = 2 * self.config.scans_per_submap  # anchors this close: the front end's motion between them is short
+        added = False
+        for other in self._candidates:
+            if abs(other.i - edge.i) > span or not self._agree(other, edge):
+                continue
+            for e in (other, edge):
+                if not e.confirmed:
+                    e.confirmed = True
+                    self.graph.add_loop(e)
+                    self._pending += 1
+                    added = True
+        self._candidates.append(edge)
+        return added
 
     def _solve(self) -> None:
         poses = self.graph.optimize()
@@ -410,6 +491,7 @@ class LidarSlam:
             scores=np.array(self.scores),
             loops=list(self.graph.loops),
             rejected=self.rejected,
+            unconfirmed=self.unconfirmed + sum(1 for e in self._candidates if not e.confirmed),
             submaps=self.submaps,
             front_ms=np.array(self.front_ms),
             back_ms=np.array(self.back_ms),
