@@ -249,6 +249,15 @@ def _cells(px, py, theta, base_x, base_y, res, ix, iy):  # pragma: no cover - co
 
 
 @njit(cache=True)
+def _cells_range(px, py, theta, base_x, base_y, res, ix, iy, lo, hi):  # pragma: no cover - compiled
+    # as _cells, for the points lo..hi - 1 only
+    c, s = math.cos(theta), math.sin(theta)
+    for p in range(lo, hi):
+        ix[p] = math.floor((base_x + c * px[p] - s * py[p]) / res)
+        iy[p] = math.floor((base_y + s * px[p] + c * py[p]) / res)
+
+
+@njit(cache=True)
 def _sum(G, ix, iy, w, di, dj):  # pragma: no cover - compiled
     H, W = G.shape
     total = 0.0
@@ -325,20 +334,39 @@ def field_pyramid(L: NDArray[np.floating], origin: tuple[float, float], resoluti
     # cell still overlaps it, and its bound must see the cells it overlaps
     pad = 1 << int(depth)
     src = np.asarray(L, dtype=np.float32)
-    out = np.zeros((int(depth) + 1, src.shape[0] + pad, src.shape[1] + pad), dtype=np.float32)
+    out = np.empty((int(depth) + 1, src.shape[0] + pad, src.shape[1] + pad), dtype=np.float32)
+    out[0, :pad] = 0.0
+    out[0, pad:, :pad] = 0.0
     out[0, pad:, pad:] = src
-    for h in range(1, int(depth) + 1):
-        s = 1 << (h - 1)
-        cur = out[h - 1].copy()
-        if s < cur.shape[0]:
-            np.maximum(cur[:-s], out[h - 1][s:], out=cur[:-s])
-        tmp = cur.copy()
-        if s < cur.shape[1]:
-            np.maximum(tmp[:, :-s], tmp[:, s:], out=cur[:, :-s])
-        out[h] = cur
+    _pyramid_levels(out)
     return FieldPyramid(
         out, (float(origin[0]) - pad * resolution, float(origin[1]) - pad * resolution), float(resolution)
     )
+
+
+@njit(cache=True)
+def _pyramid_levels(out):  # pragma: no cover - compiled
+    # level h from level h - 1: the maximum over the 2 x 2 blocks of 2^(h-1) cells, row by row
+    # (rows r and r + s into a buffer, then columns c and c + s of it; past the edge a cell keeps its own)
+    R, W = out.shape[1], out.shape[2]
+    tmp = np.empty(W, dtype=out.dtype)
+    for h in range(1, out.shape[0]):
+        s = 1 << (h - 1)
+        prev = out[h - 1]
+        cur = out[h]
+        for r in range(R):
+            if r + s < R:
+                for c in range(W):
+                    a, b = prev[r, c], prev[r + s, c]
+                    tmp[c] = a if a >= b else b
+            else:
+                tmp[:] = prev[r]
+            e = max(W - s, 0)
+            for c in range(e):
+                a, b = tmp[c], tmp[c + s]
+                cur[r, c] = a if a >= b else b
+            for c in range(e, W):
+                cur[r, c] = tmp[c]
 
 
 def pyramid_depth(linear_window_m: float, resolution_m: float) -> int:
@@ -441,6 +469,18 @@ def _block_bound(G, ix, iy, w, n_pos, i, j):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _continue_sum(G, ix, iy, w, lo, hi, i, j, total):  # pragma: no cover - compiled
+    # _block_bound's sum carried on over the points lo..hi - 1 (the same terms in the same order)
+    H, W = G.shape
+    for p in range(lo, hi):
+        r = iy[p] + j
+        c = ix[p] + i
+        if 0 <= r < H and 0 <= c < W:
+            total += w[p] * G[r, c]
+    return total
+
+
+@njit(cache=True)
 def _dfs(
     P, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, wt, wr, wc, ch, sh0
 ):  # pragma: no cover - compiled
@@ -450,8 +490,8 @@ def _dfs(
     span = 2 * n + 1
     top = 1 << depth
     nb = (span + top - 1) // top
-    ix_all = np.empty((K, N), dtype=np.int64)
-    iy_all = np.empty((K, N), dtype=np.int64)
+    ix_all = np.empty((K, N), dtype=np.int32)  # 32 bits: half the memory traffic of the look-ups
+    iy_all = np.empty((K, N), dtype=np.int32)
     cap = K * nb * nb + 4 * (depth + 2) + 8
     sk = np.empty(cap, dtype=np.int64)
     sh = np.empty(cap, dtype=np.int64)
@@ -462,9 +502,11 @@ def _dfs(
     top_k = np.empty(K * nb * nb, dtype=np.int64)
     top_i = np.empty(K * nb * nb, dtype=np.int64)
     top_j = np.empty(K * nb * nb, dtype=np.int64)
+    # the bounds read only the positive points' cells; the others' are found when a rotation first reaches a leaf
+    whole = np.zeros(K, dtype=np.bool_)
     q = 0
     for k in range(K):
-        _cells(px, py, thetas[k], base_x, base_y, res, ix_all[k], iy_all[k])
+        _cells_range(px, py, thetas[k], base_x, base_y, res, ix_all[k], iy_all[k], 0, n_pos)
         dr = (k - m) * step
         rp = 0.5 * wr * dr * dr
         for a in range(nb):
@@ -524,7 +566,15 @@ def _dfs(
                     al = ch * ox + sh0 * oy
                     ac = -sh0 * ox + ch * oy
                     prior = math.exp(-rp - 0.5 * (wt * al * al + wc * ac * ac))
-                    bnd = _block_bound(P[0], ix_all[k], iy_all[k], w, N, i, j) * prior
+                    # the positive points first: the negative ones only lower the sum, so a pose whose
+                    # positive part does not beat the best is cut without them (the sum is the same one)
+                    total = _block_bound(P[0], ix_all[k], iy_all[k], w, n_pos, i, j)
+                    if total * prior > best:
+                        if not whole[k]:
+                            _cells_range(px, py, thetas[k], base_x, base_y, res, ix_all[k], iy_all[k], n_pos, N)
+                            whole[k] = True
+                        total = _continue_sum(P[0], ix_all[k], iy_all[k], w, n_pos, N, i, j, total)
+                    bnd = total * prior
                 else:
                     bnd = _block_bound(P[h - 1], ix_all[k], iy_all[k], w, n_pos, i, j) * prior
                 if bnd > best:
