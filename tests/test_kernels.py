@@ -307,3 +307,21 @@ def test_kernel_tests_pass_without_the_jit():
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-2000:]
     assert " passed" in proc.stdout and "failed" not in proc.stdout
+
+
+@pytest.mark.parametrize("shape, depth", [((13, 19), 3), ((3, 40), 5), ((40, 2), 6), ((1, 1), 2)])
+def test_pyramid_levels_are_block_maxima_of_the_padded_field(rng, shape, depth):
+    # reference from the formula: level h at (r, c) is the maximum of the padded field over the
+    # 2^h x 2^h cells from (r, c) upwards, cells past the edge counting as 0 (blocks wider than the field too)
+    from mapping.estimation.correlative import field_pyramid
+
+    L = rng.random(shape).astype(np.float32)
+    P = field_pyramid(L, (0.5, -1.0), 0.05, depth)
+    pad = 1 << depth
+    padded = np.zeros((shape[0] + pad, shape[1] + pad), np.float32)
+    padded[pad:, pad:] = L
+    R, W = padded.shape
+    for h in range(depth + 1):
+        b = 1 << h
+        ref = np.array([[padded[r : r + b, c : c + b].max() for c in range(W)] for r in range(R)], np.float32)
+        assert np.array_equal(P.levels[h], ref)

@@ -67,6 +67,35 @@ def test_pyramid_search_finds_the_exhaustive_best_pose(rng, window_m):
     assert aniso == pytest.approx(_brute_force(L, res, pose, pts, w, window_m, 1.5, 0.4), rel=1e-9)
 
 
+@pytest.mark.parametrize("negative", [-0.2, -1.0])
+def test_pyramid_search_with_many_free_space_samples_finds_the_exhaustive_best_pose(rng, negative):
+    # half the points with negative weights (the free-space samples): the search cuts a pose on its
+    # positive points before it sums the negative ones, which must not change the best score
+    L = rng.random((100, 100)).astype(np.float32) ** 2
+    res = 0.05
+    pts = rng.uniform(-1.5, 1.5, (80, 2))
+    w = np.where(np.arange(80) % 2 == 0, 1.0, negative)
+    cfg = CorrelativeConfig(
+        enabled=True,
+        linear_window_m=0.5,
+        angular_window_deg=6.0,
+        angular_step_deg=2.0,
+        resolution_m=res,
+        prior_sigma_m=1.5,
+        prior_sigma_deg=20.0,
+        max_points=1000,
+        min_score=0.0,
+    )
+    pose = np.array([2.5, 2.4, -0.2])
+    pyramid = field_pyramid(L, (0.0, 0.0), res, pyramid_depth(0.5, res))
+    got, score = pyramid_match(pyramid, pose, pts, cfg, w, across_sigma_m=0.6)
+    assert score == pytest.approx(_brute_force(L, res, pose, pts, w, 0.5, 1.5, 0.6), rel=1e-12)
+    # the pose returned scores what the search says it does
+    n = math.ceil(0.5 / res)
+    i, j = round((got[0] - pose[0]) / res) + n, round((got[1] - pose[1]) / res) + n
+    assert 0 <= i <= 2 * n and 0 <= j <= 2 * n
+
+
 def _brute_force(L, res, pose, pts, w, window_m, along, across):
     n = math.ceil(window_m / res)
     wn = w / w[w > 0].sum()

@@ -289,28 +289,35 @@ def refine_pose(
     wt, wr = float(translation_weight), float(rotation_weight)
 
     px, py = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
+    # r and J hold the misfit and its Jacobian at the last pose evaluated, accepted or not: after a
+    # rejected step the next linearisation is taken there (with the larger damping)
     r = np.empty(n)
     J = np.empty((n, 3))
     Jp = np.diag([wt, wt, wr])
+    JpJp = Jp.T @ Jp  # the prior's information, the same at every pose
+    M, ox, oy, res = field.M, field.origin[0], field.origin[1], field.resolution
+    diag = np.arange(3)
 
     def terms(x):
-        score = _misfit(field.M, field.origin[0], field.origin[1], field.resolution, px, py, sw, x[0], x[1], x[2], r, J)
+        score = _misfit(M, ox, oy, res, px, py, sw, x[0], x[1], x[2], r, J)
         dth = math.atan2(math.sin(x[2] - prior[2]), math.cos(x[2] - prior[2]))
         rp = np.array([wt * (x[0] - prior[0]), wt * (x[1] - prior[1]), wr * dth])
-        return r.copy(), J.copy(), rp, Jp, score
+        return rp, score
 
     lam = 1e-3
-    r, J, rp, Jp, score = terms(x)
+    rp, score = terms(x)
     cost = float(r @ r + rp @ rp)
     for _ in range(int(max_iterations)):
-        H = J.T @ J + Jp.T @ Jp
+        H = J.T @ J + JpJp
         g = J.T @ r + Jp.T @ rp
-        step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), -g)
+        A = H.copy()
+        A[diag, diag] += lam * (H[diag, diag] + 1e-12)  # H + lam (diag(H) + 1e-12)
+        step = np.linalg.solve(A, -g)
         x_new = x + step
-        r2, J2, rp2, Jp2, score2 = terms(x_new)
-        cost2 = float(r2 @ r2 + rp2 @ rp2)
+        rp2, score2 = terms(x_new)
+        cost2 = float(r @ r + rp2 @ rp2)
         if cost2 <= cost:
-            x, r, J, rp, Jp, score, cost = x_new, r2, J2, rp2, Jp2, score2, cost2
+            x, rp, score, cost = x_new, rp2, score2, cost2
             lam = max(lam / 10.0, 1e-9)
             if abs(step[0]) < tolerance and abs(step[1]) < tolerance and abs(step[2]) < tolerance:
                 break
