@@ -348,6 +348,7 @@ class Submap:
         self._weights: list[NDArray[np.float64]] = []
         self._field: SmoothField | None = None
         self._pyramid: FieldPyramid | None = None
+        self._centre: NDArray[np.float64] | None = None
         self.finished = False
 
     def __len__(self) -> int:
@@ -360,6 +361,7 @@ class Submap:
         self._weights.append(np.asarray(weights, dtype=np.float64))
         self._field = None
         self._pyramid = None
+        self._centre = None
 
     def points(self) -> NDArray[np.float64]:
         """``(N, 2)`` every inserted point, front end's frame."""
@@ -384,6 +386,8 @@ class Submap:
         return self._pyramid
 
     def centre(self) -> NDArray[np.float64]:
-        """The mean position of the submap's scans' points, front end's frame (``(2,)``)."""
-        pts = self.points()
-        return pts.mean(axis=0) if pts.shape[0] else self.anchor_pose[:2].copy()
+        """The mean position of the submap's scans' points, front end's frame (``(2,)``; cached until the next insertion)."""
+        if self._centre is None:
+            pts = self.points()
+            self._centre = pts.mean(axis=0) if pts.shape[0] else self.anchor_pose[:2].copy()
+        return self._centre.copy()
