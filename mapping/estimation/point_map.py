@@ -264,15 +264,9 @@ class PointMap:
             new[: old.shape[0]] = old
             setattr(self, name, new)
 
-    def nearest(self, points: ArrayLike, max_dist: float) -> tuple[NDArray[np.int64], Array]:
-        """Nearest map point of each ``(N, 2)`` query within ``max_dist`` metres.
-
-        Returns ``(index (N,), distance (N,))``; index -1 and distance inf where none is in reach.
-        """
-        p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        idx = np.empty(p.shape[0], dtype=np.int64)
-        dist = np.empty(p.shape[0])
-        _nearest(
+    def _query_args(self, p: Array, max_dist: float) -> tuple:
+        """The lookup kernels' arguments for the ``(N, 2)`` queries ``p`` (coordinates, grid, reach)."""
+        return (
             np.ascontiguousarray(p[:, 0]),
             np.ascontiguousarray(p[:, 1]),
             self.origin[0],
@@ -282,9 +276,17 @@ class PointMap:
             self._index,
             self._means,
             float(max_dist),
-            idx,
-            dist,
         )
+
+    def nearest(self, points: ArrayLike, max_dist: float) -> tuple[NDArray[np.int64], Array]:
+        """Nearest map point of each ``(N, 2)`` query within ``max_dist`` metres.
+
+        Returns ``(index (N,), distance (N,))``; index -1 and distance inf where none is in reach.
+        """
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        idx = np.empty(p.shape[0], dtype=np.int64)
+        dist = np.empty(p.shape[0])
+        _nearest(*self._query_args(p, max_dist), idx, dist)
         return idx, dist
 
     def soft_nearest(self, points: ArrayLike, max_dist: float) -> tuple[Array, Array]:
@@ -296,19 +298,7 @@ class PointMap:
         p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         out = np.empty((p.shape[0], 2))
         dist = np.empty(p.shape[0])
-        _soft_nearest(
-            np.ascontiguousarray(p[:, 0]),
-            np.ascontiguousarray(p[:, 1]),
-            self.origin[0],
-            self.origin[1],
-            1.0 / self.voxel_size,
-            self.voxel_size,
-            self._index,
-            self._means,
-            float(max_dist),
-            out,
-            dist,
-        )
+        _soft_nearest(*self._query_args(p, max_dist), out, dist)
         return out, dist
 
     def means(self, index: NDArray[np.int64]) -> Array:
