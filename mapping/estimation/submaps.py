@@ -289,23 +289,23 @@ def refine_pose(
     wt, wr = float(translation_weight), float(rotation_weight)
 
     px, py = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
-    # r and J hold the misfit and its Jacobian at the last pose evaluated, accepted or not: after a
-    # rejected step the next linearisation is taken there (with the larger damping)
-    r = np.empty(n)
-    J = np.empty((n, 3))
+    # (r, J): the misfit and its Jacobian at the accepted pose; (r2, J2): at the trial pose, swapped in
+    # when the step is accepted, so a rejected step leaves the linearisation at the accepted pose
+    r, r2 = np.empty(n), np.empty(n)
+    J, J2 = np.empty((n, 3)), np.empty((n, 3))
     Jp = np.diag([wt, wt, wr])
     JpJp = Jp.T @ Jp  # the prior's information, the same at every pose
     M, ox, oy, res = field.M, field.origin[0], field.origin[1], field.resolution
     diag = np.arange(3)
 
-    def terms(x):
-        score = _misfit(M, ox, oy, res, px, py, sw, x[0], x[1], x[2], r, J)
+    def terms(x, r_out, J_out):
+        score = _misfit(M, ox, oy, res, px, py, sw, x[0], x[1], x[2], r_out, J_out)
         dth = math.atan2(math.sin(x[2] - prior[2]), math.cos(x[2] - prior[2]))
         rp = np.array([wt * (x[0] - prior[0]), wt * (x[1] - prior[1]), wr * dth])
         return rp, score
 
     lam = 1e-3
-    rp, score = terms(x)
+    rp, score = terms(x, r, J)
     cost = float(r @ r + rp @ rp)
     for _ in range(int(max_iterations)):
         H = J.T @ J + JpJp
@@ -314,10 +314,12 @@ def refine_pose(
         A[diag, diag] += lam * (H[diag, diag] + 1e-12)  # H + lam (diag(H) + 1e-12)
         step = np.linalg.solve(A, -g)
         x_new = x + step
-        rp2, score2 = terms(x_new)
-        cost2 = float(r @ r + rp2 @ rp2)
+        rp2, score2 = terms(x_new, r2, J2)
+        cost2 = float(r2 @ r2 + rp2 @ rp2)
         if cost2 <= cost:
             x, rp, score, cost = x_new, rp2, score2, cost2
+            r, r2 = r2, r
+            J, J2 = J2, J
             lam = max(lam / 10.0, 1e-9)
             if abs(step[0]) < tolerance and abs(step[1]) < tolerance and abs(step[2]) < tolerance:
                 break
