@@ -313,11 +313,8 @@ class PointMap:
         """The ``stamp`` at which voxels ``index`` were created, ``(N,)``."""
         return self._born[index]
 
-    def remove(self, index: NDArray[np.int64]) -> int:
-        """Remove voxels by their ``index`` (as returned by :meth:`nearest`); returns how many."""
-        gone = np.unique(np.asarray(index, dtype=np.int64))
-        gone = gone[(gone >= 0) & (gone < self._n)]
-        gone = gone[self._counts[gone] > 0]
+    def _clear(self, gone: NDArray[np.int64]) -> int:
+        """Empty the live voxels ``gone`` (distinct slot numbers); returns how many."""
         if gone.size:
             cells = self._cells[gone]
             self._index[cells[:, 0], cells[:, 1]] = -1
@@ -325,6 +322,13 @@ class PointMap:
             self._sums[gone] = 0.0
             self._live -= int(gone.size)
         return int(gone.size)
+
+    def remove(self, index: NDArray[np.int64]) -> int:
+        """Remove voxels by their ``index`` (as returned by :meth:`nearest`); returns how many."""
+        gone = np.unique(np.asarray(index, dtype=np.int64))
+        gone = gone[(gone >= 0) & (gone < self._n)]
+        gone = gone[self._counts[gone] > 0]
+        return self._clear(gone)
 
     def points(self) -> Array:
         """``(M, 2)`` the map's points (one per live voxel), metres."""
@@ -335,13 +339,7 @@ class PointMap:
         """Remove the voxels ``j`` with ``drop[j]`` (``drop`` in the order of :meth:`points`). Returns the count."""
         live = np.flatnonzero(self._counts[: self._n] > 0)
         gone = live[np.asarray(drop, dtype=bool)]
-        if gone.size:
-            cells = self._cells[gone]
-            self._index[cells[:, 0], cells[:, 1]] = -1
-            self._counts[gone] = 0.0
-            self._sums[gone] = 0.0
-            self._live -= int(gone.size)
-        return int(gone.size)
+        return self._clear(gone)
 
 
 @njit(cache=True, nogil=True)
