@@ -164,6 +164,49 @@ def _block_max(L: NDArray[np.float32], f: int) -> NDArray[np.float32]:
     return C
 
 
+def _search_points(
+    points_xy: NDArray[np.float64], weights: NDArray[np.float64] | None, cfg: CorrelativeConfig
+) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """A search's points and weights: the finite points, subsampled in order to ``cfg.max_points``,
+    the positive weights first (the bounds sum only those), normalised by the positive sum (the
+    score is the weighted mean likelihood); None with fewer than 3 points or no positive weight."""
+    pts = np.asarray(points_xy, dtype=np.float64)
+    w = np.ones(pts.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
+    ok = np.all(np.isfinite(pts), axis=1)
+    pts, w = pts[ok], w[ok]
+    if pts.shape[0] > cfg.max_points:
+        sel = np.linspace(0, pts.shape[0] - 1, int(cfg.max_points)).round().astype(np.int64)
+        pts, w = pts[sel], w[sel]
+    order = np.argsort(w <= 0.0, kind="stable")
+    pts, w = pts[order], w[order]
+    positive = np.maximum(w, 0.0).sum()
+    if pts.shape[0] < 3 or not positive > 0.0:
+        return None
+    return pts, w / positive
+
+
+def _window(
+    pose: NDArray[np.float64], cfg: CorrelativeConfig, res: float, origin: NDArray[np.float64]
+) -> tuple[int, int, float, NDArray[np.float64], float, float]:
+    """The search window around ``pose``: ``(n, m, step, thetas, base_x, base_y)``, translations
+    ``-n..n`` cells and rotations ``thetas`` (``-m..m`` steps of ``step`` rad), and the field
+    coordinates of the window's lowest translation (cells ``(-n, -n)``)."""
+    n = math.ceil(cfg.linear_window_m / res)
+    step = math.radians(cfg.angular_step_deg)
+    m = math.floor(math.radians(cfg.angular_window_deg) / step + 1e-9)
+    thetas = pose[2] + step * np.arange(-m, m + 1)
+    return n, m, step, thetas, pose[0] - n * res - origin[0], pose[1] - n * res - origin[1]
+
+
+def _window_pose(
+    pose: NDArray[np.float64], res: float, n: int, thetas: NDArray[np.float64], k: int, i: int, j: int
+) -> NDArray[np.float64]:
+    """The pose of the window's cell ``(i, j)`` and rotation ``k``, heading wrapped."""
+    out = np.array([pose[0] + (i - n) * res, pose[1] + (j - n) * res, thetas[int(k)]])
+    out[2] = math.atan2(math.sin(out[2]), math.cos(out[2]))
+    return out
+
+
 def correlative_match(
     field: LikelihoodField,
     pose: NDArray[np.float64],
@@ -193,27 +236,12 @@ def correlative_match(
         below ``cfg.min_score``, and with score 0 when the scan has fewer than 3 points.
     """
     pose = np.asarray(pose, dtype=np.float64)
-    pts = np.asarray(points_xy, dtype=np.float64)
-    w = np.ones(pts.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
-    ok = np.all(np.isfinite(pts), axis=1)
-    pts, w = pts[ok], w[ok]
-    if pts.shape[0] > cfg.max_points:
-        sel = np.linspace(0, pts.shape[0] - 1, int(cfg.max_points)).round().astype(np.int64)
-        pts, w = pts[sel], w[sel]
-    order = np.argsort(w <= 0.0, kind="stable")  # the positive weights first: the bound sums only those
-    pts, w = pts[order], w[order]
-    positive = np.maximum(w, 0.0).sum()
-    if pts.shape[0] < 3 or not positive > 0.0:
+    prepared = _search_points(points_xy, weights, cfg)
+    if prepared is None:
         return pose, 0.0
-    w = w / positive  # the score is the (weighted) mean likelihood
+    pts, w = prepared
     res = field.resolution
-    n = math.ceil(cfg.linear_window_m / res)
-    step = math.radians(cfg.angular_step_deg)
-    m = math.floor(math.radians(cfg.angular_window_deg) / step + 1e-9)
-    thetas = pose[2] + step * np.arange(-m, m + 1)
-    # world positions of the points at the window's lowest translation (-n, -n) cells, per rotation
-    base_x = pose[0] - n * res - field.origin[0]
-    base_y = pose[1] - n * res - field.origin[1]
+    n, m, step, thetas, base_x, base_y = _window(pose, cfg, res, field.origin)
     best = _search(
         field.L,
         field.C,
@@ -235,9 +263,7 @@ def correlative_match(
     score, k, i, j = best
     if score < cfg.min_score:
         return pose, float(score)
-    out = np.array([pose[0] + (i - n) * res, pose[1] + (j - n) * res, thetas[int(k)]])
-    out[2] = math.atan2(math.sin(out[2]), math.cos(out[2]))
-    return out, float(score)
+    return _window_pose(pose, res, n, thetas, k, i, j), float(score)
 
 
 @njit(cache=True)
@@ -407,29 +433,15 @@ def pyramid_match(
         As :func:`correlative_match` (``cfg.min_score`` keeps the prediction).
     """
     pose = np.asarray(pose, dtype=np.float64)
-    pts = np.asarray(points_xy, dtype=np.float64)
-    w = np.ones(pts.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
-    ok = np.all(np.isfinite(pts), axis=1)
-    pts, w = pts[ok], w[ok]
-    if pts.shape[0] > cfg.max_points:
-        sel = np.linspace(0, pts.shape[0] - 1, int(cfg.max_points)).round().astype(np.int64)
-        pts, w = pts[sel], w[sel]
-    order = np.argsort(w <= 0.0, kind="stable")
-    pts, w = pts[order], w[order]
-    positive = np.maximum(w, 0.0).sum()
-    if pts.shape[0] < 3 or not positive > 0.0:
+    prepared = _search_points(points_xy, weights, cfg)
+    if prepared is None:
         return pose, 0.0
-    w = w / positive
+    pts, w = prepared
     if pyramid.levels.shape[0] < 2:
         raise ValueError("pyramid_match: the pyramid needs at least one level above the field")
     across = cfg.prior_sigma_m if across_sigma_m is None else min(float(across_sigma_m), cfg.prior_sigma_m)
     res = pyramid.resolution
-    n = math.ceil(cfg.linear_window_m / res)
-    step = math.radians(cfg.angular_step_deg)
-    m = math.floor(math.radians(cfg.angular_window_deg) / step + 1e-9)
-    thetas = pose[2] + step * np.arange(-m, m + 1)
-    base_x = pose[0] - n * res - pyramid.origin[0]
-    base_y = pose[1] - n * res - pyramid.origin[1]
+    n, m, step, thetas, base_x, base_y = _window(pose, cfg, res, pyramid.origin)
     score, k, i, j = _dfs(
         pyramid.levels,
         pts[:, 0].copy(),
@@ -451,9 +463,7 @@ def pyramid_match(
     )
     if score < cfg.min_score:
         return pose, float(score)
-    out = np.array([pose[0] + (i - n) * res, pose[1] + (j - n) * res, thetas[int(k)]])
-    out[2] = math.atan2(math.sin(out[2]), math.cos(out[2]))
-    return out, float(score)
+    return _window_pose(pose, res, n, thetas, k, i, j), float(score)
 
 
 @njit(cache=True)
