@@ -423,3 +423,29 @@ def test_forget_tracker_counts_cells_no_beam_crossed_after_the_departure() -> No
     # [5, 7] kept its value since the departure at step 2: never seen again
     assert tracker.unseen_cells(0.65).tolist() == [[5, 7]]
     assert tracker.summary()["forgotten"] == 0
+
+
+def test_a_departure_watches_the_cells_its_surface_returns_land_in() -> None:
+    # a door 1 m x 0.1 m whose long faces lie on cell boundaries (y = 1.5 and 1.6 m): returns from
+    # its faces land in the rows just outside the cells whose centres it covers
+    plan = box_world(80, 60, boxes=())
+    T = 30
+    pos = np.tile([[[2.0, 1.55]]], (T, 1, 1))
+    present = np.ones((T, 1), dtype=bool)
+    present[20:] = False  # the door opens at step 20
+    run = SimpleNamespace(
+        mover_positions=pos,
+        object_present=present,
+        times=np.arange(T) * DT,
+        object_sizes=np.array([[1.0, 0.1]]),
+        object_is_box=np.array([True]),
+        mover_headings=np.zeros((T, 1)),
+    )
+    (event,) = leave_events(plan, run)
+    assert event.step == 20
+    covered = footprint_mask(plan, pos[0], run.object_sizes, run.object_is_box, np.zeros(1))
+    rows = sorted(set(event.cells[:, 0].tolist()))
+    covered_rows = sorted(set(np.argwhere(covered)[:, 0].tolist()))
+    # the footprint's rows and one row on either side (where the faces' returns land)
+    assert rows == list(range(covered_rows[0] - 1, covered_rows[-1] + 2))
+    assert event.cells.shape[0] == (covered.sum(axis=1).max() + 2) * len(rows)

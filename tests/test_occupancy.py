@@ -278,3 +278,62 @@ def test_a_wall_seen_at_grazing_incidence_is_not_cleared_by_its_own_scan():
     assert not (trinary[21:] == OCCUPIED).any()
     off, _ = _grazing_wall(OccupancyConfig(surface_jump_abs_m=0.0, surface_jump_rel=0.0))
     assert np.mean(off[20, seen] == OCCUPIED) < 0.85
+
+
+def _wall_scan(grid: OccupancyGrid, x_wall: float = 4.0, beams: int = 7) -> None:
+    """One scan from SENSOR of a wall across the row at ``x_wall`` (perpendicular incidence)."""
+    angles = np.radians(np.linspace(-3.0, 3.0, beams))
+    grid.update(SENSOR, (x_wall - SENSOR[0]) / np.cos(angles), angles, np.ones(beams, dtype=bool))
+
+
+def test_a_miss_in_open_space_is_stronger_than_one_next_to_the_surface():
+    cfg = OccupancyConfig(p_miss_far=0.2, miss_near_m=0.2)  # the centre beam runs along cell centres
+    grid = OccupancyGrid((100, 100), RES, (0.0, 0.0, 0.0), cfg)
+    _wall_scan(grid)  # the centre beam ends in cell 80 of the sensor's row
+    row = grid.log_odds[ROW]
+    assert row[80] == pytest.approx(logit(0.7))
+    # from cell 50 on only the centre beam crosses the row, through the cells' centres
+    d = (80 - np.arange(50, 80)) * RES  # metres from each crossed cell to the endpoint's cell
+    np.testing.assert_allclose(row[50:80], cfg.miss_log_odds(d), atol=1e-9)
+    # next to the wall the miss is nearly the weak one, 1.5 m before it nearly the strong one
+    assert row[79] > logit(0.4) - 0.1 * (logit(0.4) - logit(0.2))
+    assert row[50] < logit(0.4) + 0.95 * (logit(0.2) - logit(0.4))
+    assert np.all(np.diff(row[50:80]) > 0.0)
+    # always between the two log odds
+    assert np.all((row[21:80] <= logit(0.4) + 1e-12) & (row[21:80] >= logit(0.2) - 1e-12))
+    # p_miss_far = p_miss is the plain hit/miss model
+    plain = make_grid(p_miss_far=0.4)
+    _wall_scan(plain)
+    np.testing.assert_array_equal(plain.log_odds[ROW, 21:80], logit(0.4))
+
+
+def test_miss_weight_is_smooth_zero_at_the_endpoint_and_half_at_near():
+    from mapping.estimation.occupancy import miss_weight
+
+    w = miss_weight(np.array([0.0, 0.1, 0.2, 0.6, 100.0]), 0.2)
+    np.testing.assert_allclose(w, [0.0, 0.2, 0.5, 0.9, 1.0], atol=1e-5)
+
+
+def test_a_grazing_wall_is_not_cleared_by_strong_misses():
+    # with the strong open-space miss on, a ray grazing the wall runs in its row for 1 / tan(alpha)
+    # cells: those misses stay weak, and the wall stays as it is with the plain model
+    trinary, xs = _grazing_wall(OccupancyConfig(p_miss_far=0.2))
+    seen = (xs > 1.0) & (xs < 3.4)
+    assert np.all(trinary[20, seen] == OCCUPIED)
+    assert np.all(trinary[21:25, seen] == FREE)
+
+
+def test_a_person_seen_again_clears_in_fewer_scans_with_strong_open_space_misses():
+    counts = {}
+    for p_far in (0.4, 0.2):
+        grid = make_grid(p_miss_far=p_far)
+        for _ in range(30):  # a person stands 1 m in front of the sensor: the cell saturates
+            one_beam(grid, 1.0)
+        n = 0
+        while grid.to_trinary()[ROW, 40] == OCCUPIED:  # the person has left: the wall 2 m behind
+            _wall_scan(grid, x_wall=SENSOR[0] + 3.0)
+            n += 1
+        counts[p_far] = n
+    # from the clamp 3.5 the weak miss needs ceil((3.5 - logit 0.65) / 0.405) = 8 scans
+    assert counts[0.4] == 8
+    assert counts[0.2] <= 3

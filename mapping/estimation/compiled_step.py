@@ -176,6 +176,8 @@ class StepParams(NamedTuple):
     l_max: float
     surface_jump: float  # cells; neighbouring returns of one surface (OccupancyConfig.surface_jump_abs_m)
     surface_jump_rel: float
+    l_miss_far: float  # miss far before the endpoint (OccupancyConfig.p_miss_far)
+    miss_near: float  # cells; distance before the endpoint at which a miss is halfway to l_miss_far
 
 
 FLOAT_PARAMS: tuple[str, ...] = (
@@ -228,6 +230,8 @@ FLOAT_PARAMS: tuple[str, ...] = (
     "l_max",
     "surface_jump",
     "surface_jump_rel",
+    "l_miss_far",
+    "miss_near",
 )
 INT_PARAMS: tuple[str, ...] = (
     "use_compass",
@@ -435,6 +439,7 @@ def mapper_step(
     nl,
     L,
     mark,
+    miss,
     slot,
     Wm,
     Wc,
@@ -468,7 +473,7 @@ def mapper_step(
     index, sums, counts, cells, means, born : the point map's arrays
     nl : (2,) int64
         The point map's used slots and live voxels (updated).
-    L, mark : the occupancy grid's log odds and scan marks; slot : its mark slot for this scan
+    L, mark, miss : the occupancy grid's log odds, scan marks and this scan's misses; slot : its mark slot
     Wm, Wc : the sigma points' weights
     fb, bb, ib, lab0 : the work arrays of a :class:`StepBuffers`
     labels : (B,) int8
@@ -534,6 +539,8 @@ def mapper_step(
     l_max = pf[46]
     surface_jump = pf[47]
     surface_jump_rel = pf[48]
+    l_miss_far = pf[49]
+    miss_near = pf[50]
     use_compass = pi[0] != 0
     gate = pi[1]
     max_span = pi[2]
@@ -790,6 +797,7 @@ def mapper_step(
     _integrate_scan(
         L,
         mark,
+        miss,
         slot,
         (x[0] - g_ox) * g_inv,
         (x[1] - g_oy) * g_inv,
@@ -805,6 +813,8 @@ def mapper_step(
         l_max,
         surface_jump,
         surface_jump_rel,
+        l_miss_far,
+        miss_near,
     )
     times[4] = clock_ns()
     return OK

@@ -421,6 +421,7 @@ class Mapper:
                 nl,
                 grid.log_odds,
                 grid._mark,
+                grid._miss,
                 slot,
                 Wm,
                 Wc,
@@ -471,7 +472,7 @@ class Mapper:
         cfg, g, flt, grid = self.config, self.gate, self.filter, self.grid
         n, fc, pm = flt.noise, flt.config, flt.map
         a0, da, full = self._layout if self._layout is not None else (0.0, 1.0, False)
-        clear, l_hit, l_miss, l_min, l_max, surface_jump, surface_jump_rel = grid._model
+        clear, l_hit, l_miss, l_min, l_max, surface_jump, surface_jump_rel, l_miss_far, miss_near = grid._model
         return StepParams(
             alpha1=float(n.alpha1),
             alpha2=float(n.alpha2),
@@ -532,6 +533,8 @@ class Mapper:
             l_max=float(l_max),
             surface_jump=float(surface_jump),
             surface_jump_rel=float(surface_jump_rel),
+            l_miss_far=float(l_miss_far),
+            miss_near=float(miss_near),
         )
 
     def _gate(self, r: NDArray[np.float64], a: NDArray[np.float64]) -> NDArray[np.int8]:

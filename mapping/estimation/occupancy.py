@@ -44,7 +44,9 @@ class OccupancyConfig:
     """
 
     p_hit: float = 0.7  # probability that the cell of a beam's endpoint is occupied, in (0.5, 1)
-    p_miss: float = 0.4  # probability that a cell a beam crosses is occupied, in (0, 0.5)
+    p_miss: float = 0.4  # probability that a cell a beam crosses next to its endpoint is occupied, in (0, 0.5)
+    p_miss_far: float = 0.12  # the same for a cell far before the endpoint (the free clamp's p), in (0, p_miss]
+    miss_near_m: float = 0.2  # m; distance before the endpoint at which a miss is halfway to p_miss_far, > 0
     clamp_min: float = -2.0  # lower bound of a cell's log odds (p = 0.12), < 0
     clamp_max: float = 3.5  # upper bound of a cell's log odds (p = 0.97), > 0
     occupied_thresh: float = 0.65  # export: probability above which a cell is OCCUPIED, in (0.5, 1)
@@ -57,6 +59,12 @@ class OccupancyConfig:
         checks = (
             ("p_hit", 0.5 < self.p_hit < 1.0, "a probability in (0.5, 1)"),
             ("p_miss", 0.0 < self.p_miss < 0.5, "a probability in (0, 0.5)"),
+            ("p_miss_far", 0.0 < self.p_miss_far <= self.p_miss, "a probability in (0, p_miss]"),
+            (
+                "miss_near_m",
+                math.isfinite(self.miss_near_m) and self.miss_near_m > 0.0,
+                "a finite positive distance in metres",
+            ),
             ("clamp_min", math.isfinite(self.clamp_min) and self.clamp_min < 0.0, "a finite negative log odds"),
             ("clamp_max", math.isfinite(self.clamp_max) and self.clamp_max > 0.0, "a finite positive log odds"),
             ("occupied_thresh", 0.5 < self.occupied_thresh < 1.0, "a probability in (0.5, 1)"),
@@ -88,8 +96,32 @@ class OccupancyConfig:
 
     @property
     def l_miss(self) -> float:
-        """Log odds added to a cell a beam passes through (negative)."""
+        """Log odds added to a cell a beam passes through next to its endpoint (negative)."""
         return logit(self.p_miss)
+
+    @property
+    def l_miss_far(self) -> float:
+        """Log odds added to a cell a beam passes through far before its endpoint (negative)."""
+        return logit(self.p_miss_far)
+
+    def miss_log_odds(self, d: ArrayLike) -> NDArray[np.float64]:
+        """Log odds of a miss ``d`` metres before the beam's endpoint (:func:`miss_weight`)."""
+        w = miss_weight(np.asarray(d, dtype=np.float64), self.miss_near_m)
+        return self.l_miss + (self.l_miss_far - self.l_miss) * w
+
+
+def miss_weight(d: ArrayLike, near: float) -> NDArray[np.float64]:
+    """How far a miss ``d`` metres before a beam's endpoint is from the endpoint's own surface, in [0, 1).
+
+    ``w = d^2 / (d^2 + near^2)``: 0 at the endpoint, 1/2 at ``near``, 0.9 at ``3 near``. A crossed
+    cell next to the endpoint may hold the surface the beam returned from (the surface lies on a
+    cell boundary, the range noise puts the endpoint a cell deeper, or the ray meets the surface at
+    a grazing angle and runs inside its row of cells), so its miss is weak evidence; a cell crossed
+    far before the endpoint was empty when the beam passed (a lidar beam does not pass through a
+    solid object), so its miss is strong. The weight is smooth in ``d`` (no cut-off).
+    """
+    d2 = np.square(np.asarray(d, dtype=np.float64))
+    return d2 / (d2 + near * near)
 
 
 class OccupancyGrid:
@@ -134,7 +166,7 @@ class OccupancyGrid:
         self.config = OccupancyConfig() if config is None else config
         cfg = self.config
         # (clear distance in cells, l_hit, l_miss, clamp_min, clamp_max, surface jump in cells and
-        # relative), read once from the config
+        # relative, far miss, near distance in cells), read once from the config
         self._model = (
             cfg.no_return_clear_m / resolution,
             cfg.l_hit,
@@ -143,6 +175,8 @@ class OccupancyGrid:
             cfg.clamp_max,
             cfg.surface_jump_abs_m / resolution,
             cfg.surface_jump_rel,
+            cfg.l_miss_far,
+            cfg.miss_near_m / resolution,
         )
         self.resolution = float(resolution)
         self.origin = (float(origin[0]), float(origin[1]), float(origin[2]))
@@ -151,6 +185,9 @@ class OccupancyGrid:
         # and 2 j + 1 a hit in the scan of slot j (1..127). One byte a cell keeps the per-scan
         # bookkeeping in cache; the slots restart every 127 scans.
         self._mark = np.zeros((height, width), dtype=np.uint8)
+        # _miss[iy, ix]: the miss the current scan gave the cell (valid where the mark says missed in
+        # this scan; NaN: spared as the scan's own surface), so that the strongest beam's counts
+        self._miss = np.zeros((height, width), dtype=np.float64)
         self._slot = 0
         self.scans = 0
 
@@ -196,10 +233,13 @@ class OccupancyGrid:
 
         Notes
         -----
-        Every finite beam adds ``logit(p_miss)`` to the cells strictly before its endpoint cell, and
-        an ``occupied`` beam adds ``logit(p_hit)`` to its endpoint cell. A no-return beam adds
-        ``logit(p_miss)`` to every cell up to ``no_return_clear_m``. Within one scan a cell gets at
-        most one hit and at most one miss, and a hit cancels the miss. Rays are clipped to the grid.
+        Every finite beam adds a miss to the cells strictly before its endpoint cell, and an
+        ``occupied`` beam adds ``logit(p_hit)`` to its endpoint cell. The miss of a cell ``d`` metres
+        before the endpoint is ``l_miss + (l_miss_far - l_miss) * w(d)`` (:func:`miss_weight`): weak
+        next to the surface the beam returned from, strong in the open space before it. A no-return
+        beam adds ``logit(p_miss)`` to every cell up to ``no_return_clear_m`` (its surface, if any, is
+        unknown: a dark or glass wall may lie anywhere along it). Within one scan a cell gets at
+        most one hit and at most one miss (the strongest its beams give), and a hit cancels the miss. Rays are clipped to the grid.
 
         Cells on the scan's own surface get no miss from it: two neighbouring ``occupied`` beams
         whose ranges differ by at most ``surface_jump_abs_m + surface_jump_rel * range`` see one
@@ -241,6 +281,7 @@ class OccupancyGrid:
         _integrate_scan(
             self.log_odds,
             self._mark,
+            self._miss,
             slot,
             (float(x[0]) - self.origin[0]) * inv_res,
             (float(x[1]) - self.origin[1]) * inv_res,
@@ -319,8 +360,67 @@ def _clip_segment(x0, y0, x1, y1, W, H):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def _grazing_run(b, ranges, ux, uy, inv_res, jump_abs, jump_rel):  # pragma: no cover - compiled
+    """Cells beam ``b`` runs within one cell of the surface it returned from: ``1 / tan(alpha)``.
+
+    ``alpha`` is the angle between the beam and the surface, whose direction is the chord between
+    the endpoints of the neighbouring beams on the same surface (range jump at most ``jump_abs +
+    jump_rel * range``, cells). -1 when no neighbour lies on it (an isolated return, or a surface so
+    oblique that the neighbours' ranges jump): the incidence is unknown, and every miss of the beam
+    stays weak.
+    """
+    B = ranges.shape[0]
+    rb = ranges[b] * inv_res
+    ex = rb * ux[b]
+    ey = rb * uy[b]
+    lx = ex
+    ly = ey
+    hx = ex
+    hy = ey
+    for j in (b - 1, b + 1):
+        if j < 0 or j >= B:
+            continue
+        rj = ranges[j] * inv_res
+        if not (np.isfinite(rj) and rj > 0.0) or abs(rj - rb) > jump_abs + jump_rel * min(rj, rb):
+            continue
+        if j < b:
+            lx = rj * ux[j]
+            ly = rj * uy[j]
+        else:
+            hx = rj * ux[j]
+            hy = rj * uy[j]
+    tx = hx - lx
+    ty = hy - ly
+    t = math.sqrt(tx * tx + ty * ty)
+    if t == 0.0:
+        return -1.0  # no neighbour on the surface: the incidence is unknown
+    c = abs(ux[b] * tx + uy[b] * ty) / t  # cos(alpha)
+    s = max(abs(ux[b] * ty - uy[b] * tx) / t, 1e-3)  # sin(alpha)
+    return c / s
+
+
+@njit(cache=True, nogil=True)
 def _integrate_scan(
-    L, mark, k, sx, sy, theta, ranges, angles, hit, inv_res, clear, l_hit, l_miss, lmin, lmax, jump_abs, jump_rel
+    L,
+    mark,
+    miss,
+    k,
+    sx,
+    sy,
+    theta,
+    ranges,
+    angles,
+    hit,
+    inv_res,
+    clear,
+    l_hit,
+    l_miss,
+    lmin,
+    lmax,
+    jump_abs,
+    jump_rel,
+    l_far,
+    near,
 ):  # pragma: no cover - compiled
     """Apply one scan to the log odds ``L`` in place.
 
@@ -330,8 +430,11 @@ def _integrate_scan(
     beam; pass 1b marks the cells between the endpoints of neighbouring ``hit`` beams on one
     surface (range jump at most ``jump_abs + jump_rel * range``) as missed without changing them,
     so that no ray of this scan clears them; pass 2 traverses every ray with Bresenham's line
-    (Bresenham 1965) and adds ``l_miss`` to each crossed cell not hit or already missed in this
-    scan (mark ``2k+1`` = hit, ``2k`` = missed in slot ``k``).
+    (Bresenham 1965) and adds a miss to each crossed cell not hit in this scan, once per scan: the
+    strongest of the misses its beams give it (mark ``2k+1`` = hit, ``2k`` = missed in slot ``k``,
+    ``miss`` the miss applied; NaN for the spared surface, which no comparison replaces). The miss of a cell ``d`` cells
+    before a finite endpoint is ``l_miss + (l_far - l_miss) d^2 / (d^2 + near^2)``
+    (:func:`miss_weight`, ``near`` in cells); no-return beams add ``l_miss``.
     """
     H, W = L.shape
     B = ranges.shape[0]
@@ -376,10 +479,12 @@ def _integrate_scan(
                 cy = int(iy + 0.5 + m * gy)
                 if cx >= 0 and cy >= 0 and cx < W and cy < H and mark[cy, cx] < miss_mark:
                     mark[cy, cx] = miss_mark
+                    miss[cy, cx] = np.nan
     # pass 2: free space along each ray
     for b in range(B):
         rb = ranges[b] * inv_res
         include_end = False
+        returned = True
         if np.isfinite(rb):
             if rb <= 0.0:
                 continue
@@ -388,6 +493,7 @@ def _integrate_scan(
                 continue
             rb = clear
             include_end = True
+            returned = False
         ex = sx + rb * ux[b]
         ey = sy + rb * uy[b]
         t0, t1 = _clip_segment(sx, sy, ex, ey, W, H)
@@ -409,6 +515,7 @@ def _integrate_scan(
         if n == 0:
             if include_end and mark[iy, ix] < miss_mark:
                 mark[iy, ix] = miss_mark
+                miss[iy, ix] = l_miss
                 v = L[iy, ix] + l_miss
                 L[iy, ix] = lmin if v < lmin else v
             continue
@@ -416,12 +523,38 @@ def _integrate_scan(
         gy = (jy - iy) / n
         fx = ix + 0.5
         fy = iy + 0.5
+        # distance (cells) from step m to the endpoint: (n - m) steps of length |g| plus the part of
+        # the ray beyond the grid; no-return beams keep the weak miss throughout
+        step = math.sqrt(gx * gx + gy * gy)
+        beyond = (1.0 - t1) * rb
+        run = _grazing_run(b, ranges, ux, uy, inv_res, jump_abs, jump_rel) if returned else -1.0
+        dl = l_far - l_miss if run >= 0.0 else 0.0  # no return or unknown incidence: weak misses only
+        near2 = (near + run) * (near + run)
+        n_end = n
         if not include_end:
             n -= 1  # stop before the endpoint cell
         for m in range(n + 1):
             cx = int(fx + m * gx)
             cy = int(fy + m * gy)
-            if mark[cy, cx] < miss_mark:
+            mk = mark[cy, cx]
+            if mk > miss_mark:
+                continue  # hit in this scan
+            lm = l_miss
+            if dl != 0.0:
+                d = (n_end - m) * step + beyond
+                d2 = d * d
+                # the true ray's distance from the cell's centre: a ray through the middle of a cell
+                # cannot pass an object filling it, one along its edge may pass beside one
+                off = (cx + 0.5 - sx) * uy[b] - (cy + 0.5 - sy) * ux[b]
+                c = 1.0 - 4.0 * off * off
+                c = c * c if c > 0.0 else 0.0
+                lm = l_miss + dl * c * (d2 / (d2 + near2))
+            if mk < miss_mark:
                 mark[cy, cx] = miss_mark
-                v = L[cy, cx] + l_miss
+                miss[cy, cx] = lm
+                v = L[cy, cx] + lm
+                L[cy, cx] = lmin if v < lmin else v
+            elif lm < miss[cy, cx]:  # missed before in this scan, more weakly: the stronger miss counts
+                v = L[cy, cx] + (lm - miss[cy, cx])
+                miss[cy, cx] = lm
                 L[cy, cx] = lmin if v < lmin else v

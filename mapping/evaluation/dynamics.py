@@ -13,9 +13,10 @@ mapper never sees them.
   true beam endpoint on a static wall or on a fixture standing where it ends up.
 - **Forget time** (:class:`ForgetTracker`): an object *leaves* a place when it has stood there at
   least ``min_stand_s`` and then moves away or vanishes (a person walking on, a door opening,
-  furniture moved). The cells of its footprint there (less the final layout's walls) that the map
-  holds occupied at that step are watched; the forget time is the time until none of them reads
-  occupied (log odds above ``logit(occupied_thresh)``), NaN if some still do at the end. A watched
+  furniture moved). The cells of its footprint there and their neighbours (less the final
+  layout's walls) that the map holds occupied at that step are watched; the forget time is the
+  time until none of them reads occupied (log odds above ``logit(occupied_thresh)``), NaN if
+  some still do at the end. A watched
   cell is *seen again* once its occupancy drops at some scan after the departure (a beam crossed
   it: a miss). Cells still occupied at the end that were never seen again are the ghosts no map
   update can clear (:meth:`ForgetTracker.unseen_cells`, ``ghost_cells_unseen``).
@@ -45,6 +46,7 @@ CLASS_STATIC = 0
 CLASS_MOVING = 1
 CLASS_SEMI_STATIC = 2
 _CLASS_NAMES = {CLASS_STATIC: "static", CLASS_MOVING: "moving", CLASS_SEMI_STATIC: "semi_static"}
+_RING = np.ones((3, 3), np.uint8)  # a footprint's cells and their 8 neighbours
 
 
 def _fixture_final(run: Any) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
@@ -173,7 +175,9 @@ def leave_events(layout: Floorplan, run: Any, min_stand_s: float = 1.0) -> list[
                     np.asarray(run.object_is_box)[i : i + 1],
                     np.asarray(run.mover_headings)[k - 1, i : i + 1],
                 )
-                mask &= ~layout.occupied
+                # and the cells around it: a surface on a cell boundary puts its returns in the
+                # neighbouring cell, whose centre lies outside the footprint
+                mask = cv2.dilate(mask.astype(np.uint8), _RING).astype(bool) & ~layout.occupied
                 if mask.any():
                     events.append(LeaveEvent(i, k, np.argwhere(mask)))
             still = 0
