@@ -449,3 +449,15 @@ def test_a_departure_watches_the_cells_its_surface_returns_land_in() -> None:
     # the footprint's rows and one row on either side (where the faces' returns land)
     assert rows == list(range(covered_rows[0] - 1, covered_rows[-1] + 2))
     assert event.cells.shape[0] == (covered.sum(axis=1).max() + 2) * len(rows)
+
+
+def test_evaluate_gates_reads_the_mapper_section_of_its_config() -> None:
+    from mapping.commands.evaluate_gates import mapper_config
+
+    cfg = mapper_config({"mapper": {"occupancy": {"p_miss_far": 0.3}}})
+    assert cfg.occupancy.p_miss_far == 0.3 and cfg.occupancy.p_miss == 0.4
+    assert mapper_config({}) == MapperConfig()
+    with pytest.raises(ConfigError, match="only a mapper"):
+        mapper_config({"simulation": {"seed": 1}})
+    with pytest.raises(ConfigError):
+        mapper_config({"mapper": {"occupancy": {"p_miss_far": 0.45}}})  # above p_miss

@@ -81,6 +81,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=2, help="processes, local or in the Dask LocalCluster")
     add_backend_options(parser)
     parser.add_argument("--json", metavar="FILE", default=None, help="write the per-gate summary as JSON here")
+    parser.add_argument(
+        "--config",
+        metavar="FILE",
+        default=None,
+        help="YAML with a mapper: section (e.g. mapper.occupancy.p_miss_far) for every run of the study",
+    )
 
 
 def map_run(plan: Any, run: Any, gate: str, config: MapperConfig | None = None) -> dict[str, Any]:
@@ -213,17 +219,29 @@ def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _one_run(job: tuple[str, str, int, dict[str, Any], tuple[str, ...]]) -> dict[str, Any]:
+def mapper_config(user: dict[str, Any]) -> MapperConfig:
+    """The mapper configuration of a study from the ``--config`` YAML (its ``mapper:`` section only)."""
+    from mapping.outputs.configio import from_dict
+
+    other = sorted(set(user) - {"mapper"})
+    if other:
+        raise ConfigError(f"evaluate-gates --config: only a mapper: section is read, not {other[0]!r}")
+    return from_dict(MapperConfig, user.get("mapper") or {}, "mapper")
+
+
+def _one_run(job: tuple[str, str, int, dict[str, Any], tuple[str, ...], dict[str, Any]]) -> dict[str, Any]:
     """Simulate one (plan, scenario, seed) and map it with every gate."""
     from sim_lidar.run import SimulationConfig, simulate
 
-    plan_source, scenario, seed, user, gates = job
+    plan_source, scenario, seed, user, gates, mapper_user = job
     plan = load_floorplan(plan_source)
     sim_cfg = SimulationConfig.from_dict({**_merge(scenario_overrides(scenario), user), "seed": seed})
+    config = mapper_config(mapper_user)
     t0 = time.perf_counter()
     run = simulate(plan, sim_cfg)
     log.info("%s %s seed %d: %d scans in %.1f s", plan.name, scenario, seed, run.steps, time.perf_counter() - t0)
-    return {"plan": plan.name, "scenario": scenario, "seed": seed, "gates": {g: map_run(plan, run, g) for g in gates}}
+    maps = {g: map_run(plan, run, g, config) for g in gates}
+    return {"plan": plan.name, "scenario": scenario, "seed": seed, "gates": maps}
 
 
 def study(
@@ -235,9 +253,15 @@ def study(
     workers: int,
     backend: str = "local",
     scheduler: str | None = None,
+    mapper_user: dict[str, Any] | None = None,
 ) -> tuple[dict[str, dict[str, dict[str, Any]]], list[dict[str, Any]]]:
-    """Plans x scenarios x seeds, each mapped with every gate: the summary per scenario and gate, and the runs."""
-    jobs = [(p, sc, s, user, gates) for sc in scenarios for p in plans for s in range(seeds)]
+    """Plans x scenarios x seeds, each mapped with every gate: the summary per scenario and gate, and the runs.
+
+    ``mapper_user`` is the ``--config`` YAML (a ``mapper:`` section; the defaults when None).
+    """
+    mapper_user = mapper_user or {}
+    mapper_config(mapper_user)  # validates before any run starts
+    jobs = [(p, sc, s, user, gates, mapper_user) for sc in scenarios for p in plans for s in range(seeds)]
     runs = map_trials(_one_run, jobs, backend=backend, scheduler=scheduler, workers=workers)
     summary: dict[str, dict[str, dict[str, Any]]] = {}
     for sc in scenarios:
@@ -353,8 +377,19 @@ def _run_study(args: argparse.Namespace, gates: tuple[str, ...]) -> int:
         user["movers"]["count"] = int(args.movers)
     t0 = time.perf_counter()
     n_runs = len(plans) * len(names) * args.seeds
+    from mapping.outputs.configio import read_yaml_config
+
+    mapper_user = read_yaml_config(args.config) if args.config else {}
     summary, runs = study(
-        plans, names, args.seeds, user, gates, min(args.workers, n_runs), backend=args.backend, scheduler=args.scheduler
+        plans,
+        names,
+        args.seeds,
+        user,
+        gates,
+        min(args.workers, n_runs),
+        backend=args.backend,
+        scheduler=args.scheduler,
+        mapper_user=mapper_user,
     )
     print(
         f"{len(plans)} plan(s) x {len(names)} scenario(s) x {args.seeds} seed(s) = {n_runs} runs, "
@@ -379,7 +414,13 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--seeds={args.seeds}: give at least 1 seed")
     if args.workers < 1:
         raise ConfigError(f"--workers={args.workers}: give at least 1 process")
-    if args.scenario is not None or args.plans is not None or len(args.plan) > 1 or args.out is not None:
+    if (
+        args.scenario is not None
+        or args.plans is not None
+        or len(args.plan) > 1
+        or args.out is not None
+        or args.config is not None
+    ):
         return _run_study(args, gates)
     args.plan = args.plan[0] if args.plan else "lab.png"
     args.movers = 1 if args.movers is None else args.movers
