@@ -409,7 +409,7 @@ def pyramid_match(
     weights: NDArray[np.float64] | None = None,
     across_sigma_m: float | None = None,
 ) -> tuple[NDArray[np.float64], float]:
-    """The same search as :func:`correlative_match` (same score, window and prior), by depth-first branch and bound on every level.
+    """The same search as :func:`correlative_match` (same score, window and prior), by best-first branch and bound on every level.
 
     With ``across_sigma_m`` the prior on the translation is anisotropic: ``cfg.prior_sigma_m``
     along the predicted heading and ``across_sigma_m`` (at most that) across it, i.e.
@@ -420,12 +420,17 @@ def pyramid_match(
 
     Each rotation starts from blocks that cover the window; a block's bound is the weighted sum
     of its level's block maxima at the points (the positive weights only) times the prior's value
-    at the block's nearest translation, and the children of a block are opened best first, a
-    branch being cut when its bound does not beat the best pose found (Hess et al. 2016,
-    Algorithm 3). The result is exact: the best pose of the window, as the exhaustive search
-    would give it (up to ties). Its cost grows with the window far less than the two-level
-    search's, which is what lets the window cover a whole step of a log whose scans are a metre
-    or more apart.
+    at the block's nearest translation (Hess et al. 2016, Sec. V-C). The open blocks of every
+    rotation and level wait in one priority queue, and the block of highest bound is split next
+    into its four children; a single translation is scored exactly, and the search stops when no
+    open bound beats the best score found (best-first branch and bound, Land and Doig 1960; the
+    order of Olson 2009's multi-resolution search). It opens only blocks whose bound beats the
+    best score of the window, which a depth-first search (Hess et al. 2016, Algorithm 3) also
+    opens, and it also opens those its first, poorer leaves do not cut. The result is exact: the
+    best pose of the window, as the exhaustive search would give it (up to exact ties); the
+    prediction's cell, with score 0, when no pose scores above 0. Its cost grows with the window
+    far less than the two-level search's, which is what lets the window cover a whole step of a
+    log whose scans are a metre or more apart.
 
     Returns
     -------
@@ -442,7 +447,7 @@ def pyramid_match(
     across = cfg.prior_sigma_m if across_sigma_m is None else min(float(across_sigma_m), cfg.prior_sigma_m)
     res = pyramid.resolution
     n, m, step, thetas, base_x, base_y = _window(pose, cfg, res, pyramid.origin)
-    score, k, i, j = _dfs(
+    score, k, i, j = _best_first(
         pyramid.levels,
         pts[:, 0].copy(),
         pts[:, 1].copy(),
@@ -491,7 +496,54 @@ def _continue_sum(G, ix, iy, w, lo, hi, i, j, total):  # pragma: no cover - comp
 
 
 @njit(cache=True)
-def _dfs(
+def _heap_push(hb, hk, hh, hi, hj, size, b, k, h, i, j):  # pragma: no cover - compiled
+    # a binary max-heap on hb (the bound) of nodes (rotation k, level h, block corner i, j); returns the new size
+    p = size
+    while p > 0:
+        q = (p - 1) >> 1
+        if hb[q] >= b:
+            break
+        hb[p], hk[p], hh[p], hi[p], hj[p] = hb[q], hk[q], hh[q], hi[q], hj[q]
+        p = q
+    hb[p], hk[p], hh[p], hi[p], hj[p] = b, k, h, i, j
+    return size + 1
+
+
+@njit(cache=True)
+def _heap_pop(hb, hk, hh, hi, hj, size):  # pragma: no cover - compiled
+    # removes the root (read by the caller); returns the new size
+    size -= 1
+    b, k, h, i, j = hb[size], hk[size], hh[size], hi[size], hj[size]
+    p = 0
+    while True:
+        c = 2 * p + 1
+        if c >= size:
+            break
+        if c + 1 < size and hb[c + 1] > hb[c]:
+            c += 1
+        if hb[c] <= b:
+            break
+        hb[p], hk[p], hh[p], hi[p], hj[p] = hb[c], hk[c], hh[c], hi[c], hj[c]
+        p = c
+    hb[p], hk[p], hh[p], hi[p], hj[p] = b, k, h, i, j
+    return size
+
+
+@njit(cache=True)
+def _grow(hb, hk, hh, hi, hj):  # pragma: no cover - compiled
+    # the heap's arrays at twice their length
+    n = hb.shape[0]
+    return (
+        np.concatenate((hb, np.empty(n))),
+        np.concatenate((hk, np.empty(n, dtype=np.int64))),
+        np.concatenate((hh, np.empty(n, dtype=np.int64))),
+        np.concatenate((hi, np.empty(n, dtype=np.int64))),
+        np.concatenate((hj, np.empty(n, dtype=np.int64))),
+    )
+
+
+@njit(cache=True)
+def _best_first(
     P, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, wt, wr, wc, ch, sh0
 ):  # pragma: no cover - compiled
     depth = P.shape[0] - 1
@@ -502,76 +554,48 @@ def _dfs(
     nb = (span + top - 1) // top
     ix_all = np.empty((K, N), dtype=np.int32)  # 32 bits: half the memory traffic of the look-ups
     iy_all = np.empty((K, N), dtype=np.int32)
-    cap = K * nb * nb + 4 * (depth + 2) + 8
-    sk = np.empty(cap, dtype=np.int64)
-    sh = np.empty(cap, dtype=np.int64)
-    si = np.empty(cap, dtype=np.int64)
-    sj = np.empty(cap, dtype=np.int64)
-    sb = np.empty(cap)
-    top_b = np.empty(K * nb * nb)
-    top_k = np.empty(K * nb * nb, dtype=np.int64)
-    top_i = np.empty(K * nb * nb, dtype=np.int64)
-    top_j = np.empty(K * nb * nb, dtype=np.int64)
+    cap = 4 * K * nb * nb + 64
+    hb = np.empty(cap)
+    hk = np.empty(cap, dtype=np.int64)
+    hh = np.empty(cap, dtype=np.int64)
+    hi = np.empty(cap, dtype=np.int64)
+    hj = np.empty(cap, dtype=np.int64)
     # the bounds read only the positive points' cells; the others' are found when a rotation first reaches a leaf
     whole = np.zeros(K, dtype=np.bool_)
-    q = 0
+    size = 0
     for k in range(K):
         _cells_range(px, py, thetas[k], base_x, base_y, res, ix_all[k], iy_all[k], 0, n_pos)
         dr = (k - m) * step
         rp = 0.5 * wr * dr * dr
         for a in range(nb):
-            lo, hi = a * top, min(a * top + top - 1, span - 1)
-            ex = 0.0 if lo <= n <= hi else min(abs(lo - n), abs(hi - n)) * res
+            lo, up = a * top, min(a * top + top - 1, span - 1)
+            ex = 0.0 if lo <= n <= up else min(abs(lo - n), abs(up - n)) * res
             for b in range(nb):
-                lo2, hi2 = b * top, min(b * top + top - 1, span - 1)
-                ey = 0.0 if lo2 <= n <= hi2 else min(abs(lo2 - n), abs(hi2 - n)) * res
+                lo2, up2 = b * top, min(b * top + top - 1, span - 1)
+                ey = 0.0 if lo2 <= n <= up2 else min(abs(lo2 - n), abs(up2 - n)) * res
                 prior = math.exp(-rp - 0.5 * wt * (ex * ex + ey * ey))
-                top_b[q] = _block_bound(P[depth], ix_all[k], iy_all[k], w, n_pos, a * top, b * top) * prior
-                top_k[q] = k
-                top_i[q] = a * top
-                top_j[q] = b * top
-                q += 1
-    order = np.argsort(top_b)  # ascending: the best is pushed last and popped first
-    sp = 0
-    for t in range(q):
-        o = order[t]
-        sk[sp] = top_k[o]
-        sh[sp] = depth
-        si[sp] = top_i[o]
-        sj[sp] = top_j[o]
-        sb[sp] = top_b[o]
-        sp += 1
-    best = -1.0
+                bnd = _block_bound(P[depth], ix_all[k], iy_all[k], w, n_pos, a * top, b * top) * prior
+                size = _heap_push(hb, hk, hh, hi, hj, size, bnd, k, depth, a * top, b * top)
+    # nothing scoring above 0: the prediction's cell
+    best = 0.0
     bk, bi, bj = m, n, n
-    cb = np.empty(4)
-    ci = np.empty(4, dtype=np.int64)
-    cj = np.empty(4, dtype=np.int64)
-    while sp > 0:
-        sp -= 1
-        if sb[sp] <= best:
-            continue
-        k, h, i0, j0 = sk[sp], sh[sp], si[sp], sj[sp]
-        if h == 0:
-            best, bk, bi, bj = sb[sp], k, i0, j0
-            continue
+    while size > 0 and hb[0] > best:
+        k, h, i0, j0 = hk[0], hh[0], hi[0], hj[0]
+        size = _heap_pop(hb, hk, hh, hi, hj, size)
         dr = (k - m) * step
         rp = 0.5 * wr * dr * dr
         half = 1 << (h - 1)
-        c = 0
         for da in range(2):
             i = i0 + da * half
             if i >= span:
                 continue
-            hi = min(i + half - 1, span - 1)
-            ex = 0.0 if i <= n <= hi else min(abs(i - n), abs(hi - n)) * res
+            up = min(i + half - 1, span - 1)
+            ex = 0.0 if i <= n <= up else min(abs(i - n), abs(up - n)) * res
             for db in range(2):
                 j = j0 + db * half
                 if j >= span:
                     continue
-                hj = min(j + half - 1, span - 1)
-                ey = 0.0 if j <= n <= hj else min(abs(j - n), abs(hj - n)) * res
-                prior = math.exp(-rp - 0.5 * wt * (ex * ex + ey * ey))
-                if h - 1 == 0:  # a single translation: its exact score, every point, the exact prior
+                if h == 1:  # a single translation: its exact score, every point, the exact prior
                     ox, oy = (i - n) * res, (j - n) * res
                     al = ch * ox + sh0 * oy
                     ac = -sh0 * ox + ch * oy
@@ -584,25 +608,15 @@ def _dfs(
                             _cells_range(px, py, thetas[k], base_x, base_y, res, ix_all[k], iy_all[k], n_pos, N)
                             whole[k] = True
                         total = _continue_sum(P[0], ix_all[k], iy_all[k], w, n_pos, N, i, j, total)
-                    bnd = total * prior
-                else:
-                    bnd = _block_bound(P[h - 1], ix_all[k], iy_all[k], w, n_pos, i, j) * prior
+                        if total * prior > best:
+                            best, bk, bi, bj = total * prior, k, i, j
+                    continue
+                uj = min(j + half - 1, span - 1)
+                ey = 0.0 if j <= n <= uj else min(abs(j - n), abs(uj - n)) * res
+                prior = math.exp(-rp - 0.5 * wt * (ex * ex + ey * ey))
+                bnd = _block_bound(P[h - 1], ix_all[k], iy_all[k], w, n_pos, i, j) * prior
                 if bnd > best:
-                    cb[c] = bnd
-                    ci[c] = i
-                    cj[c] = j
-                    c += 1
-        # push the children worst first, so that the best is opened next
-        for _ in range(c):
-            lo = 0
-            for t in range(1, c):
-                if cb[t] < cb[lo]:
-                    lo = t
-            sk[sp] = k
-            sh[sp] = h - 1
-            si[sp] = ci[lo]
-            sj[sp] = cj[lo]
-            sb[sp] = cb[lo]
-            sp += 1
-            cb[lo] = np.inf
+                    if size == hb.shape[0]:
+                        hb, hk, hh, hi, hj = _grow(hb, hk, hh, hi, hj)
+                    size = _heap_push(hb, hk, hh, hi, hj, size, bnd, k, h - 1, i, j)
     return best, bk, bi, bj
