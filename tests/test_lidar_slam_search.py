@@ -38,7 +38,7 @@ def test_pyramid_levels_are_block_maxima_and_see_blocks_that_start_before_the_fi
 @pytest.mark.parametrize("window_m", [0.3, 1.0, 2.5])
 def test_pyramid_search_finds_the_exhaustive_best_pose(rng, window_m):
     # a random field (no structure: the bound is as loose as it gets) and points with some
-    # negative weights; the depth-first search must return the best score of the whole window
+    # negative weights; the best-first search must return the best score of the whole window
     L = rng.random((120, 140)).astype(np.float32) ** 4
     res = 0.05
     pts = rng.uniform(-2.0, 2.0, (60, 2))
@@ -94,6 +94,17 @@ def test_pyramid_search_with_many_free_space_samples_finds_the_exhaustive_best_p
     n = math.ceil(0.5 / res)
     i, j = round((got[0] - pose[0]) / res) + n, round((got[1] - pose[1]) / res) + n
     assert 0 <= i <= 2 * n and 0 <= j <= 2 * n
+
+
+def test_pyramid_search_keeps_the_prediction_when_no_pose_scores_above_zero(rng):
+    # an empty field: every pose of the window scores 0 (a tie), and the search returns the prediction
+    res = 0.05
+    cfg = CorrelativeConfig(enabled=True, linear_window_m=1.0, angular_window_deg=10.0, resolution_m=res, min_score=0.0)
+    pose = np.array([2.0, 2.5, 0.4])
+    pyramid = field_pyramid(np.zeros((90, 100), np.float32), (0.0, 0.0), res, pyramid_depth(1.0, res))
+    got, score = pyramid_match(pyramid, pose, rng.uniform(-1.0, 1.0, (40, 2)), cfg)
+    assert score == 0.0
+    assert np.array_equal(got, pose)
 
 
 def _brute_force(L, res, pose, pts, w, window_m, along, across):

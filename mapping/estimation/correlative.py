@@ -359,15 +359,23 @@ def field_pyramid(L: NDArray[np.floating], origin: tuple[float, float], resoluti
     # padded by one top block of zeros below and left: a block that starts before the field's first
     # cell still overlaps it, and its bound must see the cells it overlaps
     pad = 1 << int(depth)
-    src = np.asarray(L, dtype=np.float32)
+    src = np.asarray(L)
     out = np.empty((int(depth) + 1, src.shape[0] + pad, src.shape[1] + pad), dtype=np.float32)
     out[0, :pad] = 0.0
     out[0, pad:, :pad] = 0.0
-    out[0, pad:, pad:] = src
+    out[0, pad:, pad:] = src  # to float32 in the copy
     _pyramid_levels(out)
     return FieldPyramid(
         out, (float(origin[0]) - pad * resolution, float(origin[1]) - pad * resolution), float(resolution)
     )
+
+
+@njit(cache=True)
+def _max_into(a, b, out, n):  # pragma: no cover - compiled
+    # out[:n] = the elementwise maximum of a[:n] and b[:n] (contiguous rows: one vectorised loop)
+    for c in range(n):
+        x, y = a[c], b[c]
+        out[c] = x if x >= y else y
 
 
 @njit(cache=True)
@@ -380,19 +388,14 @@ def _pyramid_levels(out):  # pragma: no cover - compiled
         s = 1 << (h - 1)
         prev = out[h - 1]
         cur = out[h]
+        e = max(W - s, 0)
         for r in range(R):
             if r + s < R:
-                for c in range(W):
-                    a, b = prev[r, c], prev[r + s, c]
-                    tmp[c] = a if a >= b else b
+                _max_into(prev[r], prev[r + s], tmp, W)
             else:
                 tmp[:] = prev[r]
-            e = max(W - s, 0)
-            for c in range(e):
-                a, b = tmp[c], tmp[c + s]
-                cur[r, c] = a if a >= b else b
-            for c in range(e, W):
-                cur[r, c] = tmp[c]
+            _max_into(tmp[:e], tmp[s:], cur[r], e)
+            cur[r, e:] = tmp[e:]
 
 
 def pyramid_depth(linear_window_m: float, resolution_m: float) -> int:
