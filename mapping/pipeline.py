@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -37,6 +37,7 @@ from mapping.estimation.mapper import GridSpec, Mapper, MapperConfig
 from mapping.estimation.occupancy import OccupancyGrid
 from mapping.estimation.point_map import PointMap, densified_scan_points
 from mapping.estimation.prealign import LocalMap, PrealignConfig, clip_increment, prealign
+from mapping.estimation.submaps import Submap
 from mapping.evaluation.trajectory_metrics import heading_errors, position_errors
 from mapping.outputs.recorder import SCALAR_HEADING_ERROR, SCALAR_MS_PER_SCAN, SCALAR_POSITION_ERROR
 from mapping.sources.scan_source import ScanSource, ScanTruth
@@ -45,7 +46,16 @@ if TYPE_CHECKING:
     from floorplans.floorplan import Floorplan
     from mapping.outputs.recorder import Recorder
 
-__all__ = ["FrontEndConfig", "RebuiltMap", "ScanRunResult", "grid_spec", "rebuild_maps", "run_scans", "run_slam"]
+__all__ = [
+    "FrontEndConfig",
+    "RebuiltMap",
+    "ScanRunResult",
+    "grid_spec",
+    "rebuild_grid",
+    "rebuild_maps",
+    "run_scans",
+    "run_slam",
+]
 
 
 @dataclass
@@ -230,6 +240,24 @@ class RebuiltMap:
         return self.points.points()
 
 
+def rebuild_grid(
+    poses: NDArray[np.float64],
+    source: ScanSource,
+    labels: NDArray[np.int8],
+    mapper_config: MapperConfig,
+    resolution: float,
+    margin_m: float | None,
+) -> OccupancyGrid:
+    """The occupancy grid (Moravec and Elfes' log odds, :class:`OccupancyGrid`) of the first ``len(poses)`` scans
+    placed at ``poses``; moving points (gate labels) mark nothing."""
+    spec = grid_spec(poses, source.ranges, resolution, margin_m)
+    grid = OccupancyGrid(spec.shape, spec.resolution, spec.origin, mapper_config.occupancy)
+    for k in range(poses.shape[0]):
+        r = source.ranges[k]
+        grid.update(poses[k], r, source.angles, np.isfinite(r) & (labels[k] != MOVING))
+    return grid
+
+
 def rebuild_maps(
     poses: NDArray[np.float64],
     source: ScanSource,
@@ -238,36 +266,51 @@ def rebuild_maps(
     resolution: float,
     margin_m: float | None,
 ) -> RebuiltMap:
-    """The occupancy grid (Moravec and Elfes' log odds, :class:`OccupancyGrid`) and the point map of every
-    scan placed at ``poses``; moving points (gate labels) mark neither."""
-    spec = grid_spec(poses, source.ranges, resolution, margin_m)
-    grid = OccupancyGrid(spec.shape, spec.resolution, spec.origin, mapper_config.occupancy)
-    ox, oy, _ = spec.origin
-    h, w = spec.shape
+    """The occupancy grid (:func:`rebuild_grid`) and the static point map of every scan placed at ``poses``."""
+    grid = rebuild_grid(poses, source, labels, mapper_config, resolution, margin_m)
+    ox, oy, _ = grid.origin
+    h, w = grid.log_odds.shape
     points = PointMap((ox, ox + w * resolution, oy, oy + h * resolution), mapper_config.filter.voxel_size)
     for k in range(poses.shape[0]):
         r = source.ranges[k]
-        finite = np.isfinite(r)
-        grid.update(poses[k], r, source.angles, finite & (labels[k] != MOVING))
         points.insert(densified_scan_points(poses[k], r, source.angles, labels[k] == STATIC, mapper_config.filter), k)
     return RebuiltMap(grid, points)
 
 
-def submap_bounds(res: SlamResult) -> NDArray[np.float64]:
+def submap_bounds(submaps: Sequence[Submap], poses: NDArray[np.float64]) -> NDArray[np.float64]:
     """``(K, 4)`` each submap's extent ``(xmin, xmax, ymin, ymax)`` in the map frame, placed by the optimised
-    pose of its anchor scan (the submap's points are rigid relative to it)."""
-    out = np.zeros((len(res.submaps), 4))
-    for k, sm in enumerate(res.submaps):
+    pose of its anchor scan in ``poses`` (the submap's points are rigid relative to it)."""
+    out = np.zeros((len(submaps), 4))
+    for k, sm in enumerate(submaps):
         pts = sm.points()
         if pts.shape[0] == 0:
-            out[k] = (*res.poses[sm.anchor, :1].repeat(2), *res.poses[sm.anchor, 1:2].repeat(2))
+            out[k] = (*poses[sm.anchor, :1].repeat(2), *poses[sm.anchor, 1:2].repeat(2))
             continue
-        frame = compose(res.poses[sm.anchor], relative(sm.anchor_pose, np.zeros(3)))
+        frame = compose(poses[sm.anchor], relative(sm.anchor_pose, np.zeros(3)))
         c, s = math.cos(frame[2]), math.sin(frame[2])
         x = frame[0] + c * pts[:, 0] - s * pts[:, 1]
         y = frame[1] + s * pts[:, 0] + c * pts[:, 1]
         out[k] = (x.min(), x.max(), y.min(), y.max())
     return out
+
+
+def _log_solved_graph(
+    slam: LidarSlam,
+    source: ScanSource,
+    k: int,
+    t: float,
+    mapper_config: MapperConfig,
+    resolution: float,
+    margin_m: float | None,
+    recorder: Recorder,
+) -> None:
+    """After a graph optimisation at scan ``k``: the occupancy grid rebuilt from the optimised poses of scans
+    ``0..k`` and the pose graph, so the recording shows the map straighten whenever loops close."""
+    poses = np.array(slam.graph.poses).reshape(-1, 3)
+    grid = rebuild_grid(poses, source, np.array(slam.labels), mapper_config, resolution, margin_m)
+    recorder.log_rebuilt_map(k, t, lambda: probability_or_nan(grid), grid.resolution, grid.origin)
+    edges = np.array([(e.i, e.j) for e in slam.graph.loops], dtype=np.int64).reshape(-1, 2)
+    recorder.log_pose_graph(k, t, poses, edges, np.array(slam.local).reshape(-1, 3), submap_bounds(slam.submaps, poses))
 
 
 def run_slam(
@@ -295,11 +338,17 @@ def run_slam(
     no_pose = np.full(3, np.nan)
     no_movers = np.empty((0, 2))
     t0_run = float(source.times[0])
+    solves = 0
     for k in range(S):
         ranges = source.ranges[k]
         u = source.increments[k] if (source.increments is not None and k > 0) else None
         pose = slam.step(ranges, angles, u)
         lab = slam.labels[-1]
+        if slam.solves != solves and recorder.draws_scans:
+            solves = slam.solves
+            _log_solved_graph(
+                slam, source, k, float(source.times[k]) - t0_run, mapper_config, resolution, margin_m, recorder
+            )
         if recorder.draws_scans:  # what a NullRecorder would discard is not built
             ok = np.isfinite(ranges)
             scalars = {
@@ -333,7 +382,7 @@ def run_slam(
         res.poses,
         np.array([(e.i, e.j) for e in res.loops], dtype=np.int64).reshape(-1, 2),
         res.front_end_poses,
-        submap_bounds(res),
+        submap_bounds(res.submaps, res.poses),
     )
     total = res.front_ms + res.back_ms
     total[-1] += rebuild_ms

@@ -250,6 +250,7 @@ class LidarSlam:
         self._candidates: list[LoopEdge] = []  # closures waiting for one that agrees
         self._cached: list[int] = []  # submaps whose search pyramid is kept, least recently searched first
         self._pending = 0
+        self.solves = 0  # graph optimisations so far (a caller redraws the map when it changes)
         self._prev: tuple[NDArray[np.float64], NDArray[np.int8]] | None = None
         self._layout = None
         self._inserted = np.array([STATIC, UNCONFIRMED] if config.insert_unconfirmed else [STATIC], dtype=np.int8)
@@ -476,6 +477,7 @@ class LidarSlam:
     def _solve(self) -> None:
         poses = self.graph.optimize()
         self._pending = 0
+        self.solves += 1
         self.correction = relative(self.local[-1], np.zeros(3))  # local^-1
         self.correction = compose(poses[-1], self.correction)
 

@@ -233,6 +233,15 @@ class Recorder(Protocol):
         origin: ArrayLike,
     ) -> None: ...
 
+    def log_rebuilt_map(
+        self,
+        step: int,
+        time: float,
+        probability: ArrayLike | Callable[[], ArrayLike],
+        resolution: float,
+        origin: ArrayLike,
+    ) -> None: ...
+
     def log_pose_graph(
         self,
         step: int,
@@ -299,6 +308,16 @@ class NullRecorder:
         return False
 
     def log_occupancy(
+        self,
+        step: int,
+        time: float,
+        probability: ArrayLike | Callable[[], ArrayLike],
+        resolution: float,
+        origin: ArrayLike,
+    ) -> None:
+        return None
+
+    def log_rebuilt_map(
         self,
         step: int,
         time: float,

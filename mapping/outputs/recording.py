@@ -626,6 +626,22 @@ class RerunRecorder:
         """
         if not self.wants_occupancy(step):
             return
+        self.log_rebuilt_map(step, time, probability, resolution, origin)  # the same drawing, on its schedule
+
+    def log_rebuilt_map(
+        self,
+        step: int,
+        time: float,
+        probability: ArrayLike | Callable[[], ArrayLike],
+        resolution: float,
+        origin: ArrayLike,
+    ) -> None:
+        """Log an occupancy grid rebuilt after a pose-graph optimisation, whatever ``occupancy_every``.
+
+        It replaces the live grid from ``step`` on (the same entity); the parameters are those of
+        :meth:`log_occupancy`.
+        """
+        self._check_open()
         t0 = _time.perf_counter()
         p = probability() if callable(probability) else probability
         img = probability_image(p)
