@@ -427,13 +427,13 @@ def pyramid_match(
     rotation and level wait in one priority queue, and the block of highest bound is split next
     into its four children; a single translation is scored exactly, and the search stops when no
     open bound beats the best score found (best-first branch and bound, Land and Doig 1960; the
-    order of Olson 2009's multi-resolution search). It opens only blocks whose bound beats the
-    best score of the window, which a depth-first search (Hess et al. 2016, Algorithm 3) also
-    opens, and it also opens those its first, poorer leaves do not cut. The result is exact: the
-    best pose of the window, as the exhaustive search would give it (up to exact ties); the
-    prediction's cell, with score 0, when no pose scores above 0. Its cost grows with the window
-    far less than the two-level search's, which is what lets the window cover a whole step of a
-    log whose scans are a metre or more apart.
+    order of Olson 2009's multi-resolution search). It opens only the blocks whose bound beats
+    the window's best score, which every branch and bound must open; a depth-first search (Hess
+    et al. 2016, Algorithm 3) also opens those that its first, poorer leaves fail to cut. The
+    result is exact: the best pose of the window, as the exhaustive search would give it (up to
+    exact ties); the prediction's cell, with score 0, when no pose scores above 0. Its cost grows
+    with the window far less than the two-level search's, which is what lets the window cover a
+    whole step of a log whose scans are a metre or more apart.
 
     Returns
     -------
