@@ -87,17 +87,7 @@ def _heading_error_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     [
         ("log", "auto", 0.03, 0.5),
         ("none", "filter", 0.10, 2.0),
-        pytest.param(
-            "none",
-            "auto",
-            0.10,
-            2.0,
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="lidar SLAM in an 8 x 6 m room where every wall is near: the saturated field's flat tops "
-                "bias each match by millimetres, 0.17 m after 24 scans (issue 13)",
-            ),
-        ),
+        ("none", "auto", 0.10, 2.0),
     ],
 )
 def test_synthetic_log_end_to_end(tmp_path, synthetic, odometry, backend, bound_m, bound_deg):

@@ -100,6 +100,7 @@ class LidarSlamConfig:
     surface_jump_m: float = 0.10  # m; neighbours whose ranges differ by less than this
     surface_jump_rel: float = 0.10  # plus this fraction of the range are one surface
     scans_per_submap: int = 30  # scans in a finished submap (two active submaps, offset by half)
+    refine_half_scans: float = 5.0  # scans; the refinement field is one half on a surface seen by this many
     # gate
     gate: str = "none"  # "euclidean" (the paper's test against the previous scan) or "none"
     insert_unconfirmed: bool = (
@@ -163,6 +164,7 @@ class LidarSlamConfig:
             "surface_spacing_m",
             "loop_agree_m",
             "loop_agree_deg",
+            "refine_half_scans",
         )
         for name in positive:
             value = float(getattr(self, name))
@@ -343,7 +345,9 @@ class LidarSlam:
             sp, sw = self._search_points(pts, w)
             pyr = field_pyramid(fld.M, fld.origin, fld.resolution, pyramid_depth(cfg.linear_window_m, fld.resolution))
             coarse, _ = pyramid_match(pyr, pred, sp, self._search, sw, cfg.prior_sigma_across_m)
-            pose, score, _ = refine_pose(fld, coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w)
+            pose, score, _ = refine_pose(
+                target.surface_field(), coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
+            )
         motion = relative(self.local[-1], pose) if k else np.zeros(3)
         labels = self._gate(r, a, motion)
         self._prev = (r, labels)
@@ -351,7 +355,8 @@ class LidarSlam:
         surf, weights = surface_points(r, a, keep, cfg.surface_spacing_m, cfg.surface_jump_m, cfg.surface_jump_rel)
         static_pts = self._world(pose, surf)
         if k % max(1, cfg.scans_per_submap // 2) == 0:
-            sm = Submap(len(self.submaps), k, pose, cfg.resolution_m, cfg.sigma_m)
+            half = cfg.refine_half_scans / cfg.surface_spacing_m  # a scan lays 1 / spacing weight per metre
+            sm = Submap(len(self.submaps), k, pose, cfg.resolution_m, cfg.sigma_m, half)
             self.submaps.append(sm)
             self.active.append(sm)
         for sm in self.active:

@@ -2,12 +2,22 @@
 
 A submap is a fixed number of consecutive scans placed with the front end's poses (Hess, Kohler,
 Rapp and Andor, "Real-time loop closure in 2D LIDAR SLAM", ICRA 2016, Sec. IV). It is matched
-through a smooth field: every point is splatted bilinearly onto a grid, the grid is blurred by a
-Gaussian of std ``sigma`` and saturated, ``M(x) = 1 - exp(-D(x))``, where ``D`` is the sum of
-unit-peak Gaussians centred on the points. Every step (splatting, blur, saturation, the bicubic
-interpolation of :func:`refine_pose`) is a continuous function of the points and of the query,
-so a last-bit change of a range moves the field, and the converged match, by a last bit; a field
-made of hard cell occupancy or distance cut-offs would flip whole cells instead.
+through two smooth fields made of the same points, splatted bilinearly onto a grid and blurred by
+a Gaussian of std ``sigma``:
+
+- the search field (:func:`smooth_field`): each cell's occupancy saturated before the blur and
+  the blurred grid clipped at one wall's worth, so that a lone far return counts as much as a
+  dense near wall when the correlative search picks a basin;
+- the refinement field (:func:`surface_field`): the blurred point density itself, compressed by
+  the strictly increasing ``D / (D + D_half)``. An increasing function of the density keeps the
+  density's ridge, which lies on a surface of uniform weight; the saturation and the clip of the
+  search field move the ridge to a cell centre or flatten it, which biases each converged match
+  by millimetres.
+
+Every step (splatting, blur, saturation, the bicubic interpolation of :func:`refine_pose`) is a
+continuous function of the points and of the query, so a last-bit change of a range moves the
+fields, and the converged match, by a last bit; a field made of hard cell occupancy or distance
+cut-offs would flip whole cells instead.
 
 No input/output happens here.
 """
@@ -26,7 +36,16 @@ from mapping.estimation.correlative import FieldPyramid, LikelihoodField, _block
 
 FIELD_CEILING = 1.0  # the field is linear in the blurred occupancy up to one wall's worth, then flat
 
-__all__ = ["SmoothField", "Submap", "field_values", "refine_pose", "smooth_field", "surface_points"]
+__all__ = [
+    "SmoothField",
+    "Submap",
+    "SurfaceField",
+    "field_values",
+    "refine_pose",
+    "smooth_field",
+    "surface_field",
+    "surface_points",
+]
 
 
 @dataclass
@@ -59,25 +78,231 @@ def smooth_field(
     that it is continuous in the points). The grid covers the points' extent plus ``margin`` metres.
     """
     res = float(resolution)
+    grid = _splatted(points, res, margin, weights)
+    if grid is None:
+        return SmoothField(np.zeros((1, 1)), (0.0, 0.0), res)
+    n, origin = grid
+    occupied = 1.0 - np.exp(-n)  # per cell: about 0.63 for one point, towards 1 for many
+    D = _blurred(occupied, res, sigma)  # a line of full cells peaks at 1
+    # saturated at one wall's worth: a lone far return counts as much as a dense near wall (which picks
+    # the right basin among sparse returns); the refinement uses surface_field, whose ridge is not moved
+    return SmoothField(np.minimum(D, FIELD_CEILING) / FIELD_CEILING, origin, res)
+
+
+def _splatted(
+    points: NDArray[np.float64], resolution: float, margin: float, weights: NDArray[np.float64] | None
+) -> tuple[NDArray[np.float64], tuple[float, float]] | None:
+    """The points' weights splatted bilinearly on a grid covering their extent plus ``margin``, and its origin."""
+    res = float(resolution)
     pts = np.asarray(points, dtype=np.float64)
     w = np.ones(pts.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
     ok = np.all(np.isfinite(pts), axis=1)
     pts, w = pts[ok], w[ok]
     if pts.shape[0] == 0:
-        return SmoothField(np.zeros((1, 1)), (0.0, 0.0), res)
+        return None
     lo = np.floor((pts.min(axis=0) - margin) / res) * res
     hi = pts.max(axis=0) + margin
     W, H = (int(v) + 1 for v in np.ceil((hi - lo) / res))
-    D = np.zeros((H, W), dtype=np.float64)
-    _splat(pts[:, 0].copy(), pts[:, 1].copy(), w.copy(), float(lo[0]), float(lo[1]), res, D)
-    s = sigma / res
+    n = np.zeros((H, W), dtype=np.float64)
+    _splat(pts[:, 0].copy(), pts[:, 1].copy(), w.copy(), float(lo[0]), float(lo[1]), res, n)
+    return n, (float(lo[0]), float(lo[1]))
+
+
+def _blurred(grid: NDArray[np.float64], resolution: float, sigma: float) -> NDArray[np.float64]:
+    """``grid`` convolved with a Gaussian of std ``sigma`` (m) and multiplied by its width ``sqrt(2 pi) sigma / res``.
+
+    The factor makes a straight line of cells holding ``lambda`` each peak at ``lambda`` across it.
+    """
+    s = sigma / resolution
     k = 2 * math.ceil(4.0 * s) + 1
-    occupied = 1.0 - np.exp(-D)  # per cell: about 0.63 for one point, towards 1 for many
-    D = cv2.GaussianBlur(occupied, (k, k), s, borderType=cv2.BORDER_CONSTANT)
-    D *= math.sqrt(2.0 * math.pi) * s  # a unit-sum kernel times its width: a line of full cells peaks at 1
-    # saturated at one wall's worth: a lone far return counts as much as a dense near wall (which picks
-    # the right basin among sparse returns); the flat tops bias a match by millimetres to centimetres
-    return SmoothField(np.minimum(D, FIELD_CEILING) / FIELD_CEILING, (float(lo[0]), float(lo[1])), res)
+    out = cv2.GaussianBlur(grid, (k, k), s, borderType=cv2.BORDER_CONSTANT)
+    out *= math.sqrt(2.0 * math.pi) * s
+    return out
+
+
+SURFACE_SUPPORT = 9.0  # squared Mahalanobis radius (3 std) where a cell's Gaussian is tapered to zero
+
+
+@dataclass
+class SurfaceField:
+    """The refinement field: per cell (row = y, column = x) the Gaussian of the points binned softly on it.
+
+    ``C[j, i] = (k, mx, my, A11, A12, A22)``: the cell's peak factor, the weighted mean of its points
+    (world, m) and the inverse of their covariance plus ``sigma^2 I`` (1/m^2); ``k = 0`` for an empty
+    cell. ``reach`` is how many cells around a query can hold a Gaussian whose support covers it.
+    """
+
+    C: NDArray[np.float64]  # (H, W, 6)
+    origin: tuple[float, float]  # m, world position of the corner of cell (0, 0)
+    resolution: float  # m per cell
+    half_weight: float  # weight per metre of surface at which the field is one half
+    reach: int  # cells
+
+
+def surface_field(
+    points: NDArray[np.float64],
+    resolution: float,
+    sigma: float,
+    margin: float,
+    half_weight: float,
+    weights: NDArray[np.float64] | None = None,
+) -> SurfaceField:
+    """The refinement field ``M = D / (D + half_weight)`` of the points ``m_j`` ``(N, 2)`` with weights ``w_j``.
+
+    Each point is binned bilinearly on the grid's cells (as the splat of :func:`smooth_field`), and
+    each cell keeps the weighted mean ``mu_c`` and covariance ``Sigma_c`` of what it received: the
+    cell's Gaussian ``N(x; mu_c, Sigma_c + sigma^2 I)`` (the normal distributions transform of
+    Biber and Strasser, IROS 2003, with the points' own blur ``sigma`` added), weighted by the
+    cell's total weight and tapered to zero at :data:`SURFACE_SUPPORT`. ``D`` is their sum, scaled
+    so that a straight surface carrying ``lambda`` weight per metre peaks near ``lambda``
+    (weight per metre of surface). A cell's mean and covariance are those of the points, not of
+    the grid: on a straight surface every cell's Gaussian is centred on it and flat across it, so
+    the ridge of ``D`` lies on the surface wherever it crosses the cells (a field sampled at cell
+    centres and interpolated moves it towards them by up to a fifth of a cell). ``M`` is strictly
+    increasing in ``D``, so the ridge stays, and it is never flat: a surface seen by many scans
+    saturates towards 1 smoothly (the likelihood field of Thrun, Burgard and Fox, *Probabilistic
+    Robotics*, 2005, Sec. 6.4, with a density instead of a distance). The binning weights, means
+    and covariances are continuous in the points, so the field is too.
+    """
+    res = float(resolution)
+    pts = np.asarray(points, dtype=np.float64)
+    w = np.ones(pts.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
+    ok = np.all(np.isfinite(pts), axis=1)
+    pts, w = pts[ok], w[ok]
+    if pts.shape[0] == 0:
+        return SurfaceField(np.zeros((1, 1, 6)), (0.0, 0.0), res, float(half_weight), 0)
+    lo = np.floor((pts.min(axis=0) - margin) / res) * res
+    hi = pts.max(axis=0) + margin
+    W, H = (int(v) + 1 for v in np.ceil((hi - lo) / res))
+    C = np.zeros((H, W, 6))
+    _bin_moments(pts[:, 0].copy(), pts[:, 1].copy(), w.copy(), float(lo[0]), float(lo[1]), res, C)
+    widest = _cell_gaussians(C, float(lo[0]), float(lo[1]), res, float(sigma))
+    # a cell's mean lies within a cell of its centre, its support within sqrt(Q * widest variance) of its mean
+    reach = math.ceil((res + math.sqrt(SURFACE_SUPPORT * widest)) / res) + 1
+    return SurfaceField(C, (float(lo[0]), float(lo[1])), res, float(half_weight), reach)
+
+
+@njit(cache=True)
+def _bin_moments(px, py, w, ox, oy, res, C):  # pragma: no cover - compiled
+    """Accumulate per cell the bilinear weight, and its first and second moments about the cell's centre."""
+    H, W = C.shape[0], C.shape[1]
+    for p in range(px.shape[0]):
+        fx = (px[p] - ox) / res - 0.5
+        fy = (py[p] - oy) / res - 0.5
+        i0 = math.floor(fx)
+        j0 = math.floor(fy)
+        ax = fx - i0
+        ay = fy - j0
+        for dj in range(2):
+            for di in range(2):
+                i = i0 + di
+                j = j0 + dj
+                if 0 <= i < W and 0 <= j < H:
+                    b = w[p] * (ax if di else 1.0 - ax) * (ay if dj else 1.0 - ay)
+                    dx = px[p] - (ox + (i + 0.5) * res)
+                    dy = py[p] - (oy + (j + 0.5) * res)
+                    C[j, i, 0] += b
+                    C[j, i, 1] += b * dx
+                    C[j, i, 2] += b * dy
+                    C[j, i, 3] += b * dx * dx
+                    C[j, i, 4] += b * dx * dy
+                    C[j, i, 5] += b * dy * dy
+
+
+@njit(cache=True)
+def _cell_gaussians(C, ox, oy, res, sigma):  # pragma: no cover - compiled
+    """Turn the moments into ``(k, mx, my, A11, A12, A22)`` in place; returns the largest variance of a cell's Gaussian."""
+    H, W = C.shape[0], C.shape[1]
+    s2 = sigma * sigma
+    widest = s2
+    line = math.sqrt(2.0 * math.pi) * sigma  # a line's peak, times this, is its weight per metre
+    for j in range(H):
+        for i in range(W):
+            S0 = C[j, i, 0]
+            if S0 <= 0.0:
+                C[j, i, 0] = 0.0
+                continue
+            mx = C[j, i, 1] / S0
+            my = C[j, i, 2] / S0
+            sxx = max(C[j, i, 3] / S0 - mx * mx, 0.0) + s2
+            syy = max(C[j, i, 5] / S0 - my * my, 0.0) + s2
+            sxy = C[j, i, 4] / S0 - mx * my
+            det = sxx * syy - sxy * sxy
+            half_tr = 0.5 * (sxx + syy)
+            widest = max(widest, half_tr + math.sqrt(max(half_tr * half_tr - det, 0.0)))
+            C[j, i, 0] = S0 * line / (2.0 * math.pi * math.sqrt(det))
+            C[j, i, 1] = ox + (i + 0.5) * res + mx
+            C[j, i, 2] = oy + (j + 0.5) * res + my
+            C[j, i, 3] = syy / det
+            C[j, i, 4] = -sxy / det
+            C[j, i, 5] = sxx / det
+    return widest
+
+
+@njit(cache=True)
+def _surface_eval(C, ox, oy, res, reach, half, x, y, out):  # pragma: no cover - compiled
+    """``M = D / (D + half)`` and its gradient (per metre) at world points; 0 where no cell reaches."""
+    H, W = C.shape[0], C.shape[1]
+    Q = SURFACE_SUPPORT
+    for p in range(x.shape[0]):
+        ic = math.floor((x[p] - ox) / res)
+        jc = math.floor((y[p] - oy) / res)
+        D = 0.0
+        gx = 0.0
+        gy = 0.0
+        for j in range(max(jc - reach, 0), min(jc + reach + 1, H)):
+            for i in range(max(ic - reach, 0), min(ic + reach + 1, W)):
+                k = C[j, i, 0]
+                if k == 0.0:
+                    continue
+                dx = x[p] - C[j, i, 1]
+                dy = y[p] - C[j, i, 2]
+                ax = C[j, i, 3] * dx + C[j, i, 4] * dy  # A d
+                ay = C[j, i, 4] * dx + C[j, i, 5] * dy
+                q = dx * ax + dy * ay
+                if q >= Q:
+                    continue
+                t = 1.0 - q / Q
+                e = k * math.exp(-0.5 * q)
+                D += e * t * t
+                dq = -e * (0.5 * t * t + 2.0 * t / Q)  # d(value)/dq
+                gx += 2.0 * dq * ax
+                gy += 2.0 * dq * ay
+        f = half / ((D + half) * (D + half))  # dM/dD
+        out[p, 0] = D / (D + half)
+        out[p, 1] = f * gx
+        out[p, 2] = f * gy
+
+
+@njit(cache=True)
+def _surface_misfit(C, ox, oy, res, reach, half, px, py, sw, x, y, th, r, J):  # pragma: no cover - compiled
+    """As :func:`_misfit`, on a :class:`SurfaceField`."""
+    c = math.cos(th)
+    s = math.sin(th)
+    n = px.shape[0]
+    wx = np.empty(n)
+    wy = np.empty(n)
+    for p in range(n):
+        wx[p] = x + c * px[p] - s * py[p]
+        wy[p] = y + s * px[p] + c * py[p]
+    v = np.empty((n, 3))
+    _surface_eval(C, ox, oy, res, reach, half, wx, wy, v)
+    return _residuals(v, px, py, sw, c, s, r, J)
+
+
+@njit(cache=True)
+def _residuals(v, px, py, sw, c, s, r, J):  # pragma: no cover - compiled
+    """Residuals ``sw (1 - M)`` and their Jacobian in ``(x, y, theta)`` from the field's values ``v``; the weighted mean of M."""
+    score = 0.0
+    for p in range(px.shape[0]):
+        r[p] = (1.0 - v[p, 0]) * sw[p]
+        dtx = -s * px[p] - c * py[p]
+        dty = c * px[p] - s * py[p]
+        J[p, 0] = -v[p, 1] * sw[p]
+        J[p, 1] = -v[p, 2] * sw[p]
+        J[p, 2] = -(v[p, 1] * dtx + v[p, 2] * dty) * sw[p]
+        score += sw[p] * sw[p] * v[p, 0]
+    return score
 
 
 @njit(cache=True)
@@ -232,27 +457,23 @@ def _misfit(M, ox, oy, res, px, py, sw, x, y, th, r, J):  # pragma: no cover - c
         wy[p] = y + s * px[p] + c * py[p]
     v = np.empty((n, 3))
     _interp(M, ox, oy, res, wx, wy, v)
-    score = 0.0
-    for p in range(n):
-        r[p] = (1.0 - v[p, 0]) * sw[p]
-        dtx = -s * px[p] - c * py[p]
-        dty = c * px[p] - s * py[p]
-        J[p, 0] = -v[p, 1] * sw[p]
-        J[p, 1] = -v[p, 2] * sw[p]
-        J[p, 2] = -(v[p, 1] * dtx + v[p, 2] * dty) * sw[p]
-        score += sw[p] * sw[p] * v[p, 0]
-    return score
+    return _residuals(v, px, py, sw, c, s, r, J)
 
 
-def field_values(field: SmoothField, xy: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``(N, 3)``: the bicubic value of the field and its gradient (per metre) at world points ``(N, 2)``."""
+def field_values(field: SmoothField | SurfaceField, xy: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``(N, 3)``: the value of the field and its gradient (per metre) at world points ``(N, 2)`` (bicubic on a grid)."""
     out = np.empty((xy.shape[0], 3))
-    _interp(field.M, field.origin[0], field.origin[1], field.resolution, xy[:, 0].copy(), xy[:, 1].copy(), out)
+    x, y = xy[:, 0].copy(), xy[:, 1].copy()
+    if isinstance(field, SurfaceField):
+        f = field
+        _surface_eval(f.C, f.origin[0], f.origin[1], f.resolution, f.reach, f.half_weight, x, y, out)
+    else:
+        _interp(field.M, field.origin[0], field.origin[1], field.resolution, x, y, out)
     return out
 
 
 def refine_pose(
-    field: SmoothField,
+    field: SmoothField | SurfaceField,
     pose: NDArray[np.float64],
     points_xy: NDArray[np.float64],
     prior_pose: NDArray[np.float64] | None = None,
@@ -295,11 +516,17 @@ def refine_pose(
     J, J2 = np.empty((n, 3)), np.empty((n, 3))
     Jp = np.diag([wt, wt, wr])
     JpJp = Jp.T @ Jp  # the prior's information, the same at every pose
-    M, ox, oy, res = field.M, field.origin[0], field.origin[1], field.resolution
+    ox, oy, res = field.origin[0], field.origin[1], field.resolution
     diag = np.arange(3)
 
+    def misfit(x, r_out, J_out):
+        if isinstance(field, SurfaceField):
+            f = field
+            return _surface_misfit(f.C, ox, oy, res, f.reach, f.half_weight, px, py, sw, x[0], x[1], x[2], r_out, J_out)
+        return _misfit(field.M, ox, oy, res, px, py, sw, x[0], x[1], x[2], r_out, J_out)
+
     def terms(x, r_out, J_out):
-        score = _misfit(M, ox, oy, res, px, py, sw, x[0], x[1], x[2], r_out, J_out)
+        score = misfit(x, r_out, J_out)
         dth = math.atan2(math.sin(x[2] - prior[2]), math.cos(x[2] - prior[2]))
         rp = np.array([wt * (x[0] - prior[0]), wt * (x[1] - prior[1]), wr * dth])
         return rp, score
@@ -332,23 +559,34 @@ def refine_pose(
 
 
 class Submap:
-    """A fixed number of scans, their points in the front end's frame, and the smooth field made of them.
+    """A fixed number of scans, their points in the front end's frame, and the smooth fields made of them.
 
     ``anchor`` is the index of the submap's first scan: its pose node in the pose graph stands for
-    the submap's frame (the points are rigid relative to it). The field is rebuilt lazily after
-    an insertion.
+    the submap's frame (the points are rigid relative to it). The fields are rebuilt lazily after
+    an insertion; ``half_weight`` (weight per metre of surface) is the refinement field's
+    half-value density (:func:`surface_field`).
     """
 
-    def __init__(self, index: int, anchor: int, anchor_pose: NDArray[np.float64], resolution: float, sigma: float):
+    def __init__(
+        self,
+        index: int,
+        anchor: int,
+        anchor_pose: NDArray[np.float64],
+        resolution: float,
+        sigma: float,
+        half_weight: float = 200.0,
+    ):
         self.index = int(index)
         self.anchor = int(anchor)
         self.anchor_pose = np.array(anchor_pose, dtype=np.float64)  # front-end pose of the anchor scan
         self.resolution = float(resolution)
         self.sigma = float(sigma)
+        self.half_weight = float(half_weight)
         self.scans: list[int] = []
         self._points: list[NDArray[np.float64]] = []
         self._weights: list[NDArray[np.float64]] = []
         self._field: SmoothField | None = None
+        self._surface: SurfaceField | None = None
         self._pyramid: FieldPyramid | None = None
         self._centre: NDArray[np.float64] | None = None
         self.finished = False
@@ -362,6 +600,7 @@ class Submap:
         self._points.append(np.asarray(points_world, dtype=np.float64))
         self._weights.append(np.asarray(weights, dtype=np.float64))
         self._field = None
+        self._surface = None
         self._pyramid = None
         self._centre = None
 
@@ -369,12 +608,24 @@ class Submap:
         """``(N, 2)`` every inserted point, front end's frame."""
         return np.vstack(self._points) if self._points else np.zeros((0, 2))
 
+    def _margin(self) -> float:
+        return 4.0 * self.sigma + 1.0  # m; the fields reach past the points by the blur and a metre
+
     def field(self) -> SmoothField:
-        """The smooth field of the submap's points (cached until the next insertion)."""
+        """The search field of the submap's points (:func:`smooth_field`; cached until the next insertion)."""
         if self._field is None:
             w = np.concatenate(self._weights) if self._weights else np.zeros(0)
-            self._field = smooth_field(self.points(), self.resolution, self.sigma, 4.0 * self.sigma + 1.0, w)
+            self._field = smooth_field(self.points(), self.resolution, self.sigma, self._margin(), w)
         return self._field
+
+    def surface_field(self) -> SurfaceField:
+        """The refinement field of the submap's points (:func:`surface_field`; cached until the next insertion)."""
+        if self._surface is None:
+            w = np.concatenate(self._weights) if self._weights else np.zeros(0)
+            self._surface = surface_field(
+                self.points(), self.resolution, self.sigma, self._margin(), self.half_weight, w
+            )
+        return self._surface
 
     def drop_pyramid(self) -> None:
         """Free the cached pyramid (it holds several copies of the field)."""
