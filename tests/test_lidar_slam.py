@@ -12,7 +12,7 @@ from mapping.cli import main
 from mapping.core.se2 import compose, relative
 from mapping.estimation.lidar_slam import LidarSlam, LidarSlamConfig
 from mapping.estimation.pose_graph import LoopEdge, PoseGraph
-from mapping.estimation.submaps import field_values, refine_pose, smooth_field, surface_points
+from mapping.estimation.submaps import field_values, refine_pose, smooth_field, surface_field, surface_points
 from mapping.outputs.export import write_tum
 from mapping.sources.logreader import read_log
 
@@ -33,9 +33,45 @@ def test_refinement_converges_to_the_pose_a_scan_was_placed_with():
     assert score > 0.8 and np.all(np.linalg.eigvalsh(H) > 0)
 
 
-def test_field_gradient_is_the_derivative_of_its_value(rng):
+def test_surface_field_refinement_returns_to_the_pose_within_a_millimetre():
+    # the same L of walls: on the refinement field the converged pose is the one the points were
+    # placed with, to well under the search field's bias (its ridge sits off the walls by millimetres)
+    a = np.radians(np.arange(-90.0, 90.0, 1.0))
+    r = np.minimum(3.0 / np.maximum(np.cos(a), 1e-9), 2.0 / np.maximum(np.abs(np.sin(a)), 1e-9))
+    pts, w = surface_points(r, a, np.ones_like(r, dtype=bool), 0.025, 0.1, 0.1)
+    truth = np.array([0.31, -0.217, 0.1])
+    c, s = math.cos(truth[2]), math.sin(truth[2])
+    world = truth[:2] + pts @ np.array([[c, s], [-s, c]])
+    field = surface_field(world, 0.05, 0.04, 1.0, 200.0, w)
+    scan = np.column_stack([r * np.cos(a), r * np.sin(a)])
+    got, _, H = refine_pose(field, truth + np.array([0.03, -0.02, math.radians(1.0)]), scan)
+    assert np.hypot(*(got[:2] - truth[:2])) < 1e-3 and abs(got[2] - truth[2]) < math.radians(0.02)
+    assert np.all(np.linalg.eigvalsh(H) > 0)
+
+
+def _ridge_offset(make, y0: float) -> float:
+    """Where across a straight wall at ``y = y0`` the field of ``make`` peaks, minus ``y0`` (m)."""
+    x = np.arange(-2.0, 2.0001, 0.025)
+    field = make(np.column_stack([x, np.full_like(x, y0)]))
+    ys = np.arange(y0 - 0.02, y0 + 0.02, 5e-5)
+    v = field_values(field, np.column_stack([np.full_like(ys, 0.013), ys]))[:, 0]
+    return float(ys[np.argmax(v)] - y0)
+
+
+def test_surface_field_ridge_lies_on_a_wall_wherever_it_crosses_the_cells():
+    # walls every 2.5 mm across one 5 cm cell: the refinement field peaks on the wall (to the 0.05 mm
+    # sampling); the search field, saturated per cell and interpolated from cell centres, by millimetres off
+    offsets = np.arange(1.0, 1.05, 0.0025)
+    surface = [_ridge_offset(lambda p: surface_field(p, 0.05, 0.04, 1.16, 200.0), y0) for y0 in offsets]
+    search = [_ridge_offset(lambda p: smooth_field(p, 0.05, 0.04, 1.16), y0) for y0 in offsets]
+    assert np.max(np.abs(surface)) <= 1e-4
+    assert np.max(np.abs(search)) > 2e-3
+
+
+@pytest.mark.parametrize("kind", ["search", "surface"])
+def test_field_gradient_is_the_derivative_of_its_value(rng, kind):
     pts = rng.uniform(-2, 2, size=(200, 2))
-    field = smooth_field(pts, 0.05, 0.05, 0.5)
+    field = smooth_field(pts, 0.05, 0.05, 0.5) if kind == "search" else surface_field(pts, 0.05, 0.05, 0.5, 5.0)
     q = rng.uniform(-1.5, 1.5, size=(50, 2))
     v = field_values(field, q)
     h = 1e-6

@@ -8,8 +8,10 @@ Front end (local SLAM), per scan:
 2. The correlative branch-and-bound search of a window around it on the active submap's field
    (:func:`mapping.estimation.correlative.pyramid_match`, exact on a pyramid of block maxima),
    under a prior wider along the predicted heading than across it, then the refinement of the
-   best pose to convergence on the same field with a weak pull to the prediction
-   (:func:`mapping.estimation.submaps.refine_pose`).
+   best pose to convergence with a weak pull to the prediction
+   (:func:`mapping.estimation.submaps.refine_pose`) on the submap's surface field, whose ridge
+   lies on the surfaces (:func:`mapping.estimation.submaps.surface_field`; the search field's
+   saturation biases a converged match by millimetres, which add up scan after scan).
 3. Optionally (``gate="euclidean"``) the moving-object gate (the paper's Euclidean test against
    the previous scan, :func:`mapping.estimation.gate.euclidean_labels`): then its moving returns
    stay out of the submaps. Off by default: with a metre between scans, parallax makes the
@@ -68,7 +70,10 @@ class LidarSlamConfig:
     because turns come in bursts and a constant-velocity turn overshoots after one (up to 95 deg
     off on fhw), and the largest turn between scans on the shared logs is 81 deg: +-90 deg. It
     repeats the last step's translation, which misses by at most 1.5 m, and by 2.9 m where a
-    log's correcting run dropped scans (orebro): +-3 m. See docs/real_logs.md, "Lidar SLAM".
+    log's correcting run dropped scans (orebro): +-3 m. The prior along the heading (6 m) is nearly
+    flat over that window, so such a step is not pulled back towards the prediction (with 3 m,
+    orebro's 2.9 m step lost to a 1.5 m alias); the one across it (1 m) keeps a scan from sliding
+    sideways along a corridor. See docs/real_logs.md, "Lidar SLAM".
     """
 
     # scan points
@@ -81,7 +86,7 @@ class LidarSlamConfig:
     resolution_m: float = 0.05  # m; cell of the submaps' fields
     sigma_m: float = 0.04  # m; std of each point's Gaussian in the smooth field
     coarse_factor: int = 8  # cells per side of the branch-and-bound blocks
-    prior_sigma_m: float = 3.0  # m; the search's Gaussian prior on the distance from the prediction, along its heading
+    prior_sigma_m: float = 6.0  # m; the search's Gaussian prior on the distance from the prediction, along its heading
     prior_sigma_across_m: float = 1.0  # m; and across it (sideways only by turning while driving: <= 1.2 m on the logs)
     prior_sigma_deg: float = 180.0  # deg; and on the turn from it (180: next to none; the free-space test decides)
     range_weight_power: float = 1.0  # points weigh range^this (1: each beam counts the surface it spans)

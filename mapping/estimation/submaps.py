@@ -127,12 +127,13 @@ SURFACE_SUPPORT = 9.0  # squared Mahalanobis radius (3 std) where a cell's Gauss
 class SurfaceField:
     """The refinement field: per cell (row = y, column = x) the Gaussian of the points binned softly on it.
 
-    ``C[j, i] = (k, mx, my, A11, A12, A22)``: the cell's peak factor, the weighted mean of its points
-    (world, m) and the inverse of their covariance plus ``sigma^2 I`` (1/m^2); ``k = 0`` for an empty
-    cell. ``reach`` is how many cells around a query can hold a Gaussian whose support covers it.
+    ``K[j, i]`` is the cell's peak factor (0 for an empty cell) and ``G[j, i] = (mx, my, A11, A12, A22)``
+    the weighted mean of its points (world, m) and the inverse of their covariance plus ``sigma^2 I``
+    (1/m^2). ``reach`` is how many cells around a query can hold a Gaussian whose support covers it.
     """
 
-    C: NDArray[np.float64]  # (H, W, 6)
+    K: NDArray[np.float64]  # (H, W)
+    G: NDArray[np.float64]  # (H, W, 5)
     origin: tuple[float, float]  # m, world position of the corner of cell (0, 0)
     resolution: float  # m per cell
     half_weight: float  # weight per metre of surface at which the field is one half
@@ -154,11 +155,11 @@ def surface_field(
     cell's Gaussian ``N(x; mu_c, Sigma_c + sigma^2 I)`` (the normal distributions transform of
     Biber and Strasser, IROS 2003, with the points' own blur ``sigma`` added), weighted by the
     cell's total weight and tapered to zero at :data:`SURFACE_SUPPORT`. ``D`` is their sum, scaled
-    so that a straight surface carrying ``lambda`` weight per metre peaks near ``lambda``
-    (weight per metre of surface). A cell's mean and covariance are those of the points, not of
+    so that a straight surface carrying ``lambda`` weight per metre peaks at 0.82 ``lambda`` (the taper
+    takes the rest; weight per metre of surface). A cell's mean and covariance are those of the points, not of
     the grid: on a straight surface every cell's Gaussian is centred on it and flat across it, so
     the ridge of ``D`` lies on the surface wherever it crosses the cells (a field sampled at cell
-    centres and interpolated moves it towards them by up to a fifth of a cell). ``M`` is strictly
+    centres and interpolated moves it towards them, by up to 8 mm with 5 cm cells and sigma 4 cm). ``M`` is strictly
     increasing in ``D``, so the ridge stays, and it is never flat: a surface seen by many scans
     saturates towards 1 smoothly (the likelihood field of Thrun, Burgard and Fox, *Probabilistic
     Robotics*, 2005, Sec. 6.4, with a density instead of a distance). The binning weights, means
@@ -170,7 +171,7 @@ def surface_field(
     ok = np.all(np.isfinite(pts), axis=1)
     pts, w = pts[ok], w[ok]
     if pts.shape[0] == 0:
-        return SurfaceField(np.zeros((1, 1, 6)), (0.0, 0.0), res, float(half_weight), 0)
+        return SurfaceField(np.zeros((1, 1)), np.zeros((1, 1, 5)), (0.0, 0.0), res, float(half_weight), 0)
     lo = np.floor((pts.min(axis=0) - margin) / res) * res
     hi = pts.max(axis=0) + margin
     W, H = (int(v) + 1 for v in np.ceil((hi - lo) / res))
@@ -179,7 +180,8 @@ def surface_field(
     widest = _cell_gaussians(C, float(lo[0]), float(lo[1]), res, float(sigma))
     # a cell's mean lies within a cell of its centre, its support within sqrt(Q * widest variance) of its mean
     reach = math.ceil((res + math.sqrt(SURFACE_SUPPORT * widest)) / res) + 1
-    return SurfaceField(C, (float(lo[0]), float(lo[1])), res, float(half_weight), reach)
+    K, G = np.ascontiguousarray(C[:, :, 0]), np.ascontiguousarray(C[:, :, 1:])  # the empty test reads K alone
+    return SurfaceField(K, G, (float(lo[0]), float(lo[1])), res, float(half_weight), reach)
 
 
 @njit(cache=True)
@@ -240,9 +242,9 @@ def _cell_gaussians(C, ox, oy, res, sigma):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _surface_eval(C, ox, oy, res, reach, half, x, y, out):  # pragma: no cover - compiled
+def _surface_eval(K, G, ox, oy, res, reach, half, x, y, out):  # pragma: no cover - compiled
     """``M = D / (D + half)`` and its gradient (per metre) at world points; 0 where no cell reaches."""
-    H, W = C.shape[0], C.shape[1]
+    H, W = K.shape
     Q = SURFACE_SUPPORT
     for p in range(x.shape[0]):
         ic = math.floor((x[p] - ox) / res)
@@ -252,13 +254,13 @@ def _surface_eval(C, ox, oy, res, reach, half, x, y, out):  # pragma: no cover -
         gy = 0.0
         for j in range(max(jc - reach, 0), min(jc + reach + 1, H)):
             for i in range(max(ic - reach, 0), min(ic + reach + 1, W)):
-                k = C[j, i, 0]
+                k = K[j, i]
                 if k == 0.0:
                     continue
-                dx = x[p] - C[j, i, 1]
-                dy = y[p] - C[j, i, 2]
-                ax = C[j, i, 3] * dx + C[j, i, 4] * dy  # A d
-                ay = C[j, i, 4] * dx + C[j, i, 5] * dy
+                dx = x[p] - G[j, i, 0]
+                dy = y[p] - G[j, i, 1]
+                ax = G[j, i, 2] * dx + G[j, i, 3] * dy  # A d
+                ay = G[j, i, 3] * dx + G[j, i, 4] * dy
                 q = dx * ax + dy * ay
                 if q >= Q:
                     continue
@@ -275,7 +277,7 @@ def _surface_eval(C, ox, oy, res, reach, half, x, y, out):  # pragma: no cover -
 
 
 @njit(cache=True)
-def _surface_misfit(C, ox, oy, res, reach, half, px, py, sw, x, y, th, r, J):  # pragma: no cover - compiled
+def _surface_misfit(K, G, ox, oy, res, reach, half, px, py, sw, x, y, th, r, J):  # pragma: no cover - compiled
     """As :func:`_misfit`, on a :class:`SurfaceField`."""
     c = math.cos(th)
     s = math.sin(th)
@@ -286,7 +288,7 @@ def _surface_misfit(C, ox, oy, res, reach, half, px, py, sw, x, y, th, r, J):  #
         wx[p] = x + c * px[p] - s * py[p]
         wy[p] = y + s * px[p] + c * py[p]
     v = np.empty((n, 3))
-    _surface_eval(C, ox, oy, res, reach, half, wx, wy, v)
+    _surface_eval(K, G, ox, oy, res, reach, half, wx, wy, v)
     return _residuals(v, px, py, sw, c, s, r, J)
 
 
@@ -466,7 +468,7 @@ def field_values(field: SmoothField | SurfaceField, xy: NDArray[np.float64]) -> 
     x, y = xy[:, 0].copy(), xy[:, 1].copy()
     if isinstance(field, SurfaceField):
         f = field
-        _surface_eval(f.C, f.origin[0], f.origin[1], f.resolution, f.reach, f.half_weight, x, y, out)
+        _surface_eval(f.K, f.G, f.origin[0], f.origin[1], f.resolution, f.reach, f.half_weight, x, y, out)
     else:
         _interp(field.M, field.origin[0], field.origin[1], field.resolution, x, y, out)
     return out
@@ -522,7 +524,9 @@ def refine_pose(
     def misfit(x, r_out, J_out):
         if isinstance(field, SurfaceField):
             f = field
-            return _surface_misfit(f.C, ox, oy, res, f.reach, f.half_weight, px, py, sw, x[0], x[1], x[2], r_out, J_out)
+            return _surface_misfit(
+                f.K, f.G, ox, oy, res, f.reach, f.half_weight, px, py, sw, x[0], x[1], x[2], r_out, J_out
+            )
         return _misfit(field.M, ox, oy, res, px, py, sw, x[0], x[1], x[2], r_out, J_out)
 
     def terms(x, r_out, J_out):
