@@ -578,7 +578,7 @@ class Submap:
         anchor_pose: NDArray[np.float64],
         resolution: float,
         sigma: float,
-        half_weight: float = 200.0,
+        half_weight: float,
     ):
         self.index = int(index)
         self.anchor = int(anchor)
