@@ -173,7 +173,8 @@ class LogRunConfig:
         )
     )
     # the estimator: "slam" (submaps, loop closure, pose graph: mapping.estimation.lidar_slam), "filter"
-    # (the UKF mapper of the paper), or "auto": slam without odometry, the filter with a motion input
+    # (the UKF mapper of the paper), or "auto": slam with every motion input (it is closer to the references
+    # than the filter with log, perturbed, kiss-icp and no odometry on the shared logs: BENCHMARKS.md)
     backend: str = "auto"
     slam: LidarSlamConfig = field(default_factory=LidarSlamConfig)
     perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
@@ -192,7 +193,7 @@ class LogRunConfig:
 
     def uses_slam(self) -> bool:
         """Whether this run maps with lidar SLAM (``backend``) rather than the filter."""
-        return self.backend == "slam" or (self.backend == "auto" and self.odometry == "none")
+        return self.backend in ("slam", "auto")
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:

@@ -106,7 +106,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=BACKENDS,
         default=None,
         help="estimator: slam (submaps, loop closure, pose graph), filter (the UKF mapper), or auto: slam "
-        "with --odometry none, the filter otherwise (default auto)",
+        "with every --odometry (default auto)",
     )
     parser.add_argument("--lenient", action="store_true", help="skip and count malformed log lines instead of failing")
     parser.add_argument(
