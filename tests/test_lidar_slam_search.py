@@ -127,17 +127,24 @@ def test_two_closures_agree_only_when_they_fit_the_front_ends_motion_between_the
     slam.local = [np.array([float(k), 0.0, 0.02 * k]) for k in range(80)]
     truth = slam.local
 
-    def edge(i, j, shift=(0.0, 0.0, 0.0)):
-        return LoopEdge(i, j, compose(relative(truth[i], truth[j]), np.array(shift)), np.eye(3), 0.9)
+    def edge(i, j, shift=(0.0, 0.0, 0.0), quality=1.0):
+        return LoopEdge(i, j, compose(relative(truth[i], truth[j]), np.array(shift)), np.eye(3), 0.9, quality=quality)
 
-    assert slam._agree(edge(0, 70), edge(15, 72))
-    assert slam._agree(edge(0, 70), edge(0, 74, (0.05, -0.05, 0.01)))
-    assert not slam._agree(edge(0, 70), edge(15, 72, (0.4, 0.0, 0.0)))
-    assert not slam._agree(edge(0, 70), edge(15, 72, (0.0, 0.0, math.radians(5.0))))
+    assert slam._agreement(edge(0, 70), edge(15, 72)) == 1.0
+    assert slam._agreement(edge(0, 70), edge(0, 74, (0.05, -0.05, 0.01))) == 1.0
+    assert slam._agreement(edge(0, 70), edge(15, 72, (0.4, 0.0, 0.0))) == 0.0
+    assert slam._agreement(edge(0, 70), edge(15, 72, (0.0, 0.0, math.radians(5.0)))) == 0.0
+    # across the bound (0.15 m) the agreement falls smoothly: no step between neighbouring misfits
+    shifts = np.linspace(0.0, 0.3, 301)
+    agree = np.array([slam._agreement(edge(0, 70), edge(15, 72, (float(d), 0.0, 0.0))) for d in shifts])
+    assert agree[0] == 1.0 and agree[-1] == 0.0 and np.all(np.diff(agree) <= 0.0)
+    assert np.max(np.abs(np.diff(agree))) < 0.02
+    assert agree[150] == pytest.approx(0.5, abs=0.02)
     # a lone closure waits; the second that agrees brings both into the graph, a wrong one does not
     for k in range(80):
         slam.graph.add_node(truth[k])
-    assert not slam._confirm(edge(0, 70))
-    assert not slam._confirm(edge(15, 71, (0.6, 0.0, 0.0)))
-    assert slam._confirm(edge(15, 72))
+    assert slam._confirm(edge(0, 70)) == 0.0
+    assert slam._confirm(edge(15, 71, (0.6, 0.0, 0.0))) == 0.0
+    assert slam._confirm(edge(15, 72, quality=0.8)) == pytest.approx(0.8)
+    assert [e.weight for e in slam.graph.loops] == [pytest.approx(0.8), pytest.approx(0.8)]
     assert sorted((e.i, e.j) for e in slam.graph.loops) == [(0, 70), (15, 72)]

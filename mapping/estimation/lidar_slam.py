@@ -20,9 +20,11 @@ Front end (local SLAM), per scan:
 Back end: every scan is a node of the pose graph (:class:`mapping.estimation.pose_graph.PoseGraph`);
 consecutive nodes are joined by the front end's motion. Scans are matched against the finished
 submaps near them (:mod:`mapping.estimation.loop_closure`) with a window growing with the
-distance since the last closure; a closure joins the graph, under a Cauchy kernel, only once a
-second closure agrees with it, and the
-graph is re-solved. The front end never sees the optimised poses: it runs in its own frame, and
+distance since the last closure. A closure joins the graph, under a Cauchy kernel, only once a
+second closure agrees with it, with a weight on its information that is a smooth function of
+both matches' quality and of how well they agree (a closure on the edge of a check comes in with
+a weight near zero, so no last-bit change of a range moves the optimum by a jump), and the
+graph is re-solved every ``optimize_every`` scans. The front end never sees the optimised poses: it runs in its own frame, and
 the back end's correction of that frame is only used to place the loop searches.
 
 Only the order of the scans is used, never their times: logs whose time stamps are all equal
@@ -52,7 +54,7 @@ from mapping.estimation.gate import (
     euclidean_labels,
     predict_scan,
 )
-from mapping.estimation.loop_closure import angular_window, match_against_submap, search_window
+from mapping.estimation.loop_closure import angular_window, match_against_submap, ramp, search_window
 from mapping.estimation.pose_graph import LoopEdge, PoseGraph
 from mapping.estimation.submaps import Submap, refine_pose, surface_points
 
@@ -123,8 +125,12 @@ class LidarSlamConfig:
     loop_angle_deg: float = 10.0  # deg; the rotation half window right after a closure
     loop_angle_per_m_deg: float = 0.2  # deg per m travelled
     loop_angle_max_deg: float = 30.0  # deg
-    loop_min_score: float = 0.6  # mean field value of the refined match
-    loop_min_information: float = 0.5  # smallest eigenvalue of the translation information per point (1/m^2)
+    loop_min_score: float = 0.6  # mean field value of the refined match (the middle of its weight's ramp)
+    loop_score_margin: float = 0.05  # the ramp of a closure's weight runs over min_score -+ this
+    loop_min_information: float = (
+        0.5  # 1/m^2; smallest eigenvalue of the translation information per point (ramp middle)
+    )
+    loop_information_ratio: float = 2.0  # its ramp runs from min_information / this to min_information * this
     loop_sigma_xy_m: float = 0.05  # m; position std of a loop edge
     loop_sigma_theta_deg: float = 1.0  # deg; heading std of a loop edge
     loop_confirm_scans: int = (
@@ -132,9 +138,10 @@ class LidarSlamConfig:
     )
     loop_agree_m: float = 0.15  # m; two closures agree when they place each other's scans within this
     loop_agree_deg: float = 2.0  # deg; and this of heading (through the front end's short motion between them)
+    loop_agree_margin: float = 0.5  # their agreement falls from 1 to 0 as the larger misfit / its bound goes 1 -+ this
     cauchy_scale: float = 3.0  # the loop kernel's scale, sigmas
     odometry_kernel_scale: float = 0.0  # > 0: front-end edges under a Huber kernel of this scale (sigmas)
-    optimize_every: int = 20  # accepted closures between two solves of the graph (and once at the end)
+    optimize_every: int = 20  # scans between two solves of the graph when closures came in (and once at the end)
 
     def __post_init__(self) -> None:
         positive = (
@@ -163,6 +170,7 @@ class LidarSlamConfig:
             "surface_spacing_m",
             "loop_agree_m",
             "loop_agree_deg",
+            "loop_score_margin",
         )
         for name in positive:
             value = float(getattr(self, name))
@@ -192,6 +200,10 @@ class LidarSlamConfig:
         for name in ("loop_every", "loop_max_candidates", "optimize_every", "max_points", "loop_confirm_scans"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"slam.{name}={getattr(self, name)}: use at least 1")
+        if not (math.isfinite(self.loop_information_ratio) and self.loop_information_ratio > 1.0):
+            raise ConfigError(f"slam.loop_information_ratio={self.loop_information_ratio!r}: use a ratio above 1")
+        if not (math.isfinite(self.loop_agree_margin) and 0.0 < self.loop_agree_margin < 1.0):
+            raise ConfigError(f"slam.loop_agree_margin={self.loop_agree_margin!r}: use a fraction in (0, 1)")
         if not 0.0 <= self.loop_min_score < 1.0:
             raise ConfigError(f"slam.loop_min_score={self.loop_min_score}: use a mean field value in [0, 1)")
 
@@ -221,9 +233,9 @@ class SlamResult:
     front_end_poses: NDArray[np.float64]  # (S, 3) the front end's poses (before optimisation)
     labels: NDArray[np.int8]  # (S, B) gate labels
     scores: NDArray[np.float64]  # (S,) mean field value of each scan's front-end match
-    loops: list[LoopEdge]  # accepted closures
-    rejected: int  # loop searches that found a match below the acceptance checks
-    unconfirmed: int  # matches that passed them but that no other closure agreed with
+    loops: list[LoopEdge]  # closures in the graph (weight > 0)
+    rejected: int  # loop searches whose match had quality 0 (below the acceptance ramps)
+    unconfirmed: int  # matches of quality > 0 that no other closure agreed with (weight 0)
     submaps: list[Submap]
     front_ms: NDArray[np.float64]  # (S,) front end, ms per scan
     back_ms: NDArray[np.float64]  # (S,) loop search and optimisation, ms per scan
@@ -244,12 +256,12 @@ class LidarSlam:
         self.active: list[Submap] = []
         self.graph = PoseGraph(cauchy_scale=config.cauchy_scale, odometry_scale=config.odometry_kernel_scale)
         self.correction = np.zeros(3)  # global = correction * local, from the last solve
-        self.travelled = 0.0  # m since the last accepted closure
-        self.rejected = 0  # loop searches whose match failed the score or information checks
-        self.unconfirmed = 0  # closures that passed them but no other closure agreed with
-        self._candidates: list[LoopEdge] = []  # closures waiting for one that agrees
+        self.travelled = 0.0  # m since the last closure (shrunk by each closure's weight)
+        self.rejected = 0  # loop searches whose match had quality 0
+        self.unconfirmed = 0  # closures of quality > 0 that no other closure agreed with
+        self._candidates: list[LoopEdge] = []  # recent closures, which later ones may agree with
         self._cached: list[int] = []  # submaps whose search pyramid is kept, least recently searched first
-        self._pending = 0
+        self._pending = 0.0  # weight gained by the graph's closures since the last solve
         self._prev: tuple[NDArray[np.float64], NDArray[np.int8]] | None = None
         self._layout = None
         self._inserted = np.array([STATIC, UNCONFIRMED] if config.insert_unconfirmed else [STATIC], dtype=np.int8)
@@ -392,7 +404,7 @@ class LidarSlam:
         cands.sort(key=lambda c: (c[0], c[1]))
         lin = search_window(self.travelled, cfg.loop_window_m, cfg.loop_window_per_m, cfg.loop_window_max_m)
         ang = angular_window(self.travelled, cfg.loop_angle_deg, cfg.loop_angle_per_m_deg, cfg.loop_angle_max_deg)
-        accepted = False
+        gained = 0.0  # the largest weight a closure of the graph gained from this scan's matches
         for _, _, sm, frame in cands[: cfg.loop_max_candidates]:
             if sm.index in self._cached:
                 self._cached.remove(sm.index)
@@ -412,18 +424,19 @@ class LidarSlam:
                 cfg.loop_sigma_xy_m,
                 math.radians(cfg.loop_sigma_theta_deg),
                 self._weights(pts),
+                cfg.loop_score_margin,
+                cfg.loop_information_ratio,
             )
             if edge is None:
                 self.rejected += 1
                 continue
             edge.j = k
-            accepted |= self._confirm(self._nearest_anchor(edge, sm))
+            gained = max(gained, self._confirm(self._nearest_anchor(edge, sm)))
         horizon = k - cfg.loop_confirm_scans
-        self.unconfirmed += sum(1 for e in self._candidates if e.j < horizon and not e.confirmed)
+        self.unconfirmed += sum(1 for e in self._candidates if e.j < horizon and e.weight <= 0.0)
         self._candidates = [e for e in self._candidates if e.j >= horizon]
-        if accepted:
-            self.travelled = 0.0
-        if self._pending >= cfg.optimize_every:
+        self.travelled *= 1.0 - gained  # a full closure restarts the window's growth, a faint one barely
+        if self._pending > 0.0 and k % cfg.optimize_every < cfg.loop_every:
             self._solve()
 
     def _nearest_anchor(self, edge: LoopEdge, sm: Submap) -> LoopEdge:
@@ -440,42 +453,59 @@ class LidarSlam:
         edge.relative = relative(self.local[q], pose)
         return edge
 
-    def _agree(self, a: LoopEdge, b: LoopEdge) -> bool:
-        """Whether closures ``a`` and ``b`` place their scans consistently with the front end's motion between them.
+    def _agreement(self, a: LoopEdge, b: LoopEdge) -> float:
+        """How consistently closures ``a`` and ``b`` place their scans with the front end's motion between them, in [0, 1].
 
         ``a`` gives scan ``a.j`` in anchor ``a.i``'s frame, ``b`` scan ``b.j`` in ``b.i``'s; with the
         front end's motion between the two anchors and between the two scans (both short: the
         anchors of nearby submaps, the scans within ``loop_confirm_scans``), the loop
         ``a^-1 * fe(a.i, b.i) * b * fe(a.j, b.j)^-1`` is the identity when both are right
         (the pairwise consistency test of Olson, "Recognizing places using spectrally clustered
-        local matches", 2009, on two hypotheses).
+        local matches", 2009, on two hypotheses). With ``m`` the larger of the loop's translation
+        over ``loop_agree_m`` and its rotation over ``loop_agree_deg``, the agreement is 1 for
+        ``m <= 1 - loop_agree_margin``, 0 for ``m >= 1 + loop_agree_margin``, a smoothstep between.
         """
         cfg = self.config
         fe = self.local
         loop = compose(compose(relative(a.relative, np.zeros(3)), relative(fe[a.i], fe[b.i])), b.relative)
         err = relative(relative(fe[a.j], fe[b.j]), loop)
         dth = math.degrees(abs(math.atan2(math.sin(err[2]), math.cos(err[2]))))
-        return math.hypot(err[0], err[1]) <= cfg.loop_agree_m and dth <= cfg.loop_agree_deg
+        m = max(math.hypot(err[0], err[1]) / cfg.loop_agree_m, dth / cfg.loop_agree_deg)
+        return 1.0 - ramp(m, 1.0 - cfg.loop_agree_margin, 1.0 + cfg.loop_agree_margin)
 
-    def _confirm(self, edge: LoopEdge) -> bool:
-        """Keep ``edge`` as a candidate; put it, and every candidate it agrees with, into the graph. True if any went in."""
+    def _confirm(self, edge: LoopEdge) -> float:
+        """Keep ``edge`` as a candidate and weigh it, and the candidates it agrees with; the largest weight gained.
+
+        A closure's weight is the largest, over the closures that agree with it, of its quality
+        times the agreement times the other's quality (each in [0, 1], smooth in the inputs), so
+        that a pair of clear matches that agree well enters with weight 1 and a pair on the edge
+        of any check with a weight near zero. A closure enters the graph at its first weight
+        above zero; a later, better partner raises its weight.
+        """
         span = 2 * self.config.scans_per_submap  # anchors this close: the front end's motion between them is short
-        added = False
+        edge.weight = 0.0  # no partner yet
+        gained = 0.0
         for other in self._candidates:
-            if abs(other.i - edge.i) > span or not self._agree(other, edge):
+            if abs(other.i - edge.i) > span:
                 continue
-            for e in (other, edge):
-                if not e.confirmed:
-                    e.confirmed = True
+            p = self._agreement(other, edge)
+            if p <= 0.0:
+                continue
+            for e, partner in ((other, edge), (edge, other)):
+                w = e.quality * p * partner.quality
+                if w <= e.weight:
+                    continue
+                if e.weight <= 0.0:
                     self.graph.add_loop(e)
-                    self._pending += 1
-                    added = True
+                gained = max(gained, w - e.weight)
+                self._pending += w - e.weight
+                e.weight = w
         self._candidates.append(edge)
-        return added
+        return gained
 
     def _solve(self) -> None:
         poses = self.graph.optimize()
-        self._pending = 0
+        self._pending = 0.0
         self.correction = relative(self.local[-1], np.zeros(3))  # local^-1
         self.correction = compose(poses[-1], self.correction)
 
@@ -491,7 +521,7 @@ class LidarSlam:
             scores=np.array(self.scores),
             loops=list(self.graph.loops),
             rejected=self.rejected,
-            unconfirmed=self.unconfirmed + sum(1 for e in self._candidates if not e.confirmed),
+            unconfirmed=self.unconfirmed + sum(1 for e in self._candidates if e.weight <= 0.0),
             submaps=self.submaps,
             front_ms=np.array(self.front_ms),
             back_ms=np.array(self.back_ms),

@@ -2,8 +2,10 @@
 
 One ``Pose2`` node per scan. Consecutive scans are joined by the front end's relative motion
 (a ``BetweenFactorPose2`` with the match's covariance); loop closures join a scan to the anchor
-scan of a finished submap, under a robust (Cauchy) kernel so that a wrong closure that passed the
-matcher's checks is down-weighted instead of bending the map (Sunderhauf and Protzel, "Switchable
+scan of a finished submap, each with a weight in [0, 1] that scales its information (a borderline
+closure enters with a weight near zero, so the optimum moves continuously as it comes and goes),
+under a robust (Cauchy) kernel so that a wrong closure that passed the matcher's checks is
+down-weighted instead of bending the map (Sunderhauf and Protzel, "Switchable
 constraints for robust pose graph SLAM", IROS 2012, discuss the alternatives; the M-estimator
 form used here is GTSAM's ``noiseModel.Robust``). The first node is held by a tight prior. The
 batch is solved by Levenberg-Marquardt (Dellaert and Kaess, "Factor graphs for robot perception",
@@ -36,7 +38,8 @@ class LoopEdge:
     covariance: NDArray[np.float64]  # (3, 3)
     score: float  # mean field value of the matched scan on the submap
     submap: int = -1
-    confirmed: bool = False  # another closure agreed with it (lidar_slam's consistency check)
+    quality: float = 1.0  # in [0, 1]: how convincing the match is alone (score and conditioning, smooth)
+    weight: float = 1.0  # in [0, 1]: the edge's information is ``weight * covariance^-1`` (0: left out)
 
 
 @dataclass
@@ -60,7 +63,7 @@ class PoseGraph:
         self.odometry.append((int(i), int(j), np.asarray(relative, float), np.asarray(covariance, float)))
 
     def add_loop(self, edge: LoopEdge) -> None:
-        """A loop closure, under the robust kernel."""
+        """A loop closure, under the robust kernel; its ``weight`` is read at every solve (it may grow)."""
         self.loops.append(edge)
 
     def _graph(self) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
@@ -80,7 +83,11 @@ class PoseGraph:
             g.add(gtsam.BetweenFactorPose2(i, j, gtsam.Pose2(*rel), noise))
         kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(float(self.cauchy_scale))
         for e in self.loops:
-            noise = gtsam.noiseModel.Robust.Create(kernel, gtsam.noiseModel.Gaussian.Covariance(e.covariance))
+            if e.weight <= 0.0:
+                continue
+            noise = gtsam.noiseModel.Robust.Create(
+                kernel, gtsam.noiseModel.Gaussian.Covariance(e.covariance / e.weight)
+            )
             g.add(gtsam.BetweenFactorPose2(e.i, e.j, gtsam.Pose2(*e.relative), noise))
         for k, p in enumerate(self.poses):
             v.insert(k, gtsam.Pose2(*p))

@@ -258,7 +258,7 @@ def refine_pose(
     prior_pose: NDArray[np.float64] | None = None,
     translation_weight: float = 0.0,
     rotation_weight: float = 0.0,
-    max_iterations: int = 100,
+    max_iterations: int = 5000,
     tolerance: float = 1e-7,
     weights: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
@@ -269,7 +269,9 @@ def refine_pose(
     ``translation_weight^2 |t - t_0|^2 + rotation_weight^2 (theta - theta_0)^2`` towards ``prior_pose``
     (the motion prediction). The iteration runs until the step is below ``tolerance`` (m and
     rad), so the result is the converged local minimum, a continuous function of the inputs,
-    not of an iteration count.
+    not of an iteration count: on Intel a quarter of the front end's matches take more than 100
+    iterations (the saturated field's flat tops make a shallow valley) and a few more than 1000,
+    so ``max_iterations`` only stops a refinement that would never converge.
 
     Returns
     -------
