@@ -81,12 +81,15 @@ def _slam(ranges, angles, start):
 
 @pytest.mark.simd
 def test_intel_slice_is_stable_under_last_bit_changes_of_the_ranges(shared_lidar):
-    # chaos check (issue 12): 1e-9 m on every range, or ranges stored as float32 as ROS does,
-    # must move the trajectory by less than 1 cm
+    # chaos check (issues 12, 14): 1e-9 m on every range, or a scan as a LaserScan stores it (float32
+    # ranges, float32 angle_min and angle_increment), must move the trajectory by less than 1 cm
     ranges, angles, ref = _intel_slice(shared_lidar)
     base = _slam(ranges, angles, ref[0])
     nudged = _slam(ranges + 1e-9, angles, ref[0])
-    single = _slam(ranges.astype(np.float32).astype(np.float64), angles, ref[0])
+    step = float(np.float32(angles[1] - angles[0]))
+    layout = float(np.float32(angles[0])) + step * np.arange(angles.shape[0])
+    assert np.max(np.abs(layout - angles)) > 1e-8  # the layout did change
+    single = _slam(ranges.astype(np.float32).astype(np.float64), layout, ref[0])
     for other in (nudged, single):
         assert np.max(np.hypot(*(base.poses[:, :2] - other.poses[:, :2]).T)) < 0.01
     # and the run is a good one: every accepted closure agrees with GMapping's poses within 0.5 m

@@ -8,8 +8,9 @@ Front end (local SLAM), per scan:
 2. The correlative branch-and-bound search of a window around it on the active submap's field
    (:func:`mapping.estimation.correlative.pyramid_match`, exact on a pyramid of block maxima),
    under a prior wider along the predicted heading than across it, then the refinement of the
-   best pose to convergence on the same field with a weak pull to the prediction
-   (:func:`mapping.estimation.submaps.refine_pose`).
+   best pose (and of its two angular neighbours on the search's grid, keeping the best) to
+   convergence on the same field with a weak pull to the prediction
+   (:func:`mapping.estimation.submaps.refine_search_result`).
 3. Optionally (``gate="euclidean"``) the moving-object gate (the paper's Euclidean test against
    the previous scan, :func:`mapping.estimation.gate.euclidean_labels`): then its moving returns
    stay out of the submaps. Off by default: with a metre between scans, parallax makes the
@@ -56,7 +57,7 @@ from mapping.estimation.gate import (
 )
 from mapping.estimation.loop_closure import angular_window, match_against_submap, ramp, search_window
 from mapping.estimation.pose_graph import LoopEdge, PoseGraph
-from mapping.estimation.submaps import Submap, refine_pose, surface_points
+from mapping.estimation.submaps import Submap, refine_search_result, surface_points
 
 __all__ = ["LidarSlam", "LidarSlamConfig", "SlamResult"]
 
@@ -355,7 +356,10 @@ class LidarSlam:
             sp, sw = self._search_points(pts, w)
             pyr = field_pyramid(fld.M, fld.origin, fld.resolution, pyramid_depth(cfg.linear_window_m, fld.resolution))
             coarse, _ = pyramid_match(pyr, pred, sp, self._search, sw, cfg.prior_sigma_across_m)
-            pose, score, _ = refine_pose(fld, coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w)
+            step = math.radians(cfg.angular_step_deg)
+            pose, score, _ = refine_search_result(
+                fld, coarse, step, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
+            )
         motion = relative(self.local[-1], pose) if k else np.zeros(3)
         labels = self._gate(r, a, motion)
         self._prev = (r, labels)

@@ -5,7 +5,8 @@ The search is the correlative branch and bound of :func:`mapping.estimation.corr
 as the pose graph currently places it, with a window that grows with the distance travelled
 since the last accepted closure (the drift of the front end is proportional to it). The best
 pose is then refined to convergence on the submap's smooth field
-(:func:`mapping.estimation.submaps.refine_pose`). The closure's quality is a smooth function of
+(:func:`mapping.estimation.submaps.refine_search_result`: from it and its two angular
+neighbours, the best). The closure's quality is a smooth function of
 the refined score and of how well the match is constrained in every direction: 0 below the
 acceptance checks' lower edges, 1 above their upper edges, a smoothstep between, so that a
 closure on the edge of a check enters the graph with a weight near zero instead of flipping in
@@ -24,7 +25,7 @@ from numpy.typing import NDArray
 from mapping.core.se2 import relative
 from mapping.estimation.correlative import CorrelativeConfig, pyramid_depth, pyramid_match
 from mapping.estimation.pose_graph import LoopEdge
-from mapping.estimation.submaps import Submap, refine_pose
+from mapping.estimation.submaps import Submap, refine_search_result
 
 __all__ = ["angular_window", "match_against_submap", "ramp", "search_window"]
 
@@ -91,7 +92,9 @@ def match_against_submap(
     coarse, score = pyramid_match(pyramid, guess, points_xy, cfg, weights)
     if score < 0.5 * (min_score - score_margin) or points_xy.shape[0] < 3:
         return None  # far below the score ramp: the refinement would not lift it onto it
-    pose, score, H = refine_pose(field, coarse, points_xy, weights=weights)
+    pose, score, H = refine_search_result(
+        field, coarse, math.radians(search.angular_step_deg), points_xy, weights=weights
+    )
     q_score = ramp(float(score), min_score - score_margin, min_score + score_margin)
     if q_score <= 0.0:
         return None

@@ -26,7 +26,15 @@ from mapping.estimation.correlative import FieldPyramid, LikelihoodField, _block
 
 FIELD_CEILING = 1.0  # the field is linear in the blurred occupancy up to one wall's worth, then flat
 
-__all__ = ["SmoothField", "Submap", "field_values", "refine_pose", "smooth_field", "surface_points"]
+__all__ = [
+    "SmoothField",
+    "Submap",
+    "field_values",
+    "refine_pose",
+    "refine_search_result",
+    "smooth_field",
+    "surface_points",
+]
 
 
 @dataclass
@@ -331,6 +339,33 @@ def refine_pose(
                 break
     x[2] = math.atan2(math.sin(x[2]), math.cos(x[2]))
     return x, score, J.T @ J
+
+
+def refine_search_result(
+    field: SmoothField,
+    coarse: NDArray[np.float64],
+    angular_step_rad: float,
+    points_xy: NDArray[np.float64],
+    *args,
+    **kwargs,
+) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
+    """:func:`refine_pose` from a correlative search's best pose and from its two angular neighbours; the best.
+
+    The search's argmax sits on a grid of rotations ``angular_step_rad`` apart: when two basins
+    of the field score almost alike on that grid, a last-bit change of the input moves the
+    argmax by one step and the refinement into the other basin. Refining from both neighbouring
+    rotations as well and keeping the highest refined score makes the choice between the
+    converged minima instead, which only flips when their refined scores tie. ``args`` and
+    ``kwargs`` go to :func:`refine_pose`.
+    """
+    best = None
+    for dth in (0.0, angular_step_rad, -angular_step_rad):
+        start = np.array(coarse, dtype=np.float64)
+        start[2] += dth
+        out = refine_pose(field, start, points_xy, *args, **kwargs)
+        if best is None or out[1] > best[1]:
+            best = out
+    return best
 
 
 class Submap:
