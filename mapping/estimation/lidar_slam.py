@@ -263,6 +263,7 @@ class LidarSlam:
         self._candidates: list[LoopEdge] = []  # recent closures, which later ones may agree with
         self._cached: list[int] = []  # submaps whose search pyramid is kept, least recently searched first
         self._pending = 0.0  # weight gained by the graph's closures since the last solve
+        self.solves = 0  # graph optimisations so far (a caller redraws the map when it changes)
         self._prev: tuple[NDArray[np.float64], NDArray[np.int8]] | None = None
         self._layout = None
         self._inserted = np.array([STATIC, UNCONFIRMED] if config.insert_unconfirmed else [STATIC], dtype=np.int8)
@@ -510,6 +511,7 @@ class LidarSlam:
     def _solve(self) -> None:
         poses = self.graph.optimize()
         self._pending = 0.0
+        self.solves += 1
         self.correction = relative(self.local[-1], np.zeros(3))  # local^-1
         self.correction = compose(poses[-1], self.correction)
 
