@@ -175,19 +175,19 @@ def surface_field(
     lo = np.floor((pts.min(axis=0) - margin) / res) * res
     hi = pts.max(axis=0) + margin
     W, H = (int(v) + 1 for v in np.ceil((hi - lo) / res))
-    C = np.zeros((H, W, 6))
-    _bin_moments(pts[:, 0].copy(), pts[:, 1].copy(), w.copy(), float(lo[0]), float(lo[1]), res, C)
-    widest = _cell_gaussians(C, float(lo[0]), float(lo[1]), res, float(sigma))
+    K = np.zeros((H, W))  # apart from G: the empty test reads K alone
+    G = np.zeros((H, W, 5))
+    _bin_moments(pts[:, 0].copy(), pts[:, 1].copy(), w.copy(), float(lo[0]), float(lo[1]), res, K, G)
+    widest = _cell_gaussians(K, G, float(lo[0]), float(lo[1]), res, float(sigma))
     # a cell's mean lies within a cell of its centre, its support within sqrt(Q * widest variance) of its mean
     reach = math.ceil((res + math.sqrt(SURFACE_SUPPORT * widest)) / res) + 1
-    K, G = np.ascontiguousarray(C[:, :, 0]), np.ascontiguousarray(C[:, :, 1:])  # the empty test reads K alone
     return SurfaceField(K, G, (float(lo[0]), float(lo[1])), res, float(half_weight), reach)
 
 
 @njit(cache=True)
-def _bin_moments(px, py, w, ox, oy, res, C):  # pragma: no cover - compiled
-    """Accumulate per cell the bilinear weight, and its first and second moments about the cell's centre."""
-    H, W = C.shape[0], C.shape[1]
+def _bin_moments(px, py, w, ox, oy, res, K, G):  # pragma: no cover - compiled
+    """Accumulate per cell the bilinear weight (``K``) and its first and second moments about the cell's centre (``G``)."""
+    H, W = K.shape[0], K.shape[1]
     for p in range(px.shape[0]):
         fx = (px[p] - ox) / res - 0.5
         fy = (py[p] - oy) / res - 0.5
@@ -203,41 +203,41 @@ def _bin_moments(px, py, w, ox, oy, res, C):  # pragma: no cover - compiled
                     b = w[p] * (ax if di else 1.0 - ax) * (ay if dj else 1.0 - ay)
                     dx = px[p] - (ox + (i + 0.5) * res)
                     dy = py[p] - (oy + (j + 0.5) * res)
-                    C[j, i, 0] += b
-                    C[j, i, 1] += b * dx
-                    C[j, i, 2] += b * dy
-                    C[j, i, 3] += b * dx * dx
-                    C[j, i, 4] += b * dx * dy
-                    C[j, i, 5] += b * dy * dy
+                    K[j, i] += b
+                    G[j, i, 0] += b * dx
+                    G[j, i, 1] += b * dy
+                    G[j, i, 2] += b * dx * dx
+                    G[j, i, 3] += b * dx * dy
+                    G[j, i, 4] += b * dy * dy
 
 
 @njit(cache=True)
-def _cell_gaussians(C, ox, oy, res, sigma):  # pragma: no cover - compiled
+def _cell_gaussians(K, G, ox, oy, res, sigma):  # pragma: no cover - compiled
     """Turn the moments into ``(k, mx, my, A11, A12, A22)`` in place; returns the largest variance of a cell's Gaussian."""
-    H, W = C.shape[0], C.shape[1]
+    H, W = K.shape[0], K.shape[1]
     s2 = sigma * sigma
     widest = s2
     line = math.sqrt(2.0 * math.pi) * sigma  # a line's peak, times this, is its weight per metre
     for j in range(H):
         for i in range(W):
-            S0 = C[j, i, 0]
+            S0 = K[j, i]
             if S0 <= 0.0:
-                C[j, i, 0] = 0.0
+                K[j, i] = 0.0
                 continue
-            mx = C[j, i, 1] / S0
-            my = C[j, i, 2] / S0
-            sxx = max(C[j, i, 3] / S0 - mx * mx, 0.0) + s2
-            syy = max(C[j, i, 5] / S0 - my * my, 0.0) + s2
-            sxy = C[j, i, 4] / S0 - mx * my
+            mx = G[j, i, 0] / S0
+            my = G[j, i, 1] / S0
+            sxx = max(G[j, i, 2] / S0 - mx * mx, 0.0) + s2
+            syy = max(G[j, i, 4] / S0 - my * my, 0.0) + s2
+            sxy = G[j, i, 3] / S0 - mx * my
             det = sxx * syy - sxy * sxy
             half_tr = 0.5 * (sxx + syy)
             widest = max(widest, half_tr + math.sqrt(max(half_tr * half_tr - det, 0.0)))
-            C[j, i, 0] = S0 * line / (2.0 * math.pi * math.sqrt(det))
-            C[j, i, 1] = ox + (i + 0.5) * res + mx
-            C[j, i, 2] = oy + (j + 0.5) * res + my
-            C[j, i, 3] = syy / det
-            C[j, i, 4] = -sxy / det
-            C[j, i, 5] = sxx / det
+            K[j, i] = S0 * line / (2.0 * math.pi * math.sqrt(det))
+            G[j, i, 0] = ox + (i + 0.5) * res + mx
+            G[j, i, 1] = oy + (j + 0.5) * res + my
+            G[j, i, 2] = syy / det
+            G[j, i, 3] = -sxy / det
+            G[j, i, 4] = sxx / det
     return widest
 
 
