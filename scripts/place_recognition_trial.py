@@ -45,7 +45,8 @@ LOGS = (
 
 
 def _se2_relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a^-1 * b`` for SE(2) poses ``(x, y, theta)``."""
+    """``a^-1 * b`` for SE(2) poses ``(x, y, theta)`` (``mapping.core.se2.relative``, which ``score`` cannot import:
+    its interpreter has map_closures and numpy, not numba)."""
     c, s = math.cos(a[2]), math.sin(a[2])
     dx, dy = b[0] - a[0], b[1] - a[1]
     return np.array([c * dx + s * dy, -s * dx + c * dy, math.atan2(math.sin(b[2] - a[2]), math.cos(b[2] - a[2]))])
@@ -53,7 +54,9 @@ def _se2_relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def dump(data: Path, out: Path, logs: list[str]) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from mapping.core.se2 import relative
     from mapping.estimation.lidar_slam import LidarSlam, LidarSlamConfig
+    from mapping.estimation.point_map import scan_to_world
     from mapping.sources.logreader import read_log
 
     out.mkdir(parents=True, exist_ok=True)
@@ -77,10 +80,7 @@ def dump(data: Path, out: Path, logs: list[str]) -> int:
             for k in idx:
                 r = scans.ranges[k]
                 ok = np.isfinite(r) & (r >= cfg.min_range_m) & (r <= cfg.max_range_m)
-                xy = np.stack([r[ok] * np.cos(scans.angles[ok]), r[ok] * np.sin(scans.angles[ok])], axis=1)
-                rel = _se2_relative(fe[sm.anchor], fe[k])
-                c, s = math.cos(rel[2]), math.sin(rel[2])
-                pts.append(np.stack([rel[0] + c * xy[:, 0] - s * xy[:, 1], rel[1] + s * xy[:, 0] + c * xy[:, 1]], 1))
+                pts.append(scan_to_world(relative(fe[sm.anchor], fe[k]), r[ok], scans.angles[ok]))
             maps.append(np.concatenate(pts, axis=0))
             anchors.append(sm.anchor)
             spans.append((int(idx.min()), int(idx.max())))

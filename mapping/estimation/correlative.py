@@ -285,14 +285,8 @@ def _cells_range(px, py, theta, base_x, base_y, res, ix, iy, lo, hi):  # pragma:
 
 @njit(cache=True)
 def _sum(G, ix, iy, w, di, dj):  # pragma: no cover - compiled
-    H, W = G.shape
-    total = 0.0
-    for p in range(ix.shape[0]):
-        c = ix[p] + di
-        r = iy[p] + dj
-        if 0 <= r < H and 0 <= c < W:
-            total += w[p] * G[r, c]
-    return total
+    # the weighted sum of G over every point shifted by (di, dj) cells
+    return _continue_sum(G, ix, iy, w, 0, ix.shape[0], di, dj, 0.0)
 
 
 @njit(cache=True)
@@ -476,19 +470,14 @@ def pyramid_match(
 
 @njit(cache=True)
 def _block_bound(G, ix, iy, w, n_pos, i, j):  # pragma: no cover - compiled
-    H, W = G.shape
-    total = 0.0
-    for p in range(n_pos):
-        r = iy[p] + j
-        c = ix[p] + i
-        if 0 <= r < H and 0 <= c < W:
-            total += w[p] * G[r, c]
-    return total
+    # the weighted sum of G over the first n_pos points shifted by (i, j) cells
+    return _continue_sum(G, ix, iy, w, 0, n_pos, i, j, 0.0)
 
 
 @njit(cache=True)
 def _continue_sum(G, ix, iy, w, lo, hi, i, j, total):  # pragma: no cover - compiled
-    # _block_bound's sum carried on over the points lo..hi - 1 (the same terms in the same order)
+    # total plus the weighted sum of G over the points lo..hi - 1 shifted by (i, j) cells, in order: the one
+    # loop behind _sum and _block_bound, so a bound carried on from n_pos is the same sum term by term
     H, W = G.shape
     for p in range(lo, hi):
         r = iy[p] + j

@@ -185,16 +185,22 @@ def surface_field(
 
 
 @njit(cache=True)
+def _bilinear_corner(x, y, ox, oy, res):  # pragma: no cover - compiled
+    """The lower-left of the four cells whose centres surround ``(x, y)``, and the point's fractions ``ax, ay``
+    past their centres (bilinear weights ``1 - ax, ax`` along x and ``1 - ay, ay`` along y)."""
+    fx = (x - ox) / res - 0.5
+    fy = (y - oy) / res - 0.5
+    i0 = math.floor(fx)
+    j0 = math.floor(fy)
+    return i0, j0, fx - i0, fy - j0
+
+
+@njit(cache=True)
 def _bin_moments(px, py, w, ox, oy, res, K, G):  # pragma: no cover - compiled
     """Accumulate per cell the bilinear weight (``K``) and its first and second moments about the cell's centre (``G``)."""
     H, W = K.shape[0], K.shape[1]
     for p in range(px.shape[0]):
-        fx = (px[p] - ox) / res - 0.5
-        fy = (py[p] - oy) / res - 0.5
-        i0 = math.floor(fx)
-        j0 = math.floor(fy)
-        ax = fx - i0
-        ay = fy - j0
+        i0, j0, ax, ay = _bilinear_corner(px[p], py[p], ox, oy, res)
         for dj in range(2):
             for di in range(2):
                 i = i0 + di
@@ -311,12 +317,7 @@ def _residuals(v, px, py, sw, c, s, r, J):  # pragma: no cover - compiled
 def _splat(px, py, w, ox, oy, res, D):  # pragma: no cover - compiled
     H, W = D.shape
     for p in range(px.shape[0]):
-        fx = (px[p] - ox) / res - 0.5
-        fy = (py[p] - oy) / res - 0.5
-        i0 = math.floor(fx)
-        j0 = math.floor(fy)
-        ax = fx - i0
-        ay = fy - j0
+        i0, j0, ax, ay = _bilinear_corner(px[p], py[p], ox, oy, res)
         for dj in range(2):
             for di in range(2):
                 i = i0 + di
