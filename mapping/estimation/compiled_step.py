@@ -38,6 +38,7 @@ from mapping.estimation.gate import (
     STATIC,
     UNCONFIRMED,
     _classify,
+    _hold_tracked,
     _map_rules,
     _predict,
     _propagate,
@@ -143,6 +144,10 @@ class StepParams(NamedTuple):
     map_age: int
     object_extent: float
     object_fraction: float
+    hold_scans: float  # scans a standing object seen moving stays moving (0: off)
+    hold_gap: float  # scans: a flagged object this soon after a track moved near it continues it
+    hold_jump_rel: float
+    hold_reach: int  # cells
     # scan update (ScanFilterConfig)
     use_unconfirmed: bool
     max_points: int
@@ -232,6 +237,9 @@ FLOAT_PARAMS: tuple[str, ...] = (
     "surface_jump_rel",
     "l_miss_far",
     "miss_near",
+    "hold_scans",
+    "hold_gap",
+    "hold_jump_rel",
 )
 INT_PARAMS: tuple[str, ...] = (
     "use_compass",
@@ -244,6 +252,7 @@ INT_PARAMS: tuple[str, ...] = (
     "iterations",
     "coarse_stride",
     "prune_every",
+    "hold_reach",
 )
 
 
@@ -257,14 +266,14 @@ def pack_params(params: StepParams) -> tuple[NDArray[np.float64], NDArray[np.int
 class StepBuffers:
     """Per-beam work arrays of :func:`mapper_step`, allocated once for a beam layout.
 
-    ``fb`` rows: d_hat, slope, d_front, thr, dist, r_sel, b_sel, cb_sel, sb_sel, var_r_sel, var_b_sel, ca, sa; ``bb`` rows: moving_prev, src_moving, established, free, keep; ``ib`` rows: stale, sel.
+    ``fb`` rows: d_hat, slope, d_front, thr, dist, r_sel, b_sel, cb_sel, sb_sel, var_r_sel, var_b_sel, ca, sa; ``bb`` rows: moving_prev, src_moving, established, free, keep, motion; ``ib`` rows: stale, sel, seg, seg_start, seg_len; ``fb`` row 13: seg_stamp.
     """
 
     def __init__(self, angles: NDArray[np.float64]) -> None:
         B = int(angles.shape[0])
-        self.fb = np.zeros((13, B))
-        self.bb = np.zeros((5, B), dtype=np.bool_)
-        self.ib = np.zeros((2, B), dtype=np.int64)
+        self.fb = np.zeros((14, B))
+        self.bb = np.zeros((6, B), dtype=np.bool_)
+        self.ib = np.zeros((5, B), dtype=np.int64)
         self.lab0 = np.zeros(B, dtype=np.int8)
         ca, sa = cos_sin(np.ascontiguousarray(angles, dtype=np.float64))
         self.fb[11] = ca
@@ -438,6 +447,7 @@ def mapper_step(
     born,
     nl,
     L,
+    moved_at,
     mark,
     miss,
     slot,
@@ -474,6 +484,7 @@ def mapper_step(
     nl : (2,) int64
         The point map's used slots and live voxels (updated).
     L, mark, miss : the occupancy grid's log odds, scan marks and this scan's misses; slot : its mark slot
+    moved_at : (H, W) the adaptive gate's track memory (:func:`~mapping.estimation.gate.hold_tracked`)
     Wm, Wc : the sigma points' weights
     fb, bb, ib, lab0 : the work arrays of a :class:`StepBuffers`
     labels : (B,) int8
@@ -541,6 +552,9 @@ def mapper_step(
     surface_jump_rel = pf[48]
     l_miss_far = pf[49]
     miss_near = pf[50]
+    hold_scans = pf[51]
+    hold_gap = pf[52]
+    hold_jump_rel = pf[53]
     use_compass = pi[0] != 0
     gate = pi[1]
     max_span = pi[2]
@@ -551,6 +565,7 @@ def mapper_step(
     iterations = pi[7]
     coarse_stride = pi[8]
     prune_every = pi[9]
+    hold_reach = pi[10]
     d_hat = fb[0]
     slope = fb[1]
     d_front = fb[2]
@@ -569,6 +584,7 @@ def mapper_step(
     established = bb[2]
     free = bb[3]
     keep = bb[4]
+    motion = bb[5]
     stale = ib[0]
     sel = ib[1]
     B = r.shape[0]
@@ -678,8 +694,40 @@ def mapper_step(
                 if stale[j] >= 0:
                     nl[1] -= _remove_voxel(stale[j], index, sums, counts, cells)
             _classify(r, d_hat, d_front, src_moving, thr, lab0)
+            if hold_scans > 0.0:
+                for j in range(B):
+                    motion[j] = lab0[j] == MOVING and not (established[j] and dist[j] <= map_near)
             _map_rules(lab0, dist, free, established, map_near, map_far)
             _propagate(r, ca, sa, lab0, full, jump_abs, jump_rel, object_extent, object_fraction, labels)
+            if hold_scans > 0.0:
+                _hold_tracked(
+                    r,
+                    ca,
+                    sa,
+                    x,
+                    g_ox,
+                    g_oy,
+                    g_inv,
+                    motion,
+                    dist,
+                    established,
+                    map_near,
+                    object_fraction,
+                    full,
+                    jump_abs,
+                    hold_jump_rel,
+                    object_extent,
+                    moved_at,
+                    float(step_index),
+                    hold_scans,
+                    hold_gap,
+                    hold_reach,
+                    ib[2],
+                    ib[3],
+                    ib[4],
+                    fb[13],
+                    labels,
+                )
     times[2] = clock_ns()
 
     # ---- scan update (ScanPoseFilter.update_scan)

@@ -56,6 +56,7 @@ __all__ = [
     "default_epsilon",
     "euclidean_labels",
     "euclidean_landmark_test",
+    "hold_tracked",
     "law_of_cosines_distance",
     "predict_scan",
     "propagate_to_objects",
@@ -180,6 +181,12 @@ class GateConfig:
     map_age: int = 5  # scans; ... and so does one that has survived this long without being found in free space
     object_extent: float = 1.2  # m; adaptive: segments this small are objects, moving as a whole
     object_fraction: float = 0.1  # adaptive: fraction of an object's points that must be moving
+    hold_scans: int = 600  # scans; adaptive: an object seen moving stays moving while it stands this long (0: off)
+    hold_reach_m: float = 0.3  # m; adaptive: how far a standing object's points may lie from where it moved
+    hold_jump_rel: float = (
+        0.02  # adaptive: jump_rel of the segments tracked (a person stands apart from the wall behind)
+    )
+    hold_gap_scans: int = 10  # scans; adaptive: a flagged object this soon after a track moved near it continues it
 
     def __post_init__(self) -> None:
         if self.name not in GATES:
@@ -192,12 +199,24 @@ class GateConfig:
             )
         if not 0.0 < self.object_fraction <= 1.0:
             raise ConfigError(f"GateConfig.object_fraction={self.object_fraction}: must be in (0, 1]")
-        for field_name in ("jump_abs", "jump_rel", "chi2", "sigma_model", "map_near", "map_far", "object_extent"):
+        for field_name in (
+            "jump_abs",
+            "jump_rel",
+            "chi2",
+            "sigma_model",
+            "map_near",
+            "map_far",
+            "object_extent",
+            "hold_reach_m",
+            "hold_jump_rel",
+        ):
             value = float(getattr(self, field_name))
             if not (math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"GateConfig.{field_name}={value!r}: must be a finite number >= 0")
         if self.map_far < self.map_near:
             raise ConfigError(f"GateConfig.map_far={self.map_far} must be >= map_near={self.map_near} metres")
+        if int(self.hold_scans) < 0:
+            raise ConfigError(f"GateConfig.hold_scans={self.hold_scans}: use 0 (off) or a positive scan count")
         if int(self.max_span_beams) < 1:
             raise ConfigError(f"GateConfig.max_span_beams={self.max_span_beams}: must be at least 1 beam")
         for field_name in ("free_logodds", "free_logodds_strict"):
@@ -747,3 +766,240 @@ def _map_rules(out, dist, free, established, map_near, map_far):  # pragma: no c
             out[j] = STATIC
         if free[j] and not (established[j] and dist[j] <= map_far):
             out[j] = MOVING
+
+
+# ---------------------------------------------------------------------------------- tracked objects
+@njit(cache=True, nogil=True)
+def _compact_segments(r, ca, sa, full, jump_abs, jump_rel, max_extent, seg, seg_start, seg_len):  # pragma: no cover
+    """Number the scan's compact segments (objects): ``seg[j]`` is beam ``j``'s segment, -1 if none.
+
+    Segments are those of :func:`propagate_to_objects` (neighbouring returns on one surface); a
+    segment of at least 2 returns whose end points are at most ``max_extent`` apart is an object.
+    Segment ``s`` starts at beam ``seg_start[s]`` (in the walk's order, modulo ``B``) and has
+    ``seg_len[s]`` beams. Returns the number of objects.
+    """
+    B = r.shape[0]
+    for i in range(B):
+        seg[i] = -1
+    start = 0
+    if full:
+        for i in range(B):
+            k = i + 1 if i + 1 < B else 0
+            if not (
+                math.isfinite(r[i])
+                and math.isfinite(r[k])
+                and abs(r[i] - r[k]) <= jump_abs + jump_rel * min(r[i], r[k])
+            ):
+                start = k
+                break
+    count = 0
+    i = 0
+    while i < B:
+        j0 = (start + i) % B
+        if not math.isfinite(r[j0]):
+            i += 1
+            continue
+        n = 1
+        while i + n < B:
+            jp = (start + i + n - 1) % B
+            jn = (start + i + n) % B
+            if not full and jn < jp:
+                break
+            if not (math.isfinite(r[jn]) and abs(r[jp] - r[jn]) <= jump_abs + jump_rel * min(r[jp], r[jn])):
+                break
+            n += 1
+        j1 = (start + i + n - 1) % B
+        ex = r[j1] * ca[j1] - r[j0] * ca[j0]
+        ey = r[j1] * sa[j1] - r[j0] * sa[j0]
+        if n >= 2 and math.hypot(ex, ey) <= max_extent:
+            for t in range(n):
+                seg[(start + i + t) % B] = count
+            seg_start[count] = j0
+            seg_len[count] = n
+            count += 1
+        i += n
+    return count
+
+
+@njit(cache=True, nogil=True)
+def _hold_tracked(
+    r,
+    ca,
+    sa,
+    x,
+    ox,
+    oy,
+    ginv,
+    motion,
+    dist,
+    established,
+    map_near,
+    min_fraction,
+    full,
+    jump_abs,
+    jump_rel,
+    max_extent,
+    moved_at,
+    now,
+    hold,
+    gap,
+    reach,
+    seg,
+    seg_start,
+    seg_len,
+    seg_stamp,
+    labels,
+):  # pragma: no cover - compiled
+    """Keep an object that was seen moving labelled moving while it stands (:func:`hold_tracked`).
+
+    ``motion[j]``: beam ``j`` failed the scan-to-scan test (and is not on an established map
+    surface). ``moved_at`` is a grid (the occupancy grid's frame, ``ox, oy`` and ``ginv`` cells per
+    metre) of the last scan at which a moving object covered each cell; ``reach`` cells is how
+    far an object's points may lie from the cells it covered before (its extent seen from
+    another side). Updates ``labels`` and ``moved_at`` in place.
+    """
+    H, W = moved_at.shape
+    B = r.shape[0]
+    n_seg = _compact_segments(r, ca, sa, full, jump_abs, jump_rel, max_extent, seg, seg_start, seg_len)
+    c = math.cos(x[2])
+    s = math.sin(x[2])
+    for k in range(n_seg):
+        moving = 0
+        best = -np.inf
+        for t in range(seg_len[k]):
+            j = (seg_start[k] + t) % B
+            if motion[j]:
+                moving += 1
+            lx = r[j] * ca[j]
+            ly = r[j] * sa[j]
+            ix = math.floor((x[0] + c * lx - s * ly - ox) * ginv)
+            iy = math.floor((x[1] + s * lx + c * ly - oy) * ginv)
+            for yy in range(max(iy - reach, 0), min(iy + reach + 1, H)):
+                for xx in range(max(ix - reach, 0), min(ix + reach + 1, W)):
+                    if moved_at[yy, xx] > best:
+                        best = moved_at[yy, xx]
+        flagged = False
+        for t in range(seg_len[k]):
+            if labels[(seg_start[k] + t) % B] == MOVING:
+                flagged = True
+        if (moving >= 2 and moving >= min_fraction * seg_len[k]) or (flagged and now - best <= gap):
+            # moving now (motion evidence, or a flagged object where a track moved moments ago):
+            # the whole object is moving, and its cells are stamped with this scan
+            seg_stamp[k] = now
+            for t in range(seg_len[k]):
+                labels[(seg_start[k] + t) % B] = MOVING
+        elif now - best <= hold:
+            seg_stamp[k] = best  # standing, moved within `hold` scans: the same object, still a mover
+            for t in range(seg_len[k]):
+                j = (seg_start[k] + t) % B
+                if not (established[j] and dist[j] <= map_near):
+                    labels[j] = MOVING
+        else:
+            seg_stamp[k] = -np.inf
+    for k in range(n_seg):
+        if seg_stamp[k] == -np.inf:
+            continue
+        for t in range(seg_len[k]):
+            j = (seg_start[k] + t) % B
+            lx = r[j] * ca[j]
+            ly = r[j] * sa[j]
+            ix = math.floor((x[0] + c * lx - s * ly - ox) * ginv)
+            iy = math.floor((x[1] + s * lx + c * ly - oy) * ginv)
+            if 0 <= ix < W and 0 <= iy < H and moved_at[iy, ix] < seg_stamp[k]:
+                moved_at[iy, ix] = seg_stamp[k]
+
+
+def hold_tracked(
+    ranges: ArrayLike,
+    angles: ArrayLike,
+    pose: ArrayLike,
+    labels: ArrayLike,
+    motion: ArrayLike,
+    map_distance: ArrayLike,
+    map_established: ArrayLike,
+    moved_at: NDArray[np.float64],
+    grid_origin: tuple[float, float],
+    resolution: float,
+    now: int,
+    config: GateConfig,
+    layout: tuple[float, float, bool] | None = None,
+) -> NDArray[np.int8]:
+    """Labels with every standing object that was seen moving within ``hold_scans`` set moving.
+
+    Parameters
+    ----------
+    ranges, angles : array_like, shape (B,)
+        The scan, metres and radians.
+    pose : array_like, shape (3,)
+        The pose the points are placed with (the prediction, as for the map evidence).
+    labels : array_like, shape (B,)
+        The adaptive gate's labels (:func:`adaptive_labels`, :func:`propagate_to_objects`).
+    motion : array_like of bool, shape (B,)
+        Beams that failed the scan-to-scan test (:func:`euclidean_labels` gives :data:`MOVING`)
+        and are not within ``map_near`` of an established map point: evidence of motion now.
+    map_distance, map_established : array_like, shape (B,)
+        As for :func:`adaptive_labels`; a point on an established map surface is never held.
+    moved_at : ndarray, shape (H, W), float64
+        Per cell of the occupancy grid, the last scan at which a moving object covered it
+        (``-inf``: never); updated in place.
+    grid_origin, resolution
+        The grid's frame: the world position of cell (0, 0)'s corner, metres per cell.
+    now : int
+        This scan's number.
+    config : GateConfig
+        ``hold_scans``, ``hold_reach_m`` and the segment parameters.
+    layout : tuple, optional
+        :func:`beam_layout` of ``angles``.
+
+    Returns
+    -------
+    ndarray of int8
+
+    Notes
+    -----
+    Track persistence, as in detection-and-tracking of moving objects (Wang, Thorpe and Thrun,
+    ICRA 2003): a person who walked and then stands is still the same tracked object, which one
+    scan's geometry cannot tell from furniture. The scan's compact segments are its objects (the
+    segments of :func:`propagate_to_objects`). An object with motion evidence now stamps the
+    cells its points fall in with this scan's number. An object without it whose points lie
+    within ``hold_reach_m`` of cells stamped at most ``hold_scans`` scans ago is that object
+    standing: its points are :data:`MOVING` (they clear the free space in front of them and
+    enter neither map), and its cells carry the old stamp on, so the track follows the object as
+    the robot sees it from other sides but expires ``hold_scans`` after it last moved. Long
+    segments (walls) are never held, and a point on an established map surface stays static.
+    """
+    r = np.ascontiguousarray(ranges, dtype=np.float64)
+    a = np.ascontiguousarray(angles, dtype=np.float64)
+    out = np.array(labels, dtype=np.int8)
+    B = r.shape[0]
+    full = (beam_layout(a) if layout is None else layout)[2]
+    ca, sa = cos_sin(a)
+    _hold_tracked(
+        r,
+        ca,
+        sa,
+        np.ascontiguousarray(pose, dtype=np.float64),
+        float(grid_origin[0]),
+        float(grid_origin[1]),
+        1.0 / float(resolution),
+        np.ascontiguousarray(motion, dtype=np.bool_),
+        np.ascontiguousarray(map_distance, dtype=np.float64),
+        np.ascontiguousarray(map_established, dtype=np.bool_),
+        float(config.map_near),
+        float(config.object_fraction),
+        bool(full),
+        float(config.jump_abs),
+        float(config.hold_jump_rel),
+        float(config.object_extent),
+        moved_at,
+        float(now),
+        float(config.hold_scans),
+        float(config.hold_gap_scans),
+        round(config.hold_reach_m / float(resolution)),
+        np.empty(B, dtype=np.int64),
+        np.empty(B, dtype=np.int64),
+        np.empty(B, dtype=np.int64),
+        np.empty(B),
+        out,
+    )
+    return out

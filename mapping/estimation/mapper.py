@@ -52,6 +52,7 @@ from mapping.estimation.gate import (
     beam_layout,
     default_epsilon,
     euclidean_labels,
+    hold_tracked,
     predict_scan,
     propagate_to_objects,
 )
@@ -198,6 +199,8 @@ class Mapper:
         self._times = np.zeros(5, dtype=np.int64)
         self._info = np.zeros(4, dtype=np.int64)
         self._nl = np.zeros(2, dtype=np.int64)
+        # the adaptive gate's track memory: the last scan a moving object covered each grid cell
+        self._moved_at = np.full(self.grid.shape, -np.inf)
 
     # -------------------------------------------------------------- accessors
     @property
@@ -420,6 +423,7 @@ class Mapper:
                 pm._born,
                 nl,
                 grid.log_odds,
+                self._moved_at,
                 grid._mark,
                 grid._miss,
                 slot,
@@ -503,6 +507,10 @@ class Mapper:
             map_age=int(g.map_age),
             object_extent=float(g.object_extent),
             object_fraction=float(g.object_fraction),
+            hold_scans=float(g.hold_scans),
+            hold_gap=float(g.hold_gap_scans),
+            hold_jump_rel=float(g.hold_jump_rel),
+            hold_reach=round(g.hold_reach_m / grid.resolution),
             use_unconfirmed=bool(cfg.use_unconfirmed),
             max_points=int(fc.max_points),
             var_r=float(fc.r_inflation * (n.range_sigma**2 + flt._map_var)),
@@ -588,9 +596,27 @@ class Mapper:
         if (stale >= 0).any():  # map points in known free space: a mover once taken for static
             pm.remove(stale[stale >= 0])
         labels = adaptive_labels(r, pred, thr, dist, free, g.map_near, g.map_far, established)
-        return propagate_to_objects(
+        labels = propagate_to_objects(
             r, a, labels, g.jump_abs, g.jump_rel, g.object_extent, g.object_fraction, self._layout
         )
+        if g.hold_scans > 0:
+            motion = (euclidean_labels(r, pred, thr) == MOVING) & ~(established & (dist <= g.map_near))
+            labels = hold_tracked(
+                r,
+                a,
+                flt.x,
+                labels,
+                motion,
+                dist,
+                established,
+                self._moved_at,
+                (grid.origin[0], grid.origin[1]),
+                grid.resolution,
+                self.steps,
+                g,
+                self._layout,
+            )
+        return labels
 
     def _in_free_space(self, pts: NDArray[np.float64], reach: int = 1, below: float | None = None) -> NDArray[np.bool_]:
         """Points whose grid cell and the cells within ``reach`` cells of it have log odds below
