@@ -70,6 +70,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", default=None, help="folder for summary.json, runs.csv, table.md and the plots")
     parser.add_argument("--seeds", type=int, default=10, help="number of simulated runs (seeds 0..N-1)")
+    parser.add_argument(
+        "--first-seed",
+        type=int,
+        default=0,
+        help="with --scenario or several plans: seeds K..K+N-1 (a study split into parts, one seed each)",
+    )
     parser.add_argument("--distance", type=float, default=100.0, help="metres driven per run")
     parser.add_argument("--beams", type=int, default=360, help="lidar beams per 360-degree scan")
     parser.add_argument("--movers", type=int, default=None, help="number of movers (default 1, or the scenario's)")
@@ -254,14 +260,17 @@ def study(
     backend: str = "local",
     scheduler: str | None = None,
     mapper_user: dict[str, Any] | None = None,
+    first_seed: int = 0,
 ) -> tuple[dict[str, dict[str, dict[str, Any]]], list[dict[str, Any]]]:
     """Plans x scenarios x seeds, each mapped with every gate: the summary per scenario and gate, and the runs.
 
-    ``mapper_user`` is the ``--config`` YAML (a ``mapper:`` section; the defaults when None).
+    ``mapper_user`` is the ``--config`` YAML (a ``mapper:`` section; the defaults when None); the
+    seeds are ``first_seed .. first_seed + seeds - 1``.
     """
     mapper_user = mapper_user or {}
     mapper_config(mapper_user)  # validates before any run starts
-    jobs = [(p, sc, s, user, gates, mapper_user) for sc in scenarios for p in plans for s in range(seeds)]
+    seed_list = range(first_seed, first_seed + seeds)
+    jobs = [(p, sc, s, user, gates, mapper_user) for sc in scenarios for p in plans for s in seed_list]
     runs = map_trials(_one_run, jobs, backend=backend, scheduler=scheduler, workers=workers)
     summary: dict[str, dict[str, dict[str, Any]]] = {}
     for sc in scenarios:
@@ -390,6 +399,7 @@ def _run_study(args: argparse.Namespace, gates: tuple[str, ...]) -> int:
         backend=args.backend,
         scheduler=args.scheduler,
         mapper_user=mapper_user,
+        first_seed=args.first_seed,
     )
     print(
         f"{len(plans)} plan(s) x {len(names)} scenario(s) x {args.seeds} seed(s) = {n_runs} runs, "
@@ -412,6 +422,8 @@ def run(args: argparse.Namespace) -> int:
         GateConfig(name=g)  # validates the name
     if args.seeds < 1:
         raise ConfigError(f"--seeds={args.seeds}: give at least 1 seed")
+    if args.first_seed < 0:
+        raise ConfigError(f"--first-seed={args.first_seed}: give a seed >= 0")
     if args.workers < 1:
         raise ConfigError(f"--workers={args.workers}: give at least 1 process")
     if (

@@ -147,6 +147,7 @@ class StepParams(NamedTuple):
     hold_scans: float  # scans a standing object seen moving stays moving (0: off)
     hold_gap: float  # scans: a flagged object this soon after a track moved near it continues it
     hold_jump_rel: float
+    accept_persistent: float  # scans an untracked flagged object stays in one place before it is kept (0: off)
     hold_reach: int  # cells
     # scan update (ScanFilterConfig)
     use_unconfirmed: bool
@@ -240,6 +241,7 @@ FLOAT_PARAMS: tuple[str, ...] = (
     "hold_scans",
     "hold_gap",
     "hold_jump_rel",
+    "accept_persistent",
 )
 INT_PARAMS: tuple[str, ...] = (
     "use_compass",
@@ -448,6 +450,7 @@ def mapper_step(
     nl,
     L,
     moved_at,
+    flag_at,
     mark,
     miss,
     slot,
@@ -484,7 +487,7 @@ def mapper_step(
     nl : (2,) int64
         The point map's used slots and live voxels (updated).
     L, mark, miss : the occupancy grid's log odds, scan marks and this scan's misses; slot : its mark slot
-    moved_at : (H, W) the adaptive gate's track memory (:func:`~mapping.estimation.gate.hold_tracked`)
+    moved_at, flag_at : (H, W), (2, H, W) the adaptive gate's track memory (:func:`~mapping.estimation.gate.hold_tracked`)
     Wm, Wc : the sigma points' weights
     fb, bb, ib, lab0 : the work arrays of a :class:`StepBuffers`
     labels : (B,) int8
@@ -555,6 +558,7 @@ def mapper_step(
     hold_scans = pf[51]
     hold_gap = pf[52]
     hold_jump_rel = pf[53]
+    accept_persistent = pf[54]
     use_compass = pi[0] != 0
     gate = pi[1]
     max_span = pi[2]
@@ -718,9 +722,11 @@ def mapper_step(
                     hold_jump_rel,
                     object_extent,
                     moved_at,
+                    flag_at,
                     float(step_index),
                     hold_scans,
                     hold_gap,
+                    accept_persistent,
                     hold_reach,
                     ib[2],
                     ib[3],

@@ -186,6 +186,7 @@ class GateConfig:
     hold_jump_rel: float = (
         0.02  # adaptive: jump_rel of the segments tracked (a person stands apart from the wall behind)
     )
+    accept_persistent_scans: int = 10  # scans; adaptive: an untracked object flagged in one place this long is kept
     hold_gap_scans: int = 10  # scans; adaptive: a flagged object this soon after a track moved near it continues it
 
     def __post_init__(self) -> None:
@@ -840,9 +841,11 @@ def _hold_tracked(
     jump_rel,
     max_extent,
     moved_at,
+    flag_at,
     now,
     hold,
     gap,
+    persist,
     reach,
     seg,
     seg_start,
@@ -856,7 +859,11 @@ def _hold_tracked(
     surface). ``moved_at`` is a grid (the occupancy grid's frame, ``ox, oy`` and ``ginv`` cells per
     metre) of the last scan at which a moving object covered each cell; ``reach`` cells is how
     far an object's points may lie from the cells it covered before (its extent seen from
-    another side). Updates ``labels`` and ``moved_at`` in place.
+    another side). ``flag_at[0]`` and ``flag_at[1]`` are, per cell, the first and the last scan of
+    the current run of scans in which an untracked flagged point fell in it (runs broken by more
+    than ``gap`` scans); a flagged point whose cell's neighbourhood has been flagged without a
+    break for ``persist`` scans is a new static object and is kept (``persist`` 0: never).
+    Updates ``labels``, ``moved_at`` and ``flag_at`` in place.
     """
     H, W = moved_at.shape
     B = r.shape[0]
@@ -907,6 +914,29 @@ def _hold_tracked(
             iy = math.floor((x[1] + s * lx + c * ly - oy) * ginv)
             if 0 <= ix < W and 0 <= iy < H and moved_at[iy, ix] < seg_stamp[k]:
                 moved_at[iy, ix] = seg_stamp[k]
+    if persist <= 0.0:
+        return
+    for j in range(B):
+        if labels[j] != MOVING or motion[j] or not math.isfinite(r[j]):
+            continue
+        if seg[j] >= 0 and seg_stamp[seg[j]] != -np.inf:
+            continue  # a tracked object, moving now or standing
+        lx = r[j] * ca[j]
+        ly = r[j] * sa[j]
+        ix = math.floor((x[0] + c * lx - s * ly - ox) * ginv)
+        iy = math.floor((x[1] + s * lx + c * ly - oy) * ginv)
+        if not (1 <= ix < W - 1 and 1 <= iy < H - 1):
+            continue
+        if now - flag_at[1, iy, ix] > gap:
+            flag_at[0, iy, ix] = now
+        flag_at[1, iy, ix] = now
+        oldest = now
+        for yy in range(iy - 1, iy + 2):
+            for xx in range(ix - 1, ix + 2):
+                if now - flag_at[1, yy, xx] <= gap and flag_at[0, yy, xx] < oldest:
+                    oldest = flag_at[0, yy, xx]
+        if now - oldest >= persist:
+            labels[j] = STATIC  # the same place, flagged for `persist` scans: a new static object
 
 
 def hold_tracked(
@@ -918,6 +948,7 @@ def hold_tracked(
     map_distance: ArrayLike,
     map_established: ArrayLike,
     moved_at: NDArray[np.float64],
+    flag_at: NDArray[np.float64],
     grid_origin: tuple[float, float],
     resolution: float,
     now: int,
@@ -942,6 +973,9 @@ def hold_tracked(
     moved_at : ndarray, shape (H, W), float64
         Per cell of the occupancy grid, the last scan at which a moving object covered it
         (``-inf``: never); updated in place.
+    flag_at : ndarray, shape (2, H, W), float64
+        Per cell, the first and last scan of the current run of scans in which an untracked
+        flagged point fell in it (``-inf``: never); updated in place.
     grid_origin, resolution
         The grid's frame: the world position of cell (0, 0)'s corner, metres per cell.
     now : int
@@ -992,9 +1026,11 @@ def hold_tracked(
         float(config.hold_jump_rel),
         float(config.object_extent),
         moved_at,
+        flag_at,
         float(now),
         float(config.hold_scans),
         float(config.hold_gap_scans),
+        float(config.accept_persistent_scans),
         round(config.hold_reach_m / float(resolution)),
         np.empty(B, dtype=np.int64),
         np.empty(B, dtype=np.int64),

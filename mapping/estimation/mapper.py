@@ -201,6 +201,7 @@ class Mapper:
         self._nl = np.zeros(2, dtype=np.int64)
         # the adaptive gate's track memory: the last scan a moving object covered each grid cell
         self._moved_at = np.full(self.grid.shape, -np.inf)
+        self._flag_at = np.full((2, *self.grid.shape), -np.inf)
 
     # -------------------------------------------------------------- accessors
     @property
@@ -424,6 +425,7 @@ class Mapper:
                 nl,
                 grid.log_odds,
                 self._moved_at,
+                self._flag_at,
                 grid._mark,
                 grid._miss,
                 slot,
@@ -509,6 +511,7 @@ class Mapper:
             object_fraction=float(g.object_fraction),
             hold_scans=float(g.hold_scans),
             hold_gap=float(g.hold_gap_scans),
+            accept_persistent=float(g.accept_persistent_scans),
             hold_jump_rel=float(g.hold_jump_rel),
             hold_reach=round(g.hold_reach_m / grid.resolution),
             use_unconfirmed=bool(cfg.use_unconfirmed),
@@ -610,6 +613,7 @@ class Mapper:
                 dist,
                 established,
                 self._moved_at,
+                self._flag_at,
                 (grid.origin[0], grid.origin[1]),
                 grid.resolution,
                 self.steps,
