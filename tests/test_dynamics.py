@@ -85,6 +85,35 @@ def test_a_person_who_stood_20_s_leaves_no_ghost_10_s_after_walking_on(gate: str
         assert held_while_standing > 0  # it was in the map while it stood (so the map did forget it)
 
 
+@pytest.mark.parametrize("walk_in_from", [(8.5, 6.5), (7.0, 5.5)], ids=["walks-1-m-s", "creeps-0.3-m-s"])
+def test_a_person_seen_walking_to_their_place_stays_out_of_the_map_while_standing(walk_in_from) -> None:
+    # the adaptive gate's track persistence (GateConfig.hold_scans, default 600): the person walked
+    # in view, then stood 20 s; one scan's geometry cannot tell them from furniture, which the gate
+    # keeps once it has stood 1 s in one place (accept_persistent_scans); the track can
+    plan, poses, person, leave = _stand_then_walk(20.0, 10.0)
+    person[:25] = np.linspace(walk_in_from, [6.5, 5.0], 25)
+    caster = Raycaster(plan)
+    angles = beam_angles(LidarConfig())
+    rng = np.random.default_rng(4)
+    mapper = Mapper(MapperConfig(gate=GateConfig(name="adaptive")), plan, poses[0])
+    spot = footprint_mask(plan, [[6.5, 5.0]], [[0.5, 0.5]], [False], [0.0])
+    spot = np.asarray(np.nonzero(spot)).T
+    thr = logit(mapper.grid.config.occupied_thresh)
+    most = 0
+    for k in range(leave):
+        shapes = MoverShapes(discs=[[*person[k], 0.25]], disc_ids=[0])
+        r, _ = caster.cast(poses[k, :2], angles + poses[k, 2], 12.0, shapes)
+        r = r + rng.normal(0.0, 0.01, r.shape)
+        inc = np.zeros(3) if k == 0 else np.array([poses[k, 0] - poses[k - 1, 0], 0.0, 0.0])
+        mapper.step(r, angles, inc, None)
+        most = max(most, int((mapper.grid.log_odds[spot[:, 0], spot[:, 1]] > thr).sum()))
+    if walk_in_from[0] > 8.0:
+        assert most == 0  # never in the map while it stood
+    else:
+        # too slow for the scan-to-scan test: no track, and after 1 s in one place it is a new object
+        assert most > 0
+
+
 def test_forget_tracker_times_the_clearing() -> None:
     plan, poses, person, leave = _stand_then_walk(20.0, 10.0)
     T = poses.shape[0]

@@ -197,3 +197,91 @@ def test_propagate_to_objects_spreads_within_small_objects_only():
     assert np.all(out[10:30] == gate.MOVING)
     np.testing.assert_array_equal(out[100:250], labels[100:250])
     assert np.all(out[np.isnan(r)] == gate.NO_RETURN)
+
+
+# ---------------------------------------------------------------------------------- tracked objects
+def _room_scan(obj_range: float | None, obj_bearing: float = 0.0):
+    """A full-circle 360-beam scan of a round room (radius 4 m) with, optionally, a 0.4 m wide
+    object at ``obj_range`` metres and bearing ``obj_bearing`` radians (a person)."""
+    angles = np.deg2rad(np.arange(360.0) - 180.0)
+    r = np.full(360, 4.0)
+    if obj_range is not None:
+        half = 0.2 / obj_range  # half the angular width
+        on = np.abs(np.angle(np.exp(1j * (angles - obj_bearing)))) <= half
+        r[on] = obj_range
+    return angles, r, on if obj_range is not None else np.zeros(360, bool)
+
+
+def _hold(r, angles, labels, motion, moved_at, flag_at, now, config):
+    B = r.shape[0]
+    return gate.hold_tracked(
+        r,
+        angles,
+        [0.0, 0.0, 0.0],
+        labels,
+        motion,
+        np.full(B, np.inf),
+        np.zeros(B, bool),
+        moved_at,
+        flag_at,
+        (-5.0, -5.0),
+        0.05,
+        now,
+        config,
+    )
+
+
+def test_an_object_seen_moving_stays_moving_while_it_stands_until_the_hold_expires():
+    config = gate.GateConfig(hold_scans=50)
+    moved_at = np.full((200, 200), -np.inf)
+    flag_at = np.full((2, 200, 200), -np.inf)
+    angles, r, person = _room_scan(2.0)
+    static = np.zeros(360, np.int8)
+    # scan 0: the person fails the scan-to-scan test on a few points: the whole object is moving
+    motion = person & (np.cumsum(person) <= 3)
+    out = _hold(r, angles, static, motion, moved_at, flag_at, 0, config)
+    assert (out[person] == gate.MOVING).all() and (out[~person] == gate.STATIC).all()
+    # it stands: no motion evidence, every point passes the test; the track keeps it moving
+    for now in (1, 25, 50):
+        out = _hold(r, angles, static, np.zeros(360, bool), moved_at, flag_at, now, config)
+        assert (out[person] == gate.MOVING).all() and (out[~person] == gate.STATIC).all()
+    # standing longer than hold_scans after it last moved: static (furniture, or a person who stays)
+    out = _hold(r, angles, static, np.zeros(360, bool), moved_at, flag_at, 51, config)
+    assert (out == gate.STATIC).all()
+
+
+def test_a_wall_with_motion_evidence_is_neither_tracked_nor_held():
+    config = gate.GateConfig(hold_scans=50)
+    moved_at = np.full((200, 200), -np.inf)
+    flag_at = np.full((2, 200, 200), -np.inf)
+    angles, r, _ = _room_scan(None)
+    motion = np.zeros(360, bool)
+    motion[100:110] = True  # false alarms on the wall: a long segment, not an object
+    _hold(r, angles, np.zeros(360, np.int8), motion, moved_at, flag_at, 0, config)
+    assert not np.isfinite(moved_at).any()
+    # an object tracked elsewhere does not hold the wall either
+    angles, r2, person = _room_scan(2.0)
+    _hold(r2, angles, np.zeros(360, np.int8), person, moved_at, flag_at, 1, config)
+    out = _hold(r2, angles, np.zeros(360, np.int8), np.zeros(360, bool), moved_at, flag_at, 2, config)
+    assert (out[person] == gate.MOVING).all() and (out[~person] == gate.STATIC).all()
+
+
+def test_an_untracked_object_flagged_in_one_place_is_kept_after_the_persistence_time():
+    config = gate.GateConfig(hold_scans=50, accept_persistent_scans=10)
+    moved_at = np.full((200, 200), -np.inf)
+    flag_at = np.full((2, 200, 200), -np.inf)
+    angles, r, box = _room_scan(2.0)
+    flagged = np.where(box, gate.MOVING, gate.STATIC).astype(np.int8)  # in known free space
+    for now in range(10):
+        out = _hold(r, angles, flagged, np.zeros(360, bool), moved_at, flag_at, now, config)
+        assert (out[box] == gate.MOVING).all()
+    out = _hold(r, angles, flagged, np.zeros(360, bool), moved_at, flag_at, 10, config)
+    assert (out == gate.STATIC).all()  # flagged in the same cells for 10 scans: a new static object
+    # one that moves on (0.3 m a scan, across the robot's view) is never kept
+    moved_at[:] = -np.inf
+    flag_at[:] = -np.inf
+    for now in range(30):
+        angles, r, obj = _room_scan(2.0, -1.0 + 0.15 * now)
+        flagged = np.where(obj, gate.MOVING, gate.STATIC).astype(np.int8)
+        out = _hold(r, angles, flagged, np.zeros(360, bool), moved_at, flag_at, now, config)
+        assert (out[obj] == gate.MOVING).all()
