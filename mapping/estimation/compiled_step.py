@@ -64,6 +64,8 @@ __all__ = [
     "free_at",
     "map_evidence",
     "mapper_step",
+    "mixed_pixel_beams",
+    "veiled_beams",
 ]
 
 # what mapper_step returns
@@ -178,6 +180,12 @@ class StepParams(NamedTuple):
     surface_jump_rel: float
     l_miss_far: float  # miss far before the endpoint (OccupancyConfig.p_miss_far)
     miss_near: float  # cells; distance before the endpoint at which a miss is halfway to l_miss_far
+    # veiled points and mixed pixels (MapperConfig.veil_angle_deg, mixed_pixel_sigmas)
+    veil: bool  # the veil test is on
+    veil_cos: float  # cosine of the veil angle
+    mixed: bool  # the mixed-pixel test is on
+    mixed_tol: float  # m, mixed_pixel_sigmas * range_sigma
+    veil_full: bool  # the beams span a full turn (the first and last are neighbours)
 
 
 FLOAT_PARAMS: tuple[str, ...] = (
@@ -232,6 +240,8 @@ FLOAT_PARAMS: tuple[str, ...] = (
     "surface_jump_rel",
     "l_miss_far",
     "miss_near",
+    "veil_cos",
+    "mixed_tol",
 )
 INT_PARAMS: tuple[str, ...] = (
     "use_compass",
@@ -244,6 +254,9 @@ INT_PARAMS: tuple[str, ...] = (
     "iterations",
     "coarse_stride",
     "prune_every",
+    "veil",
+    "veil_full",
+    "mixed",
 )
 
 
@@ -257,13 +270,14 @@ def pack_params(params: StepParams) -> tuple[NDArray[np.float64], NDArray[np.int
 class StepBuffers:
     """Per-beam work arrays of :func:`mapper_step`, allocated once for a beam layout.
 
-    ``fb`` rows: d_hat, slope, d_front, thr, dist, r_sel, b_sel, cb_sel, sb_sel, var_r_sel, var_b_sel, ca, sa; ``bb`` rows: moving_prev, src_moving, established, free, keep; ``ib`` rows: stale, sel.
+    ``fb`` rows: d_hat, slope, d_front, thr, dist, r_sel, b_sel, cb_sel, sb_sel, var_r_sel, var_b_sel, ca, sa,
+    r_grid; ``bb`` rows: moving_prev, src_moving, established, free, keep, veiled; ``ib`` rows: stale, sel.
     """
 
     def __init__(self, angles: NDArray[np.float64]) -> None:
         B = int(angles.shape[0])
-        self.fb = np.zeros((13, B))
-        self.bb = np.zeros((5, B), dtype=np.bool_)
+        self.fb = np.zeros((14, B))
+        self.bb = np.zeros((6, B), dtype=np.bool_)
         self.ib = np.zeros((2, B), dtype=np.int64)
         self.lab0 = np.zeros(B, dtype=np.int8)
         ca, sa = cos_sin(np.ascontiguousarray(angles, dtype=np.float64))
@@ -353,6 +367,87 @@ def map_evidence(
         gx = (px - gox) * ginv
         gy = (py - goy) * ginv
         free[j] = free_at(L, gx, gy, 1, free_l) or free_at(L, gx, gy, 0, strict_l)
+
+
+@njit(cache=True, nogil=True)
+def veiled_beams(r, ca, sa, cos_max, full, out):  # pragma: no cover - compiled
+    """``out[j]``: beam ``j``'s point is veiled (see :func:`mapping.estimation.mapper.veiled_points`).
+
+    The segment from the point to a neighbouring beam's point runs within the veil angle of the
+    beam's own line: ``|u_j . (p_k - p_j)| > cos_max |p_k - p_j|`` for ``k = j - 1`` or ``j + 1``.
+    ``ca, sa`` are the cosines and sines of the beam angles; with ``full`` the first and last beams
+    are neighbours. A beam or neighbour without a return veils nothing.
+    """
+    B = r.shape[0]
+    for j in range(B):
+        out[j] = False
+    if B < 3:
+        return
+    for j in range(B):
+        if not math.isfinite(r[j]):
+            continue
+        px = r[j] * ca[j]
+        py = r[j] * sa[j]
+        for side in (-1, 1):
+            k = j + side
+            if k < 0 or k >= B:
+                if not full:
+                    continue
+                k %= B
+            if not math.isfinite(r[k]):
+                continue
+            dx = r[k] * ca[k] - px
+            dy = r[k] * sa[k] - py
+            norm = math.hypot(dx, dy)
+            if norm > 1e-9 and abs(ca[j] * dx + sa[j] * dy) > cos_max * norm:
+                out[j] = True
+
+
+@njit(cache=True, nogil=True)
+def _off_line(r, ca, sa, j, k1, k2, tol):  # pragma: no cover - compiled
+    """Point ``j`` lies farther than ``tol`` from the line through the points of beams ``k1`` and ``k2``."""
+    ax = r[k2] * ca[k2]
+    ay = r[k2] * sa[k2]
+    ux = r[k1] * ca[k1] - ax
+    uy = r[k1] * sa[k1] - ay
+    n = math.hypot(ux, uy)
+    if not n > 1e-9:
+        return True
+    return abs(ux * (r[j] * sa[j] - ay) - uy * (r[j] * ca[j] - ax)) > tol * n
+
+
+@njit(cache=True, nogil=True)
+def mixed_pixel_beams(r, ca, sa, tol, full, out):  # pragma: no cover - compiled
+    """``out[j] |= ``: beam ``j``'s point is a mixed pixel (see :func:`mapping.estimation.mapper.mixed_pixels`).
+
+    Its range lies between its neighbours' ranges, more than ``tol`` from each, and the point lies
+    more than ``tol`` from both lines continued from the two points before it and the two after it
+    (``j-2, j-1`` and ``j+1, j+2``). Beams without all four neighbours' returns are not tested.
+    """
+    B = r.shape[0]
+    if B < 5:
+        return
+    for j in range(B):
+        if not full and (j < 2 or j > B - 3):
+            continue
+        km2 = (j - 2) % B
+        km1 = (j - 1) % B
+        kp1 = (j + 1) % B
+        kp2 = (j + 2) % B
+        if not (
+            math.isfinite(r[j])
+            and math.isfinite(r[km2])
+            and math.isfinite(r[km1])
+            and math.isfinite(r[kp1])
+            and math.isfinite(r[kp2])
+        ):
+            continue
+        lo = min(r[km1], r[kp1])
+        hi = max(r[km1], r[kp1])
+        if not (lo + tol < r[j] < hi - tol):
+            continue
+        if _off_line(r, ca, sa, j, km2, km1, tol) and _off_line(r, ca, sa, j, kp2, kp1, tol):
+            out[j] = True
 
 
 @njit(cache=True, nogil=True)
@@ -541,6 +636,8 @@ def mapper_step(
     surface_jump_rel = pf[48]
     l_miss_far = pf[49]
     miss_near = pf[50]
+    veil_cos = pf[51]
+    mixed_tol = pf[52]
     use_compass = pi[0] != 0
     gate = pi[1]
     max_span = pi[2]
@@ -551,6 +648,9 @@ def mapper_step(
     iterations = pi[7]
     coarse_stride = pi[8]
     prune_every = pi[9]
+    veil = pi[10] != 0
+    veil_full = pi[11] != 0
+    mixed = pi[12] != 0
     d_hat = fb[0]
     slope = fb[1]
     d_front = fb[2]
@@ -569,6 +669,8 @@ def mapper_step(
     established = bb[2]
     free = bb[3]
     keep = bb[4]
+    veiled = bb[5]
+    r_grid = fb[13]
     stale = ib[0]
     sel = ib[1]
     B = r.shape[0]
@@ -682,11 +784,20 @@ def mapper_step(
             _propagate(r, ca, sa, lab0, full, jump_abs, jump_rel, object_extent, object_fraction, labels)
     times[2] = clock_ns()
 
+    # ---- veiled points and mixed pixels enter neither map nor the update, and neither mark nor clear cells
+    if veil:
+        veiled_beams(r, ca, sa, veil_cos, veil_full, veiled)
+    else:
+        for j in range(B):
+            veiled[j] = False
+    if mixed:
+        mixed_pixel_beams(r, ca, sa, mixed_tol, veil_full, veiled)
+
     # ---- scan update (ScanPoseFilter.update_scan)
     m = 0
     for j in range(B):
         use = labels[j] == STATIC or (use_unconfirmed and labels[j] == UNCONFIRMED)
-        if use and math.isfinite(r[j]) and r[j] > 0.0:
+        if use and not veiled[j] and math.isfinite(r[j]) and r[j] > 0.0:
             sel[m] = j
             m += 1
     if max_points > 0 and m > max_points:
@@ -763,7 +874,7 @@ def mapper_step(
 
     # ---- insertion of the static points (ScanPoseFilter.insert) and pruning (Mapper._prune)
     for j in range(B):
-        keep[j] = labels[j] == STATIC and math.isfinite(r[j])
+        keep[j] = labels[j] == STATIC and math.isfinite(r[j]) and not veiled[j]
     pts = _densified_points(x[0], x[1], x[2], r, ca, sa, keep, densify_spacing, densify_jump_abs, densify_jump_rel)
     n0 = nl[0]
     n1 = _insert(
@@ -793,7 +904,8 @@ def mapper_step(
 
     # ---- occupancy (OccupancyGrid.update)
     for j in range(B):
-        keep[j] = math.isfinite(r[j]) and labels[j] != MOVING
+        keep[j] = math.isfinite(r[j]) and labels[j] != MOVING and not veiled[j]
+        r_grid[j] = 0.0 if veiled[j] else r[j]
     _integrate_scan(
         L,
         mark,
@@ -802,7 +914,7 @@ def mapper_step(
         (x[0] - g_ox) * g_inv,
         (x[1] - g_oy) * g_inv,
         x[2],
-        r,
+        r_grid,
         a,
         keep,
         g_inv,

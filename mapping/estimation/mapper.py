@@ -39,7 +39,9 @@ from mapping.estimation.compiled_step import (
     free_at,
     map_evidence,
     mapper_step,
+    mixed_pixel_beams,
     pack_params,
+    veiled_beams,
 )
 from mapping.estimation.gate import (
     MOVING,
@@ -72,12 +74,18 @@ class MapperConfig:
     use_unconfirmed: bool = False  # let unconfirmed points (no counterpart yet) into the pose update
     prune_every: int = 10  # scans between removals of static-map points in known free space (0: never)
     veil_angle_deg: float = 0.0  # degrees; drop veiled points (see veiled_points) from the maps and update (0: keep)
+    mixed_pixel_sigmas: float = 6.0  # drop mixed pixels (see mixed_pixels) off their neighbours' surfaces by
+    # more than this many noise.range_sigma (0: keep)
 
     def __post_init__(self) -> None:
         if int(self.prune_every) < 0:
             raise ConfigError(f"MapperConfig.prune_every={self.prune_every}: use 0 (never) or a positive scan count")
         if not 0.0 <= float(self.veil_angle_deg) < 90.0:
             raise ConfigError(f"MapperConfig.veil_angle_deg={self.veil_angle_deg}: use an angle in [0, 90) degrees")
+        if not (math.isfinite(float(self.mixed_pixel_sigmas)) and float(self.mixed_pixel_sigmas) >= 0.0):
+            raise ConfigError(
+                f"MapperConfig.mixed_pixel_sigmas={self.mixed_pixel_sigmas}: use a number of range sigmas >= 0 (0: off)"
+            )
 
 
 def veiled_points(ranges: ArrayLike, angles: ArrayLike, veil_angle_deg: float) -> NDArray[np.bool_]:
@@ -87,8 +95,10 @@ def veiled_points(ranges: ArrayLike, angles: ArrayLike, veil_angle_deg: float) -
     This is the shadow-point test of laser filtering (the ``ScanShadowsFilter`` of ROS
     ``laser_filters``; Tuley, Vandapel & Hebert, "Analysis and removal of artifacts in 3-D LADAR
     data", ICRA 2005): a mixed pixel at a depth edge lies on its beam between the near and the far
-    surface, so the lines to both neighbours run almost along the beam; points on a surface seen at
-    a grazing incidence below the angle go too. Neighbours wrap round when the beams span a full turn.
+    surface, so the lines to both neighbours run almost along the beam; the edge points of both
+    surfaces and points on a surface seen at a grazing incidence below the angle go too.
+    Neighbours wrap round when the beams span a full turn
+    (:func:`~mapping.estimation.compiled_step.veiled_beams`, the kernel the compiled step runs).
 
     Parameters
     ----------
@@ -103,27 +113,56 @@ def veiled_points(ranges: ArrayLike, angles: ArrayLike, veil_angle_deg: float) -
     -------
     ``(B,)`` bool.
     """
-    r = np.asarray(ranges, dtype=np.float64)
-    a = np.asarray(angles, dtype=np.float64)
+    r = np.ascontiguousarray(ranges, dtype=np.float64).reshape(-1)
+    a = np.ascontiguousarray(angles, dtype=np.float64).reshape(-1)
     out = np.zeros(r.shape[0], dtype=bool)
     if veil_angle_deg <= 0.0 or r.shape[0] < 3:
         return out
-    ux, uy = np.cos(a), np.sin(a)
-    px, py = r * ux, r * uy
-    step = float(np.median(np.abs(np.diff(a))))
-    full = abs(float(a[-1] - a[0]) + step - 2.0 * math.pi) < 0.5 * step
-    cos_max = math.cos(math.radians(veil_angle_deg))
-    for shift in (1, -1):
-        qx, qy, rq = np.roll(px, shift), np.roll(py, shift), np.roll(r, shift)
-        dx, dy = qx - px, qy - py
-        norm = np.hypot(dx, dy)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            along = np.abs(ux * dx + uy * dy) / norm
-            bad = np.isfinite(r) & np.isfinite(rq) & (norm > 1e-9) & (along > cos_max)
-        if not full:
-            bad[0 if shift == 1 else -1] = False
-        out |= bad
+    veiled_beams(r, *cos_sin(a), math.cos(math.radians(veil_angle_deg)), _full_turn(a), out)
     return out
+
+
+def mixed_pixels(ranges: ArrayLike, angles: ArrayLike, tol: float) -> NDArray[np.bool_]:
+    """Beams whose point lies on neither neighbouring surface: a mixed pixel at a depth edge.
+
+    A beam that falls on a depth edge returns a range between the near and the far surface (Hebert
+    & Krotkov 1992; Tang et al., "Characterization of laser scanners ... mixed pixels", 2007): a
+    point in free space. Beam ``j`` is one when its range lies between its neighbours' ranges,
+    more than ``tol`` from each, and its point lies more than ``tol`` from the line continued
+    through the two points before it (``j-2, j-1``) and from the line through the two after it
+    (``j+1, j+2``). A point of a surface lies on at least one of the two lines (an object's edge
+    point on its own side's), a thin object's point is nearer than both neighbours, and a point
+    seen at a grazing incidence lies on both lines: all of them stay. Neighbours wrap round when
+    the beams span a full turn (:func:`~mapping.estimation.compiled_step.mixed_pixel_beams`).
+
+    Parameters
+    ----------
+    ranges : array_like, shape (B,)
+        Metres, NaN for no return.
+    angles : array_like, shape (B,)
+        Beam angles in the robot frame, radians, in scan order.
+    tol : float
+        Metres; 0 finds none.
+
+    Returns
+    -------
+    ``(B,)`` bool.
+    """
+    r = np.ascontiguousarray(ranges, dtype=np.float64).reshape(-1)
+    a = np.ascontiguousarray(angles, dtype=np.float64).reshape(-1)
+    out = np.zeros(r.shape[0], dtype=bool)
+    if tol <= 0.0:
+        return out
+    mixed_pixel_beams(r, *cos_sin(a), float(tol), _full_turn(a), out)
+    return out
+
+
+def _full_turn(a: NDArray[np.float64]) -> bool:
+    """The beams ``a`` (radians, in scan order) span a full turn: the last neighbours the first."""
+    if a.shape[0] < 2:
+        return False
+    step = float(np.median(np.abs(np.diff(a))))
+    return abs(float(a[-1] - a[0]) + step - 2.0 * math.pi) < 0.5 * step
 
 
 @dataclass(frozen=True)
@@ -259,7 +298,7 @@ class Mapper:
             raise DataFormatError(f"Mapper.step: {r.shape[0]} ranges for {a.shape[0]} angles; give one angle per beam")
         if self._prev is None:
             res = self._first(r, a, t0)
-        elif self.compiled and not self.config.veil_angle_deg:  # the veil test runs stage by stage
+        elif self.compiled:
             res = self._step_compiled(r, a, odometry_increment, compass, t0)
         else:
             res = self._step_staged(r, a, odometry_increment, compass, t0, self.grid._begin_scan())
@@ -273,7 +312,7 @@ class Mapper:
         finite = np.isfinite(r)
         labels = np.where(finite, STATIC, NO_RETURN).astype(np.int8)
         t1 = time.perf_counter()
-        veiled = veiled_points(r, a, self.config.veil_angle_deg)
+        veiled = self._dropped(r, a)
         flt.insert(r, a, finite & ~veiled, self.steps)
         t2 = time.perf_counter()
         self.grid.update(flt.x, np.where(veiled, 0.0, r), a, finite & ~veiled)
@@ -318,18 +357,7 @@ class Mapper:
         tp = time.perf_counter()
         labels = self._gate(r, a)
         t1 = time.perf_counter()
-        veiled = veiled_points(r, a, self.config.veil_angle_deg)
-        if veiled.any():
-            # a veiled point enters neither map nor the update, and neither marks nor clears cells (range 0)
-            used = self._update_insert_prune(r, a, np.where(veiled, NO_RETURN, labels).astype(np.int8))
-            t2 = time.perf_counter()
-            self.grid._integrate(
-                flt.x, np.where(veiled, 0.0, r), a, np.isfinite(r) & (labels != MOVING) & ~veiled, slot
-            )
-        else:
-            used = self._update_insert_prune(r, a, labels)
-            t2 = time.perf_counter()
-            self.grid._integrate(flt.x, r, a, np.isfinite(r) & (labels != MOVING), slot)
+        used, t2 = self._update_and_integrate(r, a, labels, slot)
         t3 = time.perf_counter()
         self._remember(r, labels, a)
         return StepResult(
@@ -342,6 +370,32 @@ class Mapper:
             total_ms=1e3 * (t3 - t0),
             points_used=used,
         )
+
+    def _dropped(self, r: NDArray[np.float64], a: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """Beams that enter neither map nor the update: veiled points and mixed pixels."""
+        out = veiled_points(r, a, self.config.veil_angle_deg)
+        if self.config.mixed_pixel_sigmas > 0.0 and r.shape[0] >= 5:
+            tol = self.config.mixed_pixel_sigmas * self.config.noise.range_sigma
+            mixed_pixel_beams(r, *cos_sin(a), tol, _full_turn(a), out)
+        return out
+
+    def _update_and_integrate(
+        self, r: NDArray[np.float64], a: NDArray[np.float64], labels: NDArray[np.int8], slot: int
+    ) -> tuple[int, float]:
+        """The scan update, insertion and prune, then the occupancy update; points used and the
+        clock between the two. A veiled point enters neither map nor the update, and neither
+        marks nor clears cells (range 0)."""
+        veiled = self._dropped(r, a)
+        if veiled.any():
+            used = self._update_insert_prune(r, a, np.where(veiled, NO_RETURN, labels).astype(np.int8))
+            t2 = time.perf_counter()
+            keep = np.isfinite(r) & (labels != MOVING) & ~veiled
+            self.grid._integrate(self.filter.x, np.where(veiled, 0.0, r), a, keep, slot)
+        else:
+            used = self._update_insert_prune(r, a, labels)
+            t2 = time.perf_counter()
+            self.grid._integrate(self.filter.x, r, a, np.isfinite(r) & (labels != MOVING), slot)
+        return used, t2
 
     def _update_insert_prune(self, r: NDArray[np.float64], a: NDArray[np.float64], labels: NDArray[np.int8]) -> int:
         """The scan update with the gated points, their insertion and the periodic prune; points used."""
@@ -443,9 +497,7 @@ class Mapper:
             self._check_finite()
         if status == FALLBACK_UPDATE:
             tu = time.perf_counter()
-            used = self._update_insert_prune(r, a, labels)
-            t2 = time.perf_counter()
-            grid._integrate(flt.x, r, a, np.isfinite(r) & (labels != MOVING), slot)
+            used, t2 = self._update_and_integrate(r, a, labels, slot)
             t3 = time.perf_counter()
             gate_ms = 1e-6 * (times[2] - times[1])
             update_ms = 1e-6 * (times[1] - times[0]) + 1e3 * (t2 - tu)
@@ -535,6 +587,11 @@ class Mapper:
             surface_jump_rel=float(surface_jump_rel),
             l_miss_far=float(l_miss_far),
             miss_near=float(miss_near),
+            veil=cfg.veil_angle_deg > 0.0,
+            veil_cos=math.cos(math.radians(cfg.veil_angle_deg)),
+            mixed=cfg.mixed_pixel_sigmas > 0.0,
+            mixed_tol=float(cfg.mixed_pixel_sigmas * n.range_sigma),
+            veil_full=_full_turn(self._buf_angles),
         )
 
     def _gate(self, r: NDArray[np.float64], a: NDArray[np.float64]) -> NDArray[np.int8]:

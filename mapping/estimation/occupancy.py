@@ -238,7 +238,11 @@ class OccupancyGrid:
         before the endpoint is ``l_miss + (l_miss_far - l_miss) * w(d)`` (:func:`miss_weight`): weak
         next to the surface the beam returned from, strong in the open space before it. A no-return
         beam adds ``logit(p_miss)`` to every cell up to ``no_return_clear_m`` (its surface, if any, is
-        unknown: a dark or glass wall may lie anywhere along it). Within one scan a cell gets at
+        unknown: a dark or glass wall may lie anywhere along it), scaled down by each cell the map
+        already holds as a surface: a cell of log odds ``l > 0`` passes on ``2 / (1 + exp(4 l))``
+        of the miss, to itself and to the cells behind it (0.07 after one hit: the beam may have
+        died on that surface, and a glass wall that returns only some beams is not cleared by the
+        others). Within one scan a cell gets at
         most one hit and at most one miss (the strongest its beams give), and a hit cancels the miss. Rays are clipped to the grid.
 
         Cells on the scan's own surface get no miss from it: two neighbouring ``occupied`` beams
@@ -328,6 +332,8 @@ class OccupancyGrid:
 
 # ---------------------------------------------------------------------- compiled kernel
 _MAX_SLOT = 127  # 2 * 127 + 1 = 255 is the largest uint8 mark
+_NO_RETURN_INV_TAU = 4.0  # 1 / tau: a surface of log odds l passes on 2 / (1 + exp(4 l)) of a no-return miss
+_NO_RETURN_TRACE = 1e-3  # a no-return beam stops where less than this fraction of its miss is left
 
 
 @njit(cache=True, nogil=True)
@@ -434,7 +440,8 @@ def _integrate_scan(
     strongest of the misses its beams give it (mark ``2k+1`` = hit, ``2k`` = missed in slot ``k``,
     ``miss`` the miss applied; NaN for the spared surface, which no comparison replaces). The miss of a cell ``d`` cells
     before a finite endpoint is ``l_miss + (l_far - l_miss) d^2 / (d^2 + near^2)``
-    (:func:`miss_weight`, ``near`` in cells); no-return beams add ``l_miss``.
+    (:func:`miss_weight`, ``near`` in cells); no-return beams add ``l_miss`` times ``2 / (1 + exp(4 l))`` of each cell crossed so
+    far with log odds ``l > 0``.
     """
     H, W = L.shape
     B = ranges.shape[0]
@@ -533,13 +540,22 @@ def _integrate_scan(
         n_end = n
         if not include_end:
             n -= 1  # stop before the endpoint cell
+        through = 1.0  # no-return beam: how much of its miss is left after the cells it crossed
         for m in range(n + 1):
             cx = int(fx + m * gx)
             cy = int(fy + m * gy)
             mk = mark[cy, cx]
+            if not returned:
+                # a cell that holds a surface (log odds l > 0) may be the dark or glass wall that gave
+                # no return: it and the cells behind it keep a fraction 2 / (1 + exp(l / tau)) of the miss
+                lc = L[cy, cx]
+                if lc > 0.0:
+                    through *= 2.0 / (1.0 + math.exp(lc * _NO_RETURN_INV_TAU))
+                    if through < _NO_RETURN_TRACE:
+                        break
             if mk > miss_mark:
                 continue  # hit in this scan
-            lm = l_miss
+            lm = l_miss * through
             if dl != 0.0:
                 d = (n_end - m) * step + beyond
                 d2 = d * d
