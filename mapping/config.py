@@ -270,7 +270,11 @@ def mode_defaults(odometry: str, perturbation: PerturbationConfig | None = None)
         flt = ScanFilterConfig(voxel_size=0.05, max_correspondence=0.15, iterations=6)
     else:
         raise ConfigError(f"odometry={odometry!r}: choose one of {', '.join(ODOMETRY_MODES)}")
-    return MapperConfig(gate=GateConfig(), filter=flt, occupancy=OccupancyConfig(), noise=noise)
+    # not measured on the real logs yet: the filter there runs as before (no odometry bias
+    # estimate, no mixed-pixel test); a --config YAML turns them on (mapper.filter.odometry_bias,
+    # mapper.mixed_pixel_sigmas)
+    flt = replace(flt, odometry_bias=False)
+    return MapperConfig(gate=GateConfig(), filter=flt, occupancy=OccupancyConfig(), noise=noise, mixed_pixel_sigmas=0.0)
 
 
 def sparse_log(config: LogRunConfig, times: NDArray[np.float64]) -> LogRunConfig:

@@ -89,3 +89,45 @@ def test_no_return_beams_do_not_clear_a_wall_that_returns_sometimes() -> None:
     for _ in range(160):
         bare.update(np.array([0.0, 0.0, 0.0]), np.array([np.nan]), a, np.ones(1, dtype=bool))
     assert bare.log_odds[20, 40] < math.log(0.25 / 0.75)
+
+
+def test_odometry_bias_converges_to_the_scale_and_drift_from_exact_posteriors() -> None:
+    from mapping.core.se2 import compose
+    from mapping.estimation.scan_filter import FilterNoise, OdometryBias
+
+    bias = OdometryBias(FilterNoise())
+    assert np.allclose(bias.correct([0.05, 0.01, 0.02]), [0.05, 0.01, 0.02])  # the prior corrects nothing
+    rng = np.random.default_rng(3)
+    scale, drift = 1.02, math.radians(0.5)  # the odometry's distances 2 % long, 0.5 deg/m of turn
+    x = np.zeros(3)
+    P = np.diag([1e-6, 1e-6, 1e-6])
+    for _ in range(2000):
+        true = np.array([0.05, 0.0, rng.normal(0.0, 0.05)])
+        u = np.array([scale * true[0], scale * true[1], true[2] + drift * 0.05])
+        x1 = compose(x, true)  # the scan update put the posterior on the truth
+        bias.update(u, x, P, x1, P)
+        x = x1
+    assert bias.b[0] == pytest.approx(1.0 / scale, abs=1e-3)
+    assert bias.b[1] == pytest.approx(drift, abs=math.radians(0.02))
+    fixed = bias.correct([0.051, 0.0, 0.0])
+    assert fixed[0] == pytest.approx(0.051 / scale, rel=1e-3) and fixed[2] == pytest.approx(-drift * 0.051, rel=0.05)
+
+
+def test_odometry_bias_takes_a_wheel_scale_error_out_of_the_trajectory() -> None:
+    from mapping.estimation.scan_filter import ScanFilterConfig
+
+    plan = load_floorplan("lab")
+    cfg = SimulationConfig.from_dict(
+        {"trajectory": {"steps": 300}, "odometry": {"wheel_scale_error": 0.03, "compass": False}, "seed": 4}
+    )
+    run = simulate(plan, cfg)
+    err = {}
+    for on in (False, True):
+        mapper = Mapper(MapperConfig(filter=ScanFilterConfig(odometry_bias=on)), plan, run.poses[0])
+        poses = np.array(
+            [mapper.step(run.ranges[k], run.angles, run.odometry[k], run.compass[k]).pose for k in range(run.steps)]
+        )
+        err[on] = float(np.sqrt(np.mean(np.sum((poses[:, :2] - run.poses[:, :2]) ** 2, axis=1))))
+        if on:
+            assert 1.0 / 1.03 - 0.01 < mapper.filter.bias.b[0] < 0.995  # learnt most of the 3 % scale error
+    assert err[True] < err[False]

@@ -2,7 +2,9 @@
 
 Per scan (:meth:`Mapper.step`):
 
-1. predict the pose with the odometry increment, correct the heading with the compass;
+1. predict the pose with the odometry increment, less the odometry's estimated scale and heading
+   drift (:class:`~mapping.estimation.scan_filter.OdometryBias`, learnt from the posteriors after
+   each step), and correct the heading with the compass;
 2. gate the scan (:mod:`mapping.estimation.gate`) with the robot's own motion estimate from the previous
    posterior to this prediction, and for the adaptive gate the static map seen from the
    predicted pose;
@@ -10,6 +12,9 @@ Per scan (:meth:`Mapper.step`):
    (:class:`mapping.estimation.scan_filter.ScanPoseFilter`), then add the static points to that map;
 4. integrate the scan into the occupancy grid: static and unconfirmed points mark their cell
    occupied, moving points only clear the free space in front of them.
+
+Mixed pixels (:func:`mixed_pixels`) and, when configured, veiled points (:func:`veiled_points`)
+enter neither map nor the update.
 
 The first scan is taken at the known start pose and initialises both maps with every return.
 No input/output happens here; the caller owns files, terminals and viewers.
@@ -228,6 +233,7 @@ class Mapper:
         self.gate = config.gate
         self._prev: tuple[NDArray[np.float64], NDArray[np.int8], NDArray[np.float64]] | None = None
         self._x_prev = self.filter.x.copy()
+        self._P_prev = self.filter.P.copy()
         self._layout: tuple[float, float, bool] | None = None
         self.steps = 0
         self.compiled = bool(compiled)
@@ -296,13 +302,20 @@ class Mapper:
         a = np.ascontiguousarray(angles, dtype=np.float64).reshape(-1)
         if r.shape != a.shape:
             raise DataFormatError(f"Mapper.step: {r.shape[0]} ranges for {a.shape[0]} angles; give one angle per beam")
+        bias = self.filter.bias
         if self._prev is None:
             res = self._first(r, a, t0)
-        elif self.compiled:
-            res = self._step_compiled(r, a, odometry_increment, compass, t0)
         else:
-            res = self._step_staged(r, a, odometry_increment, compass, t0, self.grid._begin_scan())
+            u = np.asarray(odometry_increment, dtype=np.float64).reshape(3)
+            u_fix = u if bias is None else bias.correct(u)
+            if self.compiled:
+                res = self._step_compiled(r, a, u_fix, compass, t0)
+            else:
+                res = self._step_staged(r, a, u_fix, compass, t0, self.grid._begin_scan())
+            if bias is not None:
+                bias.update(u, self._x_prev, self._P_prev, self.filter.x, self.filter.P)
         self._x_prev = self.filter.x.copy()
+        self._P_prev = self.filter.P.copy()
         self.steps += 1
         return res
 

@@ -44,6 +44,7 @@ from mapping.estimation.ukf import MerweScaledSigmaPoints, make_residual_fn
 
 __all__ = [
     "FilterNoise",
+    "OdometryBias",
     "ScanFilterConfig",
     "ScanPoseFilter",
     "ScanUpdateInfo",
@@ -75,6 +76,10 @@ class FilterNoise:
     range_sigma: float = 0.01  # m, lidar range noise std
     bearing_sigma: float = 1e-3  # rad, lidar bearing noise std (encoder jitter)
     compass_sigma: float = math.radians(1.0)  # rad, compass noise std
+    scale_sigma: float = 0.03  # prior std of the odometry's distance scale factor (OdometryBias)
+    drift_sigma: float = math.radians(1.0)  # rad/m, prior std of the odometry's heading drift per metre
+    scale_walk: float = 1e-3  # per sqrt(m) driven, random walk of the scale factor
+    drift_walk: float = math.radians(0.02)  # rad/m per sqrt(m) driven, random walk of the heading drift
 
     def __post_init__(self) -> None:
         for name in self.__dataclass_fields__:
@@ -102,6 +107,7 @@ class ScanFilterConfig:
     densify_spacing: float = 0.5  # voxels; spacing of the points added between surface neighbours
     max_points: int = 0  # points used per update, evenly subsampled; 0 = all
     use_compass: bool = True  # fuse compass readings when given
+    odometry_bias: bool = True  # estimate the odometry's scale factor and heading drift (OdometryBias)
     sigma_alpha: float = 0.5  # sigma-point spread alpha (0, 1]
     sigma_beta: float = 2.0  # sigma-point beta
     sigma_kappa: float = 0.0  # sigma-point kappa
@@ -228,6 +234,69 @@ def _predict_fast(sigmas, u, Q, Wm, Wc):  # pragma: no cover - compiled
             for q in range(3):
                 P[p, q] += Wc[i] * d[p] * d[q]
     return x, 0.5 * (P + P.T)
+
+
+# ---------------------------------------------------------------------------------- odometry bias
+class OdometryBias:
+    """The odometry's systematic errors, estimated beside the pose filter from its own posteriors.
+
+    The two systematic errors of a wheeled robot's odometry (Borenstein & Feng, "Measurement and
+    correction of systematic odometry errors in mobile robots", IEEE T-RA 12(6), 1996): a wrong
+    mean wheel diameter scales every distance, and unequal wheel diameters turn the robot by a
+    fixed angle per metre driven. The state ``b = (c, d)``: ``c`` the true distance per measured
+    metre, ``d`` the heading the odometry adds per metre (rad/m). It is estimated as a separate bias
+    (Friedland, "Treatment of bias in recursive filtering", IEEE TAC 14(4), 1969): a linear
+    Kalman filter over ``b`` whose measurements are the pose filter's posterior increments, with
+    ``b`` a random walk per metre driven (Thrun et al. 2005, sec. 3.2, Table 3.1):
+
+    - predict: ``P += diag(scale_walk^2, drift_walk^2) t``, ``t = |u_xy|`` the measured distance;
+    - measure: ``z = (v_xy . u_xy / t, u_theta - v_theta)`` with ``v`` the posterior increment
+      (frame of the previous posterior), ``z = H b + e``, ``H = diag(t, t)``, and ``R`` the sum of
+      the two posteriors' variances (position: the mean of the two diagonal entries);
+    - the prediction of the pose filter then uses :meth:`correct`: ``(c u_x, c u_y, u_theta - d t)``.
+
+    The scan update pulls each posterior towards the map, so the increments carry the part of the
+    bias the corrected prediction still has, and ``b`` follows it. The filter never sees the
+    simulator's values: the prior is ``c = 1, d = 0`` with the assumed stds of :class:`FilterNoise`.
+    """
+
+    def __init__(self, noise: FilterNoise) -> None:
+        self.noise = noise
+        self.b = np.array([1.0, 0.0])  # (scale factor, heading drift rad/m)
+        self.P = np.diag([noise.scale_sigma**2, noise.drift_sigma**2])  # covariance of b
+
+    def correct(self, u: ArrayLike) -> Array:
+        """The odometry increment ``u = (dx, dy, dtheta)`` without the estimated bias."""
+        u = np.asarray(u, dtype=np.float64).reshape(3)
+        c, d = float(self.b[0]), float(self.b[1])
+        t = math.hypot(u[0], u[1])
+        return np.array([c * u[0], c * u[1], u[2] - d * t])
+
+    def update(self, u: ArrayLike, x0: ArrayLike, P0: ArrayLike, x1: ArrayLike, P1: ArrayLike) -> None:
+        """Learn from one step: measured increment ``u``, posteriors ``(x0, P0)`` before and ``(x1, P1)`` after."""
+        u = np.asarray(u, dtype=np.float64).reshape(3)
+        t = math.hypot(u[0], u[1])
+        if not t > 0.0:
+            return
+        x0 = np.asarray(x0, dtype=np.float64)
+        x1 = np.asarray(x1, dtype=np.float64)
+        P0 = np.asarray(P0, dtype=np.float64)
+        P1 = np.asarray(P1, dtype=np.float64)
+        n = self.noise
+        P = self.P + np.diag([n.scale_walk**2 * t, n.drift_walk**2 * t])
+        c0, s0 = math.cos(x0[2]), math.sin(x0[2])
+        dx, dy = x1[0] - x0[0], x1[1] - x0[1]
+        vx, vy = c0 * dx + s0 * dy, -s0 * dx + c0 * dy  # posterior increment in the frame of x0
+        vt = float(wrap_angle(x1[2] - x0[2]))
+        z = np.array([(vx * u[0] + vy * u[1]) / t, float(wrap_angle(u[2] - vt))])
+        H = np.diag([t, t])
+        var_xy = 0.5 * (P0[0, 0] + P0[1, 1] + P1[0, 0] + P1[1, 1])
+        R = np.diag([max(var_xy, 1e-12), max(P0[2, 2] + P1[2, 2], 1e-12)])
+        S = H @ P @ H.T + R  # innovation covariance
+        K = np.linalg.solve(S, H @ P).T  # gain (2, 2); S and P are symmetric
+        self.b = self.b + K @ (z - H @ self.b)
+        P = P - K @ S @ K.T
+        self.P = 0.5 * (P + P.T)
 
 
 # ---------------------------------------------------------------------------------- Woodbury update
@@ -562,6 +631,7 @@ class ScanPoseFilter:
         self.map = PointMap(bounds, config.voxel_size)
         map_sigma = config.voxel_size / math.sqrt(6.0) if config.map_sigma is None else config.map_sigma
         self._map_var = map_sigma**2
+        self.bias = OdometryBias(noise) if config.odometry_bias else None  # the odometry's systematic errors
 
     # -------------------------------------------------------------- predict
     def predict(self, u: ArrayLike) -> None:

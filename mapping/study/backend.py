@@ -42,6 +42,18 @@ BACKENDS: tuple[str, ...] = ("local", "dask")
 DASK_INSTALL = "pip install 'euclid-slam[dask]'"
 _MAX_CHUNK = 16  # tasks per chunk at most; about 8 chunks per worker otherwise, to balance the load
 _CONNECT_S = 30.0  # s, waiting for a scheduler to answer and for its first worker
+# A LocalCluster's processes (scheduler, nannies and workers) wake up for the dashboard's and the
+# diagnostics' sake: no dashboard, so no statistical profiler (it samples every task thread each
+# 10 ms), no event-loop health check every 20 ms (it only warns after 3 s), and the psutil samples
+# of CPU, memory and disk every 5 s instead of 0.5 s (memory limits every 1 s instead of 0.1 s).
+# The nannies pass this configuration on to their workers.
+_LOCAL_CLUSTER_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.admin.system-monitor.disk": False,
+    "distributed.worker.memory.monitor-interval": "1s",
+}
 
 
 def _one_line(text: str, limit: int = 300) -> str:
@@ -193,8 +205,7 @@ def _map_dask_quiet(distributed, fn, tasks, scheduler, workers, progress, setup,
     if scheduler is None:
         import dask
 
-        # no dashboard, so no statistical profiler either: it samples every task thread each 10 ms
-        with dask.config.set({"distributed.worker.profile.enabled": False}):
+        with dask.config.set(_LOCAL_CLUSTER_CONFIG):
             cluster = distributed.LocalCluster(
                 n_workers=workers,
                 threads_per_worker=1,
