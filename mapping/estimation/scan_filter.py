@@ -273,7 +273,11 @@ class OdometryBias:
         return np.array([c * u[0], c * u[1], u[2] - d * t])
 
     def update(self, u: ArrayLike, x0: ArrayLike, P0: ArrayLike, x1: ArrayLike, P1: ArrayLike) -> None:
-        """Learn from one step: measured increment ``u``, posteriors ``(x0, P0)`` before and ``(x1, P1)`` after."""
+        """Learn from one step: measured increment ``u``, posteriors ``(x0, P0)`` before and ``(x1, P1)`` after.
+
+        ``H``, ``R`` and the walk are diagonal and so is the prior, so ``P`` stays diagonal and the
+        update is two scalar Kalman updates.
+        """
         u = np.asarray(u, dtype=np.float64).reshape(3)
         t = math.hypot(u[0], u[1])
         if not t > 0.0:
@@ -283,20 +287,24 @@ class OdometryBias:
         P0 = np.asarray(P0, dtype=np.float64)
         P1 = np.asarray(P1, dtype=np.float64)
         n = self.noise
-        P = self.P + np.diag([n.scale_walk**2 * t, n.drift_walk**2 * t])
         c0, s0 = math.cos(x0[2]), math.sin(x0[2])
         dx, dy = x1[0] - x0[0], x1[1] - x0[1]
         vx, vy = c0 * dx + s0 * dy, -s0 * dx + c0 * dy  # posterior increment in the frame of x0
-        vt = float(wrap_angle(x1[2] - x0[2]))
-        z = np.array([(vx * u[0] + vy * u[1]) / t, float(wrap_angle(u[2] - vt))])
-        H = np.diag([t, t])
-        var_xy = 0.5 * (P0[0, 0] + P0[1, 1] + P1[0, 0] + P1[1, 1])
-        R = np.diag([max(var_xy, 1e-12), max(P0[2, 2] + P1[2, 2], 1e-12)])
-        S = H @ P @ H.T + R  # innovation covariance
-        K = np.linalg.solve(S, H @ P).T  # gain (2, 2); S and P are symmetric
-        self.b = self.b + K @ (z - H @ self.b)
-        P = P - K @ S @ K.T
-        self.P = 0.5 * (P + P.T)
+        z = (
+            (vx * u[0] + vy * u[1]) / t,
+            float(wrap_angle_jit(u[2] - wrap_angle_jit(x1[2] - x0[2]))),
+        )
+        R = (
+            max(0.5 * (P0[0, 0] + P0[1, 1] + P1[0, 0] + P1[1, 1]), 1e-12),
+            max(P0[2, 2] + P1[2, 2], 1e-12),
+        )
+        walk = (n.scale_walk**2 * t, n.drift_walk**2 * t)
+        for i in range(2):
+            p = self.P[i, i] + walk[i]  # predicted variance
+            S = t * t * p + R[i]  # innovation variance
+            K = p * t / S  # gain
+            self.b[i] += K * (z[i] - t * self.b[i])
+            self.P[i, i] = p - K * S * K
 
 
 # ---------------------------------------------------------------------------------- Woodbury update
