@@ -1,0 +1,21 @@
+"""The LocalCluster the dask backend starts: its workers run without the diagnostics' wake-ups."""
+
+from __future__ import annotations
+
+import pytest
+
+from mapping.study.backend import _LOCAL_CLUSTER_CONFIG, map_trials
+
+
+def _worker_config(key: str) -> object:
+    import dask
+
+    return dask.config.get(key)
+
+
+def test_the_local_cluster_workers_get_the_quiet_configuration():
+    pytest.importorskip("dask.distributed")
+    keys = sorted(_LOCAL_CLUSTER_CONFIG)
+    got = map_trials(_worker_config, keys, backend="dask", workers=1)
+    assert got == [_LOCAL_CLUSTER_CONFIG[k] for k in keys]
+    assert _worker_config("distributed.admin.tick.interval") != "1s"  # this process keeps dask's own
