@@ -131,7 +131,7 @@ def mixed_pixels(ranges: ArrayLike, angles: ArrayLike, tol: float) -> NDArray[np
     """Beams whose point lies on neither neighbouring surface: a mixed pixel at a depth edge.
 
     A beam that falls on a depth edge returns a range between the near and the far surface (Hebert
-    & Krotkov 1992; Tang et al., "Characterization of laser scanners ... mixed pixels", 2007): a
+    & Krotkov 1992; Tuley, Vandapel & Hebert, ICRA 2005): a
     point in free space. Beam ``j`` is one when its range lies between its neighbours' ranges,
     more than ``tol`` from each, and its point lies more than ``tol`` from the line continued
     through the two points before it (``j-2, j-1``) and from the line through the two after it
