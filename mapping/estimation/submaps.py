@@ -249,15 +249,24 @@ def _cell_gaussians(K, G, ox, oy, res, sigma):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _surface_eval(K, G, ox, oy, res, reach, half, x, y, out):  # pragma: no cover - compiled
-    """``M = D / (D + half)`` and its gradient (per metre) at world points; 0 where no cell reaches."""
+    """``M = D / (D + half)`` and its gradient (per metre) at world points; 0 where no cell reaches.
+
+    With six columns in ``out``, also the Hessian ``(M_xx, M_xy, M_yy)`` (per m^2): each cell's term
+    ``phi(q) = k exp(-q / 2) (1 - q / Q)^2`` of ``q = d^T A d`` has gradient ``2 phi'(q) A d`` and Hessian
+    ``4 phi''(q) (A d)(A d)^T + 2 phi'(q) A``, and ``M = D / (D + half)`` adds ``f'(D) grad D grad D^T``.
+    """
     H, W = K.shape
     Q = SURFACE_SUPPORT
+    second = out.shape[1] >= 6
     for p in range(x.shape[0]):
         ic = math.floor((x[p] - ox) / res)
         jc = math.floor((y[p] - oy) / res)
         D = 0.0
         gx = 0.0
         gy = 0.0
+        hxx = 0.0
+        hxy = 0.0
+        hyy = 0.0
         for j in range(max(jc - reach, 0), min(jc + reach + 1, H)):
             for i in range(max(ic - reach, 0), min(ic + reach + 1, W)):
                 k = K[j, i]
@@ -276,26 +285,20 @@ def _surface_eval(K, G, ox, oy, res, reach, half, x, y, out):  # pragma: no cove
                 dq = -e * (0.5 * t * t + 2.0 * t / Q)  # d(value)/dq
                 gx += 2.0 * dq * ax
                 gy += 2.0 * dq * ay
+                if second:
+                    d2q = e * (0.25 * t * t + 2.0 * t / Q + 2.0 / (Q * Q))  # d2(value)/dq2
+                    hxx += 4.0 * d2q * ax * ax + 2.0 * dq * G[j, i, 2]
+                    hxy += 4.0 * d2q * ax * ay + 2.0 * dq * G[j, i, 3]
+                    hyy += 4.0 * d2q * ay * ay + 2.0 * dq * G[j, i, 4]
         f = half / ((D + half) * (D + half))  # dM/dD
         out[p, 0] = D / (D + half)
         out[p, 1] = f * gx
         out[p, 2] = f * gy
-
-
-@njit(cache=True)
-def _surface_misfit(K, G, ox, oy, res, reach, half, px, py, sw, x, y, th, r, J):  # pragma: no cover - compiled
-    """As :func:`_misfit`, on a :class:`SurfaceField`."""
-    c = math.cos(th)
-    s = math.sin(th)
-    n = px.shape[0]
-    wx = np.empty(n)
-    wy = np.empty(n)
-    for p in range(n):
-        wx[p] = x + c * px[p] - s * py[p]
-        wy[p] = y + s * px[p] + c * py[p]
-    v = np.empty((n, 3))
-    _surface_eval(K, G, ox, oy, res, reach, half, wx, wy, v)
-    return _residuals(v, px, py, sw, c, s, r, J)
+        if second:
+            f2 = -2.0 * f / (D + half)  # d2M/dD2
+            out[p, 3] = f * hxx + f2 * gx * gx
+            out[p, 4] = f * hxy + f2 * gx * gy
+            out[p, 5] = f * hyy + f2 * gy * gy
 
 
 @njit(cache=True)
@@ -447,22 +450,6 @@ def _interp(M, ox, oy, res, x, y, out):  # pragma: no cover - compiled
         out[p, 2] = gy / res
 
 
-@njit(cache=True)
-def _misfit(M, ox, oy, res, px, py, sw, x, y, th, r, J):  # pragma: no cover - compiled
-    """Residuals ``sw (1 - M(T p))`` and their Jacobian in ``(x, y, theta)``; returns the weighted mean of M."""
-    c = math.cos(th)
-    s = math.sin(th)
-    n = px.shape[0]
-    wx = np.empty(n)
-    wy = np.empty(n)
-    for p in range(n):
-        wx[p] = x + c * px[p] - s * py[p]
-        wy[p] = y + s * px[p] + c * py[p]
-    v = np.empty((n, 3))
-    _interp(M, ox, oy, res, wx, wy, v)
-    return _residuals(v, px, py, sw, c, s, r, J)
-
-
 def field_values(field: SmoothField | SurfaceField, xy: NDArray[np.float64]) -> NDArray[np.float64]:
     """``(N, 3)``: the value of the field and its gradient (per metre) at world points ``(N, 2)`` (bicubic on a grid)."""
     out = np.empty((xy.shape[0], 3))
@@ -510,48 +497,206 @@ def refine_pose(
     prior = x.copy() if prior_pose is None else np.asarray(prior_pose, dtype=np.float64)
     w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64)
     sw = np.sqrt(w / w.sum())  # residuals of a weighted mean
-    wt, wr = float(translation_weight), float(rotation_weight)
-
     px, py = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
-    # (r, J): the misfit and its Jacobian at the accepted pose; (r2, J2): at the trial pose, swapped in
-    # when the step is accepted, so a rejected step leaves the linearisation at the accepted pose
-    r, r2 = np.empty(n), np.empty(n)
-    J, J2 = np.empty((n, 3)), np.empty((n, 3))
-    Jp = np.diag([wt, wt, wr])
-    JpJp = Jp.T @ Jp  # the prior's information, the same at every pose
-    ox, oy, res = field.origin[0], field.origin[1], field.resolution
-    diag = np.arange(3)
+    H = np.empty((3, 3))
+    if isinstance(field, SurfaceField):
+        f = field
+        M, K, G, reach, half, surface = _NO_GRID, f.K, f.G, f.reach, f.half_weight, True
+    else:
+        M, K, G, reach, half, surface = field.M, _NO_GRID, _NO_MOMENTS, 0, 0.0, False
+    score = _levenberg_marquardt(
+        surface,
+        M,
+        K,
+        G,
+        field.origin[0],
+        field.origin[1],
+        field.resolution,
+        reach,
+        half,
+        px,
+        py,
+        sw,
+        x,
+        prior.astype(np.float64),
+        float(translation_weight),
+        float(rotation_weight),
+        int(max_iterations),
+        float(tolerance),
+        H,
+    )
+    return x, float(score), H
 
-    def misfit(x, r_out, J_out):
-        if isinstance(field, SurfaceField):
-            f = field
-            return _surface_misfit(
-                f.K, f.G, ox, oy, res, f.reach, f.half_weight, px, py, sw, x[0], x[1], x[2], r_out, J_out
-            )
-        return _misfit(field.M, ox, oy, res, px, py, sw, x[0], x[1], x[2], r_out, J_out)
 
-    def terms(x, r_out, J_out):
-        score = misfit(x, r_out, J_out)
-        dth = math.atan2(math.sin(x[2] - prior[2]), math.cos(x[2] - prior[2]))
-        rp = np.array([wt * (x[0] - prior[0]), wt * (x[1] - prior[1]), wr * dth])
-        return rp, score
+_NO_GRID = np.zeros((1, 1))  # the unused field's arrays in _levenberg_marquardt
+_NO_MOMENTS = np.zeros((1, 1, 5))
 
+
+@njit(cache=True)
+def _field_misfit(
+    surface, M, K, G, ox, oy, res, reach, half, px, py, sw, x, wx, wy, v, r, J
+):  # pragma: no cover - compiled
+    """Residuals ``sw (1 - M(T p))`` and their Jacobian in ``(x, y, theta)`` at pose ``x`` on either field, into
+    ``r`` and ``J`` (``wx, wy, v``: work buffers); returns the weighted mean of M."""
+    c = math.cos(x[2])
+    s = math.sin(x[2])
+    for p in range(px.shape[0]):
+        wx[p] = x[0] + c * px[p] - s * py[p]
+        wy[p] = x[1] + s * px[p] + c * py[p]
+    if surface:
+        _surface_eval(K, G, ox, oy, res, reach, half, wx, wy, v)
+    else:
+        _interp(M, ox, oy, res, wx, wy, v)
+    return _residuals(v, px, py, sw, c, s, r, J)
+
+
+@njit(cache=True)
+def _curvature(v, px, py, sw, r, c, s, S):  # pragma: no cover - compiled
+    """``S = sum_p r_p Hess(r_p)``, the second-order part of the misfit's Hessian in ``(x, y, theta)``.
+
+    ``r_p = sw_p (1 - M(T p))``, so ``Hess(r_p) = -sw_p (J_T^T Hess(M) J_T + (grad M . d2(T p)/d theta2) e_theta e_theta^T)``
+    with ``J_T`` the point's Jacobian in the pose and ``d2(T p)/d theta2 = -R p`` (Nocedal and Wright,
+    *Numerical Optimization*, 2006, eq. 10.5: the Hessian of a least-squares sum is ``J^T J + sum r_p Hess(r_p)``).
+    """
+    for a in range(3):
+        for b in range(3):
+            S[a, b] = 0.0
+    for p in range(px.shape[0]):
+        dtx = -s * px[p] - c * py[p]
+        dty = c * px[p] - s * py[p]
+        mxx, mxy, myy = v[p, 3], v[p, 4], v[p, 5]
+        u = -sw[p] * r[p]
+        S[0, 0] += u * mxx
+        S[0, 1] += u * mxy
+        S[1, 1] += u * myy
+        S[0, 2] += u * (mxx * dtx + mxy * dty)
+        S[1, 2] += u * (mxy * dtx + myy * dty)
+        S[2, 2] += u * (dtx * dtx * mxx + 2.0 * dtx * dty * mxy + dty * dty * myy - v[p, 1] * dty + v[p, 2] * dtx)
+    S[1, 0] = S[0, 1]
+    S[2, 0] = S[0, 2]
+    S[2, 1] = S[1, 2]
+
+
+@njit(cache=True)
+def _prior_residual(x, prior, wt, wr, rp):  # pragma: no cover - compiled
+    # the prior's residuals (wt (t - t0), wr wrap(theta - theta0)) into rp
+    dth = math.atan2(math.sin(x[2] - prior[2]), math.cos(x[2] - prior[2]))
+    rp[0] = wt * (x[0] - prior[0])
+    rp[1] = wt * (x[1] - prior[1])
+    rp[2] = wr * dth
+
+
+@njit(cache=True)
+def _gram(J, out):  # pragma: no cover - compiled
+    # out = J^T J (3 x 3), summed over the rows in order
+    for a in range(3):
+        for b in range(a, 3):
+            t = 0.0
+            for p in range(J.shape[0]):
+                t += J[p, a] * J[p, b]
+            out[a, b] = t
+            out[b, a] = t
+
+
+@njit(cache=True)
+def _solve3(A, b, out):  # pragma: no cover - compiled
+    # out = A^-1 b for a 3 x 3 A: Gaussian elimination with partial pivoting (A and b are overwritten)
+    for c in range(3):
+        q = c
+        for rr in range(c + 1, 3):
+            if abs(A[rr, c]) > abs(A[q, c]):
+                q = rr
+        if q != c:
+            for cc in range(3):
+                A[c, cc], A[q, cc] = A[q, cc], A[c, cc]
+            b[c], b[q] = b[q], b[c]
+        for rr in range(c + 1, 3):
+            f = A[rr, c] / A[c, c]
+            for cc in range(c, 3):
+                A[rr, cc] -= f * A[c, cc]
+            b[rr] -= f * b[c]
+    for c in range(2, -1, -1):
+        t = b[c]
+        for cc in range(c + 1, 3):
+            t -= A[c, cc] * out[cc]
+        out[c] = t / A[c, c]
+
+
+@njit(cache=True)
+def _levenberg_marquardt(
+    surface, M, K, G, ox, oy, res, reach, half, px, py, sw, x, prior, wt, wr, max_iterations, tolerance, H_out
+):  # pragma: no cover - compiled
+    """The iteration of :func:`refine_pose` in place on ``x``; ``J^T J`` of the misfit at the result into ``H_out``;
+    returns the weighted mean field value there.
+
+    On the surface field the step is Newton's, damped: the system is the whole Hessian
+    ``J^T J + S`` (:func:`_curvature`) plus ``lam (diag(J^T J) + 1e-12)``. Gauss-Newton's ``J^T J``
+    alone misses the field's curvature across a surface, which is several times larger where the
+    residuals ``1 - M`` are far from zero, so its steps overshoot and the damping alternates
+    between two values, each accepted step a tenth of the one needed: about 90 iterations per
+    match, and the step test then stops it short of the minimum. With the curvature the
+    iteration converges quadratically to the same stationary point of the same cost.
+    """
+    n = px.shape[0]
+    wx = np.empty(n)
+    wy = np.empty(n)
+    v = np.empty((n, 6 if surface else 3))
+    v2 = np.empty_like(v)
+    # (r, J, v): the misfit, its Jacobian and the field's values at the accepted pose; (r2, J2, v2): at the
+    # trial pose, swapped in when the step is accepted, so a rejected step leaves them at the accepted pose
+    r = np.empty(n)
+    r2 = np.empty(n)
+    J = np.empty((n, 3))
+    J2 = np.empty((n, 3))
+    rp = np.empty(3)
+    rp2 = np.empty(3)
+    jp = np.array([wt, wt, wr])  # the prior's Jacobian is diag(jp), its information diag(jp^2) at every pose
+    H = np.empty((3, 3))
+    S = np.zeros((3, 3))
+    A = np.empty((3, 3))
+    g = np.empty(3)
+    step = np.empty(3)
+    x_new = np.empty(3)
     lam = 1e-3
-    rp, score = terms(x, r, J)
-    cost = float(r @ r + rp @ rp)
-    for _ in range(int(max_iterations)):
-        H = J.T @ J + JpJp
-        g = J.T @ r + Jp.T @ rp
-        A = H.copy()
-        A[diag, diag] += lam * (H[diag, diag] + 1e-12)  # H + lam (diag(H) + 1e-12)
-        step = np.linalg.solve(A, -g)
-        x_new = x + step
-        rp2, score2 = terms(x_new, r2, J2)
-        cost2 = float(r2 @ r2 + rp2 @ rp2)
+    score = _field_misfit(surface, M, K, G, ox, oy, res, reach, half, px, py, sw, x, wx, wy, v, r, J)
+    _prior_residual(x, prior, wt, wr, rp)
+    cost = 0.0
+    for p in range(n):
+        cost += r[p] * r[p]
+    cost += rp[0] * rp[0] + rp[1] * rp[1] + rp[2] * rp[2]
+    fresh = True  # S is due at the accepted pose
+    for _ in range(max_iterations):
+        _gram(J, H)
+        if surface and fresh:
+            _curvature(v, px, py, sw, r, math.cos(x[2]), math.sin(x[2]), S)
+            fresh = False
+        for a in range(3):
+            H[a, a] += jp[a] * jp[a]
+            t = 0.0
+            for p in range(n):
+                t += J[p, a] * r[p]
+            g[a] = -(t + jp[a] * rp[a])
+        for a in range(3):
+            for b in range(3):
+                A[a, b] = H[a, b] + S[a, b]
+            A[a, a] += lam * (H[a, a] + 1e-12)  # (H + S) + lam (diag(H) + 1e-12)
+        _solve3(A, g, step)
+        for a in range(3):
+            x_new[a] = x[a] + step[a]
+        score2 = _field_misfit(surface, M, K, G, ox, oy, res, reach, half, px, py, sw, x_new, wx, wy, v2, r2, J2)
+        _prior_residual(x_new, prior, wt, wr, rp2)
+        cost2 = 0.0
+        for p in range(n):
+            cost2 += r2[p] * r2[p]
+        cost2 += rp2[0] * rp2[0] + rp2[1] * rp2[1] + rp2[2] * rp2[2]
         if cost2 <= cost:
-            x, rp, score, cost = x_new, rp2, score2, cost2
+            x[:] = x_new
+            score, cost = score2, cost2
             r, r2 = r2, r
             J, J2 = J2, J
+            v, v2 = v2, v
+            rp, rp2 = rp2, rp
+            fresh = True
             lam = max(lam / 10.0, 1e-9)
             if abs(step[0]) < tolerance and abs(step[1]) < tolerance and abs(step[2]) < tolerance:
                 break
@@ -560,7 +705,8 @@ def refine_pose(
             if lam > 1e8:
                 break
     x[2] = math.atan2(math.sin(x[2]), math.cos(x[2]))
-    return x, score, J.T @ J
+    _gram(J, H_out)
+    return score
 
 
 class Submap:
