@@ -82,11 +82,69 @@ def smooth_field(
     if grid is None:
         return SmoothField(np.zeros((1, 1)), (0.0, 0.0), res)
     n, origin = grid
-    occupied = 1.0 - np.exp(-n)  # per cell: about 0.63 for one point, towards 1 for many
-    D = _blurred(occupied, res, sigma)  # a line of full cells peaks at 1
+    _occupancy(n)  # per cell, in place: 1 - exp(-n), about 0.63 for one point, towards 1 for many
+    D = _blurred(n, res, sigma)  # a line of full cells peaks at 1
     # saturated at one wall's worth: a lone far return counts as much as a dense near wall (which picks
     # the right basin among sparse returns); the refinement uses surface_field, whose ridge is not moved
-    return SmoothField(np.minimum(D, FIELD_CEILING) / FIELD_CEILING, origin, res)
+    _saturate(D, FIELD_CEILING)
+    return SmoothField(D, origin, res)
+
+
+@njit(cache=True)
+def _occupancy(n):  # pragma: no cover - compiled
+    # n <- 1 - exp(-n) per cell (an empty cell stays 0: exp(-0) = 1)
+    H, W = n.shape
+    for j in range(H):
+        for i in range(W):
+            if n[j, i] != 0.0:
+                n[j, i] = 1.0 - math.exp(-n[j, i])
+
+
+@njit(cache=True)
+def _saturate(D, ceiling):  # pragma: no cover - compiled
+    # D <- min(D, ceiling) / ceiling per cell
+    H, W = D.shape
+    for j in range(H):
+        for i in range(W):
+            D[j, i] = min(D[j, i], ceiling) / ceiling
+
+
+def _grid_points(
+    points: NDArray[np.float64], resolution: float, margin: float, weights: NDArray[np.float64] | None
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], float, float, int, int] | None:
+    """The finite points as ``x, y`` columns with their weights, and the grid over their extent plus
+    ``margin``: its origin ``ox, oy`` (a whole number of cells) and size ``W, H``; None without points."""
+    res = float(resolution)
+    pts = np.asarray(points, dtype=np.float64)
+    w = np.ones(pts.shape[0]) if weights is None else np.ascontiguousarray(weights, dtype=np.float64)
+    px, py = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
+    finite, x0, y0, x1, y1 = _extent(px, py)
+    if not finite:
+        ok = np.isfinite(px) & np.isfinite(py)
+        px, py, w = px[ok], py[ok], w[ok]
+        finite, x0, y0, x1, y1 = _extent(px, py)
+    if px.shape[0] == 0:
+        return None
+    ox = math.floor((x0 - margin) / res) * res
+    oy = math.floor((y0 - margin) / res) * res
+    W = math.ceil((x1 + margin - ox) / res) + 1
+    H = math.ceil((y1 + margin - oy) / res) + 1
+    return px, py, w, ox, oy, int(W), int(H)
+
+
+@njit(cache=True)
+def _extent(px, py):  # pragma: no cover - compiled
+    # (every point finite, min x, min y, max x, max y) over the finite points
+    finite = True
+    x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
+    for p in range(px.shape[0]):
+        x, y = px[p], py[p]
+        if not (math.isfinite(x) and math.isfinite(y)):
+            finite = False
+            continue
+        x0, x1 = min(x0, x), max(x1, x)
+        y0, y1 = min(y0, y), max(y1, y)
+    return finite, x0, y0, x1, y1
 
 
 def _splatted(
@@ -94,18 +152,13 @@ def _splatted(
 ) -> tuple[NDArray[np.float64], tuple[float, float]] | None:
     """The points' weights splatted bilinearly on a grid covering their extent plus ``margin``, and its origin."""
     res = float(resolution)
-    pts = np.asarray(points, dtype=np.float64)
-    w = np.ones(pts.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
-    ok = np.all(np.isfinite(pts), axis=1)
-    pts, w = pts[ok], w[ok]
-    if pts.shape[0] == 0:
+    grid = _grid_points(points, res, margin, weights)
+    if grid is None:
         return None
-    lo = np.floor((pts.min(axis=0) - margin) / res) * res
-    hi = pts.max(axis=0) + margin
-    W, H = (int(v) + 1 for v in np.ceil((hi - lo) / res))
+    px, py, w, ox, oy, W, H = grid
     n = np.zeros((H, W), dtype=np.float64)
-    _splat(pts[:, 0].copy(), pts[:, 1].copy(), w.copy(), float(lo[0]), float(lo[1]), res, n)
-    return n, (float(lo[0]), float(lo[1]))
+    _splat(px, py, w, ox, oy, res, n)
+    return n, (ox, oy)
 
 
 def _blurred(grid: NDArray[np.float64], resolution: float, sigma: float) -> NDArray[np.float64]:
@@ -166,22 +219,17 @@ def surface_field(
     and covariances are continuous in the points, so the field is too.
     """
     res = float(resolution)
-    pts = np.asarray(points, dtype=np.float64)
-    w = np.ones(pts.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
-    ok = np.all(np.isfinite(pts), axis=1)
-    pts, w = pts[ok], w[ok]
-    if pts.shape[0] == 0:
+    grid = _grid_points(points, res, margin, weights)
+    if grid is None:
         return SurfaceField(np.zeros((1, 1)), np.zeros((1, 1, 5)), (0.0, 0.0), res, float(half_weight), 0)
-    lo = np.floor((pts.min(axis=0) - margin) / res) * res
-    hi = pts.max(axis=0) + margin
-    W, H = (int(v) + 1 for v in np.ceil((hi - lo) / res))
+    px, py, w, ox, oy, W, H = grid
     K = np.zeros((H, W))  # apart from G: the empty test reads K alone
     G = np.zeros((H, W, 5))
-    _bin_moments(pts[:, 0].copy(), pts[:, 1].copy(), w.copy(), float(lo[0]), float(lo[1]), res, K, G)
-    widest = _cell_gaussians(K, G, float(lo[0]), float(lo[1]), res, float(sigma))
+    _bin_moments(px, py, w, ox, oy, res, K, G)
+    widest = _cell_gaussians(K, G, ox, oy, res, float(sigma))
     # a cell's mean lies within a cell of its centre, its support within sqrt(Q * widest variance) of its mean
     reach = math.ceil((res + math.sqrt(SURFACE_SUPPORT * widest)) / res) + 1
-    return SurfaceField(K, G, (float(lo[0]), float(lo[1])), res, float(half_weight), reach)
+    return SurfaceField(K, G, (ox, oy), res, float(half_weight), reach)
 
 
 @njit(cache=True)
@@ -740,6 +788,7 @@ class Submap:
         self._surface: SurfaceField | None = None
         self._pyramid: FieldPyramid | None = None
         self._centre: NDArray[np.float64] | None = None
+        self._stacked: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
         self.finished = False
 
     def __len__(self) -> int:
@@ -754,10 +803,20 @@ class Submap:
         self._surface = None
         self._pyramid = None
         self._centre = None
+        self._stacked = None
 
     def points(self) -> NDArray[np.float64]:
-        """``(N, 2)`` every inserted point, front end's frame."""
-        return np.vstack(self._points) if self._points else np.zeros((0, 2))
+        """``(N, 2)`` every inserted point, front end's frame (cached until the next insertion)."""
+        return self._stack()[0]
+
+    def _stack(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        # every inserted point and its weight, stacked once per insertion for both fields and the centre
+        if self._stacked is None:
+            if self._points:
+                self._stacked = (np.vstack(self._points), np.concatenate(self._weights))
+            else:
+                self._stacked = (np.zeros((0, 2)), np.zeros(0))
+        return self._stacked
 
     def _margin(self) -> float:
         return 4.0 * self.sigma + 1.0  # m; the fields reach past the points by the blur and a metre
@@ -765,17 +824,15 @@ class Submap:
     def field(self) -> SmoothField:
         """The search field of the submap's points (:func:`smooth_field`; cached until the next insertion)."""
         if self._field is None:
-            w = np.concatenate(self._weights) if self._weights else np.zeros(0)
-            self._field = smooth_field(self.points(), self.resolution, self.sigma, self._margin(), w)
+            pts, w = self._stack()
+            self._field = smooth_field(pts, self.resolution, self.sigma, self._margin(), w)
         return self._field
 
     def surface_field(self) -> SurfaceField:
         """The refinement field of the submap's points (:func:`surface_field`; cached until the next insertion)."""
         if self._surface is None:
-            w = np.concatenate(self._weights) if self._weights else np.zeros(0)
-            self._surface = surface_field(
-                self.points(), self.resolution, self.sigma, self._margin(), self.half_weight, w
-            )
+            pts, w = self._stack()
+            self._surface = surface_field(pts, self.resolution, self.sigma, self._margin(), self.half_weight, w)
         return self._surface
 
     def drop_pyramid(self) -> None:
