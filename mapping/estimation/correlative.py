@@ -348,13 +348,25 @@ class FieldPyramid:
     resolution: float  # m per cell
 
 
-def field_pyramid(L: NDArray[np.floating], origin: tuple[float, float], resolution: float, depth: int) -> FieldPyramid:
-    """The :class:`FieldPyramid` of the field ``L`` (corner of cell (0, 0) at ``origin``) with ``depth + 1`` levels (level 0 is ``L``)."""
+def field_pyramid(
+    L: NDArray[np.floating],
+    origin: tuple[float, float],
+    resolution: float,
+    depth: int,
+    out: NDArray[np.float32] | None = None,
+) -> FieldPyramid:
+    """The :class:`FieldPyramid` of the field ``L`` (corner of cell (0, 0) at ``origin``) with ``depth + 1`` levels (level 0 is ``L``).
+
+    ``out``: an earlier pyramid's levels to overwrite when they have the shape this one needs
+    (every cell is written, so the result is the same as in a new array; it saves the page faults).
+    """
     # padded by one top block of zeros below and left: a block that starts before the field's first
     # cell still overlaps it, and its bound must see the cells it overlaps
     pad = 1 << int(depth)
     src = np.asarray(L)
-    out = np.empty((int(depth) + 1, src.shape[0] + pad, src.shape[1] + pad), dtype=np.float32)
+    shape = (int(depth) + 1, src.shape[0] + pad, src.shape[1] + pad)
+    if out is None or out.shape != shape or out.dtype != np.float32:
+        out = np.empty(shape, dtype=np.float32)
     out[0, :pad] = 0.0
     out[0, pad:, :pad] = 0.0
     out[0, pad:, pad:] = src  # to float32 in the copy

@@ -44,7 +44,7 @@ from numpy.typing import NDArray
 
 from mapping.core.errors import ConfigError
 from mapping.core.se2 import compose, relative
-from mapping.estimation.correlative import CorrelativeConfig, field_pyramid, pyramid_depth, pyramid_match
+from mapping.estimation.correlative import CorrelativeConfig, pyramid_depth, pyramid_match
 from mapping.estimation.gate import (
     NO_RETURN,
     STATIC,
@@ -349,7 +349,7 @@ class LidarSlam:
             fld = target.field()
             w = self._weights(pts)
             sp, sw = self._search_points(pts, w)
-            pyr = field_pyramid(fld.M, fld.origin, fld.resolution, pyramid_depth(cfg.linear_window_m, fld.resolution))
+            pyr = target.pyramid(pyramid_depth(cfg.linear_window_m, fld.resolution))
             coarse, _ = pyramid_match(pyr, pred, sp, self._search, sw, cfg.prior_sigma_across_m)
             pose, score, _ = refine_pose(
                 target.surface_field(), coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
@@ -368,7 +368,7 @@ class LidarSlam:
         for sm in self.active:
             sm.insert(k, static_pts, weights)
         if len(self.active[0]) >= cfg.scans_per_submap:
-            self.active[0].finished = True
+            self.active[0].finish()
             self.active.pop(0)
         self.local.append(pose)
         self.scores.append(float(score))

@@ -68,6 +68,7 @@ def smooth_field(
     sigma: float,
     margin: float,
     weights: NDArray[np.float64] | None = None,
+    buffers: dict[str, NDArray] | None = None,
 ) -> SmoothField:
     """The smooth field ``M = min(D, FIELD_CEILING) / FIELD_CEILING`` of the points ``m_j`` ``(N, 2)`` with splat ``weights``, sampled.
 
@@ -76,14 +77,19 @@ def smooth_field(
     line of full cells) peaks at 1 (Thrun, Burgard and Fox, *Probabilistic Robotics*, 2005,
     Sec. 6.4, the likelihood field, here as a blur instead of the distance to the nearest point so
     that it is continuous in the points). The grid covers the points' extent plus ``margin`` metres.
+
+    ``buffers`` (optional) holds arrays of earlier fields to write into instead of allocating
+    (:func:`_take`); the values are the same either way.
     """
     res = float(resolution)
-    grid = _splatted(points, res, margin, weights)
+    grid = _splatted(points, res, margin, weights, buffers)
     if grid is None:
         return SmoothField(np.zeros((1, 1)), (0.0, 0.0), res)
     n, origin = grid
     _occupancy(n)  # per cell, in place: 1 - exp(-n), about 0.63 for one point, towards 1 for many
-    D = _blurred(n, res, sigma)  # a line of full cells peaks at 1
+    D = _blurred(n, res, sigma, _take(buffers, "M", n.shape, np.float64, zero=False))  # a wall peaks at 1
+    if buffers is not None:
+        buffers["n"] = n  # the splat grid is not part of the field: kept for the next one
     # saturated at one wall's worth: a lone far return counts as much as a dense near wall (which picks
     # the right basin among sparse returns); the refinement uses surface_field, whose ridge is not moved
     _saturate(D, FIELD_CEILING)
@@ -147,8 +153,30 @@ def _extent(px, py):  # pragma: no cover - compiled
     return finite, x0, y0, x1, y1
 
 
+def _take(
+    buffers: dict[str, NDArray] | None, key: str, shape: tuple[int, ...], dtype: type, zero: bool = True
+) -> NDArray:
+    """An array of ``shape``: ``buffers[key]`` taken out of the pool when it has that shape and type
+    (zeroed when ``zero``), else a new one.
+
+    A submap's fields are rebuilt after every insertion at nearly the same size; writing into the
+    last build's arrays, whose pages are already mapped, saves the page faults of fresh
+    allocations of tens of megabytes (about a fifth of the CPU time on acapulco).
+    """
+    a = None if buffers is None else buffers.pop(key, None)
+    if a is None or a.shape != tuple(shape) or a.dtype != dtype:
+        return np.zeros(shape, dtype=dtype) if zero else np.empty(shape, dtype=dtype)
+    if zero:
+        a.fill(0)
+    return a
+
+
 def _splatted(
-    points: NDArray[np.float64], resolution: float, margin: float, weights: NDArray[np.float64] | None
+    points: NDArray[np.float64],
+    resolution: float,
+    margin: float,
+    weights: NDArray[np.float64] | None,
+    buffers: dict[str, NDArray] | None = None,
 ) -> tuple[NDArray[np.float64], tuple[float, float]] | None:
     """The points' weights splatted bilinearly on a grid covering their extent plus ``margin``, and its origin."""
     res = float(resolution)
@@ -156,19 +184,22 @@ def _splatted(
     if grid is None:
         return None
     px, py, w, ox, oy, W, H = grid
-    n = np.zeros((H, W), dtype=np.float64)
+    n = _take(buffers, "n", (H, W), np.float64)
     _splat(px, py, w, ox, oy, res, n)
     return n, (ox, oy)
 
 
-def _blurred(grid: NDArray[np.float64], resolution: float, sigma: float) -> NDArray[np.float64]:
-    """``grid`` convolved with a Gaussian of std ``sigma`` (m) and multiplied by its width ``sqrt(2 pi) sigma / res``.
+def _blurred(
+    grid: NDArray[np.float64], resolution: float, sigma: float, out: NDArray[np.float64] | None = None
+) -> NDArray[np.float64]:
+    """``grid`` convolved with a Gaussian of std ``sigma`` (m) and multiplied by its width ``sqrt(2 pi) sigma / res``
+    (into ``out`` when given, of ``grid``'s shape).
 
     The factor makes a straight line of cells holding ``lambda`` each peak at ``lambda`` across it.
     """
     s = sigma / resolution
     k = 2 * math.ceil(4.0 * s) + 1
-    out = cv2.GaussianBlur(grid, (k, k), s, borderType=cv2.BORDER_CONSTANT)
+    out = cv2.GaussianBlur(grid, (k, k), s, dst=out, borderType=cv2.BORDER_CONSTANT)
     out *= math.sqrt(2.0 * math.pi) * s
     return out
 
@@ -200,6 +231,7 @@ def surface_field(
     margin: float,
     half_weight: float,
     weights: NDArray[np.float64] | None = None,
+    buffers: dict[str, NDArray] | None = None,
 ) -> SurfaceField:
     """The refinement field ``M = D / (D + half_weight)`` of the points ``m_j`` ``(N, 2)`` with weights ``w_j``.
 
@@ -223,8 +255,8 @@ def surface_field(
     if grid is None:
         return SurfaceField(np.zeros((1, 1)), np.zeros((1, 1, 5)), (0.0, 0.0), res, float(half_weight), 0)
     px, py, w, ox, oy, W, H = grid
-    K = np.zeros((H, W))  # apart from G: the empty test reads K alone
-    G = np.zeros((H, W, 5))
+    K = _take(buffers, "K", (H, W), np.float64)  # apart from G: the empty test reads K alone
+    G = _take(buffers, "G", (H, W, 5), np.float64)
     _bin_moments(px, py, w, ox, oy, res, K, G)
     widest = _cell_gaussians(K, G, ox, oy, res, float(sigma))
     # a cell's mean lies within a cell of its centre, its support within sqrt(Q * widest variance) of its mean
@@ -789,6 +821,7 @@ class Submap:
         self._pyramid: FieldPyramid | None = None
         self._centre: NDArray[np.float64] | None = None
         self._stacked: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+        self._buffers: dict[str, NDArray] = {}  # the stale fields' arrays, written into by the next build
         self.finished = False
 
     def __len__(self) -> int:
@@ -799,11 +832,25 @@ class Submap:
         self.scans.append(int(scan))
         self._points.append(np.asarray(points_world, dtype=np.float64))
         self._weights.append(np.asarray(weights, dtype=np.float64))
+        # the fields are stale: their arrays go to the pool for the next build (nothing outside the
+        # submap keeps a field past an insertion: the front end reads them within one scan)
+        if self._field is not None:
+            self._buffers["M"] = self._field.M
+        if self._surface is not None:
+            self._buffers["K"], self._buffers["G"] = self._surface.K, self._surface.G
+        if self._pyramid is not None:
+            self._buffers["P"] = self._pyramid.levels
         self._field = None
         self._surface = None
         self._pyramid = None
         self._centre = None
         self._stacked = None
+
+    def finish(self) -> None:
+        """Mark the submap finished (no more insertions) and free the build buffers and the pyramid."""
+        self.finished = True
+        self._buffers = {}
+        self._pyramid = None
 
     def points(self) -> NDArray[np.float64]:
         """``(N, 2)`` every inserted point, front end's frame (cached until the next insertion)."""
@@ -825,14 +872,16 @@ class Submap:
         """The search field of the submap's points (:func:`smooth_field`; cached until the next insertion)."""
         if self._field is None:
             pts, w = self._stack()
-            self._field = smooth_field(pts, self.resolution, self.sigma, self._margin(), w)
+            self._field = smooth_field(pts, self.resolution, self.sigma, self._margin(), w, self._buffers)
         return self._field
 
     def surface_field(self) -> SurfaceField:
         """The refinement field of the submap's points (:func:`surface_field`; cached until the next insertion)."""
         if self._surface is None:
             pts, w = self._stack()
-            self._surface = surface_field(pts, self.resolution, self.sigma, self._margin(), self.half_weight, w)
+            self._surface = surface_field(
+                pts, self.resolution, self.sigma, self._margin(), self.half_weight, w, self._buffers
+            )
         return self._surface
 
     def drop_pyramid(self) -> None:
@@ -843,7 +892,7 @@ class Submap:
         """The field's :class:`~mapping.estimation.correlative.FieldPyramid` of ``depth`` levels above it (cached with the field)."""
         if self._pyramid is None or self._pyramid.levels.shape[0] - 1 != int(depth):
             f = self.field()
-            self._pyramid = field_pyramid(f.M, f.origin, f.resolution, int(depth))
+            self._pyramid = field_pyramid(f.M, f.origin, f.resolution, int(depth), self._buffers.pop("P", None))
         return self._pyramid
 
     def centre(self) -> NDArray[np.float64]:
