@@ -81,6 +81,54 @@ def test_field_gradient_is_the_derivative_of_its_value(rng, kind):
     np.testing.assert_allclose(v[:, 2], gy, atol=1e-5)
 
 
+def test_surface_field_hessian_is_the_derivative_of_its_gradient(rng):
+    # the second derivatives that make the refinement's Newton step, against central differences
+    pts = rng.uniform(-2, 2, size=(200, 2))
+    field = surface_field(pts, 0.05, 0.05, 0.5, 5.0)
+    q = rng.uniform(-1.5, 1.5, size=(50, 2))
+    v = field_values(field, q, second=True)
+    h = 1e-6
+    dx = (field_values(field, q + np.array([h, 0]))[:, 1:3] - field_values(field, q - np.array([h, 0]))[:, 1:3]) / (
+        2 * h
+    )
+    dy = (field_values(field, q + np.array([0, h]))[:, 1:3] - field_values(field, q - np.array([0, h]))[:, 1:3]) / (
+        2 * h
+    )
+    scale = np.abs(v[:, 3:]).max()
+    assert scale > 1.0  # the queries see curvature
+    np.testing.assert_allclose(v[:, 3], dx[:, 0], atol=1e-6 * scale)
+    np.testing.assert_allclose(v[:, 4], dx[:, 1], atol=1e-6 * scale)
+    np.testing.assert_allclose(v[:, 4], dy[:, 0], atol=1e-6 * scale)
+    np.testing.assert_allclose(v[:, 5], dy[:, 1], atol=1e-6 * scale)
+
+
+def test_surface_refinement_stops_at_the_minimum_not_short_of_it():
+    # a scan with range noise on its own field under a prior: the default tolerance ends where a
+    # much tighter one does (to 1e-8 m), within a few iterations, and the cost's gradient there is zero
+    rng = np.random.default_rng(3)
+    a = np.radians(np.arange(-90.0, 90.0, 1.0))
+    r = np.minimum(3.0 / np.maximum(np.cos(a), 1e-9), 2.0 / np.maximum(np.abs(np.sin(a)), 1e-9))
+    pts, w = surface_points(r, a, np.ones_like(r, dtype=bool), 0.025, 0.1, 0.1)
+    field = surface_field(pts, 0.05, 0.04, 1.0, 200.0, w)
+    rn = r + rng.normal(0.0, 0.01, r.shape)
+    scan = np.column_stack([rn * np.cos(a), rn * np.sin(a)])
+    start = np.array([0.04, -0.03, math.radians(1.5)])
+    prior = np.array([0.1, 0.0, 0.0])
+    got, _, _ = refine_pose(field, start, scan, prior, 0.02, 0.02, max_iterations=15)
+    tight, _, _ = refine_pose(field, start, scan, prior, 0.02, 0.02, max_iterations=10000, tolerance=1e-13)
+    assert np.abs(got - tight).max() < 1e-8
+
+    def cost(x):
+        wx = x[0] + math.cos(x[2]) * scan[:, 0] - math.sin(x[2]) * scan[:, 1]
+        wy = x[1] + math.sin(x[2]) * scan[:, 0] + math.cos(x[2]) * scan[:, 1]
+        m = field_values(field, np.column_stack([wx, wy]))[:, 0]
+        return np.mean((1.0 - m) ** 2) + 0.02**2 * (np.sum((x[:2] - prior[:2]) ** 2) + (x[2] - prior[2]) ** 2)
+
+    h = 1e-6
+    grad = [(cost(tight + h * e) - cost(tight - h * e)) / (2 * h) for e in np.eye(3)]
+    assert np.abs(grad).max() < 1e-6
+
+
 def test_pose_graph_loop_edge_pulls_a_drifted_chain_back_and_the_kernel_resists_an_outlier():
     # a square of four 2 m sides driven with 2 deg too much turn per corner; the loop edge
     # says the last pose is the first one: after optimisation the end lies near the start
