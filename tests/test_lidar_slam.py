@@ -81,10 +81,11 @@ def test_field_gradient_is_the_derivative_of_its_value(rng, kind):
     np.testing.assert_allclose(v[:, 2], gy, atol=1e-5)
 
 
-def test_surface_field_hessian_is_the_derivative_of_its_gradient(rng):
+@pytest.mark.parametrize("kind", ["search", "surface"])
+def test_field_hessian_is_the_derivative_of_its_gradient(rng, kind):
     # the second derivatives that make the refinement's Newton step, against central differences
     pts = rng.uniform(-2, 2, size=(200, 2))
-    field = surface_field(pts, 0.05, 0.05, 0.5, 5.0)
+    field = smooth_field(pts, 0.05, 0.05, 0.5) if kind == "search" else surface_field(pts, 0.05, 0.05, 0.5, 5.0)
     q = rng.uniform(-1.5, 1.5, size=(50, 2))
     v = field_values(field, q, second=True)
     h = 1e-6

@@ -497,12 +497,19 @@ def _cubic_weights(t, w, dw):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _interp(M, ox, oy, res, x, y, out):  # pragma: no cover - compiled
-    """Bicubic value and gradient (per metre) of the field at world points; 0 outside."""
+    """Bicubic value and gradient (per metre) of the field at world points; 0 outside.
+
+    With six columns in ``out``, also the Hessian ``(M_xx, M_xy, M_yy)`` (per m^2) of the
+    interpolant, from the weights' second derivatives (piecewise linear: the interpolant is C1).
+    """
     H, W = M.shape
+    second = out.shape[1] >= 6
     wx = np.empty(4)
     wy = np.empty(4)
     dwx = np.empty(4)
     dwy = np.empty(4)
+    ddx = np.empty(4)
+    ddy = np.empty(4)
     for p in range(x.shape[0]):
         fx = (x[p] - ox) / res - 0.5
         fy = (y[p] - oy) / res - 0.5
@@ -510,9 +517,14 @@ def _interp(M, ox, oy, res, x, y, out):  # pragma: no cover - compiled
         j0 = math.floor(fy)
         _cubic_weights(fx - i0, wx, dwx)
         _cubic_weights(fy - j0, wy, dwy)
+        _cubic_second(fx - i0, ddx)
+        _cubic_second(fy - j0, ddy)
         v = 0.0
         gx = 0.0
         gy = 0.0
+        hxx = 0.0
+        hxy = 0.0
+        hyy = 0.0
         for b in range(4):
             j = j0 - 1 + b
             if j < 0 or j >= H:
@@ -525,9 +537,26 @@ def _interp(M, ox, oy, res, x, y, out):  # pragma: no cover - compiled
                 v += wx[a] * wy[b] * m
                 gx += dwx[a] * wy[b] * m
                 gy += wx[a] * dwy[b] * m
+                if second:
+                    hxx += ddx[a] * wy[b] * m
+                    hxy += dwx[a] * dwy[b] * m
+                    hyy += wx[a] * ddy[b] * m
         out[p, 0] = v
         out[p, 1] = gx / res
         out[p, 2] = gy / res
+        if second:
+            out[p, 3] = hxx / (res * res)
+            out[p, 4] = hxy / (res * res)
+            out[p, 5] = hyy / (res * res)
+
+
+@njit(cache=True)
+def _cubic_second(t, ddw):  # pragma: no cover - compiled
+    # the second derivatives of _cubic_weights' weights in t
+    ddw[0] = -3.0 * t + 2.0
+    ddw[1] = 9.0 * t - 5.0
+    ddw[2] = -9.0 * t + 4.0
+    ddw[3] = 3.0 * t - 1.0
 
 
 def field_values(
@@ -535,17 +564,14 @@ def field_values(
 ) -> NDArray[np.float64]:
     """``(N, 3)``: the value of the field and its gradient (per metre) at world points ``(N, 2)`` (bicubic on a grid).
 
-    With ``second`` (a :class:`SurfaceField` only), ``(N, 6)``: also the Hessian ``(M_xx, M_xy, M_yy)``, per m^2.
+    With ``second``, ``(N, 6)``: also the Hessian ``(M_xx, M_xy, M_yy)``, per m^2.
     """
     x, y = xy[:, 0].copy(), xy[:, 1].copy()
+    out = np.empty((xy.shape[0], 6 if second else 3))
     if isinstance(field, SurfaceField):
         f = field
-        out = np.empty((xy.shape[0], 6 if second else 3))
         _surface_eval(f.K, f.G, f.origin[0], f.origin[1], f.resolution, f.reach, f.half_weight, x, y, out)
     else:
-        if second:
-            raise ValueError("field_values: second derivatives only on a SurfaceField")
-        out = np.empty((xy.shape[0], 3))
         _interp(field.M, field.origin[0], field.origin[1], field.resolution, x, y, out)
     return out
 
@@ -568,10 +594,9 @@ def refine_pose(
     ``translation_weight^2 |t - t_0|^2 + rotation_weight^2 (theta - theta_0)^2`` towards ``prior_pose``
     (the motion prediction). The iteration runs until the step is below ``tolerance`` (m and
     rad), so the result is the converged local minimum, a continuous function of the inputs,
-    not of an iteration count. On a :class:`SurfaceField` each step is a damped Newton step on
-    the whole Hessian of the cost (:func:`_levenberg_marquardt`), which converges
-    quadratically (a median of 6 iterations on Intel's front-end matches); on a
-    :class:`SmoothField`, Gauss-Newton's ``J^T J``. The loop runs compiled, in one call.
+    not of an iteration count. Each step is a damped Newton step on the whole Hessian of the
+    cost (:func:`_levenberg_marquardt`), which converges quadratically (a median of 6
+    iterations on Intel's front-end matches). The loop runs compiled, in one call.
 
     Returns
     -------
@@ -720,8 +745,8 @@ def _levenberg_marquardt(
     """The iteration of :func:`refine_pose` in place on ``x``; ``J^T J`` of the misfit at the result into ``H_out``;
     returns the weighted mean field value there.
 
-    On the surface field the step is Newton's, damped: the system is the whole Hessian
-    ``J^T J + S`` (:func:`_curvature`) plus ``lam (diag(J^T J) + 1e-12)``. Gauss-Newton's ``J^T J``
+    Each step is Newton's, damped: the system is the whole Hessian ``J^T J + S``
+    (:func:`_curvature`) plus ``lam (diag(J^T J) + 1e-12)``. Gauss-Newton's ``J^T J``
     alone misses the field's curvature across a surface, which is several times larger where the
     residuals ``1 - M`` are far from zero, so its steps overshoot and the damping alternates
     between two values, each accepted step a tenth of the one needed: about 90 iterations per
@@ -731,7 +756,7 @@ def _levenberg_marquardt(
     n = px.shape[0]
     wx = np.empty(n)
     wy = np.empty(n)
-    v = np.empty((n, 6 if surface else 3))
+    v = np.empty((n, 6))
     v2 = np.empty_like(v)
     # (r, J, v): the misfit, its Jacobian and the field's values at the accepted pose; (r2, J2, v2): at the
     # trial pose, swapped in when the step is accepted, so a rejected step leaves them at the accepted pose
@@ -758,7 +783,7 @@ def _levenberg_marquardt(
     fresh = True  # S is due at the accepted pose
     for _ in range(max_iterations):
         _gram(J, H)
-        if surface and fresh:
+        if fresh:
             _curvature(v, px, py, sw, r, math.cos(x[2]), math.sin(x[2]), S)
             fresh = False
         for a in range(3):
