@@ -68,6 +68,7 @@ def smooth_field(
     sigma: float,
     margin: float,
     weights: NDArray[np.float64] | None = None,
+    buffers: dict[str, NDArray] | None = None,
 ) -> SmoothField:
     """The smooth field ``M = min(D, FIELD_CEILING) / FIELD_CEILING`` of the points ``m_j`` ``(N, 2)`` with splat ``weights``, sampled.
 
@@ -76,46 +77,129 @@ def smooth_field(
     line of full cells) peaks at 1 (Thrun, Burgard and Fox, *Probabilistic Robotics*, 2005,
     Sec. 6.4, the likelihood field, here as a blur instead of the distance to the nearest point so
     that it is continuous in the points). The grid covers the points' extent plus ``margin`` metres.
+
+    ``buffers`` (optional) holds arrays of earlier fields to write into instead of allocating
+    (:func:`_take`); the values are the same either way.
     """
     res = float(resolution)
-    grid = _splatted(points, res, margin, weights)
+    grid = _splatted(points, res, margin, weights, buffers)
     if grid is None:
         return SmoothField(np.zeros((1, 1)), (0.0, 0.0), res)
     n, origin = grid
-    occupied = 1.0 - np.exp(-n)  # per cell: about 0.63 for one point, towards 1 for many
-    D = _blurred(occupied, res, sigma)  # a line of full cells peaks at 1
+    _occupancy(n)  # per cell, in place: 1 - exp(-n), about 0.63 for one point, towards 1 for many
+    D = _blurred(n, res, sigma, _take(buffers, "M", n.shape, np.float64, zero=False))  # a wall peaks at 1
+    if buffers is not None:
+        buffers["n"] = n  # the splat grid is not part of the field: kept for the next one
     # saturated at one wall's worth: a lone far return counts as much as a dense near wall (which picks
     # the right basin among sparse returns); the refinement uses surface_field, whose ridge is not moved
-    return SmoothField(np.minimum(D, FIELD_CEILING) / FIELD_CEILING, origin, res)
+    _saturate(D, FIELD_CEILING)
+    return SmoothField(D, origin, res)
+
+
+@njit(cache=True)
+def _occupancy(n):  # pragma: no cover - compiled
+    # n <- 1 - exp(-n) per cell (an empty cell stays 0: exp(-0) = 1)
+    H, W = n.shape
+    for j in range(H):
+        for i in range(W):
+            if n[j, i] != 0.0:
+                n[j, i] = 1.0 - math.exp(-n[j, i])
+
+
+@njit(cache=True)
+def _saturate(D, ceiling):  # pragma: no cover - compiled
+    # D <- min(D, ceiling) / ceiling per cell
+    H, W = D.shape
+    for j in range(H):
+        for i in range(W):
+            D[j, i] = min(D[j, i], ceiling) / ceiling
+
+
+def _grid_points(
+    points: NDArray[np.float64], resolution: float, margin: float, weights: NDArray[np.float64] | None
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], float, float, int, int] | None:
+    """The finite points as ``x, y`` columns with their weights, and the grid over their extent plus
+    ``margin``: its origin ``ox, oy`` (a whole number of cells) and size ``W, H``; None without points."""
+    res = float(resolution)
+    pts = np.asarray(points, dtype=np.float64)
+    w = np.ones(pts.shape[0]) if weights is None else np.ascontiguousarray(weights, dtype=np.float64)
+    px, py = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
+    finite, x0, y0, x1, y1 = _extent(px, py)
+    if not finite:
+        ok = np.isfinite(px) & np.isfinite(py)
+        px, py, w = px[ok], py[ok], w[ok]
+        finite, x0, y0, x1, y1 = _extent(px, py)
+    if px.shape[0] == 0:
+        return None
+    ox = math.floor((x0 - margin) / res) * res
+    oy = math.floor((y0 - margin) / res) * res
+    W = math.ceil((x1 + margin - ox) / res) + 1
+    H = math.ceil((y1 + margin - oy) / res) + 1
+    return px, py, w, ox, oy, int(W), int(H)
+
+
+@njit(cache=True)
+def _extent(px, py):  # pragma: no cover - compiled
+    # (every point finite, min x, min y, max x, max y) over the finite points
+    finite = True
+    x0, y0, x1, y1 = np.inf, np.inf, -np.inf, -np.inf
+    for p in range(px.shape[0]):
+        x, y = px[p], py[p]
+        if not (math.isfinite(x) and math.isfinite(y)):
+            finite = False
+            continue
+        x0, x1 = min(x0, x), max(x1, x)
+        y0, y1 = min(y0, y), max(y1, y)
+    return finite, x0, y0, x1, y1
+
+
+def _take(
+    buffers: dict[str, NDArray] | None, key: str, shape: tuple[int, ...], dtype: type, zero: bool = True
+) -> NDArray:
+    """An array of ``shape``: ``buffers[key]`` taken out of the pool when it has that shape and type
+    (zeroed when ``zero``), else a new one.
+
+    A submap's fields are rebuilt after every insertion at nearly the same size; writing into the
+    last build's arrays, whose pages are already mapped, saves the page faults of fresh
+    allocations of tens of megabytes (about a fifth of the CPU time on acapulco).
+    """
+    a = None if buffers is None else buffers.pop(key, None)
+    if a is None or a.shape != tuple(shape) or a.dtype != dtype:
+        return np.zeros(shape, dtype=dtype) if zero else np.empty(shape, dtype=dtype)
+    if zero:
+        a.fill(0)
+    return a
 
 
 def _splatted(
-    points: NDArray[np.float64], resolution: float, margin: float, weights: NDArray[np.float64] | None
+    points: NDArray[np.float64],
+    resolution: float,
+    margin: float,
+    weights: NDArray[np.float64] | None,
+    buffers: dict[str, NDArray] | None = None,
 ) -> tuple[NDArray[np.float64], tuple[float, float]] | None:
     """The points' weights splatted bilinearly on a grid covering their extent plus ``margin``, and its origin."""
     res = float(resolution)
-    pts = np.asarray(points, dtype=np.float64)
-    w = np.ones(pts.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
-    ok = np.all(np.isfinite(pts), axis=1)
-    pts, w = pts[ok], w[ok]
-    if pts.shape[0] == 0:
+    grid = _grid_points(points, res, margin, weights)
+    if grid is None:
         return None
-    lo = np.floor((pts.min(axis=0) - margin) / res) * res
-    hi = pts.max(axis=0) + margin
-    W, H = (int(v) + 1 for v in np.ceil((hi - lo) / res))
-    n = np.zeros((H, W), dtype=np.float64)
-    _splat(pts[:, 0].copy(), pts[:, 1].copy(), w.copy(), float(lo[0]), float(lo[1]), res, n)
-    return n, (float(lo[0]), float(lo[1]))
+    px, py, w, ox, oy, W, H = grid
+    n = _take(buffers, "n", (H, W), np.float64)
+    _splat(px, py, w, ox, oy, res, n)
+    return n, (ox, oy)
 
 
-def _blurred(grid: NDArray[np.float64], resolution: float, sigma: float) -> NDArray[np.float64]:
-    """``grid`` convolved with a Gaussian of std ``sigma`` (m) and multiplied by its width ``sqrt(2 pi) sigma / res``.
+def _blurred(
+    grid: NDArray[np.float64], resolution: float, sigma: float, out: NDArray[np.float64] | None = None
+) -> NDArray[np.float64]:
+    """``grid`` convolved with a Gaussian of std ``sigma`` (m) and multiplied by its width ``sqrt(2 pi) sigma / res``
+    (into ``out`` when given, of ``grid``'s shape).
 
     The factor makes a straight line of cells holding ``lambda`` each peak at ``lambda`` across it.
     """
     s = sigma / resolution
     k = 2 * math.ceil(4.0 * s) + 1
-    out = cv2.GaussianBlur(grid, (k, k), s, borderType=cv2.BORDER_CONSTANT)
+    out = cv2.GaussianBlur(grid, (k, k), s, dst=out, borderType=cv2.BORDER_CONSTANT)
     out *= math.sqrt(2.0 * math.pi) * s
     return out
 
@@ -147,6 +231,7 @@ def surface_field(
     margin: float,
     half_weight: float,
     weights: NDArray[np.float64] | None = None,
+    buffers: dict[str, NDArray] | None = None,
 ) -> SurfaceField:
     """The refinement field ``M = D / (D + half_weight)`` of the points ``m_j`` ``(N, 2)`` with weights ``w_j``.
 
@@ -166,22 +251,17 @@ def surface_field(
     and covariances are continuous in the points, so the field is too.
     """
     res = float(resolution)
-    pts = np.asarray(points, dtype=np.float64)
-    w = np.ones(pts.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
-    ok = np.all(np.isfinite(pts), axis=1)
-    pts, w = pts[ok], w[ok]
-    if pts.shape[0] == 0:
+    grid = _grid_points(points, res, margin, weights)
+    if grid is None:
         return SurfaceField(np.zeros((1, 1)), np.zeros((1, 1, 5)), (0.0, 0.0), res, float(half_weight), 0)
-    lo = np.floor((pts.min(axis=0) - margin) / res) * res
-    hi = pts.max(axis=0) + margin
-    W, H = (int(v) + 1 for v in np.ceil((hi - lo) / res))
-    K = np.zeros((H, W))  # apart from G: the empty test reads K alone
-    G = np.zeros((H, W, 5))
-    _bin_moments(pts[:, 0].copy(), pts[:, 1].copy(), w.copy(), float(lo[0]), float(lo[1]), res, K, G)
-    widest = _cell_gaussians(K, G, float(lo[0]), float(lo[1]), res, float(sigma))
+    px, py, w, ox, oy, W, H = grid
+    K = _take(buffers, "K", (H, W), np.float64)  # apart from G: the empty test reads K alone
+    G = _take(buffers, "G", (H, W, 5), np.float64)
+    _bin_moments(px, py, w, ox, oy, res, K, G)
+    widest = _cell_gaussians(K, G, ox, oy, res, float(sigma))
     # a cell's mean lies within a cell of its centre, its support within sqrt(Q * widest variance) of its mean
     reach = math.ceil((res + math.sqrt(SURFACE_SUPPORT * widest)) / res) + 1
-    return SurfaceField(K, G, (float(lo[0]), float(lo[1])), res, float(half_weight), reach)
+    return SurfaceField(K, G, (ox, oy), res, float(half_weight), reach)
 
 
 @njit(cache=True)
@@ -249,15 +329,24 @@ def _cell_gaussians(K, G, ox, oy, res, sigma):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _surface_eval(K, G, ox, oy, res, reach, half, x, y, out):  # pragma: no cover - compiled
-    """``M = D / (D + half)`` and its gradient (per metre) at world points; 0 where no cell reaches."""
+    """``M = D / (D + half)`` and its gradient (per metre) at world points; 0 where no cell reaches.
+
+    With six columns in ``out``, also the Hessian ``(M_xx, M_xy, M_yy)`` (per m^2): each cell's term
+    ``phi(q) = k exp(-q / 2) (1 - q / Q)^2`` of ``q = d^T A d`` has gradient ``2 phi'(q) A d`` and Hessian
+    ``4 phi''(q) (A d)(A d)^T + 2 phi'(q) A``, and ``M = D / (D + half)`` adds ``f'(D) grad D grad D^T``.
+    """
     H, W = K.shape
     Q = SURFACE_SUPPORT
+    second = out.shape[1] >= 6
     for p in range(x.shape[0]):
         ic = math.floor((x[p] - ox) / res)
         jc = math.floor((y[p] - oy) / res)
         D = 0.0
         gx = 0.0
         gy = 0.0
+        hxx = 0.0
+        hxy = 0.0
+        hyy = 0.0
         for j in range(max(jc - reach, 0), min(jc + reach + 1, H)):
             for i in range(max(ic - reach, 0), min(ic + reach + 1, W)):
                 k = K[j, i]
@@ -276,26 +365,20 @@ def _surface_eval(K, G, ox, oy, res, reach, half, x, y, out):  # pragma: no cove
                 dq = -e * (0.5 * t * t + 2.0 * t / Q)  # d(value)/dq
                 gx += 2.0 * dq * ax
                 gy += 2.0 * dq * ay
+                if second:
+                    d2q = e * (0.25 * t * t + 2.0 * t / Q + 2.0 / (Q * Q))  # d2(value)/dq2
+                    hxx += 4.0 * d2q * ax * ax + 2.0 * dq * G[j, i, 2]
+                    hxy += 4.0 * d2q * ax * ay + 2.0 * dq * G[j, i, 3]
+                    hyy += 4.0 * d2q * ay * ay + 2.0 * dq * G[j, i, 4]
         f = half / ((D + half) * (D + half))  # dM/dD
         out[p, 0] = D / (D + half)
         out[p, 1] = f * gx
         out[p, 2] = f * gy
-
-
-@njit(cache=True)
-def _surface_misfit(K, G, ox, oy, res, reach, half, px, py, sw, x, y, th, r, J):  # pragma: no cover - compiled
-    """As :func:`_misfit`, on a :class:`SurfaceField`."""
-    c = math.cos(th)
-    s = math.sin(th)
-    n = px.shape[0]
-    wx = np.empty(n)
-    wy = np.empty(n)
-    for p in range(n):
-        wx[p] = x + c * px[p] - s * py[p]
-        wy[p] = y + s * px[p] + c * py[p]
-    v = np.empty((n, 3))
-    _surface_eval(K, G, ox, oy, res, reach, half, wx, wy, v)
-    return _residuals(v, px, py, sw, c, s, r, J)
+        if second:
+            f2 = -2.0 * f / (D + half)  # d2M/dD2
+            out[p, 3] = f * hxx + f2 * gx * gx
+            out[p, 4] = f * hxy + f2 * gx * gy
+            out[p, 5] = f * hyy + f2 * gy * gy
 
 
 @njit(cache=True)
@@ -414,12 +497,19 @@ def _cubic_weights(t, w, dw):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _interp(M, ox, oy, res, x, y, out):  # pragma: no cover - compiled
-    """Bicubic value and gradient (per metre) of the field at world points; 0 outside."""
+    """Bicubic value and gradient (per metre) of the field at world points; 0 outside.
+
+    With six columns in ``out``, also the Hessian ``(M_xx, M_xy, M_yy)`` (per m^2) of the
+    interpolant, from the weights' second derivatives (piecewise linear: the interpolant is C1).
+    """
     H, W = M.shape
+    second = out.shape[1] >= 6
     wx = np.empty(4)
     wy = np.empty(4)
     dwx = np.empty(4)
     dwy = np.empty(4)
+    ddx = np.empty(4)
+    ddy = np.empty(4)
     for p in range(x.shape[0]):
         fx = (x[p] - ox) / res - 0.5
         fy = (y[p] - oy) / res - 0.5
@@ -427,9 +517,14 @@ def _interp(M, ox, oy, res, x, y, out):  # pragma: no cover - compiled
         j0 = math.floor(fy)
         _cubic_weights(fx - i0, wx, dwx)
         _cubic_weights(fy - j0, wy, dwy)
+        _cubic_second(fx - i0, ddx)
+        _cubic_second(fy - j0, ddy)
         v = 0.0
         gx = 0.0
         gy = 0.0
+        hxx = 0.0
+        hxy = 0.0
+        hyy = 0.0
         for b in range(4):
             j = j0 - 1 + b
             if j < 0 or j >= H:
@@ -442,31 +537,37 @@ def _interp(M, ox, oy, res, x, y, out):  # pragma: no cover - compiled
                 v += wx[a] * wy[b] * m
                 gx += dwx[a] * wy[b] * m
                 gy += wx[a] * dwy[b] * m
+                if second:
+                    hxx += ddx[a] * wy[b] * m
+                    hxy += dwx[a] * dwy[b] * m
+                    hyy += wx[a] * ddy[b] * m
         out[p, 0] = v
         out[p, 1] = gx / res
         out[p, 2] = gy / res
+        if second:
+            out[p, 3] = hxx / (res * res)
+            out[p, 4] = hxy / (res * res)
+            out[p, 5] = hyy / (res * res)
 
 
 @njit(cache=True)
-def _misfit(M, ox, oy, res, px, py, sw, x, y, th, r, J):  # pragma: no cover - compiled
-    """Residuals ``sw (1 - M(T p))`` and their Jacobian in ``(x, y, theta)``; returns the weighted mean of M."""
-    c = math.cos(th)
-    s = math.sin(th)
-    n = px.shape[0]
-    wx = np.empty(n)
-    wy = np.empty(n)
-    for p in range(n):
-        wx[p] = x + c * px[p] - s * py[p]
-        wy[p] = y + s * px[p] + c * py[p]
-    v = np.empty((n, 3))
-    _interp(M, ox, oy, res, wx, wy, v)
-    return _residuals(v, px, py, sw, c, s, r, J)
+def _cubic_second(t, ddw):  # pragma: no cover - compiled
+    # the second derivatives of _cubic_weights' weights in t
+    ddw[0] = -3.0 * t + 2.0
+    ddw[1] = 9.0 * t - 5.0
+    ddw[2] = -9.0 * t + 4.0
+    ddw[3] = 3.0 * t - 1.0
 
 
-def field_values(field: SmoothField | SurfaceField, xy: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``(N, 3)``: the value of the field and its gradient (per metre) at world points ``(N, 2)`` (bicubic on a grid)."""
-    out = np.empty((xy.shape[0], 3))
+def field_values(
+    field: SmoothField | SurfaceField, xy: NDArray[np.float64], second: bool = False
+) -> NDArray[np.float64]:
+    """``(N, 3)``: the value of the field and its gradient (per metre) at world points ``(N, 2)`` (bicubic on a grid).
+
+    With ``second``, ``(N, 6)``: also the Hessian ``(M_xx, M_xy, M_yy)``, per m^2.
+    """
     x, y = xy[:, 0].copy(), xy[:, 1].copy()
+    out = np.empty((xy.shape[0], 6 if second else 3))
     if isinstance(field, SurfaceField):
         f = field
         _surface_eval(f.K, f.G, f.origin[0], f.origin[1], f.resolution, f.reach, f.half_weight, x, y, out)
@@ -493,7 +594,9 @@ def refine_pose(
     ``translation_weight^2 |t - t_0|^2 + rotation_weight^2 (theta - theta_0)^2`` towards ``prior_pose``
     (the motion prediction). The iteration runs until the step is below ``tolerance`` (m and
     rad), so the result is the converged local minimum, a continuous function of the inputs,
-    not of an iteration count.
+    not of an iteration count. Each step is a damped Newton step on the whole Hessian of the
+    cost (:func:`_levenberg_marquardt`), which converges quadratically (a median of 6
+    iterations on Intel's front-end matches). The loop runs compiled, in one call.
 
     Returns
     -------
@@ -510,48 +613,206 @@ def refine_pose(
     prior = x.copy() if prior_pose is None else np.asarray(prior_pose, dtype=np.float64)
     w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64)
     sw = np.sqrt(w / w.sum())  # residuals of a weighted mean
-    wt, wr = float(translation_weight), float(rotation_weight)
-
     px, py = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
-    # (r, J): the misfit and its Jacobian at the accepted pose; (r2, J2): at the trial pose, swapped in
-    # when the step is accepted, so a rejected step leaves the linearisation at the accepted pose
-    r, r2 = np.empty(n), np.empty(n)
-    J, J2 = np.empty((n, 3)), np.empty((n, 3))
-    Jp = np.diag([wt, wt, wr])
-    JpJp = Jp.T @ Jp  # the prior's information, the same at every pose
-    ox, oy, res = field.origin[0], field.origin[1], field.resolution
-    diag = np.arange(3)
+    H = np.empty((3, 3))
+    if isinstance(field, SurfaceField):
+        f = field
+        M, K, G, reach, half, surface = _NO_GRID, f.K, f.G, f.reach, f.half_weight, True
+    else:
+        M, K, G, reach, half, surface = field.M, _NO_GRID, _NO_MOMENTS, 0, 0.0, False
+    score = _levenberg_marquardt(
+        surface,
+        M,
+        K,
+        G,
+        field.origin[0],
+        field.origin[1],
+        field.resolution,
+        reach,
+        half,
+        px,
+        py,
+        sw,
+        x,
+        prior.astype(np.float64),
+        float(translation_weight),
+        float(rotation_weight),
+        int(max_iterations),
+        float(tolerance),
+        H,
+    )
+    return x, float(score), H
 
-    def misfit(x, r_out, J_out):
-        if isinstance(field, SurfaceField):
-            f = field
-            return _surface_misfit(
-                f.K, f.G, ox, oy, res, f.reach, f.half_weight, px, py, sw, x[0], x[1], x[2], r_out, J_out
-            )
-        return _misfit(field.M, ox, oy, res, px, py, sw, x[0], x[1], x[2], r_out, J_out)
 
-    def terms(x, r_out, J_out):
-        score = misfit(x, r_out, J_out)
-        dth = math.atan2(math.sin(x[2] - prior[2]), math.cos(x[2] - prior[2]))
-        rp = np.array([wt * (x[0] - prior[0]), wt * (x[1] - prior[1]), wr * dth])
-        return rp, score
+_NO_GRID = np.zeros((1, 1))  # the unused field's arrays in _levenberg_marquardt
+_NO_MOMENTS = np.zeros((1, 1, 5))
 
+
+@njit(cache=True)
+def _field_misfit(
+    surface, M, K, G, ox, oy, res, reach, half, px, py, sw, x, wx, wy, v, r, J
+):  # pragma: no cover - compiled
+    """Residuals ``sw (1 - M(T p))`` and their Jacobian in ``(x, y, theta)`` at pose ``x`` on either field, into
+    ``r`` and ``J`` (``wx, wy, v``: work buffers); returns the weighted mean of M."""
+    c = math.cos(x[2])
+    s = math.sin(x[2])
+    for p in range(px.shape[0]):
+        wx[p] = x[0] + c * px[p] - s * py[p]
+        wy[p] = x[1] + s * px[p] + c * py[p]
+    if surface:
+        _surface_eval(K, G, ox, oy, res, reach, half, wx, wy, v)
+    else:
+        _interp(M, ox, oy, res, wx, wy, v)
+    return _residuals(v, px, py, sw, c, s, r, J)
+
+
+@njit(cache=True)
+def _curvature(v, px, py, sw, r, c, s, S):  # pragma: no cover - compiled
+    """``S = sum_p r_p Hess(r_p)``, the second-order part of the misfit's Hessian in ``(x, y, theta)``.
+
+    ``r_p = sw_p (1 - M(T p))``, so ``Hess(r_p) = -sw_p (J_T^T Hess(M) J_T + (grad M . d2(T p)/d theta2) e_theta e_theta^T)``
+    with ``J_T`` the point's Jacobian in the pose and ``d2(T p)/d theta2 = -R p`` (Nocedal and Wright,
+    *Numerical Optimization*, 2006, eq. 10.5: the Hessian of a least-squares sum is ``J^T J + sum r_p Hess(r_p)``).
+    """
+    for a in range(3):
+        for b in range(3):
+            S[a, b] = 0.0
+    for p in range(px.shape[0]):
+        dtx = -s * px[p] - c * py[p]
+        dty = c * px[p] - s * py[p]
+        mxx, mxy, myy = v[p, 3], v[p, 4], v[p, 5]
+        u = -sw[p] * r[p]
+        S[0, 0] += u * mxx
+        S[0, 1] += u * mxy
+        S[1, 1] += u * myy
+        S[0, 2] += u * (mxx * dtx + mxy * dty)
+        S[1, 2] += u * (mxy * dtx + myy * dty)
+        S[2, 2] += u * (dtx * dtx * mxx + 2.0 * dtx * dty * mxy + dty * dty * myy - v[p, 1] * dty + v[p, 2] * dtx)
+    S[1, 0] = S[0, 1]
+    S[2, 0] = S[0, 2]
+    S[2, 1] = S[1, 2]
+
+
+@njit(cache=True)
+def _prior_residual(x, prior, wt, wr, rp):  # pragma: no cover - compiled
+    # the prior's residuals (wt (t - t0), wr wrap(theta - theta0)) into rp
+    dth = math.atan2(math.sin(x[2] - prior[2]), math.cos(x[2] - prior[2]))
+    rp[0] = wt * (x[0] - prior[0])
+    rp[1] = wt * (x[1] - prior[1])
+    rp[2] = wr * dth
+
+
+@njit(cache=True)
+def _gram(J, out):  # pragma: no cover - compiled
+    # out = J^T J (3 x 3), summed over the rows in order
+    for a in range(3):
+        for b in range(a, 3):
+            t = 0.0
+            for p in range(J.shape[0]):
+                t += J[p, a] * J[p, b]
+            out[a, b] = t
+            out[b, a] = t
+
+
+@njit(cache=True)
+def _solve3(A, b, out):  # pragma: no cover - compiled
+    # out = A^-1 b for a 3 x 3 A: Gaussian elimination with partial pivoting (A and b are overwritten)
+    for c in range(3):
+        q = c
+        for rr in range(c + 1, 3):
+            if abs(A[rr, c]) > abs(A[q, c]):
+                q = rr
+        if q != c:
+            for cc in range(3):
+                A[c, cc], A[q, cc] = A[q, cc], A[c, cc]
+            b[c], b[q] = b[q], b[c]
+        for rr in range(c + 1, 3):
+            f = A[rr, c] / A[c, c]
+            for cc in range(c, 3):
+                A[rr, cc] -= f * A[c, cc]
+            b[rr] -= f * b[c]
+    for c in range(2, -1, -1):
+        t = b[c]
+        for cc in range(c + 1, 3):
+            t -= A[c, cc] * out[cc]
+        out[c] = t / A[c, c]
+
+
+@njit(cache=True)
+def _levenberg_marquardt(
+    surface, M, K, G, ox, oy, res, reach, half, px, py, sw, x, prior, wt, wr, max_iterations, tolerance, H_out
+):  # pragma: no cover - compiled
+    """The iteration of :func:`refine_pose` in place on ``x``; ``J^T J`` of the misfit at the result into ``H_out``;
+    returns the weighted mean field value there.
+
+    Each step is Newton's, damped: the system is the whole Hessian ``J^T J + S``
+    (:func:`_curvature`) plus ``lam (diag(J^T J) + 1e-12)``. Gauss-Newton's ``J^T J``
+    alone misses the field's curvature across a surface, which is several times larger where the
+    residuals ``1 - M`` are far from zero, so its steps overshoot and the damping alternates
+    between two values, each accepted step a tenth of the one needed: about 90 iterations per
+    match, and the step test then stops it short of the minimum. With the curvature the
+    iteration converges quadratically to the same stationary point of the same cost.
+    """
+    n = px.shape[0]
+    wx = np.empty(n)
+    wy = np.empty(n)
+    v = np.empty((n, 6))
+    v2 = np.empty_like(v)
+    # (r, J, v): the misfit, its Jacobian and the field's values at the accepted pose; (r2, J2, v2): at the
+    # trial pose, swapped in when the step is accepted, so a rejected step leaves them at the accepted pose
+    r = np.empty(n)
+    r2 = np.empty(n)
+    J = np.empty((n, 3))
+    J2 = np.empty((n, 3))
+    rp = np.empty(3)
+    rp2 = np.empty(3)
+    jp = np.array([wt, wt, wr])  # the prior's Jacobian is diag(jp), its information diag(jp^2) at every pose
+    H = np.empty((3, 3))
+    S = np.zeros((3, 3))
+    A = np.empty((3, 3))
+    g = np.empty(3)
+    step = np.empty(3)
+    x_new = np.empty(3)
     lam = 1e-3
-    rp, score = terms(x, r, J)
-    cost = float(r @ r + rp @ rp)
-    for _ in range(int(max_iterations)):
-        H = J.T @ J + JpJp
-        g = J.T @ r + Jp.T @ rp
-        A = H.copy()
-        A[diag, diag] += lam * (H[diag, diag] + 1e-12)  # H + lam (diag(H) + 1e-12)
-        step = np.linalg.solve(A, -g)
-        x_new = x + step
-        rp2, score2 = terms(x_new, r2, J2)
-        cost2 = float(r2 @ r2 + rp2 @ rp2)
+    score = _field_misfit(surface, M, K, G, ox, oy, res, reach, half, px, py, sw, x, wx, wy, v, r, J)
+    _prior_residual(x, prior, wt, wr, rp)
+    cost = 0.0
+    for p in range(n):
+        cost += r[p] * r[p]
+    cost += rp[0] * rp[0] + rp[1] * rp[1] + rp[2] * rp[2]
+    fresh = True  # S is due at the accepted pose
+    for _ in range(max_iterations):
+        _gram(J, H)
+        if fresh:
+            _curvature(v, px, py, sw, r, math.cos(x[2]), math.sin(x[2]), S)
+            fresh = False
+        for a in range(3):
+            H[a, a] += jp[a] * jp[a]
+            t = 0.0
+            for p in range(n):
+                t += J[p, a] * r[p]
+            g[a] = -(t + jp[a] * rp[a])
+        for a in range(3):
+            for b in range(3):
+                A[a, b] = H[a, b] + S[a, b]
+            A[a, a] += lam * (H[a, a] + 1e-12)  # (H + S) + lam (diag(H) + 1e-12)
+        _solve3(A, g, step)
+        for a in range(3):
+            x_new[a] = x[a] + step[a]
+        score2 = _field_misfit(surface, M, K, G, ox, oy, res, reach, half, px, py, sw, x_new, wx, wy, v2, r2, J2)
+        _prior_residual(x_new, prior, wt, wr, rp2)
+        cost2 = 0.0
+        for p in range(n):
+            cost2 += r2[p] * r2[p]
+        cost2 += rp2[0] * rp2[0] + rp2[1] * rp2[1] + rp2[2] * rp2[2]
         if cost2 <= cost:
-            x, rp, score, cost = x_new, rp2, score2, cost2
+            x[:] = x_new
+            score, cost = score2, cost2
             r, r2 = r2, r
             J, J2 = J2, J
+            v, v2 = v2, v
+            rp, rp2 = rp2, rp
+            fresh = True
             lam = max(lam / 10.0, 1e-9)
             if abs(step[0]) < tolerance and abs(step[1]) < tolerance and abs(step[2]) < tolerance:
                 break
@@ -560,7 +821,8 @@ def refine_pose(
             if lam > 1e8:
                 break
     x[2] = math.atan2(math.sin(x[2]), math.cos(x[2]))
-    return x, score, J.T @ J
+    _gram(J, H_out)
+    return score
 
 
 class Submap:
@@ -594,6 +856,8 @@ class Submap:
         self._surface: SurfaceField | None = None
         self._pyramid: FieldPyramid | None = None
         self._centre: NDArray[np.float64] | None = None
+        self._stacked: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+        self._buffers: dict[str, NDArray] = {}  # the stale fields' arrays, written into by the next build
         self.finished = False
 
     def __len__(self) -> int:
@@ -604,14 +868,38 @@ class Submap:
         self.scans.append(int(scan))
         self._points.append(np.asarray(points_world, dtype=np.float64))
         self._weights.append(np.asarray(weights, dtype=np.float64))
+        # the fields are stale: their arrays go to the pool for the next build (nothing outside the
+        # submap keeps a field past an insertion: the front end reads them within one scan)
+        if self._field is not None:
+            self._buffers["M"] = self._field.M
+        if self._surface is not None:
+            self._buffers["K"], self._buffers["G"] = self._surface.K, self._surface.G
+        if self._pyramid is not None:
+            self._buffers["P"] = self._pyramid.levels
         self._field = None
         self._surface = None
         self._pyramid = None
         self._centre = None
+        self._stacked = None
+
+    def finish(self) -> None:
+        """Mark the submap finished (no more insertions) and free the build buffers and the pyramid."""
+        self.finished = True
+        self._buffers = {}
+        self._pyramid = None
 
     def points(self) -> NDArray[np.float64]:
-        """``(N, 2)`` every inserted point, front end's frame."""
-        return np.vstack(self._points) if self._points else np.zeros((0, 2))
+        """``(N, 2)`` every inserted point, front end's frame (cached until the next insertion)."""
+        return self._stack()[0]
+
+    def _stack(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        # every inserted point and its weight, stacked once per insertion for both fields and the centre
+        if self._stacked is None:
+            if self._points:
+                self._stacked = (np.vstack(self._points), np.concatenate(self._weights))
+            else:
+                self._stacked = (np.zeros((0, 2)), np.zeros(0))
+        return self._stacked
 
     def _margin(self) -> float:
         return 4.0 * self.sigma + 1.0  # m; the fields reach past the points by the blur and a metre
@@ -619,16 +907,16 @@ class Submap:
     def field(self) -> SmoothField:
         """The search field of the submap's points (:func:`smooth_field`; cached until the next insertion)."""
         if self._field is None:
-            w = np.concatenate(self._weights) if self._weights else np.zeros(0)
-            self._field = smooth_field(self.points(), self.resolution, self.sigma, self._margin(), w)
+            pts, w = self._stack()
+            self._field = smooth_field(pts, self.resolution, self.sigma, self._margin(), w, self._buffers)
         return self._field
 
     def surface_field(self) -> SurfaceField:
         """The refinement field of the submap's points (:func:`surface_field`; cached until the next insertion)."""
         if self._surface is None:
-            w = np.concatenate(self._weights) if self._weights else np.zeros(0)
+            pts, w = self._stack()
             self._surface = surface_field(
-                self.points(), self.resolution, self.sigma, self._margin(), self.half_weight, w
+                pts, self.resolution, self.sigma, self._margin(), self.half_weight, w, self._buffers
             )
         return self._surface
 
@@ -640,7 +928,7 @@ class Submap:
         """The field's :class:`~mapping.estimation.correlative.FieldPyramid` of ``depth`` levels above it (cached with the field)."""
         if self._pyramid is None or self._pyramid.levels.shape[0] - 1 != int(depth):
             f = self.field()
-            self._pyramid = field_pyramid(f.M, f.origin, f.resolution, int(depth))
+            self._pyramid = field_pyramid(f.M, f.origin, f.resolution, int(depth), self._buffers.pop("P", None))
         return self._pyramid
 
     def centre(self) -> NDArray[np.float64]:
