@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ import pytest
 from mapping.cli import main
 from mapping.core.se2 import compose, relative
 from mapping.estimation.lidar_slam import LidarSlam, LidarSlamConfig
+from mapping.estimation.loop_closure import match_covariance
 from mapping.estimation.pose_graph import LoopEdge, PoseGraph
 from mapping.estimation.submaps import field_values, refine_pose, smooth_field, surface_field, surface_points
 from mapping.outputs.export import write_tum
@@ -167,3 +169,64 @@ def test_ate_command_with_no_common_times_is_one_line_and_exit_2(tmp_path, capsy
     assert main(["ate", str(tmp_path / "a.tum"), str(tmp_path / "b.tum")]) == 2
     err = capsys.readouterr().err
     assert "pair by time" in err and "Traceback" not in err
+
+
+def _walls(place):
+    # a scan from the origin (returns within 8 m) and the world's surfaces: walls at y = +-1 from
+    # x = -20 to 20 m (a corridor longer than the scan sees), or a closed 6 x 4 m room
+    a = np.radians(np.arange(-179.0, 180.0, 1.0))
+    if place == "corridor":
+        r = 1.0 / np.maximum(np.abs(np.sin(a)), 1e-9)
+        a, r = a[r <= 8.0], r[r <= 8.0]
+        x = np.arange(-20.0, 20.0, 0.025)
+        surfaces = np.vstack([np.column_stack([x, np.ones_like(x)]), np.column_stack([x, -np.ones_like(x)])])
+    else:
+        r = np.minimum(3.0 / np.maximum(np.abs(np.cos(a)), 1e-9), 2.0 / np.maximum(np.abs(np.sin(a)), 1e-9))
+        pts, _ = surface_points(r, a, np.ones_like(r, dtype=bool), 0.025, 0.1, 0.1)
+        surfaces = pts
+    return r, a, surfaces
+
+
+@pytest.mark.parametrize("place", ["corridor", "room"])
+def test_loop_covariance_is_long_along_a_corridor_and_round_in_a_room(place):
+    # the match's covariance (mse / n_eff * H^-1): in a corridor the direction along the walls is
+    # barely constrained, so its std is many times the across std, with the long axis along the hall
+    # (the walls lie along the matched pose's own x axis); in a closed room both are alike
+    r, a, surfaces = _walls(place)
+    truth = np.array([0.4, -0.1, 0.3])
+    c, s = math.cos(truth[2]), math.sin(truth[2])
+    world = truth[:2] + surfaces @ np.array([[c, s], [-s, c]])
+    field = smooth_field(world, 0.05, 0.04, 1.0)
+    scan = np.column_stack([r * np.cos(a), r * np.sin(a)])
+    pose, _, H = refine_pose(field, truth + np.array([0.02, -0.01, 0.005]), scan)
+    cov = match_covariance(field, pose, scan, None, H, 3.0, np.zeros((3, 3)))
+    lam, V = np.linalg.eigh(cov[:2, :2])
+    ratio = math.sqrt(lam[1] / lam[0])
+    if place == "corridor":
+        assert ratio > 5.0
+        along = math.atan2(V[1, 1], V[0, 1])  # the long axis, as a line direction
+        off = abs(math.atan2(math.sin(2 * along), math.cos(2 * along))) / 2
+        assert math.degrees(off) < 5.0
+    else:
+        assert ratio < 3.0
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_a_closure_is_not_expressed_from_a_scan_the_front_end_placed_badly():
+    # five scans of a turn on the spot, all as near the matched pose; the one that fitted the map
+    # far worse than the submap's median (a turn taken the wrong way) is not the anchor, and with
+    # equal fits the nearest scan is
+    slam = LidarSlam(LidarSlamConfig(loop_closure=False), np.zeros(3))
+    slam.local = [np.array([0.0, 0.0, 0.5 * q]) for q in range(5)] + [np.array([3.0, 0.0, 0.0])]
+    slam.scores = [0.35, 0.33, 0.36, 0.34, 0.10, 0.4]
+    sm = SimpleNamespace(scans=[0, 1, 2, 3, 4], anchor_pose=slam.local[0], index=0)
+    matched = np.array([0.0, 1.0, 0.2])
+    rel = relative(slam.local[0], matched)
+    edge = LoopEdge(0, 5, rel.copy(), np.eye(3), 0.8, 0)
+    slam.local[4] = np.array([0.0, 0.01, 2.0])  # the badly placed scan is also (by a centimetre) the nearest
+    got = slam._nearest_anchor(edge, sm)
+    assert got.i != 4
+    assert np.allclose(compose(slam.local[got.i], got.relative), matched)
+    slam.scores = [0.35] * 6
+    got = slam._nearest_anchor(LoopEdge(0, 5, rel.copy(), np.eye(3), 0.8, 0), sm)
+    assert got.i == 4

@@ -131,8 +131,9 @@ class LidarSlamConfig:
     loop_angle_max_deg: float = 30.0  # deg
     loop_min_score: float = 0.6  # mean field value of the refined match
     loop_min_information: float = 0.5  # smallest eigenvalue of the translation information per point (1/m^2)
-    loop_sigma_xy_m: float = 0.05  # m; position std of a loop edge
-    loop_sigma_theta_deg: float = 1.0  # deg; heading std of a loop edge
+    loop_sigma_xy_m: float = 0.05  # m; position std added to every loop edge's (a perfect fit is not exact)
+    loop_sigma_theta_deg: float = 1.0  # deg; and heading std
+    loop_effective_points: float = 3.0  # independent points a match counts as: its covariance is mse / this * H^-1
     loop_confirm_scans: int = (
         40  # scans; a closure enters the graph only once another one within this many scans agrees with it
     )
@@ -170,6 +171,7 @@ class LidarSlamConfig:
             "loop_agree_m",
             "loop_agree_deg",
             "refine_half_scans",
+            "loop_effective_points",
         )
         for name in positive:
             value = float(getattr(self, name))
@@ -423,6 +425,7 @@ class LidarSlam:
                 cfg.loop_sigma_xy_m,
                 math.radians(cfg.loop_sigma_theta_deg),
                 self._weights(pts),
+                effective_points=cfg.loop_effective_points,
             )
             if edge is None:
                 self.rejected += 1
@@ -438,15 +441,25 @@ class LidarSlam:
             self._solve()
 
     def _nearest_anchor(self, edge: LoopEdge, sm: Submap) -> LoopEdge:
-        """The closure re-expressed from the submap's scan nearest the matched pose.
+        """The closure re-expressed from the submap's scan nearest the matched pose, shunning scans that fitted badly.
 
         A submap is rigid in the front end's frame, but the front end's small errors between its
         first scan and the part of it the matched scan overlaps are baked into the edge from the
         first scan; from the nearest scan (which saw much of what the matched scan sees) that
-        lever is shortest.
+        lever is shortest. The distance of a scan whose front-end score fell below the submap's
+        median is lengthened by ``(median / score)^2``: in a turn on the spot every scan of the
+        turn is as near, and the one the front end turned the wrong way (fhw scan 59, 79 deg,
+        score 0.20 against 0.38 for its neighbours) would carry its error into every closure
+        from it, while the submap's surfaces are right (docs/real_logs.md, "Accuracy (session 6)").
         """
         pose = compose(sm.anchor_pose, edge.relative)  # the matched pose, front end's frame
-        q = min(sm.scans, key=lambda s: (math.hypot(*(self.local[s][:2] - pose[:2])), s))
+        med = float(np.median([self.scores[s] for s in sm.scans]))
+
+        def lever(s: int) -> tuple[float, int]:
+            d = math.hypot(*(self.local[s][:2] - pose[:2]))
+            return d * max(1.0, med / max(self.scores[s], 1e-6)) ** 2, s
+
+        q = min(sm.scans, key=lever)
         edge.i = q
         edge.relative = relative(self.local[q], pose)
         return edge
