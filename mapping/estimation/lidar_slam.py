@@ -449,7 +449,7 @@ class LidarSlam:
         lever is shortest. The distance of a scan whose front-end score fell below the submap's
         median is lengthened by ``(median / score)^2``: in a turn on the spot every scan of the
         turn is as near, and the one the front end turned the wrong way (fhw scan 59, 79 deg,
-        score 0.20 against 0.38 for its neighbours) would carry its error into every closure
+        score 0.20 against its submap's median 0.33) would carry its error into every closure
         from it, while the submap's surfaces are right (docs/real_logs.md, "Accuracy (session 6)").
         """
         pose = compose(sm.anchor_pose, edge.relative)  # the matched pose, front end's frame
