@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ import pytest
 from mapping.cli import main
 from mapping.core.se2 import compose, relative
 from mapping.estimation.lidar_slam import LidarSlam, LidarSlamConfig
+from mapping.estimation.loop_closure import match_covariance
 from mapping.estimation.pose_graph import LoopEdge, PoseGraph
 from mapping.estimation.submaps import field_values, refine_pose, smooth_field, surface_field, surface_points
 from mapping.outputs.export import write_tum
@@ -79,6 +81,55 @@ def test_field_gradient_is_the_derivative_of_its_value(rng, kind):
     gy = (field_values(field, q + np.array([0, h]))[:, 0] - field_values(field, q - np.array([0, h]))[:, 0]) / (2 * h)
     np.testing.assert_allclose(v[:, 1], gx, atol=1e-5)
     np.testing.assert_allclose(v[:, 2], gy, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["search", "surface"])
+def test_field_hessian_is_the_derivative_of_its_gradient(rng, kind):
+    # the second derivatives that make the refinement's Newton step, against central differences
+    pts = rng.uniform(-2, 2, size=(200, 2))
+    field = smooth_field(pts, 0.05, 0.05, 0.5) if kind == "search" else surface_field(pts, 0.05, 0.05, 0.5, 5.0)
+    q = rng.uniform(-1.5, 1.5, size=(50, 2))
+    v = field_values(field, q, second=True)
+    h = 1e-6
+    dx = (field_values(field, q + np.array([h, 0]))[:, 1:3] - field_values(field, q - np.array([h, 0]))[:, 1:3]) / (
+        2 * h
+    )
+    dy = (field_values(field, q + np.array([0, h]))[:, 1:3] - field_values(field, q - np.array([0, h]))[:, 1:3]) / (
+        2 * h
+    )
+    scale = np.abs(v[:, 3:]).max()
+    assert scale > 1.0  # the queries see curvature
+    np.testing.assert_allclose(v[:, 3], dx[:, 0], atol=1e-6 * scale)
+    np.testing.assert_allclose(v[:, 4], dx[:, 1], atol=1e-6 * scale)
+    np.testing.assert_allclose(v[:, 4], dy[:, 0], atol=1e-6 * scale)
+    np.testing.assert_allclose(v[:, 5], dy[:, 1], atol=1e-6 * scale)
+
+
+def test_surface_refinement_stops_at_the_minimum_not_short_of_it():
+    # a scan with range noise on its own field under a prior: the default tolerance ends where a
+    # much tighter one does (to 1e-8 m), within a few iterations, and the cost's gradient there is zero
+    rng = np.random.default_rng(3)
+    a = np.radians(np.arange(-90.0, 90.0, 1.0))
+    r = np.minimum(3.0 / np.maximum(np.cos(a), 1e-9), 2.0 / np.maximum(np.abs(np.sin(a)), 1e-9))
+    pts, w = surface_points(r, a, np.ones_like(r, dtype=bool), 0.025, 0.1, 0.1)
+    field = surface_field(pts, 0.05, 0.04, 1.0, 200.0, w)
+    rn = r + rng.normal(0.0, 0.01, r.shape)
+    scan = np.column_stack([rn * np.cos(a), rn * np.sin(a)])
+    start = np.array([0.04, -0.03, math.radians(1.5)])
+    prior = np.array([0.1, 0.0, 0.0])
+    got, _, _ = refine_pose(field, start, scan, prior, 0.02, 0.02, max_iterations=15)
+    tight, _, _ = refine_pose(field, start, scan, prior, 0.02, 0.02, max_iterations=10000, tolerance=1e-13)
+    assert np.abs(got - tight).max() < 1e-8
+
+    def cost(x):
+        wx = x[0] + math.cos(x[2]) * scan[:, 0] - math.sin(x[2]) * scan[:, 1]
+        wy = x[1] + math.sin(x[2]) * scan[:, 0] + math.cos(x[2]) * scan[:, 1]
+        m = field_values(field, np.column_stack([wx, wy]))[:, 0]
+        return np.mean((1.0 - m) ** 2) + 0.02**2 * (np.sum((x[:2] - prior[:2]) ** 2) + (x[2] - prior[2]) ** 2)
+
+    h = 1e-6
+    grad = [(cost(tight + h * e) - cost(tight - h * e)) / (2 * h) for e in np.eye(3)]
+    assert np.abs(grad).max() < 1e-6
 
 
 def test_pose_graph_loop_edge_pulls_a_drifted_chain_back_and_the_kernel_resists_an_outlier():
@@ -167,3 +218,64 @@ def test_ate_command_with_no_common_times_is_one_line_and_exit_2(tmp_path, capsy
     assert main(["ate", str(tmp_path / "a.tum"), str(tmp_path / "b.tum")]) == 2
     err = capsys.readouterr().err
     assert "pair by time" in err and "Traceback" not in err
+
+
+def _walls(place):
+    # a scan from the origin (returns within 8 m) and the world's surfaces: walls at y = +-1 from
+    # x = -20 to 20 m (a corridor longer than the scan sees), or a closed 6 x 4 m room
+    a = np.radians(np.arange(-179.0, 180.0, 1.0))
+    if place == "corridor":
+        r = 1.0 / np.maximum(np.abs(np.sin(a)), 1e-9)
+        a, r = a[r <= 8.0], r[r <= 8.0]
+        x = np.arange(-20.0, 20.0, 0.025)
+        surfaces = np.vstack([np.column_stack([x, np.ones_like(x)]), np.column_stack([x, -np.ones_like(x)])])
+    else:
+        r = np.minimum(3.0 / np.maximum(np.abs(np.cos(a)), 1e-9), 2.0 / np.maximum(np.abs(np.sin(a)), 1e-9))
+        pts, _ = surface_points(r, a, np.ones_like(r, dtype=bool), 0.025, 0.1, 0.1)
+        surfaces = pts
+    return r, a, surfaces
+
+
+@pytest.mark.parametrize("place", ["corridor", "room"])
+def test_loop_covariance_is_long_along_a_corridor_and_round_in_a_room(place):
+    # the match's covariance (mse / n_eff * H^-1): in a corridor the direction along the walls is
+    # barely constrained, so its std is many times the across std, with the long axis along the hall
+    # (the walls lie along the matched pose's own x axis); in a closed room both are alike
+    r, a, surfaces = _walls(place)
+    truth = np.array([0.4, -0.1, 0.3])
+    c, s = math.cos(truth[2]), math.sin(truth[2])
+    world = truth[:2] + surfaces @ np.array([[c, s], [-s, c]])
+    field = smooth_field(world, 0.05, 0.04, 1.0)
+    scan = np.column_stack([r * np.cos(a), r * np.sin(a)])
+    pose, _, H = refine_pose(field, truth + np.array([0.02, -0.01, 0.005]), scan)
+    cov = match_covariance(field, pose, scan, None, H, 3.0, np.zeros((3, 3)))
+    lam, V = np.linalg.eigh(cov[:2, :2])
+    ratio = math.sqrt(lam[1] / lam[0])
+    if place == "corridor":
+        assert ratio > 5.0
+        along = math.atan2(V[1, 1], V[0, 1])  # the long axis, as a line direction
+        off = abs(math.atan2(math.sin(2 * along), math.cos(2 * along))) / 2
+        assert math.degrees(off) < 5.0
+    else:
+        assert ratio < 3.0
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_a_closure_is_not_expressed_from_a_scan_the_front_end_placed_badly():
+    # five scans of a turn on the spot, all as near the matched pose; the one that fitted the map
+    # far worse than the submap's median (a turn taken the wrong way) is not the anchor, and with
+    # equal fits the nearest scan is
+    slam = LidarSlam(LidarSlamConfig(loop_closure=False), np.zeros(3))
+    slam.local = [np.array([0.0, 0.0, 0.5 * q]) for q in range(5)] + [np.array([3.0, 0.0, 0.0])]
+    slam.scores = [0.35, 0.33, 0.36, 0.34, 0.10, 0.4]
+    sm = SimpleNamespace(scans=[0, 1, 2, 3, 4], anchor_pose=slam.local[0], index=0)
+    matched = np.array([0.0, 1.0, 0.2])
+    rel = relative(slam.local[0], matched)
+    edge = LoopEdge(0, 5, rel.copy(), np.eye(3), 0.8, 0)
+    slam.local[4] = np.array([0.0, 0.01, 2.0])  # the badly placed scan is also (by a centimetre) the nearest
+    got = slam._nearest_anchor(edge, sm)
+    assert got.i != 4
+    assert np.allclose(compose(slam.local[got.i], got.relative), matched)
+    slam.scores = [0.35] * 6
+    got = slam._nearest_anchor(LoopEdge(0, 5, rel.copy(), np.eye(3), 0.8, 0), sm)
+    assert got.i == 4

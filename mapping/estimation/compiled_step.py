@@ -65,6 +65,8 @@ __all__ = [
     "free_at",
     "map_evidence",
     "mapper_step",
+    "mixed_pixel_beams",
+    "veiled_beams",
 ]
 
 # what mapper_step returns
@@ -184,6 +186,12 @@ class StepParams(NamedTuple):
     surface_jump_rel: float
     l_miss_far: float  # miss far before the endpoint (OccupancyConfig.p_miss_far)
     miss_near: float  # cells; distance before the endpoint at which a miss is halfway to l_miss_far
+    # veiled points and mixed pixels (MapperConfig.veil_angle_deg, mixed_pixel_sigmas)
+    veil: bool  # the veil test is on
+    veil_cos: float  # cosine of the veil angle
+    mixed: bool  # the mixed-pixel test is on
+    mixed_tol: float  # m, mixed_pixel_sigmas * range_sigma
+    veil_full: bool  # the beams span a full turn (the first and last are neighbours)
 
 
 FLOAT_PARAMS: tuple[str, ...] = (
@@ -238,6 +246,8 @@ FLOAT_PARAMS: tuple[str, ...] = (
     "surface_jump_rel",
     "l_miss_far",
     "miss_near",
+    "veil_cos",
+    "mixed_tol",
     "hold_scans",
     "hold_gap",
     "hold_jump_rel",
@@ -254,6 +264,9 @@ INT_PARAMS: tuple[str, ...] = (
     "iterations",
     "coarse_stride",
     "prune_every",
+    "veil",
+    "veil_full",
+    "mixed",
     "hold_reach",
 )
 
@@ -268,13 +281,15 @@ def pack_params(params: StepParams) -> tuple[NDArray[np.float64], NDArray[np.int
 class StepBuffers:
     """Per-beam work arrays of :func:`mapper_step`, allocated once for a beam layout.
 
-    ``fb`` rows: d_hat, slope, d_front, thr, dist, r_sel, b_sel, cb_sel, sb_sel, var_r_sel, var_b_sel, ca, sa; ``bb`` rows: moving_prev, src_moving, established, free, keep, motion; ``ib`` rows: stale, sel, seg, seg_start, seg_len; ``fb`` row 13: seg_stamp.
+    ``fb`` rows: d_hat, slope, d_front, thr, dist, r_sel, b_sel, cb_sel, sb_sel, var_r_sel, var_b_sel, ca, sa,
+    r_grid, seg_stamp; ``bb`` rows: moving_prev, src_moving, established, free, keep, veiled, motion; ``ib``
+    rows: stale, sel, seg, seg_start, seg_len.
     """
 
     def __init__(self, angles: NDArray[np.float64]) -> None:
         B = int(angles.shape[0])
-        self.fb = np.zeros((14, B))
-        self.bb = np.zeros((6, B), dtype=np.bool_)
+        self.fb = np.zeros((15, B))
+        self.bb = np.zeros((7, B), dtype=np.bool_)
         self.ib = np.zeros((5, B), dtype=np.int64)
         self.lab0 = np.zeros(B, dtype=np.int8)
         ca, sa = cos_sin(np.ascontiguousarray(angles, dtype=np.float64))
@@ -364,6 +379,87 @@ def map_evidence(
         gx = (px - gox) * ginv
         gy = (py - goy) * ginv
         free[j] = free_at(L, gx, gy, 1, free_l) or free_at(L, gx, gy, 0, strict_l)
+
+
+@njit(cache=True, nogil=True)
+def veiled_beams(r, ca, sa, cos_max, full, out):  # pragma: no cover - compiled
+    """``out[j]``: beam ``j``'s point is veiled (see :func:`mapping.estimation.mapper.veiled_points`).
+
+    The segment from the point to a neighbouring beam's point runs within the veil angle of the
+    beam's own line: ``|u_j . (p_k - p_j)| > cos_max |p_k - p_j|`` for ``k = j - 1`` or ``j + 1``.
+    ``ca, sa`` are the cosines and sines of the beam angles; with ``full`` the first and last beams
+    are neighbours. A beam or neighbour without a return veils nothing.
+    """
+    B = r.shape[0]
+    for j in range(B):
+        out[j] = False
+    if B < 3:
+        return
+    for j in range(B):
+        if not math.isfinite(r[j]):
+            continue
+        px = r[j] * ca[j]
+        py = r[j] * sa[j]
+        for side in (-1, 1):
+            k = j + side
+            if k < 0 or k >= B:
+                if not full:
+                    continue
+                k %= B
+            if not math.isfinite(r[k]):
+                continue
+            dx = r[k] * ca[k] - px
+            dy = r[k] * sa[k] - py
+            norm = math.hypot(dx, dy)
+            if norm > 1e-9 and abs(ca[j] * dx + sa[j] * dy) > cos_max * norm:
+                out[j] = True
+
+
+@njit(cache=True, nogil=True)
+def _off_line(r, ca, sa, j, k1, k2, tol):  # pragma: no cover - compiled
+    """Point ``j`` lies farther than ``tol`` from the line through the points of beams ``k1`` and ``k2``."""
+    ax = r[k2] * ca[k2]
+    ay = r[k2] * sa[k2]
+    ux = r[k1] * ca[k1] - ax
+    uy = r[k1] * sa[k1] - ay
+    n = math.hypot(ux, uy)
+    if not n > 1e-9:
+        return True
+    return abs(ux * (r[j] * sa[j] - ay) - uy * (r[j] * ca[j] - ax)) > tol * n
+
+
+@njit(cache=True, nogil=True)
+def mixed_pixel_beams(r, ca, sa, tol, full, out):  # pragma: no cover - compiled
+    """``out[j] |= ``: beam ``j``'s point is a mixed pixel (see :func:`mapping.estimation.mapper.mixed_pixels`).
+
+    Its range lies between its neighbours' ranges, more than ``tol`` from each, and the point lies
+    more than ``tol`` from both lines continued from the two points before it and the two after it
+    (``j-2, j-1`` and ``j+1, j+2``). Beams without all four neighbours' returns are not tested.
+    """
+    B = r.shape[0]
+    if B < 5:
+        return
+    for j in range(B):
+        if not full and (j < 2 or j > B - 3):
+            continue
+        km2 = (j - 2) % B
+        km1 = (j - 1) % B
+        kp1 = (j + 1) % B
+        kp2 = (j + 2) % B
+        if not (
+            math.isfinite(r[j])
+            and math.isfinite(r[km2])
+            and math.isfinite(r[km1])
+            and math.isfinite(r[kp1])
+            and math.isfinite(r[kp2])
+        ):
+            continue
+        lo = min(r[km1], r[kp1])
+        hi = max(r[km1], r[kp1])
+        if not (lo + tol < r[j] < hi - tol):
+            continue
+        if _off_line(r, ca, sa, j, km2, km1, tol) and _off_line(r, ca, sa, j, kp2, kp1, tol):
+            out[j] = True
 
 
 @njit(cache=True, nogil=True)
@@ -555,10 +651,12 @@ def mapper_step(
     surface_jump_rel = pf[48]
     l_miss_far = pf[49]
     miss_near = pf[50]
-    hold_scans = pf[51]
-    hold_gap = pf[52]
-    hold_jump_rel = pf[53]
-    accept_persistent = pf[54]
+    veil_cos = pf[51]
+    mixed_tol = pf[52]
+    hold_scans = pf[53]
+    hold_gap = pf[54]
+    hold_jump_rel = pf[55]
+    accept_persistent = pf[56]
     use_compass = pi[0] != 0
     gate = pi[1]
     max_span = pi[2]
@@ -569,7 +667,10 @@ def mapper_step(
     iterations = pi[7]
     coarse_stride = pi[8]
     prune_every = pi[9]
-    hold_reach = pi[10]
+    veil = pi[10] != 0
+    veil_full = pi[11] != 0
+    mixed = pi[12] != 0
+    hold_reach = pi[13]
     d_hat = fb[0]
     slope = fb[1]
     d_front = fb[2]
@@ -588,7 +689,9 @@ def mapper_step(
     established = bb[2]
     free = bb[3]
     keep = bb[4]
-    motion = bb[5]
+    veiled = bb[5]
+    r_grid = fb[13]
+    motion = bb[6]
     stale = ib[0]
     sel = ib[1]
     B = r.shape[0]
@@ -731,16 +834,25 @@ def mapper_step(
                     ib[2],
                     ib[3],
                     ib[4],
-                    fb[13],
+                    fb[14],
                     labels,
                 )
     times[2] = clock_ns()
+
+    # ---- veiled points and mixed pixels enter neither map nor the update, and neither mark nor clear cells
+    if veil:
+        veiled_beams(r, ca, sa, veil_cos, veil_full, veiled)
+    else:
+        for j in range(B):
+            veiled[j] = False
+    if mixed:
+        mixed_pixel_beams(r, ca, sa, mixed_tol, veil_full, veiled)
 
     # ---- scan update (ScanPoseFilter.update_scan)
     m = 0
     for j in range(B):
         use = labels[j] == STATIC or (use_unconfirmed and labels[j] == UNCONFIRMED)
-        if use and math.isfinite(r[j]) and r[j] > 0.0:
+        if use and not veiled[j] and math.isfinite(r[j]) and r[j] > 0.0:
             sel[m] = j
             m += 1
     if max_points > 0 and m > max_points:
@@ -817,7 +929,7 @@ def mapper_step(
 
     # ---- insertion of the static points (ScanPoseFilter.insert) and pruning (Mapper._prune)
     for j in range(B):
-        keep[j] = labels[j] == STATIC and math.isfinite(r[j])
+        keep[j] = labels[j] == STATIC and math.isfinite(r[j]) and not veiled[j]
     pts = _densified_points(x[0], x[1], x[2], r, ca, sa, keep, densify_spacing, densify_jump_abs, densify_jump_rel)
     n0 = nl[0]
     n1 = _insert(
@@ -847,7 +959,8 @@ def mapper_step(
 
     # ---- occupancy (OccupancyGrid.update)
     for j in range(B):
-        keep[j] = math.isfinite(r[j]) and labels[j] != MOVING
+        keep[j] = math.isfinite(r[j]) and labels[j] != MOVING and not veiled[j]
+        r_grid[j] = 0.0 if veiled[j] else r[j]
     _integrate_scan(
         L,
         mark,
@@ -856,7 +969,7 @@ def mapper_step(
         (x[0] - g_ox) * g_inv,
         (x[1] - g_oy) * g_inv,
         x[2],
-        r,
+        r_grid,
         a,
         keep,
         g_inv,
