@@ -27,7 +27,9 @@ Dense scans (:data:`GATES`):
   built so far (:func:`adaptive_labels`): a point in space the occupancy grid knows to be free
   and away from every established static map point is moving, whatever its scan-to-scan
   residual (this catches slow movers and the circling mover of the paper's Fig. 3). Finally a
-  compact object some of whose points move is moving as a whole (:func:`propagate_to_objects`).
+  compact object some of whose points move is moving as a whole (:func:`propagate_to_objects`),
+  an object seen moving stays moving while it stands, for ``hold_scans``, and an untracked object
+  flagged in one place for ``accept_persistent_scans`` is a new static object (:func:`hold_tracked`).
 """
 
 from __future__ import annotations
@@ -162,8 +164,9 @@ class GateConfig:
     ``none`` uses every point (the conventional filter); ``euclidean`` is the paper's test carried
     over to dense scans (:func:`predict_scan`, :func:`euclidean_labels`); ``adaptive`` scales the
     threshold by each point's predicted uncertainty, also tests points against the static map
-    built so far (:func:`adaptive_labels`) and extends a verdict to small objects
-    (:func:`propagate_to_objects`).
+    built so far (:func:`adaptive_labels`), extends a verdict to small objects
+    (:func:`propagate_to_objects`) and keeps tracked objects moving while they stand
+    (:func:`hold_tracked`; ``hold_scans: 0`` turns that off, and the estimate is the one before).
     """
 
     name: str = "adaptive"  # one of GATES; adaptive is the best measured (BENCHMARKS.md, "Gates")
