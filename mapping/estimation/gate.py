@@ -546,12 +546,12 @@ def _classify(d, d_hat, d_front, source_moving, eps, out):  # pragma: no cover -
 
 
 @njit(cache=True, nogil=True)
-def _propagate(r, ca, sa, labels, full, jump_abs, jump_rel, max_extent, min_fraction, out):  # pragma: no cover
+def _walk_start(r, full, jump_abs, jump_rel):  # pragma: no cover - compiled
+    """The beam a segment walk starts at: 0, or for a full-circle scan the first beam after a break.
+
+    Starting after a break keeps the wrap-around segment whole.
+    """
     B = r.shape[0]
-    for i in range(B):
-        out[i] = labels[i]
-    # start each segment after a break, so a full-circle scan's wrap-around segment stays whole
-    start = 0
     if full:
         for i in range(B):
             k = i + 1 if i + 1 < B else 0
@@ -560,8 +560,17 @@ def _propagate(r, ca, sa, labels, full, jump_abs, jump_rel, max_extent, min_frac
                 and math.isfinite(r[k])
                 and abs(r[i] - r[k]) <= jump_abs + jump_rel * min(r[i], r[k])
             ):
-                start = k
-                break
+                return k
+    return 0
+
+
+@njit(cache=True, nogil=True)
+def _propagate(r, ca, sa, labels, full, jump_abs, jump_rel, max_extent, min_fraction, out):  # pragma: no cover
+    B = r.shape[0]
+    for i in range(B):
+        out[i] = labels[i]
+    # start each segment after a break, so a full-circle scan's wrap-around segment stays whole
+    start = _walk_start(r, full, jump_abs, jump_rel)
     i = 0
     while i < B:
         j0 = (start + i) % B
@@ -785,17 +794,7 @@ def _compact_segments(r, ca, sa, full, jump_abs, jump_rel, max_extent, seg, seg_
     B = r.shape[0]
     for i in range(B):
         seg[i] = -1
-    start = 0
-    if full:
-        for i in range(B):
-            k = i + 1 if i + 1 < B else 0
-            if not (
-                math.isfinite(r[i])
-                and math.isfinite(r[k])
-                and abs(r[i] - r[k]) <= jump_abs + jump_rel * min(r[i], r[k])
-            ):
-                start = k
-                break
+    start = _walk_start(r, full, jump_abs, jump_rel)
     count = 0
     i = 0
     while i < B:
