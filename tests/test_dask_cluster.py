@@ -19,3 +19,16 @@ def test_the_local_cluster_workers_get_the_quiet_configuration():
     got = map_trials(_worker_config, keys, backend="dask", workers=1)
     assert got == [_LOCAL_CLUSTER_CONFIG[k] for k in keys]
     assert _worker_config("distributed.admin.tick.interval") != "1s"  # this process keeps dask's own
+
+
+def _environ(name: str) -> str | None:
+    import os
+
+    return os.environ.get(name)
+
+
+def test_the_local_cluster_workers_keep_glibc_s_own_trim_threshold():
+    pytest.importorskip("dask.distributed")
+    names = ["MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"]
+    got = map_trials(_environ, names, backend="dask", workers=1)
+    assert got == [None, "1", "1"]

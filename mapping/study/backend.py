@@ -53,6 +53,10 @@ _LOCAL_CLUSTER_CONFIG = {
     "distributed.admin.system-monitor.interval": "5s",
     "distributed.admin.system-monitor.disk": False,
     "distributed.worker.memory.monitor-interval": "1s",
+    # dask's default also sets MALLOC_TRIM_THRESHOLD_=65536 in the workers: glibc then hands freed
+    # memory back to the system at every free above 64 kB, and the trials' arrays are allocated
+    # again at once (the workers' sys time was 7 times the process pool's)
+    "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1},
 }
 
 
