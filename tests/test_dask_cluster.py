@@ -27,8 +27,12 @@ def _environ(name: str) -> str | None:
     return os.environ.get(name)
 
 
-def test_the_local_cluster_workers_keep_glibc_s_own_trim_threshold():
+def test_the_local_cluster_workers_keep_glibc_s_own_trim_threshold(monkeypatch):
     pytest.importorskip("dask.distributed")
+    # a Nanny writes its pre-spawn environment into this process's os.environ, so a LocalCluster
+    # started earlier in this process with dask's defaults (test_backend's) would leave the
+    # threshold here for every later worker to inherit
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
     names = ["MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"]
     got = map_trials(_environ, names, backend="dask", workers=1)
     assert got == [None, "1", "1"]
