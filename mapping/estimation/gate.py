@@ -565,6 +565,34 @@ def _walk_start(r, full, jump_abs, jump_rel):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def _segment_length(r, full, jump_abs, jump_rel, start, i):  # pragma: no cover - compiled
+    """Beams in the segment that begins at walk position ``i`` (beam ``(start + i) % B``, a return).
+
+    The segment grows while the next beam returns within ``jump_abs + jump_rel * min`` of the
+    last one's range; a scan that is not a full circle does not wrap round.
+    """
+    B = r.shape[0]
+    n = 1
+    while i + n < B:
+        jp = (start + i + n - 1) % B
+        jn = (start + i + n) % B
+        if not full and jn < jp:
+            break
+        if not (math.isfinite(r[jn]) and abs(r[jp] - r[jn]) <= jump_abs + jump_rel * min(r[jp], r[jn])):
+            break
+        n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _span(r, ca, sa, j0, j1):  # pragma: no cover - compiled
+    """Distance between the points of beams ``j0`` and ``j1`` (a segment's end points)."""
+    ex = r[j1] * ca[j1] - r[j0] * ca[j0]
+    ey = r[j1] * sa[j1] - r[j0] * sa[j0]
+    return math.hypot(ex, ey)
+
+
+@njit(cache=True, nogil=True)
 def _propagate(r, ca, sa, labels, full, jump_abs, jump_rel, max_extent, min_fraction, out):  # pragma: no cover
     B = r.shape[0]
     for i in range(B):
@@ -577,22 +605,12 @@ def _propagate(r, ca, sa, labels, full, jump_abs, jump_rel, max_extent, min_frac
         if not math.isfinite(r[j0]):
             i += 1
             continue
-        n = 1
-        moving = 1 if labels[j0] == 1 else 0
-        while i + n < B:
-            jp = (start + i + n - 1) % B
-            jn = (start + i + n) % B
-            if not full and jn < jp:
-                break
-            if not (math.isfinite(r[jn]) and abs(r[jp] - r[jn]) <= jump_abs + jump_rel * min(r[jp], r[jn])):
-                break
-            if labels[jn] == 1:
+        n = _segment_length(r, full, jump_abs, jump_rel, start, i)
+        moving = 0
+        for t in range(n):
+            if labels[(start + i + t) % B] == 1:
                 moving += 1
-            n += 1
-        j1 = (start + i + n - 1) % B
-        ex = r[j1] * ca[j1] - r[j0] * ca[j0]
-        ey = r[j1] * sa[j1] - r[j0] * sa[j0]
-        if moving >= 2 and moving >= min_fraction * n and math.hypot(ex, ey) <= max_extent:
+        if moving >= 2 and moving >= min_fraction * n and _span(r, ca, sa, j0, (start + i + n - 1) % B) <= max_extent:
             for t in range(n):
                 out[(start + i + t) % B] = 1
         i += n
@@ -802,19 +820,8 @@ def _compact_segments(r, ca, sa, full, jump_abs, jump_rel, max_extent, seg, seg_
         if not math.isfinite(r[j0]):
             i += 1
             continue
-        n = 1
-        while i + n < B:
-            jp = (start + i + n - 1) % B
-            jn = (start + i + n) % B
-            if not full and jn < jp:
-                break
-            if not (math.isfinite(r[jn]) and abs(r[jp] - r[jn]) <= jump_abs + jump_rel * min(r[jp], r[jn])):
-                break
-            n += 1
-        j1 = (start + i + n - 1) % B
-        ex = r[j1] * ca[j1] - r[j0] * ca[j0]
-        ey = r[j1] * sa[j1] - r[j0] * sa[j0]
-        if n >= 2 and math.hypot(ex, ey) <= max_extent:
+        n = _segment_length(r, full, jump_abs, jump_rel, start, i)
+        if n >= 2 and _span(r, ca, sa, j0, (start + i + n - 1) % B) <= max_extent:
             for t in range(n):
                 seg[(start + i + t) % B] = count
             seg_start[count] = j0
