@@ -220,8 +220,15 @@ def run_scans(
 
 
 def probability_or_nan(grid) -> NDArray[np.float64]:
-    """Occupancy probability with never-observed cells as NaN (drawn as unknown)."""
-    return np.where(grid.observed(), grid.probability(), np.nan)
+    """Occupancy probability with never-observed cells as NaN (drawn as unknown).
+
+    The probability of :meth:`OccupancyGrid.probability`, evaluated on the observed cells only
+    (the same operations per cell; the exponential is most of a snapshot's cost).
+    """
+    seen = grid.observed()
+    out = np.full(seen.shape, np.nan)
+    out[seen] = 1.0 - 1.0 / (1.0 + np.exp(grid.log_odds[seen]))
+    return out
 
 
 class RebuiltMap:

@@ -405,9 +405,12 @@ def _dark_hits(
         return out
     r = r_true[ok] + 0.25 * plan.resolution  # a quarter cell past the boundary: inside the hit cell
     a = world_angles[ok]
-    ij = plan.world_to_cell(np.column_stack([x + r * np.cos(a), y + r * np.sin(a)]))
-    inside = plan.in_bounds(ij)
-    hit = np.zeros(ij.shape[0], dtype=bool)
-    hit[inside] = plan.dark[ij[inside, 1], ij[inside, 0]]
+    # the cell of each hit point, as Floorplan.world_to_cell computes it (without its (N, 2) stacking)
+    ox, oy = float(plan.origin[0]), float(plan.origin[1])
+    ix = np.floor((x + r * np.cos(a) - ox) / plan.resolution).astype(np.int64)
+    iy = np.floor((y + r * np.sin(a) - oy) / plan.resolution).astype(np.int64)
+    inside = (ix >= 0) & (ix < plan.width) & (iy >= 0) & (iy < plan.height)
+    hit = np.zeros(ix.shape[0], dtype=bool)
+    hit[inside] = plan.dark[iy[inside], ix[inside]]
     out[ok] = hit
     return out

@@ -278,12 +278,13 @@ class OdometryBias:
         ``H``, ``R`` and the walk are diagonal and so is the prior, so ``P`` stays diagonal and the
         update is two scalar Kalman updates.
         """
-        u = np.asarray(u, dtype=np.float64).reshape(3)
-        t = math.hypot(u[0], u[1])
+        # Python floats throughout (the same IEEE operations as on numpy scalars, at a fraction of the cost)
+        u0, u1, u2 = (float(v) for v in np.asarray(u, dtype=np.float64).reshape(3))
+        t = math.hypot(u0, u1)
         if not t > 0.0:
             return
-        x0 = np.asarray(x0, dtype=np.float64)
-        x1 = np.asarray(x1, dtype=np.float64)
+        x0 = np.asarray(x0, dtype=np.float64).tolist()
+        x1 = np.asarray(x1, dtype=np.float64).tolist()
         P0 = np.asarray(P0, dtype=np.float64)
         P1 = np.asarray(P1, dtype=np.float64)
         n = self.noise
@@ -291,19 +292,20 @@ class OdometryBias:
         dx, dy = x1[0] - x0[0], x1[1] - x0[1]
         vx, vy = c0 * dx + s0 * dy, -s0 * dx + c0 * dy  # posterior increment in the frame of x0
         z = (
-            (vx * u[0] + vy * u[1]) / t,
-            float(wrap_angle_jit(u[2] - wrap_angle_jit(x1[2] - x0[2]))),
+            (vx * u0 + vy * u1) / t,
+            float(wrap_angle_jit(u2 - wrap_angle_jit(x1[2] - x0[2]))),
         )
         R = (
-            max(0.5 * (P0[0, 0] + P0[1, 1] + P1[0, 0] + P1[1, 1]), 1e-12),
-            max(P0[2, 2] + P1[2, 2], 1e-12),
+            max(0.5 * (float(P0[0, 0]) + float(P0[1, 1]) + float(P1[0, 0]) + float(P1[1, 1])), 1e-12),
+            max(float(P0[2, 2]) + float(P1[2, 2]), 1e-12),
         )
         walk = (n.scale_walk**2 * t, n.drift_walk**2 * t)
         for i in range(2):
-            p = self.P[i, i] + walk[i]  # predicted variance
+            p = float(self.P[i, i]) + walk[i]  # predicted variance
             S = t * t * p + R[i]  # innovation variance
             K = p * t / S  # gain
-            self.b[i] += K * (z[i] - t * self.b[i])
+            b = float(self.b[i])
+            self.b[i] = b + K * (z[i] - t * b)
             self.P[i, i] = p - K * S * K
 
 

@@ -70,10 +70,14 @@ def probability_image(probability: ArrayLike) -> NDArray[np.uint8]:
     p = np.asarray(probability, dtype=np.float64)
     if p.ndim != 2:
         raise ConfigError(f"probability: expected an (H, W) grid, got shape {p.shape}; pass one 2D array")
-    img = np.full(p.shape, GREY_UNKNOWN, dtype=np.uint8)
-    known = np.isfinite(p)
-    img[known] = np.rint(255.0 * (1.0 - np.clip(p[known], 0.0, 1.0))).astype(np.uint8)
-    return np.ascontiguousarray(img[::-1])
+    # whole-array passes (the same operations per cell as on the known cells alone, without the
+    # gather and scatter): NaN stays NaN through them and is set to grey before the cast
+    v = np.clip(p, 0.0, 1.0)
+    np.subtract(1.0, v, out=v)
+    np.multiply(255.0, v, out=v)
+    np.rint(v, out=v)
+    np.copyto(v, GREY_UNKNOWN, where=~np.isfinite(p))
+    return np.ascontiguousarray(v.astype(np.uint8)[::-1])
 
 
 def grid_image(image: NDArray[np.uint8], factor: int) -> NDArray[np.uint8]:
@@ -147,12 +151,16 @@ def crop_to_walls(
     building is; what is cut is free space seen beyond the outermost walls.
     """
     walls = image < 128
-    rows, cols = np.nonzero(walls if walls.any() else image != GREY_UNKNOWN)
+    mask = walls if walls.any() else image != GREY_UNKNOWN
+    # the row and the column of every marked cell, sorted (what np.nonzero gives, up to the
+    # columns' order, which a quantile ignores), from the counts per row and per column
+    h, w = image.shape
+    rows = np.repeat(np.arange(h), np.count_nonzero(mask, axis=1))
     if rows.size == 0:
         return image, (float(origin_xy[0]), float(origin_xy[1]))
+    cols = np.repeat(np.arange(w), np.count_nonzero(mask, axis=0))
     # a few stray occupied cells far out (spurious returns) must not set the box
     (ra, rb), (ca, cb) = (np.quantile(v, [WALL_QUANTILE, 1.0 - WALL_QUANTILE]) for v in (rows, cols))
-    h, w = image.shape
     r0, r1 = max(0, int(ra) - pad), min(h, int(rb) + 1 + pad)
     c0, c1 = max(0, int(ca) - pad), min(w, int(cb) + 1 + pad)
     r = float(resolution)

@@ -182,6 +182,12 @@ __all__ = ["NullRecorder", "Recorder", "RerunRecorder"]
 
 logger = logging.getLogger(__name__)
 
+# (label, the scalar name a caller may pass for its count, the entity of the count's plot)
+_LABEL_COUNTS = tuple(
+    (label, f"counts/{LABEL_NAMES[label]}", f"{ENTITY_COUNTS}/{LABEL_NAMES[label]}")
+    for label in (STATIC, MOVING, UNCONFIRMED, NO_RETURN)
+)
+
 
 class _DiscardError(Exception):
     """Thrown into :func:`atomic_path` to make it delete the temporary file."""
@@ -266,11 +272,12 @@ class RerunRecorder:
         self._pending = 0
         self._last_xy: dict[str, tuple[float, float]] = {}  # last pose of each trajectory
         self._pose_rows: list[tuple[Any, ...]] = []  # (step, time, est, true, odom, xy covariance) per scan
-        self._scalar_paths: dict[str, str] = {}
         self._last_step = 0
         self._last_time = 0.0
         self._extent: tuple[float, float, float, float] | None = None  # the plan's, else the log's
         self._bbox = [math.inf, -math.inf, math.inf, -math.inf]  # of the positions logged
+        self._bbox_rows: list[NDArray[np.float64]] = []  # positions not yet in _bbox (taken in at each flush)
+        self._scalar_slots: dict[str, tuple[Series, bool]] = {}  # name -> (its series, whether a count)
         self._ms: list[float] = []  # SCALAR_MS_PER_SCAN values, for the timing plot's range
         self._counts_max = 0.0
         self._truth = False
@@ -360,6 +367,7 @@ class RerunRecorder:
     def _view_extent(self) -> tuple[float, float, float, float] | None:
         if self._extent is not None:
             return self._extent
+        self._settle_bbox()
         xmin, xmax, ymin, ymax = self._bbox
         return (xmin, xmax, ymin, ymax) if math.isfinite(xmin + xmax + ymin + ymax) else None
 
@@ -401,10 +409,18 @@ class RerunRecorder:
 
     def _grow_bbox(self, xy: NDArray[np.float64]) -> None:
         if xy.size:
-            lo, hi = xy.min(axis=0), xy.max(axis=0)
-            b = self._bbox
-            b[0], b[1] = min(b[0], float(lo[0])), max(b[1], float(hi[0]))
-            b[2], b[3] = min(b[2], float(lo[1])), max(b[3], float(hi[1]))
+            self._bbox_rows.append(xy)
+
+    def _settle_bbox(self) -> None:
+        """Take the positions logged since the last call into the bounding box (one pass per batch)."""
+        if not self._bbox_rows:
+            return
+        xy = np.concatenate(self._bbox_rows)
+        self._bbox_rows = []
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        b = self._bbox
+        b[0], b[1] = min(b[0], float(lo[0])), max(b[1], float(hi[0]))
+        b[2], b[3] = min(b[2], float(lo[1])), max(b[3], float(hi[1]))
 
     def _ellipse_scale(self, offsets: NDArray[np.float64]) -> float:
         """The covariance magnification; the first batch fixes an automatic one (``covariance_scale`` None)."""
@@ -495,6 +511,7 @@ class RerunRecorder:
 
     def flush(self) -> None:
         """Send the buffered scans to the sinks (done every ``batch_scans`` scans and on close)."""
+        self._settle_bbox()
         self._send_pose_rows()
         for path, series in self._buffers.items():
             series.send(self.rec, path)
@@ -571,21 +588,27 @@ class RerunRecorder:
         # copies: the caller may reuse its arrays before the batch is sent
         self._pose_rows.append((k, t, x_est.copy(), x_true.copy(), x_odom.copy(), P[:2, :2].copy()))
 
-        valid = labels[(labels >= 0) & (labels < N_LABELS)].astype(np.int64)
-        counts = np.bincount(valid, minlength=N_LABELS)
-        for label in (STATIC, MOVING, UNCONFIRMED, NO_RETURN):
-            name = LABEL_NAMES[label]
-            if f"counts/{name}" not in scalars:  # the caller's own count wins
-                self._series(f"{ENTITY_COUNTS}/{name}", scalar_columns).add(k, t, float(counts[label]))
+        counts = None
+        for label, key, entity in _LABEL_COUNTS:
+            if key not in scalars:  # the caller's own count wins
+                if counts is None:
+                    valid = labels[(labels >= 0) & (labels < N_LABELS)].astype(np.int64)
+                    counts = np.bincount(valid, minlength=N_LABELS)
+                self._series(entity, scalar_columns).add(k, t, float(counts[label]))
                 self._counts_max = max(self._counts_max, float(counts[label]))
         for key, value in scalars.items():
-            entity = self._scalar_paths.get(key)
-            if entity is None:
-                entity = self._scalar_paths[key] = scalar_entity(key)
+            slot = self._scalar_slots.get(key)
+            if slot is None:
+                entity = scalar_entity(key)
                 self._other = self._other or entity.startswith(ENTITY_OTHER)
-            if entity.startswith(ENTITY_COUNTS) and math.isfinite(value):
+                slot = self._scalar_slots[key] = (
+                    self._series(entity, scalar_columns),
+                    entity.startswith(ENTITY_COUNTS),
+                )
+            series, is_count = slot
+            if is_count and math.isfinite(value):
                 self._counts_max = max(self._counts_max, float(value))
-            self._series(entity, scalar_columns).add(k, t, float(value))
+            series.add(k, t, float(value))
 
         self._pending += 1
         if self._pending >= self.batch_scans:
