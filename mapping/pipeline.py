@@ -153,6 +153,7 @@ def run_scans(
     no_pose = np.full(3, np.nan)
     no_movers = np.empty((0, 2))
     t0_run = float(source.times[0])
+    snapshots = ProbabilitySnapshots(mapper.occupancy_grid())
     for k in range(S):
         ranges = source.ranges[k]
         if source.increments is not None:
@@ -211,9 +212,7 @@ def run_scans(
             )
         if recorder.wants_occupancy(k):
             grid = mapper.occupancy_grid()
-            recorder.log_occupancy(
-                k, float(source.times[k]) - t0_run, lambda g=grid: probability_or_nan(g), grid.resolution, grid.origin
-            )
+            recorder.log_occupancy(k, float(source.times[k]) - t0_run, snapshots, grid.resolution, grid.origin)
         if progress is not None:
             progress(1)
     return ScanRunResult(poses, covs, labels, total, stages, used, odo, mapper)
@@ -229,6 +228,36 @@ def probability_or_nan(grid) -> NDArray[np.float64]:
     out = np.full(seen.shape, np.nan)
     out[seen] = 1.0 - 1.0 / (1.0 + np.exp(grid.log_odds[seen]))
     return out
+
+
+class ProbabilitySnapshots:
+    """:func:`probability_or_nan` of one grid as it changes during a run, computed incrementally.
+
+    Calling the object returns the grid's probabilities now (a new array). Between two calls
+    only the cells whose log odds or observed flag changed are evaluated again (a snapshot
+    every second of a lab run changes about a fifth of the cells), by the same formula, so every
+    snapshot equals :func:`probability_or_nan` of the grid at that moment, bit for bit.
+    """
+
+    def __init__(self, grid: OccupancyGrid) -> None:
+        self.grid = grid
+        self._log_odds: NDArray[np.float64] | None = None  # the log odds of the last snapshot
+        self._seen: NDArray[np.bool_] | None = None
+        self._p: NDArray[np.float64] | None = None
+
+    def __call__(self) -> NDArray[np.float64]:
+        L, seen = self.grid.log_odds, self.grid.observed()
+        if self._p is None or self._p.shape != L.shape:
+            self._p = probability_or_nan(self.grid)
+            self._log_odds, self._seen = L.copy(), seen
+            return self._p.copy()
+        changed = (L != self._log_odds) | (seen != self._seen)
+        now = changed & seen
+        self._p[now] = 1.0 - 1.0 / (1.0 + np.exp(L[now]))
+        self._p[changed & ~seen] = np.nan
+        np.copyto(self._log_odds, L)
+        self._seen = seen
+        return self._p.copy()
 
 
 class RebuiltMap:
