@@ -17,6 +17,7 @@ from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
 from mapping.evaluation.map_compare import LEGEND
 from mapping.outputs.map_images import (
     covariance_ellipse,
+    crop_to_walls,
     grid_image,
     plan_outline,
     probability_image,
@@ -339,6 +340,57 @@ def test_probability_image_flips_rows_and_maps_values() -> None:
     p = np.array([[1.0, 0.0, np.nan], [0.5, 0.25, 0.0]])  # row 0 = bottom
     img = probability_image(p)
     np.testing.assert_array_equal(img, [[128, 191, 255], [0, 255, 205]])
+
+
+def test_probability_image_and_crop_equal_their_definitions() -> None:
+    """The whole-array image and the crop from per-row/column counts give what the direct
+    definitions give (known cells only; the quantiles of np.nonzero's rows and columns)."""
+    from mapping.outputs.recorder import GREY_UNKNOWN, WALL_QUANTILE
+
+    rng = np.random.default_rng(3)
+    for trial in range(60):
+        h, w = (int(v) for v in rng.integers(1, 40, 2))
+        p = 1.0 - 1.0 / (1.0 + np.exp(rng.normal(0.0, rng.uniform(0.1, 20.0), (h, w))))
+        p[rng.random((h, w)) < rng.uniform(0.0, 1.0)] = np.nan
+        if trial % 10 == 0:
+            p[:] = np.nan
+        img = probability_image(p)
+        want = np.full((h, w), GREY_UNKNOWN, dtype=np.uint8)
+        known = np.isfinite(p)
+        want[known] = np.rint(255.0 * (1.0 - np.clip(p[known], 0.0, 1.0))).astype(np.uint8)
+        np.testing.assert_array_equal(img, want[::-1])
+        crop, corner = crop_to_walls(img, (1.5, -2.0), 0.05, pad=2)
+        walls = img < 128
+        rows, cols = np.nonzero(walls if walls.any() else img != GREY_UNKNOWN)
+        if rows.size == 0:
+            assert crop is img and corner == (1.5, -2.0)
+            continue
+        (ra, rb), (ca, cb) = (np.quantile(v, [WALL_QUANTILE, 1.0 - WALL_QUANTILE]) for v in (rows, cols))
+        r0, r1 = max(0, int(ra) - 2), min(h, int(rb) + 3)
+        c0, c1 = max(0, int(ca) - 2), min(w, int(cb) + 3)
+        np.testing.assert_array_equal(crop, img[r0:r1, c0:c1])
+        assert corner == (1.5 + c0 * 0.05, -2.0 + (h - r1) * 0.05)
+
+
+def test_incremental_snapshots_equal_the_whole_grid() -> None:
+    """ProbabilitySnapshots re-evaluates only changed cells; every snapshot equals probability_or_nan."""
+    from mapping.estimation.occupancy import OccupancyConfig, OccupancyGrid
+    from mapping.pipeline import ProbabilitySnapshots, probability_or_nan
+
+    rng = np.random.default_rng(4)
+    grid = OccupancyGrid((50, 70), 0.05, (0.0, 0.0, 0.0), OccupancyConfig())
+    snapshots = ProbabilitySnapshots(grid)
+    angles = np.linspace(-np.pi, np.pi, 60, endpoint=False)
+    for k in range(60):
+        pose = np.array([1.7 + rng.uniform(-0.4, 0.4), 1.2 + rng.uniform(-0.3, 0.3), rng.uniform(-3.0, 3.0)])
+        r = rng.uniform(0.2, 2.5, 60)
+        r[rng.random(60) < 0.1] = np.nan
+        grid.update(pose, r, angles, np.isfinite(r))
+        if k % 4 == 0:
+            first = snapshots()
+            np.testing.assert_array_equal(first, probability_or_nan(grid))
+            first[:] = 0.0  # a caller changing its snapshot changes nothing for the next
+    np.testing.assert_array_equal(snapshots(), probability_or_nan(grid))
 
 
 def test_grid_image_keeps_one_cell_walls() -> None:
