@@ -384,6 +384,21 @@ class ScanUpdateInfo:
     iterations: int
 
 
+# A sigma point's bearing is taken from the first one's by the series of the angle between them
+# where that angle is this small (in radians, as its tangent); elsewhere by atan2.
+_SERIES_TAN = 0.01
+
+
+@njit(cache=True, nogil=True)
+def _small_angle(c, d):  # pragma: no cover - compiled
+    """``atan2(c, d)`` for ``d > 0`` and ``|c| <= _SERIES_TAN d``: ``atan q = q - q^3/3 + q^5/5 - q^7/7``
+    with ``q = c / d`` (Abramowitz and Stegun 4.4.42); the next term, below ``q^9 / 9 < 1.2e-19``,
+    is under the rounding of the bearing it is added to."""
+    q = c / d
+    q2 = q * q
+    return q * (1.0 - q2 * (1.0 / 3.0 - q2 * (0.2 - q2 / 7.0)))
+
+
 @njit(cache=True, nogil=True)
 def _scan_terms(
     sigmas, Wm, Wc, x_it, r, b, mx, my, wd, var_r, var_b, huber_k, chi2_cut, A, g
@@ -392,7 +407,10 @@ def _scan_terms(
 
     For point ``j`` with measured range ``r_j`` and bearing ``b_j`` and map point ``m_j``: the
     sigma points' range ``|m_j - p_i|`` and bearing ``atan2(m_j - p_i) - theta_i`` (taken relative
-    to ``b_j`` and wrapped, so their weighted mean is the circular mean for a tight spread).
+    to ``b_j`` and wrapped, so their weighted mean is the circular mean for a tight spread). The
+    sigma points lie within millimetres of each other, so each bearing after the first is that
+    one's plus the small angle between the two lines of sight (:func:`_small_angle`, one
+    ``atan2`` per point instead of one per sigma point; ``atan2`` where the angle is not small).
     The robust weight of the point comes from its squared normalised residual ``m2`` at the
     current iterate ``x_it``: Huber's weight above ``huber_k`` times Tukey's biweight
     ``(1 - m2 / chi2_cut)^2``, which reaches zero at the chi-square bound ``chi2_cut``, times the
@@ -415,12 +433,20 @@ def _scan_terms(
         # sigma points
         zr_mean = 0.0
         zb_mean = 0.0
+        dx0 = mx[j] - sigmas[0, 0]
+        dy0 = my[j] - sigmas[0, 1]
+        a0 = math.atan2(dy0, dx0)
         for i in range(k):
             dx = mx[j] - sigmas[i, 0]
             dy = my[j] - sigmas[i, 1]
             zr[i] = math.sqrt(dx * dx + dy * dy)
-            t = math.atan2(dy, dx) - sigmas[i, 2] - b[j]
-            zb[i] = wrap_angle_jit(t)
+            if i == 0:
+                bearing = a0
+            else:
+                c = dx0 * dy - dy0 * dx  # |v0| |vi| sin and cos of the angle from line of sight 0 to i
+                d = dx0 * dx + dy0 * dy
+                bearing = a0 + _small_angle(c, d) if d > 0.0 and abs(c) <= _SERIES_TAN * d else math.atan2(dy, dx)
+            zb[i] = wrap_angle_jit(bearing - sigmas[i, 2] - b[j])
             zr_mean += Wm[i] * zr[i]
             zb_mean += Wm[i] * zb[i]
         s_rr = 0.0
