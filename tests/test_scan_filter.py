@@ -234,3 +234,16 @@ def test_soft_target_slides_where_the_nearest_map_point_jumps():
     assert np.max(np.abs(np.diff(soft[:, 0]))) < 5e-4  # 1e-4 m steps of the query
     np.testing.assert_allclose(soft[:, 1], 0.0, atol=1e-12)  # on the wall
     np.testing.assert_allclose(d, np.hypot(hard[:, 0] - xs, 0.04), atol=1e-12)  # the nearest's distance
+
+
+def test_small_angle_series_equals_atan2_where_it_is_used():
+    """The sigma points' bearing offsets by the series agree with atan2 to the rounding of a bearing."""
+    from mapping.estimation.scan_filter import _SERIES_TAN, _small_angle
+
+    rng = np.random.default_rng(5)
+    d = rng.uniform(1e-3, 30.0, 2000)
+    c = d * rng.uniform(-_SERIES_TAN, _SERIES_TAN, 2000)
+    series = np.array([_small_angle(ci, di) for ci, di in zip(c, d, strict=True)])
+    exact = np.arctan2(c, d)
+    assert np.max(np.abs(series - exact)) <= 4e-18  # |angle| <= 0.01 rad: far below a bearing's ulp (4e-16)
+    assert _small_angle(0.0, 1.0) == 0.0
