@@ -279,3 +279,23 @@ def test_a_closure_is_not_expressed_from_a_scan_the_front_end_placed_badly():
     slam.scores = [0.35] * 6
     got = slam._nearest_anchor(LoopEdge(0, 5, rel.copy(), np.eye(3), 0.8, 0), sm)
     assert got.i == 4
+
+
+def test_one_scan_matched_on_two_overlapping_submaps_does_not_confirm_itself():
+    # submaps offset by half share their scans, so one scan's matches on both carry the same error
+    # (Intel: scan 590 against submaps 4 and 5, both 1.25 m off): only another scan's closure that
+    # agrees puts them into the graph
+    slam = LidarSlam(LidarSlamConfig(loop_closure=False), np.zeros(3))
+    slam.local = [np.array([0.1 * k, 0.0, 0.0]) for k in range(130)]
+    truth = np.array([0.5, 2.0, 0.1])  # the matched scans' true pose, in the frame of scan 0
+
+    def closure(i: int, j: int, submap: int) -> LoopEdge:
+        # scan j's pose in anchor i's frame: scan j placed by the front end's motion from scan 120
+        pose_j = compose(truth, relative(slam.local[120], slam.local[j]))
+        return LoopEdge(i, j, relative(slam.local[i], pose_j), np.eye(3), 0.8, submap)
+
+    assert not slam._confirm(closure(0, 120, 0))
+    assert not slam._confirm(closure(15, 120, 1))  # the same scan on the overlapping submap: agrees, but no
+    assert slam.graph.loops == []
+    assert slam._confirm(closure(15, 122, 1))  # another scan agrees: all three go in
+    assert sorted((e.i, e.j) for e in slam.graph.loops) == [(0, 120), (15, 120), (15, 122)]

@@ -100,6 +100,9 @@ class LidarSlamConfig:
     max_step_m: float = 2.0  # m; the constant-velocity prediction is clipped to this step
     max_turn_deg: float = 60.0  # deg; and to this turn
     predict_turn: bool = False  # False: the prediction keeps the heading (turns come in bursts, not sustained)
+    straight_prediction: bool = (
+        False  # True: and then drives straight along it (the last step's chord length, no sideways part)
+    )
     # submaps
     surface_spacing_m: float = 0.025  # m; spacing of the points added along a surface between beam neighbours
     surface_jump_m: float = 0.10  # m; neighbours whose ranges differ by less than this
@@ -139,6 +142,9 @@ class LidarSlamConfig:
     )
     loop_agree_m: float = 0.15  # m; two closures agree when they place each other's scans within this
     loop_agree_deg: float = 2.0  # deg; and this of heading (through the front end's short motion between them)
+    loop_confirm_other_scan: bool = (
+        True  # only a closure of another scan confirms one (not the same scan on an overlapping submap)
+    )
     cauchy_scale: float = 3.0  # the loop kernel's scale, sigmas
     odometry_kernel_scale: float = 0.0  # > 0: front-end edges under a Huber kernel of this scale (sigmas)
     optimize_every: int = 20  # accepted closures between two solves of the graph (and once at the end)
@@ -312,6 +318,12 @@ class LidarSlam:
             return compose(self.local[-1], u)
         if k >= 2:
             v = relative(self.local[-2], self.local[-1])
+            if not self.config.predict_turn and self.config.straight_prediction:
+                # no turn predicted: a wheeled robot keeping its heading drives along it, so the step
+                # is the last one's length along its chord (at half its turn), with no sideways part;
+                # the last step's sideways offset came from its turn and is not repeated
+                half = 0.5 * v[2]
+                v = np.array([math.cos(half) * v[0] + math.sin(half) * v[1], 0.0, v[2]])
             d = math.hypot(v[0], v[1])
             if d > self.config.max_step_m:
                 v[:2] *= self.config.max_step_m / d
@@ -487,6 +499,8 @@ class LidarSlam:
         added = False
         for other in self._candidates:
             if abs(other.i - edge.i) > span or not self._agree(other, edge):
+                continue
+            if self.config.loop_confirm_other_scan and other.j == edge.j:
                 continue
             for e in (other, edge):
                 if not e.confirmed:
