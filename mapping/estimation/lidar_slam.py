@@ -100,9 +100,6 @@ class LidarSlamConfig:
     max_step_m: float = 2.0  # m; the constant-velocity prediction is clipped to this step
     max_turn_deg: float = 60.0  # deg; and to this turn
     predict_turn: bool = False  # False: the prediction keeps the heading (turns come in bursts, not sustained)
-    straight_prediction: bool = (
-        False  # True: and then drives straight along it (the last step's chord length, no sideways part)
-    )
     # submaps
     surface_spacing_m: float = 0.025  # m; spacing of the points added along a surface between beam neighbours
     surface_jump_m: float = 0.10  # m; neighbours whose ranges differ by less than this
@@ -318,12 +315,6 @@ class LidarSlam:
             return compose(self.local[-1], u)
         if k >= 2:
             v = relative(self.local[-2], self.local[-1])
-            if not self.config.predict_turn and self.config.straight_prediction:
-                # no turn predicted: a wheeled robot keeping its heading drives along it, so the step
-                # is the last one's length along its chord (at half its turn), with no sideways part;
-                # the last step's sideways offset came from its turn and is not repeated
-                half = 0.5 * v[2]
-                v = np.array([math.cos(half) * v[0] + math.sin(half) * v[1], 0.0, v[2]])
             d = math.hypot(v[0], v[1])
             if d > self.config.max_step_m:
                 v[:2] *= self.config.max_step_m / d
