@@ -485,7 +485,12 @@ class LidarSlam:
         return math.hypot(err[0], err[1]) <= cfg.loop_agree_m and dth <= cfg.loop_agree_deg
 
     def _confirm(self, edge: LoopEdge) -> bool:
-        """Keep ``edge`` as a candidate; put it, and every candidate it agrees with, into the graph. True if any went in."""
+        """Keep ``edge`` as a candidate; put it, and every candidate it agrees with, into the graph. True if any went in.
+
+        Only a closure of another scan counts (``loop_confirm_other_scan``): submaps offset by half
+        share their scans, so one scan matched on two of them carries the same error twice (Intel
+        scan 590 on submaps 4 and 5, both 1.25 m off the reference, agreed with each other).
+        """
         span = 2 * self.config.scans_per_submap  # anchors this close: the front end's motion between them is short
         added = False
         for other in self._candidates:
