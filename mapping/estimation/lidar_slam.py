@@ -139,7 +139,6 @@ class LidarSlamConfig:
     )
     loop_agree_m: float = 0.15  # m; two closures agree when they place each other's scans within this
     loop_agree_deg: float = 2.0  # deg; and this of heading (through the front end's short motion between them)
-    anchor_overlap_m: float = 0.1  # m; > 0: a closure's anchor is the near scan its points lie on (within this)
     loop_confirm_other_scan: bool = (
         True  # only a closure of another scan confirms one (not the same scan on an overlapping submap)
     )
@@ -435,7 +434,7 @@ class LidarSlam:
                 self.rejected += 1
                 continue
             edge.j = k
-            accepted |= self._confirm(self._nearest_anchor(edge, sm, pts))
+            accepted |= self._confirm(self._nearest_anchor(edge, sm))
         horizon = k - cfg.loop_confirm_scans
         self.unconfirmed += sum(1 for e in self._candidates if e.j < horizon and not e.confirmed)
         self._candidates = [e for e in self._candidates if e.j >= horizon]
@@ -444,7 +443,7 @@ class LidarSlam:
         if self._pending >= cfg.optimize_every:
             self._solve()
 
-    def _nearest_anchor(self, edge: LoopEdge, sm: Submap, pts: NDArray[np.float64] | None = None) -> LoopEdge:
+    def _nearest_anchor(self, edge: LoopEdge, sm: Submap) -> LoopEdge:
         """The closure re-expressed from the submap's scan nearest the matched pose, shunning scans that fitted badly.
 
         A submap is rigid in the front end's frame, but the front end's small errors between its
@@ -463,27 +462,7 @@ class LidarSlam:
             d = math.hypot(*(self.local[s][:2] - pose[:2]))
             return d * max(1.0, med / max(self.scores[s], 1e-6)) ** 2, s
 
-        if pts is None or self.config.anchor_overlap_m <= 0.0:
-            q = min(sm.scans, key=lever)
-        else:
-            from scipy.spatial import cKDTree
-
-            # among the scans about as near, the one whose own surfaces the matched scan lies on:
-            # a bad front-end step inside the submap puts the scans before and after it apart,
-            # and the match sits on one side
-            lev = {s: lever(s)[0] for s in sm.scans}
-            near = min(lev.values())
-            world = self._world(pose, pts)
-            best = None
-            for i, s in enumerate(sm.scans):
-                if lev[s] > 2.0 * near + 1.0:
-                    continue
-                d, _ = cKDTree(sm._points[i]).query(world, distance_upper_bound=self.config.anchor_overlap_m)
-                frac = float(np.mean(np.isfinite(d)))
-                key = (lev[s] + 1.0) / max(frac, 0.05)
-                if best is None or key < best[0]:
-                    best = (key, s)
-            q = best[1]
+        q = min(sm.scans, key=lever)
         edge.i = q
         edge.relative = relative(self.local[q], pose)
         return edge
