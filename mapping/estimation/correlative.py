@@ -417,8 +417,16 @@ def pyramid_match(
     cfg: CorrelativeConfig,
     weights: NDArray[np.float64] | None = None,
     across_sigma_m: float | None = None,
+    arc: tuple[float, float, float, float, float] | None = None,
 ) -> tuple[NDArray[np.float64], float]:
     """The same search as :func:`correlative_match` (same score, window and prior), by best-first branch and bound on every level.
+
+    With ``arc = (vx, vy, vtheta, sigma0, sigma_per_m)`` (``pose`` being the last pose composed
+    with the predicted step ``(vx, vy, vtheta)``) each translation's prior also has the factor
+    ``exp(-c^2 / 2 s^2)``, ``c`` the candidate motion's offset from the last pose across the chord
+    of its turn (the direction at half the turn: a wheeled robot moves along an arc, and a turn on
+    the spot moves it little) and ``s = sigma0 + sigma_per_m |a|`` with ``a`` its length along the
+    chord. The factor is at most 1, so the blocks' bounds stay bounds.
 
     With ``across_sigma_m`` the prior on the translation is anisotropic: ``cfg.prior_sigma_m``
     along the predicted heading and ``across_sigma_m`` (at most that) across it, i.e.
@@ -474,6 +482,7 @@ def pyramid_match(
         1.0 / across**2,
         math.cos(pose[2]),
         math.sin(pose[2]),
+        np.zeros(5) if arc is None else np.asarray(arc, dtype=np.float64),
     )
     if score < cfg.min_score:
         return pose, float(score)
@@ -548,7 +557,7 @@ def _grow(hb, hk, hh, hi, hj):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _best_first(
-    P, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, wt, wr, wc, ch, sh0
+    P, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, wt, wr, wc, ch, sh0, arc
 ):  # pragma: no cover - compiled
     depth = P.shape[0] - 1
     N = px.shape[0]
@@ -580,6 +589,15 @@ def _best_first(
                 prior = math.exp(-rp - 0.5 * wt * (ex * ex + ey * ey))
                 bnd = _block_bound(P[depth], ix_all[k], iy_all[k], w, n_pos, a * top, b * top) * prior
                 size = _heap_push(hb, hk, hh, hi, hj, size, bnd, k, depth, a * top, b * top)
+    # the arc prior (arc[3] > 0): per rotation, the direction of the chord of the turn from the last pose
+    use_arc = arc[3] > 0.0
+    cph = np.empty(K)
+    sph = np.empty(K)
+    for k in range(K):
+        phi = 0.5 * (arc[2] + (k - m) * step)
+        cph[k] = math.cos(phi)
+        sph[k] = math.sin(phi)
+    cv, sv = math.cos(arc[2]), math.sin(arc[2])
     # nothing scoring above 0: the prediction's cell
     best = 0.0
     bk, bi, bj = m, n, n
@@ -603,7 +621,16 @@ def _best_first(
                     ox, oy = (i - n) * res, (j - n) * res
                     al = ch * ox + sh0 * oy
                     ac = -sh0 * ox + ch * oy
-                    prior = math.exp(-rp - 0.5 * (wt * al * al + wc * ac * ac))
+                    q = rp + 0.5 * (wt * al * al + wc * ac * ac)
+                    if use_arc:
+                        # the motion from the last pose (its frame), split along and across the chord
+                        tx = arc[0] + cv * al - sv * ac
+                        ty = arc[1] + sv * al + cv * ac
+                        along = cph[k] * tx + sph[k] * ty
+                        across = -sph[k] * tx + cph[k] * ty
+                        sc = arc[3] + arc[4] * abs(along)
+                        q += 0.5 * across * across / (sc * sc)
+                    prior = math.exp(-q)
                     # the positive points first: the negative ones only lower the sum, so a pose whose
                     # positive part does not beat the best is cut without them (the sum is the same one)
                     total = _block_bound(P[0], ix_all[k], iy_all[k], w, n_pos, i, j)

@@ -89,6 +89,8 @@ class LidarSlamConfig:
     prior_sigma_m: float = 6.0  # m; the search's Gaussian prior on the distance from the prediction, along its heading
     prior_sigma_across_m: float = 1.0  # m; and across it (sideways only by turning while driving: <= 1.2 m on the logs)
     prior_sigma_deg: float = 180.0  # deg; and on the turn from it (180: next to none; the free-space test decides)
+    arc_sigma_m: float = 0.0  # m; > 0: the prior across the chord of the turn, std at no step (a turn on the spot)
+    arc_sigma_per_m: float = 0.2  # m per m of step along the chord, added to it
     range_weight_power: float = 1.0  # points weigh range^this (1: each beam counts the surface it spans)
     free_space_weight: float = 0.5  # weight of the beam samples that must not lie on a wall (0: off)
     free_space_fractions: tuple[float, ...] = (0.25, 0.5, 0.75)  # where along each beam they are sampled
@@ -355,7 +357,11 @@ class LidarSlam:
             w = self._weights(pts)
             sp, sw = self._search_points(pts, w)
             pyr = target.pyramid(pyramid_depth(cfg.linear_window_m, fld.resolution))
-            coarse, _ = pyramid_match(pyr, pred, sp, self._search, sw, cfg.prior_sigma_across_m)
+            arc = None
+            if cfg.arc_sigma_m > 0.0:
+                v = relative(self.local[-1], pred)
+                arc = (float(v[0]), float(v[1]), float(v[2]), cfg.arc_sigma_m, cfg.arc_sigma_per_m)
+            coarse, _ = pyramid_match(pyr, pred, sp, self._search, sw, cfg.prior_sigma_across_m, arc)
             pose, score, _ = refine_pose(
                 target.surface_field(), coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
             )
