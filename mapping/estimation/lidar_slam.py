@@ -89,8 +89,8 @@ class LidarSlamConfig:
     prior_sigma_m: float = 6.0  # m; the search's Gaussian prior on the distance from the prediction, along its heading
     prior_sigma_across_m: float = 1.0  # m; and across it (sideways only by turning while driving: <= 1.2 m on the logs)
     prior_sigma_deg: float = 180.0  # deg; and on the turn from it (180: next to none; the free-space test decides)
-    arc_sigma_m: float = 0.0  # m; > 0: the prior across the chord of the turn, std at no step (a turn on the spot)
-    arc_sigma_per_m: float = 0.2  # m per m of step along the chord, added to it
+    arc_sigma_m: float = 0.3  # m; std of the prior across the chord of the turn at no step (a turn on the spot); 0: off
+    arc_sigma_per_m: float = 0.5  # m per m of step along the chord, added to it (3 m steps with dropped scans: 1.8 m)
     range_weight_power: float = 1.0  # points weigh range^this (1: each beam counts the surface it spans)
     free_space_weight: float = 0.5  # weight of the beam samples that must not lie on a wall (0: off)
     free_space_fractions: tuple[float, ...] = (0.25, 0.5, 0.75)  # where along each beam they are sampled
@@ -195,6 +195,8 @@ class LidarSlamConfig:
             "translation_weight",
             "rotation_weight",
             "odom_sigma_xy_per_m",
+            "arc_sigma_m",
+            "arc_sigma_per_m",
         ):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value >= 0.0):
