@@ -152,3 +152,37 @@ def test_two_closures_agree_only_when_they_fit_the_front_ends_motion_between_the
     assert not slam._confirm(edge(15, 71, (0.6, 0.0, 0.0)))
     assert slam._confirm(edge(15, 72))
     assert sorted((e.i, e.j) for e in slam.graph.loops) == [(0, 70), (15, 72)]
+
+
+@pytest.mark.parametrize("turn_deg", [90.0, -90.0])
+def test_arc_prior_takes_the_copy_of_the_scene_on_the_chord_of_the_turn(rng, turn_deg):
+    # the scene twice, 0.4 m from the last pose at 45 and 135 deg, each as the scan sees it after
+    # a turn on the spot of turn_deg: the prior across the heading scores both alike, and the arc
+    # prior takes the one along the chord of the turn (at half the turn), not the one across it
+    res = 0.05
+    scan = rng.uniform(-2.0, 2.0, (80, 2))  # no self-similar structure: each copy fits at one pose only
+    th = math.radians(turn_deg)
+    c, s = math.cos(th), math.sin(th)
+    turned = scan @ np.array([[c, s], [-s, c]])
+    copies = [0.4 * np.array([math.cos(a), math.sin(a)]) for a in (math.pi / 4, 3 * math.pi / 4)]
+    world = np.vstack([turned + d for d in copies])
+    centres = -4.0 + res * (np.arange(160) + 0.5)
+    gy, gx = np.meshgrid(centres, centres, indexing="ij")  # the field's rows are y, its columns x
+    d2 = np.min((gx[..., None] - world[:, 0]) ** 2 + (gy[..., None] - world[:, 1]) ** 2, axis=2)
+    L = np.exp(-0.5 * d2 / 0.04**2).astype(np.float32)
+    cfg = CorrelativeConfig(
+        enabled=True,
+        linear_window_m=1.0,
+        angular_window_deg=100.0,
+        angular_step_deg=1.0,
+        resolution_m=res,
+        prior_sigma_m=6.0,
+        prior_sigma_deg=180.0,
+        max_points=1000,
+        min_score=0.0,
+    )
+    pyr = field_pyramid(L, (-4.0, -4.0), res, pyramid_depth(1.0, res))
+    got, _ = pyramid_match(pyr, np.zeros(3), scan, cfg, None, 1.0, (0.0, 0.0, 0.0, 0.3, 0.5))
+    on_chord = copies[0] if turn_deg > 0 else copies[1]
+    assert np.hypot(*(got[:2] - on_chord)) < 0.05  # the copies lie between the cells
+    assert abs(math.degrees(got[2]) - turn_deg) < 1.5
