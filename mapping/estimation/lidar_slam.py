@@ -73,7 +73,10 @@ class LidarSlamConfig:
     log's correcting run dropped scans (orebro): +-3 m. The prior along the heading (6 m) is nearly
     flat over that window, so such a step is not pulled back towards the prediction (with 3 m,
     orebro's 2.9 m step lost to a 1.5 m alias); the one across it (1 m) keeps a scan from sliding
-    sideways along a corridor. See docs/real_logs.md, "Lidar SLAM".
+    sideways along a corridor. The arc prior (0.3 m + 0.5 m per m) weighs the offset across the
+    chord of the candidate's own turn: a wheeled robot moves along an arc, and a turn on the spot
+    moves it little (fhw's scan 203 had slid 0.58 m in a 38 deg turn). See docs/real_logs.md,
+    "Lidar SLAM" and "Accuracy (session 7)".
     """
 
     # scan points
