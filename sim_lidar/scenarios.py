@@ -79,6 +79,36 @@ REALISTIC: dict[str, dict[str, Any]] = {
 _DOOR_THICKNESS = 0.1  # m
 _DOOR_SPACING = 3.0  # m between two doors
 _PASS_LEAVE_M = 5.0  # m: the robot has passed a box once it is this far from it again
+_SEEN_RANGE_M = 8.0  # m: a box's old place counts as seen again through lines of sight this long
+_SEEN_STEP = 5  # every 5th pose of the second pass is checked for those lines of sight
+
+
+def _old_place_seen_again(
+    caster: Raycaster,
+    cells: NDArray[np.float64],
+    poses: NDArray[np.float64],
+    boxes: NDArray[np.float64],
+) -> bool:
+    """Whether every cell centre in ``cells`` (``(M, 2)``, metres) has a clear line of sight from one
+    of ``poses`` (``(P, 2)``) that passes through it: the plan and ``boxes`` (``(J, 5)``, the
+    raycaster's box rows, the furniture after the move) leave the ray free at least 0.1 m beyond
+    the cell, within :data:`_SEEN_RANGE_M`. Scenery only: the true layout and the planned route."""
+    from sim_lidar.raycast import MoverShapes
+
+    shapes = MoverShapes(boxes=boxes, box_ids=np.arange(boxes.shape[0], dtype=np.int64))
+    todo = np.ones(cells.shape[0], dtype=bool)
+    for p in poses[::_SEEN_STEP]:
+        d = np.hypot(*(cells - p).T)
+        ask = todo & (d <= _SEEN_RANGE_M - 0.1)
+        if not ask.any():
+            continue
+        v = cells[ask] - p
+        r, _ = caster.cast(p, np.arctan2(v[:, 1], v[:, 0]), _SEEN_RANGE_M, shapes)
+        idx = np.flatnonzero(ask)
+        todo[idx[~(r <= d[ask] + 0.1)]] = False  # NaN: nothing within the range, the ray passes
+        if not todo.any():
+            return True
+    return False
 
 
 def scenario_overrides(name: str) -> dict[str, dict[str, Any]]:
@@ -211,6 +241,8 @@ def _furniture(plan: Floorplan, poses: NDArray[np.float64], cfg: SceneryConfig, 
     cand = pts[ok]
     placed: list[NDArray[np.float64]] = []
     rows = []
+    caster = Raycaster(plan)
+    half = 0.5 * np.asarray(cfg.furniture_size, dtype=np.float64)
     for _ in range(cfg.furniture):
         found = None
         for a_i in rng.permutation(cand.shape[0])[:300]:
@@ -231,21 +263,31 @@ def _furniture(plan: Floorplan, poses: NDArray[np.float64], cfg: SceneryConfig, 
                 continue  # the robot never comes back: the move could not be seen
             shift = np.hypot(*(cand - a).T)
             b_pool = np.flatnonzero((shift >= max(1.0, 2.0 * half_diag + 0.1)) & (shift <= 3.0))
+            yaw_a = rng.uniform(-math.pi, math.pi)
+            old_cells = plan.cell_to_world(
+                np.argwhere(footprint_mask(plan, a[None], np.asarray(cfg.furniture_size)[None], [True], [yaw_a]))[
+                    :, ::-1
+                ]
+            )
             for b_i in rng.permutation(b_pool)[:50]:
                 b = cand[b_i]
                 if any(np.hypot(*(b - p)) < 2.0 * half_diag + 0.3 for p in placed):
                     continue
                 if np.min(np.hypot(*(poses[:, :2] - b).T)) < clear_robot:
                     continue
-                found = (a, b, k_move)
+                yaw_b = rng.uniform(-math.pi, math.pi)
+                after = np.array([[*row[1], *half, row[4]] for row in rows] + [[*b, *half, yaw_b]])
+                if not _old_place_seen_again(caster, old_cells, poses[k_move:, :2], after):
+                    continue  # the second pass never looks through the old place: not "moved between two passes"
+                found = (a, b, k_move, yaw_a, yaw_b)
                 break
             if found is not None:
                 break
         if found is None:
             break
-        a, b, k_move = found
+        a, b, k_move, yaw_a, yaw_b = found
         placed += [a, b]
-        rows.append((a, b, k_move, rng.uniform(-math.pi, math.pi), rng.uniform(-math.pi, math.pi)))
+        rows.append((a, b, k_move, yaw_a, yaw_b))
     n = len(rows)
     if n == 0:
         return _empty(T)

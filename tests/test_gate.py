@@ -285,3 +285,61 @@ def test_an_untracked_object_flagged_in_one_place_is_kept_after_the_persistence_
         flagged = np.where(obj, gate.MOVING, gate.STATIC).astype(np.int8)
         out = _hold(r, angles, flagged, np.zeros(360, bool), moved_at, flag_at, now, config)
         assert (out[obj] == gate.MOVING).all()
+
+
+def test_an_admitted_object_that_starts_to_move_withdraws_its_occupancy_evidence():
+    # a person first seen standing is admitted by persistent evidence; when it walks off where no
+    # track was, the cells it was admitted in drop to unknown; a wall cell elsewhere keeps its value
+    config = gate.GateConfig(hold_scans=50, accept_persistent_scans=10)
+    moved_at = np.full((200, 200), -np.inf)
+    flag_at = np.full((3, 200, 200), -np.inf)
+    L = np.zeros((200, 200))
+    angles, r, person = _room_scan(2.0)
+    flagged = np.where(person, gate.MOVING, gate.STATIC).astype(np.int8)
+    B = r.shape[0]
+
+    def hold(labels, motion, now):
+        return gate.hold_tracked(
+            r, angles, [0.0, 0.0, 0.0], labels, motion, np.full(B, np.inf), np.zeros(B, bool),
+            moved_at, flag_at, (-5.0, -5.0), 0.05, now, config, log_odds=L,
+        )  # fmt: skip
+
+    for now in range(11):
+        out = hold(flagged, np.zeros(B, bool), now)
+    assert (out == gate.STATIC).all()
+    admitted = np.isfinite(flag_at[2])
+    assert admitted.any()
+    L[admitted] = 3.5  # the map took the admitted points in
+    L[0, 0] = 3.5  # a wall far away
+    # it starts to move (motion evidence on its points, no track near): the evidence is withdrawn
+    hold(np.zeros(B, np.int8), person, 11)
+    assert (L[admitted] == 0.0).all() and L[0, 0] == 3.5
+    assert not np.isfinite(flag_at[2]).any()
+
+
+def test_a_tracked_walker_passing_an_admitted_object_withdraws_nothing():
+    config = gate.GateConfig(hold_scans=50, accept_persistent_scans=10)
+    moved_at = np.full((200, 200), -np.inf)
+    flag_at = np.full((3, 200, 200), -np.inf)
+    L = np.zeros((200, 200))
+    angles, r, box = _room_scan(2.0)
+    flagged = np.where(box, gate.MOVING, gate.STATIC).astype(np.int8)
+    B = r.shape[0]
+
+    def hold(r, labels, motion, now):
+        return gate.hold_tracked(
+            r, angles, [0.0, 0.0, 0.0], labels, motion, np.full(B, np.inf), np.zeros(B, bool),
+            moved_at, flag_at, (-5.0, -5.0), 0.05, now, config, log_odds=L,
+        )  # fmt: skip
+
+    for now in range(11):
+        hold(r, flagged, np.zeros(B, bool), now)
+    admitted = np.isfinite(flag_at[2])
+    L[admitted] = 3.5
+    # a walker, tracked for several scans, comes up to the box's side (0.25 m from it at the end)
+    for i, now in enumerate(range(11, 16)):
+        bearing = 0.6 - 0.1 * i
+        angles_w, r_w, walker = _room_scan(2.0, bearing)
+        rr = np.where(box, r, r_w)
+        hold(rr, np.where(walker & ~box, gate.MOVING, gate.STATIC).astype(np.int8), walker & ~box, now)
+    assert (L[admitted] == 3.5).all()

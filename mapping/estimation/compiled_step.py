@@ -583,7 +583,7 @@ def mapper_step(
     nl : (2,) int64
         The point map's used slots and live voxels (updated).
     L, mark, miss : the occupancy grid's log odds, scan marks and this scan's misses; slot : its mark slot
-    moved_at, flag_at : (H, W), (2, H, W) the adaptive gate's track memory (:func:`~mapping.estimation.gate.hold_tracked`)
+    moved_at, flag_at : (H, W), (3, H, W) the adaptive gate's track memory (:func:`~mapping.estimation.gate.hold_tracked`)
     Wm, Wc : the sigma points' weights
     fb, bb, ib, lab0 : the work arrays of a :class:`StepBuffers`
     labels : (B,) int8
@@ -826,6 +826,7 @@ def mapper_step(
                     object_extent,
                     moved_at,
                     flag_at,
+                    L,
                     float(step_index),
                     hold_scans,
                     hold_gap,

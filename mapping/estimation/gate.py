@@ -832,6 +832,26 @@ def _compact_segments(r, ca, sa, full, jump_abs, jump_rel, max_extent, seg, seg_
 
 
 @njit(cache=True, nogil=True)
+def _forget_admitted(r, ca, sa, x, c, s, ox, oy, ginv, reach, j0, n, flag_at, L):  # pragma: no cover - compiled
+    """Reset the cells admitted by persistent evidence within ``reach`` cells of the points of beams
+    ``j0 .. j0 + n - 1`` (modulo ``B``): log odds at most 0, admission forgotten (:func:`_hold_tracked`)."""
+    H, W = L.shape
+    B = r.shape[0]
+    for t in range(n):
+        j = (j0 + t) % B
+        lx = r[j] * ca[j]
+        ly = r[j] * sa[j]
+        ix = math.floor((x[0] + c * lx - s * ly - ox) * ginv)
+        iy = math.floor((x[1] + s * lx + c * ly - oy) * ginv)
+        for yy in range(max(iy - reach, 0), min(iy + reach + 1, H)):
+            for xx in range(max(ix - reach, 0), min(ix + reach + 1, W)):
+                if flag_at[2, yy, xx] != -np.inf:
+                    flag_at[2, yy, xx] = -np.inf
+                    if L[yy, xx] > 0.0:
+                        L[yy, xx] = 0.0
+
+
+@njit(cache=True, nogil=True)
 def _hold_tracked(
     r,
     ca,
@@ -851,6 +871,7 @@ def _hold_tracked(
     max_extent,
     moved_at,
     flag_at,
+    L,
     now,
     hold,
     gap,
@@ -871,10 +892,15 @@ def _hold_tracked(
     another side). ``flag_at[0]`` and ``flag_at[1]`` are, per cell, the first and the last scan of
     the current run of scans in which an untracked flagged point fell in it (runs broken by more
     than ``gap`` scans); a flagged point whose cell's neighbourhood has been flagged without a
-    break for ``persist`` scans is a new static object and is kept (``persist`` 0: never).
-    Updates ``labels``, ``moved_at`` and ``flag_at`` in place.
+    break for ``persist`` scans is a new static object and is kept (``persist`` 0: never), and
+    ``flag_at[2]`` records the scan of that admission in the point's cell. An object that starts
+    to move (motion evidence, no track moved within ``reach`` in the last ``gap`` scans) within
+    ``reach`` of admitted cells is the admitted object leaving: their occupancy evidence came from
+    it, so their log odds in ``L`` (the occupancy grid) drop to at most 0 (unknown) and the
+    admission is forgotten. Updates ``labels``, ``moved_at``, ``flag_at`` and ``L`` in place.
     """
     H, W = moved_at.shape
+    admitted = flag_at.shape[0] > 2 and L.shape[0] == H and L.shape[1] == W
     B = r.shape[0]
     n_seg = _compact_segments(r, ca, sa, full, jump_abs, jump_rel, max_extent, seg, seg_start, seg_len)
     c = math.cos(x[2])
@@ -904,6 +930,8 @@ def _hold_tracked(
             seg_stamp[k] = now
             for t in range(seg_len[k]):
                 labels[(seg_start[k] + t) % B] = MOVING
+            if admitted and now - best > gap:
+                _forget_admitted(r, ca, sa, x, c, s, ox, oy, ginv, reach, seg_start[k], seg_len[k], flag_at, L)
         elif now - best <= hold:
             seg_stamp[k] = best  # standing, moved within `hold` scans: the same object, still a mover
             for t in range(seg_len[k]):
@@ -946,6 +974,8 @@ def _hold_tracked(
                     oldest = flag_at[0, yy, xx]
         if now - oldest >= persist:
             labels[j] = STATIC  # the same place, flagged for `persist` scans: a new static object
+            if admitted:
+                flag_at[2, iy, ix] = now
 
 
 def hold_tracked(
@@ -963,6 +993,7 @@ def hold_tracked(
     now: int,
     config: GateConfig,
     layout: tuple[float, float, bool] | None = None,
+    log_odds: NDArray[np.float64] | None = None,
 ) -> NDArray[np.int8]:
     """Labels with every standing object that was seen moving within ``hold_scans`` set moving.
 
@@ -982,9 +1013,10 @@ def hold_tracked(
     moved_at : ndarray, shape (H, W), float64
         Per cell of the occupancy grid, the last scan at which a moving object covered it
         (``-inf``: never); updated in place.
-    flag_at : ndarray, shape (2, H, W), float64
+    flag_at : ndarray, shape (2, H, W) or (3, H, W), float64
         Per cell, the first and last scan of the current run of scans in which an untracked
-        flagged point fell in it (``-inf``: never); updated in place.
+        flagged point fell in it, and (third plane, if present) the last scan a point in it was
+        admitted by persistent evidence (``-inf``: never); updated in place.
     grid_origin, resolution
         The grid's frame: the world position of cell (0, 0)'s corner, metres per cell.
     now : int
@@ -993,6 +1025,10 @@ def hold_tracked(
         ``hold_scans``, ``hold_reach_m`` and the segment parameters.
     layout : tuple, optional
         :func:`beam_layout` of ``angles``.
+    log_odds : ndarray, shape (H, W), float64, optional
+        The occupancy grid's log odds: cells admitted by persistent evidence are reset to at most 0
+        when the admitted object is seen to leave (needs the third plane of ``flag_at``); updated
+        in place.
 
     Returns
     -------
@@ -1010,6 +1046,13 @@ def hold_tracked(
     enter neither map), and its cells carry the old stamp on, so the track follows the object as
     the robot sees it from other sides but expires ``hold_scans`` after it last moved. Long
     segments (walls) are never held, and a point on an established map surface stays static.
+
+    An object first seen standing has no track; the persistent-evidence rule admits it to the
+    map as a new static object. When it walks away, the gate sees an object start to move where
+    no track was: the occupancy evidence of the admitted cells within ``hold_reach_m`` came from
+    that object, so it is withdrawn (log odds at most 0) even where no beam crosses the place
+    again. A track that starts moving elsewhere, or passes admitted cells while already tracked,
+    withdraws nothing.
     """
     r = np.ascontiguousarray(ranges, dtype=np.float64)
     a = np.ascontiguousarray(angles, dtype=np.float64)
@@ -1036,6 +1079,7 @@ def hold_tracked(
         float(config.object_extent),
         moved_at,
         flag_at,
+        np.zeros((0, 0)) if log_odds is None else log_odds,
         float(now),
         float(config.hold_scans),
         float(config.hold_gap_scans),

@@ -246,7 +246,7 @@ class Mapper:
         self._nl = np.zeros(2, dtype=np.int64)
         # the adaptive gate's track memory: the last scan a moving object covered each grid cell
         self._moved_at = np.full(self.grid.shape, -np.inf)
-        self._flag_at = np.full((2, *self.grid.shape), -np.inf)
+        self._flag_at = np.full((3, *self.grid.shape), -np.inf)  # flag runs' first, last scan; admission
 
     # -------------------------------------------------------------- accessors
     @property
@@ -689,6 +689,7 @@ class Mapper:
                 self.steps,
                 g,
                 self._layout,
+                grid.log_odds,
             )
         return labels
 
