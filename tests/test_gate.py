@@ -339,7 +339,7 @@ def test_a_tracked_walker_passing_an_admitted_object_withdraws_nothing():
     # a walker, tracked for several scans, comes up to the box's side (0.25 m from it at the end)
     for i, now in enumerate(range(11, 16)):
         bearing = 0.6 - 0.1 * i
-        angles_w, r_w, walker = _room_scan(2.0, bearing)
+        _, r_w, walker = _room_scan(2.0, bearing)
         rr = np.where(box, r, r_w)
         hold(rr, np.where(walker & ~box, gate.MOVING, gate.STATIC).astype(np.int8), walker & ~box, now)
     assert (L[admitted] == 3.5).all()
