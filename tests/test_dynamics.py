@@ -490,3 +490,40 @@ def test_evaluate_gates_reads_the_mapper_section_of_its_config() -> None:
         mapper_config({"simulation": {"seed": 1}})
     with pytest.raises(ConfigError):
         mapper_config({"mapper": {"occupancy": {"p_miss_far": 0.45}}})  # above p_miss
+
+
+def test_a_box_old_place_counts_as_seen_again_only_through_a_clear_line_of_sight() -> None:
+    from floorplans.floorplan import FREE, Floorplan
+    from sim_lidar.scenarios import _old_place_seen_again
+
+    occ = np.full((100, 100), FREE, dtype=np.int8)
+    occ[:, 50] = OCCUPIED  # a wall at x = 2.5 m, the full height
+    plan = Floorplan(occupancy=occ, resolution=0.05, origin=(0.0, 0.0, 0.0), name="wall")
+    caster = Raycaster(plan)
+    cells = np.array([[1.0, 2.0], [1.05, 2.0], [1.0, 2.05]])  # the old place, left of the wall
+    same_side = np.array([[1.0, 0.5], [1.5, 0.5]])
+    other_side = np.array([[4.0, 2.0], [4.0, 3.0]])
+    no_boxes = np.zeros((0, 5))
+    assert _old_place_seen_again(caster, cells, np.repeat(same_side, 5, axis=0), no_boxes)
+    assert not _old_place_seen_again(caster, cells, np.repeat(other_side, 5, axis=0), no_boxes)
+    # the box in its new place right behind the old one hides it from the pose below
+    below = np.repeat(np.array([[1.0, 0.2]]), 5, axis=0)
+    box = np.array([[1.0, 1.4, 0.4, 0.25, 0.0]])
+    assert not _old_place_seen_again(caster, cells, below, box)
+    assert _old_place_seen_again(caster, cells, below, no_boxes)
+
+
+def test_moved_furniture_old_places_are_looked_through_after_the_move(lab) -> None:
+    from sim_lidar.scenarios import _old_place_seen_again
+
+    run = simulate(lab, SimulationConfig.from_dict({**scenario_overrides("moved_furniture"), "seed": 1}))
+    fix = np.flatnonzero(run.object_fixture)
+    pos = np.asarray(run.mover_positions)
+    yaw = np.asarray(run.mover_headings)
+    final = np.array([[*pos[-1, i], *(0.5 * np.asarray(run.object_sizes)[i]), yaw[-1, i]] for i in fix])
+    caster = Raycaster(lab)
+    for i in fix:
+        k = int(np.flatnonzero(np.linalg.norm(np.diff(pos[:, i], axis=0), axis=1) > 0)[0]) + 1
+        mask = footprint_mask(lab, pos[0, i][None], np.asarray(run.object_sizes)[i][None], [True], [yaw[0, i]])
+        cells = lab.cell_to_world(np.argwhere(mask)[:, ::-1])
+        assert _old_place_seen_again(caster, cells, run.poses[k:, :2], final)
