@@ -73,7 +73,10 @@ class LidarSlamConfig:
     log's correcting run dropped scans (orebro): +-3 m. The prior along the heading (6 m) is nearly
     flat over that window, so such a step is not pulled back towards the prediction (with 3 m,
     orebro's 2.9 m step lost to a 1.5 m alias); the one across it (1 m) keeps a scan from sliding
-    sideways along a corridor. See docs/real_logs.md, "Lidar SLAM".
+    sideways along a corridor. The arc prior (0.3 m + 0.5 m per m) weighs the offset across the
+    chord of the candidate's own turn: a wheeled robot moves along an arc, and a turn on the spot
+    moves it little (fhw's scan 203 had slid 0.58 m in a 38 deg turn). See docs/real_logs.md,
+    "Lidar SLAM" and "Accuracy (session 7)".
     """
 
     # scan points
@@ -89,6 +92,8 @@ class LidarSlamConfig:
     prior_sigma_m: float = 6.0  # m; the search's Gaussian prior on the distance from the prediction, along its heading
     prior_sigma_across_m: float = 1.0  # m; and across it (sideways only by turning while driving: <= 1.2 m on the logs)
     prior_sigma_deg: float = 180.0  # deg; and on the turn from it (180: next to none; the free-space test decides)
+    arc_sigma_m: float = 0.3  # m; std of the prior across the chord of the turn at no step (a turn on the spot); 0: off
+    arc_sigma_per_m: float = 0.5  # m per m of step along the chord, added to it (3 m steps with dropped scans: 1.8 m)
     range_weight_power: float = 1.0  # points weigh range^this (1: each beam counts the surface it spans)
     free_space_weight: float = 0.5  # weight of the beam samples that must not lie on a wall (0: off)
     free_space_fractions: tuple[float, ...] = (0.25, 0.5, 0.75)  # where along each beam they are sampled
@@ -139,6 +144,9 @@ class LidarSlamConfig:
     )
     loop_agree_m: float = 0.15  # m; two closures agree when they place each other's scans within this
     loop_agree_deg: float = 2.0  # deg; and this of heading (through the front end's short motion between them)
+    loop_confirm_other_scan: bool = (
+        True  # only a closure of another scan confirms one (not the same scan on an overlapping submap)
+    )
     cauchy_scale: float = 3.0  # the loop kernel's scale, sigmas
     odometry_kernel_scale: float = 0.0  # > 0: front-end edges under a Huber kernel of this scale (sigmas)
     optimize_every: int = 20  # accepted closures between two solves of the graph (and once at the end)
@@ -190,6 +198,8 @@ class LidarSlamConfig:
             "translation_weight",
             "rotation_weight",
             "odom_sigma_xy_per_m",
+            "arc_sigma_m",
+            "arc_sigma_per_m",
         ):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value >= 0.0):
@@ -352,7 +362,11 @@ class LidarSlam:
             w = self._weights(pts)
             sp, sw = self._search_points(pts, w)
             pyr = target.pyramid(pyramid_depth(cfg.linear_window_m, fld.resolution))
-            coarse, _ = pyramid_match(pyr, pred, sp, self._search, sw, cfg.prior_sigma_across_m)
+            arc = None
+            if cfg.arc_sigma_m > 0.0:
+                v = relative(self.local[-1], pred)
+                arc = (float(v[0]), float(v[1]), float(v[2]), cfg.arc_sigma_m, cfg.arc_sigma_per_m)
+            coarse, _ = pyramid_match(pyr, pred, sp, self._search, sw, cfg.prior_sigma_across_m, arc)
             pose, score, _ = refine_pose(
                 target.surface_field(), coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
             )
@@ -482,11 +496,18 @@ class LidarSlam:
         return math.hypot(err[0], err[1]) <= cfg.loop_agree_m and dth <= cfg.loop_agree_deg
 
     def _confirm(self, edge: LoopEdge) -> bool:
-        """Keep ``edge`` as a candidate; put it, and every candidate it agrees with, into the graph. True if any went in."""
+        """Keep ``edge`` as a candidate; put it, and every candidate it agrees with, into the graph. True if any went in.
+
+        Only a closure of another scan counts (``loop_confirm_other_scan``): submaps offset by half
+        share their scans, so one scan matched on two of them carries the same error twice (Intel
+        scan 590 on submaps 4 and 5, both 1.25 m off the reference, agreed with each other).
+        """
         span = 2 * self.config.scans_per_submap  # anchors this close: the front end's motion between them is short
         added = False
         for other in self._candidates:
             if abs(other.i - edge.i) > span or not self._agree(other, edge):
+                continue
+            if self.config.loop_confirm_other_scan and other.j == edge.j:
                 continue
             for e in (other, edge):
                 if not e.confirmed:
