@@ -50,6 +50,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-range", type=float, default=30.0, help="m; farther returns are left out (default 30)")
     ap.add_argument("--pairs", type=int, default=400, help="at most this many pairs (default 400)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--by-segment", type=int, default=0, metavar="N", help="also print the figures per N scans of the later scan"
+    )
     args = ap.parse_args(argv)
     scans = read_log(args.log).scans
     ref = scans.poses
@@ -84,6 +87,16 @@ def main(argv: list[str] | None = None) -> int:
         f"{len(pairs)} revisit pairs; returns within {args.within} m: reference {fr.mean():.3f}, estimate {fe.mean():.3f}; "
         f"estimate better by 0.02 in {np.mean(fe > fr + 0.02):.2f} of the pairs, worse in {np.mean(fe < fr - 0.02):.2f}"
     )
+    if args.by_segment > 0:
+        later = np.array([b for _, b in pairs])
+        for start in range(0, n, args.by_segment):
+            m = (later >= start) & (later < start + args.by_segment)
+            if m.any():
+                print(
+                    f"  scans {start}-{start + args.by_segment - 1}: {int(m.sum())} pairs, reference {fr[m].mean():.3f}, "
+                    f"estimate {fe[m].mean():.3f}, better in {np.mean(fe[m] > fr[m] + 0.02):.2f}, "
+                    f"worse in {np.mean(fe[m] < fr[m] - 0.02):.2f}"
+                )
     return 0
 
 

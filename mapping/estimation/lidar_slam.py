@@ -121,7 +121,7 @@ class LidarSlamConfig:
     # odometry edges
     odom_sigma_xy_m: float = 0.02  # m; position std of a front-end step
     odom_sigma_xy_per_m: float = 0.02  # m per m of step length, added to it
-    odom_sigma_theta_deg: float = 0.5  # deg; heading std of a front-end step
+    odom_sigma_theta_deg: float = 0.25  # deg; heading std of a front-end step (<= 0.17-0.49 deg off the references)
     # loop closure
     loop_closure: bool = True
     loop_every: int = 2  # scans between loop searches
