@@ -832,6 +832,15 @@ def _compact_segments(r, ca, sa, full, jump_abs, jump_rel, max_extent, seg, seg_
 
 
 @njit(cache=True, nogil=True)
+def _beam_cell(rj, caj, saj, x, c, s, ox, oy, ginv):  # pragma: no cover - compiled
+    """Grid cell ``(ix, iy)`` of the return at range ``rj`` along the beam ``(caj, saj)`` from pose ``x``
+    (``c``, ``s`` its heading's cosine and sine; grid origin ``(ox, oy)``, ``ginv`` cells per metre)."""
+    lx = rj * caj
+    ly = rj * saj
+    return math.floor((x[0] + c * lx - s * ly - ox) * ginv), math.floor((x[1] + s * lx + c * ly - oy) * ginv)
+
+
+@njit(cache=True, nogil=True)
 def _forget_admitted(r, ca, sa, x, c, s, ox, oy, ginv, reach, j0, n, flag_at, L):  # pragma: no cover - compiled
     """Reset the cells admitted by persistent evidence within ``reach`` cells of the points of beams
     ``j0 .. j0 + n - 1`` (modulo ``B``): log odds at most 0, admission forgotten (:func:`_hold_tracked`)."""
@@ -839,10 +848,7 @@ def _forget_admitted(r, ca, sa, x, c, s, ox, oy, ginv, reach, j0, n, flag_at, L)
     B = r.shape[0]
     for t in range(n):
         j = (j0 + t) % B
-        lx = r[j] * ca[j]
-        ly = r[j] * sa[j]
-        ix = math.floor((x[0] + c * lx - s * ly - ox) * ginv)
-        iy = math.floor((x[1] + s * lx + c * ly - oy) * ginv)
+        ix, iy = _beam_cell(r[j], ca[j], sa[j], x, c, s, ox, oy, ginv)
         for yy in range(max(iy - reach, 0), min(iy + reach + 1, H)):
             for xx in range(max(ix - reach, 0), min(ix + reach + 1, W)):
                 if flag_at[2, yy, xx] != -np.inf:
@@ -912,10 +918,7 @@ def _hold_tracked(
             j = (seg_start[k] + t) % B
             if motion[j]:
                 moving += 1
-            lx = r[j] * ca[j]
-            ly = r[j] * sa[j]
-            ix = math.floor((x[0] + c * lx - s * ly - ox) * ginv)
-            iy = math.floor((x[1] + s * lx + c * ly - oy) * ginv)
+            ix, iy = _beam_cell(r[j], ca[j], sa[j], x, c, s, ox, oy, ginv)
             for yy in range(max(iy - reach, 0), min(iy + reach + 1, H)):
                 for xx in range(max(ix - reach, 0), min(ix + reach + 1, W)):
                     if moved_at[yy, xx] > best:
@@ -945,10 +948,7 @@ def _hold_tracked(
             continue
         for t in range(seg_len[k]):
             j = (seg_start[k] + t) % B
-            lx = r[j] * ca[j]
-            ly = r[j] * sa[j]
-            ix = math.floor((x[0] + c * lx - s * ly - ox) * ginv)
-            iy = math.floor((x[1] + s * lx + c * ly - oy) * ginv)
+            ix, iy = _beam_cell(r[j], ca[j], sa[j], x, c, s, ox, oy, ginv)
             if 0 <= ix < W and 0 <= iy < H and moved_at[iy, ix] < seg_stamp[k]:
                 moved_at[iy, ix] = seg_stamp[k]
     if persist <= 0.0:
@@ -958,10 +958,7 @@ def _hold_tracked(
             continue
         if seg[j] >= 0 and seg_stamp[seg[j]] != -np.inf:
             continue  # a tracked object, moving now or standing
-        lx = r[j] * ca[j]
-        ly = r[j] * sa[j]
-        ix = math.floor((x[0] + c * lx - s * ly - ox) * ginv)
-        iy = math.floor((x[1] + s * lx + c * ly - oy) * ginv)
+        ix, iy = _beam_cell(r[j], ca[j], sa[j], x, c, s, ox, oy, ginv)
         if not (1 <= ix < W - 1 and 1 <= iy < H - 1):
             continue
         if now - flag_at[1, iy, ix] > gap:
