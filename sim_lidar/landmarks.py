@@ -67,6 +67,7 @@ from numpy.typing import NDArray
 
 from mapping.core.errors import ConfigError, DataFormatError
 from mapping.core.fileio import atomic_path
+from mapping.core.jit_cache import drop_stale_kernels
 from mapping.core.se2 import wrap_angle
 from sim_lidar.tsp import tour_length, tsp_tour
 
@@ -565,3 +566,6 @@ def load_trial(path: str | Path) -> LandmarkTrial:
         sensing_range=float(data["sensing_range"]),
         seed=None if seed is None else int(seed),
     )
+
+
+drop_stale_kernels(__name__)  # cached kernels compile in other modules' kernels: mapping.core.jit_cache

@@ -58,6 +58,7 @@ from scipy.ndimage import distance_transform_edt
 
 from floorplans.floorplan import Floorplan
 from mapping.core.errors import ConfigError
+from mapping.core.jit_cache import drop_stale_kernels
 
 NO_RETURN: int = -1
 STATIC: int = 0
@@ -540,3 +541,6 @@ def throughput(
         run()
         rates.append(o.shape[0] * a.shape[0] / (time.perf_counter() - t0))
     return float(np.median(rates))
+
+
+drop_stale_kernels(__name__)  # cached kernels compile in other modules' kernels: mapping.core.jit_cache

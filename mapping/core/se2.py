@@ -15,6 +15,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from mapping.core.errors import ConfigError
+from mapping.core.jit_cache import drop_stale_kernels
 
 __all__ = [
     "align_se2",
@@ -300,3 +301,6 @@ def apply_transform(T: NDArray[np.float64], poses: NDArray[np.float64]) -> NDArr
     out[:, 1] = T[1] + s * poses[:, 0] + c * poses[:, 1]
     out[:, 2] = _wrap_array(poses[:, 2] + T[2])
     return out
+
+
+drop_stale_kernels(__name__)  # cached kernels compile in other modules' kernels: mapping.core.jit_cache

@@ -13,9 +13,9 @@ rare cases the kernel hands back (:data:`NEED_CAPACITY`, :data:`FALLBACK_PREDICT
 :data:`FALLBACK_UPDATE`, :data:`DIVERGED`).
 
 numba's on-disk cache of :func:`mapper_step` is checked against this file alone, though it compiles
-in the kernels it calls from other modules (``scan_filter._iterated_update`` among them): after
-changing one of those, change this file too or delete its ``__pycache__/compiled_step.*`` entries,
-or the step keeps running the old kernel.
+in the kernels it calls from other modules (``scan_filter._iterated_update`` among them);
+:func:`mapping.core.jit_cache.drop_stale_kernels`, run when this module is imported, drops the
+cached step when one of those sources has changed.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 from numpy.typing import NDArray
 
+from mapping.core.jit_cache import drop_stale_kernels
 from mapping.core.se2 import cos_sin, wrap_angle_jit
 from mapping.estimation.gate import (
     MOVING,
@@ -986,3 +987,6 @@ def mapper_step(
     )
     times[4] = clock_ns()
     return OK
+
+
+drop_stale_kernels(__name__)  # cached kernels compile in other modules' kernels: mapping.core.jit_cache

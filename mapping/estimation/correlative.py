@@ -25,6 +25,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from mapping.core.errors import ConfigError
+from mapping.core.jit_cache import drop_stale_kernels
 
 __all__ = [
     "CorrelativeConfig",
@@ -651,3 +652,6 @@ def _best_first(
                         hb, hk, hh, hi, hj = _grow(hb, hk, hh, hi, hj)
                     size = _heap_push(hb, hk, hh, hi, hj, size, bnd, k, h - 1, i, j)
     return best, bk, bi, bj
+
+
+drop_stale_kernels(__name__)  # cached kernels compile in other modules' kernels: mapping.core.jit_cache

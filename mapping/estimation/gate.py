@@ -42,6 +42,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from mapping.core.errors import ConfigError
+from mapping.core.jit_cache import drop_stale_kernels
 from mapping.core.se2 import cos_sin
 
 __all__ = [
@@ -1089,3 +1090,6 @@ def hold_tracked(
         out,
     )
     return out
+
+
+drop_stale_kernels(__name__)  # cached kernels compile in other modules' kernels: mapping.core.jit_cache

@@ -32,6 +32,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from floorplans.floorplan import Floorplan
 from mapping.core.errors import ConfigError, DataFormatError, EstimationError
+from mapping.core.jit_cache import drop_stale_kernels
 from mapping.core.se2 import angle_residual, cos_sin
 from mapping.estimation.compiled_step import (
     DIVERGED,
@@ -732,3 +733,6 @@ def _rotate_cov(Q: NDArray[np.float64], angle: float) -> NDArray[np.float64]:
     c, s = math.cos(angle), math.sin(angle)
     Rm = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return Rm @ Q @ Rm.T
+
+
+drop_stale_kernels(__name__)  # cached kernels compile in other modules' kernels: mapping.core.jit_cache

@@ -28,6 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from floorplans.floorplan import FREE, OCCUPIED, UNKNOWN, Floorplan
 from mapping.core.errors import ConfigError, DataFormatError
+from mapping.core.jit_cache import drop_stale_kernels
 
 
 def logit(p: float) -> float:
@@ -574,3 +575,6 @@ def _integrate_scan(
                 v = L[cy, cx] + (lm - miss[cy, cx])
                 miss[cy, cx] = lm
                 L[cy, cx] = lmin if v < lmin else v
+
+
+drop_stale_kernels(__name__)  # cached kernels compile in other modules' kernels: mapping.core.jit_cache

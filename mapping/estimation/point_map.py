@@ -17,6 +17,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from mapping.core.errors import ConfigError
+from mapping.core.jit_cache import drop_stale_kernels
 from mapping.core.se2 import cos_sin
 
 if TYPE_CHECKING:
@@ -402,3 +403,6 @@ def scan_to_world(pose: ArrayLike, ranges: ArrayLike, angles: ArrayLike) -> Arra
     r = np.asarray(ranges, dtype=np.float64)
     h = x[2] + np.asarray(angles, dtype=np.float64)
     return np.column_stack([x[0] + r * np.cos(h), x[1] + r * np.sin(h)])
+
+
+drop_stale_kernels(__name__)  # cached kernels compile in other modules' kernels: mapping.core.jit_cache

@@ -38,6 +38,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from mapping.core.errors import ConfigError, EstimationError
+from mapping.core.jit_cache import drop_stale_kernels
 from mapping.core.se2 import cos_sin, wrap_angle, wrap_angle_jit
 from mapping.estimation.point_map import PointMap, _soft_nearest_one, densified_scan_points
 from mapping.estimation.ukf import MerweScaledSigmaPoints, make_residual_fn
@@ -791,3 +792,6 @@ class ScanPoseFilter:
         """
         pts = densified_scan_points(self.x, ranges, angles, mask, self.config)
         self.map.insert(pts, stamp)
+
+
+drop_stale_kernels(__name__)  # cached kernels compile in other modules' kernels: mapping.core.jit_cache

@@ -32,6 +32,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from mapping.core.jit_cache import drop_stale_kernels
 from mapping.estimation.correlative import FieldPyramid, LikelihoodField, _block_max, field_pyramid
 
 FIELD_CEILING = 1.0  # the field is linear in the blurred occupancy up to one wall's worth, then flat
@@ -937,3 +938,6 @@ class Submap:
             pts = self.points()
             self._centre = pts.mean(axis=0) if pts.shape[0] else self.anchor_pose[:2].copy()
         return self._centre.copy()
+
+
+drop_stale_kernels(__name__)  # cached kernels compile in other modules' kernels: mapping.core.jit_cache

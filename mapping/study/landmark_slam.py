@@ -68,6 +68,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from mapping.core.errors import ConfigError, EstimationError
+from mapping.core.jit_cache import drop_stale_kernels
 from mapping.core.se2 import wrap_angle_jit
 from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED, default_epsilon
 
@@ -902,3 +903,6 @@ def run_filter(
 
 # re-exported label constants for callers scoring the runs
 LABELS = {"static": STATIC, "moving": MOVING, "unconfirmed": UNCONFIRMED, "no_return": NO_RETURN}
+
+
+drop_stale_kernels(__name__)  # cached kernels compile in other modules' kernels: mapping.core.jit_cache
