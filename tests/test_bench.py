@@ -114,3 +114,15 @@ def test_extruded_mesh_has_two_triangles_per_exposed_cell_side():
     xy = vertices[:, :2]
     on_lone = (np.isclose(xy[:, 0], 2.0) | np.isclose(xy[:, 0], 2.5)) & (xy[:, 1] >= -1.0) & (xy[:, 1] <= -0.5)
     assert on_lone.sum() >= 16 and set(np.unique(vertices[:, 2])) == {-1.0, 1.0}
+
+
+def test_a_child_s_peak_memory_is_its_own_not_the_benchmark_s(tmp_path):
+    import sys
+
+    from mapping.benchmarks.runs import _timed_child
+
+    ballast = np.ones(50_000_000)  # 400 MB in this process
+    wall, peak_mb, cpu_s, code = _timed_child([sys.executable, "-c", "import sys; sys.exit(3)"], tmp_path / "c.log")
+    assert ballast[-1] == 1.0
+    assert code == 3 and wall > 0.0 and cpu_s > 0.0
+    assert peak_mb < 100.0  # a bare interpreter: tens of MB, not this process's 400+

@@ -4,7 +4,6 @@ peak memory."""
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import time
@@ -63,17 +62,37 @@ def bench_landmark_slam(sizes: Sizes) -> dict[str, Any]:
     return out
 
 
+# Started by the benchmark, this small process starts the measured command and reports on it. Linux
+# carries a process's peak RSS across exec, so a command started straight from the benchmark's own
+# process (hundreds of MB by then) would report the benchmark's peak as its own.
+_LAUNCHER = """
+import json, os, subprocess, sys, time
+t0 = time.perf_counter()
+proc = subprocess.Popen(sys.argv[2:])
+_, status, usage = os.wait4(proc.pid, 0)
+with open(sys.argv[1], "w") as fh:
+    json.dump({"wall_s": time.perf_counter() - t0, "maxrss_kb": usage.ru_maxrss,
+               "cpu_s": usage.ru_utime + usage.ru_stime, "code": os.waitstatus_to_exitcode(status)}, fh)
+"""
+
+
 def _timed_child(cmd: Sequence[str], log_path: Path) -> tuple[float, float, float, int]:
     """Run ``cmd``; wall seconds, peak resident MB of the largest process of its tree, CPU seconds
-    (user + system, the process and its waited-for children) and the exit code."""
+    (user + system, the process and its waited-for children) and the exit code.
+
+    The command is started from a small launcher process (:data:`_LAUNCHER`), so that its peak is
+    its own and not the benchmark's."""
+    import json
+
+    report = log_path.with_suffix(".usage.json")
     with open(log_path, "w") as log:
-        t0 = time.perf_counter()
-        proc = subprocess.Popen(list(cmd), stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
-        _, status, usage = os.wait4(proc.pid, 0)
-        wall = time.perf_counter() - t0
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    cpu = usage.ru_utime + usage.ru_stime
-    return wall, usage.ru_maxrss / 1024.0, cpu, proc.returncode  # ru_maxrss is in KiB on Linux
+        proc = subprocess.run(
+            [sys.executable, "-c", _LAUNCHER, str(report), *cmd], stdout=log, stderr=subprocess.STDOUT, cwd=REPO
+        )
+    if proc.returncode != 0 and not report.is_file():
+        return 0.0, 0.0, 0.0, proc.returncode
+    usage = json.loads(report.read_text())
+    return usage["wall_s"], usage["maxrss_kb"] / 1024.0, usage["cpu_s"], int(usage["code"])  # KiB on Linux
 
 
 def bench_end_to_end(sizes: Sizes, full: bool, work: Path) -> dict[str, Any]:
