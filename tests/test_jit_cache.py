@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+from pathlib import Path
 
 import pytest
 
@@ -20,7 +21,7 @@ def test_a_changed_source_drops_the_cached_kernels_once():
     caches = [v._cache._cache_path for v in vars(se2).values() if getattr(v, "_cache", None) is not None]
     if not caches:
         pytest.skip("numba's JIT is disabled: nothing is cached")
-    folder = jit_cache.Path(caches[0])
+    folder = Path(caches[0])
     stamp = folder / "se2.sources.sha256"
     marker = folder / "se2.fake_kernel-1.py311.nbi"
     marker.write_bytes(b"stale")

@@ -4,6 +4,7 @@ peak memory."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import time
@@ -82,8 +83,6 @@ def _timed_child(cmd: Sequence[str], log_path: Path) -> tuple[float, float, floa
 
     The command is started from a small launcher process (:data:`_LAUNCHER`), so that its peak is
     its own and not the benchmark's."""
-    import json
-
     report = log_path.with_suffix(".usage.json")
     with open(log_path, "w") as log:
         proc = subprocess.run(
