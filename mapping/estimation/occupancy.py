@@ -556,6 +556,11 @@ def _integrate_scan(
                         break
             if mk > miss_mark:
                 continue  # hit in this scan
+            if L[cy, cx] == lmin:
+                # clamped at the free limit: every miss is negative, so the cell stays at lmin whatever
+                # this scan's misses are; only its mark changes (its miss is read only while L > lmin)
+                mark[cy, cx] = miss_mark
+                continue
             lm = l_miss * through
             if dl != 0.0:
                 d = (n_end - m) * step + beyond
