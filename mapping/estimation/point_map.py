@@ -117,14 +117,18 @@ def _soft_nearest_one(x, y, ox, oy, inv, voxel, index, means, max_dist):  # prag
     h2 = (SOFT_WINDOW_VOXELS * voxel) ** 2
     reach2 = d2 + h2
     H, W = index.shape
-    rings = math.ceil(math.sqrt(reach2) * inv) + 1
-    cx = math.floor((x - ox) * inv)
-    cy = math.floor((y - oy) * inv)
+    # the voxels that can hold a mean within the window's reach (a mean lies in its own voxel): the
+    # cells overlapping the square of half-side reach around the query, widened by a margin far above
+    # the rounding of the means and of the test below, so every mean that passes the test is visited,
+    # in the same row-major order as any larger box would visit it (so the sums are the same bits)
+    reach = math.sqrt(reach2) * (1.0 + 1e-9) + 1e-9
+    x0 = max(math.floor((x - reach - ox) * inv), 0)
+    x1 = min(math.floor((x + reach - ox) * inv) + 1, W)
     sw = 0.0
     sx = 0.0
     sy = 0.0
-    for iy in range(max(cy - rings, 0), min(cy + rings + 1, H)):
-        for ix in range(max(cx - rings, 0), min(cx + rings + 1, W)):
+    for iy in range(max(math.floor((y - reach - oy) * inv), 0), min(math.floor((y + reach - oy) * inv) + 1, H)):
+        for ix in range(x0, x1):
             j = index[iy, ix]
             if j >= 0:
                 ex = means[j, 0] - x
