@@ -67,11 +67,19 @@ def wrap_angle_jit(a: float) -> float:  # pragma: no cover - compiled
     """:func:`wrap_angle` of one float, callable from numba kernels (same formula, same bits).
 
     When ``pi - a`` already lies in [0, 2 pi) the modulo returns it unchanged, so it is skipped.
+    One turn away on either side the floor-modulo is one subtraction or addition of ``2 pi``,
+    written out (``fmod`` is exact, and so is ``y - 2 pi`` for ``y`` in [2 pi, 4 pi) by Sterbenz's
+    lemma; for ``y`` in (-2 pi, 0) the floor-modulo adds ``2 pi`` to ``fmod(y) = y``, as here).
     """
+    two_pi = 2.0 * math.pi
     y = math.pi - a
-    if 0.0 <= y < 2.0 * math.pi:
+    if 0.0 <= y < two_pi:
         return math.pi - y
-    return math.pi - y % (2.0 * math.pi)
+    if two_pi <= y < 2.0 * two_pi:
+        return math.pi - (y - two_pi)
+    if -two_pi < y < 0.0:
+        return math.pi - (y + two_pi)
+    return math.pi - y % two_pi
 
 
 @njit(cache=True, nogil=True)

@@ -402,12 +402,13 @@ def _small_angle(c, d):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def _scan_terms(
-    sigmas, Wm, Wc, x_it, r, b, mx, my, wd, var_r, var_b, huber_k, chi2_cut, A, g
+    sigmas, Wm, Wc, x_it, r, b, sel, mx, my, wd, var_r, var_b, huber_k, chi2_cut, A, g
 ):  # pragma: no cover - compiled
     """Accumulate ``A = Zc R^-1 Zc^T`` and ``g = Zc R^-1 nu`` over associated points.
 
-    For point ``j`` with measured range ``r_j`` and bearing ``b_j`` and map point ``m_j``: the
-    sigma points' range ``|m_j - p_i|`` and bearing ``atan2(m_j - p_i) - theta_i`` (taken relative
+    For point ``t`` (measurement ``j = sel[t]``: range ``r_j``, bearing ``b_j``, noise ``var_r_j``,
+    ``var_b_j``) and its map point ``(mx_t, my_t)`` with association weight ``wd_t``: the
+    sigma points' range ``|m - p_i|`` and bearing ``atan2(m - p_i) - theta_i`` (taken relative
     to ``b_j`` and wrapped, so their weighted mean is the circular mean for a tight spread). The
     sigma points lie within millimetres of each other, so each bearing after the first is that
     one's plus the small angle between the two lines of sight (:func:`_small_angle`, one
@@ -418,28 +419,27 @@ def _scan_terms(
     point's association weight ``wd`` (R divided by the product). Every weight falls smoothly to
     zero, so no point enters or leaves the update with a jump. Returns the number of points with
     a positive weight.
+
+    When the iterate is the first sigma point (the first pass starts at the prediction, which
+    is ``sigmas[0]``), its range and bearing are that sigma point's, computed once.
     """
     k = sigmas.shape[0]
-    N = r.shape[0]
+    N = mx.shape[0]
     zr = np.empty(k)
     zb = np.empty(k)
+    at_sigma0 = x_it[0] == sigmas[0, 0] and x_it[1] == sigmas[0, 1] and x_it[2] == sigmas[0, 2]
     used = 0
-    for j in range(N):
-        # residual at the iterate, for the robust weights
-        ex = mx[j] - x_it[0]
-        ey = my[j] - x_it[1]
-        er = r[j] - math.sqrt(ex * ex + ey * ey)
-        eb = b[j] - (math.atan2(ey, ex) - x_it[2])
-        eb = wrap_angle_jit(eb)
+    for t in range(N):
+        j = sel[t]
         # sigma points
         zr_mean = 0.0
         zb_mean = 0.0
-        dx0 = mx[j] - sigmas[0, 0]
-        dy0 = my[j] - sigmas[0, 1]
+        dx0 = mx[t] - sigmas[0, 0]
+        dy0 = my[t] - sigmas[0, 1]
         a0 = math.atan2(dy0, dx0)
         for i in range(k):
-            dx = mx[j] - sigmas[i, 0]
-            dy = my[j] - sigmas[i, 1]
+            dx = mx[t] - sigmas[i, 0]
+            dy = my[t] - sigmas[i, 1]
             zr[i] = math.sqrt(dx * dx + dy * dy)
             if i == 0:
                 bearing = a0
@@ -450,6 +450,15 @@ def _scan_terms(
             zb[i] = wrap_angle_jit(bearing - sigmas[i, 2] - b[j])
             zr_mean += Wm[i] * zr[i]
             zb_mean += Wm[i] * zb[i]
+        # residual at the iterate, for the robust weights
+        if at_sigma0:
+            er = r[j] - zr[0]
+            eb = wrap_angle_jit(b[j] - (a0 - x_it[2]))
+        else:
+            ex = mx[t] - x_it[0]
+            ey = my[t] - x_it[1]
+            er = r[j] - math.sqrt(ex * ex + ey * ey)
+            eb = wrap_angle_jit(b[j] - (math.atan2(ey, ex) - x_it[2]))
         s_rr = 0.0
         s_bb = 0.0
         for i in range(k):
@@ -460,9 +469,9 @@ def _scan_terms(
         s_rr = max(s_rr, 0.0) + var_r[j]
         s_bb = max(s_bb, 0.0) + var_b[j]
         m2 = er * er / s_rr + eb * eb / s_bb
-        if m2 >= chi2_cut or wd[j] <= 0.0:
+        if m2 >= chi2_cut or wd[t] <= 0.0:
             continue
-        w = wd[j] * (1.0 - m2 / chi2_cut) ** 2
+        w = wd[t] * (1.0 - m2 / chi2_cut) ** 2
         m = math.sqrt(m2)
         if m > huber_k:
             w *= huber_k / m
@@ -471,9 +480,11 @@ def _scan_terms(
         nr = r[j] - zr_mean
         nb = -zb_mean
         for p in range(k):
-            g[p] += zr[p] * ir * nr + zb[p] * ib * nb
-            for q in range(p, k):
-                A[p, q] += zr[p] * ir * zr[q] + zb[p] * ib * zb[q]
+            wp = zr[p] * ir
+            vp = zb[p] * ib
+            g[p] += wp * nr + vp * nb
+            for q in range(k):  # whole rows (a fixed-length loop the compiler vectorises); the upper triangle is kept
+                A[p, q] += wp * zr[q] + vp * zb[q]
         used += 1
     for p in range(k):
         for q in range(p):
@@ -555,7 +566,6 @@ def _iterated_update(
                 break
             it = iterations - 1
             continue
-        sel = ok[:m]
         A = np.zeros((k, k))
         g = np.zeros(k)
         used = _scan_terms(
@@ -563,13 +573,14 @@ def _iterated_update(
             Wm,
             Wc,
             x_it,
-            r[sel],
-            b[sel],
+            r,
+            b,
+            ok[:m],
             mx[:m],
             my[:m],
             wd[:m],
-            var_r[sel],
-            var_b[sel],
+            var_r,
+            var_b,
             huber_k,
             chi2_cut,
             A,
