@@ -13,6 +13,8 @@ from mapping.estimation.scan_filter import (
     FilterNoise,
     ScanFilterConfig,
     ScanPoseFilter,
+    _woodbury_core,
+    _woodbury_small,
     odometry_covariance,
     woodbury_update,
 )
@@ -69,6 +71,26 @@ def test_woodbury_equals_direct_ukf_update(rng):
     dx, dP = woodbury_update(x, sigmas, Wc, Zc, nu, R_diag)
     np.testing.assert_allclose(x + dx, ukf.x, atol=1e-9, rtol=0)
     np.testing.assert_allclose(P - dP, ukf.P, atol=1e-9, rtol=0)
+
+
+def test_compiled_woodbury_core_equals_the_numpy_one(rng):
+    """The fused update's loops give the numpy core's ``dx`` and ``dP`` on random cores of every scale."""
+    points = MerweScaledSigmaPoints(alpha=0.5, beta=2.0, kappa=0.0)
+    _, Wc = (np.array(w) for w in points.weights(3))
+    for _ in range(200):
+        x = rng.normal(size=3)
+        L = rng.normal(size=(3, 3)) * 10 ** rng.uniform(-4, -1)
+        Xc = points.sigma_points(x, L @ L.T + 1e-10 * np.eye(3)) - x
+        m = int(rng.integers(3, 400))
+        Zc = rng.normal(size=(7, m)) * 10 ** rng.uniform(-4, -1)
+        Ri = 10 ** rng.uniform(1, 5, m)
+        A = (Zc * Ri) @ Zc.T
+        g = Zc @ (Ri * rng.normal(scale=1e-3, size=m))
+        dx_ref, dP_ref = _woodbury_core(Xc, Wc, A, g)
+        dx, dP = np.empty(3), np.empty((3, 3))
+        _woodbury_small(Xc, Wc, A, g, dx, dP)
+        np.testing.assert_allclose(dx, dx_ref, rtol=0, atol=1e-9 * np.abs(dx_ref).max())
+        np.testing.assert_allclose(0.5 * (dP + dP.T), dP_ref, rtol=0, atol=1e-9 * np.abs(dP_ref).max())
 
 
 def test_fused_scan_update_equals_woodbury(rng):

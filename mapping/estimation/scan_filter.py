@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
+from numpy.linalg import LinAlgError
 from numpy.typing import ArrayLike, NDArray
 
 from mapping.core.errors import ConfigError, EstimationError
@@ -493,6 +494,78 @@ def _scan_terms(
 
 
 @njit(cache=True, nogil=True)
+def _woodbury_small(Xc, Wc, A, g, dx, dP):  # pragma: no cover - compiled
+    """:func:`_woodbury_core` in plain loops for the small ``(2n+1) x (2n+1)`` core: ``dx = K nu``, ``dP = K S K^T``.
+
+    With ``X = W Xc`` (``(2n+1) x n``) and ``B = A X``, the Woodbury forms of
+    :func:`woodbury_update` read ``dx = X^T g - B^T M g`` and ``dP = X^T B - B^T M B``,
+    ``M = (I + W A)^-1 W``, and ``M [B | g]`` is the solution ``Z`` of ``(I + W A) Z = W [B | g]``:
+    Gaussian elimination with partial pivoting (Golub and Van Loan, *Matrix Computations*, 4th
+    ed., 2013, Algorithm 3.4.1) for ``n + 1`` right-hand sides, then back substitution. The same
+    quantities as the numpy version, without forming ``M`` or ``A M A`` and without library calls;
+    ``dP`` is not symmetrised here.
+    """
+    k = Wc.shape[0]
+    n = Xc.shape[1]
+    X = np.empty((k, n))  # W Xc
+    for i in range(k):
+        for a in range(n):
+            X[i, a] = Wc[i] * Xc[i, a]
+    B = np.zeros((k, n))  # A X
+    for i in range(k):
+        for j in range(k):
+            aij = A[i, j]
+            for a in range(n):
+                B[i, a] += aij * X[j, a]
+    C = np.empty((k, k))  # I + W A, reduced in place to its upper triangular factor
+    Z = np.empty((k, n + 1))  # W [B | g], then M [B | g]
+    for i in range(k):
+        for j in range(k):
+            C[i, j] = Wc[i] * A[i, j]
+        C[i, i] += 1.0
+        for a in range(n):
+            Z[i, a] = Wc[i] * B[i, a]
+        Z[i, n] = Wc[i] * g[i]
+    for col in range(k):
+        piv = col
+        best = abs(C[col, col])
+        for i in range(col + 1, k):
+            if abs(C[i, col]) > best:
+                best = abs(C[i, col])
+                piv = i
+        if not best > 0.0:
+            raise LinAlgError("the Woodbury core I + W A is singular; check R and the sigma-point weights")
+        if piv != col:
+            for j in range(k):
+                C[col, j], C[piv, j] = C[piv, j], C[col, j]
+            for a in range(n + 1):
+                Z[col, a], Z[piv, a] = Z[piv, a], Z[col, a]
+        for i in range(col + 1, k):
+            f = C[i, col] / C[col, col]
+            if f != 0.0:
+                for j in range(col + 1, k):
+                    C[i, j] -= f * C[col, j]
+                for a in range(n + 1):
+                    Z[i, a] -= f * Z[col, a]
+    for row in range(k - 1, -1, -1):
+        for a in range(n + 1):
+            acc = Z[row, a]
+            for i in range(row + 1, k):
+                acc -= C[row, i] * Z[i, a]
+            Z[row, a] = acc / C[row, row]
+    for a in range(n):
+        acc = 0.0
+        for i in range(k):
+            acc += X[i, a] * g[i] - B[i, a] * Z[i, n]
+        dx[a] = acc
+        for b in range(n):
+            acc = 0.0
+            for i in range(k):
+                acc += X[i, a] * B[i, b] - B[i, a] * Z[i, b]
+            dP[a, b] = acc
+
+
+@njit(cache=True, nogil=True)
 def _iterated_update(
     sigmas,
     Wm,
@@ -539,8 +612,8 @@ def _iterated_update(
     passes = 0
     associated = 0
     used = 0
-    I = np.eye(k)
-    Wd = np.diag(Wc)
+    dx = np.empty(n)
+    dP = np.empty((n, n))
     it = 0
     wd = np.empty(N)
     max2 = max_dist * max_dist
@@ -591,11 +664,7 @@ def _iterated_update(
                 break
             it = iterations - 1
             continue
-        C = I + Wd @ A
-        M = np.linalg.solve(C, Wd)
-        XW = Xc.T * Wc
-        dx = XW @ (g - A @ (M @ g))
-        dP = XW @ (A - A @ M @ A) @ XW.T
+        _woodbury_small(Xc, Wc, A, g, dx, dP)
         x_new = x_pred + dx
         t = x_new[2]
         x_new[2] = wrap_angle_jit(t)
