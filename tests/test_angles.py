@@ -2,10 +2,21 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
+from numba import njit
 
-from mapping.core.se2 import angle_residual, circular_mean, wrap_angle
+from mapping.core.se2 import angle_residual, circular_mean, wrap_angle, wrap_angle_float, wrap_angle_jit
+
+
+@njit(cache=False)
+def _wrap_each(a):  # wrap_angle_jit inside a kernel, element by element
+    out = np.empty_like(a)
+    for i in range(a.shape[0]):
+        out[i] = wrap_angle_jit(a[i])
+    return out
 
 
 def test_wrap_angle_interval_and_endpoints():
@@ -29,6 +40,22 @@ def test_wrap_angle_scalar_returns_float():
     out = wrap_angle(4.0)
     assert isinstance(out, float)
     assert out == pytest.approx(4.0 - 2 * np.pi)
+
+
+def test_the_scalar_wraps_equal_wrap_angle_bit_for_bit(rng):
+    # every multiple of pi up to 3 turns away, with its 30 neighbours on either side, and random angles
+    edges = []
+    for k in range(-6, 7):
+        x = y = k * math.pi
+        for _ in range(30):
+            edges += [x, y]
+            x, y = np.nextafter(x, np.inf), np.nextafter(y, -np.inf)
+    a = np.concatenate([edges, [0.0, -0.0, 1e-300, -1e-300, np.nan, np.inf, -np.inf], rng.uniform(-30.0, 30.0, 20000)])
+    with np.errstate(invalid="ignore"):
+        ref = np.asarray(wrap_angle(a))
+    for got in (_wrap_each(a), np.array([wrap_angle_float(float(v)) for v in a])):
+        same = (got.view(np.int64) == ref.view(np.int64)) | (np.isnan(got) & np.isnan(ref))
+        assert same.all()
 
 
 def test_angle_residual_across_pi():

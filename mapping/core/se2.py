@@ -30,6 +30,7 @@ __all__ = [
     "se2_matrix",
     "true_increments",
     "wrap_angle",
+    "wrap_angle_float",
     "wrap_angle_jit",
 ]
 
@@ -60,6 +61,19 @@ def wrap_angle(a: ArrayLike) -> NDArray[np.float64] | float:
     if out.ndim == 0:
         return float(out)
     return out
+
+
+def wrap_angle_float(a: float) -> float:
+    """:func:`wrap_angle` of one Python float, in plain Python (same formula, same bits).
+
+    Python's float modulo is the floor-modulo of numpy and numba (``fmod``, then ``2 pi`` added
+    to a negative remainder), so the three agree bit for bit; this one costs a tenth of a call
+    into a compiled kernel from Python.
+    """
+    y = math.pi - a
+    if 0.0 <= y < _TWO_PI:
+        return math.pi - y
+    return math.pi - y % _TWO_PI
 
 
 @njit(cache=True, nogil=True, inline="always")

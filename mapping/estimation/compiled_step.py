@@ -60,6 +60,7 @@ __all__ = [
     "FALLBACK_PREDICT",
     "FALLBACK_UPDATE",
     "NEED_CAPACITY",
+    "NEW_LAYOUT",
     "OK",
     "StepBuffers",
     "StepParams",
@@ -76,6 +77,7 @@ NEED_CAPACITY = 1  # the point map needs room for info[3] more points; nothing w
 FALLBACK_PREDICT = 2  # the prediction's sigma points need the repaired Cholesky; nothing was changed
 FALLBACK_UPDATE = 3  # the update's sigma points need it; prediction and gate are done (x, P, Q, labels)
 DIVERGED = 4  # the posterior is not finite
+NEW_LAYOUT = 5  # the beam angles differ from the buffers' (StepBuffers.angles); nothing was changed
 
 GATE_CODES = {"none": 0, "euclidean": 1, "adaptive": 2}
 
@@ -283,13 +285,14 @@ class StepBuffers:
     """Per-beam work arrays of :func:`mapper_step`, allocated once for a beam layout.
 
     ``fb`` rows: d_hat, slope, d_front, thr, dist, r_sel, b_sel, cb_sel, sb_sel, var_r_sel, var_b_sel, ca, sa,
-    r_grid, seg_stamp; ``bb`` rows: moving_prev, src_moving, established, free, keep, veiled, motion; ``ib``
-    rows: stale, sel, seg, seg_start, seg_len.
+    r_grid, seg_stamp, the beam angles the buffers were made for; ``bb`` rows: moving_prev, src_moving,
+    established, free, keep, veiled, motion; ``ib`` rows: stale, sel, seg, seg_start, seg_len.
     """
 
     def __init__(self, angles: NDArray[np.float64]) -> None:
         B = int(angles.shape[0])
-        self.fb = np.zeros((15, B))
+        self.fb = np.zeros((16, B))
+        self.fb[15] = angles
         self.bb = np.zeros((7, B), dtype=np.bool_)
         self.ib = np.zeros((5, B), dtype=np.int64)
         self.lab0 = np.zeros(B, dtype=np.int8)
@@ -300,6 +303,13 @@ class StepBuffers:
     @property
     def beams(self) -> int:
         return int(self.fb.shape[1])
+
+    @property
+    def angles(self) -> NDArray[np.float64]:
+        """The beam angles the buffers were made for (a read-only view)."""
+        view = self.fb[15].view()
+        view.flags.writeable = False
+        return view
 
 
 # ---------------------------------------------------------------------------------- pieces
@@ -598,7 +608,8 @@ def mapper_step(
     Returns
     -------
     int
-        :data:`OK` or one of the hand-back codes.
+        :data:`OK` or one of the hand-back codes (:data:`NEW_LAYOUT` first when ``a`` are not the
+        angles ``fb`` was made for).
     """
     times[0] = clock_ns()
     alpha1 = pf[0]
@@ -700,6 +711,11 @@ def mapper_step(
     info[1] = 0
     info[2] = 0
     info[3] = 0
+    if B != fb.shape[1]:
+        return NEW_LAYOUT
+    for j in range(B):  # the same angles as the buffers' (NaN equal to NaN)
+        if not (a[j] == fb[15, j] or (a[j] != a[j] and fb[15, j] != fb[15, j])):
+            return NEW_LAYOUT
     need = _densify_bound(r, ca, sa, densify_spacing, densify_jump_abs, densify_jump_rel)
     if nl[0] + need > counts.shape[0]:
         info[3] = need

@@ -40,6 +40,7 @@ from mapping.estimation.compiled_step import (
     FALLBACK_UPDATE,
     GATE_CODES,
     NEED_CAPACITY,
+    NEW_LAYOUT,
     StepBuffers,
     StepParams,
     free_at,
@@ -445,13 +446,9 @@ class Mapper:
         t0: float,
     ) -> StepResult:
         """A scan after the first in one compiled call (:func:`~mapping.estimation.compiled_step.mapper_step`)."""
-        if self.gate.name != "none":
-            self._check_layout(a)
+        if self._buf is None:
+            self._new_layout(a)
         B = r.shape[0]
-        if self._buf is None or not (a is self._buf_angles or np.array_equal(a, self._buf_angles)):
-            self._buf = StepBuffers(a)
-            self._buf_angles = a.copy()
-            self._params = pack_params(self._step_params())
         flt, pm, grid = self.filter, self.filter.map, self.grid
         for name in ("x", "P"):  # the kernel updates them in place
             v = getattr(flt, name)
@@ -468,8 +465,8 @@ class Mapper:
         nl = self._nl
         slot = grid._begin_scan()
         Wm, Wc = flt._weights
-        buf = self._buf
         while True:
+            buf = self._buf
             nl[0], nl[1] = pm._n, pm._live
             status = mapper_step(
                 *self._params,
@@ -508,9 +505,12 @@ class Mapper:
                 info,
             )
             pm._n, pm._live = int(nl[0]), int(nl[1])
-            if status != NEED_CAPACITY:
+            if status == NEED_CAPACITY:
+                pm.reserve(int(info[3]))
+            elif status == NEW_LAYOUT:  # the kernel checks the angles against the buffers' on every scan
+                self._new_layout(a)
+            else:
                 break
-            pm.reserve(int(info[3]))
         if status == FALLBACK_PREDICT:  # P needs the repaired Cholesky factor: this scan goes stage by stage
             return self._step_staged(r, a, u, compass, t0, slot)
         if status == DIVERGED:
@@ -538,6 +538,15 @@ class Mapper:
             total_ms=1e3 * (time.perf_counter() - t0),
             points_used=used,
         )
+
+    def _new_layout(self, a: NDArray[np.float64]) -> None:
+        """Buffers and constants of the compiled step for the beam angles ``a`` (checked against the
+        previous scan's for the dense gates)."""
+        if self.gate.name != "none":
+            self._check_layout(a)
+        self._buf = StepBuffers(a)
+        self._buf_angles = self._buf.angles
+        self._params = pack_params(self._step_params())
 
     def _step_params(self) -> StepParams:
         """The constants of :func:`~mapping.estimation.compiled_step.mapper_step`, from the configs."""

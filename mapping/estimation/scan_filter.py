@@ -40,7 +40,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from mapping.core.errors import ConfigError, EstimationError
 from mapping.core.jit_cache import drop_stale_kernels
-from mapping.core.se2 import cos_sin, wrap_angle, wrap_angle_jit
+from mapping.core.se2 import cos_sin, wrap_angle, wrap_angle_float, wrap_angle_jit
 from mapping.estimation.point_map import PointMap, _soft_nearest_one, densified_scan_points
 from mapping.estimation.ukf import MerweScaledSigmaPoints, make_residual_fn
 
@@ -269,10 +269,10 @@ class OdometryBias:
 
     def correct(self, u: ArrayLike) -> Array:
         """The odometry increment ``u = (dx, dy, dtheta)`` without the estimated bias."""
-        u = np.asarray(u, dtype=np.float64).reshape(3)
-        c, d = float(self.b[0]), float(self.b[1])
-        t = math.hypot(u[0], u[1])
-        return np.array([c * u[0], c * u[1], u[2] - d * t])
+        u0, u1, u2 = np.asarray(u, dtype=np.float64).reshape(3).tolist()
+        c, d = self.b.tolist()
+        t = math.hypot(u0, u1)
+        return np.array([c * u0, c * u1, u2 - d * t])
 
     def update(self, u: ArrayLike, x0: ArrayLike, P0: ArrayLike, x1: ArrayLike, P1: ArrayLike) -> None:
         """Learn from one step: measured increment ``u``, posteriors ``(x0, P0)`` before and ``(x1, P1)`` after.
@@ -281,32 +281,34 @@ class OdometryBias:
         update is two scalar Kalman updates.
         """
         # Python floats throughout (the same IEEE operations as on numpy scalars, at a fraction of the cost)
-        u0, u1, u2 = (float(v) for v in np.asarray(u, dtype=np.float64).reshape(3))
+        u0, u1, u2 = np.asarray(u, dtype=np.float64).reshape(3).tolist()
         t = math.hypot(u0, u1)
         if not t > 0.0:
             return
-        x0 = np.asarray(x0, dtype=np.float64).tolist()
-        x1 = np.asarray(x1, dtype=np.float64).tolist()
-        P0 = np.asarray(P0, dtype=np.float64)
-        P1 = np.asarray(P1, dtype=np.float64)
+        x0 = np.asarray(x0, dtype=np.float64).reshape(3).tolist()
+        x1 = np.asarray(x1, dtype=np.float64).reshape(3).tolist()
+        P0 = np.asarray(P0, dtype=np.float64).reshape(3, 3).tolist()
+        P1 = np.asarray(P1, dtype=np.float64).reshape(3, 3).tolist()
         n = self.noise
         c0, s0 = math.cos(x0[2]), math.sin(x0[2])
         dx, dy = x1[0] - x0[0], x1[1] - x0[1]
         vx, vy = c0 * dx + s0 * dy, -s0 * dx + c0 * dy  # posterior increment in the frame of x0
         z = (
             (vx * u0 + vy * u1) / t,
-            float(wrap_angle_jit(u2 - wrap_angle_jit(x1[2] - x0[2]))),
+            wrap_angle_float(u2 - wrap_angle_float(x1[2] - x0[2])),
         )
         R = (
-            max(0.5 * (float(P0[0, 0]) + float(P0[1, 1]) + float(P1[0, 0]) + float(P1[1, 1])), 1e-12),
-            max(float(P0[2, 2]) + float(P1[2, 2]), 1e-12),
+            max(0.5 * (P0[0][0] + P0[1][1] + P1[0][0] + P1[1][1]), 1e-12),
+            max(P0[2][2] + P1[2][2], 1e-12),
         )
         walk = (n.scale_walk**2 * t, n.drift_walk**2 * t)
+        b_now = self.b.tolist()
+        P_now = (self.P[0, 0].item(), self.P[1, 1].item())
         for i in range(2):
-            p = float(self.P[i, i]) + walk[i]  # predicted variance
+            p = P_now[i] + walk[i]  # predicted variance
             S = t * t * p + R[i]  # innovation variance
             K = p * t / S  # gain
-            b = float(self.b[i])
+            b = b_now[i]
             self.b[i] = b + K * (z[i] - t * b)
             self.P[i, i] = p - K * S * K
 
