@@ -9,7 +9,7 @@ import pytest
 
 from floorplans.floorplan import FREE, OCCUPIED, UNKNOWN
 from mapping.core.errors import ConfigError, DataFormatError
-from mapping.estimation.occupancy import OccupancyConfig, OccupancyGrid, logit
+from mapping.estimation.occupancy import BLOCK, OccupancyConfig, OccupancyGrid, logit
 from tests.conftest import box_world
 
 RES = 0.05
@@ -140,6 +140,34 @@ def test_free_cells_never_pass_the_hit(rng):
             assert len(ix) == max(abs(eix - int(pose[0] / RES)), abs(eiy - int(pose[1] / RES)))
             assert grid.log_odds[eiy, eix] == pytest.approx(logit(0.7))
             assert (grid.log_odds > 0).sum() == 1
+
+
+def test_rays_skip_clamped_blocks_without_changing_the_map(rng):
+    """Scans that clamp most of a room: the grid that skips blocks of clamped cells equals, bit for
+    bit, one that visits every cell, and each block's count is its number of cells above the clamp."""
+    cfg = OccupancyConfig()
+    shape = (77, 93)  # blocks cut at both borders
+    fast = OccupancyGrid(shape, RES, (0.0, 0.0, 0.0), cfg)
+    slow = OccupancyGrid(shape, RES, (0.0, 0.0, 0.0), cfg)
+    slow._open[:] = 1 << 30  # never 0: the reference visits every cell
+    angles = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+    for k in range(300):
+        pose = np.array([*rng.uniform([0.5, 0.5], [4.1, 3.4]), rng.uniform(-math.pi, math.pi)])
+        r = rng.uniform(0.1, 6.0, angles.size)
+        r[rng.random(angles.size) < 0.05] = np.nan  # no returns: the dimmed clearing
+        hit = rng.random(angles.size) < 0.9
+        for grid in (fast, slow):
+            grid.update(pose, r, angles, hit)
+    L = fast.log_odds
+    assert (L == cfg.clamp_min).mean() > 0.3  # the case the skip is for
+    np.testing.assert_array_equal(L, slow.log_odds)
+    np.testing.assert_array_equal(fast.observed(), slow.observed())
+    above = np.zeros(fast._open.shape, dtype=np.int64)
+    iy, ix = np.nonzero(L != cfg.clamp_min)
+    np.add.at(above, (iy // BLOCK, ix // BLOCK), 1)
+    np.testing.assert_array_equal(fast._open, above)
+    with pytest.raises(ValueError):
+        fast.log_odds[0, 0] = 1.0  # only update() writes the log odds (the counts stay right)
 
 
 def test_trinary_floorplan_and_points():

@@ -556,6 +556,7 @@ def mapper_step(
     born,
     nl,
     L,
+    L_open,
     moved_at,
     flag_at,
     mark,
@@ -593,7 +594,8 @@ def mapper_step(
     index, sums, counts, cells, means, born : the point map's arrays
     nl : (2,) int64
         The point map's used slots and live voxels (updated).
-    L, mark, miss : the occupancy grid's log odds, scan marks and this scan's misses; slot : its mark slot
+    L, L_open, mark, miss : the occupancy grid's log odds, its count per block of cells above the free
+        clamp, scan marks and this scan's misses; slot : its mark slot
     moved_at, flag_at : (H, W), (3, H, W) the adaptive gate's track memory (:func:`~mapping.estimation.gate.hold_tracked`)
     Wm, Wc : the sigma points' weights
     fb, bb, ib, lab0 : the work arrays of a :class:`StepBuffers`
@@ -981,6 +983,7 @@ def mapper_step(
         r_grid[j] = 0.0 if veiled[j] else r[j]
     _integrate_scan(
         L,
+        L_open,
         mark,
         miss,
         slot,

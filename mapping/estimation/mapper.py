@@ -488,7 +488,8 @@ class Mapper:
                 pm._means,
                 pm._born,
                 nl,
-                grid.log_odds,
+                grid._L,
+                grid._open,
                 self._moved_at,
                 self._flag_at,
                 grid._mark,
@@ -662,7 +663,7 @@ class Mapper:
             pm._means,
             pm._counts,
             pm._born,
-            grid.log_odds,
+            grid._L,
             grid.origin[0],
             grid.origin[1],
             1.0 / grid.resolution,
@@ -699,7 +700,7 @@ class Mapper:
                 self.steps,
                 g,
                 self._layout,
-                grid.log_odds,
+                grid._L,
             )
         return labels
 
@@ -708,7 +709,7 @@ class Mapper:
         ``below`` (default ``free_logodds``): space the beams have crossed freely."""
         below = self.gate.free_logodds if below is None else below
         grid = self.grid
-        L = grid.log_odds
+        L = grid._L
         out = np.empty(pts.shape[0], dtype=np.bool_)
         px, py = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
         _free_mask(L, px, py, grid.origin[0], grid.origin[1], grid.resolution, int(reach), float(below), out)

@@ -143,7 +143,9 @@ class OccupancyGrid:
     Attributes
     ----------
     log_odds
-        ``(height, width)`` float64 log odds ``l[iy, ix]``; 0 is the prior p = 0.5.
+        ``(height, width)`` float64 log odds ``l[iy, ix]``; 0 is the prior p = 0.5. A read-only
+        view: only :meth:`update` changes the log odds (it keeps a count per block of cells beside
+        them, :data:`BLOCK`).
     scans
         Number of scans integrated.
     """
@@ -181,7 +183,10 @@ class OccupancyGrid:
         )
         self.resolution = float(resolution)
         self.origin = (float(origin[0]), float(origin[1]), float(origin[2]))
-        self.log_odds = np.zeros((height, width), dtype=np.float64)  # l[iy, ix], 0 = prior p 0.5
+        self._L = np.zeros((height, width), dtype=np.float64)  # l[iy, ix], 0 = prior p 0.5
+        # _open[by, bx]: how many cells of the BLOCK x BLOCK block (by, bx) have log odds above the
+        # free clamp; a ray skips the blocks where none has (a miss cannot change a clamped cell)
+        self._open = _block_sizes(height, width)
         # _mark[iy, ix]: 0 never observed, 1 observed before the current cycle of slots, 2 j a miss
         # and 2 j + 1 a hit in the scan of slot j (1..127). One byte a cell keeps the per-scan
         # bookkeeping in cache; the slots restart every 127 scans.
@@ -199,17 +204,24 @@ class OccupancyGrid:
 
     # ------------------------------------------------------------------ geometry
     @property
+    def log_odds(self) -> NDArray[np.float64]:
+        """``(height, width)`` float64 log odds ``l[iy, ix]`` (a read-only view)."""
+        view = self._L.view()
+        view.flags.writeable = False
+        return view
+
+    @property
     def shape(self) -> tuple[int, int]:
         """``(height, width)`` in cells."""
-        return self.log_odds.shape  # type: ignore[return-value]
+        return self._L.shape  # type: ignore[return-value]
 
     @property
     def height(self) -> int:
-        return int(self.log_odds.shape[0])
+        return int(self._L.shape[0])
 
     @property
     def width(self) -> int:
-        return int(self.log_odds.shape[1])
+        return int(self._L.shape[1])
 
     def cell_to_world(self, ij: ArrayLike) -> NDArray[np.float64]:
         """World coordinates of the centres of cells ``(ix, iy)``, ``(N, 2)`` or ``(2,)``."""
@@ -284,7 +296,8 @@ class OccupancyGrid:
         """The compiled update of :meth:`update` for checked, contiguous inputs and the scan's ``slot``."""
         inv_res = 1.0 / self.resolution
         _integrate_scan(
-            self.log_odds,
+            self._L,
+            self._open,
             self._mark,
             self._miss,
             slot,
@@ -301,7 +314,7 @@ class OccupancyGrid:
     # ------------------------------------------------------------------ read-out
     def probability(self) -> NDArray[np.float64]:
         """Occupancy probability of every cell, ``p = 1 - 1 / (1 + exp(l))`` (Thrun et al. 2005, sec. 9.2)."""
-        return 1.0 - 1.0 / (1.0 + np.exp(self.log_odds))
+        return 1.0 - 1.0 / (1.0 + np.exp(self._L))
 
     def observed(self) -> NDArray[np.bool_]:
         """Cells that at least one beam has hit or crossed."""
@@ -311,8 +324,8 @@ class OccupancyGrid:
         """``(height, width)`` int8: :data:`OCCUPIED` above ``occupied_thresh``, :data:`FREE` below
         ``free_thresh``, :data:`UNKNOWN` otherwise (row 0 at the bottom)."""
         out = np.full(self.shape, UNKNOWN, dtype=np.int8)
-        out[self.log_odds < logit(self.config.free_thresh)] = FREE
-        out[self.log_odds > logit(self.config.occupied_thresh)] = OCCUPIED
+        out[self._L < logit(self.config.free_thresh)] = FREE
+        out[self._L > logit(self.config.occupied_thresh)] = OCCUPIED
         return out
 
     def to_floorplan(self, name: str = "constructed") -> Floorplan:
@@ -321,7 +334,7 @@ class OccupancyGrid:
 
     def occupied_points(self) -> NDArray[np.float64]:
         """``(N, 2)`` world coordinates of the centres of the occupied cells, metres."""
-        iy, ix = np.nonzero(self.log_odds > logit(self.config.occupied_thresh))
+        iy, ix = np.nonzero(self._L > logit(self.config.occupied_thresh))
         return self.cell_to_world(np.column_stack([ix, iy]))
 
     def __repr__(self) -> str:
@@ -333,8 +346,70 @@ class OccupancyGrid:
 
 # ---------------------------------------------------------------------- compiled kernel
 _MAX_SLOT = 127  # 2 * 127 + 1 = 255 is the largest uint8 mark
+_BLOCK_SHIFT = 3
+BLOCK = 1 << _BLOCK_SHIFT  # cells on a side of the blocks whose cells above the free clamp are counted
 _NO_RETURN_INV_TAU = 4.0  # 1 / tau: a surface of log odds l passes on 2 / (1 + exp(4 l)) of a no-return miss
 _NO_RETURN_TRACE = 1e-3  # a no-return beam stops where less than this fraction of its miss is left
+
+
+def _block_sizes(height: int, width: int) -> NDArray[np.int32]:
+    """``(ceil(H / BLOCK), ceil(W / BLOCK))`` the number of cells of each block (all above the free clamp at 0 log odds)."""
+    rows = np.minimum(BLOCK, height - BLOCK * np.arange(-(-height // BLOCK)))
+    cols = np.minimum(BLOCK, width - BLOCK * np.arange(-(-width // BLOCK)))
+    return np.ascontiguousarray(np.outer(rows, cols), dtype=np.int32)
+
+
+@njit(cache=True, nogil=True)
+def _store(L, open_, iy, ix, old, new, lmin):  # pragma: no cover - compiled
+    """``L[iy, ix] = new`` (its value was ``old``), keeping the block's count of cells above ``lmin``."""
+    L[iy, ix] = new
+    if old == lmin:
+        if new != lmin:
+            open_[iy >> _BLOCK_SHIFT, ix >> _BLOCK_SHIFT] += 1
+    elif new == lmin:
+        open_[iy >> _BLOCK_SHIFT, ix >> _BLOCK_SHIFT] -= 1
+
+
+@njit(cache=True, nogil=True)
+def _block_exit(m, n, fx, fy, gx, gy, x_major):  # pragma: no cover - compiled
+    """The first step after ``m`` (at most ``n + 1``) at which the ray's cell leaves the block of step ``m``.
+
+    Cell ``int(f + m g)`` on each axis is monotone in ``m``, so the steps inside one block are
+    consecutive. On the major axis (``|g| = 1``, exact) the exit is counted; on the other it is
+    found by bisection with the traversal's own expression.
+    """
+    cx = int(fx + m * gx)
+    cy = int(fy + m * gy)
+    bx = cx >> _BLOCK_SHIFT
+    by = cy >> _BLOCK_SHIFT
+    if x_major:
+        e = m + (BLOCK * (bx + 1) - cx if gx > 0.0 else cx - BLOCK * bx + 1)
+    else:
+        e = m + (BLOCK * (by + 1) - cy if gy > 0.0 else cy - BLOCK * by + 1)
+    if e > n + 1:
+        e = n + 1
+    # the minor axis: the last step before e still in the block, by bisection on (m, e]
+    lo = m  # inside
+    hi = e  # first step known to be outside, or n + 1
+    if x_major:
+        if int(fy + (e - 1) * gy) >> _BLOCK_SHIFT == by:
+            return e
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if int(fy + mid * gy) >> _BLOCK_SHIFT == by:
+                lo = mid
+            else:
+                hi = mid
+    else:
+        if int(fx + (e - 1) * gx) >> _BLOCK_SHIFT == bx:
+            return e
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if int(fx + mid * gx) >> _BLOCK_SHIFT == bx:
+                lo = mid
+            else:
+                hi = mid
+    return hi
 
 
 @njit(cache=True, nogil=True)
@@ -409,6 +484,7 @@ def _grazing_run(b, ranges, ux, uy, inv_res, jump_abs, jump_rel):  # pragma: no 
 @njit(cache=True, nogil=True)
 def _integrate_scan(
     L,
+    open_,
     mark,
     miss,
     k,
@@ -443,6 +519,10 @@ def _integrate_scan(
     before a finite endpoint is ``l_miss + (l_far - l_miss) d^2 / (d^2 + near^2)``
     (:func:`miss_weight`, ``near`` in cells); no-return beams add ``l_miss`` times ``2 / (1 + exp(4 l))`` of each cell crossed so
     far with log odds ``l > 0``.
+
+    ``open_`` counts, per block of ``BLOCK x BLOCK`` cells, the cells above the free clamp
+    ``lmin``, and every change of ``L`` keeps it. A miss cannot change a cell at ``lmin`` (every
+    miss is negative), so a ray leaves such a cell alone and jumps over the blocks whose count is 0.
     """
     H, W = L.shape
     B = ranges.shape[0]
@@ -464,8 +544,9 @@ def _integrate_scan(
             continue
         if mark[iy, ix] != hit_mark:
             mark[iy, ix] = hit_mark
-            v = L[iy, ix] + l_hit
-            L[iy, ix] = lmax if v > lmax else v
+            lc = L[iy, ix]
+            v = lc + l_hit
+            _store(L, open_, iy, ix, lc, lmax if v > lmax else v, lmin)
     # pass 1b: the surface between neighbouring endpoints is spared by this scan's misses
     if jump_abs > 0.0 or jump_rel > 0.0:
         for b in range(B - 1):
@@ -524,8 +605,9 @@ def _integrate_scan(
             if include_end and mark[iy, ix] < miss_mark:
                 mark[iy, ix] = miss_mark
                 miss[iy, ix] = l_miss
-                v = L[iy, ix] + l_miss
-                L[iy, ix] = lmin if v < lmin else v
+                lc = L[iy, ix]
+                v = lc + l_miss
+                _store(L, open_, iy, ix, lc, lmin if v < lmin else v, lmin)
             continue
         gx = (jx - ix) / n  # cell step per iteration: +-1 on the major axis, |g| <= 1 on the other
         gy = (jy - iy) / n
@@ -542,28 +624,36 @@ def _integrate_scan(
         if not include_end:
             n -= 1  # stop before the endpoint cell
         through = 1.0  # no-return beam: how much of its miss is left after the cells it crossed
-        for m in range(n + 1):
+        x_major = ax >= ay
+        m = 0
+        while m <= n:
             cx = int(fx + m * gx)
             cy = int(fy + m * gy)
+            if open_[cy >> _BLOCK_SHIFT, cx >> _BLOCK_SHIFT] == 0:
+                # every cell of the block is clamped at the free limit, where no miss changes it (and a
+                # no-return beam passes it undimmed): on to the ray's first cell outside the block
+                m = _block_exit(m, n, fx, fy, gx, gy, x_major)
+                continue
+            k_m = m
+            m += 1
             mk = mark[cy, cx]
+            lc = L[cy, cx]
             if not returned:
                 # a cell that holds a surface (log odds l > 0) may be the dark or glass wall that gave
                 # no return: it and the cells behind it keep a fraction 2 / (1 + exp(l / tau)) of the miss
-                lc = L[cy, cx]
                 if lc > 0.0:
                     through *= 2.0 / (1.0 + math.exp(lc * _NO_RETURN_INV_TAU))
                     if through < _NO_RETURN_TRACE:
                         break
             if mk > miss_mark:
                 continue  # hit in this scan
-            if L[cy, cx] == lmin:
+            if lc == lmin:
                 # clamped at the free limit: every miss is negative, so the cell stays at lmin whatever
-                # this scan's misses are; only its mark changes (its miss is read only while L > lmin)
-                mark[cy, cx] = miss_mark
+                # this scan's misses are (its mark and miss are left: they are read only while L > lmin)
                 continue
             lm = l_miss * through
             if dl != 0.0:
-                d = (n_end - m) * step + beyond
+                d = (n_end - k_m) * step + beyond
                 d2 = d * d
                 # the true ray's distance from the cell's centre: a ray through the middle of a cell
                 # cannot pass an object filling it, one along its edge may pass beside one
@@ -574,12 +664,12 @@ def _integrate_scan(
             if mk < miss_mark:
                 mark[cy, cx] = miss_mark
                 miss[cy, cx] = lm
-                v = L[cy, cx] + lm
-                L[cy, cx] = lmin if v < lmin else v
+                v = lc + lm
+                _store(L, open_, cy, cx, lc, lmin if v < lmin else v, lmin)
             elif lm < miss[cy, cx]:  # missed before in this scan, more weakly: the stronger miss counts
-                v = L[cy, cx] + (lm - miss[cy, cx])
+                v = lc + (lm - miss[cy, cx])
                 miss[cy, cx] = lm
-                L[cy, cx] = lmin if v < lmin else v
+                _store(L, open_, cy, cx, lc, lmin if v < lmin else v, lmin)
 
 
 drop_stale_kernels(__name__)  # cached kernels compile in other modules' kernels: mapping.core.jit_cache
