@@ -92,7 +92,10 @@ def main() -> int:
     stages = {k: np.zeros((args.rounds, n, 4)) for k in names}
     poses = {k: np.zeros((n, 3)) for k in names}
     for rnd in range(args.rounds):
-        mappers = {"after": Mapper(cfg.mapper, plan, src.start_pose), "before": BeforeMapper(before_cfg.mapper, plan, src.start_pose)}
+        mappers = {
+            "after": Mapper(cfg.mapper, plan, src.start_pose),
+            "before": BeforeMapper(before_cfg.mapper, plan, src.start_pose),
+        }
         for k in range(n):
             order = names if (k + rnd) % 2 == 0 else names[::-1]
             for name in order:
@@ -110,7 +113,9 @@ def main() -> int:
         sa = float(np.median(stages["after"][:, 1:, i]))
         sb = float(np.median(stages["before"][:, 1:, i]))
         print(f"  {stage:9s} kernel clock, median ms: after {sa:.4f}, before {sb:.4f}, ratio {sa / sb:.3f}")
-    print(f"largest difference of the estimates (m or rad): {float(np.abs(poses['after'] - poses['before']).max()):.3g}")
+    print(
+        f"largest difference of the estimates (m or rad): {float(np.abs(poses['after'] - poses['before']).max()):.3g}"
+    )
     ga, gb = mappers["after"].grid, mappers["before"].grid
     print(
         f"log odds equal: {np.array_equal(ga.log_odds, gb.log_odds)}, observed cells equal: "

@@ -151,7 +151,7 @@ def test_rays_skip_clamped_blocks_without_changing_the_map(rng):
     slow = OccupancyGrid(shape, RES, (0.0, 0.0, 0.0), cfg)
     slow._open[:] = 1 << 30  # never 0: the reference visits every cell
     angles = np.linspace(-math.pi, math.pi, 360, endpoint=False)
-    for k in range(300):
+    for _ in range(300):
         pose = np.array([*rng.uniform([0.5, 0.5], [4.1, 3.4]), rng.uniform(-math.pi, math.pi)])
         r = rng.uniform(0.1, 6.0, angles.size)
         r[rng.random(angles.size) < 0.05] = np.nan  # no returns: the dimmed clearing
