@@ -424,7 +424,8 @@ def _scan_terms(
     a positive weight.
 
     When the iterate is the first sigma point (the first pass starts at the prediction, which
-    is ``sigmas[0]``), its range and bearing are that sigma point's, computed once.
+    is ``sigmas[0]``), its range and bearing are that sigma point's, computed once; otherwise
+    its bearing, too, is the first sigma point's plus the small angle between the two lines of sight.
     """
     k = sigmas.shape[0]
     N = mx.shape[0]
@@ -457,11 +458,14 @@ def _scan_terms(
         if at_sigma0:
             er = r[j] - zr[0]
             eb = wrap_angle_jit(b[j] - (a0 - x_it[2]))
-        else:
+        else:  # the iterate lies within millimetres of sigma point 0 too: its bearing from a0 the same way
             ex = mx[t] - x_it[0]
             ey = my[t] - x_it[1]
             er = r[j] - math.sqrt(ex * ex + ey * ey)
-            eb = wrap_angle_jit(b[j] - (math.atan2(ey, ex) - x_it[2]))
+            c = dx0 * ey - dy0 * ex
+            d = dx0 * ex + dy0 * ey
+            bearing = a0 + _small_angle(c, d) if d > 0.0 and abs(c) <= _SERIES_TAN * d else math.atan2(ey, ex)
+            eb = wrap_angle_jit(b[j] - (bearing - x_it[2]))
         s_rr = 0.0
         s_bb = 0.0
         for i in range(k):
