@@ -557,6 +557,62 @@ def _grow(hb, hk, hh, hi, hj):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _edge_min(a, b, c, lo, hi):  # pragma: no cover - compiled
+    # the minimum of the convex quadratic a t^2 + 2 b t + c over t in [lo, hi] (a > 0)
+    t = min(max(-b / a, lo), hi)
+    return (a * t + 2.0 * b) * t + c
+
+
+@njit(cache=True)
+def _box_prior_q(x0, x1, y0, y1, wt, wc, ch, sh, use_arc, arc, cph, sph, cv, sv):  # pragma: no cover - compiled
+    """A lower bound of the translation prior's exponent ``q`` (the prior is ``exp(-q)``) over the offsets
+    ``[x0, x1] x [y0, y1]`` (m) from the prediction: the anisotropic Gaussian's exact minimum over the box
+    plus a lower bound of the arc term.
+
+    The Gaussian part ``0.5 (wt al^2 + wc ac^2)`` (``al, ac``: the offset along and across the predicted
+    heading) is convex: 0 when the box holds the prediction, else its minimum lies on one of the four
+    edges, each a clamped one-dimensional quadratic. The arc term ``0.5 c^2 / (s0 + s1 |a|)^2`` is at
+    least ``0.5 min c^2 / (s0 + s1 max |a|)^2`` over the box, and ``c`` and ``a`` are affine in the offset,
+    so both extremes lie at the corners (0 for ``c`` when the corners' signs differ). A sum of lower
+    bounds bounds the sum, so the block bound stays an upper bound of its translations' scores
+    (Land and Doig 1960); a slack of 1e-9 relative keeps rounding from cutting an exact leaf.
+    """
+    q = 0.0
+    if not (x0 <= 0.0 <= x1 and y0 <= 0.0 <= y1):
+        # q(ox, oy) = 0.5 (A ox^2 + 2 B ox oy + C oy^2)
+        A = wt * ch * ch + wc * sh * sh
+        B = (wt - wc) * ch * sh
+        C = wt * sh * sh + wc * ch * ch
+        m = _edge_min(C, B * x0, A * x0 * x0, y0, y1)  # the edge ox = x0, over oy
+        m = min(m, _edge_min(C, B * x1, A * x1 * x1, y0, y1))
+        m = min(m, _edge_min(A, B * y0, C * y0 * y0, x0, x1))  # the edge oy = y0, over ox
+        m = min(m, _edge_min(A, B * y1, C * y1 * y1, x0, x1))
+        q = 0.5 * max(m, 0.0)
+    if use_arc:
+        cmin = np.inf
+        amax = 0.0
+        pos = False
+        neg = False
+        for corner in range(4):
+            ox = x0 if corner & 1 == 0 else x1
+            oy = y0 if corner & 2 == 0 else y1
+            al = ch * ox + sh * oy
+            ac = -sh * ox + ch * oy
+            tx = arc[0] + cv * al - sv * ac
+            ty = arc[1] + sv * al + cv * ac
+            along = cph * tx + sph * ty
+            across = -sph * tx + cph * ty
+            pos |= across >= 0.0
+            neg |= across <= 0.0
+            cmin = min(cmin, abs(across))
+            amax = max(amax, abs(along))
+        if not (pos and neg):
+            sc = arc[3] + arc[4] * amax
+            q += 0.5 * cmin * cmin / (sc * sc)
+    return q * (1.0 - 1e-9)
+
+
+@njit(cache=True)
 def _best_first(
     P, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, wt, wr, wc, ch, sh0, arc
 ):  # pragma: no cover - compiled
@@ -574,6 +630,18 @@ def _best_first(
     hh = np.empty(cap, dtype=np.int64)
     hi = np.empty(cap, dtype=np.int64)
     hj = np.empty(cap, dtype=np.int64)
+    # the arc prior (arc[3] > 0): per rotation, the direction of the chord of the turn from the last pose
+    use_arc = arc[3] > 0.0
+    cph = np.empty(K)
+    sph = np.empty(K)
+    for k in range(K):
+        phi = 0.5 * (arc[2] + (k - m) * step)
+        cph[k] = math.cos(phi)
+        sph[k] = math.sin(phi)
+    cv, sv = math.cos(arc[2]), math.sin(arc[2])
+    # the blocks' prior bound: the isotropic one at the nearest translation (exact for an isotropic prior and
+    # no arc), or the tighter box bound of the anisotropic prior and the arc (_box_prior_q); either is exact
+    tight = use_arc or wc != wt
     # the bounds read only the positive points' cells; the others' are found when a rotation first reaches a leaf
     whole = np.zeros(K, dtype=np.bool_)
     size = 0
@@ -587,18 +655,15 @@ def _best_first(
             for b in range(nb):
                 lo2, up2 = b * top, min(b * top + top - 1, span - 1)
                 ey = 0.0 if lo2 <= n <= up2 else min(abs(lo2 - n), abs(up2 - n)) * res
-                prior = math.exp(-rp - 0.5 * wt * (ex * ex + ey * ey))
+                if tight:
+                    x0, x1 = (lo - n) * res, (up - n) * res
+                    y0, y1 = (lo2 - n) * res, (up2 - n) * res
+                    q = _box_prior_q(x0, x1, y0, y1, wt, wc, ch, sh0, use_arc, arc, cph[k], sph[k], cv, sv)
+                    prior = math.exp(-rp - q)
+                else:
+                    prior = math.exp(-rp - 0.5 * wt * (ex * ex + ey * ey))
                 bnd = _block_bound(P[depth], ix_all[k], iy_all[k], w, n_pos, a * top, b * top) * prior
                 size = _heap_push(hb, hk, hh, hi, hj, size, bnd, k, depth, a * top, b * top)
-    # the arc prior (arc[3] > 0): per rotation, the direction of the chord of the turn from the last pose
-    use_arc = arc[3] > 0.0
-    cph = np.empty(K)
-    sph = np.empty(K)
-    for k in range(K):
-        phi = 0.5 * (arc[2] + (k - m) * step)
-        cph[k] = math.cos(phi)
-        sph[k] = math.sin(phi)
-    cv, sv = math.cos(arc[2]), math.sin(arc[2])
     # nothing scoring above 0: the prediction's cell
     best = 0.0
     bk, bi, bj = m, n, n
@@ -645,7 +710,13 @@ def _best_first(
                     continue
                 uj = min(j + half - 1, span - 1)
                 ey = 0.0 if j <= n <= uj else min(abs(j - n), abs(uj - n)) * res
-                prior = math.exp(-rp - 0.5 * wt * (ex * ex + ey * ey))
+                if tight:
+                    x0, x1 = (i - n) * res, (up - n) * res
+                    y0, y1 = (j - n) * res, (uj - n) * res
+                    q = _box_prior_q(x0, x1, y0, y1, wt, wc, ch, sh0, use_arc, arc, cph[k], sph[k], cv, sv)
+                    prior = math.exp(-rp - q)
+                else:
+                    prior = math.exp(-rp - 0.5 * wt * (ex * ex + ey * ey))
                 bnd = _block_bound(P[h - 1], ix_all[k], iy_all[k], w, n_pos, i, j) * prior
                 if bnd > best:
                     if size == hb.shape[0]:

@@ -56,7 +56,7 @@ from mapping.estimation.gate import (
 )
 from mapping.estimation.loop_closure import angular_window, match_against_submap, search_window
 from mapping.estimation.pose_graph import LoopEdge, PoseGraph
-from mapping.estimation.submaps import Submap, refine_pose, surface_points
+from mapping.estimation.submaps import BufferPool, Submap, refine_pose, surface_points
 
 __all__ = ["LidarSlam", "LidarSlamConfig", "SlamResult"]
 
@@ -267,7 +267,9 @@ class LidarSlam:
         self.rejected = 0  # loop searches whose match failed the score or information checks
         self.unconfirmed = 0  # closures that passed them but no other closure agreed with
         self._candidates: list[LoopEdge] = []  # closures waiting for one that agrees
-        self._cached: list[int] = []  # submaps whose search pyramid is kept, least recently searched first
+        self._cached: list[int] = []  # finished submaps whose fields are kept, least recently searched first
+        self._pool = BufferPool()  # the arrays the submaps' fields are built into, shared (bounded)
+        self._placed: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}  # submap: (frame, centre), until a solve
         self._pending = 0
         self.solves = 0  # graph optimisations so far (a caller redraws the map when it changes)
         self._prev: tuple[NDArray[np.float64], NDArray[np.int8]] | None = None
@@ -378,7 +380,7 @@ class LidarSlam:
         static_pts = self._world(pose, surf)
         if k % max(1, cfg.scans_per_submap // 2) == 0:
             half = cfg.refine_half_scans / cfg.surface_spacing_m  # a scan lays 1 / spacing weight per metre
-            sm = Submap(len(self.submaps), k, pose, cfg.resolution_m, cfg.sigma_m, half)
+            sm = Submap(len(self.submaps), k, pose, cfg.resolution_m, cfg.sigma_m, half, self._pool)
             self.submaps.append(sm)
             self.active.append(sm)
         for sm in self.active:
@@ -411,8 +413,11 @@ class LidarSlam:
         for sm in self.submaps:
             if not sm.finished or k - sm.scans[-1] < cfg.loop_min_separation:
                 continue
-            frame = compose(self.graph.poses[sm.anchor], relative(sm.anchor_pose, np.zeros(3)))
-            centre = compose(frame, np.array([*sm.centre(), 0.0]))[:2]
+            placed = self._placed.get(sm.index)
+            if placed is None:  # the anchor's graph pose changes only in a solve, which clears these
+                frame = compose(self.graph.poses[sm.anchor], relative(sm.anchor_pose, np.zeros(3)))
+                placed = self._placed[sm.index] = (frame, compose(frame, np.array([*sm.centre(), 0.0]))[:2])
+            frame, centre = placed
             d = math.hypot(centre[0] - g[0], centre[1] - g[1])
             if d <= cfg.loop_max_distance_m:
                 cands.append((d, sm.index, sm, frame))
@@ -425,7 +430,7 @@ class LidarSlam:
                 self._cached.remove(sm.index)
             self._cached.append(sm.index)  # most recently searched last
             while len(self._cached) > 2 * cfg.loop_max_candidates:
-                self.submaps[self._cached.pop(0)].drop_pyramid()
+                self.submaps[self._cached.pop(0)].drop_fields()
             edge = match_against_submap(
                 sm,
                 frame,
@@ -520,6 +525,7 @@ class LidarSlam:
 
     def _solve(self) -> None:
         poses = self.graph.optimize()
+        self._placed.clear()
         self._pending = 0
         self.solves += 1
         self.correction = relative(self.local[-1], np.zeros(3))  # local^-1

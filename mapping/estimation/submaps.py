@@ -69,7 +69,7 @@ def smooth_field(
     sigma: float,
     margin: float,
     weights: NDArray[np.float64] | None = None,
-    buffers: dict[str, NDArray] | None = None,
+    buffers: BufferPool | dict[str, NDArray] | None = None,
 ) -> SmoothField:
     """The smooth field ``M = min(D, FIELD_CEILING) / FIELD_CEILING`` of the points ``m_j`` ``(N, 2)`` with splat ``weights``, sampled.
 
@@ -89,8 +89,7 @@ def smooth_field(
     n, origin = grid
     _occupancy(n)  # per cell, in place: 1 - exp(-n), about 0.63 for one point, towards 1 for many
     D = _blurred(n, res, sigma, _take(buffers, "M", n.shape, np.float64, zero=False))  # a wall peaks at 1
-    if buffers is not None:
-        buffers["n"] = n  # the splat grid is not part of the field: kept for the next one
+    _give(buffers, "n", n)  # the splat grid is not part of the field: kept for the next one
     # saturated at one wall's worth: a lone far return counts as much as a dense near wall (which picks
     # the right basin among sparse returns); the refinement uses surface_field, whose ridge is not moved
     _saturate(D, FIELD_CEILING)
@@ -154,22 +153,77 @@ def _extent(px, py):  # pragma: no cover - compiled
     return finite, x0, y0, x1, y1
 
 
-def _take(
-    buffers: dict[str, NDArray] | None, key: str, shape: tuple[int, ...], dtype: type, zero: bool = True
-) -> NDArray:
-    """An array of ``shape``: ``buffers[key]`` taken out of the pool when it has that shape and type
-    (zeroed when ``zero``), else a new one.
+class BufferPool:
+    """Free arrays to build fields into, shared by the submaps of one run.
 
-    A submap's fields are rebuilt after every insertion at nearly the same size; writing into the
-    last build's arrays, whose pages are already mapped, saves the page faults of fresh
-    allocations of tens of megabytes (about a fifth of the CPU time on acapulco).
+    A field is rebuilt after every insertion, and every new submap builds fields of about the
+    size of the last one's; writing into arrays whose pages are already mapped saves the page
+    faults of fresh allocations of tens of megabytes (about a fifth of the CPU time on acapulco).
+    An array is taken by the first ``prod(shape)`` elements of a free array at least that large
+    (a view, reshaped), so arrays of a different shape serve too; every element a build reads is
+    written first (or zeroed by :func:`_take`), so the fields are the same as in new arrays. At
+    most ``per_key`` free arrays are kept per key, so the pool holds a bounded amount whatever the
+    run's length.
     """
-    a = None if buffers is None else buffers.pop(key, None)
-    if a is None or a.shape != tuple(shape) or a.dtype != dtype:
+
+    def __init__(self, per_key: int = 4) -> None:
+        self.per_key = int(per_key)
+        self._free: dict[str, list[NDArray]] = {}
+
+    def take(self, key: str, shape: tuple[int, ...], dtype: type) -> NDArray | None:
+        """A free array's first ``prod(shape)`` elements as an array of ``shape`` (not zeroed), or None."""
+        need = math.prod(shape)
+        free = self._free.get(key, [])
+        fits = [a for a in free if a.dtype == dtype and a.size >= need]
+        if not fits:
+            return None
+        a = min(fits, key=lambda b: b.size)
+        del free[next(i for i, b in enumerate(free) if b is a)]  # by identity (== compares arrays)
+        return a.reshape(-1)[:need].reshape(shape)
+
+    def give(self, key: str, array: NDArray | None) -> None:
+        """Return an array no field uses any more (the memory it views is kept for the next :meth:`take`)."""
+        if array is None:
+            return
+        owner = array if array.base is None else array.base
+        if not (isinstance(owner, np.ndarray) and owner.flags.c_contiguous):
+            return
+        free = self._free.setdefault(key, [])
+        if any(a is owner for a in free):
+            return
+        free.append(owner)
+        if len(free) > self.per_key:
+            del free[min(range(len(free)), key=lambda i: free[i].size)]
+
+    def nbytes(self) -> int:
+        """Bytes held by the free arrays."""
+        return sum(a.nbytes for free in self._free.values() for a in free)
+
+
+def _take(
+    buffers: BufferPool | dict[str, NDArray] | None, key: str, shape: tuple[int, ...], dtype: type, zero: bool = True
+) -> NDArray:
+    """An array of ``shape``: taken from ``buffers`` (a :class:`BufferPool`, or a dict whose ``key`` entry
+    serves when it has that shape and type), zeroed when ``zero``, else a new one."""
+    if isinstance(buffers, BufferPool):
+        a = buffers.take(key, tuple(shape), dtype)
+    else:
+        a = None if buffers is None else buffers.pop(key, None)
+        if a is not None and (a.shape != tuple(shape) or a.dtype != dtype):
+            a = None
+    if a is None:
         return np.zeros(shape, dtype=dtype) if zero else np.empty(shape, dtype=dtype)
     if zero:
         a.fill(0)
     return a
+
+
+def _give(buffers: BufferPool | dict[str, NDArray] | None, key: str, array: NDArray) -> None:
+    # an array no field uses any more, back to the buffers
+    if isinstance(buffers, BufferPool):
+        buffers.give(key, array)
+    elif buffers is not None:
+        buffers[key] = array
 
 
 def _splatted(
@@ -177,7 +231,7 @@ def _splatted(
     resolution: float,
     margin: float,
     weights: NDArray[np.float64] | None,
-    buffers: dict[str, NDArray] | None = None,
+    buffers: BufferPool | dict[str, NDArray] | None = None,
 ) -> tuple[NDArray[np.float64], tuple[float, float]] | None:
     """The points' weights splatted bilinearly on a grid covering their extent plus ``margin``, and its origin."""
     res = float(resolution)
@@ -232,7 +286,7 @@ def surface_field(
     margin: float,
     half_weight: float,
     weights: NDArray[np.float64] | None = None,
-    buffers: dict[str, NDArray] | None = None,
+    buffers: BufferPool | dict[str, NDArray] | None = None,
 ) -> SurfaceField:
     """The refinement field ``M = D / (D + half_weight)`` of the points ``m_j`` ``(N, 2)`` with weights ``w_j``.
 
@@ -843,6 +897,7 @@ class Submap:
         resolution: float,
         sigma: float,
         half_weight: float,
+        pool: BufferPool | None = None,
     ):
         self.index = int(index)
         self.anchor = int(anchor)
@@ -851,14 +906,16 @@ class Submap:
         self.sigma = float(sigma)
         self.half_weight = float(half_weight)
         self.scans: list[int] = []
-        self._points: list[NDArray[np.float64]] = []
-        self._weights: list[NDArray[np.float64]] = []
+        # every inserted point and its weight, in insertion order, in arrays grown by doubling (the first
+        # _count rows hold them): appending a scan copies only its own points
+        self._xy = np.empty((0, 2))
+        self._w = np.empty(0)
+        self._count = 0
         self._field: SmoothField | None = None
         self._surface: SurfaceField | None = None
         self._pyramid: FieldPyramid | None = None
         self._centre: NDArray[np.float64] | None = None
-        self._stacked: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
-        self._buffers: dict[str, NDArray] = {}  # the stale fields' arrays, written into by the next build
+        self._pool = BufferPool() if pool is None else pool  # arrays the fields are built into
         self.finished = False
 
     def __len__(self) -> int:
@@ -866,41 +923,58 @@ class Submap:
 
     def insert(self, scan: int, points_world: NDArray[np.float64], weights: NDArray[np.float64]) -> None:
         """Add scan ``scan``'s points (front end's frame) with their splat weights."""
+        pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 2)
+        w = np.asarray(weights, dtype=np.float64).reshape(-1)
         self.scans.append(int(scan))
-        self._points.append(np.asarray(points_world, dtype=np.float64))
-        self._weights.append(np.asarray(weights, dtype=np.float64))
+        end = self._count + pts.shape[0]
+        if end > self._xy.shape[0]:
+            cap = max(end, 2 * self._xy.shape[0], 1024)
+            xy, ww = np.empty((cap, 2)), np.empty(cap)
+            xy[: self._count] = self._xy[: self._count]
+            ww[: self._count] = self._w[: self._count]
+            self._xy, self._w = xy, ww
+        self._xy[self._count : end] = pts
+        self._w[self._count : end] = w
+        self._count = end
         # the fields are stale: their arrays go to the pool for the next build (nothing outside the
         # submap keeps a field past an insertion: the front end reads them within one scan)
+        self._release_fields()
+        self._centre = None
+
+    def _release_fields(self) -> None:
+        # the fields' arrays back to the pool; the fields are built again when next asked for
         if self._field is not None:
-            self._buffers["M"] = self._field.M
+            self._pool.give("M", self._field.M)
         if self._surface is not None:
-            self._buffers["K"], self._buffers["G"] = self._surface.K, self._surface.G
+            self._pool.give("K", self._surface.K)
+            self._pool.give("G", self._surface.G)
         if self._pyramid is not None:
-            self._buffers["P"] = self._pyramid.levels
+            self._pool.give("P", self._pyramid.levels)
         self._field = None
         self._surface = None
         self._pyramid = None
-        self._centre = None
-        self._stacked = None
 
     def finish(self) -> None:
-        """Mark the submap finished (no more insertions) and free the build buffers and the pyramid."""
+        """Mark the submap finished (no more insertions) and release its fields.
+
+        A finished submap keeps only its points (the map) and their centre: its search field and
+        pyramid are built again from the points when a loop search needs them, the same to every
+        bit (the same points through the same functions), and released by :meth:`drop_fields`;
+        the refinement field is only the front end's. So a run holds the fields of the active
+        submaps and of the few that loop searches keep, whatever its length.
+        """
         self.finished = True
-        self._buffers = {}
-        self._pyramid = None
+        self._release_fields()
+        self._xy = self._xy[: self._count].copy()  # no spare capacity
+        self._w = self._w[: self._count].copy()
 
     def points(self) -> NDArray[np.float64]:
-        """``(N, 2)`` every inserted point, front end's frame (cached until the next insertion)."""
-        return self._stack()[0]
+        """``(N, 2)`` every inserted point, front end's frame (a view, valid until the next insertion)."""
+        return self._xy[: self._count]
 
     def _stack(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        # every inserted point and its weight, stacked once per insertion for both fields and the centre
-        if self._stacked is None:
-            if self._points:
-                self._stacked = (np.vstack(self._points), np.concatenate(self._weights))
-            else:
-                self._stacked = (np.zeros((0, 2)), np.zeros(0))
-        return self._stacked
+        # every inserted point and its weight
+        return self._xy[: self._count], self._w[: self._count]
 
     def _margin(self) -> float:
         return 4.0 * self.sigma + 1.0  # m; the fields reach past the points by the blur and a metre
@@ -909,7 +983,7 @@ class Submap:
         """The search field of the submap's points (:func:`smooth_field`; cached until the next insertion)."""
         if self._field is None:
             pts, w = self._stack()
-            self._field = smooth_field(pts, self.resolution, self.sigma, self._margin(), w, self._buffers)
+            self._field = smooth_field(pts, self.resolution, self.sigma, self._margin(), w, self._pool)
         return self._field
 
     def surface_field(self) -> SurfaceField:
@@ -917,19 +991,29 @@ class Submap:
         if self._surface is None:
             pts, w = self._stack()
             self._surface = surface_field(
-                pts, self.resolution, self.sigma, self._margin(), self.half_weight, w, self._buffers
+                pts, self.resolution, self.sigma, self._margin(), self.half_weight, w, self._pool
             )
         return self._surface
 
     def drop_pyramid(self) -> None:
-        """Free the cached pyramid (it holds several copies of the field)."""
+        """Release the cached pyramid (it holds several copies of the field)."""
+        if self._pyramid is not None:
+            self._pool.give("P", self._pyramid.levels)
         self._pyramid = None
+
+    def drop_fields(self) -> None:
+        """Release every field and the pyramid (a finished submap builds them again when asked)."""
+        self._release_fields()
 
     def pyramid(self, depth: int) -> FieldPyramid:
         """The field's :class:`~mapping.estimation.correlative.FieldPyramid` of ``depth`` levels above it (cached with the field)."""
         if self._pyramid is None or self._pyramid.levels.shape[0] - 1 != int(depth):
+            self.drop_pyramid()
             f = self.field()
-            self._pyramid = field_pyramid(f.M, f.origin, f.resolution, int(depth), self._buffers.pop("P", None))
+            pad = 1 << int(depth)
+            shape = (int(depth) + 1, f.M.shape[0] + pad, f.M.shape[1] + pad)
+            out = self._pool.take("P", shape, np.float32)
+            self._pyramid = field_pyramid(f.M, f.origin, f.resolution, int(depth), out)
         return self._pyramid
 
     def centre(self) -> NDArray[np.float64]:
