@@ -249,6 +249,27 @@ class SlamResult:
     loop_residuals: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))  # sigmas, after optimisation
 
 
+_ORIGIN = (0.0, 0.0, 0.0)
+
+
+def _wrap(a: float) -> float:
+    # an angle to (-pi, pi], as mapping.core.se2.wrap_angle
+    return math.pi - (math.pi - a) % (2.0 * math.pi)
+
+
+def _compose3(p, u) -> tuple[float, float, float]:
+    """:func:`mapping.core.se2.compose` of one pose and one increment on floats."""
+    c, s = math.cos(p[2]), math.sin(p[2])
+    return (p[0] + c * u[0] - s * u[1], p[1] + s * u[0] + c * u[1], _wrap(p[2] + u[2]))
+
+
+def _relative3(a, b) -> tuple[float, float, float]:
+    """:func:`mapping.core.se2.relative` of two poses on floats."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return (c * dx + s * dy, -s * dx + c * dy, _wrap(b[2] - a[2]))
+
+
 class LidarSlam:
     """Online lidar SLAM; feed scans with :meth:`step`, then :meth:`finish`."""
 
@@ -269,7 +290,9 @@ class LidarSlam:
         self._candidates: list[LoopEdge] = []  # closures waiting for one that agrees
         self._cached: list[int] = []  # finished submaps whose fields are kept, least recently searched first
         self._pool = BufferPool()  # the arrays the submaps' fields are built into, shared (bounded)
-        self._placed: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}  # submap: (frame, centre), until a solve
+        self._placed: dict[
+            int, tuple[NDArray[np.float64], NDArray[np.float64]]
+        ] = {}  # submap: (frame, centre), until a solve
         self._pending = 0
         self.solves = 0  # graph optimisations so far (a caller redraws the map when it changes)
         self._prev: tuple[NDArray[np.float64], NDArray[np.int8]] | None = None
@@ -475,7 +498,7 @@ class LidarSlam:
         med = float(np.median([self.scores[s] for s in sm.scans]))
 
         def lever(s: int) -> tuple[float, int]:
-            d = math.hypot(*(self.local[s][:2] - pose[:2]))
+            d = math.hypot(self.local[s][0] - pose[0], self.local[s][1] - pose[1])
             return d * max(1.0, med / max(self.scores[s], 1e-6)) ** 2, s
 
         q = min(sm.scans, key=lever)
@@ -495,8 +518,9 @@ class LidarSlam:
         """
         cfg = self.config
         fe = self.local
-        loop = compose(compose(relative(a.relative, np.zeros(3)), relative(fe[a.i], fe[b.i])), b.relative)
-        err = relative(relative(fe[a.j], fe[b.j]), loop)
+        # on plain floats (a test, not an estimate: numpy's per-call overhead made it a tenth of the run)
+        loop = _compose3(_compose3(_relative3(a.relative, _ORIGIN), _relative3(fe[a.i], fe[b.i])), b.relative)
+        err = _relative3(_relative3(fe[a.j], fe[b.j]), loop)
         dth = math.degrees(abs(math.atan2(math.sin(err[2]), math.cos(err[2]))))
         return math.hypot(err[0], err[1]) <= cfg.loop_agree_m and dth <= cfg.loop_agree_deg
 

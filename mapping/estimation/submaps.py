@@ -160,25 +160,28 @@ class BufferPool:
     size of the last one's; writing into arrays whose pages are already mapped saves the page
     faults of fresh allocations of tens of megabytes (about a fifth of the CPU time on acapulco).
     An array is taken by the first ``prod(shape)`` elements of a free array at least that large
-    (a view, reshaped), so arrays of a different shape serve too; every element a build reads is
+    (a view, reshaped), so arrays of a different shape serve too, and a new one is made with room
+    to spare; every element a build reads is
     written first (or zeroed by :func:`_take`), so the fields are the same as in new arrays. At
     most ``per_key`` free arrays are kept per key, so the pool holds a bounded amount whatever the
     run's length.
     """
 
-    def __init__(self, per_key: int = 4) -> None:
+    def __init__(self, per_key: int = 2, headroom: float = 1.25) -> None:
         self.per_key = int(per_key)
+        self.headroom = float(headroom)  # a new array holds this many times what is asked (the next grid may be larger)
         self._free: dict[str, list[NDArray]] = {}
 
-    def take(self, key: str, shape: tuple[int, ...], dtype: type) -> NDArray | None:
-        """A free array's first ``prod(shape)`` elements as an array of ``shape`` (not zeroed), or None."""
+    def take(self, key: str, shape: tuple[int, ...], dtype: type) -> NDArray:
+        """An array of ``shape`` (not zeroed): the first ``prod(shape)`` elements of the smallest free array that
+        holds them, or of a new one with ``headroom`` (its pages past what is written are never touched)."""
         need = math.prod(shape)
         free = self._free.get(key, [])
-        fits = [a for a in free if a.dtype == dtype and a.size >= need]
-        if not fits:
-            return None
-        a = min(fits, key=lambda b: b.size)
-        del free[next(i for i, b in enumerate(free) if b is a)]  # by identity (== compares arrays)
+        fits = [i for i, a in enumerate(free) if a.dtype == dtype and a.size >= need]
+        if fits:
+            a = free.pop(min(fits, key=lambda i: free[i].size))
+        else:
+            a = np.empty(int(need * self.headroom) + 1, dtype=dtype)
         return a.reshape(-1)[:need].reshape(shape)
 
     def give(self, key: str, array: NDArray | None) -> None:
@@ -211,8 +214,8 @@ def _take(
         a = None if buffers is None else buffers.pop(key, None)
         if a is not None and (a.shape != tuple(shape) or a.dtype != dtype):
             a = None
-    if a is None:
-        return np.zeros(shape, dtype=dtype) if zero else np.empty(shape, dtype=dtype)
+        if a is None:
+            return np.zeros(shape, dtype=dtype) if zero else np.empty(shape, dtype=dtype)
     if zero:
         a.fill(0)
     return a
