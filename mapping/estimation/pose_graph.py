@@ -49,6 +49,9 @@ class PoseGraph:
     poses: list[NDArray[np.float64]] = field(default_factory=list)  # initial guesses (front end, then optimised)
     odometry: list[tuple[int, int, NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=list)
     loops: list[LoopEdge] = field(default_factory=list)
+    # GTSAM factors of the edges so far, made once (the edges never change; the graph is rebuilt from them)
+    _odometry_factors: list = field(default_factory=list, repr=False)
+    _loop_factors: list = field(default_factory=list, repr=False)
 
     def add_node(self, guess: NDArray[np.float64]) -> int:
         """Add a scan node with its initial guess; returns its index."""
@@ -73,15 +76,19 @@ class PoseGraph:
             gtsam.PriorFactorPose2(0, gtsam.Pose2(*p0), gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-4, 1e-4, 1e-5])))
         )
         huber = gtsam.noiseModel.mEstimator.Huber.Create(float(self.odometry_scale)) if self.odometry_scale else None
-        for i, j, rel, cov in self.odometry:
+        for i, j, rel, cov in self.odometry[len(self._odometry_factors) :]:
             noise = gtsam.noiseModel.Gaussian.Covariance(cov)
             if huber is not None:  # a wrong front-end step can give way to the loops around it
                 noise = gtsam.noiseModel.Robust.Create(huber, noise)
-            g.add(gtsam.BetweenFactorPose2(i, j, gtsam.Pose2(*rel), noise))
+            self._odometry_factors.append(gtsam.BetweenFactorPose2(i, j, gtsam.Pose2(*rel), noise))
         kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(float(self.cauchy_scale))
-        for e in self.loops:
+        for e in self.loops[len(self._loop_factors) :]:
             noise = gtsam.noiseModel.Robust.Create(kernel, gtsam.noiseModel.Gaussian.Covariance(e.covariance))
-            g.add(gtsam.BetweenFactorPose2(e.i, e.j, gtsam.Pose2(*e.relative), noise))
+            self._loop_factors.append(gtsam.BetweenFactorPose2(e.i, e.j, gtsam.Pose2(*e.relative), noise))
+        for f in self._odometry_factors:  # the same factors in the same order as a graph made from scratch
+            g.add(f)
+        for f in self._loop_factors:
+            g.add(f)
         for k, p in enumerate(self.poses):
             v.insert(k, gtsam.Pose2(*p))
         return g, v

@@ -314,7 +314,7 @@ def surface_field(
         return SurfaceField(np.zeros((1, 1)), np.zeros((1, 1, 5)), (0.0, 0.0), res, float(half_weight), 0)
     px, py, w, ox, oy, W, H = grid
     K = _take(buffers, "K", (H, W), np.float64)  # apart from G: the empty test reads K alone
-    G = _take(buffers, "G", (H, W, 5), np.float64)
+    G = _take(buffers, "G", (H, W, 5), np.float64, zero=False)  # a cell's moments are zeroed at its first point
     _bin_moments(px, py, w, ox, oy, res, K, G)
     widest = _cell_gaussians(K, G, ox, oy, res, float(sigma))
     # a cell's mean lies within a cell of its centre, its support within sqrt(Q * widest variance) of its mean
@@ -335,7 +335,8 @@ def _bilinear_corner(x, y, ox, oy, res):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _bin_moments(px, py, w, ox, oy, res, K, G):  # pragma: no cover - compiled
-    """Accumulate per cell the bilinear weight (``K``) and its first and second moments about the cell's centre (``G``)."""
+    """Accumulate per cell the bilinear weight (``K``, zeroed) and its first and second moments about the cell's
+    centre (``G``, whose cells are zeroed here: only the cells a point reaches are ever read)."""
     H, W = K.shape[0], K.shape[1]
     for p in range(px.shape[0]):
         i0, j0, ax, ay = _bilinear_corner(px[p], py[p], ox, oy, res)
@@ -347,6 +348,11 @@ def _bin_moments(px, py, w, ox, oy, res, K, G):  # pragma: no cover - compiled
                     b = w[p] * (ax if di else 1.0 - ax) * (ay if dj else 1.0 - ay)
                     dx = px[p] - (ox + (i + 0.5) * res)
                     dy = py[p] - (oy + (j + 0.5) * res)
+                    if K[j, i] == 0.0:
+                        # G is not zeroed beforehand (only K is): a cell's moments start at its first point with
+                        # weight (while K is 0, every earlier term was 0 too, so this is the same sum)
+                        for c in range(5):
+                            G[j, i, c] = 0.0
                     K[j, i] += b
                     G[j, i, 0] += b * dx
                     G[j, i, 1] += b * dy
