@@ -299,3 +299,70 @@ def test_one_scan_matched_on_two_overlapping_submaps_does_not_confirm_itself():
     assert slam.graph.loops == []
     assert slam._confirm(closure(15, 122, 1))  # another scan agrees: all three go in
     assert sorted((e.i, e.j) for e in slam.graph.loops) == [(0, 120), (15, 120), (15, 122)]
+
+
+def _submap_scans(rng, count=6):
+    # scans of a room (points along its walls, front end's frame) with weights, as Submap.insert takes them
+    out = []
+    for _ in range(count):
+        t = rng.uniform(0.0, 4.0, 300)
+        side = rng.integers(0, 4, 300)
+        xy = np.where(
+            (side % 2 == 0)[:, None],
+            np.column_stack([t - 2.0, np.where(side == 0, -1.5, 1.5)]),
+            np.column_stack([np.where(side == 1, -2.0, 2.0), 0.75 * t - 1.5]),
+        )
+        out.append((xy + rng.normal(0.0, 0.01, xy.shape), rng.uniform(0.2, 1.0, 300)))
+    return out
+
+
+def test_fields_built_into_pooled_arrays_equal_fresh_ones(rng):
+    # a pool array of another shape, full of garbage, must give the same fields to every bit as new arrays
+    from mapping.estimation.submaps import BufferPool
+
+    pts = rng.uniform(-3.0, 3.0, (500, 2))
+    w = rng.uniform(0.1, 1.0, 500)
+    pool = BufferPool()
+    for key, dtype in (("n", np.float64), ("M", np.float64), ("K", np.float64), ("G", np.float64)):
+        pool.give(key, np.full(200_000, np.nan, dtype=dtype))
+    fresh = smooth_field(pts, 0.05, 0.04, 1.16, w)
+    pooled = smooth_field(pts, 0.05, 0.04, 1.16, w, pool)
+    assert np.array_equal(fresh.M, pooled.M) and fresh.origin == pooled.origin
+    fresh_s = surface_field(pts, 0.05, 0.04, 1.16, 30.0, w)
+    pooled_s = surface_field(pts, 0.05, 0.04, 1.16, 30.0, w, pool)
+    assert np.array_equal(fresh_s.K, pooled_s.K)
+    reached = fresh_s.K > 0.0  # G is only defined (and read) where a point reached the cell
+    assert np.array_equal(fresh_s.G[reached], pooled_s.G[reached])
+    xy = rng.uniform(-3.0, 3.0, (200, 2))
+    assert np.array_equal(field_values(fresh_s, xy, second=True), field_values(pooled_s, xy, second=True))
+
+
+def test_pool_keeps_a_bounded_number_of_free_arrays():
+    from mapping.estimation.submaps import BufferPool
+
+    pool = BufferPool(per_key=2)
+    for size in range(1000, 11000, 1000):
+        pool.give("M", np.empty(size))
+    assert pool.nbytes() == 8 * (10000 + 9000)  # the two largest
+    a = pool.take("M", (50, 100), np.float64)  # 5000: the smallest that holds it
+    assert a.shape == (50, 100) and pool.nbytes() == 8 * 10000
+
+
+def test_finished_submap_rebuilds_the_same_search_field_and_pyramid(rng):
+    # a finished submap keeps only its points: the field and pyramid a loop search builds again after
+    # drop_fields are those of the last insertion, to every bit
+    from mapping.estimation.submaps import BufferPool, Submap
+
+    pool = BufferPool()
+    sm = Submap(0, 0, np.zeros(3), 0.05, 0.04, 200.0, pool)
+    for k, (xy, w) in enumerate(_submap_scans(rng)):
+        sm.insert(k, xy, w)
+    M = sm.field().M.copy()
+    P = sm.pyramid(5).levels.copy()
+    sm.surface_field()
+    sm.finish()
+    assert sm._field is None and sm._surface is None and sm._pyramid is None
+    assert np.array_equal(sm.pyramid(5).levels, P) and np.array_equal(sm.field().M, M)
+    sm.drop_fields()
+    assert np.array_equal(sm.field().M, M) and np.array_equal(sm.pyramid(5).levels, P)
+    assert sm.points().shape == (6 * 300, 2)

@@ -12,6 +12,7 @@ from mapping.estimation.correlative import (
     CorrelativeConfig,
     LikelihoodField,
     _block_max,
+    _box_prior_q,
     correlative_match,
     field_pyramid,
     pyramid_depth,
@@ -186,3 +187,83 @@ def test_arc_prior_takes_the_copy_of_the_scene_on_the_chord_of_the_turn(rng, tur
     on_chord = copies[0] if turn_deg > 0 else copies[1]
     assert np.hypot(*(got[:2] - on_chord)) < 0.05  # the copies lie between the cells
     assert abs(math.degrees(got[2]) - turn_deg) < 1.5
+
+
+def _prior_q(ox, oy, wt, wc, ch, sh, arc, k_turn):
+    # the exact exponent of a translation's prior in _best_first's leaves (without the rotation's part)
+    al, ac = ch * ox + sh * oy, -sh * ox + ch * oy
+    q = 0.5 * (wt * al * al + wc * ac * ac)
+    if arc[3] > 0.0:
+        cv, sv = math.cos(arc[2]), math.sin(arc[2])
+        tx, ty = arc[0] + cv * al - sv * ac, arc[1] + sv * al + cv * ac
+        phi = 0.5 * (arc[2] + k_turn)
+        along = math.cos(phi) * tx + math.sin(phi) * ty
+        across = -math.sin(phi) * tx + math.cos(phi) * ty
+        q += 0.5 * across**2 / (arc[3] + arc[4] * abs(along)) ** 2
+    return q
+
+
+@pytest.mark.parametrize("use_arc", [False, True])
+def test_box_prior_bound_is_below_the_prior_at_every_translation_of_the_box(rng, use_arc):
+    # the block bound's exponent never exceeds the exact one at any translation of the block (else the
+    # search could cut the best pose), and it is the exact minimum when the arc is off
+    arc = np.array([0.4, 0.1, 0.3, 0.3, 0.5]) if use_arc else np.zeros(5)
+    for _ in range(300):
+        x0, y0 = rng.uniform(-3.0, 3.0, 2)
+        x1, y1 = x0 + rng.uniform(0.0, 1.5), y0 + rng.uniform(0.0, 1.5)
+        th = rng.uniform(-math.pi, math.pi)
+        wt, wc = 1.0 / rng.uniform(0.5, 6.0) ** 2, 1.0 / rng.uniform(0.3, 1.0) ** 2
+        k_turn = rng.uniform(-1.5, 1.5)
+        phi = 0.5 * (arc[2] + k_turn)
+        ch, sh = math.cos(th), math.sin(th)
+        args = (wt, wc, ch, sh, use_arc, arc, math.cos(phi), math.sin(phi), math.cos(arc[2]), math.sin(arc[2]))
+        bound = _box_prior_q(x0, x1, y0, y1, *args)
+        gx, gy = np.meshgrid(np.linspace(x0, x1, 41), np.linspace(y0, y1, 41))
+        exact = [_prior_q(a, b, wt, wc, ch, sh, arc, k_turn) for a, b in zip(gx.ravel(), gy.ravel(), strict=True)]
+        assert bound <= min(exact) + 1e-12
+        if not use_arc:
+            # the box's minimum, which the 41 x 41 grid's misses by at most 0.5 * 11 m^-2 * (1.5 m / 40)^2 = 0.008
+            assert min(exact) - 0.01 <= bound
+
+
+def test_pyramid_search_with_the_arc_prior_finds_the_exhaustive_best_pose(rng):
+    # the tighter block bound (anisotropic prior and arc) keeps the search exact: its best score is the
+    # brute-force maximum over every rotation and cell of the window
+    L = rng.random((120, 140)).astype(np.float32) ** 4
+    res, window_m = 0.05, 1.0
+    pts = rng.uniform(-2.0, 2.0, (60, 2))
+    w = np.where(rng.random(60) < 0.2, -0.5, 1.0)
+    cfg = CorrelativeConfig(
+        enabled=True,
+        linear_window_m=window_m,
+        angular_window_deg=6.0,
+        angular_step_deg=2.0,
+        resolution_m=res,
+        prior_sigma_m=1.5,
+        prior_sigma_deg=20.0,
+        max_points=1000,
+        min_score=0.0,
+    )
+    pose = np.array([3.5, 3.0, 0.3])
+    arc = (0.3, 0.05, 0.02, 0.3, 0.5)
+    _, score = pyramid_match(
+        field_pyramid(L, (0.0, 0.0), res, pyramid_depth(window_m, res)), pose, pts, cfg, w, 0.4, arc
+    )
+    n = math.ceil(window_m / res)
+    wn = w / w[w > 0].sum()
+    ch, sh = math.cos(pose[2]), math.sin(pose[2])
+    best = -np.inf
+    for th in pose[2] + np.radians(np.arange(-6.0, 6.0 + 1e-9, 2.0)):
+        c, s = math.cos(th), math.sin(th)
+        bx = np.floor((pose[0] - n * res + c * pts[:, 0] - s * pts[:, 1]) / res).astype(int)
+        by = np.floor((pose[1] - n * res + s * pts[:, 0] + c * pts[:, 1]) / res).astype(int)
+        for i in range(2 * n + 1):
+            for j in range(2 * n + 1):
+                r, cc = by + j, bx + i
+                ok = (r >= 0) & (r < L.shape[0]) & (cc >= 0) & (cc < L.shape[1])
+                v = float(np.sum(wn[ok] * L[r[ok], cc[ok]]))
+                q = _prior_q(
+                    (i - n) * res, (j - n) * res, 1 / 1.5**2, 1 / 0.4**2, ch, sh, np.asarray(arc), th - pose[2]
+                )
+                best = max(best, v * math.exp(-q - 0.5 * (th - pose[2]) ** 2 / math.radians(20.0) ** 2))
+    assert score == pytest.approx(best, rel=1e-9)
