@@ -27,6 +27,12 @@ second closure agrees with it, and the
 graph is re-solved. The front end never sees the optimised poses: it runs in its own frame, and
 the back end's correction of that frame is only used to place the loop searches.
 
+Memory: a finished submap keeps only its points (the map); its search field and pyramid are built
+again, the same to every bit, when a loop search needs them, and the ``2 * loop_max_candidates``
+most recently searched keep theirs. Every field is built into arrays of one shared, bounded
+:class:`mapping.estimation.submaps.BufferPool`, so a run holds the active submaps' fields, those
+few and the points, whatever its length.
+
 Only the order of the scans is used, never their times: logs whose time stamps are all equal
 (orebro, belgioioso) map as any other.
 
@@ -556,9 +562,14 @@ class LidarSlam:
         self.correction = compose(poses[-1], self.correction)
 
     def finish(self) -> SlamResult:
-        """Solve the graph once more and return the run."""
+        """Solve the graph once more and return the run (the submaps keep their points; their fields are released)."""
         if self.graph.loops:
             self._solve()
+        # the fields and the pool are the search's, not the map's: freed before the caller rebuilds the maps
+        for sm in self.submaps:
+            sm.drop_fields()
+        self._cached.clear()
+        self._pool.clear()
         poses = np.array(self.graph.poses).reshape(-1, 3)
         return SlamResult(
             poses=poses,

@@ -198,6 +198,10 @@ class BufferPool:
         if len(free) > self.per_key:
             del free[min(range(len(free)), key=lambda i: free[i].size)]
 
+    def clear(self) -> None:
+        """Let go of every free array."""
+        self._free.clear()
+
     def nbytes(self) -> int:
         """Bytes held by the free arrays."""
         return sum(a.nbytes for free in self._free.values() for a in free)
