@@ -69,7 +69,7 @@ def smooth_field(
     sigma: float,
     margin: float,
     weights: NDArray[np.float64] | None = None,
-    buffers: BufferPool | dict[str, NDArray] | None = None,
+    buffers: BufferPool | None = None,
 ) -> SmoothField:
     """The smooth field ``M = min(D, FIELD_CEILING) / FIELD_CEILING`` of the points ``m_j`` ``(N, 2)`` with splat ``weights``, sampled.
 
@@ -79,8 +79,8 @@ def smooth_field(
     Sec. 6.4, the likelihood field, here as a blur instead of the distance to the nearest point so
     that it is continuous in the points). The grid covers the points' extent plus ``margin`` metres.
 
-    ``buffers`` (optional) holds arrays of earlier fields to write into instead of allocating
-    (:func:`_take`); the values are the same either way.
+    ``buffers`` (optional): a :class:`BufferPool` whose free arrays the grids are written into
+    instead of new ones (:func:`_take`); the values are the same either way.
     """
     res = float(resolution)
     grid = _splatted(points, res, margin, weights, buffers)
@@ -207,30 +207,20 @@ class BufferPool:
         return sum(a.nbytes for free in self._free.values() for a in free)
 
 
-def _take(
-    buffers: BufferPool | dict[str, NDArray] | None, key: str, shape: tuple[int, ...], dtype: type, zero: bool = True
-) -> NDArray:
-    """An array of ``shape``: taken from ``buffers`` (a :class:`BufferPool`, or a dict whose ``key`` entry
-    serves when it has that shape and type), zeroed when ``zero``, else a new one."""
-    if isinstance(buffers, BufferPool):
-        a = buffers.take(key, tuple(shape), dtype)
-    else:
-        a = None if buffers is None else buffers.pop(key, None)
-        if a is not None and (a.shape != tuple(shape) or a.dtype != dtype):
-            a = None
-        if a is None:
-            return np.zeros(shape, dtype=dtype) if zero else np.empty(shape, dtype=dtype)
+def _take(buffers: BufferPool | None, key: str, shape: tuple[int, ...], dtype: type, zero: bool = True) -> NDArray:
+    """An array of ``shape`` from the pool ``buffers`` (a new one without a pool), zeroed when ``zero``."""
+    if buffers is None:
+        return np.zeros(shape, dtype=dtype) if zero else np.empty(shape, dtype=dtype)
+    a = buffers.take(key, tuple(shape), dtype)
     if zero:
         a.fill(0)
     return a
 
 
-def _give(buffers: BufferPool | dict[str, NDArray] | None, key: str, array: NDArray) -> None:
-    # an array no field uses any more, back to the buffers
-    if isinstance(buffers, BufferPool):
+def _give(buffers: BufferPool | None, key: str, array: NDArray) -> None:
+    # an array no field uses any more, back to the pool
+    if buffers is not None:
         buffers.give(key, array)
-    elif buffers is not None:
-        buffers[key] = array
 
 
 def _splatted(
@@ -238,7 +228,7 @@ def _splatted(
     resolution: float,
     margin: float,
     weights: NDArray[np.float64] | None,
-    buffers: BufferPool | dict[str, NDArray] | None = None,
+    buffers: BufferPool | None = None,
 ) -> tuple[NDArray[np.float64], tuple[float, float]] | None:
     """The points' weights splatted bilinearly on a grid covering their extent plus ``margin``, and its origin."""
     res = float(resolution)
@@ -293,7 +283,7 @@ def surface_field(
     margin: float,
     half_weight: float,
     weights: NDArray[np.float64] | None = None,
-    buffers: BufferPool | dict[str, NDArray] | None = None,
+    buffers: BufferPool | None = None,
 ) -> SurfaceField:
     """The refinement field ``M = D / (D + half_weight)`` of the points ``m_j`` ``(N, 2)`` with weights ``w_j``.
 
