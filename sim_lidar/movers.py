@@ -403,11 +403,10 @@ class _Simulator:
         if self.grid.line_of_sight(m.xy, self.grid.points[dst]):
             return densify(np.vstack([m.xy, self.grid.points[dst]]), 0.05)
         straight = float(np.hypot(*(self.grid.points[dst] - self.grid.points[src])))
-        for limit in (1.5 * straight + 1.5, 4.0 * straight + 10.0):  # bounded searches first: faster
-            dist, pred = self.grid.shortest_paths([src], limit=limit)
-            if np.isfinite(dist[0, dst]):
-                break
-        else:
+        # A search bounded at this many metres that stops once dst is settled: the route of an
+        # unbounded search where it is reached (grid_search.dijkstra), nothing beyond.
+        dist, pred = self.grid.shortest_paths([src], limit=4.0 * straight + 10.0, targets=[dst])
+        if not np.isfinite(dist[0, dst]):
             return None
         cells = self.grid.path_points(pred[0], src, dst)
         cells[0] = m.xy

@@ -54,11 +54,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, parallel_chunksize, prange
 from numpy.typing import ArrayLike, NDArray
-from scipy.ndimage import distance_transform_edt
 
 from floorplans.floorplan import Floorplan
 from mapping.core.errors import ConfigError
 from mapping.core.jit_cache import drop_stale_kernels
+from sim_lidar.grid_search import distance_transform
 
 NO_RETURN: int = -1
 STATIC: int = 0
@@ -364,7 +364,7 @@ def _skip_field(plan: Floorplan) -> NDArray[np.uint8]:
     if not occupied.any():
         return np.full(occupied.shape, _MAX_JUMP, dtype=np.uint8)
     # Distance from each cell centre to the nearest occupied cell centre, in cells (exact EDT).
-    d = distance_transform_edt(~occupied)
+    d = distance_transform(occupied)
     jump = np.floor(np.minimum(d - math.sqrt(2.0) - _SKIP_MARGIN, _MAX_JUMP))
     jump[jump < _SKIP_MIN] = 0
     out = jump.astype(np.uint8)

@@ -14,7 +14,8 @@ Steps (:func:`plan_trajectory`):
    order of cells (:func:`auto_waypoint_counts`).
 3. **Geodesic distances and paths**: Dijkstra's algorithm on the 8-connected grid graph (edge
    length ``resolution`` or ``sqrt(2) resolution``) from every waypoint, with
-   ``scipy.sparse.csgraph.dijkstra`` (compiled code). This is A* with a zero heuristic: one search
+   :func:`sim_lidar.grid_search.dijkstra` (compiled code; the ties of ``scipy.sparse.csgraph``),
+   each search stopping once every waypoint is settled. This is A* with a zero heuristic: one search
    per waypoint gives the distances to *all* other waypoints (the TSP matrix) and the predecessor
    tree that yields every shortest path, where A* would need one search per pair.
 4. **Tour**: :func:`sim_lidar.tsp.tsp_tour` on the geodesic matrix.
@@ -55,13 +56,11 @@ from typing import Literal
 import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.ndimage import distance_transform_edt
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import dijkstra
 
 from floorplans.floorplan import Floorplan
 from mapping.core.errors import ConfigError, EstimationError
 from mapping.core.se2 import wrap_angle
+from sim_lidar.grid_search import dijkstra, feature_transform, grid_graph_csr
 from sim_lidar.tsp import tsp_tour
 
 log = logging.getLogger(__name__)
@@ -170,7 +169,8 @@ class NavigationGrid:
         self.points = plan.cell_to_world(self.cells)  # (N, 2) cell centres, metres
         self._padded = np.pad(self.mask, 1, constant_values=False)  # so out-of-grid lookups read False
         self._clip_max = np.array([self.mask.shape[1] + 1, self.mask.shape[0] + 1])
-        self.graph = self._build_graph()
+        # (indptr, indices, weights): the 8-connected graph, edge lengths in metres, both directions stored
+        self.graph = grid_graph_csr(self.mask, self.index, self.resolution)
 
     @property
     def size(self) -> int:
@@ -182,26 +182,6 @@ class NavigationGrid:
         """Navigable area in square metres."""
         return self.size * self.resolution**2
 
-    def _build_graph(self):
-        h, w = self.mask.shape
-        rows, cols, weights = [], [], []
-        for dx, dy, length in ((1, 0, 1.0), (0, 1, 1.0), (1, 1, _SQRT2), (1, -1, _SQRT2)):
-            ys0, ys1 = (slice(0, h - dy), slice(dy, h)) if dy >= 0 else (slice(-dy, h), slice(0, h + dy))
-            xs0, xs1 = slice(0, w - dx), slice(dx, w)
-            both = self.mask[ys0, xs0] & self.mask[ys1, xs1]
-            a = self.index[ys0, xs0][both]
-            b = self.index[ys1, xs1][both]
-            rows.append(a)
-            cols.append(b)
-            weights.append(np.full(a.size, length * self.resolution))
-        r = np.concatenate(rows)
-        c = np.concatenate(cols)
-        wts = np.concatenate(weights)
-        # both directions stored, so searches need not symmetrise the graph each time
-        return coo_matrix(
-            (np.concatenate([wts, wts]), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(self.size, self.size)
-        ).tocsr()
-
     def contains(self, xy: ArrayLike) -> NDArray[np.bool_]:
         """Whether world points ``(..., 2)`` lie in navigable cells."""
         ij = np.floor((np.asarray(xy, dtype=np.float64) - self._origin) * (1.0 / self.resolution)).astype(np.int64)
@@ -211,7 +191,7 @@ class NavigationGrid:
     @cached_property
     def _nearest(self) -> NDArray[np.int64]:
         """Graph node of the navigable cell nearest to every cell of the plan (Euclidean distance transform)."""
-        _, (iy, ix) = distance_transform_edt(~self.mask, return_indices=True)
+        iy, ix = feature_transform(self.mask)
         return self.index[iy, ix]
 
     def node_of(self, xy: ArrayLike) -> NDArray[np.int64]:
@@ -225,9 +205,12 @@ class NavigationGrid:
         return self._nearest[iy, ix]
 
     def shortest_paths(
-        self, sources: ArrayLike, limit: float = np.inf
+        self, sources: ArrayLike, limit: float = np.inf, targets: ArrayLike | None = None
     ) -> tuple[NDArray[np.float64], NDArray[np.int32]]:
-        """Dijkstra from graph nodes ``sources`` (scipy's compiled implementation).
+        """Dijkstra from graph nodes ``sources`` (:func:`sim_lidar.grid_search.dijkstra`, compiled).
+
+        With ``targets``, each search stops once those of them it reaches are settled: their
+        distances and paths are those of the full search, other nodes may be left unreached.
 
         Returns
         -------
@@ -236,10 +219,7 @@ class NavigationGrid:
         pred
             ``(S, N)`` predecessor of each node on its shortest path (-9999 for none).
         """
-        dist, pred = dijkstra(
-            self.graph, directed=True, indices=np.asarray(sources), return_predecessors=True, limit=limit
-        )
-        return np.atleast_2d(dist), np.atleast_2d(pred)
+        return dijkstra(self.graph, sources, limit, targets)
 
     def path_points(self, pred_row: NDArray[np.int32], source: int, target: int) -> NDArray[np.float64]:
         """Cell-centre points ``(P, 2)`` of the shortest path from ``source`` to ``target``."""
@@ -498,7 +478,7 @@ def plan_tour(
     """
     grid = NavigationGrid(plan, cfg.robot_radius + planning_margin(plan, cfg), "the robot")
     nodes = sample_waypoints(grid, cfg.waypoints, cfg.waypoint_spacing, rng)
-    dist, pred = grid.shortest_paths(nodes)
+    dist, pred = grid.shortest_paths(nodes, targets=nodes)
     D = dist[:, nodes]  # (M, M) geodesic distances between waypoints
     order = tsp_tour(D)
     nodes = nodes[order]
