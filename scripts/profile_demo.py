@@ -10,11 +10,14 @@ shared machine), the resident set size after the stage and the peak so far::
 ``--source DIR`` imports the project from another checkout (``git archive main | tar -x -C DIR``)
 instead of this one, for an A/B comparison in alternating runs; that checkout's numba kernels
 compile into its own cache on its first run. The recorder's rows (``rec ...``) are inside the
-mapper loop's time; the ``imports`` row includes rerun unless ``--no-record`` is given.
+mapper loop's time; the ``imports`` row includes rerun unless ``--no-record`` is given. The
+simulation runs in this process, not in the command's worker process, so the stages add up
+to the command's CPU time (not to its wall time, which overlaps them).
 """
 
 from __future__ import annotations
 
+import inspect
 import resource
 import sys
 import time
@@ -55,10 +58,11 @@ def main(argv: list[str]) -> int:
 
     stages: dict[str, list[Any]] = {}
 
-    def wrap(owner: Any, name: str, label: str) -> None:
+    def wrap(owner: Any, name: str, label: str, **fixed: Any) -> None:
         inner = getattr(owner, name)
 
         def timed(*a: Any, **k: Any) -> Any:
+            k.update(fixed)
             w, c = time.perf_counter(), time.process_time()
             try:
                 return inner(*a, **k)
@@ -80,7 +84,9 @@ def main(argv: list[str]) -> int:
     wrap(run_mod, "plan_trajectory", "sim: trajectory")
     wrap(run_mod, "simulate_movers", "sim: movers")
     wrap(run_mod.Raycaster, "cast", "sim: ray casting")
-    wrap(command, "_simulate", "simulation (all)")
+    # the simulation in this process (not in map_floorplan's worker process), so that its stages are timed
+    serial = {"worker": False} if "worker" in inspect.signature(command._simulate).parameters else {}
+    wrap(command, "_simulate", "simulation (all)", **serial)
     wrap(command, "observable_walls", "observable walls")
     wrap(mapper_mod.Mapper, "step", "mapper steps")
     wrap(command, "_run_mapper", "mapper loop (all)")

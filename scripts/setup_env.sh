@@ -82,5 +82,9 @@ if [ ! -f "$warm_stamp" ] || [ "$(cat "$warm_stamp")" != "$want $src" ]; then
     echo "setup: the warm-up run failed; the full log is in $log" >&2
     exit 1
   fi
+  # Byte-compile the project's modules too: Python then reads them instead of compiling about 60
+  # modules from source at every start where it may not write bytecode (PYTHONDONTWRITEBYTECODE,
+  # a read-only checkout): about 0.25 s of every run.
+  .venv/bin/python -m compileall -q mapping sim_lidar floorplans scripts >/dev/null
   echo "$want $src" > "$warm_stamp"
 fi

@@ -11,7 +11,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import multiprocessing
+import os
+import sys
+import threading
 import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -147,7 +153,20 @@ def build_config(args: argparse.Namespace, user: dict[str, Any] | None = None):
 
 
 # ---------------------------------------------------------------------- pipeline steps
-def _simulate(plan: Floorplan, config, dataset: Path | None):
+def _simulate(
+    plan: Floorplan,
+    config,
+    dataset: Path | None,
+    meanwhile: Callable[[], None] = lambda: None,
+    worker: bool = True,
+):
+    """The run to map: ``dataset`` read, or a simulation of ``plan``.
+
+    With ``worker`` and where the system can fork, the simulation runs in a worker process while
+    ``meanwhile`` runs here (the recorder's and the mapper's start-up costs, about a second, on the
+    other core); the run is the same bits as in this process (the same code and seeds, the arrays
+    sent back whole).
+    """
     from sim_lidar.run import SimulatedRun, simulate
     from sim_lidar.trajectory import AUTO_WAYPOINTS
 
@@ -155,13 +174,47 @@ def _simulate(plan: Floorplan, config, dataset: Path | None):
         run = SimulatedRun.load(dataset)
         if run.plan_name and run.plan_name != plan.name:
             log.warning("the dataset was simulated on plan %r, mapping it on %r", run.plan_name, plan.name)
+        meanwhile()
         return run
-    run = simulate(plan, config.simulation)
+    if worker and _fork_is_safe():
+        # the worker's errors (a plan the movers do not fit, ...) are raised here by result()
+        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork")) as pool:
+            pending = pool.submit(simulate, plan, config.simulation)
+            meanwhile()
+            run = pending.result()
+    else:
+        run = simulate(plan, config.simulation)
+        meanwhile()
     used = run.waypoints.shape[0]
     if config.simulation.trajectory.waypoints == "auto" and used != AUTO_WAYPOINTS:
         # A small plan does not hold the default number of waypoints: the simulator took fewer; say so.
         print(f"note: {AUTO_WAYPOINTS} waypoints do not fit in plan '{plan.name}'; using {used}")
     return run
+
+
+def _fork_is_safe() -> bool:
+    """Whether a worker process may be forked from this one: it can fork, has two cores or more,
+    and runs no thread besides this one yet (no other Python thread, rerun's not loaded, numba's
+    thread pool not started), as at the start of the command; a process that has threads (a test
+    session, a second run in one process) simulates in-process instead."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if "fork" not in multiprocessing.get_all_start_methods() or cores < 2:
+        return False
+    if threading.active_count() > 1 or "rerun" in sys.modules:
+        return False
+    from numba.np.ufunc import parallel
+
+    return not parallel._is_initialized
+
+
+def _start_up(record: bool) -> None:
+    """What the mapper and the recorder load on first use: rerun and pyarrow (0.5 s), and numba's
+    code generator (0.5 s at the first compiled call: its numpy implementations and BLAS bindings)."""
+    if record:
+        import mapping.outputs.recording  # noqa: F401
+    from numba.core.registry import cpu_target
+
+    cpu_target.target_context.refresh()
 
 
 def _run_mapper(
@@ -384,8 +437,9 @@ def run(args: argparse.Namespace) -> int:
     config = build_config(args, user)
     out = ensure_dir(args.out if args.out is not None else Path("out") / plan.name)
     print(f"{plan}")
+    record = config.recording.enabled and not args.no_record
     t0 = time.perf_counter()
-    sim = _simulate(plan, config, args.dataset)
+    sim = _simulate(plan, config, args.dataset, lambda: _start_up(record))
     sim_s = time.perf_counter() - t0
     if sim.ranges.ndim != 2 or sim.ranges.shape[0] < 2:
         raise DataFormatError(f"{args.dataset or 'simulation'}: the run has fewer than 2 scans; simulate more steps")
@@ -393,7 +447,6 @@ def run(args: argparse.Namespace) -> int:
     observed = observable_walls(plan, sim)
     tolerance = config.comparison.tolerance_cells
     gates = list(gate_mod.GATES) if args.compare_gates else [config.mapper.gate.name]
-    record = config.recording.enabled and not args.no_record
     if record:  # rerun (and pyarrow) cost about 1 s and 60 MB to import; a run without a recording never loads them
         from mapping.outputs.recording import RerunRecorder
     dt = float(np.median(np.diff(sim.times))) if len(sim.times) > 1 else 0.1
