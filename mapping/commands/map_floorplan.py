@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import logging
 import multiprocessing
 import os
@@ -163,9 +164,8 @@ def _simulate(
     """The run to map: ``dataset`` read, or a simulation of ``plan``.
 
     With ``worker`` and where the system can fork, the simulation runs in a worker process while
-    ``meanwhile`` runs here (the recorder's and the mapper's start-up costs, about a second, on the
-    other core); the run is the same bits as in this process (the same code and seeds, the arrays
-    sent back whole).
+    ``meanwhile`` runs here (the recorder's start-up, about half a second, on the other core); the
+    run is the same bits as in this process (the same code and seeds, the arrays sent back whole).
     """
     from sim_lidar.run import SimulatedRun, simulate
     from sim_lidar.trajectory import AUTO_WAYPOINTS
@@ -177,11 +177,18 @@ def _simulate(
         meanwhile()
         return run
     if worker and _fork_is_safe():
-        # the worker's errors (a plan the movers do not fit, ...) are raised here by result()
-        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork")) as pool:
-            pending = pool.submit(simulate, plan, config.simulation)
-            meanwhile()
-            run = pending.result()
+        # numba's code generator set up once, before the fork, for both processes; the objects of
+        # the imports frozen, so that the worker's garbage collector neither walks nor copies them
+        _load_code_generator()
+        gc.freeze()
+        try:
+            # the worker's errors (a plan the movers do not fit, ...) are raised here by result()
+            with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork")) as pool:
+                pending = pool.submit(simulate, plan, config.simulation)
+                meanwhile()
+                run = pending.result()
+        finally:
+            gc.unfreeze()
     else:
         run = simulate(plan, config.simulation)
         meanwhile()
@@ -207,14 +214,20 @@ def _fork_is_safe() -> bool:
     return not parallel._is_initialized
 
 
-def _start_up(record: bool) -> None:
-    """What the mapper and the recorder load on first use: rerun and pyarrow (0.5 s), and numba's
-    code generator (0.5 s at the first compiled call: its numpy implementations and BLAS bindings)."""
-    if record:
-        import mapping.outputs.recording  # noqa: F401
+def _load_code_generator() -> None:
+    """numba's one-off set-up before its first compiled call (0.5 s: its numpy implementations and
+    scipy's BLAS bindings are registered); later calls return at once."""
     from numba.core.registry import cpu_target
 
     cpu_target.target_context.refresh()
+
+
+def _start_up(record: bool) -> None:
+    """What the mapper and the recorder load on first use: rerun and pyarrow (0.5 s) and numba's
+    code generator."""
+    if record:
+        import mapping.outputs.recording  # noqa: F401
+    _load_code_generator()
 
 
 def _run_mapper(
