@@ -281,3 +281,26 @@ def test_help_names_each_default_once(capsys):
         text = " ".join(capsys.readouterr().out.split())
         for chunk in text.split(" -"):
             assert chunk.count("default") <= 1, f"{command}: {chunk}"
+
+
+WORKER_PROBE = """
+import numpy as np
+import mapping.commands.map_floorplan as command
+from floorplans import load_floorplan
+from mapping.config import RunConfig
+
+plan = load_floorplan("lab.png")
+config = RunConfig()
+config.simulation.trajectory.steps = 80
+config.simulation.movers.count = 3
+assert command._fork_is_safe()  # a fresh process: the first run forks its worker
+forked = command._simulate(plan, config, None)
+here = command._simulate(plan, config, None, worker=False)
+names = ("poses", "odometry", "compass", "ranges", "labels", "classes", "mover_positions", "waypoints")
+print(all(np.array_equal(getattr(forked, n), getattr(here, n), equal_nan=n == "ranges") for n in names))
+"""
+
+
+def test_the_simulation_worker_returns_the_in_process_run_bit_for_bit():
+    out = subprocess.run([sys.executable, "-c", WORKER_PROBE], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["True"], out

@@ -28,3 +28,17 @@ def test_heavy_libraries_are_imported_only_where_used():
     # none of open3d, KISS-ICP, matplotlib, rerun or GTSAM, and the commands none of them until they run
     # (a run with --no-record never loads rerun)
     assert out[0].split() == ["core"] and out[1].split() == ["commands"], out
+
+
+SCIPY_PROBE = """
+import sys
+import mapping.commands.map_floorplan, mapping.evaluation.map_compare, mapping.evaluation.dynamics, sim_lidar.run
+print(*sorted(m for m in ("scipy.sparse", "scipy.ndimage", "scipy.spatial") if m in sys.modules))
+"""
+
+
+def test_the_demo_imports_no_scipy_graph_image_or_spatial_modules():
+    # path planning, distance transforms and nearest neighbours are the project's own compiled code
+    # (sim_lidar.grid_search, map_compare.nearest_distances): scipy's subpackages and their 0.2 s are not loaded
+    out = subprocess.run([sys.executable, "-c", SCIPY_PROBE], capture_output=True, text=True, check=True).stdout
+    assert out.split() == [], out
