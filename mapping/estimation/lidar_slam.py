@@ -27,6 +27,12 @@ second closure agrees with it, and the
 graph is re-solved. The front end never sees the optimised poses: it runs in its own frame, and
 the back end's correction of that frame is only used to place the loop searches.
 
+Memory: a finished submap keeps only its points (the map); its search field and pyramid are built
+again, the same to every bit, when a loop search needs them, and the ``2 * loop_max_candidates``
+most recently searched keep theirs. Every field is built into arrays of one shared, bounded
+:class:`mapping.estimation.submaps.BufferPool`, so a run holds the active submaps' fields, those
+few and the points, whatever its length.
+
 Only the order of the scans is used, never their times: logs whose time stamps are all equal
 (orebro, belgioioso) map as any other.
 
@@ -56,7 +62,7 @@ from mapping.estimation.gate import (
 )
 from mapping.estimation.loop_closure import angular_window, match_against_submap, search_window
 from mapping.estimation.pose_graph import LoopEdge, PoseGraph
-from mapping.estimation.submaps import Submap, refine_pose, surface_points
+from mapping.estimation.submaps import BufferPool, Submap, refine_pose, surface_points
 
 __all__ = ["LidarSlam", "LidarSlamConfig", "SlamResult"]
 
@@ -249,6 +255,27 @@ class SlamResult:
     loop_residuals: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))  # sigmas, after optimisation
 
 
+_ORIGIN = (0.0, 0.0, 0.0)
+
+
+def _wrap(a: float) -> float:
+    # an angle to (-pi, pi], as mapping.core.se2.wrap_angle
+    return math.pi - (math.pi - a) % (2.0 * math.pi)
+
+
+def _compose3(p, u) -> tuple[float, float, float]:
+    """:func:`mapping.core.se2.compose` of one pose and one increment on floats."""
+    c, s = math.cos(p[2]), math.sin(p[2])
+    return (p[0] + c * u[0] - s * u[1], p[1] + s * u[0] + c * u[1], _wrap(p[2] + u[2]))
+
+
+def _relative3(a, b) -> tuple[float, float, float]:
+    """:func:`mapping.core.se2.relative` of two poses on floats."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return (c * dx + s * dy, -s * dx + c * dy, _wrap(b[2] - a[2]))
+
+
 class LidarSlam:
     """Online lidar SLAM; feed scans with :meth:`step`, then :meth:`finish`."""
 
@@ -267,7 +294,11 @@ class LidarSlam:
         self.rejected = 0  # loop searches whose match failed the score or information checks
         self.unconfirmed = 0  # closures that passed them but no other closure agreed with
         self._candidates: list[LoopEdge] = []  # closures waiting for one that agrees
-        self._cached: list[int] = []  # submaps whose search pyramid is kept, least recently searched first
+        self._cached: list[int] = []  # finished submaps whose fields are kept, least recently searched first
+        self._pool = BufferPool()  # the arrays the submaps' fields are built into, shared (bounded)
+        self._placed: dict[
+            int, tuple[NDArray[np.float64], NDArray[np.float64]]
+        ] = {}  # submap: (frame, centre), until a solve
         self._pending = 0
         self.solves = 0  # graph optimisations so far (a caller redraws the map when it changes)
         self._prev: tuple[NDArray[np.float64], NDArray[np.int8]] | None = None
@@ -378,7 +409,7 @@ class LidarSlam:
         static_pts = self._world(pose, surf)
         if k % max(1, cfg.scans_per_submap // 2) == 0:
             half = cfg.refine_half_scans / cfg.surface_spacing_m  # a scan lays 1 / spacing weight per metre
-            sm = Submap(len(self.submaps), k, pose, cfg.resolution_m, cfg.sigma_m, half)
+            sm = Submap(len(self.submaps), k, pose, cfg.resolution_m, cfg.sigma_m, half, self._pool)
             self.submaps.append(sm)
             self.active.append(sm)
         for sm in self.active:
@@ -411,8 +442,11 @@ class LidarSlam:
         for sm in self.submaps:
             if not sm.finished or k - sm.scans[-1] < cfg.loop_min_separation:
                 continue
-            frame = compose(self.graph.poses[sm.anchor], relative(sm.anchor_pose, np.zeros(3)))
-            centre = compose(frame, np.array([*sm.centre(), 0.0]))[:2]
+            placed = self._placed.get(sm.index)
+            if placed is None:  # the anchor's graph pose changes only in a solve, which clears these
+                frame = compose(self.graph.poses[sm.anchor], relative(sm.anchor_pose, np.zeros(3)))
+                placed = self._placed[sm.index] = (frame, compose(frame, np.array([*sm.centre(), 0.0]))[:2])
+            frame, centre = placed
             d = math.hypot(centre[0] - g[0], centre[1] - g[1])
             if d <= cfg.loop_max_distance_m:
                 cands.append((d, sm.index, sm, frame))
@@ -425,7 +459,7 @@ class LidarSlam:
                 self._cached.remove(sm.index)
             self._cached.append(sm.index)  # most recently searched last
             while len(self._cached) > 2 * cfg.loop_max_candidates:
-                self.submaps[self._cached.pop(0)].drop_pyramid()
+                self.submaps[self._cached.pop(0)].drop_fields()
             edge = match_against_submap(
                 sm,
                 frame,
@@ -470,7 +504,7 @@ class LidarSlam:
         med = float(np.median([self.scores[s] for s in sm.scans]))
 
         def lever(s: int) -> tuple[float, int]:
-            d = math.hypot(*(self.local[s][:2] - pose[:2]))
+            d = math.hypot(self.local[s][0] - pose[0], self.local[s][1] - pose[1])
             return d * max(1.0, med / max(self.scores[s], 1e-6)) ** 2, s
 
         q = min(sm.scans, key=lever)
@@ -490,8 +524,9 @@ class LidarSlam:
         """
         cfg = self.config
         fe = self.local
-        loop = compose(compose(relative(a.relative, np.zeros(3)), relative(fe[a.i], fe[b.i])), b.relative)
-        err = relative(relative(fe[a.j], fe[b.j]), loop)
+        # on plain floats (a test, not an estimate: numpy's per-call overhead made it a tenth of the run)
+        loop = _compose3(_compose3(_relative3(a.relative, _ORIGIN), _relative3(fe[a.i], fe[b.i])), b.relative)
+        err = _relative3(_relative3(fe[a.j], fe[b.j]), loop)
         dth = math.degrees(abs(math.atan2(math.sin(err[2]), math.cos(err[2]))))
         return math.hypot(err[0], err[1]) <= cfg.loop_agree_m and dth <= cfg.loop_agree_deg
 
@@ -520,15 +555,21 @@ class LidarSlam:
 
     def _solve(self) -> None:
         poses = self.graph.optimize()
+        self._placed.clear()
         self._pending = 0
         self.solves += 1
         self.correction = relative(self.local[-1], np.zeros(3))  # local^-1
         self.correction = compose(poses[-1], self.correction)
 
     def finish(self) -> SlamResult:
-        """Solve the graph once more and return the run."""
+        """Solve the graph once more and return the run (the submaps keep their points; their fields are released)."""
         if self.graph.loops:
             self._solve()
+        # the fields and the pool are the search's, not the map's: freed before the caller rebuilds the maps
+        for sm in self.submaps:
+            sm.drop_fields()
+        self._cached.clear()
+        self._pool.clear()
         poses = np.array(self.graph.poses).reshape(-1, 3)
         return SlamResult(
             poses=poses,
