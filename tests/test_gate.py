@@ -233,43 +233,43 @@ def _hold(r, angles, labels, motion, moved_at, flag_at, now, config):
 
 def test_an_object_seen_moving_stays_moving_while_it_stands_until_the_hold_expires():
     config = gate.GateConfig(hold_scans=50)
-    moved_at = np.full((200, 200), -np.inf)
-    flag_at = np.full((2, 200, 200), -np.inf)
-    angles, r, person = _room_scan(2.0)
+    moved_at, flag_at = gate.track_memory((200, 200))
     static = np.zeros(360, np.int8)
-    # scan 0: the person fails the scan-to-scan test on a few points: the whole object is moving
-    motion = person & (np.cumsum(person) <= 3)
-    out = _hold(r, angles, static, motion, moved_at, flag_at, 0, config)
-    assert (out[person] == gate.MOVING).all() and (out[~person] == gate.STATIC).all()
+    # scans 0-4: the person walks in (0.1 m a scan) and fails the scan-to-scan test on a few
+    # points: the whole object is moving
+    for now in range(5):
+        angles, r, person = _room_scan(2.0 - 0.1 * (4 - now))
+        motion = person & (np.cumsum(person) <= 3)
+        out = _hold(r, angles, static, motion, moved_at, flag_at, now, config)
+        assert (out[person] == gate.MOVING).all() and (out[~person] == gate.STATIC).all()
     # it stands: no motion evidence, every point passes the test; the track keeps it moving
-    for now in (1, 25, 50):
+    for now in (5, 25, 54):
         out = _hold(r, angles, static, np.zeros(360, bool), moved_at, flag_at, now, config)
         assert (out[person] == gate.MOVING).all() and (out[~person] == gate.STATIC).all()
     # standing longer than hold_scans after it last moved: static (furniture, or a person who stays)
-    out = _hold(r, angles, static, np.zeros(360, bool), moved_at, flag_at, 51, config)
+    out = _hold(r, angles, static, np.zeros(360, bool), moved_at, flag_at, 55, config)
     assert (out == gate.STATIC).all()
 
 
 def test_a_wall_with_motion_evidence_is_neither_tracked_nor_held():
     config = gate.GateConfig(hold_scans=50)
-    moved_at = np.full((200, 200), -np.inf)
-    flag_at = np.full((2, 200, 200), -np.inf)
+    moved_at, flag_at = gate.track_memory((200, 200))
     angles, r, _ = _room_scan(None)
     motion = np.zeros(360, bool)
     motion[100:110] = True  # false alarms on the wall: a long segment, not an object
     _hold(r, angles, np.zeros(360, np.int8), motion, moved_at, flag_at, 0, config)
     assert not np.isfinite(moved_at).any()
     # an object tracked elsewhere does not hold the wall either
-    angles, r2, person = _room_scan(2.0)
-    _hold(r2, angles, np.zeros(360, np.int8), person, moved_at, flag_at, 1, config)
-    out = _hold(r2, angles, np.zeros(360, np.int8), np.zeros(360, bool), moved_at, flag_at, 2, config)
+    for now in range(1, 6):
+        angles, r2, person = _room_scan(2.0 - 0.1 * (5 - now))
+        _hold(r2, angles, np.zeros(360, np.int8), person, moved_at, flag_at, now, config)
+    out = _hold(r2, angles, np.zeros(360, np.int8), np.zeros(360, bool), moved_at, flag_at, 6, config)
     assert (out[person] == gate.MOVING).all() and (out[~person] == gate.STATIC).all()
 
 
 def test_an_untracked_object_flagged_in_one_place_is_kept_after_the_persistence_time():
     config = gate.GateConfig(hold_scans=50, accept_persistent_scans=10)
-    moved_at = np.full((200, 200), -np.inf)
-    flag_at = np.full((2, 200, 200), -np.inf)
+    moved_at, flag_at = gate.track_memory((200, 200))
     angles, r, box = _room_scan(2.0)
     flagged = np.where(box, gate.MOVING, gate.STATIC).astype(np.int8)  # in known free space
     for now in range(10):
@@ -278,8 +278,7 @@ def test_an_untracked_object_flagged_in_one_place_is_kept_after_the_persistence_
     out = _hold(r, angles, flagged, np.zeros(360, bool), moved_at, flag_at, 10, config)
     assert (out == gate.STATIC).all()  # flagged in the same cells for 10 scans: a new static object
     # one that moves on (0.3 m a scan, across the robot's view) is never kept
-    moved_at[:] = -np.inf
-    flag_at[:] = -np.inf
+    moved_at, flag_at = gate.track_memory((200, 200))
     for now in range(30):
         angles, r, obj = _room_scan(2.0, -1.0 + 0.15 * now)
         flagged = np.where(obj, gate.MOVING, gate.STATIC).astype(np.int8)
@@ -291,8 +290,7 @@ def test_an_admitted_object_that_starts_to_move_withdraws_its_occupancy_evidence
     # a person first seen standing is admitted by persistent evidence; when it walks off where no
     # track was, the cells it was admitted in drop to unknown; a wall cell elsewhere keeps its value
     config = gate.GateConfig(hold_scans=50, accept_persistent_scans=10)
-    moved_at = np.full((200, 200), -np.inf)
-    flag_at = np.full((3, 200, 200), -np.inf)
+    moved_at, flag_at = gate.track_memory((200, 200))
     L = np.zeros((200, 200))
     angles, r, person = _room_scan(2.0)
     flagged = np.where(person, gate.MOVING, gate.STATIC).astype(np.int8)
@@ -319,8 +317,7 @@ def test_an_admitted_object_that_starts_to_move_withdraws_its_occupancy_evidence
 
 def test_a_tracked_walker_passing_an_admitted_object_withdraws_nothing():
     config = gate.GateConfig(hold_scans=50, accept_persistent_scans=10)
-    moved_at = np.full((200, 200), -np.inf)
-    flag_at = np.full((3, 200, 200), -np.inf)
+    moved_at, flag_at = gate.track_memory((200, 200))
     L = np.zeros((200, 200))
     angles, r, box = _room_scan(2.0)
     flagged = np.where(box, gate.MOVING, gate.STATIC).astype(np.int8)

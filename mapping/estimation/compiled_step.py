@@ -584,7 +584,7 @@ def mapper_step(
     nl : (2,) int64
         The point map's used slots and live voxels (updated).
     L, mark, miss : the occupancy grid's log odds, scan marks and this scan's misses; slot : its mark slot
-    moved_at, flag_at : (H, W), (3, H, W) the adaptive gate's track memory (:func:`~mapping.estimation.gate.hold_tracked`)
+    moved_at, flag_at : (H, W), (5, H, W) the adaptive gate's track memory (:func:`~mapping.estimation.gate.track_memory`)
     Wm, Wc : the sigma points' weights
     fb, bb, ib, lab0 : the work arrays of a :class:`StepBuffers`
     labels : (B,) int8

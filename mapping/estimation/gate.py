@@ -63,6 +63,7 @@ __all__ = [
     "law_of_cosines_distance",
     "predict_scan",
     "propagate_to_objects",
+    "track_memory",
 ]
 
 STATIC: int = 0
@@ -93,14 +94,17 @@ def law_of_cosines_distance(d_k: ArrayLike, d_s: ArrayLike, alpha: ArrayLike) ->
 
     Notes
     -----
-    The law of cosines in the triangle (robot at k, robot at k+1, landmark), paper Fig. 2. The
-    radicand is clipped at zero against rounding when the robot lands on the landmark.
+    The law of cosines in the triangle (robot at k, robot at k+1, landmark), paper Fig. 2,
+    evaluated as ``sqrt((d_s - d_k)^2 + 4 d_s d_k sin^2(alpha / 2))`` (the same equation, since
+    ``1 - cos(alpha) = 2 sin^2(alpha / 2)``): a sum of two non-negative terms, so there is no
+    cancellation when the robot lands near the landmark (``d_hat`` near 0, where the printed form
+    loses half its digits).
     """
     d_k = np.asarray(d_k, dtype=np.float64)
     d_s = np.asarray(d_s, dtype=np.float64)
     alpha = np.asarray(alpha, dtype=np.float64)
-    radicand = d_s * d_s + d_k * d_k - 2.0 * d_s * d_k * np.cos(alpha)
-    return np.sqrt(np.maximum(radicand, 0.0))
+    half = np.sin(0.5 * alpha)
+    return np.sqrt((d_s - d_k) ** 2 + 4.0 * d_s * d_k * half * half)
 
 
 def euclidean_landmark_test(
@@ -899,45 +903,81 @@ def _hold_tracked(
     another side). ``flag_at[0]`` and ``flag_at[1]`` are, per cell, the first and the last scan of
     the current run of scans in which an untracked flagged point fell in it (runs broken by more
     than ``gap`` scans); a flagged point whose cell's neighbourhood has been flagged without a
-    break for ``persist`` scans is a new static object and is kept (``persist`` 0: never), and
-    ``flag_at[2]`` records the scan of that admission in the point's cell. An object that starts
+    break for ``persist`` scans is a new static object and is kept (``persist`` 0: never),
+    ``flag_at[2]`` records the scan of that admission in the point's cell. ``flag_at[3]`` and
+    ``flag_at[4]`` describe the track whose stamp ``moved_at`` holds: its anchor, the cell of the
+    object's centre when the track began, as ``iy * W + ix + 1`` (0: no track), negative once the
+    object has been seen more than ``reach`` cells from it, and the scan the track began. Only a
+    track seen displaced is held while it stands; an undisplaced one (an object that appeared and
+    stands still) is continued for ``persist`` scans at most, and then left to the
+    persistent-evidence rule. An object that starts
     to move (motion evidence, no track moved within ``reach`` in the last ``gap`` scans) within
     ``reach`` of admitted cells is the admitted object leaving: their occupancy evidence came from
     it, so their log odds in ``L`` (the occupancy grid) drop to at most 0 (unknown) and the
     admission is forgotten. Updates ``labels``, ``moved_at``, ``flag_at`` and ``L`` in place.
     """
     H, W = moved_at.shape
-    admitted = flag_at.shape[0] > 2 and L.shape[0] == H and L.shape[1] == W
+    admitted = L.shape[0] == H and L.shape[1] == W
     B = r.shape[0]
     n_seg = _compact_segments(r, ca, sa, full, jump_abs, jump_rel, max_extent, seg, seg_start, seg_len)
+    seg_anchor = np.zeros(n_seg)
+    seg_begin = np.zeros(n_seg)
     c = math.cos(x[2])
     s = math.sin(x[2])
     for k in range(n_seg):
         moving = 0
         best = -np.inf
+        best_anchor = 0.0
+        best_begin = 0.0
+        sx = 0.0
+        sy = 0.0
         for t in range(seg_len[k]):
             j = (seg_start[k] + t) % B
             if motion[j]:
                 moving += 1
             ix, iy = _beam_cell(r[j], ca[j], sa[j], x, c, s, ox, oy, ginv)
+            sx += ix
+            sy += iy
             for yy in range(max(iy - reach, 0), min(iy + reach + 1, H)):
                 for xx in range(max(ix - reach, 0), min(ix + reach + 1, W)):
                     if moved_at[yy, xx] > best:
                         best = moved_at[yy, xx]
+                        best_anchor = flag_at[3, yy, xx]
+                        best_begin = flag_at[4, yy, xx]
+        cx = min(max(sx / seg_len[k], 0.0), W - 1.0)
+        cy = min(max(sy / seg_len[k], 0.0), H - 1.0)
         flagged = False
         for t in range(seg_len[k]):
             if labels[(seg_start[k] + t) % B] == MOVING:
                 flagged = True
-        if (moving >= 2 and moving >= min_fraction * seg_len[k]) or (flagged and now - best <= gap):
+        moves = moving >= 2 and moving >= min_fraction * seg_len[k]
+        continuing = now - best <= gap and best_anchor != 0.0
+        if continuing:
+            a = abs(best_anchor) - 1.0
+            ay = math.floor(a / W)
+            displaced = best_anchor < 0.0 or math.hypot(cx - (a - ay * W), cy - ay) > reach
+            anchor = -(a + 1.0) if displaced else a + 1.0
+            begin = best_begin
+        else:
+            anchor = math.floor(cy + 0.5) * W + math.floor(cx + 0.5) + 1.0
+            displaced = False
+            begin = now
+        # a track is an object seen displaced, or one given `persist` scans to show it moves
+        tracked = displaced or persist <= 0.0 or now - begin < persist
+        if moves or (flagged and continuing and tracked):
             # moving now (motion evidence, or a flagged object where a track moved moments ago):
             # the whole object is moving, and its cells are stamped with this scan
             seg_stamp[k] = now
+            seg_anchor[k] = anchor
+            seg_begin[k] = begin
             for t in range(seg_len[k]):
                 labels[(seg_start[k] + t) % B] = MOVING
             if admitted and now - best > gap:
                 _forget_admitted(r, ca, sa, x, c, s, ox, oy, ginv, reach, seg_start[k], seg_len[k], flag_at, L)
-        elif now - best <= hold:
+        elif now - best <= hold and (best_anchor < 0.0 or (persist <= 0.0 and best_anchor != 0.0)):
             seg_stamp[k] = best  # standing, moved within `hold` scans: the same object, still a mover
+            seg_anchor[k] = best_anchor
+            seg_begin[k] = best_begin
             for t in range(seg_len[k]):
                 j = (seg_start[k] + t) % B
                 if not (established[j] and dist[j] <= map_near):
@@ -952,6 +992,8 @@ def _hold_tracked(
             ix, iy = _beam_cell(r[j], ca[j], sa[j], x, c, s, ox, oy, ginv)
             if 0 <= ix < W and 0 <= iy < H and moved_at[iy, ix] < seg_stamp[k]:
                 moved_at[iy, ix] = seg_stamp[k]
+                flag_at[3, iy, ix] = seg_anchor[k]
+                flag_at[4, iy, ix] = seg_begin[k]
     if persist <= 0.0:
         return
     for j in range(B):
@@ -974,6 +1016,15 @@ def _hold_tracked(
             labels[j] = STATIC  # the same place, flagged for `persist` scans: a new static object
             if admitted:
                 flag_at[2, iy, ix] = now
+
+
+def track_memory(shape: tuple[int, int]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The adaptive gate's empty track memory on a grid of ``shape``: ``moved_at`` and ``flag_at``
+    of :func:`hold_tracked`."""
+    moved_at = np.full(shape, -np.inf)
+    flag_at = np.full((5, *shape), -np.inf)
+    flag_at[3:] = 0.0
+    return moved_at, flag_at
 
 
 def hold_tracked(
@@ -1011,10 +1062,11 @@ def hold_tracked(
     moved_at : ndarray, shape (H, W), float64
         Per cell of the occupancy grid, the last scan at which a moving object covered it
         (``-inf``: never); updated in place.
-    flag_at : ndarray, shape (2, H, W) or (3, H, W), float64
+    flag_at : ndarray, shape (5, H, W), float64
         Per cell, the first and last scan of the current run of scans in which an untracked
-        flagged point fell in it, and (third plane, if present) the last scan a point in it was
-        admitted by persistent evidence (``-inf``: never); updated in place.
+        flagged point fell in it, the last scan a point in it was admitted by persistent evidence
+        (``-inf``: never), and the anchor and first scan of the track stamped in ``moved_at``
+        (Notes; 0: no track); updated in place. :func:`track_memory` makes both arrays.
     grid_origin, resolution
         The grid's frame: the world position of cell (0, 0)'s corner, metres per cell.
     now : int
@@ -1025,8 +1077,7 @@ def hold_tracked(
         :func:`beam_layout` of ``angles``.
     log_odds : ndarray, shape (H, W), float64, optional
         The occupancy grid's log odds: cells admitted by persistent evidence are reset to at most 0
-        when the admitted object is seen to leave (needs the third plane of ``flag_at``); updated
-        in place.
+        when the admitted object is seen to leave; updated in place.
 
     Returns
     -------
@@ -1045,6 +1096,14 @@ def hold_tracked(
     the robot sees it from other sides but expires ``hold_scans`` after it last moved. Long
     segments (walls) are never held, and a point on an established map surface stays static.
 
+    Only an object seen *displaced* is held: its centre, since the track began, has been seen
+    more than ``hold_reach_m`` from where it was first seen. An object that appears in known free
+    space and stands still (furniture put down while the robot looked away, a person who stepped
+    into view and stopped, or a one-scan false alarm on a revealed corner) has motion evidence in
+    the scan it appears in and none after; its track is continued for
+    ``accept_persistent_scans`` scans, and if it has not moved by then it is left to the
+    persistent-evidence rule below instead of being kept out of the map for ``hold_scans``.
+
     An object first seen standing has no track; the persistent-evidence rule admits it to the
     map as a new static object. When it walks away, the gate sees an object start to move where
     no track was: the occupancy evidence of the admitted cells within ``hold_reach_m`` came from
@@ -1052,6 +1111,8 @@ def hold_tracked(
     again. A track that starts moving elsewhere, or passes admitted cells while already tracked,
     withdraws nothing.
     """
+    if flag_at.ndim != 3 or flag_at.shape[0] != 5 or flag_at.shape[1:] != moved_at.shape:
+        raise ValueError(f"flag_at has shape {flag_at.shape}: give (5, *moved_at.shape), as track_memory makes")
     r = np.ascontiguousarray(ranges, dtype=np.float64)
     a = np.ascontiguousarray(angles, dtype=np.float64)
     out = np.array(labels, dtype=np.int8)

@@ -63,6 +63,7 @@ from mapping.estimation.gate import (
     hold_tracked,
     predict_scan,
     propagate_to_objects,
+    track_memory,
 )
 from mapping.estimation.occupancy import OccupancyConfig, OccupancyGrid
 from mapping.estimation.scan_filter import FilterNoise, ScanFilterConfig, ScanPoseFilter
@@ -246,8 +247,7 @@ class Mapper:
         self._info = np.zeros(4, dtype=np.int64)
         self._nl = np.zeros(2, dtype=np.int64)
         # the adaptive gate's track memory: the last scan a moving object covered each grid cell
-        self._moved_at = np.full(self.grid.shape, -np.inf)
-        self._flag_at = np.full((3, *self.grid.shape), -np.inf)  # flag runs' first, last scan; admission
+        self._moved_at, self._flag_at = track_memory(self.grid.shape)
 
     # -------------------------------------------------------------- accessors
     @property
