@@ -36,10 +36,9 @@ def test_pyramid_levels_are_block_maxima_and_see_blocks_that_start_before_the_fi
         assert np.array_equal(P.levels[h], _block_max(padded, 1 << h))
 
 
-@pytest.mark.parametrize("window_m", [0.3, 1.0, 2.5])
-def test_pyramid_search_finds_the_exhaustive_best_pose(rng, window_m):
-    # a random field (no structure: the bound is as loose as it gets) and points with some
-    # negative weights; the best-first search must return the best score of the whole window
+def _random_search(rng, window_m: float):
+    """A random field (no structure: the bound is as loose as it gets), 60 points with some negative
+    weights, the search's settings and the predicted pose."""
     L = rng.random((120, 140)).astype(np.float32) ** 4
     res = 0.05
     pts = rng.uniform(-2.0, 2.0, (60, 2))
@@ -55,7 +54,14 @@ def test_pyramid_search_finds_the_exhaustive_best_pose(rng, window_m):
         max_points=1000,
         min_score=0.0,
     )
-    pose = np.array([3.5, 3.0, 0.3])
+    return L, res, pts, w, cfg, np.array([3.5, 3.0, 0.3])
+
+
+@pytest.mark.parametrize("window_m", [0.3, 1.0, 2.5])
+def test_pyramid_search_finds_the_exhaustive_best_pose(rng, window_m):
+    # a random field (no structure: the bound is as loose as it gets) and points with some
+    # negative weights; the best-first search must return the best score of the whole window
+    L, res, pts, w, cfg, pose = _random_search(rng, window_m)
     got, score = pyramid_match(field_pyramid(L, (0.0, 0.0), res, pyramid_depth(window_m, res)), pose, pts, cfg, w)
     two_level, s2 = correlative_match(LikelihoodField(L, _block_max(L, 8), (0.0, 0.0), res, 8), pose, pts, cfg, w)
     assert score == pytest.approx(s2, abs=1e-12)
@@ -229,22 +235,8 @@ def test_box_prior_bound_is_below_the_prior_at_every_translation_of_the_box(rng,
 def test_pyramid_search_with_the_arc_prior_finds_the_exhaustive_best_pose(rng):
     # the tighter block bound (anisotropic prior and arc) keeps the search exact: its best score is the
     # brute-force maximum over every rotation and cell of the window
-    L = rng.random((120, 140)).astype(np.float32) ** 4
-    res, window_m = 0.05, 1.0
-    pts = rng.uniform(-2.0, 2.0, (60, 2))
-    w = np.where(rng.random(60) < 0.2, -0.5, 1.0)
-    cfg = CorrelativeConfig(
-        enabled=True,
-        linear_window_m=window_m,
-        angular_window_deg=6.0,
-        angular_step_deg=2.0,
-        resolution_m=res,
-        prior_sigma_m=1.5,
-        prior_sigma_deg=20.0,
-        max_points=1000,
-        min_score=0.0,
-    )
-    pose = np.array([3.5, 3.0, 0.3])
+    window_m = 1.0
+    L, res, pts, w, cfg, pose = _random_search(rng, window_m)
     arc = (0.3, 0.05, 0.02, 0.3, 0.5)
     _, score = pyramid_match(
         field_pyramid(L, (0.0, 0.0), res, pyramid_depth(window_m, res)), pose, pts, cfg, w, 0.4, arc

@@ -564,6 +564,36 @@ def _edge_min(a, b, c, lo, hi):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _block_prior(
+    lo, up, lo2, up2, n, res, rp, tight, wt, wc, ch, sh, use_arc, arc, cph, sph, cv, sv
+):  # pragma: no cover - compiled
+    """An upper bound of the prior over the block of translation cells ``[lo, up] x [lo2, up2]`` (the
+    prediction at cell ``n``, ``rp`` the rotation's exponent): :func:`_box_prior_q`'s bound when
+    ``tight``, else the isotropic Gaussian at the block's nearest translation to the prediction."""
+    if tight:
+        q = _box_prior_q(
+            (lo - n) * res,
+            (up - n) * res,
+            (lo2 - n) * res,
+            (up2 - n) * res,
+            wt,
+            wc,
+            ch,
+            sh,
+            use_arc,
+            arc,
+            cph,
+            sph,
+            cv,
+            sv,
+        )
+        return math.exp(-rp - q)
+    ex = 0.0 if lo <= n <= up else min(abs(lo - n), abs(up - n)) * res
+    ey = 0.0 if lo2 <= n <= up2 else min(abs(lo2 - n), abs(up2 - n)) * res
+    return math.exp(-rp - 0.5 * wt * (ex * ex + ey * ey))
+
+
+@njit(cache=True)
 def _box_prior_q(x0, x1, y0, y1, wt, wc, ch, sh, use_arc, arc, cph, sph, cv, sv):  # pragma: no cover - compiled
     """A lower bound of the translation prior's exponent ``q`` (the prior is ``exp(-q)``) over the offsets
     ``[x0, x1] x [y0, y1]`` (m) from the prediction: the anisotropic Gaussian's exact minimum over the box
@@ -651,17 +681,11 @@ def _best_first(
         rp = 0.5 * wr * dr * dr
         for a in range(nb):
             lo, up = a * top, min(a * top + top - 1, span - 1)
-            ex = 0.0 if lo <= n <= up else min(abs(lo - n), abs(up - n)) * res
             for b in range(nb):
                 lo2, up2 = b * top, min(b * top + top - 1, span - 1)
-                ey = 0.0 if lo2 <= n <= up2 else min(abs(lo2 - n), abs(up2 - n)) * res
-                if tight:
-                    x0, x1 = (lo - n) * res, (up - n) * res
-                    y0, y1 = (lo2 - n) * res, (up2 - n) * res
-                    q = _box_prior_q(x0, x1, y0, y1, wt, wc, ch, sh0, use_arc, arc, cph[k], sph[k], cv, sv)
-                    prior = math.exp(-rp - q)
-                else:
-                    prior = math.exp(-rp - 0.5 * wt * (ex * ex + ey * ey))
+                prior = _block_prior(
+                    lo, up, lo2, up2, n, res, rp, tight, wt, wc, ch, sh0, use_arc, arc, cph[k], sph[k], cv, sv
+                )
                 bnd = _block_bound(P[depth], ix_all[k], iy_all[k], w, n_pos, a * top, b * top) * prior
                 size = _heap_push(hb, hk, hh, hi, hj, size, bnd, k, depth, a * top, b * top)
     # nothing scoring above 0: the prediction's cell
@@ -678,7 +702,6 @@ def _best_first(
             if i >= span:
                 continue
             up = min(i + half - 1, span - 1)
-            ex = 0.0 if i <= n <= up else min(abs(i - n), abs(up - n)) * res
             for db in range(2):
                 j = j0 + db * half
                 if j >= span:
@@ -709,14 +732,9 @@ def _best_first(
                             best, bk, bi, bj = total * prior, k, i, j
                     continue
                 uj = min(j + half - 1, span - 1)
-                ey = 0.0 if j <= n <= uj else min(abs(j - n), abs(uj - n)) * res
-                if tight:
-                    x0, x1 = (i - n) * res, (up - n) * res
-                    y0, y1 = (j - n) * res, (uj - n) * res
-                    q = _box_prior_q(x0, x1, y0, y1, wt, wc, ch, sh0, use_arc, arc, cph[k], sph[k], cv, sv)
-                    prior = math.exp(-rp - q)
-                else:
-                    prior = math.exp(-rp - 0.5 * wt * (ex * ex + ey * ey))
+                prior = _block_prior(
+                    i, up, j, uj, n, res, rp, tight, wt, wc, ch, sh0, use_arc, arc, cph[k], sph[k], cv, sv
+                )
                 bnd = _block_bound(P[h - 1], ix_all[k], iy_all[k], w, n_pos, i, j) * prior
                 if bnd > best:
                     if size == hb.shape[0]:
