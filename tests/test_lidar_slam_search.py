@@ -114,7 +114,9 @@ def test_pyramid_search_keeps_the_prediction_when_no_pose_scores_above_zero(rng)
     assert np.array_equal(got, pose)
 
 
-def _brute_force(L, res, pose, pts, w, window_m, along, across):
+def _brute_force(L, res, pose, pts, w, window_m, along, across, arc=None):
+    """The best prior-weighted score over every rotation and cell of the window: the Gaussian prior
+    ``along`` and ``across`` the heading (m), and with ``arc`` the arc term of :func:`_prior_q`."""
     n = math.ceil(window_m / res)
     wn = w / w[w > 0].sum()
     ch, sh = math.cos(pose[2]), math.sin(pose[2])
@@ -129,12 +131,13 @@ def _brute_force(L, res, pose, pts, w, window_m, along, across):
                 ok = (r >= 0) & (r < L.shape[0]) & (cc >= 0) & (cc < L.shape[1])
                 v = float(np.sum(wn[ok] * L[r[ok], cc[ok]]))
                 ox, oy = (i - n) * res, (j - n) * res
-                a, b = ch * ox + sh * oy, -sh * ox + ch * oy
-                v *= math.exp(
-                    -0.5 * (a / along) ** 2
-                    - 0.5 * (b / across) ** 2
-                    - 0.5 * (th - pose[2]) ** 2 / math.radians(20.0) ** 2
-                )
+                rot = 0.5 * (th - pose[2]) ** 2 / math.radians(20.0) ** 2
+                if arc is None:
+                    a, b = ch * ox + sh * oy, -sh * ox + ch * oy
+                    v *= math.exp(-0.5 * (a / along) ** 2 - 0.5 * (b / across) ** 2 - rot)
+                else:
+                    q = _prior_q(ox, oy, 1 / along**2, 1 / across**2, ch, sh, np.asarray(arc), th - pose[2])
+                    v *= math.exp(-q - rot)
                 best = max(best, v)
     return best
 
@@ -241,21 +244,5 @@ def test_pyramid_search_with_the_arc_prior_finds_the_exhaustive_best_pose(rng):
     _, score = pyramid_match(
         field_pyramid(L, (0.0, 0.0), res, pyramid_depth(window_m, res)), pose, pts, cfg, w, 0.4, arc
     )
-    n = math.ceil(window_m / res)
-    wn = w / w[w > 0].sum()
-    ch, sh = math.cos(pose[2]), math.sin(pose[2])
-    best = -np.inf
-    for th in pose[2] + np.radians(np.arange(-6.0, 6.0 + 1e-9, 2.0)):
-        c, s = math.cos(th), math.sin(th)
-        bx = np.floor((pose[0] - n * res + c * pts[:, 0] - s * pts[:, 1]) / res).astype(int)
-        by = np.floor((pose[1] - n * res + s * pts[:, 0] + c * pts[:, 1]) / res).astype(int)
-        for i in range(2 * n + 1):
-            for j in range(2 * n + 1):
-                r, cc = by + j, bx + i
-                ok = (r >= 0) & (r < L.shape[0]) & (cc >= 0) & (cc < L.shape[1])
-                v = float(np.sum(wn[ok] * L[r[ok], cc[ok]]))
-                q = _prior_q(
-                    (i - n) * res, (j - n) * res, 1 / 1.5**2, 1 / 0.4**2, ch, sh, np.asarray(arc), th - pose[2]
-                )
-                best = max(best, v * math.exp(-q - 0.5 * (th - pose[2]) ** 2 / math.radians(20.0) ** 2))
+    best = _brute_force(L, res, pose, pts, w, window_m, 1.5, 0.4, arc)
     assert score == pytest.approx(best, rel=1e-9)
