@@ -1,8 +1,9 @@
 """Compile the numba kernels into their on-disk cache, so that no first run waits for the JIT.
 
 Run by ``scripts/setup_env.sh`` after each install. It maps a few scans of the bundled lab with
-every gate (the simulator's, the mapper's and the occupancy grid's kernels) and runs the landmark
-filters of the paper's study on one short trial. Later runs load the compiled code from the
+every gate (the simulator's, the mapper's and the occupancy grid's kernels), maps a short simulated
+run with the lidar SLAM of ``map-log`` (the correlative search, the submaps, loop closure) and runs
+the landmark filters of the paper's study on one short trial. Later runs load the compiled code from the
 cache (``__pycache__`` beside each module); numba recompiles a module's kernels by itself when
 that module's source changes.
 """
@@ -22,6 +23,14 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as out:
         argv = ["lab.png", "--steps", "30", "--compare-gates", "--no-record", "--quiet", "--out", out]
         code = script_main("mapping.commands.map_floorplan", argv)
+        if code != 0:
+            return code
+        run = f"{out}/run.npz"
+        code = script_main("mapping.commands.simulate", ["lab.png", "--steps", "120", "--out", run, "--quiet"])
+        if code != 0:
+            return code
+        argv = [run, "--odometry", "none", "--backend", "slam", "--no-record", "--quiet", "--out", f"{out}/slam"]
+        code = script_main("mapping.commands.map_log", argv)
     if code != 0:
         return code
     from mapping.study.landmark_slam import run_filter
