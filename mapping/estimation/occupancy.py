@@ -389,26 +389,17 @@ def _block_exit(m, n, fx, fy, gx, gy, x_major):  # pragma: no cover - compiled
     if e > n + 1:
         e = n + 1
     # the minor axis: the last step before e still in the block, by bisection on (m, e]
+    f, g, b = (fy, gy, by) if x_major else (fx, gx, bx)
+    if int(f + (e - 1) * g) >> _BLOCK_SHIFT == b:
+        return e
     lo = m  # inside
     hi = e  # first step known to be outside, or n + 1
-    if x_major:
-        if int(fy + (e - 1) * gy) >> _BLOCK_SHIFT == by:
-            return e
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            if int(fy + mid * gy) >> _BLOCK_SHIFT == by:
-                lo = mid
-            else:
-                hi = mid
-    else:
-        if int(fx + (e - 1) * gx) >> _BLOCK_SHIFT == bx:
-            return e
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            if int(fx + mid * gx) >> _BLOCK_SHIFT == bx:
-                lo = mid
-            else:
-                hi = mid
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if int(f + mid * g) >> _BLOCK_SHIFT == b:
+            lo = mid
+        else:
+            hi = mid
     return hi
 
 
