@@ -135,9 +135,15 @@ def test_free_cells_never_pass_the_hit(rng):
         # every free cell lies between sensor and endpoint (within a cell diagonal of the segment)
         along = (centres - pose[:2]) @ (end - pose[:2]) / r
         assert along.max() <= r + RES * math.sqrt(0.5) + 1e-12
+        # every free cell is one the true ray passes through: its centre within the square's half
+        # width 0.5 (|cos| + |sin|) of the ray (not Bresenham's line between the cells' centres)
+        u = (end - pose[:2]) / r
+        off = (centres - pose[:2]) @ np.array([-u[1], u[0]])
+        assert np.all(np.abs(off) <= 0.5 * RES * (abs(u[0]) + abs(u[1])) + 1e-12)
         if 0 <= eix < grid_size and 0 <= eiy < grid_size:
-            # Bresenham: one free cell per step along the major axis, the endpoint excluded
-            assert len(ix) == max(abs(eix - int(pose[0] / RES)), abs(eiy - int(pose[1] / RES)))
+            # one free cell per column (row) of the ray's major axis, the endpoint's excluded
+            major = 0 if abs(u[0]) >= abs(u[1]) else 1
+            assert len(ix) == abs((eix, eiy)[major] - int(pose[major] / RES))
             assert grid.log_odds[eiy, eix] == pytest.approx(logit(0.7))
             assert (grid.log_odds > 0).sum() == 1
 
@@ -296,16 +302,36 @@ def _grazing_wall(config: OccupancyConfig) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_a_wall_seen_at_grazing_incidence_is_not_cleared_by_its_own_scan():
-    # incidence 5-30 degrees on x in [1.0, 3.4] m; a ray ending farther along crosses the wall's own
-    # cells before its endpoint, and without the spared surface those misses clear the wall
+    # incidence 5-30 degrees on x in [1.0, 3.4] m: a ray ending farther along runs in front of the
+    # wall's face, and neither its cells (the true ray's) nor the spared surface clear the wall
     trinary, xs = _grazing_wall(OccupancyConfig())
     seen = (xs > 1.0) & (xs < 3.4)
     assert np.all(trinary[20, seen] == OCCUPIED)
     # the free side is still cleared, and nothing off the wall is marked
     assert np.all(trinary[21:25, seen] == FREE)
     assert not (trinary[21:] == OCCUPIED).any()
+    # the traversal alone keeps the wall (Bresenham's line between the cells' centres, which dips
+    # into the wall's row for 0.5 / tan(alpha) cells before the endpoint, left under 85 % of it)
     off, _ = _grazing_wall(OccupancyConfig(surface_jump_abs_m=0.0, surface_jump_rel=0.0))
-    assert np.mean(off[20, seen] == OCCUPIED) < 0.85
+    assert np.all(off[20, seen] == OCCUPIED)
+
+
+def test_a_ray_along_a_wall_face_on_a_cell_boundary_misses_none_of_the_wall_cells():
+    # a wall filling rows 0-19, its face on the cell boundary y = 1.0 m, seen at 3-7 degrees from
+    # 0.5 m above it: each ray stays in front of the face (row 20 and above) until its endpoint
+    grid = OccupancyGrid((60, 400), 0.05)
+    sy = 1.0 + 0.5
+    for deg in (3.0, 4.0, 5.0, 7.0):
+        a = -math.radians(deg)
+        r = 0.5 / math.sin(-a) + 0.002  # 2 mm into the wall: the endpoint lies in row 19
+        grid.update([0.3, sy, 0.0], np.array([r]), np.array([a]), np.array([True]))
+    # no wall cell (row 19 and below) got a miss: the only row-19 cells changed are endpoints
+    row = grid.log_odds[19]
+    assert np.all(row >= 0.0)
+    assert int((row > 0.0).sum()) == 4
+    assert not (grid.log_odds[:19] != 0.0).any()
+    # the free row above the face is cleared up to the endpoints
+    assert (grid.log_odds[20] < 0.0).sum() > 50
 
 
 def _wall_scan(grid: OccupancyGrid, x_wall: float = 4.0, beams: int = 7) -> None:

@@ -473,6 +473,20 @@ def _grazing_run(b, ranges, ux, uy, inv_res, jump_abs, jump_rel):  # pragma: no 
 
 
 @njit(cache=True, nogil=True)
+def _minor_axis(s_minor, s_major, slope, c0, sign, n, size):  # pragma: no cover - compiled
+    """Start and step on the minor axis of the true ray at the major-axis cell centres ``c0 + m sign``, m = 0..n.
+
+    ``slope`` is d minor / d major of the ray from the sensor ``(s_major, s_minor)``; the two ends are
+    kept inside ``[0, size)`` (the half cell before the first and after the last centre may lie
+    beyond the grid's edge), so every step's cell is on the grid.
+    """
+    hi = size * (1.0 - 1e-12)
+    f0 = min(max(s_minor + (c0 - s_major) * slope, 0.0), hi)
+    f1 = min(max(s_minor + (c0 + n * sign - s_major) * slope, 0.0), hi)
+    return f0, (f1 - f0) / n
+
+
+@njit(cache=True, nogil=True)
 def _integrate_scan(
     L,
     open_,
@@ -587,11 +601,14 @@ def _integrate_scan(
         iy = min(max(int(np.floor(sy + t0 * dy)), 0), H - 1)
         jx = min(max(int(np.floor(sx + t1 * dx)), 0), W - 1)
         jy = min(max(int(np.floor(sy + t1 * dy)), 0), H - 1)
-        # Bresenham's line between the centres of the first and the last cell (8-connected),
-        # written as a digital differential analyser along the major axis (no data-dependent branches)
-        ax = abs(jx - ix)
-        ay = abs(jy - iy)
-        n = max(ax, ay)
+        # the cells of the true ray, one per step along the major axis (a digital differential
+        # analyser, no data-dependent branches): on each column (row) of cells, the cell the ray
+        # crosses at the column's centre line. Not Bresenham's line between the first and the last
+        # cell's centres: that line runs up to half a cell beside the ray, and a ray meeting a wall at
+        # a grazing angle would cross the wall's own cells for 0.5 / tan(alpha) cells before its
+        # endpoint (the ray itself stays in front of the wall's face until it ends there)
+        x_major = abs(dx) >= abs(dy)
+        n = abs(jx - ix) if x_major else abs(jy - iy)
         if n == 0:
             if include_end and mark[iy, ix] < miss_mark:
                 mark[iy, ix] = miss_mark
@@ -600,10 +617,14 @@ def _integrate_scan(
                 v = lc + l_miss
                 _store(L, open_, iy, ix, lc, lmin if v < lmin else v, lmin)
             continue
-        gx = (jx - ix) / n  # cell step per iteration: +-1 on the major axis, |g| <= 1 on the other
-        gy = (jy - iy) / n
-        fx = ix + 0.5
-        fy = iy + 0.5
+        if x_major:
+            gx = 1.0 if jx > ix else -1.0  # cell step per iteration: +-1 on the major axis
+            fx = ix + 0.5
+            fy, gy = _minor_axis(sy, sx, dy / dx, ix + 0.5, gx, n, H)  # |gy| <= 1
+        else:
+            gy = 1.0 if jy > iy else -1.0
+            fy = iy + 0.5
+            fx, gx = _minor_axis(sx, sy, dx / dy, iy + 0.5, gy, n, W)
         # distance (cells) from step m to the endpoint: (n - m) steps of length |g| plus the part of
         # the ray beyond the grid; no-return beams keep the weak miss throughout
         step = math.sqrt(gx * gx + gy * gy)
@@ -615,7 +636,6 @@ def _integrate_scan(
         if not include_end:
             n -= 1  # stop before the endpoint cell
         through = 1.0  # no-return beam: how much of its miss is left after the cells it crossed
-        x_major = ax >= ay
         m = 0
         while m <= n:
             cx = int(fx + m * gx)
