@@ -261,10 +261,19 @@ class OccupancyGrid:
         Cells on the scan's own surface get no miss from it: two neighbouring ``occupied`` beams
         whose ranges differ by at most ``surface_jump_abs_m + surface_jump_rel * range`` see one
         surface, and the cells on the segment between their endpoints are spared. A beam that meets
-        a wall at a grazing angle ``alpha`` crosses the wall's own cells for about
-        ``0.5 / tan(alpha)`` cells before its endpoint (the ray runs inside the wall's row of cells);
-        without the spared segment those misses outnumber the one hit a wall cell gets from a
-        sparse grazing scan, and the wall is cleared.
+        a wall at a grazing angle ``alpha`` runs within a cell of the wall's face for about
+        ``1 / tan(alpha)`` cells before its endpoint; a small pose or range error puts the ray
+        inside the wall's row of cells there, and without the spared segment those misses
+        outnumber the one hit a wall cell gets from a sparse grazing scan.
+
+        The cells a beam crosses are those of the true ray (from the sensor's position to the
+        endpoint), one per column of cells along the ray's major axis: the cell the ray crosses at
+        the column's centre line (Amanatides & Woo 1987 visit every cell the ray touches; this
+        digital differential analyser visits the cells it passes through most centrally). Bresenham's
+        line between the first and the last cell's centres runs up to half a cell beside the ray,
+        and a ray ending on a wall face at a grazing angle ``alpha`` would cross the wall's own cells
+        for up to ``0.5 / tan(alpha)`` cells before its endpoint although the ray stays in front of
+        the face until it ends there.
         """
         x = np.asarray(pose, dtype=np.float64).reshape(-1)
         r = np.ascontiguousarray(ranges, dtype=np.float64).reshape(-1)
@@ -517,8 +526,8 @@ def _integrate_scan(
     ``inv_res`` (cells per metre). Pass 1 adds ``l_hit`` to the endpoint cell of every ``hit``
     beam; pass 1b marks the cells between the endpoints of neighbouring ``hit`` beams on one
     surface (range jump at most ``jump_abs + jump_rel * range``) as missed without changing them,
-    so that no ray of this scan clears them; pass 2 traverses every ray with Bresenham's line
-    (Bresenham 1965) and adds a miss to each crossed cell not hit in this scan, once per scan: the
+    so that no ray of this scan clears them; pass 2 traverses every ray (the cells of the true
+    ray at the centre lines of its major axis' columns, :func:`_minor_axis`) and adds a miss to each crossed cell not hit in this scan, once per scan: the
     strongest of the misses its beams give it (mark ``2k+1`` = hit, ``2k`` = missed in slot ``k``,
     ``miss`` the miss applied; NaN for the spared surface, which no comparison replaces). The miss of a cell ``d`` cells
     before a finite endpoint is ``l_miss + (l_far - l_miss) d^2 / (d^2 + near^2)``
