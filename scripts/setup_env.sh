@@ -72,7 +72,7 @@ fi
 warm_stamp=.venv/.euclid-slam-warm
 src=$(find mapping sim_lidar floorplans -name '*.py' -print0 | sort -z | xargs -0 cat | sha256sum | cut -d' ' -f1)
 if [ ! -f "$warm_stamp" ] || [ "$(cat "$warm_stamp")" != "$want $src" ]; then
-  echo "setup: compiling the numba kernels into their cache (once after a change, about 30 s)"
+  echo "setup: compiling the numba kernels into their cache (once after a change: about 3 min on 2 cores)"
   # numba checks a cached kernel against its own file only, not the files of the kernels it
   # inlines (mapper_step inlines scan_filter's): after any change, compile everything afresh.
   find mapping sim_lidar floorplans -path '*/__pycache__/*' \( -name '*.nbi' -o -name '*.nbc' \) -delete

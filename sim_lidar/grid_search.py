@@ -1,41 +1,34 @@
-"""Compiled searches on the simulator's grids: shortest paths on the navigation graph and the
-exact Euclidean feature transform.
-
-Both reproduce, bit for bit, the scipy routines the simulator used before (``scipy.sparse.csgraph.dijkstra``
-and ``scipy.ndimage.distance_transform_edt``), so a simulated run does not change; they exist so that
-the simulator imports neither ``scipy.sparse`` nor ``scipy.ndimage`` (with scipy's array-API layer,
-about 0.4 s and 40 MB of a run) and so that a search can stop once its targets are settled.
+"""Searches on the simulator's grids: shortest paths on the navigation graph, distances to the
+nearest wall, and the nearest navigable cell.
 
 - :func:`grid_graph_csr` builds the 8-connected grid graph in compressed sparse row form, rows and
   the columns within a row in increasing order, as ``coo_matrix(...).tocsr()`` stores it.
-- :func:`dijkstra` gives the distances and predecessors of scipy's (1.15 and later) lazy-deletion
-  Dijkstra. scipy settles nodes from a priority queue of ``(-distance, node)`` pairs, largest first
-  (the smallest distance, and among equal distances the largest node), and relaxes ``v`` from ``u``
-  when ``d(u) + w <= limit`` and ``d(u) + w < d(v)``: so ``d(v)`` is the smallest rounded sum
-  ``d(u) + w`` over its neighbours (any label-setting order gives the same), and ``v``'s predecessor
-  is the first settled of the neighbours attaining it, i.e. the one with the smallest ``d(u)`` and,
-  among equal ones, the largest index. Here the queue is a ring of buckets narrower than half the
-  shortest edge (Dial's queue): the nodes of one bucket cannot relax each other, so a bucket is
-  complete when its turn comes and its nodes are settled in any order, the predecessor being chosen
-  by that rule when two neighbours attain the same sum. A node's distance and predecessor are final
+- :func:`dijkstra` (compiled) gives the distances and predecessors of scipy's (1.15 and later)
+  lazy-deletion Dijkstra, and can stop once its targets are settled, which scipy cannot: the movers'
+  routes and the tour need a few targets of a graph of up to a million nodes. It is Dijkstra's
+  label-setting search with Dial's bucket queue: a ring of buckets narrower than half the shortest
+  edge, so the nodes of one bucket cannot relax each other, a bucket is complete when its turn comes,
+  and its nodes are settled in any order. ``d(v)`` is the smallest rounded sum ``d(u) + w`` over its
+  neighbours (any label-setting order gives the same), and ``v``'s predecessor is, among the
+  neighbours attaining it, the one with the smallest ``d(u)`` and then the largest index: the one
+  scipy settles first (its queue pops ``(-distance, node)`` pairs, largest first), so the simulated
+  paths are those of ``scipy.sparse.csgraph.dijkstra``. A node's distance and predecessor are final
   when it is settled, and so are those of the nodes on its path: stopping once every target is
   settled leaves the targets' distances and paths exactly as a full search gives them.
-- :func:`feature_transform` is the exact Euclidean feature transform of Maurer, Qi and Raghavan as
-  ``scipy.ndimage`` implements it (``_VoronoiFT``, one pass along each axis, the same comparisons,
-  so the same nearest feature where two are equally near); :func:`distance_transform` its distances.
+- :func:`distance_transform` is OpenCV's exact Euclidean distance transform, made float64.
+- :func:`nearest_cells` finds the nearest cell of a mask for a few query cells.
 
 References
 ----------
 E. W. Dijkstra, "A note on two problems in connexion with graphs", Numerische Mathematik 1, 1959.
 R. B. Dial, "Algorithm 360: shortest-path forest with topological ordering", CACM 12(11), 632-633, 1969.
-C. R. Maurer, R. Qi, V. Raghavan, "A linear time algorithm for computing exact Euclidean distance
-transforms of binary images in arbitrary dimensions", IEEE Trans. PAMI 25(2), 265-270, 2003.
 """
 
 from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
@@ -238,107 +231,19 @@ def dijkstra(
     return dist, pred
 
 
-# ---------------------------------------------------------------------- feature transform
-@njit(cache=True, nogil=True)
-def _voronoi_line(f0, f1, coor_other, d):
-    """scipy.ndimage's ``_VoronoiFT`` on one line of a 2-D feature field, in place.
-
-    ``f0``/``f1`` are the line's feature rows and columns (``f0 < 0``: no feature yet); ``d`` is
-    the axis the line runs along (0: rows vary, 1: columns vary) and ``coor_other`` the line's
-    coordinate on the other axis.
-    """
-    n = f0.shape[0]
-    g0 = f0.copy()  # the features as read, before the line is overwritten
-    g1 = f1.copy()
-    g = np.empty(n, dtype=np.int64)
-    l = -1  # scipy's names: l the last kept feature, g their positions
-    for ii in range(n):
-        if g0[ii] >= 0:
-            if d == 0:
-                fd = float(g0[ii])
-                t = float(g1[ii]) - coor_other
-            else:
-                fd = float(g1[ii])
-                t = float(g0[ii]) - coor_other
-            wR = t * t
-            while l >= 1:
-                idx1 = g[l]
-                idx2 = g[l - 1]
-                if d == 0:
-                    f1d, f2d = float(g0[idx1]), float(g0[idx2])
-                    tu, tv = float(g1[idx2]) - coor_other, float(g1[idx1]) - coor_other
-                else:
-                    f1d, f2d = float(g1[idx1]), float(g1[idx2])
-                    tu, tv = float(g0[idx2]) - coor_other, float(g0[idx1]) - coor_other
-                a = f1d - f2d
-                b = fd - f1d
-                c = a + b
-                uR = tu * tu
-                vR = tv * tv
-                if c * vR - b * uR - a * wR - a * b * c <= 0.0:
-                    break
-                l -= 1
-            l += 1
-            g[l] = ii
-    maxl = l
-    if maxl >= 0:
-        l = 0
-        for ii in range(n):
-            k = g[l]
-            if d == 0:
-                ta, tb = float(g0[k]) - ii, float(g1[k]) - coor_other
-            else:
-                ta, tb = float(g0[k]) - coor_other, float(g1[k]) - ii
-            delta1 = ta * ta + tb * tb
-            while l < maxl:
-                k = g[l + 1]
-                if d == 0:
-                    ta, tb = float(g0[k]) - ii, float(g1[k]) - coor_other
-                else:
-                    ta, tb = float(g0[k]) - coor_other, float(g1[k]) - ii
-                delta2 = ta * ta + tb * tb
-                if delta1 <= delta2:
-                    break
-                delta1 = delta2
-                l += 1
-            k = g[l]
-            f0[ii] = g0[k]
-            f1[ii] = g1[k]
+# ---------------------------------------------------------------------- nearest cells
+_CV2_EXACT_SQ = float(1 << 22)  # squared distances (cells^2) below this come out of cv2's float32 exactly
 
 
-@njit(cache=True, nogil=True)
-def _feature_transform(features):
-    h, w = features.shape
-    f0 = np.empty((h, w), dtype=np.int32)  # row of each cell's nearest feature cell
-    f1 = np.zeros((h, w), dtype=np.int32)  # its column (left 0 where no feature is known yet, as scipy)
-    col0 = np.empty(h, dtype=np.int32)
-    col1 = np.empty(h, dtype=np.int32)
-    for x in range(w):  # along axis 0, one column at a time
-        for y in range(h):
-            if features[y, x]:
-                col0[y] = y
-                col1[y] = x
-            else:
-                col0[y] = -1
-                col1[y] = f1[y, x]
-        _voronoi_line(col0, col1, float(x), 0)
-        for y in range(h):
-            f0[y, x] = col0[y]
-            f1[y, x] = col1[y]
-    for y in range(h):  # then along axis 1, one row at a time
-        r0 = f0[y].copy()
-        r1 = f1[y].copy()
-        _voronoi_line(r0, r1, float(y), 1)
-        f0[y] = r0
-        f1[y] = r1
-    return f0, f1
+def distance_transform(features: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """Distance in cells from every cell centre to the nearest ``True`` cell centre (Euclidean).
 
-
-def feature_transform(features: NDArray[np.bool_]) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
-    """Row and column of the nearest ``True`` cell of ``features`` for every cell (exact Euclidean).
-
-    Equal to ``scipy.ndimage.distance_transform_edt(~features, return_distances=False,
-    return_indices=True)`` (the same cell where two are equally near).
+    OpenCV's exact Euclidean distance transform (``cv2.distanceTransform`` with ``DIST_MASK_PRECISE``,
+    the lower-envelope algorithm of Felzenszwalb and Huttenlocher) gives float32 distances. The
+    squared distance between cell centres is an integer, so below ``2^11`` cells (squared distance
+    ``2^22``, where float32 keeps the square within 0.5 of it) it is rounded back to that integer and
+    its square root taken in float64: these distances equal ``scipy.ndimage.distance_transform_edt(~features)``
+    bit for bit. Farther ones are cv2's float32 values (relative error below 1e-7).
 
     Parameters
     ----------
@@ -347,26 +252,64 @@ def feature_transform(features: NDArray[np.bool_]) -> tuple[NDArray[np.int32], N
 
     Returns
     -------
-    iy, ix
-        ``(H, W)`` int32 each.
+    ``(H, W)`` float64 distances in cells (0 on the features).
+
+    References
+    ----------
+    P. F. Felzenszwalb, D. P. Huttenlocher, "Distance transforms of sampled functions",
+    Theory of Computing 8, 415-428, 2012.
     """
-    mask = np.ascontiguousarray(features, dtype=np.bool_)
+    mask = np.asarray(features, dtype=np.bool_)
     if mask.ndim != 2 or not mask.any():
-        raise ValueError("feature_transform needs a 2-D mask with at least one feature cell")
-    return _feature_transform(mask)
+        raise ValueError("distance_transform needs a 2-D mask with at least one feature cell")
+    src = np.where(mask, 0, 255).astype(np.uint8)  # cv2 measures the distance to the zero pixels
+    d32 = cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).astype(np.float64)
+    sq = d32 * d32
+    return np.where(sq < _CV2_EXACT_SQ, np.sqrt(np.rint(sq)), d32)
 
 
-def distance_transform(features: NDArray[np.bool_]) -> NDArray[np.float64]:
-    """Distance in cells from every cell centre to the nearest ``True`` cell centre (exact).
+def nearest_cells(mask: NDArray[np.bool_], iy: ArrayLike, ix: ArrayLike) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Row and column of the ``True`` cell of ``mask`` nearest to each query cell ``(iy, ix)``.
 
-    Equal to ``scipy.ndimage.distance_transform_edt(~features)``: ``sqrt(dy^2 + dx^2)`` of the
-    offset to the cell of :func:`feature_transform`.
+    Nearest by the Euclidean distance between cell centres; among equally near cells the one with
+    the smallest column, then the smallest row (the cell ``scipy.ndimage.distance_transform_edt``'s
+    indices give, so the movers' routes are those of a full feature transform). A query on a ``True`` cell is its own answer. The
+    search looks at the square window of half-side ``k`` around the query, ``k = 1, 2, 4, ...``, and
+    stops at the first window holding a ``True`` cell no farther than ``k``: every cell outside it is
+    farther than ``k``.
+
+    Parameters
+    ----------
+    mask
+        ``(H, W)`` bool, at least one ``True``.
+    iy, ix
+        ``(N,)`` query cells, inside the grid.
+
+    Returns
+    -------
+    ny, nx
+        ``(N,)`` int64 each.
     """
-    iy, ix = feature_transform(features)
-    h, w = iy.shape
-    dy = (iy - np.arange(h, dtype=np.int32)[:, None]).astype(np.float64)
-    dx = (ix - np.arange(w, dtype=np.int32)[None, :]).astype(np.float64)
-    return np.sqrt(dy * dy + dx * dx)
+    qy = np.atleast_1d(np.asarray(iy, dtype=np.int64))
+    qx = np.atleast_1d(np.asarray(ix, dtype=np.int64))
+    if not mask.any():
+        raise ValueError("nearest_cells needs a mask with at least one True cell")
+    ny, nx = qy.copy(), qx.copy()
+    for i in np.flatnonzero(~mask[qy, qx]):
+        y, x = int(qy[i]), int(qx[i])
+        k = 1
+        while True:
+            y0, x0 = max(y - k, 0), max(x - k, 0)
+            cy, cx = np.nonzero(mask[y0 : y + k + 1, x0 : x + k + 1])
+            cy += y0
+            cx += x0
+            d2 = (cy - y) ** 2 + (cx - x) ** 2
+            if d2.size and d2.min() <= k * k:
+                j = np.lexsort((cy, cx, d2))[0]  # nearest, then smallest column, then smallest row
+                ny[i], nx[i] = cy[j], cx[j]
+                break
+            k *= 2
+    return ny, nx
 
 
 drop_stale_kernels(__name__)

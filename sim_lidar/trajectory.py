@@ -50,7 +50,6 @@ import itertools
 import logging
 import math
 from dataclasses import dataclass
-from functools import cached_property
 from typing import Literal
 
 import cv2
@@ -60,7 +59,7 @@ from numpy.typing import ArrayLike, NDArray
 from floorplans.floorplan import Floorplan
 from mapping.core.errors import ConfigError, EstimationError
 from mapping.core.se2 import wrap_angle
-from sim_lidar.grid_search import dijkstra, feature_transform, grid_graph_csr
+from sim_lidar.grid_search import dijkstra, grid_graph_csr, nearest_cells
 from sim_lidar.tsp import tsp_tour
 
 log = logging.getLogger(__name__)
@@ -188,21 +187,16 @@ class NavigationGrid:
         np.clip(ij + 1, 0, self._clip_max, out=ij)
         return self._padded[ij[..., 1], ij[..., 0]]
 
-    @cached_property
-    def _nearest(self) -> NDArray[np.int64]:
-        """Graph node of the navigable cell nearest to every cell of the plan (Euclidean distance transform)."""
-        iy, ix = feature_transform(self.mask)
-        return self.index[iy, ix]
-
     def node_of(self, xy: ArrayLike) -> NDArray[np.int64]:
         """Graph node of the navigable cell nearest to each world point ``(N, 2)`` (points off the grid
-        are first clamped to its edge)."""
+        are first clamped to its edge; :func:`sim_lidar.grid_search.nearest_cells`)."""
         p = np.atleast_2d(np.asarray(xy, dtype=np.float64))
         ij = np.floor((p - self._origin) / self.resolution).astype(np.int64)
         h, w = self.mask.shape
         ix = np.clip(ij[:, 0], 0, w - 1)
         iy = np.clip(ij[:, 1], 0, h - 1)
-        return self._nearest[iy, ix]
+        ny, nx = nearest_cells(self.mask, iy, ix)
+        return self.index[ny, nx]
 
     def shortest_paths(
         self, sources: ArrayLike, limit: float = np.inf, targets: ArrayLike | None = None

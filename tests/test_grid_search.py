@@ -1,4 +1,5 @@
-"""The simulator's compiled grid searches equal the scipy routines they replace, to the last bit."""
+"""The simulator's grid searches: Dijkstra and the distance transform equal scipy's to the last bit,
+the nearest cells and nearest distances a brute-force search."""
 
 from __future__ import annotations
 
@@ -9,11 +10,10 @@ import pytest
 from scipy.ndimage import distance_transform_edt
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra as scipy_dijkstra
-from scipy.spatial import cKDTree
 
 from floorplans import load_floorplan
 from mapping.evaluation.map_compare import nearest_distances
-from sim_lidar.grid_search import dijkstra, distance_transform, feature_transform, grid_graph_csr
+from sim_lidar.grid_search import dijkstra, distance_transform, grid_graph_csr, nearest_cells
 from sim_lidar.trajectory import NavigationGrid
 
 
@@ -99,30 +99,55 @@ def test_dijkstra_limit_and_disconnected_nodes() -> None:
     np.testing.assert_array_equal(p, p_ref)
 
 
-def test_feature_transform_equals_scipy() -> None:
+def test_distance_transform_equals_scipy_bit_for_bit() -> None:
     rng = np.random.default_rng(6)
     for _ in range(200):
-        h, w = rng.integers(1, 50, 2)
-        mask = rng.random((h, w)) < rng.choice([0.005, 0.05, 0.3, 0.8])
+        h, w = rng.integers(1, 120, 2)
+        mask = rng.random((h, w)) < rng.choice([0.0005, 0.005, 0.05, 0.3, 0.8])
         mask[rng.integers(h), rng.integers(w)] = True
-        d_ref, (iy_ref, ix_ref) = distance_transform_edt(~mask, return_indices=True)
-        iy, ix = feature_transform(mask)
-        np.testing.assert_array_equal(iy, iy_ref)  # the same nearest cell where two are equally near
-        np.testing.assert_array_equal(ix, ix_ref)
-        np.testing.assert_array_equal(distance_transform(mask), d_ref)
+        np.testing.assert_array_equal(distance_transform(mask), distance_transform_edt(~mask))
 
 
-def test_nearest_distances_equal_cKDTree() -> None:
+def test_distance_transform_far_from_the_features_is_within_float32() -> None:
+    # beyond 2^11 cells cv2's float32 distance is kept: relative error below 1e-7
+    mask = np.zeros((1800, 2400), dtype=bool)
+    mask[0, 0] = True
+    d, ref = distance_transform(mask), distance_transform_edt(~mask)
+    near = ref < 2000.0
+    np.testing.assert_array_equal(d[near], ref[near])
+    assert (~near).any() and np.max(np.abs(d - ref) / np.maximum(ref, 1.0)) < 1e-7
+
+
+def test_nearest_cells_is_the_brute_force_nearest() -> None:
     rng = np.random.default_rng(7)
-    for k in range(120):
-        n, m = rng.integers(1, 300, 2)
-        if k % 3 == 0:  # cell centres: many equal distances
+    for _ in range(100):
+        h, w = rng.integers(1, 60, 2)
+        mask = rng.random((h, w)) < rng.choice([0.002, 0.05, 0.5])
+        mask[rng.integers(h), rng.integers(w)] = True
+        qy, qx = rng.integers(0, h, 30), rng.integers(0, w, 30)
+        ny, nx = nearest_cells(mask, qy, qx)
+        cy, cx = np.nonzero(mask)
+        for i in range(qy.size):
+            d2 = (cy - qy[i]) ** 2 + (cx - qx[i]) ** 2
+            j = np.lexsort((cy, cx, d2))[0]  # nearest, then the smallest column, then the smallest row
+            assert (ny[i], nx[i]) == (cy[j], cx[j])
+        _, (iy_ref, ix_ref) = distance_transform_edt(~mask, return_indices=True)
+        np.testing.assert_array_equal(ny, iy_ref[qy, qx])  # scipy's feature transform picks the same cell
+        np.testing.assert_array_equal(nx, ix_ref[qy, qx])
+        on = mask[qy, qx]
+        np.testing.assert_array_equal(ny[on], qy[on])
+        np.testing.assert_array_equal(nx[on], qx[on])
+
+
+def test_nearest_distances_equal_a_brute_force_search() -> None:
+    rng = np.random.default_rng(8)
+    for k in range(60):
+        n, m = rng.integers(1, 200, 2)
+        if k % 2 == 0:  # cell centres: many equal distances
             a = (rng.integers(-10, 50, (n, 2)) + 0.5) * 0.05
             b = (rng.integers(0, 40, (m, 2)) + 0.5) * 0.05
-        elif k % 3 == 1:  # queries far outside the points' box
+        else:  # queries far outside the points' box
             a = rng.random((n, 2)) * 200.0 - 100.0
             b = rng.random((m, 2))
-        else:  # points nearly on top of each other
-            a = rng.random((n, 2))
-            b = rng.random((1, 2)) + 1e-9 * rng.random((m, 2))
-        np.testing.assert_array_equal(nearest_distances(a, b), cKDTree(b).query(a)[0])
+        brute = np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
+        np.testing.assert_allclose(nearest_distances(a, b), brute, rtol=0, atol=1e-12)

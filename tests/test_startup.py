@@ -37,8 +37,8 @@ print(*sorted(m for m in ("scipy.sparse", "scipy.ndimage", "scipy.spatial") if m
 """
 
 
-def test_the_demo_imports_no_scipy_graph_image_or_spatial_modules():
-    # path planning, distance transforms and nearest neighbours are the project's own compiled code
-    # (sim_lidar.grid_search, map_compare.nearest_distances): scipy's subpackages and their 0.2 s are not loaded
+def test_the_demo_modules_import_no_scipy_graph_image_or_spatial_modules():
+    # path planning is the project's compiled Dijkstra and the distance transform OpenCV's
+    # (sim_lidar.grid_search); scipy.spatial loads only when a map comparison runs (map_compare.nearest_distances)
     out = subprocess.run([sys.executable, "-c", SCIPY_PROBE], capture_output=True, text=True, check=True).stdout
     assert out.split() == [], out

@@ -12,8 +12,8 @@ the true map's cells:
   (the tolerance-matched boundary F-measure of Martin, Fowlkes and Malik, PAMI 2004);
 - coverage: recall against all true walls;
 - IoU of the occupied cells (exact cells, no tolerance);
-- chamfer distance between the two sets of wall cell centres (metres, exact nearest neighbours on a
-  bucket grid, :func:`nearest_distances`);
+- chamfer distance between the two sets of wall cell centres (metres, exact nearest neighbours,
+  :func:`nearest_distances`);
 - ghost cells: constructed occupied cells farther than the tolerance from any true wall and lying
   in true free space -- what a mover that entered the map leaves behind;
 - unexplored fraction: true free cells that the constructed map leaves unknown.
@@ -26,7 +26,6 @@ from dataclasses import asdict, dataclass, field
 
 import cv2
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from floorplans.floorplan import OCCUPIED, UNKNOWN, Floorplan
@@ -385,67 +384,14 @@ def _directed_distances(a: NDArray[np.float64], b: NDArray[np.float64]) -> tuple
 def nearest_distances(queries: NDArray[np.float64], points: NDArray[np.float64]) -> NDArray[np.float64]:
     """Euclidean distance from each of ``queries`` ``(Q, 2)`` to the nearest of ``points`` ``(P, 2)``, P >= 1.
 
-    Exact: ``sqrt(dx^2 + dy^2)`` of the nearest point, the value ``scipy.spatial.cKDTree.query``
-    gives. The points are put in square buckets (side about the mean spacing of ``sqrt(P)`` points
-    over their bounding box) and each query visits the rings of buckets around its own until no
-    unvisited bucket can hold a nearer point: a point ``r + 1`` rings away is at least ``r`` bucket
-    sides off.
+    Exact nearest neighbours from a k-d tree (``scipy.spatial.cKDTree``, imported here: a run that
+    compares no map does not load ``scipy.spatial``).
     """
-    q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 2)
-    p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
-    lo = p.min(axis=0)
-    span = float(np.max(p.max(axis=0) - lo))
-    side = max(span / max(1.0, math.sqrt(p.shape[0])), 1e-9 * max(1.0, span), 1e-12)
-    return _nearest_distances(q, p, float(lo[0]), float(lo[1]), side)
+    from scipy.spatial import cKDTree
 
-
-@njit(cache=True, nogil=True)
-def _nearest_distances(q, p, x0, y0, side):
-    n = p.shape[0]
-    inv = 1.0 / side
-    nx = int((p[:, 0].max() - x0) * inv) + 1
-    ny = int((p[:, 1].max() - y0) * inv) + 1
-    bucket = np.empty(n, dtype=np.int64)
-    for j in range(n):
-        bx = min(int((p[j, 0] - x0) * inv), nx - 1)
-        by = min(int((p[j, 1] - y0) * inv), ny - 1)
-        bucket[j] = by * nx + bx
-    order = np.argsort(bucket, kind="mergesort")
-    start = np.zeros(nx * ny + 1, dtype=np.int64)
-    for j in range(n):
-        start[bucket[j] + 1] += 1
-    for b in range(nx * ny):
-        start[b + 1] += start[b]
-    out = np.empty(q.shape[0])
-    for i in range(q.shape[0]):
-        qx, qy = q[i, 0], q[i, 1]
-        cx = min(max(math.floor((qx - x0) * inv), 0), nx - 1)  # the query's bucket, clamped to the grid
-        cy = min(max(math.floor((qy - y0) * inv), 0), ny - 1)
-        best = np.inf
-        r = 0
-        while True:
-            for by in range(max(cy - r, 0), min(cy + r, ny - 1) + 1):
-                edge_row = by == cy - r or by == cy + r
-                bx = max(cx - r, 0)
-                while bx <= min(cx + r, nx - 1):
-                    b = by * nx + bx
-                    for k in range(start[b], start[b + 1]):
-                        j = order[k]
-                        dx = qx - p[j, 0]
-                        dy = qy - p[j, 1]
-                        d2 = dx * dx + dy * dy
-                        if d2 < best:
-                            best = d2
-                    # inner rows of the ring: only its two ends
-                    bx = bx + 1 if edge_row or bx == cx + r else cx + r
-            # the buckets r + 1 rings away and beyond hold no point nearer than r sides (a margin for
-            # rounding), and ring r covers the whole grid once it reaches every edge
-            reach = r * side * (1.0 - 1e-9)
-            if best < reach * reach or (r >= cx and r >= cy and r >= nx - 1 - cx and r >= ny - 1 - cy):
-                break
-            r += 1
-        out[i] = math.sqrt(best)
-    return out
+    q = np.asarray(queries, dtype=np.float64).reshape(-1, 2)
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    return cKDTree(p).query(q)[0]
 
 
 def _coarse_alignment(src: NDArray[np.float64], true: Floorplan) -> tuple[float, float, float]:
