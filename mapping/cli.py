@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import importlib
 import importlib.util
 import logging
@@ -130,6 +131,7 @@ def run_command(run, args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``euclid-slam`` console script."""
+    argv_given = argv is not None
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(command)
@@ -138,7 +140,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 0
     module = importlib.import_module(args._module)
-    return run_command(module.run, args)
+    return _exiting(run_command(module.run, args), argv_given)
+
+
+def _exiting(code: int, argv_given: bool) -> int:
+    """``code``; first, when the command ran as this process's program (its arguments read from
+    ``sys.argv``, so the interpreter exits next), every object frozen: the interpreter's exit then
+    skips its collections over them (0.6-1.1 s with numba's code generator loaded, the lab demo's
+    exit). Called with explicit arguments (tests, other Python code), the collector is left alone."""
+    if not argv_given:
+        gc.freeze()
+    return code
 
 
 def script_main(module_name: str, argv: Sequence[str] | None = None) -> int:
@@ -153,7 +165,7 @@ def script_main(module_name: str, argv: Sequence[str] | None = None) -> int:
     add_verbosity_arguments(parser)
     module.add_arguments(parser)
     args = parser.parse_args(argv)
-    return run_command(module.run, args)
+    return _exiting(run_command(module.run, args), argv is not None)
 
 
 if __name__ == "__main__":

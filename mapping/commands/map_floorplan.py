@@ -178,17 +178,18 @@ def _simulate(
         return run
     if worker and _fork_is_safe():
         # numba's code generator set up once, before the fork, for both processes; the objects of
-        # the imports frozen, so that the worker's garbage collector neither walks nor copies them
+        # the imports frozen, so that the worker's garbage collector neither walks nor copies them.
+        # They stay frozen in this process too (and so do those of ``meanwhile``'s imports): they
+        # live as long as the command, and the mapper loop's full collections would walk them
+        # again and again (0.2-0.5 s of a lab run).
         _load_code_generator()
         gc.freeze()
-        try:
-            # the worker's errors (a plan the movers do not fit, ...) are raised here by result()
-            with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork")) as pool:
-                pending = pool.submit(simulate, plan, config.simulation)
-                meanwhile()
-                run = pending.result()
-        finally:
-            gc.unfreeze()
+        # the worker's errors (a plan the movers do not fit, ...) are raised here by result()
+        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork")) as pool:
+            pending = pool.submit(simulate, plan, config.simulation)
+            meanwhile()
+            gc.freeze()
+            run = pending.result()
     else:
         run = simulate(plan, config.simulation)
         meanwhile()
