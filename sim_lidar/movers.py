@@ -211,14 +211,19 @@ class MoverTracks:
         either side of step ``k`` (a walker held up for a moment still counts as moving)."""
         T, n = self.positions.shape[:2]
         w = max(1, round(window_s / dt))
-        out = np.zeros((T, n), dtype=bool)
-        for k in range(T):
-            lo, hi = max(0, k - w), min(T - 1, k + w)
-            seg = self.positions[lo : hi + 1]
-            span = np.max(np.linalg.norm(seg - self.positions[k], axis=2), axis=0)
-            flips = self.present[lo : hi + 1].any(axis=0) != self.present[lo : hi + 1].all(axis=0)
-            out[k] = (span > 0.02) | flips
-        return out
+        # one pass per offset d of the window instead of one per step: step k compares with step
+        # k + d clipped to the run, which stays inside its window [k - w, k + w] and covers it
+        # (the same distances, maxima and flags as step by step; a whole run in ms, not 0.15 s)
+        span = np.zeros((T, n))
+        seen_any = self.present.copy()
+        seen_all = self.present.copy()
+        steps = np.arange(T)
+        for d in range(-w, w + 1):
+            other = np.clip(steps + d, 0, max(T - 1, 0))
+            np.maximum(span, np.linalg.norm(self.positions[other] - self.positions, axis=2), out=span)
+            seen_any |= self.present[other]
+            seen_all &= self.present[other]
+        return (span > 0.02) | (seen_any != seen_all)
 
     def ever_changes(self) -> NDArray[np.bool_]:
         """``(N,)``: the object moves or appears/vanishes at some time of the run."""
