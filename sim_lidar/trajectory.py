@@ -54,10 +54,12 @@ from typing import Literal
 
 import cv2
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from floorplans.floorplan import Floorplan
 from mapping.core.errors import ConfigError, EstimationError
+from mapping.core.jit_cache import drop_stale_kernels
 from mapping.core.se2 import wrap_angle
 from sim_lidar.grid_search import dijkstra, grid_graph_csr, nearest_cells
 from sim_lidar.tsp import tsp_tour
@@ -278,18 +280,57 @@ def densify(points: NDArray[np.float64], spacing: float) -> NDArray[np.float64]:
 
 def smooth_closed(grid: NavigationGrid, points: NDArray[np.float64], iterations: int = 150) -> NDArray[np.float64]:
     """Constrained Laplacian smoothing of a closed polyline: each point moves half-way towards the mean
-    of its two neighbours, and only where the new position is navigable."""
-    p = points.copy()
-    for _ in range(iterations):
-        target = 0.5 * (np.roll(p, 1, axis=0) + np.roll(p, -1, axis=0))
-        q = p + 0.5 * (target - p)
-        ok = (
-            grid.contains(q)
-            & grid.contains(0.5 * (q + np.roll(p, 1, axis=0)))
-            & grid.contains(0.5 * (q + np.roll(p, -1, axis=0)))
+    of its two neighbours, and only where the new position is navigable.
+
+    Every sweep computes each point's move from the points before the sweep (Jacobi iterations), then
+    takes the moves whose new position, and the midpoints towards both old neighbours, lie on the
+    grid (:meth:`NavigationGrid.contains`); compiled (:func:`_smooth_sweeps`), the same arithmetic
+    as the array version, 150 sweeps of a lab tour in ms instead of 0.15-0.25 s.
+    """
+    p = np.array(points, dtype=np.float64, order="C")
+    if p.shape[0]:
+        inv = 1.0 / grid.resolution  # contains() scales by this factor
+        _smooth_sweeps(
+            p,
+            int(iterations),
+            grid._padded,
+            float(grid._origin[0]),
+            float(grid._origin[1]),
+            inv,
+            int(grid._clip_max[0]),
+            int(grid._clip_max[1]),
         )
-        p[ok] = q[ok]
     return p
+
+
+@njit(cache=True, nogil=True)
+def _on_grid(x: float, y: float, padded, ox: float, oy: float, inv: float, cx: int, cy: int) -> bool:
+    """:meth:`NavigationGrid.contains` of one point: its cell, shifted into the padded mask and clipped."""
+    ix = min(max(int(np.floor((x - ox) * inv)) + 1, 0), cx)
+    iy = min(max(int(np.floor((y - oy) * inv)) + 1, 0), cy)
+    return padded[iy, ix]
+
+
+@njit(cache=True, nogil=True)
+def _smooth_sweeps(p, iterations, padded, ox, oy, inv, cx, cy) -> None:
+    """The sweeps of :func:`smooth_closed` on ``p`` ``(P, 2)`` in place."""
+    n = p.shape[0]
+    q = np.empty_like(p)
+    ok = np.empty(n, dtype=np.bool_)
+    for _ in range(iterations):
+        for i in range(n):
+            a, b = (i - 1) % n, (i + 1) % n  # np.roll(p, 1)[i] and np.roll(p, -1)[i]
+            qx = p[i, 0] + 0.5 * (0.5 * (p[a, 0] + p[b, 0]) - p[i, 0])
+            qy = p[i, 1] + 0.5 * (0.5 * (p[a, 1] + p[b, 1]) - p[i, 1])
+            q[i, 0], q[i, 1] = qx, qy
+            ok[i] = (
+                _on_grid(qx, qy, padded, ox, oy, inv, cx, cy)
+                and _on_grid(0.5 * (qx + p[a, 0]), 0.5 * (qy + p[a, 1]), padded, ox, oy, inv, cx, cy)
+                and _on_grid(0.5 * (qx + p[b, 0]), 0.5 * (qy + p[b, 1]), padded, ox, oy, inv, cx, cy)
+            )
+        for i in range(n):
+            if ok[i]:
+                p[i, 0], p[i, 1] = q[i, 0], q[i, 1]
 
 
 def resample_closed(points: NDArray[np.float64], spacing: float) -> tuple[NDArray[np.float64], float]:
@@ -658,3 +699,6 @@ def plan_trajectory(plan: Floorplan, cfg: TrajectoryConfig, rng: np.random.Gener
         path=path,
         min_wall_clearance=clearance,
     )
+
+
+drop_stale_kernels(__name__)  # cached kernels compile in other modules' kernels: mapping.core.jit_cache
