@@ -49,6 +49,7 @@ from __future__ import annotations
 import itertools
 import logging
 import math
+import os
 from dataclasses import dataclass
 from typing import Literal
 
@@ -513,7 +514,7 @@ def plan_tour(
     """
     grid = NavigationGrid(plan, cfg.robot_radius + planning_margin(plan, cfg), "the robot")
     nodes = sample_waypoints(grid, cfg.waypoints, cfg.waypoint_spacing, rng)
-    dist, pred = grid.shortest_paths(nodes, targets=nodes)
+    dist, pred = _tour_searches(grid, nodes)
     D = dist[:, nodes]  # (M, M) geodesic distances between waypoints
     order = tsp_tour(D)
     nodes = nodes[order]
@@ -537,6 +538,23 @@ def plan_tour(
         length,
     )
     return grid, grid.points[nodes], path, length
+
+
+def _tour_searches(grid: NavigationGrid, nodes: NDArray[np.int64]) -> tuple[NDArray[np.float64], NDArray[np.int32]]:
+    """:meth:`NavigationGrid.shortest_paths` from every waypoint, stopping at the waypoints.
+
+    The searches are independent and the compiled search releases the GIL, so with two cores or
+    more the waypoints are split in two halves searched by two threads (the same rows as one call:
+    each row is its own search); this is most of the tour's time (0.3-0.45 s of a lab run)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if cores < 2 or nodes.size < 4:
+        return grid.shortest_paths(nodes, targets=nodes)
+    from concurrent.futures import ThreadPoolExecutor
+
+    half = nodes.size // 2
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        parts = list(pool.map(lambda part: grid.shortest_paths(part, targets=nodes), (nodes[:half], nodes[half:])))
+    return np.vstack([parts[0][0], parts[1][0]]), np.vstack([parts[0][1], parts[1][1]])
 
 
 def _speed_profile(path: NDArray[np.float64], length: float, cfg: TrajectoryConfig) -> NDArray[np.float64]:
