@@ -49,15 +49,18 @@ from __future__ import annotations
 import itertools
 import logging
 import math
+import os
 from dataclasses import dataclass
 from typing import Literal
 
 import cv2
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from floorplans.floorplan import Floorplan
 from mapping.core.errors import ConfigError, EstimationError
+from mapping.core.jit_cache import drop_stale_kernels
 from mapping.core.se2 import wrap_angle
 from sim_lidar.grid_search import dijkstra, grid_graph_csr, nearest_cells
 from sim_lidar.tsp import tsp_tour
@@ -278,18 +281,57 @@ def densify(points: NDArray[np.float64], spacing: float) -> NDArray[np.float64]:
 
 def smooth_closed(grid: NavigationGrid, points: NDArray[np.float64], iterations: int = 150) -> NDArray[np.float64]:
     """Constrained Laplacian smoothing of a closed polyline: each point moves half-way towards the mean
-    of its two neighbours, and only where the new position is navigable."""
-    p = points.copy()
-    for _ in range(iterations):
-        target = 0.5 * (np.roll(p, 1, axis=0) + np.roll(p, -1, axis=0))
-        q = p + 0.5 * (target - p)
-        ok = (
-            grid.contains(q)
-            & grid.contains(0.5 * (q + np.roll(p, 1, axis=0)))
-            & grid.contains(0.5 * (q + np.roll(p, -1, axis=0)))
+    of its two neighbours, and only where the new position is navigable.
+
+    Every sweep computes each point's move from the points before the sweep (Jacobi iterations), then
+    takes the moves whose new position, and the midpoints towards both old neighbours, lie on the
+    grid (:meth:`NavigationGrid.contains`); compiled (:func:`_smooth_sweeps`), the same arithmetic
+    as the array version, 150 sweeps of a lab tour in ms instead of 0.15-0.25 s.
+    """
+    p = np.array(points, dtype=np.float64, order="C")
+    if p.shape[0]:
+        inv = 1.0 / grid.resolution  # contains() scales by this factor
+        _smooth_sweeps(
+            p,
+            int(iterations),
+            grid._padded,
+            float(grid._origin[0]),
+            float(grid._origin[1]),
+            inv,
+            int(grid._clip_max[0]),
+            int(grid._clip_max[1]),
         )
-        p[ok] = q[ok]
     return p
+
+
+@njit(cache=True, nogil=True)
+def _on_grid(x: float, y: float, padded, ox: float, oy: float, inv: float, cx: int, cy: int) -> bool:
+    """:meth:`NavigationGrid.contains` of one point: its cell, shifted into the padded mask and clipped."""
+    ix = min(max(int(np.floor((x - ox) * inv)) + 1, 0), cx)
+    iy = min(max(int(np.floor((y - oy) * inv)) + 1, 0), cy)
+    return padded[iy, ix]
+
+
+@njit(cache=True, nogil=True)
+def _smooth_sweeps(p, iterations, padded, ox, oy, inv, cx, cy) -> None:
+    """The sweeps of :func:`smooth_closed` on ``p`` ``(P, 2)`` in place."""
+    n = p.shape[0]
+    q = np.empty_like(p)
+    ok = np.empty(n, dtype=np.bool_)
+    for _ in range(iterations):
+        for i in range(n):
+            a, b = (i - 1) % n, (i + 1) % n  # np.roll(p, 1)[i] and np.roll(p, -1)[i]
+            qx = p[i, 0] + 0.5 * (0.5 * (p[a, 0] + p[b, 0]) - p[i, 0])
+            qy = p[i, 1] + 0.5 * (0.5 * (p[a, 1] + p[b, 1]) - p[i, 1])
+            q[i, 0], q[i, 1] = qx, qy
+            ok[i] = (
+                _on_grid(qx, qy, padded, ox, oy, inv, cx, cy)
+                and _on_grid(0.5 * (qx + p[a, 0]), 0.5 * (qy + p[a, 1]), padded, ox, oy, inv, cx, cy)
+                and _on_grid(0.5 * (qx + p[b, 0]), 0.5 * (qy + p[b, 1]), padded, ox, oy, inv, cx, cy)
+            )
+        for i in range(n):
+            if ok[i]:
+                p[i, 0], p[i, 1] = q[i, 0], q[i, 1]
 
 
 def resample_closed(points: NDArray[np.float64], spacing: float) -> tuple[NDArray[np.float64], float]:
@@ -472,7 +514,7 @@ def plan_tour(
     """
     grid = NavigationGrid(plan, cfg.robot_radius + planning_margin(plan, cfg), "the robot")
     nodes = sample_waypoints(grid, cfg.waypoints, cfg.waypoint_spacing, rng)
-    dist, pred = grid.shortest_paths(nodes, targets=nodes)
+    dist, pred = _tour_searches(grid, nodes)
     D = dist[:, nodes]  # (M, M) geodesic distances between waypoints
     order = tsp_tour(D)
     nodes = nodes[order]
@@ -496,6 +538,23 @@ def plan_tour(
         length,
     )
     return grid, grid.points[nodes], path, length
+
+
+def _tour_searches(grid: NavigationGrid, nodes: NDArray[np.int64]) -> tuple[NDArray[np.float64], NDArray[np.int32]]:
+    """:meth:`NavigationGrid.shortest_paths` from every waypoint, stopping at the waypoints.
+
+    The searches are independent and the compiled search releases the GIL, so with two cores or
+    more the waypoints are split in two halves searched by two threads (the same rows as one call:
+    each row is its own search); this is most of the tour's time (0.3-0.45 s of a lab run)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if cores < 2 or nodes.size < 4:
+        return grid.shortest_paths(nodes, targets=nodes)
+    from concurrent.futures import ThreadPoolExecutor
+
+    half = nodes.size // 2
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        parts = list(pool.map(lambda part: grid.shortest_paths(part, targets=nodes), (nodes[:half], nodes[half:])))
+    return np.vstack([parts[0][0], parts[1][0]]), np.vstack([parts[0][1], parts[1][1]])
 
 
 def _speed_profile(path: NDArray[np.float64], length: float, cfg: TrajectoryConfig) -> NDArray[np.float64]:
@@ -658,3 +717,6 @@ def plan_trajectory(plan: Floorplan, cfg: TrajectoryConfig, rng: np.random.Gener
         path=path,
         min_wall_clearance=clearance,
     )
+
+
+drop_stale_kernels(__name__)  # cached kernels compile in other modules' kernels: mapping.core.jit_cache
