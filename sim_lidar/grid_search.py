@@ -231,7 +231,7 @@ def dijkstra(
     return dist, pred
 
 
-# ---------------------------------------------------------------------- nearest cells
+# ---------------------------------------------------------------------- distances and nearest cells
 _CV2_EXACT_SQ = float(1 << 22)  # squared distances (cells^2) below this come out of cv2's float32 exactly
 
 

@@ -49,7 +49,6 @@ from __future__ import annotations
 import itertools
 import logging
 import math
-import os
 from dataclasses import dataclass
 from typing import Literal
 
@@ -59,6 +58,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from floorplans.floorplan import Floorplan
+from mapping.core.cpu import usable_cores
 from mapping.core.errors import ConfigError, EstimationError
 from mapping.core.jit_cache import drop_stale_kernels
 from mapping.core.se2 import wrap_angle
@@ -546,7 +546,7 @@ def _tour_searches(grid: NavigationGrid, nodes: NDArray[np.int64]) -> tuple[NDAr
     The searches are independent and the compiled search releases the GIL, so with two cores or
     more the waypoints are split in two halves searched by two threads (the same rows as one call:
     each row is its own search); this is most of the tour's time (0.3-0.45 s of a lab run)."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    cores = usable_cores()
     if cores < 2 or nodes.size < 4:
         return grid.shortest_paths(nodes, targets=nodes)
     from concurrent.futures import ThreadPoolExecutor

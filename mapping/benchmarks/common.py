@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from mapping.core.cpu import usable_cores
+
 REPO = Path(__file__).resolve().parent.parent.parent
 PLAN = "lab.png"  # the bundled plan every run-based figure uses
 
@@ -83,10 +85,7 @@ def machine() -> dict[str, Any]:
                 break
     except OSError:
         pass
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count() or 1
+    usable = usable_cores()
     info: dict[str, Any] = {
         "cpu": cpu,
         "cores": os.cpu_count(),

@@ -29,6 +29,7 @@ from floorplans import Floorplan, load_floorplan
 from mapping.commands.argtypes import float_in, nonneg_int, positive_int
 from mapping.commands.common import add_output_arguments, add_world_arguments, progress_bar, world_presets, write_json
 from mapping.config import RunConfig
+from mapping.core.cpu import usable_cores
 from mapping.core.errors import ConfigError, DataFormatError
 from mapping.core.fileio import atomic_write, ensure_dir
 from mapping.estimation import gate as gate_mod
@@ -205,7 +206,7 @@ def _fork_is_safe() -> bool:
     and runs no thread besides this one yet (no other Python thread, rerun's not loaded, numba's
     thread pool not started), as at the start of the command; a process that has threads (a test
     session, a second run in one process) simulates in-process instead."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    cores = usable_cores()
     if "fork" not in multiprocessing.get_all_start_methods() or cores < 2:
         return False
     if threading.active_count() > 1 or "rerun" in sys.modules:

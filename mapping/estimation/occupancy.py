@@ -612,10 +612,7 @@ def _integrate_scan(
         jy = min(max(int(np.floor(sy + t1 * dy)), 0), H - 1)
         # the cells of the true ray, one per step along the major axis (a digital differential
         # analyser, no data-dependent branches): on each column (row) of cells, the cell the ray
-        # crosses at the column's centre line. Not Bresenham's line between the first and the last
-        # cell's centres: that line runs up to half a cell beside the ray, and a ray meeting a wall at
-        # a grazing angle would cross the wall's own cells for 0.5 / tan(alpha) cells before its
-        # endpoint (the ray itself stays in front of the wall's face until it ends there)
+        # crosses at the column's centre line (OccupancyGrid.update says why not Bresenham's line)
         x_major = abs(dx) >= abs(dy)
         n = abs(jx - ix) if x_major else abs(jy - iy)
         if n == 0:
