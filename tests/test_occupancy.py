@@ -391,3 +391,54 @@ def test_a_person_seen_again_clears_in_fewer_scans_with_strong_open_space_misses
     # from the clamp 3.5 the weak miss needs ceil((3.5 - logit 0.65) / 0.405) = 8 scans
     assert counts[0.4] == 8
     assert counts[0.2] <= 3
+
+
+def _three_beam_scan(grid: OccupancyGrid, angles, ranges) -> None:
+    grid.update(SENSOR, np.array(ranges), np.radians(angles), np.ones(3, dtype=bool))
+
+
+def test_a_surface_known_only_beyond_the_endpoint_does_not_weaken_the_misses_before_it():
+    # beam 1 runs along the sensor's row and ends in cell 50; beam 0 (1 degree below) ends 0.25 m
+    # farther, on the same surface (range jump within 0.1 m + 0.2 r): the surface leaves the
+    # endpoint away from the sensor. Beam 2's range jumps (a nearer object, not the surface).
+    cfg = OccupancyConfig(miss_near_m=0.2)
+    strong_half = cfg.l_miss + 0.5 * (cfg.l_miss_far - cfg.l_miss)
+    away = OccupancyGrid((100, 100), RES, (0.0, 0.0, 0.0), cfg)
+    _three_beam_scan(away, [-1.0, 0.0, 1.0], [1.75, 1.5, 0.5])
+    row = away.log_odds[ROW]
+    assert row[50] == pytest.approx(cfg.l_hit)
+    # no surface runs beside beam 1 before its endpoint: only the distance to the endpoint weakens
+    # its misses (the cells 0.3-0.5 m before it get more than half the strong miss; the chord of
+    # the two endpoints, at 7 degrees to the beam, called them weak: 1 / tan(7 deg) = 8 cells)
+    d = (50 - np.arange(40, 45)) * RES
+    np.testing.assert_allclose(row[40:45], cfg.miss_log_odds(d), atol=1e-9)
+    assert np.all(row[40:45] < strong_half)
+    # the same beam with its neighbour on the surface 0.25 m nearer (the surface runs back along
+    # the beam, at 7 degrees to it): those cells keep the weak miss a grazing surface needs
+    toward = OccupancyGrid((100, 100), RES, (0.0, 0.0, 0.0), cfg)
+    _three_beam_scan(toward, [-1.0, 0.0, 1.0], [0.5, 1.5, 1.25])
+    assert np.all(toward.log_odds[ROW, 40:45] > strong_half)
+    assert np.all(toward.log_odds[ROW, 40:45] < 0.0)
+
+
+def test_the_centre_offset_is_measured_against_the_cells_extent_across_the_ray():
+    # a ray at 45 degrees crossing each cell 0.32 cells off its centre passes well inside the cell
+    # (its half extent across the ray is 0.71 cells, not 0.5): far from its endpoint it gives the
+    # cell more than half the strong miss. Beams 0 and 2 (at right angles, same range) put beam 1's
+    # surface head on; their own rays cross other cells.
+    cfg = OccupancyConfig(miss_near_m=0.2)
+    grid = OccupancyGrid((100, 100), RES, (0.0, 0.0, 0.0), cfg)
+    pose = np.array([20.5 * RES, 20.05 * RES, 0.0])  # sx - sy = 0.45 cells
+    r = 2.5
+    grid.update(pose, np.full(3, r), np.radians([135.0, 45.0, -45.0]), np.ones(3, dtype=bool))
+    u = np.array([1.0, 1.0]) / math.sqrt(2.0)
+    offs, misses = [], []
+    for ix in range(24, 40):  # cells 0.6-1.5 m before the endpoint
+        cx = ix + 0.5
+        iy = math.floor(20.05 + (cx - 20.5))  # the cell the ray crosses at the column's centre
+        centre = np.array([cx, iy + 0.5]) * RES - pose[:2]
+        offs.append(abs(centre @ np.array([-u[1], u[0]])) / RES)
+        misses.append(grid.log_odds[iy, ix])
+    np.testing.assert_allclose(offs, 0.45 / math.sqrt(2.0), atol=1e-9)
+    strong_half = cfg.l_miss + 0.5 * (cfg.l_miss_far - cfg.l_miss)
+    assert np.all(np.array(misses) < strong_half)

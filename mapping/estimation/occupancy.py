@@ -47,7 +47,8 @@ class OccupancyConfig:
     p_hit: float = 0.7  # probability that the cell of a beam's endpoint is occupied, in (0.5, 1)
     p_miss: float = 0.4  # probability that a cell a beam crosses next to its endpoint is occupied, in (0, 0.5)
     p_miss_far: float = 0.12  # the same for a cell far before the endpoint (the free clamp's p), in (0, p_miss]
-    miss_near_m: float = 0.2  # m; distance before the endpoint at which a miss is halfway to p_miss_far, > 0
+    miss_near_m: float = 0.1  # m; distance before the endpoint at which a miss is halfway to p_miss_far, > 0
+    # (a cell and the range noise: the traversal visits only cells the ray passes through)
     clamp_min: float = -2.0  # lower bound of a cell's log odds (p = 0.12), < 0
     clamp_max: float = 3.5  # upper bound of a cell's log odds (p = 0.97), > 0
     occupied_thresh: float = 0.65  # export: probability above which a cell is OCCUPIED, in (0.5, 1)
@@ -116,10 +117,11 @@ def miss_weight(d: ArrayLike, near: float) -> NDArray[np.float64]:
 
     ``w = d^2 / (d^2 + near^2)``: 0 at the endpoint, 1/2 at ``near``, 0.9 at ``3 near``. A crossed
     cell next to the endpoint may hold the surface the beam returned from (the surface lies on a
-    cell boundary, the range noise puts the endpoint a cell deeper, or the ray meets the surface at
-    a grazing angle and runs inside its row of cells), so its miss is weak evidence; a cell crossed
-    far before the endpoint was empty when the beam passed (a lidar beam does not pass through a
-    solid object), so its miss is strong. The weight is smooth in ``d`` (no cut-off).
+    cell boundary, or the range noise puts the endpoint a cell deeper), so its miss is weak
+    evidence; a cell crossed far before the endpoint was empty when the beam passed (a lidar beam
+    does not pass through a solid object), so its miss is strong. The weight is smooth in ``d`` (no
+    cut-off). A surface met at a grazing angle lengthens ``near`` by the cells the ray runs beside
+    it (:meth:`OccupancyGrid.update`).
     """
     d2 = np.square(np.asarray(d, dtype=np.float64))
     return d2 / (d2 + near * near)
@@ -265,6 +267,20 @@ class OccupancyGrid:
         ``1 / tan(alpha)`` cells before its endpoint; a small pose or range error puts the ray
         inside the wall's row of cells there, and without the spared segment those misses
         outnumber the one hit a wall cell gets from a sparse grazing scan.
+
+        The strong miss is weakened where the crossed cell may hold the beam's own surface or may
+        have held an object beside the ray (Thrun et al. 2005, sec. 9.2: the inverse sensor model
+        of a cell the beam passes through). With ``d`` cells to the endpoint, the miss is
+        ``l_miss + (l_miss_far - l_miss) * c * d^2 / (d^2 + (near + g)^2)``: ``near`` is
+        ``miss_near_m`` in cells; ``g`` the cells before its endpoint along which the ray runs
+        within a cell of its surface, known only between the endpoints of the neighbouring beams on
+        it: ``1 / tan(alpha)`` for the segment to a nearer neighbour that runs back along the beam,
+        0 when the surface is known only beyond the endpoint (it continues away from the sensor, or
+        the beam meets it head on); -1 (weak misses only) when no neighbour lies on it.
+        ``c = (1 - (off / h)^2)^2``, with ``off`` the true ray's distance from the cell's centre and
+        ``h = 0.5 (|cos phi| + |sin phi|)`` the cell's half extent across a ray of direction
+        ``phi``: a ray through the middle of a cell cannot pass an object filling it, one near its
+        corner may pass beside one.
 
         The cells a beam crosses are those of the true ray (from the sensor's position to the
         endpoint), one per column of cells along the ray's major axis: the cell the ray crosses at
@@ -443,42 +459,41 @@ def _clip_segment(x0, y0, x1, y1, W, H):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def _grazing_run(b, ranges, ux, uy, inv_res, jump_abs, jump_rel):  # pragma: no cover - compiled
-    """Cells beam ``b`` runs within one cell of the surface it returned from: ``1 / tan(alpha)``.
+    """Cells before its endpoint along which beam ``b`` runs within one cell of the surface it returned from.
 
-    ``alpha`` is the angle between the beam and the surface, whose direction is the chord between
-    the endpoints of the neighbouring beams on the same surface (range jump at most ``jump_abs +
-    jump_rel * range``, cells). -1 when no neighbour lies on it (an isolated return, or a surface so
-    oblique that the neighbours' ranges jump): the incidence is unknown, and every miss of the beam
-    stays weak.
+    The surface is known only between the endpoints of neighbouring beams on it (range jump at
+    most ``jump_abs + jump_rel * range``, cells): the segments the scan spares. A segment from the
+    endpoint ``e_b`` to a neighbour's endpoint ``e_j`` runs back along the beam, towards the
+    sensor, for ``along = (e_b - e_j) . u_b`` and stays ``perp = |(e_b - e_j) x u_b|`` beside it,
+    so the beam runs within one cell of it for ``along / perp = 1 / tan(alpha)`` cells (``alpha``
+    the incidence on that segment). A segment that leaves the endpoint away from the sensor
+    (``along <= 0``: the surface continues beyond the endpoint, or meets the beam head on) runs
+    beside no cell the beam crossed: 0. The larger of the two neighbours' runs; -1 when no
+    neighbour lies on the surface (an isolated return, or a surface so oblique that the
+    neighbours' ranges jump): the incidence is unknown, and every miss of the beam stays weak.
     """
     B = ranges.shape[0]
     rb = ranges[b] * inv_res
     ex = rb * ux[b]
     ey = rb * uy[b]
-    lx = ex
-    ly = ey
-    hx = ex
-    hy = ey
+    run = -1.0
     for j in (b - 1, b + 1):
         if j < 0 or j >= B:
             continue
         rj = ranges[j] * inv_res
         if not (np.isfinite(rj) and rj > 0.0) or abs(rj - rb) > jump_abs + jump_rel * min(rj, rb):
             continue
-        if j < b:
-            lx = rj * ux[j]
-            ly = rj * uy[j]
-        else:
-            hx = rj * ux[j]
-            hy = rj * uy[j]
-    tx = hx - lx
-    ty = hy - ly
-    t = math.sqrt(tx * tx + ty * ty)
-    if t == 0.0:
-        return -1.0  # no neighbour on the surface: the incidence is unknown
-    c = abs(ux[b] * tx + uy[b] * ty) / t  # cos(alpha)
-    s = max(abs(ux[b] * ty - uy[b] * tx) / t, 1e-3)  # sin(alpha)
-    return c / s
+        tx = ex - rj * ux[j]
+        ty = ey - rj * uy[j]
+        t = math.sqrt(tx * tx + ty * ty)
+        if t == 0.0:
+            continue  # the same point: no direction
+        along = tx * ux[b] + ty * uy[b]
+        perp = max(abs(tx * uy[b] - ty * ux[b]), 1e-3 * t)
+        g = along / perp if along > 0.0 else 0.0
+        if g > run:
+            run = g
+    return run
 
 
 @njit(cache=True, nogil=True)
@@ -530,8 +545,9 @@ def _integrate_scan(
     ray at the centre lines of its major axis' columns, :func:`_minor_axis`) and adds a miss to each crossed cell not hit in this scan, once per scan: the
     strongest of the misses its beams give it (mark ``2k+1`` = hit, ``2k`` = missed in slot ``k``,
     ``miss`` the miss applied; NaN for the spared surface, which no comparison replaces). The miss of a cell ``d`` cells
-    before a finite endpoint is ``l_miss + (l_far - l_miss) d^2 / (d^2 + near^2)``
-    (:func:`miss_weight`, ``near`` in cells); no-return beams add ``l_miss`` times ``2 / (1 + exp(4 l))`` of each cell crossed so
+    before a finite endpoint is ``l_miss + (l_far - l_miss) c d^2 / (d^2 + (near + g)^2)``
+    (:meth:`OccupancyGrid.update`: ``near`` in cells, ``g`` from :func:`_grazing_run`, ``c`` the
+    centre offset); no-return beams add ``l_miss`` times ``2 / (1 + exp(4 l))`` of each cell crossed so
     far with log odds ``l > 0``.
 
     ``open_`` counts, per block of ``BLOCK x BLOCK`` cells, the cells above the free clamp
@@ -638,6 +654,7 @@ def _integrate_scan(
         run = _grazing_run(b, ranges, ux, uy, inv_res, jump_abs, jump_rel) if returned else -1.0
         dl = l_far - l_miss if run >= 0.0 else 0.0  # no return or unknown incidence: weak misses only
         near2 = (near + run) * (near + run)
+        inv_h = 2.0 / (abs(ux[b]) + abs(uy[b]))  # 1 / the cell's half extent across the ray
         n_end = n
         if not include_end:
             n -= 1  # stop before the endpoint cell
@@ -672,10 +689,12 @@ def _integrate_scan(
             if dl != 0.0:
                 d = (n_end - k_m) * step + beyond
                 d2 = d * d
-                # the true ray's distance from the cell's centre: a ray through the middle of a cell
-                # cannot pass an object filling it, one along its edge may pass beside one
+                # the true ray's distance from the cell's centre, against the cell's half extent across
+                # the ray: a ray through the middle of a cell cannot pass an object filling it, one
+                # near its edge may pass beside one
                 off = (cx + 0.5 - sx) * uy[b] - (cy + 0.5 - sy) * ux[b]
-                c = 1.0 - 4.0 * off * off
+                c = off * inv_h
+                c = 1.0 - c * c
                 c = c * c if c > 0.0 else 0.0
                 lm = l_miss + dl * c * (d2 / (d2 + near2))
             if mk < miss_mark:
