@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -340,3 +342,44 @@ def test_a_tracked_walker_passing_an_admitted_object_withdraws_nothing():
         rr = np.where(box, r, r_w)
         hold(rr, np.where(walker & ~box, gate.MOVING, gate.STATIC).astype(np.int8), walker & ~box, now)
     assert (L[admitted] == 3.5).all()
+
+
+def _walk_vanish_reappear(config, offset_rad: float):
+    """A person walks 1 m (tracked, displaced), is out of view for 30 scans, then stands at ``offset_rad``
+    further along its path (2 m range): the labels of its points over the 40 scans it stands."""
+    moved_at, flag_at = gate.track_memory((200, 200))
+    for now in range(10):  # 0.1 m a scan across the view, with motion evidence
+        angles, r, person = _room_scan(2.0, -1.0 + 0.05 * now)
+        _hold(
+            r,
+            angles,
+            np.where(person, gate.MOVING, gate.STATIC).astype(np.int8),
+            person,
+            moved_at,
+            flag_at,
+            now,
+            config,
+        )
+    angles, r_empty, _ = _room_scan(None)
+    for now in range(10, 40):  # behind an obstacle: no return from it
+        _hold(r_empty, angles, np.zeros(360, np.int8), np.zeros(360, bool), moved_at, flag_at, now, config)
+    angles, r, person = _room_scan(2.0, -1.0 + 0.05 * 9 + offset_rad)
+    out = []
+    for now in range(40, 80):  # back in view, standing: flagged in free space, motion evidence on appearing
+        labels = np.where(person, gate.MOVING, gate.STATIC).astype(np.int8)
+        motion = person if now == 40 else np.zeros(360, bool)
+        out.append(_hold(r, angles, labels, motion, moved_at, flag_at, now, config)[person])
+    return np.array(out)
+
+
+def test_a_walker_who_reappears_standing_near_where_it_went_out_of_view_is_still_held():
+    config = gate.GateConfig(hold_scans=600, accept_persistent_scans=10)
+    # 1 m on (0.5 rad at 2 m) after 30 scans out of view: the same track, still held
+    assert (_walk_vanish_reappear(config, 0.5) == gate.MOVING).all()
+    # without coasting it is an object that appeared and stands still: continued for the persistence
+    # time, then flagged in one place for as long again, then admitted
+    off = _walk_vanish_reappear(dataclasses.replace(config, hold_coast_scans=0), 0.5)
+    assert (off[:20] == gate.MOVING).all() and (off[20:] == gate.STATIC).all()
+    # 3 m away (1.5 rad) is another object: admitted as well
+    far = _walk_vanish_reappear(config, 1.5)
+    assert (far[:20] == gate.MOVING).all() and (far[20:] == gate.STATIC).all()

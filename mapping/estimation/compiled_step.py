@@ -154,6 +154,8 @@ class StepParams(NamedTuple):
     hold_jump_rel: float
     accept_persistent: float  # scans an untracked flagged object stays in one place before it is kept (0: off)
     hold_reach: int  # cells
+    hold_coast: float  # scans a track out of view may reappear standing (0: off)
+    hold_coast_reach: int  # cells from where it was last seen
     # scan update (ScanFilterConfig)
     use_unconfirmed: bool
     max_points: int
@@ -255,6 +257,7 @@ FLOAT_PARAMS: tuple[str, ...] = (
     "hold_gap",
     "hold_jump_rel",
     "accept_persistent",
+    "hold_coast",
 )
 INT_PARAMS: tuple[str, ...] = (
     "use_compass",
@@ -271,6 +274,7 @@ INT_PARAMS: tuple[str, ...] = (
     "veil_full",
     "mixed",
     "hold_reach",
+    "hold_coast_reach",
 )
 
 
@@ -671,6 +675,7 @@ def mapper_step(
     hold_gap = pf[54]
     hold_jump_rel = pf[55]
     accept_persistent = pf[56]
+    hold_coast = pf[57]
     use_compass = pi[0] != 0
     gate = pi[1]
     max_span = pi[2]
@@ -685,6 +690,7 @@ def mapper_step(
     veil_full = pi[11] != 0
     mixed = pi[12] != 0
     hold_reach = pi[13]
+    hold_coast_reach = pi[14]
     d_hat = fb[0]
     slope = fb[1]
     d_front = fb[2]
@@ -851,6 +857,8 @@ def mapper_step(
                     hold_gap,
                     accept_persistent,
                     hold_reach,
+                    hold_coast,
+                    hold_coast_reach,
                     ib[2],
                     ib[3],
                     ib[4],

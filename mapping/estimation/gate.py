@@ -28,7 +28,8 @@ Dense scans (:data:`GATES`):
   and away from every established static map point is moving, whatever its scan-to-scan
   residual (this catches slow movers and the circling mover of the paper's Fig. 3). Finally a
   compact object some of whose points move is moving as a whole (:func:`propagate_to_objects`),
-  an object seen moving stays moving while it stands, for ``hold_scans``, and an untracked object
+  an object seen moving stays moving while it stands, for ``hold_scans`` (also when it comes back
+  into view standing near where it went out of view), and an untracked object
   flagged in one place for ``accept_persistent_scans`` is a new static object (:func:`hold_tracked`).
 """
 
@@ -196,6 +197,8 @@ class GateConfig:
     )
     accept_persistent_scans: int = 10  # scans; adaptive: an untracked object flagged in one place this long is kept
     hold_gap_scans: int = 10  # scans; adaptive: a flagged object this soon after a track moved near it continues it
+    hold_coast_scans: int = 100  # scans; adaptive: a track out of view this long may reappear standing (0: off)
+    hold_coast_m: float = 1.5  # m; adaptive: ... this far from where it was last seen
 
     def __post_init__(self) -> None:
         if self.name not in GATES:
@@ -218,6 +221,7 @@ class GateConfig:
             "object_extent",
             "hold_reach_m",
             "hold_jump_rel",
+            "hold_coast_m",
         ):
             value = float(getattr(self, field_name))
             if not (math.isfinite(value) and value >= 0.0):
@@ -226,6 +230,10 @@ class GateConfig:
             raise ConfigError(f"GateConfig.map_far={self.map_far} must be >= map_near={self.map_near} metres")
         if int(self.hold_scans) < 0:
             raise ConfigError(f"GateConfig.hold_scans={self.hold_scans}: use 0 (off) or a positive scan count")
+        if int(self.hold_coast_scans) < 0:
+            raise ConfigError(
+                f"GateConfig.hold_coast_scans={self.hold_coast_scans}: use 0 (off) or a positive scan count"
+            )
         if int(self.max_span_beams) < 1:
             raise ConfigError(f"GateConfig.max_span_beams={self.max_span_beams}: must be at least 1 beam")
         for field_name in ("free_logodds", "free_logodds_strict"):
@@ -888,6 +896,8 @@ def _hold_tracked(
     gap,
     persist,
     reach,
+    coast,
+    coast_reach,
     seg,
     seg_start,
     seg_len,
@@ -910,7 +920,9 @@ def _hold_tracked(
     object has been seen more than ``reach`` cells from it, and the scan the track began. Only a
     track seen displaced is held while it stands; an undisplaced one (an object that appeared and
     stands still) is continued for ``persist`` scans at most, and then left to the
-    persistent-evidence rule. An object that starts
+    persistent-evidence rule. An object with no track within ``reach`` cells in the last ``gap``
+    scans continues the most recent track stamped within ``coast`` scans and ``coast_reach`` cells
+    of its centre (``coast`` 0: never): a track that went out of view. An object that starts
     to move (motion evidence, no track moved within ``reach`` in the last ``gap`` scans) within
     ``reach`` of admitted cells is the admitted object leaving: their occupancy evidence came from
     it, so their log odds in ``L`` (the occupancy grid) drop to at most 0 (unknown) and the
@@ -952,6 +964,25 @@ def _hold_tracked(
                 flagged = True
         moves = moving >= 2 and moving >= min_fraction * seg_len[k]
         continuing = now - best <= gap and best_anchor != 0.0
+        if not continuing and coast > gap:
+            # no track moved here moments ago: a track that went out of view within `coast` scans and
+            # `coast_reach` cells of the object is the same object, back in view (it stopped, or walked
+            # on, while occluded); the most recent one continues
+            r2 = coast_reach * coast_reach
+            coasted = -np.inf
+            for yy in range(max(math.floor(cy) - coast_reach, 0), min(math.floor(cy) + coast_reach + 1, H)):
+                for xx in range(max(math.floor(cx) - coast_reach, 0), min(math.floor(cx) + coast_reach + 1, W)):
+                    stamp = moved_at[yy, xx]
+                    if (
+                        stamp > coasted
+                        and now - stamp <= coast
+                        and flag_at[3, yy, xx] != 0.0
+                        and (xx - cx) ** 2 + (yy - cy) ** 2 <= r2
+                    ):
+                        coasted = stamp
+                        best_anchor = flag_at[3, yy, xx]
+                        best_begin = flag_at[4, yy, xx]
+            continuing = coasted != -np.inf
         if continuing:
             a = abs(best_anchor) - 1.0
             ay = math.floor(a / W)
@@ -1104,6 +1135,13 @@ def hold_tracked(
     ``accept_persistent_scans`` scans, and if it has not moved by then it is left to the
     persistent-evidence rule below instead of being kept out of the map for ``hold_scans``.
 
+    A track survives an occlusion (track coasting, as a tracker keeps a track through missed
+    detections; Wang, Thorpe and Thrun 2003): an object that comes into view where no track moved
+    in the last ``hold_gap_scans`` scans, but within ``hold_coast_m`` of where a track was last
+    stamped at most ``hold_coast_scans`` scans ago, is that track's object, with its anchor. A
+    person who walked behind a desk and stopped there, or turned a corner and stood, is held as
+    the walker it was, not admitted as a new object that appeared standing.
+
     An object first seen standing has no track; the persistent-evidence rule admits it to the
     map as a new static object. When it walks away, the gate sees an object start to move where
     no track was: the occupancy evidence of the admitted cells within ``hold_reach_m`` came from
@@ -1144,6 +1182,8 @@ def hold_tracked(
         float(config.hold_gap_scans),
         float(config.accept_persistent_scans),
         round(config.hold_reach_m / float(resolution)),
+        float(config.hold_coast_scans),
+        round(config.hold_coast_m / float(resolution)),
         np.empty(B, dtype=np.int64),
         np.empty(B, dtype=np.int64),
         np.empty(B, dtype=np.int64),

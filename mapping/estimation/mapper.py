@@ -590,6 +590,8 @@ class Mapper:
             accept_persistent=float(g.accept_persistent_scans),
             hold_jump_rel=float(g.hold_jump_rel),
             hold_reach=round(g.hold_reach_m / grid.resolution),
+            hold_coast=float(g.hold_coast_scans),
+            hold_coast_reach=round(g.hold_coast_m / grid.resolution),
             use_unconfirmed=bool(cfg.use_unconfirmed),
             max_points=int(fc.max_points),
             var_r=float(fc.r_inflation * (n.range_sigma**2 + flt._map_var)),
