@@ -920,8 +920,8 @@ def _hold_tracked(
     object has been seen more than ``reach`` cells from it, and the scan the track began. Only a
     track seen displaced is held while it stands; an undisplaced one (an object that appeared and
     stands still) is continued for ``persist`` scans at most, and then left to the
-    persistent-evidence rule. An object with no track within ``reach`` cells in the last ``gap``
-    scans continues the most recent track stamped within ``coast`` scans and ``coast_reach`` cells
+    persistent-evidence rule. An object most of whose points are flagged, with no track within
+    ``reach`` cells in the last ``gap`` scans, continues the most recent track stamped within ``coast`` scans and ``coast_reach`` cells
     of its centre (``coast`` 0: never): a track that went out of view. An object that starts
     to move (motion evidence, no track moved within ``reach`` in the last ``gap`` scans) within
     ``reach`` of admitted cells is the admitted object leaving: their occupancy evidence came from
@@ -958,16 +958,18 @@ def _hold_tracked(
                         best_begin = flag_at[4, yy, xx]
         cx = min(max(sx / seg_len[k], 0.0), W - 1.0)
         cy = min(max(sy / seg_len[k], 0.0), H - 1.0)
-        flagged = False
+        n_flagged = 0
         for t in range(seg_len[k]):
             if labels[(seg_start[k] + t) % B] == MOVING:
-                flagged = True
+                n_flagged += 1
+        flagged = n_flagged > 0
         moves = moving >= 2 and moving >= min_fraction * seg_len[k]
         continuing = now - best <= gap and best_anchor != 0.0
-        if not continuing and coast > gap:
-            # no track moved here moments ago: a track that went out of view within `coast` scans and
-            # `coast_reach` cells of the object is the same object, back in view (it stopped, or walked
-            # on, while occluded); the most recent one continues
+        if not continuing and coast > gap and n_flagged >= 2 and n_flagged >= 0.5 * seg_len[k]:
+            # no track moved here moments ago, and most of the object lies where the maps know free space
+            # (flagged): a track that went out of view within `coast` scans and `coast_reach` cells of it
+            # is the same object, back in view (it stopped, or walked on, while occluded); the most
+            # recent one continues. A static object with a few flagged points at its edge is not one.
             r2 = coast_reach * coast_reach
             coasted = -np.inf
             for yy in range(max(math.floor(cy) - coast_reach, 0), min(math.floor(cy) + coast_reach + 1, H)):
@@ -1136,8 +1138,8 @@ def hold_tracked(
     persistent-evidence rule below instead of being kept out of the map for ``hold_scans``.
 
     A track survives an occlusion (track coasting, as a tracker keeps a track through missed
-    detections; Wang, Thorpe and Thrun 2003): an object that comes into view where no track moved
-    in the last ``hold_gap_scans`` scans, but within ``hold_coast_m`` of where a track was last
+    detections; Wang, Thorpe and Thrun 2003): an object most of whose points are flagged (it
+    stands where the maps know free space) where no track moved in the last ``hold_gap_scans`` scans, but within ``hold_coast_m`` of where a track was last
     stamped at most ``hold_coast_scans`` scans ago, is that track's object, with its anchor. A
     person who walked behind a desk and stopped there, or turned a corner and stood, is held as
     the walker it was, not admitted as a new object that appeared standing.
