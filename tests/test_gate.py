@@ -230,6 +230,7 @@ def _hold(r, angles, labels, motion, moved_at, flag_at, now, config):
         0.05,
         now,
         config,
+        range_sigma=0.02,
     )
 
 
@@ -301,7 +302,7 @@ def test_an_admitted_object_that_starts_to_move_withdraws_its_occupancy_evidence
     def hold(labels, motion, now):
         return gate.hold_tracked(
             r, angles, [0.0, 0.0, 0.0], labels, motion, np.full(B, np.inf), np.zeros(B, bool),
-            moved_at, flag_at, (-5.0, -5.0), 0.05, now, config, log_odds=L,
+            moved_at, flag_at, (-5.0, -5.0), 0.05, now, config, log_odds=L, range_sigma=0.02,
         )  # fmt: skip
 
     for now in range(11):
@@ -328,7 +329,7 @@ def test_a_tracked_walker_passing_an_admitted_object_withdraws_nothing():
     def hold(r, labels, motion, now):
         return gate.hold_tracked(
             r, angles, [0.0, 0.0, 0.0], labels, motion, np.full(B, np.inf), np.zeros(B, bool),
-            moved_at, flag_at, (-5.0, -5.0), 0.05, now, config, log_odds=L,
+            moved_at, flag_at, (-5.0, -5.0), 0.05, now, config, log_odds=L, range_sigma=0.02,
         )  # fmt: skip
 
     for now in range(11):
@@ -344,42 +345,122 @@ def test_a_tracked_walker_passing_an_admitted_object_withdraws_nothing():
     assert (L[admitted] == 3.5).all()
 
 
-def _walk_vanish_reappear(config, offset_rad: float):
-    """A person walks 1 m (tracked, displaced), is out of view for 30 scans, then stands at ``offset_rad``
-    further along its path (2 m range): the labels of its points over the 40 scans it stands."""
+def _ray_disc(ca, sa, cx, cy, radius):
+    """Range of each beam ``(ca, sa)`` from the origin to a disc (``inf`` where it misses)."""
+    t = ca * cx + sa * cy
+    q = radius**2 - (cx**2 + cy**2 - t**2)
+    with np.errstate(invalid="ignore"):
+        d = t - np.sqrt(q)
+    return np.where((q > 0.0) & (d > 0.0), d, np.inf)
+
+
+def _ray_box(ca, sa, cx, cy, length, width, yaw):
+    """Range of each beam to a ``length`` x ``width`` box centred at ``(cx, cy)``, heading ``yaw``
+    (slab intersection in the box's frame; ``inf`` where it misses)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    ox, oy = c * -cx + s * -cy, -s * -cx + c * -cy  # the sensor in the box's frame
+    vx, vy = c * ca + s * sa, -s * ca + c * sa
+    t_near = np.full(ca.shape, -np.inf)
+    t_far = np.full(ca.shape, np.inf)
+    for o, v, h in ((ox, vx, 0.5 * length), (oy, vy, 0.5 * width)):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (-h - o) / v, (h - o) / v
+        t_near = np.maximum(t_near, np.where(v != 0.0, np.minimum(t1, t2), -np.inf))
+        t_far = np.minimum(t_far, np.where(v != 0.0, np.maximum(t1, t2), np.inf))
+    return np.where((t_near < t_far) & (t_near > 0.0), t_near, np.inf)
+
+
+def _shape_scan(rng, shape: str | None, obj_range: float = 2.0, bearing: float = 0.0, sigma: float = 0.01):
+    """A 360-beam scan (range noise ``sigma``) of a round room (radius 4 m) with a person (a disc of
+    radius 0.25 m, the simulator's walker) or a box (0.8 x 0.5 m, the simulator's furniture, turned
+    0.5 rad from the line of sight so that a corner and two faces show) at ``obj_range``, ``bearing``."""
+    angles = np.deg2rad(np.arange(360.0) - 180.0)
+    ca, sa = np.cos(angles), np.sin(angles)
+    cx, cy = obj_range * np.cos(bearing), obj_range * np.sin(bearing)
+    if shape == "person":
+        d = _ray_disc(ca, sa, cx, cy, 0.25)
+    elif shape == "box":
+        d = _ray_box(ca, sa, cx, cy, 0.8, 0.5, bearing + 0.5)
+    else:
+        d = np.full(360, np.inf)
+    on = np.isfinite(d)
+    r = np.where(on, d, 4.0) + rng.normal(0.0, sigma, 360)
+    return angles, r, on
+
+
+def _segment_points(rng, shape: str, obj_range: float, sigma: float = 0.01):
+    angles, r, on = _shape_scan(rng, shape, obj_range, sigma=sigma)
+    return np.column_stack([r * np.cos(angles), r * np.sin(angles)])[on]
+
+
+def test_segment_shape_tells_a_persons_arc_from_a_flat_face_and_a_box_corner():
+    rng = np.random.default_rng(7)
+    config = gate.GateConfig()
+    sigma = 0.02  # the filter's assumed range noise
+    for noise in (0.01, 0.02):  # the simulator's range noise, and as much as the filter assumes
+        persons = 0
+        for obj_range in (1.5, 2.5, 3.5):
+            for _ in range(50):
+                arc = _segment_points(rng, "person", obj_range, noise)
+                width, line_rms, corner_rms, circle_rms, radius = gate.segment_shape(arc)
+                assert width < 0.55 and abs(radius - 0.25) < 0.08 and circle_rms < 1.5 * noise and line_rms > 0.03
+                persons += gate.person_like(arc, sigma, config)
+                corner = _segment_points(rng, "box", obj_range, noise)
+                assert corner.shape[0] >= config.person_min_points
+                _, line_rms, corner_rms, circle_rms, radius = gate.segment_shape(corner)
+                assert corner_rms < 1.5 * noise and circle_rms > 2.0 * corner_rms
+                assert not gate.person_like(corner, sigma, config)
+                x = np.linspace(-0.25, 0.25, 12)  # a flat face 0.5 m wide
+                face = np.column_stack([x, np.full(12, obj_range) + rng.normal(0.0, noise, 12)])
+                assert gate.segment_shape(face)[1] < 2.0 * noise
+                assert not gate.person_like(face, sigma, config)
+        # noise flips few arcs: at most 2 % at the simulator's noise, 10 % at the assumed noise
+        assert persons >= (147 if noise == 0.01 else 135)
+    # too few returns (a person 6 m away at 1 degree a beam: 5) cannot be told from a corner
+    far = _segment_points(rng, "person", 6.0)
+    assert far.shape[0] < config.person_min_points and not gate.person_like(far, sigma, config)
+    with pytest.raises(ValueError):
+        gate.segment_shape(far[:3])
+
+
+def _walk_vanish_reappear(config, offset_rad: float, shape: str = "person"):
+    """A person walks 1 m (tracked, displaced), is out of view for 30 scans, then ``shape`` (the person
+    standing, or a box put down) stands at ``offset_rad`` further along its path (2 m range): the labels
+    of its points over the 40 scans it stands."""
+    rng = np.random.default_rng(3)
     moved_at, flag_at = gate.track_memory((200, 200))
     for now in range(10):  # 0.1 m a scan across the view, with motion evidence
-        angles, r, person = _room_scan(2.0, -1.0 + 0.05 * now)
-        _hold(
-            r,
-            angles,
-            np.where(person, gate.MOVING, gate.STATIC).astype(np.int8),
-            person,
-            moved_at,
-            flag_at,
-            now,
-            config,
-        )
-    angles, r_empty, _ = _room_scan(None)
+        angles, r, person = _shape_scan(rng, "person", 2.0, -1.0 + 0.05 * now)
+        labels = np.where(person, gate.MOVING, gate.STATIC).astype(np.int8)
+        _hold(r, angles, labels, person, moved_at, flag_at, now, config)
     for now in range(10, 40):  # behind an obstacle: no return from it
-        _hold(r_empty, angles, np.zeros(360, np.int8), np.zeros(360, bool), moved_at, flag_at, now, config)
-    angles, r, person = _room_scan(2.0, -1.0 + 0.05 * 9 + offset_rad)
+        angles, r, _ = _shape_scan(rng, None)
+        _hold(r, angles, np.zeros(360, np.int8), np.zeros(360, bool), moved_at, flag_at, now, config)
     out = []
     for now in range(40, 80):  # back in view, standing: flagged in free space, motion evidence on appearing
-        labels = np.where(person, gate.MOVING, gate.STATIC).astype(np.int8)
-        motion = person if now == 40 else np.zeros(360, bool)
-        out.append(_hold(r, angles, labels, motion, moved_at, flag_at, now, config)[person])
-    return np.array(out)
+        angles, r, obj = _shape_scan(rng, shape, 2.0, -1.0 + 0.05 * 9 + offset_rad)
+        labels = np.where(obj, gate.MOVING, gate.STATIC).astype(np.int8)
+        motion = obj if now == 40 else np.zeros(360, bool)
+        out.append(_hold(r, angles, labels, motion, moved_at, flag_at, now, config)[obj])
+    return out
 
 
 def test_a_walker_who_reappears_standing_near_where_it_went_out_of_view_is_still_held():
     config = gate.GateConfig(hold_scans=600, accept_persistent_scans=10)
     # 1 m on (0.5 rad at 2 m) after 30 scans out of view: the same track, still held
-    assert (_walk_vanish_reappear(config, 0.5) == gate.MOVING).all()
+    assert all((o == gate.MOVING).all() for o in _walk_vanish_reappear(config, 0.5))
     # without coasting it is an object that appeared and stands still: continued for the persistence
     # time, then flagged in one place for as long again, then admitted
     off = _walk_vanish_reappear(dataclasses.replace(config, hold_coast_scans=0), 0.5)
-    assert (off[:20] == gate.MOVING).all() and (off[20:] == gate.STATIC).all()
+    assert all((o == gate.MOVING).all() for o in off[:20]) and all((o == gate.STATIC).all() for o in off[20:])
     # 3 m away (1.5 rad) is another object: admitted as well
     far = _walk_vanish_reappear(config, 1.5)
-    assert (far[:20] == gate.MOVING).all() and (far[20:] == gate.STATIC).all()
+    assert all((o == gate.MOVING).all() for o in far[:20]) and all((o == gate.STATIC).all() for o in far[20:])
+
+
+def test_a_box_that_appears_where_a_walker_went_out_of_view_is_kept():
+    # the same place and time as the walker above, but a box's faces and corner: it does not coast,
+    # and the persistent-evidence rule admits it (the furniture of moved_furniture)
+    config = gate.GateConfig(hold_scans=600, accept_persistent_scans=10)
+    box = _walk_vanish_reappear(config, 0.5, "box")
+    assert all((o == gate.MOVING).all() for o in box[:20]) and all((o == gate.STATIC).all() for o in box[20:])

@@ -156,6 +156,11 @@ class StepParams(NamedTuple):
     hold_reach: int  # cells
     hold_coast: float  # scans a track out of view may reappear standing (0: off)
     hold_coast_reach: int  # cells from where it was last seen
+    person_points: int  # beams; fewest returns of a person-shaped segment (coasting only)
+    person_width: float  # m, widest person-shaped segment
+    person_radius: float  # m, largest radius of its fitted circle
+    person_line: float  # m, least RMS deviation of its points from their best line
+    person_corner_ratio: float  # its circle fit's RMS residual is below this times the corner fit's
     # scan update (ScanFilterConfig)
     use_unconfirmed: bool
     max_points: int
@@ -258,6 +263,10 @@ FLOAT_PARAMS: tuple[str, ...] = (
     "hold_jump_rel",
     "accept_persistent",
     "hold_coast",
+    "person_width",
+    "person_radius",
+    "person_line",
+    "person_corner_ratio",
 )
 INT_PARAMS: tuple[str, ...] = (
     "use_compass",
@@ -275,6 +284,7 @@ INT_PARAMS: tuple[str, ...] = (
     "mixed",
     "hold_reach",
     "hold_coast_reach",
+    "person_points",
 )
 
 
@@ -676,6 +686,10 @@ def mapper_step(
     hold_jump_rel = pf[55]
     accept_persistent = pf[56]
     hold_coast = pf[57]
+    person_width = pf[58]
+    person_radius = pf[59]
+    person_line = pf[60]
+    person_corner_ratio = pf[61]
     use_compass = pi[0] != 0
     gate = pi[1]
     max_span = pi[2]
@@ -691,6 +705,7 @@ def mapper_step(
     mixed = pi[12] != 0
     hold_reach = pi[13]
     hold_coast_reach = pi[14]
+    person_points = pi[15]
     d_hat = fb[0]
     slope = fb[1]
     d_front = fb[2]
@@ -859,6 +874,11 @@ def mapper_step(
                     hold_reach,
                     hold_coast,
                     hold_coast_reach,
+                    person_points,
+                    person_width,
+                    person_radius,
+                    person_line,
+                    person_corner_ratio,
                     ib[2],
                     ib[3],
                     ib[4],

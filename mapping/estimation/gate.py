@@ -62,8 +62,10 @@ __all__ = [
     "euclidean_landmark_test",
     "hold_tracked",
     "law_of_cosines_distance",
+    "person_like",
     "predict_scan",
     "propagate_to_objects",
+    "segment_shape",
     "track_memory",
 ]
 
@@ -199,6 +201,12 @@ class GateConfig:
     hold_gap_scans: int = 10  # scans; adaptive: a flagged object this soon after a track moved near it continues it
     hold_coast_scans: int = 100  # scans; adaptive: a track out of view this long may reappear standing (0: off)
     hold_coast_m: float = 1.5  # m; adaptive: ... this far from where it was last seen
+    # adaptive: only a person-shaped object coasts (segment_shape, person_like; Arras, Mozos and Burgard 2007)
+    person_min_points: int = 6  # beams; fewer returns cannot tell an arc from a corner
+    person_width_m: float = 0.7  # m; widest end-to-end extent of a person's segment (a body, two legs)
+    person_radius_m: float = 0.5  # m; largest radius of the circle fitted to a person's segment
+    person_line_sigmas: float = 1.0  # range sigmas; least RMS bulge of the points from their best line (not flat)
+    person_corner_ratio: float = 1.5  # the fitted circle's RMS residual is below this times the corner fit's
 
     def __post_init__(self) -> None:
         if self.name not in GATES:
@@ -222,6 +230,10 @@ class GateConfig:
             "hold_reach_m",
             "hold_jump_rel",
             "hold_coast_m",
+            "person_width_m",
+            "person_radius_m",
+            "person_line_sigmas",
+            "person_corner_ratio",
         ):
             value = float(getattr(self, field_name))
             if not (math.isfinite(value) and value >= 0.0):
@@ -233,6 +245,10 @@ class GateConfig:
         if int(self.hold_coast_scans) < 0:
             raise ConfigError(
                 f"GateConfig.hold_coast_scans={self.hold_coast_scans}: use 0 (off) or a positive scan count"
+            )
+        if int(self.person_min_points) < 4:
+            raise ConfigError(
+                f"GateConfig.person_min_points={self.person_min_points}: a corner fit needs at least 4 beams"
             )
         if int(self.max_span_beams) < 1:
             raise ConfigError(f"GateConfig.max_span_beams={self.max_span_beams}: must be at least 1 beam")
@@ -812,6 +828,203 @@ def _map_rules(out, dist, free, established, map_near, map_far):  # pragma: no c
             out[j] = MOVING
 
 
+# ---------------------------------------------------------------------------------- segment shape
+@njit(cache=True, nogil=True)
+def _line_ssr(px, py, i0, i1):  # pragma: no cover - compiled
+    """Sum of squared orthogonal distances of points ``i0 .. i1 - 1`` to their total-least-squares
+    line: the smaller eigenvalue of their scatter matrix (two-pass, centred)."""
+    n = i1 - i0
+    mx = 0.0
+    my = 0.0
+    for i in range(i0, i1):
+        mx += px[i]
+        my += py[i]
+    mx /= n
+    my /= n
+    sxx = 0.0
+    syy = 0.0
+    sxy = 0.0
+    for i in range(i0, i1):
+        u = px[i] - mx
+        v = py[i] - my
+        sxx += u * u
+        syy += v * v
+        sxy += u * v
+    half = 0.5 * (sxx - syy)
+    return max(0.5 * (sxx + syy) - math.sqrt(half * half + sxy * sxy), 0.0)
+
+
+@njit(cache=True, nogil=True)
+def _segment_shape(px, py):  # pragma: no cover - compiled
+    """Shape features of an ordered segment of ``n >= 4`` points (:func:`segment_shape`):
+    ``(width, line_rms, corner_rms, circle_rms, radius)``, metres."""
+    n = px.shape[0]
+    width = math.hypot(px[n - 1] - px[0], py[n - 1] - py[0])
+    line_rms = math.sqrt(_line_ssr(px, py, 0, n) / n)
+    corner = np.inf
+    for m in range(2, n - 1):  # two lines of at least 2 points each, split between points m - 1 and m
+        corner = min(corner, _line_ssr(px, py, 0, m) + _line_ssr(px, py, m, n))
+    corner_rms = math.sqrt(corner / n)
+    # Kasa's algebraic circle, solved in centred coordinates u, v (Bullock's form of the normal equations)
+    mx = 0.0
+    my = 0.0
+    for i in range(n):
+        mx += px[i]
+        my += py[i]
+    mx /= n
+    my /= n
+    suu = 0.0
+    svv = 0.0
+    suv = 0.0
+    suuu = 0.0
+    svvv = 0.0
+    suvv = 0.0
+    svuu = 0.0
+    for i in range(n):
+        u = px[i] - mx
+        v = py[i] - my
+        suu += u * u
+        svv += v * v
+        suv += u * v
+        suuu += u * u * u
+        svvv += v * v * v
+        suvv += u * v * v
+        svuu += v * u * u
+    det = suu * svv - suv * suv
+    if not det > 1e-12 * (suu + svv) ** 2:  # collinear points: no finite circle
+        return width, line_rms, corner_rms, np.inf, np.inf
+    bu = 0.5 * (suuu + suvv)
+    bv = 0.5 * (svvv + svuu)
+    uc = (bu * svv - bv * suv) / det
+    vc = (bv * suu - bu * suv) / det
+    radius = math.sqrt(uc * uc + vc * vc + (suu + svv) / n)
+    ssr = 0.0
+    for i in range(n):
+        e = math.hypot(px[i] - mx - uc, py[i] - my - vc) - radius
+        ssr += e * e
+    return width, line_rms, corner_rms, math.sqrt(ssr / n), radius
+
+
+@njit(cache=True, nogil=True)
+def _is_person(px, py, min_points, max_width, max_radius, min_line, corner_ratio):  # pragma: no cover - compiled
+    """The ordered points ``(px, py)`` have a person's shape (:func:`person_like`)."""
+    if px.shape[0] < min_points:
+        return False
+    width, line_rms, corner_rms, circle_rms, radius = _segment_shape(px, py)
+    # the deviation from the line that the circle explains (the arc's bulge), not the noise's share
+    bulge2 = line_rms * line_rms - circle_rms * circle_rms
+    return (
+        width <= max_width
+        and radius <= max_radius
+        and bulge2 >= min_line * min_line
+        and circle_rms < corner_ratio * corner_rms
+    )
+
+
+@njit(cache=True, nogil=True)
+def _person_like(r, ca, sa, j0, n, min_points, max_width, max_radius, min_line, corner_ratio):  # pragma: no cover
+    """The segment of beams ``j0 .. j0 + n - 1`` (modulo ``B``) has a person's shape (:func:`person_like`)."""
+    if n < min_points:
+        return False
+    B = r.shape[0]
+    px = np.empty(n)
+    py = np.empty(n)
+    for t in range(n):
+        j = (j0 + t) % B
+        px[t] = r[j] * ca[j]
+        py[t] = r[j] * sa[j]
+    return _is_person(px, py, min_points, max_width, max_radius, min_line, corner_ratio)
+
+
+def segment_shape(points: ArrayLike) -> tuple[float, float, float, float, float]:
+    """Shape features of one scan segment: how well a line, a corner and a circle explain it.
+
+    Parameters
+    ----------
+    points : array_like, shape (n, 2)
+        The segment's returns in scan order, metres (any frame), ``n >= 4``.
+
+    Returns
+    -------
+    width : float
+        Distance between the first and the last point, metres.
+    line_rms : float
+        RMS orthogonal distance of the points to their total-least-squares line, metres.
+    corner_rms : float
+        The same for the best two lines (each of at least 2 consecutive points): a corner.
+    circle_rms : float
+        RMS distance of the points to the fitted circle, metres (``inf`` for collinear points).
+    radius : float
+        That circle's radius, metres (``inf`` for collinear points).
+
+    Notes
+    -----
+    These are the width, linearity, circularity and radius features of Arras, Mozos and Burgard,
+    *Using boosted features for the detection of people in 2D range data* (ICRA 2007), with a
+    two-line fit added for corners. The line is the total-least-squares fit (the smaller
+    eigenvalue of the points' scatter matrix); the circle is Kasa's algebraic fit (Kasa, *A circle
+    fitting procedure and its error analysis*, IEEE Trans. Instrum. Meas. 25(1), 1976), solved in
+    coordinates centred on the points' mean, where its normal equations are 2 x 2.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 4:
+        raise ValueError(f"points has shape {p.shape}: give (n, 2) with n >= 4")
+    width, line_rms, corner_rms, circle_rms, radius = _segment_shape(
+        np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1])
+    )
+    return float(width), float(line_rms), float(corner_rms), float(circle_rms), float(radius)
+
+
+def person_like(points: ArrayLike, range_sigma: float, config: GateConfig) -> bool:
+    """Whether a scan segment has a person's shape rather than a piece of furniture's or a wall's.
+
+    Parameters
+    ----------
+    points : array_like, shape (n, 2)
+        The segment's returns in scan order, metres.
+    range_sigma : float
+        The range noise the filter assumes, metres.
+    config : GateConfig
+        ``person_min_points``, ``person_width_m``, ``person_radius_m`` and ``person_line_sigmas``.
+
+    Returns
+    -------
+    bool
+        True when the segment has at least ``person_min_points`` returns, is at most
+        ``person_width_m`` wide, bulges from its best line by at least ``person_line_sigmas *
+        range_sigma`` (``sqrt(line_rms^2 - circle_rms^2)``: the RMS deviation from the line that
+        the circle explains, so that noise on a flat face does not count), is explained by a circle
+        about as well as by a corner (``circle_rms < person_corner_ratio * corner_rms``,
+        :func:`segment_shape`), and that circle's radius is at most ``person_radius_m``.
+
+    Notes
+    -----
+    Walls and furniture are planar faces: a segment of them lies on one line, or on two lines
+    meeting at a corner. People (legs, bodies) are convex curved arcs of small radius (Arras, Mozos
+    and Burgard, ICRA 2007). At a lidar's angular spacing two lines fit a person's arc within the
+    range noise too, so the corner fit's residual alone does not tell them apart; the circle's does:
+    on an arc the circle (3 parameters) fits about as well as two lines (4 and a split point), on a
+    corner it is several times worse (a 0.8 x 0.5 m box: 5-8 times at 1 cm noise). The ratio, not
+    a residual against the assumed noise, decides, so the answer does not hinge on how well the
+    noise is known. With few returns an arc and a corner cannot be told apart (five points fit
+    two lines exactly but for one degree of freedom), so shorter segments are not person-like.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise ValueError(f"points has shape {p.shape}: give (n, 2)")
+    return bool(
+        _is_person(
+            np.ascontiguousarray(p[:, 0]),
+            np.ascontiguousarray(p[:, 1]),
+            max(int(config.person_min_points), 4),
+            float(config.person_width_m),
+            float(config.person_radius_m),
+            float(config.person_line_sigmas * range_sigma),
+            float(config.person_corner_ratio),
+        )
+    )
+
+
 # ---------------------------------------------------------------------------------- tracked objects
 @njit(cache=True, nogil=True)
 def _compact_segments(r, ca, sa, full, jump_abs, jump_rel, max_extent, seg, seg_start, seg_len):  # pragma: no cover
@@ -898,6 +1111,11 @@ def _hold_tracked(
     reach,
     coast,
     coast_reach,
+    person_points,
+    person_width,
+    person_radius,
+    person_line,
+    corner_ratio,
     seg,
     seg_start,
     seg_len,
@@ -922,7 +1140,10 @@ def _hold_tracked(
     stands still) is continued for ``persist`` scans at most, and then left to the
     persistent-evidence rule. An object most of whose points are flagged, with no track within
     ``reach`` cells in the last ``gap`` scans, continues the most recent track stamped within ``coast`` scans and ``coast_reach`` cells
-    of its centre (``coast`` 0: never): a track that went out of view. An object that starts
+    of its centre (``coast`` 0: never) if its segment has a person's shape (at least
+    ``person_points`` returns, :func:`person_like` with ``person_width``, ``person_radius`` metres
+    and ``person_line`` metres of bulge from the best line, ``corner_ratio``): a person who went out of view.
+    An object that starts
     to move (motion evidence, no track moved within ``reach`` in the last ``gap`` scans) within
     ``reach`` of admitted cells is the admitted object leaving: their occupancy evidence came from
     it, so their log odds in ``L`` (the occupancy grid) drop to at most 0 (unknown) and the
@@ -965,11 +1186,29 @@ def _hold_tracked(
         flagged = n_flagged > 0
         moves = moving >= 2 and moving >= min_fraction * seg_len[k]
         continuing = now - best <= gap and best_anchor != 0.0
-        if not continuing and coast > gap and n_flagged >= 2 and n_flagged >= 0.5 * seg_len[k]:
+        if (
+            not continuing
+            and coast > gap
+            and n_flagged >= 2
+            and n_flagged >= 0.5 * seg_len[k]
+            and _person_like(
+                r,
+                ca,
+                sa,
+                seg_start[k],
+                seg_len[k],
+                person_points,
+                person_width,
+                person_radius,
+                person_line,
+                corner_ratio,
+            )
+        ):
             # no track moved here moments ago, and most of the object lies where the maps know free space
             # (flagged): a track that went out of view within `coast` scans and `coast_reach` cells of it
             # is the same object, back in view (it stopped, or walked on, while occluded); the most
-            # recent one continues. A static object with a few flagged points at its edge is not one.
+            # recent one continues. A static object with a few flagged points at its edge is not one, and
+            # only a person's shape coasts: furniture that appears near where a walker passed is kept.
             r2 = coast_reach * coast_reach
             coasted = -np.inf
             for yy in range(max(math.floor(cy) - coast_reach, 0), min(math.floor(cy) + coast_reach + 1, H)):
@@ -1076,6 +1315,8 @@ def hold_tracked(
     config: GateConfig,
     layout: tuple[float, float, bool] | None = None,
     log_odds: NDArray[np.float64] | None = None,
+    *,
+    range_sigma: float,
 ) -> NDArray[np.int8]:
     """Labels with every standing object that was seen moving within ``hold_scans`` set moving.
 
@@ -1111,6 +1352,8 @@ def hold_tracked(
     log_odds : ndarray, shape (H, W), float64, optional
         The occupancy grid's log odds: cells admitted by persistent evidence are reset to at most 0
         when the admitted object is seen to leave; updated in place.
+    range_sigma : float
+        The range noise the filter assumes, metres (the shape test of :func:`person_like`).
 
     Returns
     -------
@@ -1140,9 +1383,11 @@ def hold_tracked(
     A track survives an occlusion (track coasting, as a tracker keeps a track through missed
     detections; Wang, Thorpe and Thrun 2003): an object most of whose points are flagged (it
     stands where the maps know free space) where no track moved in the last ``hold_gap_scans`` scans, but within ``hold_coast_m`` of where a track was last
-    stamped at most ``hold_coast_scans`` scans ago, is that track's object, with its anchor. A
-    person who walked behind a desk and stopped there, or turned a corner and stood, is held as
-    the walker it was, not admitted as a new object that appeared standing.
+    stamped at most ``hold_coast_scans`` scans ago, is that track's object, with its anchor, if its
+    segment has a person's shape (:func:`person_like`). A person who walked behind a desk and
+    stopped there, or turned a corner and stood, is held as the walker it was, not admitted as a new
+    object that appeared standing; a box that appears near where a walker went by is a planar face
+    or a corner, does not coast, and is kept by the persistent-evidence rule.
 
     An object first seen standing has no track; the persistent-evidence rule admits it to the
     map as a new static object. When it walks away, the gate sees an object start to move where
@@ -1186,6 +1431,11 @@ def hold_tracked(
         round(config.hold_reach_m / float(resolution)),
         float(config.hold_coast_scans),
         round(config.hold_coast_m / float(resolution)),
+        int(config.person_min_points),
+        float(config.person_width_m),
+        float(config.person_radius_m),
+        float(config.person_line_sigmas * range_sigma),
+        float(config.person_corner_ratio),
         np.empty(B, dtype=np.int64),
         np.empty(B, dtype=np.int64),
         np.empty(B, dtype=np.int64),

@@ -592,6 +592,11 @@ class Mapper:
             hold_reach=round(g.hold_reach_m / grid.resolution),
             hold_coast=float(g.hold_coast_scans),
             hold_coast_reach=round(g.hold_coast_m / grid.resolution),
+            person_points=int(g.person_min_points),
+            person_width=float(g.person_width_m),
+            person_radius=float(g.person_radius_m),
+            person_line=float(g.person_line_sigmas * n.range_sigma),
+            person_corner_ratio=float(g.person_corner_ratio),
             use_unconfirmed=bool(cfg.use_unconfirmed),
             max_points=int(fc.max_points),
             var_r=float(fc.r_inflation * (n.range_sigma**2 + flt._map_var)),
@@ -703,6 +708,7 @@ class Mapper:
                 g,
                 self._layout,
                 grid._L,
+                range_sigma=self.config.noise.range_sigma,
             )
         return labels
 
