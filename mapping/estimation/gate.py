@@ -202,7 +202,7 @@ class GateConfig:
     hold_coast_scans: int = 100  # scans; adaptive: a track out of view this long may reappear standing (0: off)
     hold_coast_m: float = 1.5  # m; adaptive: ... this far from where it was last seen
     # adaptive: only a person-shaped object coasts (segment_shape, person_like; Arras, Mozos and Burgard 2007)
-    person_min_points: int = 6  # beams; fewer returns cannot tell an arc from a corner
+    person_min_points: int = 6  # beams; fewer returns cannot tell an arc from a corner (such a segment may coast)
     person_width_m: float = 0.7  # m; widest end-to-end extent of a person's segment (a body, two legs)
     person_radius_m: float = 0.5  # m; largest radius of the circle fitted to a person's segment
     person_line_sigmas: float = 1.0  # range sigmas; least RMS bulge of the points from their best line (not flat)
@@ -923,9 +923,10 @@ def _is_person(px, py, min_points, max_width, max_radius, min_line, corner_ratio
 
 @njit(cache=True, nogil=True)
 def _person_like(r, ca, sa, j0, n, min_points, max_width, max_radius, min_line, corner_ratio):  # pragma: no cover
-    """The segment of beams ``j0 .. j0 + n - 1`` (modulo ``B``) has a person's shape (:func:`person_like`)."""
+    """The segment of beams ``j0 .. j0 + n - 1`` (modulo ``B``) may be a person: it has a person's shape
+    (:func:`person_like`), or too few returns (fewer than ``min_points``) to tell, and the track decides."""
     if n < min_points:
-        return False
+        return True
     B = r.shape[0]
     px = np.empty(n)
     py = np.empty(n)
@@ -1140,9 +1141,10 @@ def _hold_tracked(
     stands still) is continued for ``persist`` scans at most, and then left to the
     persistent-evidence rule. An object most of whose points are flagged, with no track within
     ``reach`` cells in the last ``gap`` scans, continues the most recent track stamped within ``coast`` scans and ``coast_reach`` cells
-    of its centre (``coast`` 0: never) if its segment has a person's shape (at least
-    ``person_points`` returns, :func:`person_like` with ``person_width``, ``person_radius`` metres
-    and ``person_line`` metres of bulge from the best line, ``corner_ratio``): a person who went out of view.
+    of its centre (``coast`` 0: never) unless its segment has at least ``person_points`` returns
+    and not a person's shape (:func:`person_like` with ``person_width``, ``person_radius`` metres,
+    ``person_line`` metres of bulge from the best line and ``corner_ratio``): a person who went out
+    of view.
     An object that starts
     to move (motion evidence, no track moved within ``reach`` in the last ``gap`` scans) within
     ``reach`` of admitted cells is the admitted object leaving: their occupancy evidence came from
@@ -1383,8 +1385,10 @@ def hold_tracked(
     A track survives an occlusion (track coasting, as a tracker keeps a track through missed
     detections; Wang, Thorpe and Thrun 2003): an object most of whose points are flagged (it
     stands where the maps know free space) where no track moved in the last ``hold_gap_scans`` scans, but within ``hold_coast_m`` of where a track was last
-    stamped at most ``hold_coast_scans`` scans ago, is that track's object, with its anchor, if its
-    segment has a person's shape (:func:`person_like`). A person who walked behind a desk and
+    stamped at most ``hold_coast_scans`` scans ago, is that track's object, with its anchor, unless
+    its segment is planar: a segment of at least ``person_min_points`` returns must have a person's
+    shape (:func:`person_like`); a shorter one (a person far away or half hidden) cannot be told
+    from a corner, and the track decides. A person who walked behind a desk and
     stopped there, or turned a corner and stood, is held as the walker it was, not admitted as a new
     object that appeared standing; a box that appears near where a walker went by is a planar face
     or a corner, does not coast, and is kept by the persistent-evidence rule.
