@@ -8,6 +8,7 @@ so the kernels' Python bodies run (and coverage sees inside them).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import subprocess
@@ -31,6 +32,7 @@ from mapping.estimation.scan_filter import (
 )
 from mapping.estimation.ukf import MerweScaledSigmaPoints
 from sim_lidar.run import SimulationConfig, simulate
+from sim_lidar.scenarios import scenario_overrides
 
 JIT_DISABLED = os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0")
 TRIALS = 3 if JIT_DISABLED else 20
@@ -274,6 +276,31 @@ def test_compiled_step_gives_the_staged_path_bit_for_bit(short_run, config):
     assert np.array_equal(fast.occupancy_grid().log_odds, slow.occupancy_grid().log_odds)
     assert np.array_equal(fast.occupancy_grid().observed(), slow.occupancy_grid().observed())
     assert sum(r.points_used for r in a) > 0
+
+
+@pytest.fixture(scope="module")
+def stop_and_go_run():
+    plan = load_floorplan("lab")
+    data = scenario_overrides("stop_and_go")
+    data.setdefault("trajectory", {})["steps"] = 12 if JIT_DISABLED else 120
+    data["seed"] = 2
+    return plan, simulate(plan, SimulationConfig.from_dict(data))
+
+
+@pytest.mark.parametrize(
+    "gate", [GateConfig(name="adaptive"), GateConfig(name="adaptive", person_min_points=4, person_corner_ratio=3.0)]
+)
+def test_compiled_step_gives_the_staged_path_bit_for_bit_while_tracks_coast(stop_and_go_run, gate):
+    # walkers who go out of view and come back (lab stop_and_go, seed 2): the coasting and shape test run
+    plan, run = stop_and_go_run
+    fast, a = _run(plan, run, MapperConfig(gate=gate), compiled=True)
+    slow, b = _run(plan, run, MapperConfig(gate=gate), compiled=False)
+    for ra, rb in zip(a, b, strict=True):
+        assert np.array_equal(ra.pose, rb.pose) and np.array_equal(ra.labels, rb.labels)
+    assert np.array_equal(fast.occupancy_grid().log_odds, slow.occupancy_grid().log_odds)
+    if not JIT_DISABLED:  # the run has a coasted track: without coasting the labels differ
+        _, c = _run(plan, run, MapperConfig(gate=dataclasses.replace(gate, hold_coast_scans=0)), compiled=True)
+        assert any(not np.array_equal(ra.labels, rc.labels) for ra, rc in zip(a, c, strict=True))
 
 
 def test_compiled_step_hands_a_broken_covariance_back_to_the_repaired_path(short_run):

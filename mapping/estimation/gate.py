@@ -202,7 +202,7 @@ class GateConfig:
     hold_coast_scans: int = 100  # scans; adaptive: a track out of view this long may reappear standing (0: off)
     hold_coast_m: float = 1.5  # m; adaptive: ... this far from where it was last seen
     # adaptive: only a person-shaped object coasts (segment_shape, person_like; Arras, Mozos and Burgard 2007)
-    person_min_points: int = 6  # beams; fewer returns cannot tell an arc from a corner (such a segment may coast)
+    person_min_points: int = 6  # beams; fewer returns cannot tell an arc from a corner (only flat from curved)
     person_width_m: float = 0.7  # m; widest end-to-end extent of a person's segment (a body, two legs)
     person_radius_m: float = 0.5  # m; largest radius of the circle fitted to a person's segment
     person_line_sigmas: float = 1.0  # range sigmas; least RMS bulge of the points from their best line (not flat)
@@ -856,7 +856,7 @@ def _line_ssr(px, py, i0, i1):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def _segment_shape(px, py):  # pragma: no cover - compiled
-    """Shape features of an ordered segment of ``n >= 4`` points (:func:`segment_shape`):
+    """Shape features of an ordered segment of ``n >= 3`` points (:func:`segment_shape`):
     ``(width, line_rms, corner_rms, circle_rms, radius)``, metres."""
     n = px.shape[0]
     width = math.hypot(px[n - 1] - px[0], py[n - 1] - py[0])
@@ -907,26 +907,24 @@ def _segment_shape(px, py):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def _is_person(px, py, min_points, max_width, max_radius, min_line, corner_ratio):  # pragma: no cover - compiled
-    """The ordered points ``(px, py)`` have a person's shape (:func:`person_like`)."""
-    if px.shape[0] < min_points:
-        return False
+    """The ordered points ``(px, py)`` may be a person (:func:`person_like`)."""
+    n = px.shape[0]
+    if n < 3:
+        return False  # two returns have no shape
     width, line_rms, corner_rms, circle_rms, radius = _segment_shape(px, py)
     # the deviation from the line that the circle explains (the arc's bulge), not the noise's share
     bulge2 = line_rms * line_rms - circle_rms * circle_rms
-    return (
-        width <= max_width
-        and radius <= max_radius
-        and bulge2 >= min_line * min_line
-        and circle_rms < corner_ratio * corner_rms
-    )
+    if not (width <= max_width and radius <= max_radius and bulge2 >= min_line * min_line):
+        return False  # too wide, too flat, or too weakly curved
+    # an arc and a corner differ only with enough returns
+    return n < min_points or circle_rms < corner_ratio * corner_rms
 
 
 @njit(cache=True, nogil=True)
 def _person_like(r, ca, sa, j0, n, min_points, max_width, max_radius, min_line, corner_ratio):  # pragma: no cover
-    """The segment of beams ``j0 .. j0 + n - 1`` (modulo ``B``) may be a person: it has a person's shape
-    (:func:`person_like`), or too few returns (fewer than ``min_points``) to tell, and the track decides."""
-    if n < min_points:
-        return True
+    """The segment of beams ``j0 .. j0 + n - 1`` (modulo ``B``) may be a person (:func:`person_like`)."""
+    if n < 3:
+        return False
     B = r.shape[0]
     px = np.empty(n)
     py = np.empty(n)
@@ -943,7 +941,7 @@ def segment_shape(points: ArrayLike) -> tuple[float, float, float, float, float]
     Parameters
     ----------
     points : array_like, shape (n, 2)
-        The segment's returns in scan order, metres (any frame), ``n >= 4``.
+        The segment's returns in scan order, metres (any frame), ``n >= 3``.
 
     Returns
     -------
@@ -952,7 +950,8 @@ def segment_shape(points: ArrayLike) -> tuple[float, float, float, float, float]
     line_rms : float
         RMS orthogonal distance of the points to their total-least-squares line, metres.
     corner_rms : float
-        The same for the best two lines (each of at least 2 consecutive points): a corner.
+        The same for the best two lines (each of at least 2 consecutive points): a corner
+        (``inf`` for 3 points).
     circle_rms : float
         RMS distance of the points to the fitted circle, metres (``inf`` for collinear points).
     radius : float
@@ -968,8 +967,8 @@ def segment_shape(points: ArrayLike) -> tuple[float, float, float, float, float]
     coordinates centred on the points' mean, where its normal equations are 2 x 2.
     """
     p = np.asarray(points, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 4:
-        raise ValueError(f"points has shape {p.shape}: give (n, 2) with n >= 4")
+    if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 3:
+        raise ValueError(f"points has shape {p.shape}: give (n, 2) with n >= 3")
     width, line_rms, corner_rms, circle_rms, radius = _segment_shape(
         np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1])
     )
@@ -977,7 +976,7 @@ def segment_shape(points: ArrayLike) -> tuple[float, float, float, float, float]
 
 
 def person_like(points: ArrayLike, range_sigma: float, config: GateConfig) -> bool:
-    """Whether a scan segment has a person's shape rather than a piece of furniture's or a wall's.
+    """Whether a scan segment may be a person rather than a piece of furniture or a wall.
 
     Parameters
     ----------
@@ -991,12 +990,12 @@ def person_like(points: ArrayLike, range_sigma: float, config: GateConfig) -> bo
     Returns
     -------
     bool
-        True when the segment has at least ``person_min_points`` returns, is at most
-        ``person_width_m`` wide, bulges from its best line by at least ``person_line_sigmas *
+        True when the segment has at least 3 returns, is at most ``person_width_m`` wide, bulges from its best line by at least ``person_line_sigmas *
         range_sigma`` (``sqrt(line_rms^2 - circle_rms^2)``: the RMS deviation from the line that
-        the circle explains, so that noise on a flat face does not count), is explained by a circle
-        about as well as by a corner (``circle_rms < person_corner_ratio * corner_rms``,
-        :func:`segment_shape`), and that circle's radius is at most ``person_radius_m``.
+        the circle explains, so that noise on a flat face does not count), that circle's radius is
+        at most ``person_radius_m``, and, if it has at least ``person_min_points`` returns, it is
+        explained by a circle about as well as by a corner (``circle_rms < person_corner_ratio *
+        corner_rms``, :func:`segment_shape`).
 
     Notes
     -----
@@ -1007,8 +1006,9 @@ def person_like(points: ArrayLike, range_sigma: float, config: GateConfig) -> bo
     on an arc the circle (3 parameters) fits about as well as two lines (4 and a split point), on a
     corner it is several times worse (a 0.8 x 0.5 m box: 5-8 times at 1 cm noise). The ratio, not
     a residual against the assumed noise, decides, so the answer does not hinge on how well the
-    noise is known. With few returns an arc and a corner cannot be told apart (five points fit
-    two lines exactly but for one degree of freedom), so shorter segments are not person-like.
+    noise is known. With fewer than ``person_min_points`` returns an arc and a corner cannot be told
+    apart (five points fit two lines exactly but for one degree of freedom), but a flat face or a
+    wide one can be, from 3 returns on: a far or half-hidden person is then not refused, a face is.
     """
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 2:
@@ -1141,10 +1141,9 @@ def _hold_tracked(
     stands still) is continued for ``persist`` scans at most, and then left to the
     persistent-evidence rule. An object most of whose points are flagged, with no track within
     ``reach`` cells in the last ``gap`` scans, continues the most recent track stamped within ``coast`` scans and ``coast_reach`` cells
-    of its centre (``coast`` 0: never) unless its segment has at least ``person_points`` returns
-    and not a person's shape (:func:`person_like` with ``person_width``, ``person_radius`` metres,
-    ``person_line`` metres of bulge from the best line and ``corner_ratio``): a person who went out
-    of view.
+    of its centre (``coast`` 0: never) if its segment may be a person (:func:`person_like` with
+    ``person_points`` returns, ``person_width``, ``person_radius`` metres, ``person_line`` metres of
+    bulge from the best line and ``corner_ratio``): a person who went out of view.
     An object that starts
     to move (motion evidence, no track moved within ``reach`` in the last ``gap`` scans) within
     ``reach`` of admitted cells is the admitted object leaving: their occupancy evidence came from
@@ -1385,10 +1384,9 @@ def hold_tracked(
     A track survives an occlusion (track coasting, as a tracker keeps a track through missed
     detections; Wang, Thorpe and Thrun 2003): an object most of whose points are flagged (it
     stands where the maps know free space) where no track moved in the last ``hold_gap_scans`` scans, but within ``hold_coast_m`` of where a track was last
-    stamped at most ``hold_coast_scans`` scans ago, is that track's object, with its anchor, unless
-    its segment is planar: a segment of at least ``person_min_points`` returns must have a person's
-    shape (:func:`person_like`); a shorter one (a person far away or half hidden) cannot be told
-    from a corner, and the track decides. A person who walked behind a desk and
+    stamped at most ``hold_coast_scans`` scans ago, is that track's object, with its anchor, if its
+    segment may be a person (:func:`person_like`): narrow, curved with a small radius, and with at
+    least ``person_min_points`` returns not a corner. A person who walked behind a desk and
     stopped there, or turned a corner and stood, is held as the walker it was, not admitted as a new
     object that appeared standing; a box that appears near where a walker went by is a planar face
     or a corner, does not coast, and is kept by the persistent-evidence rule.
