@@ -416,11 +416,15 @@ def test_segment_shape_tells_a_persons_arc_from_a_flat_face_and_a_box_corner():
                 assert not gate.person_like(face, sigma, config)
         # noise flips few arcs: at most 2 % at the simulator's noise, 10 % at the assumed noise
         assert persons >= (147 if noise == 0.01 else 135)
-    # too few returns (a person 6 m away at 1 degree a beam: 5) cannot be told from a corner
+    # a person 6 m away (5 returns at 1 degree a beam) cannot be told from a corner, but it is narrow
+    # and curved: it may be a person; a flat face of 5 returns is not, and 2 returns have no shape
     far = _segment_points(rng, "person", 6.0)
-    assert far.shape[0] < config.person_min_points and not gate.person_like(far, sigma, config)
+    assert far.shape[0] < config.person_min_points and gate.person_like(far, sigma, config)
+    x = np.linspace(-0.2, 0.2, 5)
+    assert not gate.person_like(np.column_stack([x, 6.0 + rng.normal(0.0, 0.01, 5)]), sigma, config)
+    assert not gate.person_like(far[:2], sigma, config)
     with pytest.raises(ValueError):
-        gate.segment_shape(far[:3])
+        gate.segment_shape(far[:2])
 
 
 def _walk_vanish_reappear(config, offset_rad: float, shape: str = "person"):
