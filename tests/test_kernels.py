@@ -282,23 +282,28 @@ def test_compiled_step_gives_the_staged_path_bit_for_bit(short_run, config):
 def stop_and_go_run():
     plan = load_floorplan("lab")
     data = scenario_overrides("stop_and_go")
-    data.setdefault("trajectory", {})["steps"] = 12 if JIT_DISABLED else 120
+    data.setdefault("trajectory", {})["steps"] = 12 if JIT_DISABLED else 400
     data["seed"] = 2
     return plan, simulate(plan, SimulationConfig.from_dict(data))
 
 
-@pytest.mark.parametrize(
-    "gate", [GateConfig(name="adaptive"), GateConfig(name="adaptive", person_min_points=4, person_corner_ratio=3.0)]
+# the default gate, and one that coasts readily (a wider reach and window, a lax shape test), so that
+# the coasting and the shape test run in this short run
+_COASTING = GateConfig(
+    name="adaptive", hold_coast_m=3.0, hold_coast_scans=300, person_width_m=1.2, person_line_sigmas=0.2
 )
+
+
+@pytest.mark.parametrize("gate", [GateConfig(name="adaptive"), _COASTING], ids=["default", "coasting"])
 def test_compiled_step_gives_the_staged_path_bit_for_bit_while_tracks_coast(stop_and_go_run, gate):
-    # walkers who go out of view and come back (lab stop_and_go, seed 2): the coasting and shape test run
+    # walkers who stop, go out of view and come back (lab stop_and_go, seed 2)
     plan, run = stop_and_go_run
     fast, a = _run(plan, run, MapperConfig(gate=gate), compiled=True)
     slow, b = _run(plan, run, MapperConfig(gate=gate), compiled=False)
     for ra, rb in zip(a, b, strict=True):
         assert np.array_equal(ra.pose, rb.pose) and np.array_equal(ra.labels, rb.labels)
     assert np.array_equal(fast.occupancy_grid().log_odds, slow.occupancy_grid().log_odds)
-    if not JIT_DISABLED:  # the run has a coasted track: without coasting the labels differ
+    if gate is _COASTING and not JIT_DISABLED:  # a track coasted: without coasting the labels differ
         _, c = _run(plan, run, MapperConfig(gate=dataclasses.replace(gate, hold_coast_scans=0)), compiled=True)
         assert any(not np.array_equal(ra.labels, rc.labels) for ra, rc in zip(a, c, strict=True))
 
