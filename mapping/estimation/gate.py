@@ -985,17 +985,18 @@ def person_like(points: ArrayLike, range_sigma: float, config: GateConfig) -> bo
     range_sigma : float
         The range noise the filter assumes, metres.
     config : GateConfig
-        ``person_min_points``, ``person_width_m``, ``person_radius_m`` and ``person_line_sigmas``.
+        ``person_min_points``, ``person_width_m``, ``person_radius_m``, ``person_line_sigmas`` and
+        ``person_corner_ratio``.
 
     Returns
     -------
     bool
-        True when the segment has at least 3 returns, is at most ``person_width_m`` wide, bulges from its best line by at least ``person_line_sigmas *
-        range_sigma`` (``sqrt(line_rms^2 - circle_rms^2)``: the RMS deviation from the line that
-        the circle explains, so that noise on a flat face does not count), that circle's radius is
-        at most ``person_radius_m``, and, if it has at least ``person_min_points`` returns, it is
-        explained by a circle about as well as by a corner (``circle_rms < person_corner_ratio *
-        corner_rms``, :func:`segment_shape`).
+        True when the segment has at least 3 returns, is at most ``person_width_m`` wide, bulges
+        from its best line by at least ``person_line_sigmas * range_sigma`` (``sqrt(line_rms^2 -
+        circle_rms^2)``: the RMS deviation from the line that the circle explains, so that noise
+        on a flat face does not count), the circle's radius is at most ``person_radius_m``, and, if
+        it has at least ``person_min_points`` returns, a circle explains it about as well as a
+        corner does (``circle_rms < person_corner_ratio * corner_rms``, :func:`segment_shape`).
 
     Notes
     -----
@@ -1006,9 +1007,10 @@ def person_like(points: ArrayLike, range_sigma: float, config: GateConfig) -> bo
     on an arc the circle (3 parameters) fits about as well as two lines (4 and a split point), on a
     corner it is several times worse (a 0.8 x 0.5 m box: 5-8 times at 1 cm noise). The ratio, not
     a residual against the assumed noise, decides, so the answer does not hinge on how well the
-    noise is known. With fewer than ``person_min_points`` returns an arc and a corner cannot be told
-    apart (five points fit two lines exactly but for one degree of freedom), but a flat face or a
-    wide one can be, from 3 returns on: a far or half-hidden person is then not refused, a face is.
+    noise is known. With fewer than ``person_min_points`` returns the two fits are about equal on a
+    person's arc too (circle/corner about 1.4 for 5 returns of a 0.25 m disc 5 m away), so the
+    corner test is not made; a flat face or a wide one is still told from 3 returns on: a far or
+    half-hidden person is then not refused, a face is (docs/dynamics.md, session 10).
     """
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 2:
@@ -1017,7 +1019,7 @@ def person_like(points: ArrayLike, range_sigma: float, config: GateConfig) -> bo
         _is_person(
             np.ascontiguousarray(p[:, 0]),
             np.ascontiguousarray(p[:, 1]),
-            max(int(config.person_min_points), 4),
+            int(config.person_min_points),
             float(config.person_width_m),
             float(config.person_radius_m),
             float(config.person_line_sigmas * range_sigma),
@@ -1140,14 +1142,14 @@ def _hold_tracked(
     track seen displaced is held while it stands; an undisplaced one (an object that appeared and
     stands still) is continued for ``persist`` scans at most, and then left to the
     persistent-evidence rule. An object most of whose points are flagged, with no track within
-    ``reach`` cells in the last ``gap`` scans, continues the most recent track stamped within ``coast`` scans and ``coast_reach`` cells
-    of its centre (``coast`` 0: never) if its segment may be a person (:func:`person_like` with
-    ``person_points`` returns, ``person_width``, ``person_radius`` metres, ``person_line`` metres of
-    bulge from the best line and ``corner_ratio``): a person who went out of view.
-    An object that starts
-    to move (motion evidence, no track moved within ``reach`` in the last ``gap`` scans) within
-    ``reach`` of admitted cells is the admitted object leaving: their occupancy evidence came from
-    it, so their log odds in ``L`` (the occupancy grid) drop to at most 0 (unknown) and the
+    ``reach`` cells in the last ``gap`` scans, continues the most recent track stamped within
+    ``coast`` scans and ``coast_reach`` cells of its centre (``coast`` 0: never) if its segment may
+    be a person (:func:`person_like` with ``person_points`` returns, ``person_width``,
+    ``person_radius`` metres, ``person_line`` metres of bulge from the best line and
+    ``corner_ratio``): a person who went out of view. An object that starts to move (motion
+    evidence, no track moved within ``reach`` in the last ``gap`` scans) within ``reach`` of
+    admitted cells is the admitted object leaving: their occupancy evidence came from it, so their
+    log odds in ``L`` (the occupancy grid) drop to at most 0 (unknown) and the
     admission is forgotten. Updates ``labels``, ``moved_at``, ``flag_at`` and ``L`` in place.
     """
     H, W = moved_at.shape
@@ -1383,9 +1385,10 @@ def hold_tracked(
 
     A track survives an occlusion (track coasting, as a tracker keeps a track through missed
     detections; Wang, Thorpe and Thrun 2003): an object most of whose points are flagged (it
-    stands where the maps know free space) where no track moved in the last ``hold_gap_scans`` scans, but within ``hold_coast_m`` of where a track was last
-    stamped at most ``hold_coast_scans`` scans ago, is that track's object, with its anchor, if its
-    segment may be a person (:func:`person_like`): narrow, curved with a small radius, and with at
+    stands where the maps know free space) where no track moved in the last ``hold_gap_scans``
+    scans, but within ``hold_coast_m`` of where a track was last stamped at most
+    ``hold_coast_scans`` scans ago, is that track's object, with its anchor, if its segment may be a
+    person (:func:`person_like`): narrow, curved with a small radius, and with at
     least ``person_min_points`` returns not a corner. A person who walked behind a desk and
     stopped there, or turned a corner and stood, is held as the walker it was, not admitted as a new
     object that appeared standing; a box that appears near where a walker went by is a planar face
