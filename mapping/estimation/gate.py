@@ -830,17 +830,21 @@ def _map_rules(out, dist, free, established, map_near, map_far):  # pragma: no c
 
 # ---------------------------------------------------------------------------------- segment shape
 @njit(cache=True, nogil=True)
-def _line_ssr(px, py, i0, i1):  # pragma: no cover - compiled
-    """Sum of squared orthogonal distances of points ``i0 .. i1 - 1`` to their total-least-squares
-    line: the smaller eigenvalue of their scatter matrix (two-pass, centred)."""
-    n = i1 - i0
+def _mean_xy(px, py, i0, i1):  # pragma: no cover - compiled
+    """The mean of points ``i0 .. i1 - 1``."""
     mx = 0.0
     my = 0.0
     for i in range(i0, i1):
         mx += px[i]
         my += py[i]
-    mx /= n
-    my /= n
+    return mx / (i1 - i0), my / (i1 - i0)
+
+
+@njit(cache=True, nogil=True)
+def _line_ssr(px, py, i0, i1):  # pragma: no cover - compiled
+    """Sum of squared orthogonal distances of points ``i0 .. i1 - 1`` to their total-least-squares
+    line: the smaller eigenvalue of their scatter matrix (two-pass, centred)."""
+    mx, my = _mean_xy(px, py, i0, i1)
     sxx = 0.0
     syy = 0.0
     sxy = 0.0
@@ -866,13 +870,7 @@ def _segment_shape(px, py):  # pragma: no cover - compiled
         corner = min(corner, _line_ssr(px, py, 0, m) + _line_ssr(px, py, m, n))
     corner_rms = math.sqrt(corner / n)
     # Kasa's algebraic circle, solved in centred coordinates u, v (Bullock's form of the normal equations)
-    mx = 0.0
-    my = 0.0
-    for i in range(n):
-        mx += px[i]
-        my += py[i]
-    mx /= n
-    my /= n
+    mx, my = _mean_xy(px, py, 0, n)
     suu = 0.0
     svv = 0.0
     suv = 0.0
