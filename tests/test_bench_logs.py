@@ -51,3 +51,49 @@ def test_slices_run_and_are_scored(tmp_path, shared_lidar, capsys):
     metrics = json.loads((tmp_path / "o" / "intel_none" / "metrics.json").read_text())
     assert metrics["odometry"] == "none" and metrics["scans"] > 40
     assert (tmp_path / "o" / "intel_none" / "estimate.tum").is_file()
+
+
+def _scans(n: int = 6, beams: int = 5):
+    import numpy as np
+
+    from mapping.sources.logreader import Scans
+
+    rng = np.random.default_rng(3)
+    ranges = rng.uniform(0.5, 20.0, (n, beams))
+    poses = np.column_stack([np.arange(n, dtype=float), np.zeros(n), np.zeros(n)])
+    return Scans(
+        times=np.arange(n, dtype=float),
+        ranges=ranges,
+        angles=np.linspace(-1.0, 1.0, beams),
+        poses=poses,
+        odom_poses=poses + 0.1,
+        max_range=30.0,
+        kind="FLASER",
+    )
+
+
+def test_variants_make_the_logs_of_other_robots():
+    import numpy as np
+
+    from mapping.commands.bench_logs import SLAM_VARIANTS, variant_scans
+
+    scans = _scans()
+    assert variant_scans(scans, None) is scans
+    half = variant_scans(scans, "every-2nd-scan")
+    assert half.times.tolist() == [0.0, 2.0, 4.0] and np.array_equal(half.poses, scans.poses[::2])
+    assert np.array_equal(half.ranges, scans.ranges[::2]) and np.array_equal(half.odom_poses, scans.odom_poses[::2])
+    short = variant_scans(scans, "range-10m")
+    far = scans.ranges > 10.0
+    assert far.any() and np.isnan(short.ranges[far]).all() and np.array_equal(short.ranges[~far], scans.ranges[~far])
+    assert short.max_range == 10.0
+    noisy, again = variant_scans(scans, "noise-2cm"), variant_scans(scans, "noise-2cm")
+    assert np.array_equal(noisy.ranges, again.ranges)  # seeded: the same noise every run
+    d = noisy.ranges - scans.ranges
+    assert 0.005 < float(np.std(d)) < 0.05 and np.array_equal(noisy.poses, scans.poses)
+    assert set(SLAM_VARIANTS) == {"every-2nd-scan", "range-10m", "noise-2cm"}
+
+
+def test_a_variant_without_slam_is_one_line_and_exit_2(tmp_path, capsys):
+    assert main(["bench-logs", "--data", str(tmp_path), "--variant", "range-10m"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--slam" in err[0]

@@ -60,6 +60,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="instead, lidar SLAM on the whole Intel log as read, with 1e-9 m added to every range and with float32 ranges",
     )
+    parser.add_argument(
+        "--variant",
+        choices=sorted(SLAM_VARIANTS),
+        help="with --slam: every log made into a recording of another robot first (see SLAM_VARIANTS)",
+    )
 
 
 def _none_profile(local_scans: int, prior_sigma_m: float) -> dict[str, Any]:
@@ -157,6 +162,8 @@ def run(args: argparse.Namespace) -> int:
     """Run every map-log variant, score it, print the table and write the JSON if asked."""
     from mapping.sources.logreader import read_relations
 
+    if args.variant is not None and not args.slam:
+        raise ConfigError("--variant changes the logs of the lidar SLAM table: give it with --slam")
     if args.slam_stability:
         return _run_slam_stability(args)
     if args.slam:
@@ -217,7 +224,50 @@ SLAM_RUNS = (
 )
 
 
-def slam_log_row(path: Path, odometry: str, metric: str, relations=None, nudge=None) -> dict[str, Any]:
+# --variant: each shared log made into what another robot would have recorded in the same building,
+# to see whether the one default holds beyond these seven files (docs/real_logs.md, "Other robots")
+SLAM_VARIANTS = {
+    "every-2nd-scan": "every second scan only: half the scan rate, twice the motion between scans",
+    "range-10m": "returns beyond 10 m dropped: a shorter-range lidar",
+    "noise-2cm": "2 cm std of Gaussian noise added to every range (seeded): a noisier lidar",
+}
+VARIANT_SEED = 0  # numpy Generator seed of the noise-2cm variant
+
+
+def variant_scans(scans, variant: str | None):
+    """The log's scans as the robot of ``variant`` (:data:`SLAM_VARIANTS`) would have recorded them.
+
+    The reference poses stay the log's own at the scans kept, so every variant is scored the way
+    the log as read is.
+    """
+    import dataclasses
+
+    import numpy as np
+
+    if variant is None:
+        return scans
+    if variant == "every-2nd-scan":
+        keep = np.arange(0, len(scans), 2)
+        return dataclasses.replace(
+            scans,
+            times=scans.times[keep],
+            ranges=scans.ranges[keep],
+            poses=scans.poses[keep],
+            odom_poses=scans.odom_poses[keep],
+        )
+    if variant == "range-10m":
+        ranges = np.where(scans.ranges > 10.0, np.nan, scans.ranges)
+        return dataclasses.replace(scans, ranges=ranges, max_range=min(scans.max_range, 10.0))
+    if variant == "noise-2cm":
+        rng = np.random.default_rng(VARIANT_SEED)
+        noisy = scans.ranges + rng.normal(0.0, 0.02, scans.ranges.shape)
+        return dataclasses.replace(scans, ranges=np.where(noisy > 0.0, noisy, np.nan))
+    raise ConfigError(f"--variant {variant!r}: use one of {', '.join(sorted(SLAM_VARIANTS))}")
+
+
+def slam_log_row(
+    path: Path, odometry: str, metric: str, relations=None, nudge=None, variant: str | None = None
+) -> dict[str, Any]:
     """Map one log with :class:`~mapping.estimation.lidar_slam.LidarSlam` (its default) and score it.
 
     Intel: the Freiburg relations; a ``.gfs`` log: the aligned mean distance to GMapping's best
@@ -234,7 +284,7 @@ def slam_log_row(path: Path, odometry: str, metric: str, relations=None, nudge=N
     from mapping.sources.logreader import read_log
 
     lidar_log = read_log(path)
-    scans = lidar_log.scans
+    scans = variant_scans(lidar_log.scans, variant)
     u = pose_increments(scans.poses) if odometry == "log" else None
     ranges = scans.ranges if nudge is None else nudge(scans.ranges)
     t0 = time.perf_counter()
@@ -317,9 +367,9 @@ def _run_slam_table(args: argparse.Namespace) -> int:
         f"{'loops':>7}{'rej.':>7}{'unc.':>6}{'>0.5m':>6}{'front ms':>9}{'back ms':>8}{'wall s':>8}"
     )
     for name, odometry, metric, target in SLAM_RUNS:
-        row = slam_log_row(args.data / name, odometry, metric, relations)
+        row = slam_log_row(args.data / name, odometry, metric, relations, variant=args.variant)
         row.pop("poses")
-        row["target"] = target
+        row.update(target=target, variant=args.variant)
         rows.append(row)
         bad = "-" if row["closures_over_0_5m"] is None else str(row["closures_over_0_5m"])
         print(
