@@ -422,6 +422,12 @@ def _predict(
         slope[i] /= da
 
 
+def spans_full_turn(span: float, step: float) -> bool:
+    """Whether beams from the first to the last ``span`` radians apart, ``step`` radians between
+    neighbours, cover a full turn: the last beam's neighbour is then the first, a step further on."""
+    return abs(span + step - 2.0 * math.pi) < 0.5 * step
+
+
 def beam_layout(angles: ArrayLike) -> tuple[float, float, bool]:
     """``(a0, da, full_circle)`` of evenly spaced, increasing beam angles (radians)."""
     angles = np.asarray(angles, dtype=np.float64)
@@ -431,8 +437,7 @@ def beam_layout(angles: ArrayLike) -> tuple[float, float, bool]:
     da = float(angles[1] - angles[0])
     if not da > 0.0 or not np.allclose(np.diff(angles), da, rtol=1e-6, atol=1e-9):
         raise ConfigError("beam angles must be evenly spaced and increasing for the dense gate; resample the scan")
-    full = abs(B * da - 2.0 * np.pi) < 0.5 * da
-    return float(angles[0]), da, bool(full)
+    return float(angles[0]), da, spans_full_turn(float(angles[-1] - angles[0]), da)
 
 
 def predict_scan(

@@ -64,6 +64,7 @@ from mapping.estimation.gate import (
     hold_tracked,
     predict_scan,
     propagate_to_objects,
+    spans_full_turn,
     track_memory,
 )
 from mapping.estimation.occupancy import OccupancyConfig, OccupancyGrid
@@ -170,8 +171,7 @@ def _full_turn(a: NDArray[np.float64]) -> bool:
     """The beams ``a`` (radians, in scan order) span a full turn: the last neighbours the first."""
     if a.shape[0] < 2:
         return False
-    step = float(np.median(np.abs(np.diff(a))))
-    return abs(float(a[-1] - a[0]) + step - 2.0 * math.pi) < 0.5 * step
+    return spans_full_turn(float(a[-1] - a[0]), float(np.median(np.abs(np.diff(a)))))
 
 
 @dataclass(frozen=True)
