@@ -123,9 +123,7 @@ def veiled_points(ranges: ArrayLike, angles: ArrayLike, veil_angle_deg: float) -
     -------
     ``(B,)`` bool.
     """
-    r = np.ascontiguousarray(ranges, dtype=np.float64).reshape(-1)
-    a = np.ascontiguousarray(angles, dtype=np.float64).reshape(-1)
-    out = np.zeros(r.shape[0], dtype=bool)
+    r, a, out = _scan_and_mask(ranges, angles)
     if veil_angle_deg <= 0.0 or r.shape[0] < 3:
         return out
     veiled_beams(r, *cos_sin(a), math.cos(math.radians(veil_angle_deg)), _full_turn(a), out)
@@ -158,13 +156,20 @@ def mixed_pixels(ranges: ArrayLike, angles: ArrayLike, tol: float) -> NDArray[np
     -------
     ``(B,)`` bool.
     """
-    r = np.ascontiguousarray(ranges, dtype=np.float64).reshape(-1)
-    a = np.ascontiguousarray(angles, dtype=np.float64).reshape(-1)
-    out = np.zeros(r.shape[0], dtype=bool)
+    r, a, out = _scan_and_mask(ranges, angles)
     if tol <= 0.0:
         return out
     mixed_pixel_beams(r, *cos_sin(a), float(tol), _full_turn(a), out)
     return out
+
+
+def _scan_and_mask(
+    ranges: ArrayLike, angles: ArrayLike
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+    """The scan as flat float64 arrays and an all-False mask of its beams, for the beam tests above."""
+    r = np.ascontiguousarray(ranges, dtype=np.float64).reshape(-1)
+    a = np.ascontiguousarray(angles, dtype=np.float64).reshape(-1)
+    return r, a, np.zeros(r.shape[0], dtype=bool)
 
 
 def _full_turn(a: NDArray[np.float64]) -> bool:
