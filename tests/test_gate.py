@@ -230,6 +230,7 @@ def _hold(r, angles, labels, motion, moved_at, flag_at, now, config):
         0.05,
         now,
         config,
+        log_odds=np.zeros(moved_at.shape),
         range_sigma=0.02,
     )
 

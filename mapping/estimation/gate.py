@@ -1320,8 +1320,8 @@ def hold_tracked(
     now: int,
     config: GateConfig,
     layout: tuple[float, float, bool] | None = None,
-    log_odds: NDArray[np.float64] | None = None,
     *,
+    log_odds: NDArray[np.float64],
     range_sigma: float,
 ) -> NDArray[np.int8]:
     """Labels with every standing object that was seen moving within ``hold_scans`` set moving.
@@ -1355,7 +1355,7 @@ def hold_tracked(
         ``hold_scans``, ``hold_reach_m`` and the segment parameters.
     layout : tuple, optional
         :func:`beam_layout` of ``angles``.
-    log_odds : ndarray, shape (H, W), float64, optional
+    log_odds : ndarray, shape (H, W), float64
         The occupancy grid's log odds: cells admitted by persistent evidence are reset to at most 0
         when the admitted object is seen to leave; updated in place.
     range_sigma : float
@@ -1431,7 +1431,7 @@ def hold_tracked(
         float(config.object_extent),
         moved_at,
         flag_at,
-        np.zeros((0, 0)) if log_odds is None else log_odds,
+        log_odds,
         float(now),
         float(config.hold_scans),
         float(config.hold_gap_scans),

@@ -712,7 +712,7 @@ class Mapper:
                 self.steps,
                 g,
                 self._layout,
-                grid._L,
+                log_odds=grid._L,
                 range_sigma=self.config.noise.range_sigma,
             )
         return labels
