@@ -90,7 +90,13 @@ def test_variants_make_the_logs_of_other_robots():
     assert np.array_equal(noisy.ranges, again.ranges)  # seeded: the same noise every run
     d = noisy.ranges - scans.ranges
     assert 0.005 < float(np.std(d)) < 0.05 and np.array_equal(noisy.poses, scans.poses)
-    assert set(SLAM_VARIANTS) == {"every-2nd-scan", "range-10m", "noise-2cm"}
+    held = variant_scans(_scans(n=45), "stops")  # scans 19 and 39 held for 10 more
+    assert len(held) == 45 + 2 * 10 and np.all(np.diff(held.times) >= 0.0)
+    assert np.array_equal(held.poses[19:30], np.tile([19.0, 0.0, 0.0], (11, 1)))
+    d = held.ranges[20:30] - held.ranges[19]
+    assert np.all(np.abs(d) > 0.0) and 0.003 < float(np.std(d)) < 0.03  # fresh 1 cm noise on each held scan
+    assert held.times[19] == 19.0 and held.times[30] == 20.0
+    assert set(SLAM_VARIANTS) == {"every-2nd-scan", "range-10m", "noise-2cm", "stops"}
 
 
 def test_a_variant_without_slam_is_one_line_and_exit_2(tmp_path, capsys):

@@ -230,8 +230,10 @@ SLAM_VARIANTS = {
     "every-2nd-scan": "every second scan only: half the scan rate, twice the motion between scans",
     "range-10m": "returns beyond 10 m dropped: a shorter-range lidar",
     "noise-2cm": "2 cm std of Gaussian noise added to every range (seeded): a noisier lidar",
+    "stops": "every 20th scan held for 10 more scans, each with 1 cm of fresh range noise (seeded): a robot that stops",
 }
-VARIANT_SEED = 0  # numpy Generator seed of the noise-2cm variant
+VARIANT_SEED = 0  # numpy Generator seed of the noise-2cm and stops variants
+STOP_EVERY, STOP_SCANS = 20, 10  # stops: every STOP_EVERY-th scan is held for STOP_SCANS more scans
 
 
 def variant_scans(scans, variant: str | None):
@@ -258,6 +260,22 @@ def variant_scans(scans, variant: str | None):
     if variant == "range-10m":
         ranges = np.where(scans.ranges > 10.0, np.nan, scans.ranges)
         return dataclasses.replace(scans, ranges=ranges, max_range=min(scans.max_range, 10.0))
+    if variant == "stops":
+        rng = np.random.default_rng(VARIANT_SEED)
+        held = STOP_SCANS * (np.arange(len(scans)) % STOP_EVERY == STOP_EVERY - 1) + 1
+        keep = np.repeat(np.arange(len(scans)), held)
+        first = np.concatenate([[0], np.cumsum(held)[:-1]])  # where each scan of the log starts in the output
+        rep = np.arange(keep.shape[0]) - first[keep]  # 0: the scan as logged, 1..STOP_SCANS: held
+        ranges = scans.ranges[keep].copy()
+        ranges[rep > 0] += rng.normal(0.0, 0.01, ranges[rep > 0].shape)
+        gap = np.diff(scans.times, append=scans.times[-1])  # the held scans share the time to the next one
+        return dataclasses.replace(
+            scans,
+            times=scans.times[keep] + rep * gap[keep] / held[keep],
+            ranges=np.where(ranges > 0.0, ranges, np.nan),
+            poses=scans.poses[keep],
+            odom_poses=scans.odom_poses[keep],
+        )
     if variant == "noise-2cm":
         rng = np.random.default_rng(VARIANT_SEED)
         noisy = scans.ranges + rng.normal(0.0, 0.02, scans.ranges.shape)
