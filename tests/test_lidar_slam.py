@@ -154,6 +154,42 @@ def test_pose_graph_loop_edge_pulls_a_drifted_chain_back_and_the_kernel_resists_
     assert np.hypot(*moved[4, :2]) < 0.5
 
 
+def test_submap_graph_keeps_consistent_poses_and_a_closure_to_a_submap_moves_the_scans_after_it():
+    # eight scans along a bend whose front end over-turns by 1 deg a step; submaps of four scans
+    # started every two (as the front end makes them), each with an edge to every scan inserted in it
+    step = np.array([1.0, 0.0, math.radians(12.0)])
+    drift = np.array([1.0, 0.0, math.radians(13.0)])
+    truth, local = [np.zeros(3)], [np.zeros(3)]
+    for _ in range(7):
+        truth.append(compose(truth[-1], step))
+        local.append(compose(local[-1], drift))
+    g = PoseGraph()
+    cov = np.diag([0.05**2, 0.05**2, math.radians(2.0) ** 2])
+    members: dict[int, list[int]] = {}
+    for k, p in enumerate(local):
+        g.add_node(p)
+        if k % 2 == 0:
+            members[g.add_submap(p)] = []
+        for m in [m for m in members if len(members[m]) < 4]:
+            members[m].append(k)
+            g.add_submap_edge(m, k, relative(local[m * 2], p), cov)
+    assert len(g.submap_edges) == 1 + 2 * 7 - 1  # scan 0 in submap 0 only; the last submap holds scan 6 and 7
+    assert not g.odometry
+    same = g.optimize()  # the edges agree with each other: the optimum is the front end's trajectory
+    assert np.abs(same - np.array(local)).max() < 1e-6
+    assert np.abs(np.array(g.submap_poses) - np.array(local)[::2]).max() < 1e-6
+    # a closure of scan 7 on submap 0 at its true pose in the submap's frame (the anchor is scan 0)
+    loop_cov = np.diag([0.05**2, 0.05**2, math.radians(1.0) ** 2])
+    z = relative(truth[0], truth[7])
+    edge = LoopEdge(0, 7, z.copy(), loop_cov, 0.9, submap=0, in_submap=z.copy())
+    g.add_loop(edge)
+    before = np.hypot(*(relative(g.poses[0], g.poses[7])[:2] - z[:2]))
+    after = g.optimize()
+    miss = np.hypot(*(relative(g.submap_poses[0], after[7])[:2] - z[:2]))
+    assert before > 0.3 and miss < 0.03
+    assert g.loop_residuals()[0] < 1.0
+
+
 def _intel_slice(shared_lidar, n=110):
     scans = read_log(shared_lidar / "intel.gfs.log").scans
     return scans.ranges[:n], scans.angles, scans.poses[:n]

@@ -128,6 +128,12 @@ class LidarSlamConfig:
     odom_sigma_xy_m: float = 0.02  # m; position std of a front-end step
     odom_sigma_xy_per_m: float = 0.02  # m per m of step length, added to it
     odom_sigma_theta_deg: float = 0.25  # deg; heading std of a front-end step (<= 0.17-0.49 deg off the references)
+    # scan-to-submap edges (Hess et al. 2016, Sec. V): a node per submap and an edge from it to each scan inserted in it
+    submap_nodes: bool = False  # True: that graph, loop edges join the matched submap's node; False: scan nodes only
+    submap_sigma_xy_m: float = 0.02  # m; position std of a scan's pose in the frame of a submap it is inserted in
+    submap_sigma_xy_per_m: float = 0.02  # m per m of the scan's distance from the submap's anchor, added to it
+    submap_sigma_theta_deg: float = 0.25  # deg; heading std of a scan's pose in the submap's frame
+    submap_scan_edges: bool = False  # with submap nodes, also the front-end edges between consecutive scans
     # loop closure
     loop_closure: bool = True
     loop_every: int = 2  # scans between loop searches
@@ -186,6 +192,8 @@ class LidarSlamConfig:
             "loop_agree_deg",
             "refine_half_scans",
             "loop_effective_points",
+            "submap_sigma_xy_m",
+            "submap_sigma_theta_deg",
         )
         for name in positive:
             value = float(getattr(self, name))
@@ -206,6 +214,7 @@ class LidarSlamConfig:
             "odom_sigma_xy_per_m",
             "arc_sigma_m",
             "arc_sigma_per_m",
+            "submap_sigma_xy_per_m",
         ):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value >= 0.0):
@@ -412,7 +421,10 @@ class LidarSlam:
             sm = Submap(len(self.submaps), k, pose, cfg.resolution_m, cfg.sigma_m, half, self._pool)
             self.submaps.append(sm)
             self.active.append(sm)
-        for sm in self.active:
+            if cfg.submap_nodes:  # its frame: the anchor's front-end pose, placed as the graph places the run
+                self.graph.add_submap(compose(self.correction, pose))
+        inserted = list(self.active)
+        for sm in inserted:
             sm.insert(k, static_pts, weights)
         if len(self.active[0]) >= cfg.scans_per_submap:
             self.active[0].finish()
@@ -424,9 +436,16 @@ class LidarSlam:
         if k:
             step = math.hypot(motion[0], motion[1])
             self.travelled += step
-            sxy = cfg.odom_sigma_xy_m + cfg.odom_sigma_xy_per_m * step
-            cov = np.diag([sxy**2, sxy**2, math.radians(cfg.odom_sigma_theta_deg) ** 2])
-            self.graph.add_odometry(node - 1, node, motion, cov)
+            if not cfg.submap_nodes or cfg.submap_scan_edges:
+                sxy = cfg.odom_sigma_xy_m + cfg.odom_sigma_xy_per_m * step
+                cov = np.diag([sxy**2, sxy**2, math.radians(cfg.odom_sigma_theta_deg) ** 2])
+                self.graph.add_odometry(node - 1, node, motion, cov)
+        if cfg.submap_nodes:
+            for sm in inserted:  # the scan's pose in each submap it entered (the local SLAM's constraint)
+                rel = relative(sm.anchor_pose, pose)
+                sxy = cfg.submap_sigma_xy_m + cfg.submap_sigma_xy_per_m * math.hypot(rel[0], rel[1])
+                cov = np.diag([sxy**2, sxy**2, math.radians(cfg.submap_sigma_theta_deg) ** 2])
+                self.graph.add_submap_edge(sm.index, node, rel, cov)
         t1 = time.perf_counter()
         if cfg.loop_closure and k % cfg.loop_every == 0:
             self._close_loops(k, pts)
@@ -443,8 +462,9 @@ class LidarSlam:
             if not sm.finished or k - sm.scans[-1] < cfg.loop_min_separation:
                 continue
             placed = self._placed.get(sm.index)
-            if placed is None:  # the anchor's graph pose changes only in a solve, which clears these
-                frame = compose(self.graph.poses[sm.anchor], relative(sm.anchor_pose, np.zeros(3)))
+            if placed is None:  # the anchor's (submap's) graph pose changes only in a solve, which clears these
+                node = self.graph.submap_poses[sm.index] if cfg.submap_nodes else self.graph.poses[sm.anchor]
+                frame = compose(node, relative(sm.anchor_pose, np.zeros(3)))
                 placed = self._placed[sm.index] = (frame, compose(frame, np.array([*sm.centre(), 0.0]))[:2])
             frame, centre = placed
             d = math.hypot(centre[0] - g[0], centre[1] - g[1])
@@ -479,6 +499,8 @@ class LidarSlam:
                 self.rejected += 1
                 continue
             edge.j = k
+            if cfg.submap_nodes:  # the closure joins the node of the submap the scan matched
+                edge.in_submap = edge.relative.copy()
             accepted |= self._confirm(self._nearest_anchor(edge, sm))
         horizon = k - cfg.loop_confirm_scans
         self.unconfirmed += sum(1 for e in self._candidates if e.j < horizon and not e.confirmed)
