@@ -20,7 +20,10 @@ Front end (local SLAM), per scan:
    starts every half of that, so a scan is always matched against a submap that covers it.
 
 Back end: every scan is a node of the pose graph (:class:`mapping.estimation.pose_graph.PoseGraph`);
-consecutive nodes are joined by the front end's motion. Scans are matched against the finished
+consecutive nodes are joined by the front end's motion. With ``submap_nodes`` (off by default: tried
+and not kept, docs/real_logs.md, "Scan-to-submap constraints") each submap is a node too, joined to
+each scan inserted in it by the scan's pose in the submap's frame (Hess et al. 2016, Sec. V), and a
+closure joins the matched scan to the node of the submap it matched. Scans are matched against the finished
 submaps near them (:mod:`mapping.estimation.loop_closure`) with a window growing with the
 distance since the last closure; a closure joins the graph, under a Cauchy kernel, only once a
 second closure agrees with it, and the
@@ -134,6 +137,11 @@ class LidarSlamConfig:
     submap_sigma_xy_per_m: float = 0.02  # m per m of the scan's distance from the submap's anchor, added to it
     submap_sigma_theta_deg: float = 0.25  # deg; heading std of a scan's pose in the submap's frame
     submap_scan_edges: bool = False  # with submap nodes, also the front-end edges between consecutive scans
+    # which submaps a scan's edges join: "inserted" (each one it entered, two at once: Cartographer's), or "matched"
+    # (only the one it was matched on; consecutive submaps then joined by the front end's motion between their
+    # anchors, with the steps' covariance propagated along it: the submaps' drift as a chain, each scan's slide apart)
+    submap_edges: str = "inserted"
+    loop_to_submap: bool = True  # with submap nodes, a closure joins the submap's node (False: its nearest scan's)
     # loop closure
     loop_closure: bool = True
     loop_every: int = 2  # scans between loop searches
@@ -219,6 +227,8 @@ class LidarSlamConfig:
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"slam.{name}={value!r}: must be a finite number >= 0")
+        if self.submap_edges not in ("inserted", "matched"):
+            raise ConfigError(f"slam.submap_edges={self.submap_edges!r}: choose inserted or matched")
         if self.gate not in ("euclidean", "none"):
             raise ConfigError(f"slam.gate={self.gate!r}: choose euclidean or none")
         if int(self.scans_per_submap) < 2:
@@ -315,6 +325,7 @@ class LidarSlam:
         self._inserted = np.array([STATIC, UNCONFIRMED] if config.insert_unconfirmed else [STATIC], dtype=np.int8)
         self.front_ms: list[float] = []
         self.back_ms: list[float] = []
+        self._chain_cov = np.zeros((3, 3))  # front-end motion since the last submap's anchor ("matched" edges)
 
     # ------------------------------------------------------------------ helpers
     def _points(self, ranges: NDArray[np.float64], angles: NDArray[np.float64], mask=None) -> NDArray[np.float64]:
@@ -392,12 +403,14 @@ class LidarSlam:
         a = np.asarray(angles, dtype=np.float64)
         pts = self._points(r, a)
         k = len(self.local)
+        matched = 0  # the submap the scan is matched on (scan 0: the one it starts)
         if k == 0:
             pose = self.start.copy()
             score = 1.0
         else:
             pred = self._prediction(odometry)
             target = self.active[0]
+            matched = target.index
             fld = target.field()
             w = self._weights(pts)
             sp, sw = self._search_points(pts, w)
@@ -423,6 +436,11 @@ class LidarSlam:
             self.active.append(sm)
             if cfg.submap_nodes:  # its frame: the anchor's front-end pose, placed as the graph places the run
                 self.graph.add_submap(compose(self.correction, pose))
+                if cfg.submap_edges == "matched" and sm.index:
+                    prev = self.submaps[sm.index - 1]
+                    step_cov = self._chain_cov if k == 0 else self._chain_step(motion)
+                    self.graph.add_submap_link(prev.index, sm.index, relative(prev.anchor_pose, pose), step_cov)
+                    self._chain_cov = np.zeros((3, 3))
         inserted = list(self.active)
         for sm in inserted:
             sm.insert(k, static_pts, weights)
@@ -440,8 +458,11 @@ class LidarSlam:
                 sxy = cfg.odom_sigma_xy_m + cfg.odom_sigma_xy_per_m * step
                 cov = np.diag([sxy**2, sxy**2, math.radians(cfg.odom_sigma_theta_deg) ** 2])
                 self.graph.add_odometry(node - 1, node, motion, cov)
+        if cfg.submap_nodes and cfg.submap_edges == "matched" and k and k % max(1, cfg.scans_per_submap // 2):
+            self._chain_cov = self._chain_step(motion)  # the motion since the last anchor, for the next link
         if cfg.submap_nodes:
-            for sm in inserted:  # the scan's pose in each submap it entered (the local SLAM's constraint)
+            joined = inserted if cfg.submap_edges == "inserted" else [self.submaps[matched]]
+            for sm in joined:  # the scan's pose in the submap (the local SLAM's constraint)
                 rel = relative(sm.anchor_pose, pose)
                 sxy = cfg.submap_sigma_xy_m + cfg.submap_sigma_xy_per_m * math.hypot(rel[0], rel[1])
                 cov = np.diag([sxy**2, sxy**2, math.radians(cfg.submap_sigma_theta_deg) ** 2])
@@ -453,6 +474,22 @@ class LidarSlam:
         self.front_ms.append(1e3 * (t1 - t0))
         self.back_ms.append(1e3 * (t2 - t1))
         return pose
+
+    def _chain_step(self, motion: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The covariance of the front end's motion since the last anchor, one step ``motion`` further.
+
+        Right perturbations compose as ``T_a exp(d_a) T_b exp(d_b) = T_a T_b exp(Ad(T_b^-1) d_a + d_b)``
+        to first order (Barfoot, *State Estimation for Robotics*, 2017, Sec. 7.3.3, on SE(2)), so the
+        covariance so far is carried through the step's inverse adjoint and the step's own is added
+        (the front-end edges' ``odom_sigma_*``).
+        """
+        cfg = self.config
+        x, y, th = relative(motion, np.zeros(3))  # the step's inverse
+        c, s = math.cos(th), math.sin(th)
+        A = np.array([[c, -s, y], [s, c, -x], [0.0, 0.0, 1.0]])  # Ad of the inverse (GTSAM's Pose2 AdjointMap)
+        sxy = cfg.odom_sigma_xy_m + cfg.odom_sigma_xy_per_m * math.hypot(motion[0], motion[1])
+        own = np.diag([sxy**2, sxy**2, math.radians(cfg.odom_sigma_theta_deg) ** 2])
+        return A @ self._chain_cov @ A.T + own
 
     def _close_loops(self, k: int, pts: NDArray[np.float64]) -> None:
         cfg = self.config
@@ -499,7 +536,7 @@ class LidarSlam:
                 self.rejected += 1
                 continue
             edge.j = k
-            if cfg.submap_nodes:  # the closure joins the node of the submap the scan matched
+            if cfg.submap_nodes and cfg.loop_to_submap:  # the closure joins the node of the submap the scan matched
                 edge.in_submap = edge.relative.copy()
             accepted |= self._confirm(self._nearest_anchor(edge, sm))
         horizon = k - cfg.loop_confirm_scans

@@ -69,9 +69,11 @@ class PoseGraph:
     loops: list[LoopEdge] = field(default_factory=list)
     submap_poses: list[NDArray[np.float64]] = field(default_factory=list)  # submap nodes' guesses (their frames)
     submap_edges: list[tuple[int, int, NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=list)
+    submap_links: list[tuple[int, int, NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=list)
     # GTSAM factors of the edges so far, made once (the edges never change; the graph is rebuilt from them)
     _odometry_factors: list = field(default_factory=list, repr=False)
     _submap_factors: list = field(default_factory=list, repr=False)
+    _link_factors: list = field(default_factory=list, repr=False)
     _loop_factors: list = field(default_factory=list, repr=False)
 
     def add_node(self, guess: NDArray[np.float64]) -> int:
@@ -91,6 +93,10 @@ class PoseGraph:
     def add_submap_edge(self, m: int, k: int, relative: NDArray[np.float64], covariance: NDArray[np.float64]) -> None:
         """Scan ``k``'s pose in submap ``m``'s frame, from the local SLAM, with its covariance (in the scan's frame)."""
         self.submap_edges.append((int(m), int(k), np.asarray(relative, float), np.asarray(covariance, float)))
+
+    def add_submap_link(self, m: int, n: int, relative: NDArray[np.float64], covariance: NDArray[np.float64]) -> None:
+        """Submap ``n``'s frame in submap ``m``'s, from the front end, with its covariance (in ``n``'s frame)."""
+        self.submap_links.append((int(m), int(n), np.asarray(relative, float), np.asarray(covariance, float)))
 
     def add_loop(self, edge: LoopEdge) -> None:
         """A loop closure, under the robust kernel."""
@@ -114,6 +120,11 @@ class PoseGraph:
         for m, k, rel, cov in self.submap_edges[len(self._submap_factors) :]:
             noise = gtsam.noiseModel.Gaussian.Covariance(cov)
             self._submap_factors.append(gtsam.BetweenFactorPose2(submap_key(m), k, gtsam.Pose2(*rel), noise))
+        for m, n, rel, cov in self.submap_links[len(self._link_factors) :]:
+            noise = gtsam.noiseModel.Gaussian.Covariance(cov)
+            self._link_factors.append(
+                gtsam.BetweenFactorPose2(submap_key(m), submap_key(n), gtsam.Pose2(*rel), noise)
+            )
         kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(float(self.cauchy_scale))
         for e in self.loops[len(self._loop_factors) :]:
             noise = gtsam.noiseModel.Robust.Create(kernel, gtsam.noiseModel.Gaussian.Covariance(e.covariance))
@@ -125,6 +136,8 @@ class PoseGraph:
         for f in self._odometry_factors:  # the same factors in the same order as a graph made from scratch
             g.add(f)
         for f in self._submap_factors:
+            g.add(f)
+        for f in self._link_factors:
             g.add(f)
         for f in self._loop_factors:
             g.add(f)
