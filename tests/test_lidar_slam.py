@@ -202,6 +202,35 @@ def _slam(ranges, angles, start):
     return slam.finish()
 
 
+@pytest.mark.parametrize("edges", ["inserted", "matched"])
+def test_submap_nodes_join_each_scan_to_its_submaps_and_agree_with_the_front_end(shared_lidar, edges):
+    # 50 Intel scans, loop closure off: the graph with submap nodes holds the front end's poses, each scan
+    # joined to every submap it entered (inserted: two once the second submap starts at scan 15) or to the one
+    # it was matched on (matched, with consecutive submaps linked), and no edge between consecutive scans
+    ranges, angles, ref = _intel_slice(shared_lidar, n=50)
+    cfg = LidarSlamConfig(submap_nodes=True, submap_edges=edges, loop_closure=False)
+    slam = LidarSlam(cfg, ref[0])
+    for k in range(ranges.shape[0]):
+        slam.step(ranges[k], angles)
+    g = slam.graph
+    assert not g.odometry and len(g.submap_poses) == len(slam.submaps) == 4  # started at scans 0, 15, 30, 45
+    per_scan = np.bincount([k for _, k, _, _ in g.submap_edges], minlength=50)
+    if edges == "inserted":
+        assert per_scan[:15].tolist() == [1] * 15 and per_scan[15:].tolist() == [2] * 35
+        assert not g.submap_links
+    else:
+        assert per_scan.tolist() == [1] * 50
+        assert [(m, n) for m, n, _, _ in g.submap_links] == [(0, 1), (1, 2), (2, 3)]
+        # a link's std grows with the 15 steps it spans: above one step's
+        assert all(np.sqrt(cov[2, 2]) > math.radians(cfg.odom_sigma_theta_deg) * 3 for _, _, _, cov in g.submap_links)
+    # the edges agree with each other: from guesses 5 cm and 0.5 deg off, the optimum is the front end's trajectory
+    rng = np.random.default_rng(3)
+    g.poses = g.poses[:1] + [p + rng.normal(0.0, [0.05, 0.05, 0.01]) for p in g.poses[1:]]  # the first holds the frame
+    g.submap_poses = [p + rng.normal(0.0, [0.05, 0.05, 0.01]) for p in g.submap_poses]
+    poses = g.optimize()
+    assert np.abs(poses - np.array(slam.local)).max() < 1e-6
+
+
 @pytest.mark.simd
 def test_intel_slice_is_stable_under_last_bit_changes_of_the_ranges(shared_lidar):
     # chaos check (issue 12): 1e-9 m on every range, or ranges stored as float32 as ROS does,

@@ -63,7 +63,7 @@ from mapping.estimation.gate import (
     euclidean_labels,
     predict_scan,
 )
-from mapping.estimation.loop_closure import angular_window, match_against_submap, search_window
+from mapping.estimation.loop_closure import angular_window, match_against_submap, match_covariance, search_window
 from mapping.estimation.pose_graph import LoopEdge, PoseGraph
 from mapping.estimation.submaps import BufferPool, Submap, refine_pose, surface_points
 
@@ -141,6 +141,8 @@ class LidarSlamConfig:
     # (only the one it was matched on; consecutive submaps then joined by the front end's motion between their
     # anchors, with the steps' covariance propagated along it: the submaps' drift as a chain, each scan's slide apart)
     submap_edges: str = "inserted"
+    submap_effective_points: float = 0.0  # > 0: a scan's edges carry its match's covariance (mse / this * H^-1,
+    # loop_closure.match_covariance), the fixed stds above added to it; 0: the fixed stds alone
     loop_to_submap: bool = True  # with submap nodes, a closure joins the submap's node (False: its nearest scan's)
     # loop closure
     loop_closure: bool = True
@@ -223,6 +225,7 @@ class LidarSlamConfig:
             "arc_sigma_m",
             "arc_sigma_per_m",
             "submap_sigma_xy_per_m",
+            "submap_effective_points",
         ):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value >= 0.0):
@@ -404,6 +407,7 @@ class LidarSlam:
         pts = self._points(r, a)
         k = len(self.local)
         matched = 0  # the submap the scan is matched on (scan 0: the one it starts)
+        match_cov = np.zeros((3, 3))  # its match's covariance (submap_effective_points), scan's frame
         if k == 0:
             pose = self.start.copy()
             score = 1.0
@@ -420,9 +424,12 @@ class LidarSlam:
                 v = relative(self.local[-1], pred)
                 arc = (float(v[0]), float(v[1]), float(v[2]), cfg.arc_sigma_m, cfg.arc_sigma_per_m)
             coarse, _ = pyramid_match(pyr, pred, sp, self._search, sw, cfg.prior_sigma_across_m, arc)
-            pose, score, _ = refine_pose(
+            pose, score, H = refine_pose(
                 target.surface_field(), coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
             )
+            if cfg.submap_nodes and cfg.submap_effective_points > 0.0:
+                n_eff = cfg.submap_effective_points
+                match_cov = match_covariance(target.surface_field(), pose, pts, w, H, n_eff, np.zeros((3, 3)))
         motion = relative(self.local[-1], pose) if k else np.zeros(3)
         labels = self._gate(r, a, motion)
         self._prev = (r, labels)
@@ -465,7 +472,7 @@ class LidarSlam:
             for sm in joined:  # the scan's pose in the submap (the local SLAM's constraint)
                 rel = relative(sm.anchor_pose, pose)
                 sxy = cfg.submap_sigma_xy_m + cfg.submap_sigma_xy_per_m * math.hypot(rel[0], rel[1])
-                cov = np.diag([sxy**2, sxy**2, math.radians(cfg.submap_sigma_theta_deg) ** 2])
+                cov = np.diag([sxy**2, sxy**2, math.radians(cfg.submap_sigma_theta_deg) ** 2]) + match_cov
                 self.graph.add_submap_edge(sm.index, node, rel, cov)
         t1 = time.perf_counter()
         if cfg.loop_closure and k % cfg.loop_every == 0:

@@ -122,9 +122,7 @@ class PoseGraph:
             self._submap_factors.append(gtsam.BetweenFactorPose2(submap_key(m), k, gtsam.Pose2(*rel), noise))
         for m, n, rel, cov in self.submap_links[len(self._link_factors) :]:
             noise = gtsam.noiseModel.Gaussian.Covariance(cov)
-            self._link_factors.append(
-                gtsam.BetweenFactorPose2(submap_key(m), submap_key(n), gtsam.Pose2(*rel), noise)
-            )
+            self._link_factors.append(gtsam.BetweenFactorPose2(submap_key(m), submap_key(n), gtsam.Pose2(*rel), noise))
         kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(float(self.cauchy_scale))
         for e in self.loops[len(self._loop_factors) :]:
             noise = gtsam.noiseModel.Robust.Create(kernel, gtsam.noiseModel.Gaussian.Covariance(e.covariance))
