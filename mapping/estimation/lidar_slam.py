@@ -133,9 +133,10 @@ class LidarSlamConfig:
     odom_sigma_theta_deg: float = 0.25  # deg; heading std of a front-end step (<= 0.17-0.49 deg off the references)
     # scan-to-submap edges (Hess et al. 2016, Sec. V): a node per submap and an edge from it to each scan inserted in it
     submap_nodes: bool = False  # True: that graph, loop edges join the matched submap's node; False: scan nodes only
-    submap_sigma_xy_m: float = 0.02  # m; position std of a scan's pose in the frame of a submap it is inserted in
-    submap_sigma_xy_per_m: float = 0.02  # m per m of the scan's distance from the submap's anchor, added to it
-    submap_sigma_theta_deg: float = 0.25  # deg; heading std of a scan's pose in the submap's frame
+    # (the stds: a scan's front-end pose is off its submap's rigid fit to the references by 2-5 cm and 0.3-0.7 deg)
+    submap_sigma_xy_m: float = 0.03  # m; position std of a scan's pose in the frame of a submap it is inserted in
+    submap_sigma_xy_per_m: float = 0.0  # m per m of the scan's distance from the submap's anchor, added to it
+    submap_sigma_theta_deg: float = 0.4  # deg; heading std of a scan's pose in the submap's frame
     submap_scan_edges: bool = False  # with submap nodes, also the front-end edges between consecutive scans
     # which submaps a scan's edges join: "inserted" (each one it entered, two at once: Cartographer's), or "matched"
     # (only the one it was matched on; consecutive submaps then joined by the front end's motion between their
@@ -445,8 +446,8 @@ class LidarSlam:
                 self.graph.add_submap(compose(self.correction, pose))
                 if cfg.submap_edges == "matched" and sm.index:
                     prev = self.submaps[sm.index - 1]
-                    step_cov = self._chain_cov if k == 0 else self._chain_step(motion)
-                    self.graph.add_submap_link(prev.index, sm.index, relative(prev.anchor_pose, pose), step_cov)
+                    link_cov = self._chain_step(motion)  # the steps since the previous anchor, this one included
+                    self.graph.add_submap_link(prev.index, sm.index, relative(prev.anchor_pose, pose), link_cov)
                     self._chain_cov = np.zeros((3, 3))
         inserted = list(self.active)
         for sm in inserted:
