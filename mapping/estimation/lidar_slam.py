@@ -20,7 +20,10 @@ Front end (local SLAM), per scan:
    starts every half of that, so a scan is always matched against a submap that covers it.
 
 Back end: every scan is a node of the pose graph (:class:`mapping.estimation.pose_graph.PoseGraph`);
-consecutive nodes are joined by the front end's motion. Scans are matched against the finished
+consecutive nodes are joined by the front end's motion. With ``submap_nodes`` (off by default: tried
+and not kept, docs/real_logs.md, "Scan-to-submap constraints") each submap is a node too, joined to
+each scan inserted in it by the scan's pose in the submap's frame (Hess et al. 2016, Sec. V), and a
+closure joins the matched scan to the node of the submap it matched. Scans are matched against the finished
 submaps near them (:mod:`mapping.estimation.loop_closure`) with a window growing with the
 distance since the last closure; a closure joins the graph, under a Cauchy kernel, only once a
 second closure agrees with it, and the
@@ -60,7 +63,7 @@ from mapping.estimation.gate import (
     euclidean_labels,
     predict_scan,
 )
-from mapping.estimation.loop_closure import angular_window, match_against_submap, search_window
+from mapping.estimation.loop_closure import angular_window, match_against_submap, match_covariance, search_window
 from mapping.estimation.pose_graph import LoopEdge, PoseGraph
 from mapping.estimation.submaps import BufferPool, Submap, refine_pose, surface_points
 
@@ -128,6 +131,20 @@ class LidarSlamConfig:
     odom_sigma_xy_m: float = 0.02  # m; position std of a front-end step
     odom_sigma_xy_per_m: float = 0.02  # m per m of step length, added to it
     odom_sigma_theta_deg: float = 0.25  # deg; heading std of a front-end step (<= 0.17-0.49 deg off the references)
+    # scan-to-submap edges (Hess et al. 2016, Sec. V): a node per submap and an edge from it to each scan inserted in it
+    submap_nodes: bool = False  # True: that graph, loop edges join the matched submap's node; False: scan nodes only
+    # (the stds: a scan's front-end pose is off its submap's rigid fit to the references by 2-5 cm and 0.3-0.7 deg)
+    submap_sigma_xy_m: float = 0.03  # m; position std of a scan's pose in the frame of a submap it is inserted in
+    submap_sigma_xy_per_m: float = 0.0  # m per m of the scan's distance from the submap's anchor, added to it
+    submap_sigma_theta_deg: float = 0.4  # deg; heading std of a scan's pose in the submap's frame
+    submap_scan_edges: bool = False  # with submap nodes, also the front-end edges between consecutive scans
+    # which submaps a scan's edges join: "inserted" (each one it entered, two at once: Cartographer's), or "matched"
+    # (only the one it was matched on; consecutive submaps then joined by the front end's motion between their
+    # anchors, with the steps' covariance propagated along it: the submaps' drift as a chain, each scan's slide apart)
+    submap_edges: str = "inserted"
+    submap_effective_points: float = 0.0  # > 0: a scan's edges carry its match's covariance (mse / this * H^-1,
+    # loop_closure.match_covariance), the fixed stds above added to it; 0: the fixed stds alone
+    loop_to_submap: bool = True  # with submap nodes, a closure joins the submap's node (False: its nearest scan's)
     # loop closure
     loop_closure: bool = True
     loop_every: int = 2  # scans between loop searches
@@ -186,6 +203,8 @@ class LidarSlamConfig:
             "loop_agree_deg",
             "refine_half_scans",
             "loop_effective_points",
+            "submap_sigma_xy_m",
+            "submap_sigma_theta_deg",
         )
         for name in positive:
             value = float(getattr(self, name))
@@ -206,10 +225,14 @@ class LidarSlamConfig:
             "odom_sigma_xy_per_m",
             "arc_sigma_m",
             "arc_sigma_per_m",
+            "submap_sigma_xy_per_m",
+            "submap_effective_points",
         ):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"slam.{name}={value!r}: must be a finite number >= 0")
+        if self.submap_edges not in ("inserted", "matched"):
+            raise ConfigError(f"slam.submap_edges={self.submap_edges!r}: choose inserted or matched")
         if self.gate not in ("euclidean", "none"):
             raise ConfigError(f"slam.gate={self.gate!r}: choose euclidean or none")
         if int(self.scans_per_submap) < 2:
@@ -306,6 +329,7 @@ class LidarSlam:
         self._inserted = np.array([STATIC, UNCONFIRMED] if config.insert_unconfirmed else [STATIC], dtype=np.int8)
         self.front_ms: list[float] = []
         self.back_ms: list[float] = []
+        self._chain_cov = np.zeros((3, 3))  # front-end motion since the last submap's anchor ("matched" edges)
 
     # ------------------------------------------------------------------ helpers
     def _points(self, ranges: NDArray[np.float64], angles: NDArray[np.float64], mask=None) -> NDArray[np.float64]:
@@ -383,12 +407,15 @@ class LidarSlam:
         a = np.asarray(angles, dtype=np.float64)
         pts = self._points(r, a)
         k = len(self.local)
+        matched = 0  # the submap the scan is matched on (scan 0: the one it starts)
+        match_cov = np.zeros((3, 3))  # its match's covariance (submap_effective_points), scan's frame
         if k == 0:
             pose = self.start.copy()
             score = 1.0
         else:
             pred = self._prediction(odometry)
             target = self.active[0]
+            matched = target.index
             fld = target.field()
             w = self._weights(pts)
             sp, sw = self._search_points(pts, w)
@@ -398,9 +425,12 @@ class LidarSlam:
                 v = relative(self.local[-1], pred)
                 arc = (float(v[0]), float(v[1]), float(v[2]), cfg.arc_sigma_m, cfg.arc_sigma_per_m)
             coarse, _ = pyramid_match(pyr, pred, sp, self._search, sw, cfg.prior_sigma_across_m, arc)
-            pose, score, _ = refine_pose(
+            pose, score, H = refine_pose(
                 target.surface_field(), coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
             )
+            if cfg.submap_nodes and cfg.submap_effective_points > 0.0:
+                n_eff = cfg.submap_effective_points
+                match_cov = match_covariance(target.surface_field(), pose, pts, w, H, n_eff, np.zeros((3, 3)))
         motion = relative(self.local[-1], pose) if k else np.zeros(3)
         labels = self._gate(r, a, motion)
         self._prev = (r, labels)
@@ -412,7 +442,15 @@ class LidarSlam:
             sm = Submap(len(self.submaps), k, pose, cfg.resolution_m, cfg.sigma_m, half, self._pool)
             self.submaps.append(sm)
             self.active.append(sm)
-        for sm in self.active:
+            if cfg.submap_nodes:  # its frame: the anchor's front-end pose, placed as the graph places the run
+                self.graph.add_submap(compose(self.correction, pose))
+                if cfg.submap_edges == "matched" and sm.index:
+                    prev = self.submaps[sm.index - 1]
+                    link_cov = self._chain_step(motion)  # the steps since the previous anchor, this one included
+                    self.graph.add_submap_link(prev.index, sm.index, relative(prev.anchor_pose, pose), link_cov)
+                    self._chain_cov = np.zeros((3, 3))
+        inserted = list(self.active)
+        for sm in inserted:
             sm.insert(k, static_pts, weights)
         if len(self.active[0]) >= cfg.scans_per_submap:
             self.active[0].finish()
@@ -424,9 +462,19 @@ class LidarSlam:
         if k:
             step = math.hypot(motion[0], motion[1])
             self.travelled += step
-            sxy = cfg.odom_sigma_xy_m + cfg.odom_sigma_xy_per_m * step
-            cov = np.diag([sxy**2, sxy**2, math.radians(cfg.odom_sigma_theta_deg) ** 2])
-            self.graph.add_odometry(node - 1, node, motion, cov)
+            if not cfg.submap_nodes or cfg.submap_scan_edges:
+                sxy = cfg.odom_sigma_xy_m + cfg.odom_sigma_xy_per_m * step
+                cov = np.diag([sxy**2, sxy**2, math.radians(cfg.odom_sigma_theta_deg) ** 2])
+                self.graph.add_odometry(node - 1, node, motion, cov)
+        if cfg.submap_nodes and cfg.submap_edges == "matched" and k and k % max(1, cfg.scans_per_submap // 2):
+            self._chain_cov = self._chain_step(motion)  # the motion since the last anchor, for the next link
+        if cfg.submap_nodes:
+            joined = inserted if cfg.submap_edges == "inserted" else [self.submaps[matched]]
+            for sm in joined:  # the scan's pose in the submap (the local SLAM's constraint)
+                rel = relative(sm.anchor_pose, pose)
+                sxy = cfg.submap_sigma_xy_m + cfg.submap_sigma_xy_per_m * math.hypot(rel[0], rel[1])
+                cov = np.diag([sxy**2, sxy**2, math.radians(cfg.submap_sigma_theta_deg) ** 2]) + match_cov
+                self.graph.add_submap_edge(sm.index, node, rel, cov)
         t1 = time.perf_counter()
         if cfg.loop_closure and k % cfg.loop_every == 0:
             self._close_loops(k, pts)
@@ -434,6 +482,22 @@ class LidarSlam:
         self.front_ms.append(1e3 * (t1 - t0))
         self.back_ms.append(1e3 * (t2 - t1))
         return pose
+
+    def _chain_step(self, motion: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The covariance of the front end's motion since the last anchor, one step ``motion`` further.
+
+        Right perturbations compose as ``T_a exp(d_a) T_b exp(d_b) = T_a T_b exp(Ad(T_b^-1) d_a + d_b)``
+        to first order (Barfoot, *State Estimation for Robotics*, 2017, Sec. 7.3.3, on SE(2)), so the
+        covariance so far is carried through the step's inverse adjoint and the step's own is added
+        (the front-end edges' ``odom_sigma_*``).
+        """
+        cfg = self.config
+        x, y, th = relative(motion, np.zeros(3))  # the step's inverse
+        c, s = math.cos(th), math.sin(th)
+        A = np.array([[c, -s, y], [s, c, -x], [0.0, 0.0, 1.0]])  # Ad of the inverse (GTSAM's Pose2 AdjointMap)
+        sxy = cfg.odom_sigma_xy_m + cfg.odom_sigma_xy_per_m * math.hypot(motion[0], motion[1])
+        own = np.diag([sxy**2, sxy**2, math.radians(cfg.odom_sigma_theta_deg) ** 2])
+        return A @ self._chain_cov @ A.T + own
 
     def _close_loops(self, k: int, pts: NDArray[np.float64]) -> None:
         cfg = self.config
@@ -443,8 +507,9 @@ class LidarSlam:
             if not sm.finished or k - sm.scans[-1] < cfg.loop_min_separation:
                 continue
             placed = self._placed.get(sm.index)
-            if placed is None:  # the anchor's graph pose changes only in a solve, which clears these
-                frame = compose(self.graph.poses[sm.anchor], relative(sm.anchor_pose, np.zeros(3)))
+            if placed is None:  # the anchor's (submap's) graph pose changes only in a solve, which clears these
+                node = self.graph.submap_poses[sm.index] if cfg.submap_nodes else self.graph.poses[sm.anchor]
+                frame = compose(node, relative(sm.anchor_pose, np.zeros(3)))
                 placed = self._placed[sm.index] = (frame, compose(frame, np.array([*sm.centre(), 0.0]))[:2])
             frame, centre = placed
             d = math.hypot(centre[0] - g[0], centre[1] - g[1])
@@ -479,6 +544,8 @@ class LidarSlam:
                 self.rejected += 1
                 continue
             edge.j = k
+            if cfg.submap_nodes and cfg.loop_to_submap:  # the closure joins the node of the submap the scan matched
+                edge.in_submap = edge.relative.copy()
             accepted |= self._confirm(self._nearest_anchor(edge, sm))
         horizon = k - cfg.loop_confirm_scans
         self.unconfirmed += sum(1 for e in self._candidates if e.j < horizon and not e.confirmed)
