@@ -202,13 +202,39 @@ def _slam(ranges, angles, start):
     return slam.finish()
 
 
+def test_motion_filter_inserts_a_standing_robot_once(shared_lidar):
+    # 20 Intel scans, then the 20th held for 40 more (fresh 1 cm noise): the held scans are matched and get
+    # their poses and front-end edges, but enter no submap and start no loop search or submap
+    ranges, angles, _ = _intel_slice(shared_lidar, n=20)
+    rng = np.random.default_rng(0)
+    held = ranges[-1] + rng.normal(0.0, 0.01, (40, ranges.shape[1]))
+    log = np.vstack([ranges, held])
+    slam = LidarSlam(LidarSlamConfig(), np.zeros(3))
+    for k in range(log.shape[0]):
+        slam.step(log[k], angles)
+    assert len(slam.local) == 60 and len(slam.graph.poses) == 60 and len(slam.graph.odometry) == 59
+    # the held scans hang off scan 19, the last that entered the submaps: no chain through the stop
+    assert [(i, j) for i, j, _, _ in slam.graph.odometry[19:]] == [(19, j) for j in range(20, 60)]
+    inserted = sorted({k for sm in slam.submaps for k in sm.scans})
+    assert inserted[-1] <= 19 and len(slam.submaps) == 2  # started at scans 0 and 15; none while standing
+    stand = np.array(slam.local[20:])
+    assert np.abs(stand[:, :2] - slam.local[19][:2]).max() < 0.05  # standing still, to within the noise
+    every = LidarSlam(LidarSlamConfig(insert_min_step_m=0.0, insert_min_turn_deg=0.0), np.zeros(3))
+    for k in range(log.shape[0]):
+        every.step(log[k], angles)
+    assert len(every.submaps) == 4 and max(k for sm in every.submaps for k in sm.scans) == 59
+
+
 @pytest.mark.parametrize("edges", ["inserted", "matched"])
 def test_submap_nodes_join_each_scan_to_its_submaps_and_agree_with_the_front_end(shared_lidar, edges):
     # 50 Intel scans, loop closure off: the graph with submap nodes holds the front end's poses, each scan
     # joined to every submap it entered (inserted: two once the second submap starts at scan 15) or to the one
     # it was matched on (matched, with consecutive submaps linked), and no edge between consecutive scans
     ranges, angles, ref = _intel_slice(shared_lidar, n=50)
-    cfg = LidarSlamConfig(submap_nodes=True, submap_edges=edges, loop_closure=False)
+    # every scan inserted (no motion filter): the edge counts below follow from the scan numbers
+    cfg = LidarSlamConfig(
+        submap_nodes=True, submap_edges=edges, loop_closure=False, insert_min_step_m=0.0, insert_min_turn_deg=0.0
+    )
     slam = LidarSlam(cfg, ref[0])
     for k in range(ranges.shape[0]):
         slam.step(ranges[k], angles)

@@ -119,6 +119,8 @@ class LidarSlamConfig:
     surface_jump_m: float = 0.10  # m; neighbours whose ranges differ by less than this
     surface_jump_rel: float = 0.10  # plus this fraction of the range are one surface
     scans_per_submap: int = 30  # scans in a finished submap (two active submaps, offset by half)
+    insert_min_step_m: float = 0.2  # m; a scan enters the submaps (and searches for loops) only after this
+    insert_min_turn_deg: float = 1.0  # much motion or this much turn since the last scan that did (0, 0: every scan)
     refine_half_scans: float = 5.0  # scans; the refinement field is one half on a surface seen by this many
     # gate
     gate: str = "none"  # "euclidean" (the paper's test against the previous scan) or "none"
@@ -227,6 +229,8 @@ class LidarSlamConfig:
             "arc_sigma_per_m",
             "submap_sigma_xy_per_m",
             "submap_effective_points",
+            "insert_min_step_m",
+            "insert_min_turn_deg",
         ):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value >= 0.0):
@@ -330,6 +334,8 @@ class LidarSlam:
         self.front_ms: list[float] = []
         self.back_ms: list[float] = []
         self._chain_cov = np.zeros((3, 3))  # front-end motion since the last submap's anchor ("matched" edges)
+        self._n_inserted = 0  # scans inserted into the submaps so far (the motion filter passes the others by)
+        self._last_inserted: tuple[int, NDArray[np.float64]] | None = None  # the last of them: scan, front-end pose
 
     # ------------------------------------------------------------------ helpers
     def _points(self, ranges: NDArray[np.float64], angles: NDArray[np.float64], mask=None) -> NDArray[np.float64]:
@@ -437,7 +443,9 @@ class LidarSlam:
         keep = np.isin(labels, self._inserted) & (r >= cfg.min_range_m) & (r <= cfg.max_range_m)
         surf, weights = surface_points(r, a, keep, cfg.surface_spacing_m, cfg.surface_jump_m, cfg.surface_jump_rel)
         static_pts = self._world(pose, surf)
-        if k % max(1, cfg.scans_per_submap // 2) == 0:
+        moved = self._moved(pose)
+        created = moved and self._n_inserted % max(1, cfg.scans_per_submap // 2) == 0
+        if created:
             half = cfg.refine_half_scans / cfg.surface_spacing_m  # a scan lays 1 / spacing weight per metre
             sm = Submap(len(self.submaps), k, pose, cfg.resolution_m, cfg.sigma_m, half, self._pool)
             self.submaps.append(sm)
@@ -449,39 +457,62 @@ class LidarSlam:
                     link_cov = self._chain_step(motion)  # the steps since the previous anchor, this one included
                     self.graph.add_submap_link(prev.index, sm.index, relative(prev.anchor_pose, pose), link_cov)
                     self._chain_cov = np.zeros((3, 3))
-        inserted = list(self.active)
+        inserted = list(self.active) if moved else []
         for sm in inserted:
             sm.insert(k, static_pts, weights)
-        if len(self.active[0]) >= cfg.scans_per_submap:
+        if moved and len(self.active[0]) >= cfg.scans_per_submap:
             self.active[0].finish()
             self.active.pop(0)
+        search_loops = moved and self._n_inserted % cfg.loop_every == 0
+        anchor = self._last_inserted  # (scan, front-end pose) of the last scan that entered the submaps
+        if moved:
+            self._n_inserted += 1
+            self._last_inserted = (k, pose)
         self.local.append(pose)
         self.scores.append(float(score))
         self.labels.append(labels)
         node = self.graph.add_node(compose(self.correction, pose))
         if k:
-            step = math.hypot(motion[0], motion[1])
-            self.travelled += step
+            self.travelled += math.hypot(motion[0], motion[1])
             if not cfg.submap_nodes or cfg.submap_scan_edges:
-                sxy = cfg.odom_sigma_xy_m + cfg.odom_sigma_xy_per_m * step
+                # the front-end edge comes from the last scan that entered the submaps: the scans the motion
+                # filter passed by hang off it, and a standing robot's chain of edges does not loosen per scan
+                a_scan, a_pose = anchor
+                step_motion = relative(a_pose, pose)
+                sxy = cfg.odom_sigma_xy_m + cfg.odom_sigma_xy_per_m * math.hypot(step_motion[0], step_motion[1])
                 cov = np.diag([sxy**2, sxy**2, math.radians(cfg.odom_sigma_theta_deg) ** 2])
-                self.graph.add_odometry(node - 1, node, motion, cov)
-        if cfg.submap_nodes and cfg.submap_edges == "matched" and k and k % max(1, cfg.scans_per_submap // 2):
+                self.graph.add_odometry(a_scan, node, step_motion, cov)
+        if cfg.submap_nodes and cfg.submap_edges == "matched" and k and not created:
             self._chain_cov = self._chain_step(motion)  # the motion since the last anchor, for the next link
         if cfg.submap_nodes:
-            joined = inserted if cfg.submap_edges == "inserted" else [self.submaps[matched]]
+            joined = inserted if cfg.submap_edges == "inserted" and inserted else [self.submaps[matched]]
             for sm in joined:  # the scan's pose in the submap (the local SLAM's constraint)
                 rel = relative(sm.anchor_pose, pose)
                 sxy = cfg.submap_sigma_xy_m + cfg.submap_sigma_xy_per_m * math.hypot(rel[0], rel[1])
                 cov = np.diag([sxy**2, sxy**2, math.radians(cfg.submap_sigma_theta_deg) ** 2]) + match_cov
                 self.graph.add_submap_edge(sm.index, node, rel, cov)
         t1 = time.perf_counter()
-        if cfg.loop_closure and k % cfg.loop_every == 0:
+        if cfg.loop_closure and search_loops:
             self._close_loops(k, pts)
         t2 = time.perf_counter()
         self.front_ms.append(1e3 * (t1 - t0))
         self.back_ms.append(1e3 * (t2 - t1))
         return pose
+
+    def _moved(self, pose: NDArray[np.float64]) -> bool:
+        """Whether the scan at front-end pose ``pose`` enters the submaps: the first one does, and then one
+        that moved ``insert_min_step_m`` or turned ``insert_min_turn_deg`` from the last that did.
+
+        This is Cartographer's motion filter (its 2D defaults are 0.2 m and 1 deg, ``trajectory_builder_2d``):
+        a robot that stands still, or a log recorded at the sensor's full rate, would fill a submap with
+        copies of one view and search the same loops again and again. Every scan is still matched and is a
+        node of the graph, its front-end edge from the last scan that entered the submaps.
+        """
+        if self._last_inserted is None:
+            return True
+        v = relative(self._last_inserted[1], pose)
+        cfg = self.config
+        return math.hypot(v[0], v[1]) >= cfg.insert_min_step_m or abs(v[2]) >= math.radians(cfg.insert_min_turn_deg)
 
     def _chain_step(self, motion: NDArray[np.float64]) -> NDArray[np.float64]:
         """The covariance of the front end's motion since the last anchor, one step ``motion`` further.
