@@ -35,6 +35,7 @@ __all__ = [
     "field_pyramid",
     "likelihood_field",
     "pyramid_match",
+    "raise_pyramid",
 ]
 
 
@@ -403,6 +404,55 @@ def _pyramid_levels(out):  # pragma: no cover - compiled
                 tmp[:] = prev[r]
             _max_into(tmp[:e], tmp[s:], cur[r], e)
             cur[r, e:] = tmp[e:]
+
+
+def raise_pyramid(levels: NDArray[np.float32], rows: NDArray[np.int64], cols: NDArray[np.int64], count: int) -> None:
+    """Bring the upper levels of a pyramid up to date after level 0 rose at the ``count`` cells ``(rows, cols)``.
+
+    ``levels`` (padded, as :func:`field_pyramid` leaves them) held the block maxima of the old
+    level 0; the caller has written the new values into level 0, every one of them at least the
+    old one. Then each upper cell's new maximum is the larger of its old maximum and the new
+    values of those of its four children that rose (a maximum over a set is the maximum of any
+    split of it), so only the cells above a rise are visited, level by level, and only those
+    whose value rose carry on up (the search field of an active submap only grows: Hess et al.
+    2016, Sec. V-C's precomputation grids, kept up to date instead of computed again). Maxima are
+    exact, so the levels equal :func:`field_pyramid`'s of the new level 0 to the last bit.
+    """
+    _raise_levels(
+        levels, np.ascontiguousarray(rows, dtype=np.int64), np.ascontiguousarray(cols, dtype=np.int64), int(count)
+    )
+
+
+@njit(cache=True)
+def _raise_levels(P, cr, cc, m):  # pragma: no cover - compiled
+    # level h's cell (r, c) is the maximum of level h - 1 at (r, c), (r + s, c), (r, c + s), (r + s, c + s), s = 2^(h-1)
+    # (those within the grid): a risen child (r', c') can raise the cells (r' - a s, c' - b s), a, b in {0, 1}
+    for h in range(1, P.shape[0]):
+        s = 1 << (h - 1)
+        prev = P[h - 1]
+        cur = P[h]
+        nr = np.empty(4 * m, dtype=np.int64)
+        nc = np.empty(4 * m, dtype=np.int64)
+        k = 0
+        for q in range(m):
+            r, c = cr[q], cc[q]
+            v = prev[r, c]
+            for a in range(2):
+                rr = r - a * s
+                if rr < 0:
+                    continue
+                for b in range(2):
+                    c2 = c - b * s
+                    if c2 < 0:
+                        continue
+                    if v > cur[rr, c2]:
+                        cur[rr, c2] = v
+                        nr[k] = rr
+                        nc[k] = c2
+                        k += 1
+        cr, cc, m = nr, nc, k
+        if m == 0:
+            break
 
 
 def pyramid_depth(linear_window_m: float, resolution_m: float) -> int:

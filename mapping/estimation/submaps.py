@@ -33,7 +33,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from mapping.core.jit_cache import drop_stale_kernels
-from mapping.estimation.correlative import FieldPyramid, LikelihoodField, _block_max, field_pyramid
+from mapping.estimation.correlative import FieldPyramid, LikelihoodField, _block_max, field_pyramid, raise_pyramid
 
 FIELD_CEILING = 1.0  # the field is linear in the blurred occupancy up to one wall's worth, then flat
 
@@ -131,11 +131,17 @@ def _grid_points(
         finite, x0, y0, x1, y1 = _extent(px, py)
     if px.shape[0] == 0:
         return None
+    ox, oy, W, H = _grid_of(x0, y0, x1, y1, res, margin)
+    return px, py, w, ox, oy, W, H
+
+
+def _grid_of(x0: float, y0: float, x1: float, y1: float, res: float, margin: float) -> tuple[float, float, int, int]:
+    """The grid over the extent ``[x0, x1] x [y0, y1]`` plus ``margin``: its origin (a whole number of cells) and size ``W, H``."""
     ox = math.floor((x0 - margin) / res) * res
     oy = math.floor((y0 - margin) / res) * res
     W = math.ceil((x1 + margin - ox) / res) + 1
     H = math.ceil((y1 + margin - oy) / res) + 1
-    return px, py, w, ox, oy, int(W), int(H)
+    return ox, oy, int(W), int(H)
 
 
 @njit(cache=True)
@@ -883,13 +889,369 @@ def _levenberg_marquardt(
     return score
 
 
+# ---------------------------------------------------------------------------------------------------------
+# The active submap's fields, kept up to date by insertion
+#
+# Every field above is a sum over the points in insertion order (the splat, the moments) followed by a per-cell
+# function (the occupancy, the cell's Gaussian), a blur of finite reach and a per-cell function again (the
+# saturation), and the pyramid's block maxima. Adding a scan's points to the sums of the cells they reach
+# gives the same floats as summing every point again (the same additions in the same order), while the grid's
+# origin holds; the per-cell functions change only where the sums did, the blur only within its reach of
+# those cells, and the pyramid's maxima only above cells that rose. So the fields are brought up to date
+# there and only there, and equal a rebuild to the last bit (``tests/test_submaps_incremental.py``).
+
+BLUR_BAND = 64  # rows per band of the incremental blur (one cv2 call per run of changed chunks in a band)
+BLUR_CHUNK = 16  # columns per chunk: a multiple of every SIMD width, so each cell meets the same arithmetic
+BLUR_GAP = 2  # chunks; runs of changed chunks this close are blurred in one call
+
+
+@njit(cache=True)
+def _insert_points(px, py, w, ox, oy, res, n, K, G, mark, tick, ti, tj):  # pragma: no cover - compiled
+    """Splat the points into ``n`` (as :func:`_splat`) and bin their moments into ``K, G`` (as :func:`_bin_moments`),
+    point after point: every cell receives the same terms in the same order as from those two. The cells
+    reached (``mark`` set to ``tick`` at the first one) go into ``ti, tj``; returns how many."""
+    H, W = n.shape
+    m = 0
+    for p in range(px.shape[0]):
+        i0, j0, ax, ay = _bilinear_corner(px[p], py[p], ox, oy, res)
+        for dj in range(2):
+            for di in range(2):
+                i = i0 + di
+                j = j0 + dj
+                if 0 <= i < W and 0 <= j < H:
+                    b = w[p] * (ax if di else 1.0 - ax) * (ay if dj else 1.0 - ay)
+                    n[j, i] += b
+                    dx = px[p] - (ox + (i + 0.5) * res)
+                    dy = py[p] - (oy + (j + 0.5) * res)
+                    if K[j, i] == 0.0:
+                        for c in range(5):
+                            G[j, i, c] = 0.0
+                    K[j, i] += b
+                    G[j, i, 0] += b * dx
+                    G[j, i, 1] += b * dy
+                    G[j, i, 2] += b * dx * dx
+                    G[j, i, 3] += b * dx * dy
+                    G[j, i, 4] += b * dy * dy
+                    if mark[j, i] != tick:
+                        mark[j, i] = tick
+                        ti[m] = i
+                        tj[m] = j
+                        m += 1
+    return m
+
+
+@njit(cache=True)
+def _cell_gaussian(Kr, Gr, K, G, j, i, ox, oy, res, s2, line):  # pragma: no cover - compiled
+    """Cell ``(j, i)``'s Gaussian from its moments ``Kr, Gr`` into ``K, G`` (the expressions of
+    :func:`_cell_gaussians`); returns its largest variance, 0 for an empty cell."""
+    S0 = Kr[j, i]
+    if S0 <= 0.0:
+        K[j, i] = 0.0
+        return 0.0
+    mx = Gr[j, i, 0] / S0
+    my = Gr[j, i, 1] / S0
+    sxx = max(Gr[j, i, 2] / S0 - mx * mx, 0.0) + s2
+    syy = max(Gr[j, i, 4] / S0 - my * my, 0.0) + s2
+    sxy = Gr[j, i, 3] / S0 - mx * my
+    det = sxx * syy - sxy * sxy
+    half_tr = 0.5 * (sxx + syy)
+    wide = half_tr + math.sqrt(max(half_tr * half_tr - det, 0.0))
+    K[j, i] = S0 * line / (2.0 * math.pi * math.sqrt(det))
+    G[j, i, 0] = ox + (i + 0.5) * res + mx
+    G[j, i, 1] = oy + (j + 0.5) * res + my
+    G[j, i, 2] = syy / det
+    G[j, i, 3] = -sxy / det
+    G[j, i, 4] = sxx / det
+    return wide
+
+
+@njit(cache=True)
+def _all_cell_gaussians(Kr, Gr, K, G, wid, ox, oy, res, sigma):  # pragma: no cover - compiled
+    # every cell's Gaussian and largest variance (into wid); returns the largest, at least sigma^2
+    s2 = sigma * sigma
+    line = math.sqrt(2.0 * math.pi) * sigma
+    widest = s2
+    for j in range(K.shape[0]):
+        for i in range(K.shape[1]):
+            wid[j, i] = _cell_gaussian(Kr, Gr, K, G, j, i, ox, oy, res, s2, line)
+            widest = max(widest, wid[j, i])
+    return widest
+
+
+@njit(cache=True)
+def _touch_cells(n, o, Kr, Gr, K, G, wid, ti, tj, m, ox, oy, res, sigma, widest):  # pragma: no cover - compiled
+    """The occupancy and the Gaussian of the ``m`` cells ``(tj, ti)`` whose sums changed; returns the largest
+    new variance among them and whether one of them held the old largest ``widest`` and fell below it."""
+    s2 = sigma * sigma
+    line = math.sqrt(2.0 * math.pi) * sigma
+    top = 0.0
+    fell = False
+    for q in range(m):
+        i, j = ti[q], tj[q]
+        v = n[j, i]
+        o[j, i] = 1.0 - math.exp(-v) if v != 0.0 else v  # as _occupancy
+        old = wid[j, i]
+        new = _cell_gaussian(Kr, Gr, K, G, j, i, ox, oy, res, s2, line)
+        wid[j, i] = new
+        top = max(top, new)
+        if old == widest and new < old:
+            fell = True
+    return top, fell
+
+
+@njit(cache=True)
+def _blur_chunks(ti, tj, m, H, W, reach, band, chunk):  # pragma: no cover - compiled
+    # per band of rows and chunk of columns: whether it holds a cell within `reach` of a changed one
+    out = np.zeros(((H + band - 1) // band, (W + chunk - 1) // chunk), dtype=np.bool_)
+    for q in range(m):
+        j, i = tj[q], ti[q]
+        for b in range(max(j - reach, 0) // band, min(j + reach, H - 1) // band + 1):
+            for c in range(max(i - reach, 0) // chunk, min(i + reach, W - 1) // chunk + 1):
+                out[b, c] = True
+    return out
+
+
+@njit(cache=True)
+def _field_region(B, a0, b0, r0, r1, c0, c1, scale, ceiling, M, P0, pad, cr, cc, m):  # pragma: no cover - compiled
+    """The search field's cells ``[r0, r1) x [c0, c1)`` from their blurred occupancy ``B`` (whose cell (0, 0) is
+    the grid's ``(a0, b0)``): scaled and saturated as :func:`smooth_field` does, into ``M``; with a pyramid
+    (``P0`` its level 0, padded by ``pad``), every cell whose float32 value changed is written there and
+    listed in ``cr, cc`` from ``m`` on. Returns the new count, or -1 when a value fell (the caller rebuilds)."""
+    fell = False
+    has_p = P0.shape[0] > 1
+    for j in range(r0, r1):
+        for i in range(c0, c1):
+            d = B[j - a0, i - b0] * scale
+            v = min(d, ceiling) / ceiling
+            M[j, i] = v
+            if has_p:
+                f = np.float32(v)
+                if f != P0[j + pad, i + pad]:
+                    if f < P0[j + pad, i + pad]:
+                        fell = True
+                    P0[j + pad, i + pad] = f
+                    cr[m] = j + pad
+                    cc[m] = i + pad
+                    m += 1
+    return -1 if fell else m
+
+
+_NO_LEVEL = np.zeros((1, 1), dtype=np.float32)  # _field_region without a pyramid
+
+
+def _regrown(pool: BufferPool, key: str, old: NDArray, shape: tuple[int, ...]) -> NDArray:
+    """An array of ``shape`` holding ``old`` at its low corner and zeros elsewhere (the old one goes to the pool)."""
+    new = pool.take(key, shape, old.dtype)
+    lead = tuple(slice(0, s) for s in old.shape)
+    if old.ndim == 3 and key == "lP":  # levels: the first axis is the same, the grid grew in the last two
+        new[:, old.shape[1] :, :] = 0
+        new[:, : old.shape[1], old.shape[2] :] = 0
+    else:
+        new[old.shape[0] :] = 0
+        new[: old.shape[0], old.shape[1] :] = 0
+    new[lead] = old
+    pool.give(key, old)
+    return new
+
+
+class _LiveFields:
+    """The search field, its pyramid and the refinement field of an active submap, brought up to date by insertion.
+
+    The same fields, to the last bit, as :func:`smooth_field`, :func:`surface_field` and
+    :func:`~mapping.estimation.correlative.field_pyramid` give for the same points (see the note
+    above :data:`BLUR_BAND`). The grid is the one those functions choose (the points' extent plus
+    the margin); when it grows away from its origin cell, the new cells are zeros and the old ones
+    are copied, and when its origin moves (the fractions of every point change in their last bits)
+    everything is built again. Kept besides the fields: the raw splat ``n``, the occupancy ``o``,
+    the raw moments ``Kr, Gr``, each cell's largest variance ``wid`` and a mark per cell.
+    """
+
+    _KEYS = ("ln", "lo", "lM", "lKr", "lGr", "lK", "lG", "lwid", "lmark")
+
+    def __init__(self, resolution: float, sigma: float, margin: float, half_weight: float, pool: BufferPool):
+        self.res = float(resolution)
+        self.sigma = float(sigma)
+        self.margin = float(margin)
+        self.half_weight = float(half_weight)
+        self.pool = pool
+        self.count = 0  # points applied
+        self.extent: tuple[float, float, float, float] | None = None  # of the finite points applied
+        self.origin = (0.0, 0.0)
+        self.arrays: dict[str, NDArray] = {}
+        self.widest = 0.0
+        self.tick = 0
+        self.pyramid: FieldPyramid | None = None
+        s = self.sigma / self.res  # the blur of _blurred
+        self.ksize = 2 * math.ceil(4.0 * s) + 1
+        self.scale = math.sqrt(2.0 * math.pi) * s
+
+    def release(self) -> None:
+        """Every array back to the pool."""
+        for key, a in self.arrays.items():
+            self.pool.give(key, a)
+        self.arrays = {}
+        if self.pyramid is not None:
+            self.pool.give("lP", self.pyramid.levels)
+        self.pyramid = None
+        self.count = 0
+        self.extent = None
+
+    def sync(self, xy: NDArray[np.float64], w: NDArray[np.float64], count: int) -> bool:
+        """Apply the points ``count`` and before not applied yet; False when no point is finite (no grid)."""
+        px, py, ww = (
+            np.ascontiguousarray(xy[self.count : count, 0]),
+            np.ascontiguousarray(xy[self.count : count, 1]),
+            w[self.count : count],
+        )
+        finite, x0, y0, x1, y1 = _extent(px, py)
+        if not finite:
+            ok = np.isfinite(px) & np.isfinite(py)
+            px, py, ww = px[ok], py[ok], ww[ok]
+            finite, x0, y0, x1, y1 = _extent(px, py)
+        if self.extent is not None:
+            e = self.extent
+            x0, y0, x1, y1 = min(e[0], x0), min(e[1], y0), max(e[2], x1), max(e[3], y1)
+        if not x0 <= x1:
+            return False  # no finite point yet
+        self.extent = (x0, y0, x1, y1)
+        ox, oy, W, H = _grid_of(x0, y0, x1, y1, self.res, self.margin)
+        if not self.arrays or (ox, oy) != self.origin:
+            self._build(xy[:count], w[:count], ox, oy, H, W)
+        else:
+            if (H, W) != self.arrays["ln"].shape:
+                self._grow(H, W)
+            if px.shape[0]:
+                self._add(px, py, np.ascontiguousarray(ww, dtype=np.float64))
+        self.count = count
+        return True
+
+    def _build(self, xy: NDArray[np.float64], w: NDArray[np.float64], ox: float, oy: float, H: int, W: int) -> None:
+        # every field from all the points, by the functions a rebuild uses
+        depth = None if self.pyramid is None else self.pyramid.levels.shape[0] - 1
+        self.release()
+        pool, a = self.pool, self.arrays
+        grid = _grid_points(xy, self.res, self.margin, w)
+        assert grid is not None
+        px, py, ww, ox, oy, W, H = grid
+        self.origin = (ox, oy)
+        a["ln"] = _take(pool, "ln", (H, W), np.float64)
+        _splat(px, py, ww, ox, oy, self.res, a["ln"])
+        a["lo"] = _take(pool, "lo", (H, W), np.float64, zero=False)
+        np.copyto(a["lo"], a["ln"])
+        _occupancy(a["lo"])
+        a["lM"] = _blurred(a["lo"], self.res, self.sigma, _take(pool, "lM", (H, W), np.float64, zero=False))
+        _saturate(a["lM"], FIELD_CEILING)
+        a["lKr"] = _take(pool, "lKr", (H, W), np.float64)
+        a["lGr"] = _take(pool, "lGr", (H, W, 5), np.float64, zero=False)
+        _bin_moments(px, py, ww, ox, oy, self.res, a["lKr"], a["lGr"])
+        a["lK"] = _take(pool, "lK", (H, W), np.float64, zero=False)
+        a["lG"] = _take(pool, "lG", (H, W, 5), np.float64, zero=False)
+        a["lwid"] = _take(pool, "lwid", (H, W), np.float64, zero=False)
+        self.widest = _all_cell_gaussians(a["lKr"], a["lGr"], a["lK"], a["lG"], a["lwid"], ox, oy, self.res, self.sigma)
+        a["lmark"] = _take(pool, "lmark", (H, W), np.int32)
+        self.tick = 0
+        x0, y0, x1, y1 = float(px.min()), float(py.min()), float(px.max()), float(py.max())
+        self.extent = (x0, y0, x1, y1)
+        if depth is not None:
+            self.build_pyramid(depth)
+
+    def _grow(self, H: int, W: int) -> None:
+        # the grid grew away from its origin: the old cells keep their values, the new ones are empty
+        for key in self._KEYS:
+            old = self.arrays[key]
+            self.arrays[key] = _regrown(self.pool, key, old, (H, W, *old.shape[2:]))
+        if self.pyramid is not None:
+            lv = self.pyramid.levels
+            depth = lv.shape[0] - 1
+            p = 1 << depth
+            self.pyramid.levels = _regrown(self.pool, "lP", lv, (depth + 1, H + p, W + p))
+
+    def _add(self, px: NDArray[np.float64], py: NDArray[np.float64], w: NDArray[np.float64]) -> None:
+        # the new points' terms, and every field where they changed it
+        a = self.arrays
+        n, o, M = a["ln"], a["lo"], a["lM"]
+        H, W = n.shape
+        ox, oy = self.origin
+        self.tick += 1
+        ti = np.empty(4 * px.shape[0], dtype=np.int64)
+        tj = np.empty(4 * px.shape[0], dtype=np.int64)
+        m = _insert_points(px, py, w, ox, oy, self.res, n, a["lKr"], a["lGr"], a["lmark"], self.tick, ti, tj)
+        if m == 0:
+            return
+        top, fell = _touch_cells(
+            n, o, a["lKr"], a["lGr"], a["lK"], a["lG"], a["lwid"], ti, tj, m, ox, oy, self.res, self.sigma, self.widest
+        )
+        if fell:
+            self.widest = max(self.sigma * self.sigma, float(a["lwid"].max()))
+        else:
+            self.widest = max(self.widest, top)
+        # the blur reaches ksize // 2 cells: the search field changes within that of the changed cells
+        reach = self.ksize // 2
+        chunks = _blur_chunks(ti, tj, m, H, W, reach, BLUR_BAND, BLUR_CHUNK)
+        regions = []
+        for b in np.flatnonzero(chunks.any(axis=1)):
+            cols = np.flatnonzero(chunks[b])
+            cut = np.flatnonzero(np.diff(cols) > BLUR_GAP + 1)
+            for cs, ce in zip(cols[np.r_[0, cut + 1]], cols[np.r_[cut, cols.shape[0] - 1]] + 1, strict=True):
+                regions.append(
+                    (
+                        int(b) * BLUR_BAND,
+                        min((int(b) + 1) * BLUR_BAND, H),
+                        int(cs) * BLUR_CHUNK,
+                        min(int(ce) * BLUR_CHUNK, W),
+                    )
+                )
+        lv = self.pyramid.levels if self.pyramid is not None else None
+        P0, pad = (lv[0], lv.shape[1] - H) if lv is not None else (_NO_LEVEL, 0)
+        total = sum((r1 - r0) * (c1 - c0) for r0, r1, c0, c1 in regions) if lv is not None else 1
+        cr = np.empty(total, dtype=np.int64)
+        cc = np.empty(total, dtype=np.int64)
+        k = 0
+        fell = False
+        s = self.sigma / self.res
+        for r0, r1, c0, c1 in regions:
+            # the blur's input: the region plus its reach in rows and a whole chunk in columns (the row filter's
+            # lanes start where a whole grid's do; a cell a chunk from the call's end is never in its tail)
+            a0, a1 = max(r0 - reach, 0), min(r1 + reach, H)
+            b0, b1 = max(c0 - BLUR_CHUNK, 0), min(c1 + BLUR_CHUNK, W)
+            B = cv2.GaussianBlur(o[a0:a1, b0:b1], (self.ksize, self.ksize), s, borderType=cv2.BORDER_CONSTANT)
+            k = _field_region(B, a0, b0, r0, r1, c0, c1, self.scale, FIELD_CEILING, M, P0, pad, cr, cc, k)
+            if k < 0:  # every region is still written into M; the list is of no use any more
+                fell, k = True, 0
+        if lv is None:
+            return
+        if fell:  # a value fell (the field only grows, so not seen), so the maxima are taken again
+            self.build_pyramid(lv.shape[0] - 1)
+        else:
+            raise_pyramid(lv, cr, cc, k)
+
+    def build_pyramid(self, depth: int) -> FieldPyramid:
+        """The search field's pyramid of ``depth`` levels, built from the field (:func:`~mapping.estimation.correlative.field_pyramid`)."""
+        M = self.arrays["lM"]
+        if self.pyramid is not None:
+            self.pool.give("lP", self.pyramid.levels)
+        pad = 1 << int(depth)
+        out = self.pool.take("lP", (int(depth) + 1, M.shape[0] + pad, M.shape[1] + pad), np.float32)
+        self.pyramid = field_pyramid(M, self.origin, self.res, int(depth), out)
+        return self.pyramid
+
+    def smooth(self) -> SmoothField:
+        return SmoothField(self.arrays["lM"], self.origin, self.res)
+
+    def surface(self) -> SurfaceField:
+        reach = math.ceil((self.res + math.sqrt(SURFACE_SUPPORT * self.widest)) / self.res) + 1
+        return SurfaceField(self.arrays["lK"], self.arrays["lG"], self.origin, self.res, self.half_weight, reach)
+
+
 class Submap:
     """A fixed number of scans, their points in the front end's frame, and the smooth fields made of them.
 
     ``anchor`` is the index of the submap's first scan: its pose node in the pose graph stands for
-    the submap's frame (the points are rigid relative to it). The fields are rebuilt lazily after
-    an insertion; ``half_weight`` (weight per metre of surface) is the refinement field's
-    half-value density (:func:`surface_field`).
+    the submap's frame (the points are rigid relative to it). While the submap takes scans, its
+    fields are kept up to date by insertion (:class:`_LiveFields`: the same fields as a rebuild,
+    to the last bit), lazily: when next asked for after an insertion; a finished one builds them
+    from its points when asked. ``half_weight`` (weight per metre of surface) is the refinement
+    field's half-value density (:func:`surface_field`).
     """
 
     def __init__(
@@ -919,6 +1281,7 @@ class Submap:
         self._pyramid: FieldPyramid | None = None
         self._centre: NDArray[np.float64] | None = None
         self._pool = BufferPool() if pool is None else pool  # arrays the fields are built into
+        self._live: _LiveFields | None = None  # the fields while the submap takes scans, once asked for
         self.finished = False
 
     def __len__(self) -> int:
@@ -939,20 +1302,40 @@ class Submap:
         self._xy[self._count : end] = pts
         self._w[self._count : end] = w
         self._count = end
-        # the fields are stale: their arrays go to the pool for the next build (nothing outside the
-        # submap keeps a field past an insertion: the front end reads them within one scan)
-        self._release_fields()
+        # the fields are stale (nothing outside the submap keeps a field past an insertion: the front end
+        # reads them within one scan); a finished submap's arrays go to the pool for the next build, an
+        # active one's fields are brought up to date when next asked for
+        if self._live is None:
+            self._release_fields()
+        self._field = None
+        self._surface = None
+        self._pyramid = None
         self._centre = None
+
+    def _synced(self) -> _LiveFields | None:
+        # the active submap's fields up to the last insertion; None when finished or without a finite point
+        if self.finished:
+            return None
+        if self._live is None:
+            self._release_fields()
+            self._live = _LiveFields(self.resolution, self.sigma, self._margin(), self.half_weight, self._pool)
+        if not self._live.sync(self._xy, self._w, self._count):
+            return None
+        return self._live
 
     def _release_fields(self) -> None:
         # the fields' arrays back to the pool; the fields are built again when next asked for
-        if self._field is not None:
-            self._pool.give("M", self._field.M)
-        if self._surface is not None:
-            self._pool.give("K", self._surface.K)
-            self._pool.give("G", self._surface.G)
-        if self._pyramid is not None:
-            self._pool.give("P", self._pyramid.levels)
+        if self._live is not None:  # the fields are views of its arrays
+            self._live.release()
+            self._live = None
+        else:
+            if self._field is not None:
+                self._pool.give("M", self._field.M)
+            if self._surface is not None:
+                self._pool.give("K", self._surface.K)
+                self._pool.give("G", self._surface.G)
+            if self._pyramid is not None:
+                self._pool.give("P", self._pyramid.levels)
         self._field = None
         self._surface = None
         self._pyramid = None
@@ -985,12 +1368,18 @@ class Submap:
     def field(self) -> SmoothField:
         """The search field of the submap's points (:func:`smooth_field`; cached until the next insertion)."""
         if self._field is None:
-            pts, w = self._stack()
-            self._field = smooth_field(pts, self.resolution, self.sigma, self._margin(), w, self._pool)
+            live = self._synced()
+            if live is not None:
+                self._field = live.smooth()
+            else:
+                pts, w = self._stack()
+                self._field = smooth_field(pts, self.resolution, self.sigma, self._margin(), w, self._pool)
         return self._field
 
     def surface_field(self) -> SurfaceField:
         """The refinement field of the submap's points (:func:`surface_field`; cached until the next insertion)."""
+        if self._surface is None and self._synced() is not None:
+            self._surface = self._live.surface()
         if self._surface is None:
             pts, w = self._stack()
             self._surface = surface_field(
@@ -1000,7 +1389,11 @@ class Submap:
 
     def drop_pyramid(self) -> None:
         """Release the cached pyramid (it holds several copies of the field)."""
-        if self._pyramid is not None:
+        if self._live is not None:
+            if self._live.pyramid is not None:
+                self._pool.give("lP", self._live.pyramid.levels)
+            self._live.pyramid = None
+        elif self._pyramid is not None:
             self._pool.give("P", self._pyramid.levels)
         self._pyramid = None
 
@@ -1010,6 +1403,14 @@ class Submap:
 
     def pyramid(self, depth: int) -> FieldPyramid:
         """The field's :class:`~mapping.estimation.correlative.FieldPyramid` of ``depth`` levels above it (cached with the field)."""
+        if self._pyramid is not None and self._pyramid.levels.shape[0] - 1 == int(depth):
+            return self._pyramid
+        live = self._synced()
+        if live is not None:  # kept up to date with the field
+            if live.pyramid is None or live.pyramid.levels.shape[0] - 1 != int(depth):
+                live.build_pyramid(int(depth))
+            self._pyramid = live.pyramid
+            return self._pyramid
         if self._pyramid is None or self._pyramid.levels.shape[0] - 1 != int(depth):
             self.drop_pyramid()
             f = self.field()
