@@ -1081,6 +1081,7 @@ class _LiveFields:
         self.widest = 0.0
         self.tick = 0
         self.pyramid: FieldPyramid | None = None
+        self.builds = self.grows = self.adds = 0  # how each sync went (whole builds, grown grids, added scans)
         s = self.sigma / self.res  # the blur of _blurred
         self.ksize = 2 * math.ceil(4.0 * s) + 1
         self.scale = math.sqrt(2.0 * math.pi) * s
@@ -1129,6 +1130,7 @@ class _LiveFields:
         # every field from all the points, by the functions a rebuild uses
         depth = None if self.pyramid is None else self.pyramid.levels.shape[0] - 1
         self.release()
+        self.builds += 1
         pool, a = self.pool, self.arrays
         grid = _grid_points(xy, self.res, self.margin, w)
         assert grid is not None
@@ -1157,6 +1159,7 @@ class _LiveFields:
 
     def _grow(self, H: int, W: int) -> None:
         # the grid grew away from its origin: the old cells keep their values, the new ones are empty
+        self.grows += 1
         for key in self._KEYS:
             old = self.arrays[key]
             self.arrays[key] = _regrown(self.pool, key, old, (H, W, *old.shape[2:]))
@@ -1173,6 +1176,7 @@ class _LiveFields:
         H, W = n.shape
         ox, oy = self.origin
         self.tick += 1
+        self.adds += 1
         ti = np.empty(4 * px.shape[0], dtype=np.int64)
         tj = np.empty(4 * px.shape[0], dtype=np.int64)
         m = _insert_points(px, py, w, ox, oy, self.res, n, a["lKr"], a["lGr"], a["lmark"], self.tick, ti, tj)
