@@ -362,6 +362,9 @@ def test_finished_submap_rebuilds_the_same_search_field_and_pyramid(rng):
     sm.surface_field()
     sm.finish()
     assert sm._field is None and sm._surface is None and sm._pyramid is None
+    # the active submap's grid had room past its high sides (zeros, tests/test_submaps_incremental.py)
+    H, W = sm.field().M.shape
+    M, P = M[:H, :W], P[:, : H + 32, : W + 32]
     assert np.array_equal(sm.pyramid(5).levels, P) and np.array_equal(sm.field().M, M)
     sm.drop_fields()
     assert np.array_equal(sm.field().M, M) and np.array_equal(sm.pyramid(5).levels, P)

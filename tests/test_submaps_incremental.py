@@ -18,11 +18,18 @@ def _assert_same_as_rebuild(sm: Submap, depth: int, rng: np.random.Generator) ->
     f2 = smooth_field(pts, sm.resolution, sm.sigma, sm._margin(), w)
     s2 = surface_field(pts, sm.resolution, sm.sigma, sm._margin(), sm.half_weight, w)
     P2 = field_pyramid(f2.M, f2.origin, f2.resolution, depth)
-    assert f.origin == f2.origin and np.array_equal(f.M, f2.M)
-    assert P.origin == P2.origin and np.array_equal(P.levels, P2.levels)
-    assert s.origin == s2.origin and s.reach == s2.reach and np.array_equal(s.K, s2.K)
+    # the live grid has the rebuild's origin and room past its high sides, where every field is zero
+    H, W = f2.M.shape
+    pad = 1 << depth
+    assert f.M.shape[0] >= H and f.M.shape[1] >= W
+    assert f.origin == f2.origin and np.array_equal(f.M[:H, :W], f2.M)
+    assert not f.M[H:].any() and not f.M[:, W:].any()
+    assert P.origin == P2.origin and np.array_equal(P.levels[:, : H + pad, : W + pad], P2.levels)
+    assert not P.levels[:, H + pad :].any() and not P.levels[:, :, W + pad :].any()
+    assert s.origin == s2.origin and s.reach == s2.reach and np.array_equal(s.K[:H, :W], s2.K)
+    assert not s.K[H:].any() and not s.K[:, W:].any()
     reached = s2.K > 0.0  # G is only defined (and read) where a point reached the cell
-    assert np.array_equal(s.G[reached], s2.G[reached])
+    assert np.array_equal(s.G[:H, :W][reached], s2.G[reached])
     lo, hi = pts[np.isfinite(pts).all(axis=1)].min(axis=0) - 1.0, pts[np.isfinite(pts).all(axis=1)].max(axis=0) + 1.0
     xy = rng.uniform(lo, hi, (300, 2))
     assert np.array_equal(field_values(s, xy, second=True), field_values(s2, xy, second=True))
@@ -33,7 +40,7 @@ def _walk_scans(rng: np.random.Generator, count: int) -> list[tuple[np.ndarray, 
     # seeing the walls of a 3 m wide corridor and a few posts; some points not finite, some weights zero
     out = []
     for k in range(count):
-        x = 0.4 * k if k < count // 2 else 0.4 * (count - k) - 4.0
+        x = 1.5 * k if k < count // 2 else 1.5 * (count - k) - 8.0
         t = rng.uniform(-6.0, 6.0, 400)
         xy = np.column_stack([x + t, np.where(rng.random(400) < 0.5, -1.5, 1.5)])
         posts = np.column_stack([x + rng.integers(-3, 4, 40) * 1.7, rng.normal(0.0, 0.05, 40)])
@@ -56,7 +63,7 @@ def test_live_fields_equal_a_rebuild_after_every_insertion(rng):
     live = sm._live
     # every path was taken: scans added in place, grids grown on their high side, and rebuilds when the
     # origin moved
-    assert live.adds >= 6 and live.grows >= 3 and live.builds >= 3
+    assert live.adds >= 6 and live.grows >= 2 and live.builds >= 3
 
 
 def test_live_fields_catch_up_on_several_insertions_and_a_new_depth(rng):

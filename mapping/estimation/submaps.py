@@ -190,8 +190,9 @@ class BufferPool:
             a = np.empty(int(need * self.headroom) + 1, dtype=dtype)
         return a.reshape(-1)[:need].reshape(shape)
 
-    def give(self, key: str, array: NDArray | None) -> None:
-        """Return an array no field uses any more (the memory it views is kept for the next :meth:`take`)."""
+    def give(self, key: str, array: NDArray | None, keep: int | None = None) -> None:
+        """Return an array no field uses any more (the memory it views is kept for the next :meth:`take`);
+        at most ``keep`` (default ``per_key``) free arrays stay under ``key``, the largest."""
         if array is None:
             return
         owner = array if array.base is None else array.base
@@ -201,7 +202,7 @@ class BufferPool:
         if any(a is owner for a in free):
             return
         free.append(owner)
-        if len(free) > self.per_key:
+        while len(free) > (self.per_key if keep is None else max(int(keep), 0)):
             del free[min(range(len(free)), key=lambda i: free[i].size)]
 
     def clear(self) -> None:
@@ -1050,8 +1051,16 @@ def _regrown(pool: BufferPool, key: str, old: NDArray, shape: tuple[int, ...]) -
         new[old.shape[0] :] = 0
         new[: old.shape[0], old.shape[1] :] = 0
     new[lead] = old
-    pool.give(key, old)
+    pool.give(key, old, keep=1)
     return new
+
+
+GRID_ROOM = 64  # cells; an active submap's grid is made at least this much (or an eighth) larger on its high sides
+
+
+def _room(cells: int) -> int:
+    # a grid side with room to grow into (the grid is built again only when its points outgrow it)
+    return cells + max(GRID_ROOM, cells // 8)
 
 
 class _LiveFields:
@@ -1059,11 +1068,15 @@ class _LiveFields:
 
     The same fields, to the last bit, as :func:`smooth_field`, :func:`surface_field` and
     :func:`~mapping.estimation.correlative.field_pyramid` give for the same points (see the note
-    above :data:`BLUR_BAND`). The grid is the one those functions choose (the points' extent plus
-    the margin); when it grows away from its origin cell, the new cells are zeros and the old ones
-    are copied, and when its origin moves (the fractions of every point change in their last bits)
-    everything is built again. Kept besides the fields: the raw splat ``n``, the occupancy ``o``,
-    the raw moments ``Kr, Gr``, each cell's largest variance ``wid`` and a mark per cell.
+    above :data:`BLUR_BAND`), on a grid with the origin those functions choose (the points' extent
+    plus the margin) and room to spare on its high sides (:data:`GRID_ROOM`). The cells past the
+    points' grid hold zeros, which a search or a refinement reads as it reads cells off the grid
+    (a term ``w * 0`` leaves a sum unchanged to the bit, and a cell without points is skipped), so
+    the matches are the same to the last bit too. When the points outgrow the grid on its high
+    sides, the old cells are copied into a larger one; when its origin moves (the fractions of
+    every point change in their last bits) everything is built again. Kept besides the fields: the
+    raw splat ``n``, the occupancy ``o``, the raw moments ``Kr, Gr``, each cell's largest variance
+    ``wid`` and a mark per cell.
     """
 
     _KEYS = ("ln", "lo", "lM", "lKr", "lGr", "lK", "lG", "lwid", "lmark")
@@ -1089,10 +1102,10 @@ class _LiveFields:
     def release(self) -> None:
         """Every array back to the pool."""
         for key, a in self.arrays.items():
-            self.pool.give(key, a)
+            self.pool.give(key, a, keep=1)
         self.arrays = {}
         if self.pyramid is not None:
-            self.pool.give("lP", self.pyramid.levels)
+            self.pool.give("lP", self.pyramid.levels, keep=1)
         self.pyramid = None
         self.count = 0
         self.extent = None
@@ -1117,17 +1130,19 @@ class _LiveFields:
         self.extent = (x0, y0, x1, y1)
         ox, oy, W, H = _grid_of(x0, y0, x1, y1, self.res, self.margin)
         if not self.arrays or (ox, oy) != self.origin:
-            self._build(xy[:count], w[:count], ox, oy, H, W)
+            self._build(xy[:count], w[:count])
         else:
-            if (H, W) != self.arrays["ln"].shape:
-                self._grow(H, W)
+            Hc, Wc = self.arrays["ln"].shape
+            if H > Hc or W > Wc:
+                self._grow(max(Hc, _room(H)), max(Wc, _room(W)))
             if px.shape[0]:
                 self._add(px, py, np.ascontiguousarray(ww, dtype=np.float64))
         self.count = count
         return True
 
-    def _build(self, xy: NDArray[np.float64], w: NDArray[np.float64], ox: float, oy: float, H: int, W: int) -> None:
-        # every field from all the points, by the functions a rebuild uses
+    def _build(self, xy: NDArray[np.float64], w: NDArray[np.float64]) -> None:
+        # every field from all the points, by the functions a rebuild uses, on the grid they choose with room
+        # to spare on its high sides
         depth = None if self.pyramid is None else self.pyramid.levels.shape[0] - 1
         self.release()
         self.builds += 1
@@ -1135,6 +1150,7 @@ class _LiveFields:
         grid = _grid_points(xy, self.res, self.margin, w)
         assert grid is not None
         px, py, ww, ox, oy, W, H = grid
+        H, W = _room(H), _room(W)
         self.origin = (ox, oy)
         a["ln"] = _take(pool, "ln", (H, W), np.float64)
         _splat(px, py, ww, ox, oy, self.res, a["ln"])
@@ -1233,7 +1249,7 @@ class _LiveFields:
         """The search field's pyramid of ``depth`` levels, built from the field (:func:`~mapping.estimation.correlative.field_pyramid`)."""
         M = self.arrays["lM"]
         if self.pyramid is not None:
-            self.pool.give("lP", self.pyramid.levels)
+            self.pool.give("lP", self.pyramid.levels, keep=1)
         pad = 1 << int(depth)
         out = self.pool.take("lP", (int(depth) + 1, M.shape[0] + pad, M.shape[1] + pad), np.float32)
         self.pyramid = field_pyramid(M, self.origin, self.res, int(depth), out)
@@ -1395,7 +1411,7 @@ class Submap:
         """Release the cached pyramid (it holds several copies of the field)."""
         if self._live is not None:
             if self._live.pyramid is not None:
-                self._pool.give("lP", self._live.pyramid.levels)
+                self._pool.give("lP", self._live.pyramid.levels, keep=1)
             self._live.pyramid = None
         elif self._pyramid is not None:
             self._pool.give("P", self._pyramid.levels)
