@@ -359,12 +359,15 @@ def test_finished_submap_rebuilds_the_same_search_field_and_pyramid(rng):
         sm.insert(k, xy, w)
     M = sm.field().M.copy()
     P = sm.pyramid(5).levels.copy()
+    live_origin = sm.field().origin
     sm.surface_field()
     sm.finish()
     assert sm._field is None and sm._surface is None and sm._pyramid is None
-    # the active submap's grid had room past its high sides (zeros, tests/test_submaps_incremental.py)
+    # the active submap's grid had room around the points' grid (zeros, tests/test_submaps_incremental.py)
     H, W = sm.field().M.shape
-    M, P = M[:H, :W], P[:, : H + 32, : W + 32]
+    di = round(sm.field().origin[0] / 0.05) - round(live_origin[0] / 0.05)
+    dj = round(sm.field().origin[1] / 0.05) - round(live_origin[1] / 0.05)
+    M, P = M[dj : dj + H, di : di + W], P[:, dj : dj + H + 32, di : di + W + 32]
     assert np.array_equal(sm.pyramid(5).levels, P) and np.array_equal(sm.field().M, M)
     sm.drop_fields()
     assert np.array_equal(sm.field().M, M) and np.array_equal(sm.pyramid(5).levels, P)

@@ -18,25 +18,36 @@ def _assert_same_as_rebuild(sm: Submap, depth: int, rng: np.random.Generator) ->
     f2 = smooth_field(pts, sm.resolution, sm.sigma, sm._margin(), w)
     s2 = surface_field(pts, sm.resolution, sm.sigma, sm._margin(), sm.half_weight, w)
     P2 = field_pyramid(f2.M, f2.origin, f2.resolution, depth)
-    # the live grid has the rebuild's origin and room past its high sides, where every field is zero
+    # the live grid holds the rebuild's grid (the same cells of the lattice every grid shares) with room around
+    # it, where every field is zero
     H, W = f2.M.shape
+    di = round(f2.origin[0] / sm.resolution) - round(f.origin[0] / sm.resolution)
+    dj = round(f2.origin[1] / sm.resolution) - round(f.origin[1] / sm.resolution)
+    assert di >= 0 and dj >= 0 and f.M.shape[0] >= dj + H and f.M.shape[1] >= di + W
+    inner = (slice(dj, dj + H), slice(di, di + W))
+    assert np.array_equal(f.M[inner], f2.M) and _zero_outside(f.M, inner)
     pad = 1 << depth
-    assert f.M.shape[0] >= H and f.M.shape[1] >= W
-    assert f.origin == f2.origin and np.array_equal(f.M[:H, :W], f2.M)
-    assert not f.M[H:].any() and not f.M[:, W:].any()
-    assert P.origin == P2.origin and np.array_equal(P.levels[:, : H + pad, : W + pad], P2.levels)
-    assert not P.levels[:, H + pad :].any() and not P.levels[:, :, W + pad :].any()
-    assert s.origin == s2.origin and s.reach == s2.reach and np.array_equal(s.K[:H, :W], s2.K)
-    assert not s.K[H:].any() and not s.K[:, W:].any()
+    levels = (slice(None), slice(dj, dj + H + pad), slice(di, di + W + pad))
+    assert np.array_equal(P.levels[levels], P2.levels)
+    assert _zero_outside(P.levels, levels)
+    assert P.origin[0] == f.origin[0] - pad * sm.resolution and P.origin[1] == f.origin[1] - pad * sm.resolution
+    assert s.reach == s2.reach and np.array_equal(s.K[inner], s2.K) and _zero_outside(s.K, inner)
     reached = s2.K > 0.0  # G is only defined (and read) where a point reached the cell
-    assert np.array_equal(s.G[:H, :W][reached], s2.G[reached])
+    assert np.array_equal(s.G[inner][reached], s2.G[reached])
     lo, hi = pts[np.isfinite(pts).all(axis=1)].min(axis=0) - 1.0, pts[np.isfinite(pts).all(axis=1)].max(axis=0) + 1.0
     xy = rng.uniform(lo, hi, (300, 2))
     assert np.array_equal(field_values(s, xy, second=True), field_values(s2, xy, second=True))
 
 
+def _zero_outside(a: np.ndarray, inside: tuple[slice, ...]) -> bool:
+    # every element of `a` outside the block `inside` is zero
+    out = a.copy()
+    out[inside] = 0
+    return not out.any()
+
+
 def _walk_scans(rng: np.random.Generator, count: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    # a robot walking +x, then back past its start (the grid grows on its high side, then its origin moves),
+    # a robot walking +x, then back past its start (the grid grows on its high side, then on its low side),
     # seeing the walls of a 3 m wide corridor and a few posts; some points not finite, some weights zero
     out = []
     for k in range(count):
@@ -57,13 +68,15 @@ def test_live_fields_equal_a_rebuild_after_every_insertion(rng):
     for key in ("ln", "lo", "lM", "lKr", "lGr", "lK", "lG", "lwid", "lP"):  # garbage in the pool's arrays
         pool.give(key, np.full(2_000_000, np.nan, dtype=np.float32 if key == "lP" else np.float64))
     sm = Submap(0, 0, np.zeros(3), 0.05, 0.04, 200.0, pool)
+    origins = set()
     for k, (xy, w) in enumerate(_walk_scans(rng, 16)):
         sm.insert(k, xy, w)
         _assert_same_as_rebuild(sm, 5, rng)
+        origins.add(sm.field().origin)
     live = sm._live
-    # every path was taken: scans added in place, grids grown on their high side, and rebuilds when the
-    # origin moved
-    assert live.adds >= 6 and live.grows >= 2 and live.builds >= 3
+    # one build, then every scan added in place, the grid grown on both its high and its low sides (the
+    # origin moved) by copying its cells
+    assert live.builds == 1 and live.adds == 15 and live.grows >= 2 and len(origins) >= 2
 
 
 def test_live_fields_catch_up_on_several_insertions_and_a_new_depth(rng):

@@ -131,17 +131,18 @@ def _grid_points(
         finite, x0, y0, x1, y1 = _extent(px, py)
     if px.shape[0] == 0:
         return None
-    ox, oy, W, H = _grid_of(x0, y0, x1, y1, res, margin)
-    return px, py, w, ox, oy, W, H
+    io, jo, W, H = _grid_of(x0, y0, x1, y1, res, margin)
+    return px, py, w, io, jo, W, H
 
 
-def _grid_of(x0: float, y0: float, x1: float, y1: float, res: float, margin: float) -> tuple[float, float, int, int]:
-    """The grid over the extent ``[x0, x1] x [y0, y1]`` plus ``margin``: its origin (a whole number of cells) and size ``W, H``."""
-    ox = math.floor((x0 - margin) / res) * res
-    oy = math.floor((y0 - margin) / res) * res
-    W = math.ceil((x1 + margin - ox) / res) + 1
-    H = math.ceil((y1 + margin - oy) / res) + 1
-    return ox, oy, int(W), int(H)
+def _grid_of(x0: float, y0: float, x1: float, y1: float, res: float, margin: float) -> tuple[int, int, int, int]:
+    """The grid over the extent ``[x0, x1] x [y0, y1]`` plus ``margin``: its origin ``(io res, jo res)`` (whole
+    cells of the lattice every grid shares) and size ``W, H``."""
+    io = math.floor((x0 - margin) / res)
+    jo = math.floor((y0 - margin) / res)
+    W = math.ceil((x1 + margin - io * res) / res) + 1
+    H = math.ceil((y1 + margin - jo * res) / res) + 1
+    return int(io), int(jo), int(W), int(H)
 
 
 @njit(cache=True)
@@ -242,10 +243,10 @@ def _splatted(
     grid = _grid_points(points, res, margin, weights)
     if grid is None:
         return None
-    px, py, w, ox, oy, W, H = grid
+    px, py, w, io, jo, W, H = grid
     n = _take(buffers, "n", (H, W), np.float64)
-    _splat(px, py, w, ox, oy, res, n)
-    return n, (ox, oy)
+    _splat(px, py, w, io, jo, res, n)
+    return n, (io * res, jo * res)
 
 
 def _blurred(
@@ -313,42 +314,47 @@ def surface_field(
     grid = _grid_points(points, res, margin, weights)
     if grid is None:
         return SurfaceField(np.zeros((1, 1)), np.zeros((1, 1, 5)), (0.0, 0.0), res, float(half_weight), 0)
-    px, py, w, ox, oy, W, H = grid
+    px, py, w, io, jo, W, H = grid
     K = _take(buffers, "K", (H, W), np.float64)  # apart from G: the empty test reads K alone
     G = _take(buffers, "G", (H, W, 5), np.float64, zero=False)  # a cell's moments are zeroed at its first point
-    _bin_moments(px, py, w, ox, oy, res, K, G)
-    widest = _cell_gaussians(K, G, ox, oy, res, float(sigma))
+    _bin_moments(px, py, w, io, jo, res, K, G)
+    widest = _cell_gaussians(K, G, io, jo, res, float(sigma))
     # a cell's mean lies within a cell of its centre, its support within sqrt(Q * widest variance) of its mean
     reach = math.ceil((res + math.sqrt(SURFACE_SUPPORT * widest)) / res) + 1
-    return SurfaceField(K, G, (ox, oy), res, float(half_weight), reach)
+    return SurfaceField(K, G, (io * res, jo * res), res, float(half_weight), reach)
 
 
 @njit(cache=True)
-def _bilinear_corner(x, y, ox, oy, res):  # pragma: no cover - compiled
-    """The lower-left of the four cells whose centres surround ``(x, y)``, and the point's fractions ``ax, ay``
-    past their centres (bilinear weights ``1 - ax, ax`` along x and ``1 - ay, ay`` along y)."""
-    fx = (x - ox) / res - 0.5
-    fy = (y - oy) / res - 0.5
-    i0 = math.floor(fx)
-    j0 = math.floor(fy)
-    return i0, j0, fx - i0, fy - j0
+def _bilinear_corner(x, y, io, jo, res):  # pragma: no cover - compiled
+    """The lower-left of the four cells whose centres surround ``(x, y)`` on the grid whose cell (0, 0) is the
+    lattice's ``(io, jo)``, and the point's fractions ``ax, ay`` past their centres (bilinear weights ``1 - ax, ax``
+    along x and ``1 - ay, ay`` along y).
+
+    The fractions are taken on the lattice every grid shares (cell centres at ``(g + 0.5) res``), not from the
+    grid's corner, so a point's terms are the same floats on every grid that holds it: a grid can grow on any
+    side by copying its cells."""
+    gx = x / res - 0.5
+    gy = y / res - 0.5
+    gi = math.floor(gx)
+    gj = math.floor(gy)
+    return gi - io, gj - jo, gx - gi, gy - gj
 
 
 @njit(cache=True)
-def _bin_moments(px, py, w, ox, oy, res, K, G):  # pragma: no cover - compiled
+def _bin_moments(px, py, w, io, jo, res, K, G):  # pragma: no cover - compiled
     """Accumulate per cell the bilinear weight (``K``, zeroed) and its first and second moments about the cell's
     centre (``G``, whose cells are zeroed here: only the cells a point reaches are ever read)."""
     H, W = K.shape[0], K.shape[1]
     for p in range(px.shape[0]):
-        i0, j0, ax, ay = _bilinear_corner(px[p], py[p], ox, oy, res)
+        i0, j0, ax, ay = _bilinear_corner(px[p], py[p], io, jo, res)
         for dj in range(2):
             for di in range(2):
                 i = i0 + di
                 j = j0 + dj
                 if 0 <= i < W and 0 <= j < H:
                     b = w[p] * (ax if di else 1.0 - ax) * (ay if dj else 1.0 - ay)
-                    dx = px[p] - (ox + (i + 0.5) * res)
-                    dy = py[p] - (oy + (j + 0.5) * res)
+                    dx = px[p] - ((i + io) + 0.5) * res
+                    dy = py[p] - ((j + jo) + 0.5) * res
                     if K[j, i] == 0.0:
                         # G is not zeroed beforehand (only K is): a cell's moments start at its first point with
                         # weight (while K is 0, every earlier term was 0 too, so this is the same sum)
@@ -363,7 +369,7 @@ def _bin_moments(px, py, w, ox, oy, res, K, G):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _cell_gaussians(K, G, ox, oy, res, sigma):  # pragma: no cover - compiled
+def _cell_gaussians(K, G, io, jo, res, sigma):  # pragma: no cover - compiled
     """Turn the moments into ``(k, mx, my, A11, A12, A22)`` in place; returns the largest variance of a cell's Gaussian."""
     H, W = K.shape[0], K.shape[1]
     s2 = sigma * sigma
@@ -384,8 +390,8 @@ def _cell_gaussians(K, G, ox, oy, res, sigma):  # pragma: no cover - compiled
             half_tr = 0.5 * (sxx + syy)
             widest = max(widest, half_tr + math.sqrt(max(half_tr * half_tr - det, 0.0)))
             K[j, i] = S0 * line / (2.0 * math.pi * math.sqrt(det))
-            G[j, i, 0] = ox + (i + 0.5) * res + mx
-            G[j, i, 1] = oy + (j + 0.5) * res + my
+            G[j, i, 0] = ((i + io) + 0.5) * res + mx
+            G[j, i, 1] = ((j + jo) + 0.5) * res + my
             G[j, i, 2] = syy / det
             G[j, i, 3] = -sxy / det
             G[j, i, 4] = sxx / det
@@ -462,10 +468,10 @@ def _residuals(v, px, py, sw, c, s, r, J):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _splat(px, py, w, ox, oy, res, D):  # pragma: no cover - compiled
+def _splat(px, py, w, io, jo, res, D):  # pragma: no cover - compiled
     H, W = D.shape
     for p in range(px.shape[0]):
-        i0, j0, ax, ay = _bilinear_corner(px[p], py[p], ox, oy, res)
+        i0, j0, ax, ay = _bilinear_corner(px[p], py[p], io, jo, res)
         for dj in range(2):
             for di in range(2):
                 i = i0 + di
@@ -907,14 +913,14 @@ BLUR_GAP = 2  # chunks; runs of changed chunks this close are blurred in one cal
 
 
 @njit(cache=True)
-def _insert_points(px, py, w, ox, oy, res, n, K, G, mark, tick, ti, tj):  # pragma: no cover - compiled
+def _insert_points(px, py, w, io, jo, res, n, K, G, mark, tick, ti, tj):  # pragma: no cover - compiled
     """Splat the points into ``n`` (as :func:`_splat`) and bin their moments into ``K, G`` (as :func:`_bin_moments`),
     point after point: every cell receives the same terms in the same order as from those two. The cells
     reached (``mark`` set to ``tick`` at the first one) go into ``ti, tj``; returns how many."""
     H, W = n.shape
     m = 0
     for p in range(px.shape[0]):
-        i0, j0, ax, ay = _bilinear_corner(px[p], py[p], ox, oy, res)
+        i0, j0, ax, ay = _bilinear_corner(px[p], py[p], io, jo, res)
         for dj in range(2):
             for di in range(2):
                 i = i0 + di
@@ -922,8 +928,8 @@ def _insert_points(px, py, w, ox, oy, res, n, K, G, mark, tick, ti, tj):  # prag
                 if 0 <= i < W and 0 <= j < H:
                     b = w[p] * (ax if di else 1.0 - ax) * (ay if dj else 1.0 - ay)
                     n[j, i] += b
-                    dx = px[p] - (ox + (i + 0.5) * res)
-                    dy = py[p] - (oy + (j + 0.5) * res)
+                    dx = px[p] - ((i + io) + 0.5) * res
+                    dy = py[p] - ((j + jo) + 0.5) * res
                     if K[j, i] == 0.0:
                         for c in range(5):
                             G[j, i, c] = 0.0
@@ -942,7 +948,7 @@ def _insert_points(px, py, w, ox, oy, res, n, K, G, mark, tick, ti, tj):  # prag
 
 
 @njit(cache=True)
-def _cell_gaussian(Kr, Gr, K, G, j, i, ox, oy, res, s2, line):  # pragma: no cover - compiled
+def _cell_gaussian(Kr, Gr, K, G, j, i, io, jo, res, s2, line):  # pragma: no cover - compiled
     """Cell ``(j, i)``'s Gaussian from its moments ``Kr, Gr`` into ``K, G`` (the expressions of
     :func:`_cell_gaussians`); returns its largest variance, 0 for an empty cell."""
     S0 = Kr[j, i]
@@ -958,8 +964,8 @@ def _cell_gaussian(Kr, Gr, K, G, j, i, ox, oy, res, s2, line):  # pragma: no cov
     half_tr = 0.5 * (sxx + syy)
     wide = half_tr + math.sqrt(max(half_tr * half_tr - det, 0.0))
     K[j, i] = S0 * line / (2.0 * math.pi * math.sqrt(det))
-    G[j, i, 0] = ox + (i + 0.5) * res + mx
-    G[j, i, 1] = oy + (j + 0.5) * res + my
+    G[j, i, 0] = ((i + io) + 0.5) * res + mx
+    G[j, i, 1] = ((j + jo) + 0.5) * res + my
     G[j, i, 2] = syy / det
     G[j, i, 3] = -sxy / det
     G[j, i, 4] = sxx / det
@@ -967,20 +973,20 @@ def _cell_gaussian(Kr, Gr, K, G, j, i, ox, oy, res, s2, line):  # pragma: no cov
 
 
 @njit(cache=True)
-def _all_cell_gaussians(Kr, Gr, K, G, wid, ox, oy, res, sigma):  # pragma: no cover - compiled
+def _all_cell_gaussians(Kr, Gr, K, G, wid, io, jo, res, sigma):  # pragma: no cover - compiled
     # every cell's Gaussian and largest variance (into wid); returns the largest, at least sigma^2
     s2 = sigma * sigma
     line = math.sqrt(2.0 * math.pi) * sigma
     widest = s2
     for j in range(K.shape[0]):
         for i in range(K.shape[1]):
-            wid[j, i] = _cell_gaussian(Kr, Gr, K, G, j, i, ox, oy, res, s2, line)
+            wid[j, i] = _cell_gaussian(Kr, Gr, K, G, j, i, io, jo, res, s2, line)
             widest = max(widest, wid[j, i])
     return widest
 
 
 @njit(cache=True)
-def _touch_cells(n, o, Kr, Gr, K, G, wid, ti, tj, m, ox, oy, res, sigma, widest):  # pragma: no cover - compiled
+def _touch_cells(n, o, Kr, Gr, K, G, wid, ti, tj, m, io, jo, res, sigma, widest):  # pragma: no cover - compiled
     """The occupancy and the Gaussian of the ``m`` cells ``(tj, ti)`` whose sums changed; returns the largest
     new variance among them and whether one of them held the old largest ``widest`` and fell below it."""
     s2 = sigma * sigma
@@ -992,7 +998,7 @@ def _touch_cells(n, o, Kr, Gr, K, G, wid, ti, tj, m, ox, oy, res, sigma, widest)
         v = n[j, i]
         o[j, i] = 1.0 - math.exp(-v) if v != 0.0 else v  # as _occupancy
         old = wid[j, i]
-        new = _cell_gaussian(Kr, Gr, K, G, j, i, ox, oy, res, s2, line)
+        new = _cell_gaussian(Kr, Gr, K, G, j, i, io, jo, res, s2, line)
         wid[j, i] = new
         top = max(top, new)
         if old == widest and new < old:
@@ -1040,27 +1046,27 @@ def _field_region(B, a0, b0, r0, r1, c0, c1, scale, ceiling, M, P0, pad, cr, cc,
 _NO_LEVEL = np.zeros((1, 1), dtype=np.float32)  # _field_region without a pyramid
 
 
-def _regrown(pool: BufferPool, key: str, old: NDArray, shape: tuple[int, ...]) -> NDArray:
-    """An array of ``shape`` holding ``old`` at its low corner and zeros elsewhere (the old one goes to the pool)."""
+def _regrown(pool: BufferPool, key: str, old: NDArray, shape: tuple[int, ...], di: int, dj: int) -> NDArray:
+    """An array of ``shape`` holding ``old`` with its cell (0, 0) at ``(dj, di)`` and zeros elsewhere (``old``
+    goes to the pool); the grid's axes are the first two, or the last two for a pyramid's levels."""
     new = pool.take(key, shape, old.dtype)
-    lead = tuple(slice(0, s) for s in old.shape)
-    if old.ndim == 3 and key == "lP":  # levels: the first axis is the same, the grid grew in the last two
-        new[:, old.shape[1] :, :] = 0
-        new[:, : old.shape[1], old.shape[2] :] = 0
+    new.fill(0)
+    if key == "lP":
+        new[:, dj : dj + old.shape[1], di : di + old.shape[2]] = old
     else:
-        new[old.shape[0] :] = 0
-        new[: old.shape[0], old.shape[1] :] = 0
-    new[lead] = old
+        new[dj : dj + old.shape[0], di : di + old.shape[1]] = old
     pool.give(key, old, keep=1)
     return new
 
 
-GRID_ROOM = 64  # cells; an active submap's grid is made at least this much (or an eighth) larger on its high sides
+GRID_ROOM = (
+    64  # cells; an active submap's grid reaches at least this far (or an eighth of its side) past the points' grid
+)
 
 
 def _room(cells: int) -> int:
-    # a grid side with room to grow into (the grid is built again only when its points outgrow it)
-    return cells + max(GRID_ROOM, cells // 8)
+    # the room past each side of a grid side of `cells` (the grid is regrown only when its points outgrow it)
+    return max(GRID_ROOM, cells // 8)
 
 
 class _LiveFields:
@@ -1090,6 +1096,7 @@ class _LiveFields:
         self.count = 0  # points applied
         self.extent: tuple[float, float, float, float] | None = None  # of the finite points applied
         self.origin = (0.0, 0.0)
+        self.cell0 = (0, 0)  # the lattice cell of the grid's cell (0, 0): origin = cell0 * res
         self.arrays: dict[str, NDArray] = {}
         self.widest = 0.0
         self.tick = 0
@@ -1127,33 +1134,39 @@ class _LiveFields:
             x0, y0, x1, y1 = min(e[0], x0), min(e[1], y0), max(e[2], x1), max(e[3], y1)
         if not x0 <= x1:
             return False  # no finite point yet
-        self.extent = (x0, y0, x1, y1)
-        ox, oy, W, H = _grid_of(x0, y0, x1, y1, self.res, self.margin)
-        if not self.arrays or (ox, oy) != self.origin:
+        if not self.arrays:
             self._build(xy[:count], w[:count])
         else:
+            self.extent = (x0, y0, x1, y1)
+            it, jt, Wt, Ht = _grid_of(x0, y0, x1, y1, self.res, self.margin)  # the points' grid
+            io, jo = self.cell0
             Hc, Wc = self.arrays["ln"].shape
-            if H > Hc or W > Wc:
-                self._grow(max(Hc, _room(H)), max(Wc, _room(W)))
+            if it < io or jt < jo or it + Wt > io + Wc or jt + Ht > jo + Hc:
+                i0 = it - _room(Wt) if it < io else io
+                j0 = jt - _room(Ht) if jt < jo else jo
+                i1 = it + Wt + _room(Wt) if it + Wt > io + Wc else io + Wc
+                j1 = jt + Ht + _room(Ht) if jt + Ht > jo + Hc else jo + Hc
+                self._grow(i0, j0, i1 - i0, j1 - j0)
             if px.shape[0]:
                 self._add(px, py, np.ascontiguousarray(ww, dtype=np.float64))
         self.count = count
         return True
 
     def _build(self, xy: NDArray[np.float64], w: NDArray[np.float64]) -> None:
-        # every field from all the points, by the functions a rebuild uses, on the grid they choose with room
-        # to spare on its high sides
+        # every field from all the points, by the functions a rebuild uses, on the points' grid with room around
         depth = None if self.pyramid is None else self.pyramid.levels.shape[0] - 1
         self.release()
         self.builds += 1
         pool, a = self.pool, self.arrays
         grid = _grid_points(xy, self.res, self.margin, w)
         assert grid is not None
-        px, py, ww, ox, oy, W, H = grid
-        H, W = _room(H), _room(W)
-        self.origin = (ox, oy)
+        px, py, ww, it, jt, Wt, Ht = grid
+        io, jo = it - _room(Wt), jt - _room(Ht)
+        W, H = Wt + 2 * _room(Wt), Ht + 2 * _room(Ht)
+        self.cell0 = (io, jo)
+        self.origin = (io * self.res, jo * self.res)
         a["ln"] = _take(pool, "ln", (H, W), np.float64)
-        _splat(px, py, ww, ox, oy, self.res, a["ln"])
+        _splat(px, py, ww, io, jo, self.res, a["ln"])
         a["lo"] = _take(pool, "lo", (H, W), np.float64, zero=False)
         np.copyto(a["lo"], a["ln"])
         _occupancy(a["lo"])
@@ -1161,45 +1174,51 @@ class _LiveFields:
         _saturate(a["lM"], FIELD_CEILING)
         a["lKr"] = _take(pool, "lKr", (H, W), np.float64)
         a["lGr"] = _take(pool, "lGr", (H, W, 5), np.float64, zero=False)
-        _bin_moments(px, py, ww, ox, oy, self.res, a["lKr"], a["lGr"])
+        _bin_moments(px, py, ww, io, jo, self.res, a["lKr"], a["lGr"])
         a["lK"] = _take(pool, "lK", (H, W), np.float64, zero=False)
         a["lG"] = _take(pool, "lG", (H, W, 5), np.float64, zero=False)
         a["lwid"] = _take(pool, "lwid", (H, W), np.float64, zero=False)
-        self.widest = _all_cell_gaussians(a["lKr"], a["lGr"], a["lK"], a["lG"], a["lwid"], ox, oy, self.res, self.sigma)
+        self.widest = _all_cell_gaussians(a["lKr"], a["lGr"], a["lK"], a["lG"], a["lwid"], io, jo, self.res, self.sigma)
         a["lmark"] = _take(pool, "lmark", (H, W), np.int32)
         self.tick = 0
-        x0, y0, x1, y1 = float(px.min()), float(py.min()), float(px.max()), float(py.max())
-        self.extent = (x0, y0, x1, y1)
+        self.extent = (float(px.min()), float(py.min()), float(px.max()), float(py.max()))
         if depth is not None:
             self.build_pyramid(depth)
 
-    def _grow(self, H: int, W: int) -> None:
-        # the grid grew away from its origin: the old cells keep their values, the new ones are empty
+    def _grow(self, io: int, jo: int, W: int, H: int) -> None:
+        # the points outgrew the grid: a larger one with its cell (0, 0) at the lattice's (io, jo); the old
+        # cells keep their values (every term is the same on any grid), the new ones are empty
         self.grows += 1
+        di, dj = self.cell0[0] - io, self.cell0[1] - jo
         for key in self._KEYS:
             old = self.arrays[key]
-            self.arrays[key] = _regrown(self.pool, key, old, (H, W, *old.shape[2:]))
+            self.arrays[key] = _regrown(self.pool, key, old, (H, W, *old.shape[2:]), di, dj)
+        self.cell0 = (io, jo)
+        self.origin = (io * self.res, jo * self.res)
         if self.pyramid is not None:
+            # a block overlapping the old grid starts at most one top block before it, within the old levels
             lv = self.pyramid.levels
             depth = lv.shape[0] - 1
-            p = 1 << depth
-            self.pyramid.levels = _regrown(self.pool, "lP", lv, (depth + 1, H + p, W + p))
+            pad = 1 << depth
+            levels = _regrown(self.pool, "lP", lv, (depth + 1, H + pad, W + pad), di, dj)
+            origin = (float(self.origin[0]) - pad * self.res, float(self.origin[1]) - pad * self.res)
+            self.pyramid = FieldPyramid(levels, origin, self.res)
 
     def _add(self, px: NDArray[np.float64], py: NDArray[np.float64], w: NDArray[np.float64]) -> None:
         # the new points' terms, and every field where they changed it
         a = self.arrays
         n, o, M = a["ln"], a["lo"], a["lM"]
         H, W = n.shape
-        ox, oy = self.origin
+        io, jo = self.cell0
         self.tick += 1
         self.adds += 1
         ti = np.empty(4 * px.shape[0], dtype=np.int64)
         tj = np.empty(4 * px.shape[0], dtype=np.int64)
-        m = _insert_points(px, py, w, ox, oy, self.res, n, a["lKr"], a["lGr"], a["lmark"], self.tick, ti, tj)
+        m = _insert_points(px, py, w, io, jo, self.res, n, a["lKr"], a["lGr"], a["lmark"], self.tick, ti, tj)
         if m == 0:
             return
         top, fell = _touch_cells(
-            n, o, a["lKr"], a["lGr"], a["lK"], a["lG"], a["lwid"], ti, tj, m, ox, oy, self.res, self.sigma, self.widest
+            n, o, a["lKr"], a["lGr"], a["lK"], a["lG"], a["lwid"], ti, tj, m, io, jo, self.res, self.sigma, self.widest
         )
         if fell:
             self.widest = max(self.sigma * self.sigma, float(a["lwid"].max()))
