@@ -179,17 +179,25 @@ class BufferPool:
         self.headroom = float(headroom)  # a new array holds this many times what is asked (the next grid may be larger)
         self._free: dict[str, list[NDArray]] = {}
 
-    def take(self, key: str, shape: tuple[int, ...], dtype: type) -> NDArray:
-        """An array of ``shape`` (not zeroed): the first ``prod(shape)`` elements of the smallest free array that
-        holds them, or of a new one with ``headroom`` (its pages past what is written are never touched)."""
+    def take(self, key: str, shape: tuple[int, ...], dtype: type, zero: bool = False) -> NDArray:
+        """An array of ``shape`` (zeroed when ``zero``): the first ``prod(shape)`` elements of the smallest free array
+        that holds them, or of a new one with ``headroom`` (its pages past what is written are never touched)."""
+        a, blank = self.take_blank(key, shape, dtype)
+        if zero and not blank:
+            a.fill(0)
+        return a
+
+    def take_blank(self, key: str, shape: tuple[int, ...], dtype: type) -> tuple[NDArray, bool]:
+        """As :meth:`take`, and whether the array is a new one, all zeros (the system's zeroed pages, mapped only
+        when first written: the cells a caller never writes cost no memory)."""
         need = math.prod(shape)
         free = self._free.get(key, [])
         fits = [i for i, a in enumerate(free) if a.dtype == dtype and a.size >= need]
         if fits:
-            a = free.pop(min(fits, key=lambda i: free[i].size))
+            a, blank = free.pop(min(fits, key=lambda i: free[i].size)), False
         else:
-            a = np.empty(int(need * self.headroom) + 1, dtype=dtype)
-        return a.reshape(-1)[:need].reshape(shape)
+            a, blank = np.zeros(int(need * self.headroom) + 1, dtype=dtype), True
+        return a.reshape(-1)[:need].reshape(shape), blank
 
     def give(self, key: str, array: NDArray | None, keep: int | None = None) -> None:
         """Return an array no field uses any more (the memory it views is kept for the next :meth:`take`);
@@ -219,10 +227,7 @@ def _take(buffers: BufferPool | None, key: str, shape: tuple[int, ...], dtype: t
     """An array of ``shape`` from the pool ``buffers`` (a new one without a pool), zeroed when ``zero``."""
     if buffers is None:
         return np.zeros(shape, dtype=dtype) if zero else np.empty(shape, dtype=dtype)
-    a = buffers.take(key, tuple(shape), dtype)
-    if zero:
-        a.fill(0)
-    return a
+    return buffers.take(key, tuple(shape), dtype, zero)
 
 
 def _give(buffers: BufferPool | None, key: str, array: NDArray) -> None:
@@ -1049,12 +1054,15 @@ _NO_LEVEL = np.zeros((1, 1), dtype=np.float32)  # _field_region without a pyrami
 def _regrown(pool: BufferPool, key: str, old: NDArray, shape: tuple[int, ...], di: int, dj: int) -> NDArray:
     """An array of ``shape`` holding ``old`` with its cell (0, 0) at ``(dj, di)`` and zeros elsewhere (``old``
     goes to the pool); the grid's axes are the first two, or the last two for a pyramid's levels."""
-    new = pool.take(key, shape, old.dtype)
-    new.fill(0)
-    if key == "lP":
-        new[:, dj : dj + old.shape[1], di : di + old.shape[2]] = old
-    else:
-        new[dj : dj + old.shape[0], di : di + old.shape[1]] = old
+    new, blank = pool.take_blank(key, shape, old.dtype)
+    lead = (slice(None),) if key == "lP" else ()  # a pyramid's levels: the grid's axes are the last two
+    h, w = old.shape[len(lead)], old.shape[len(lead) + 1]
+    if not blank:  # zeros around the old cells only (a new array is zeros already)
+        new[(*lead, slice(0, dj))] = 0
+        new[(*lead, slice(dj + h, None))] = 0
+        new[(*lead, slice(dj, dj + h), slice(0, di))] = 0
+        new[(*lead, slice(dj, dj + h), slice(di + w, None))] = 0
+    new[(*lead, slice(dj, dj + h), slice(di, di + w))] = old
     pool.give(key, old, keep=1)
     return new
 
@@ -1064,9 +1072,9 @@ GRID_ROOM = (
 )
 
 
-def _room(cells: int) -> int:
-    # the room past each side of a grid side of `cells` (the grid is regrown only when its points outgrow it)
-    return max(GRID_ROOM, cells // 8)
+def _room(cells: int, part: int = 8) -> int:
+    # the room past a side of a grid side of `cells` (the grid is regrown only when its points outgrow it)
+    return max(GRID_ROOM, cells // part)
 
 
 class _LiveFields:
@@ -1142,10 +1150,11 @@ class _LiveFields:
             io, jo = self.cell0
             Hc, Wc = self.arrays["ln"].shape
             if it < io or jt < jo or it + Wt > io + Wc or jt + Ht > jo + Hc:
-                i0 = it - _room(Wt) if it < io else io
-                j0 = jt - _room(Ht) if jt < jo else jo
-                i1 = it + Wt + _room(Wt) if it + Wt > io + Wc else io + Wc
-                j1 = jt + Ht + _room(Ht) if jt + Ht > jo + Hc else jo + Hc
+                # the points grow on the side they moved to: that side gets room for as much again
+                i0 = it - _room(Wt, 4) if it < io else io
+                j0 = jt - _room(Ht, 4) if jt < jo else jo
+                i1 = it + Wt + _room(Wt, 4) if it + Wt > io + Wc else io + Wc
+                j1 = jt + Ht + _room(Ht, 4) if jt + Ht > jo + Hc else jo + Hc
                 self._grow(i0, j0, i1 - i0, j1 - j0)
             if px.shape[0]:
                 self._add(px, py, np.ascontiguousarray(ww, dtype=np.float64))
