@@ -1063,7 +1063,7 @@ def _regrown(pool: BufferPool, key: str, old: NDArray, shape: tuple[int, ...], d
         new[(*lead, slice(dj, dj + h), slice(0, di))] = 0
         new[(*lead, slice(dj, dj + h), slice(di + w, None))] = 0
     new[(*lead, slice(dj, dj + h), slice(di, di + w))] = old
-    pool.give(key, old, keep=1)
+    pool.give(key, old)
     return new
 
 
@@ -1117,10 +1117,10 @@ class _LiveFields:
     def release(self) -> None:
         """Every array back to the pool."""
         for key, a in self.arrays.items():
-            self.pool.give(key, a, keep=1)
+            self.pool.give(key, a)
         self.arrays = {}
         if self.pyramid is not None:
-            self.pool.give("lP", self.pyramid.levels, keep=1)
+            self.pool.give("lP", self.pyramid.levels)
         self.pyramid = None
         self.count = 0
         self.extent = None
@@ -1277,7 +1277,7 @@ class _LiveFields:
         """The search field's pyramid of ``depth`` levels, built from the field (:func:`~mapping.estimation.correlative.field_pyramid`)."""
         M = self.arrays["lM"]
         if self.pyramid is not None:
-            self.pool.give("lP", self.pyramid.levels, keep=1)
+            self.pool.give("lP", self.pyramid.levels)
         pad = 1 << int(depth)
         out = self.pool.take("lP", (int(depth) + 1, M.shape[0] + pad, M.shape[1] + pad), np.float32)
         self.pyramid = field_pyramid(M, self.origin, self.res, int(depth), out)
@@ -1439,7 +1439,7 @@ class Submap:
         """Release the cached pyramid (it holds several copies of the field)."""
         if self._live is not None:
             if self._live.pyramid is not None:
-                self._pool.give("lP", self._live.pyramid.levels, keep=1)
+                self._pool.give("lP", self._live.pyramid.levels)
             self._live.pyramid = None
         elif self._pyramid is not None:
             self._pool.give("P", self._pyramid.levels)
