@@ -906,11 +906,15 @@ def _levenberg_marquardt(
 #
 # Every field above is a sum over the points in insertion order (the splat, the moments) followed by a per-cell
 # function (the occupancy, the cell's Gaussian), a blur of finite reach and a per-cell function again (the
-# saturation), and the pyramid's block maxima. Adding a scan's points to the sums of the cells they reach
-# gives the same floats as summing every point again (the same additions in the same order), while the grid's
-# origin holds; the per-cell functions change only where the sums did, the blur only within its reach of
-# those cells, and the pyramid's maxima only above cells that rose. So the fields are brought up to date
-# there and only there, and equal a rebuild to the last bit (``tests/test_submaps_incremental.py``).
+# saturation), and the pyramid's block maxima. A point's terms are taken on the lattice every grid shares
+# (_bilinear_corner), so they are the same floats on any grid that holds the point. Adding a scan's points to
+# the sums of the cells they reach gives the same floats as summing every point again (the same additions in
+# the same order); the per-cell functions change only where the sums did, the blur only within its reach of
+# those cells (cv2's row filter gives a cell the same bits wherever a call starts, except in the last SIMD lanes
+# of a row, which are the grid's empty margin or more than a chunk from the call's end), and the pyramid's
+# maxima only above cells that rose (the field only grows: every weight is >= 0 and every step is monotone).
+# So the fields are brought up to date there and only there, and equal a rebuild to the last bit, cell by
+# cell of the lattice (tests/test_submaps_incremental.py).
 
 BLUR_BAND = 64  # rows per band of the incremental blur (one cv2 call per run of changed chunks in a band)
 BLUR_CHUNK = 16  # columns per chunk: a multiple of every SIMD width, so each cell meets the same arithmetic
@@ -1080,17 +1084,17 @@ def _room(cells: int, part: int = 8) -> int:
 class _LiveFields:
     """The search field, its pyramid and the refinement field of an active submap, brought up to date by insertion.
 
-    The same fields, to the last bit, as :func:`smooth_field`, :func:`surface_field` and
-    :func:`~mapping.estimation.correlative.field_pyramid` give for the same points (see the note
-    above :data:`BLUR_BAND`), on a grid with the origin those functions choose (the points' extent
-    plus the margin) and room to spare on its high sides (:data:`GRID_ROOM`). The cells past the
-    points' grid hold zeros, which a search or a refinement reads as it reads cells off the grid
-    (a term ``w * 0`` leaves a sum unchanged to the bit, and a cell without points is skipped), so
-    the matches are the same to the last bit too. When the points outgrow the grid on its high
-    sides, the old cells are copied into a larger one; when its origin moves (the fractions of
-    every point change in their last bits) everything is built again. Kept besides the fields: the
-    raw splat ``n``, the occupancy ``o``, the raw moments ``Kr, Gr``, each cell's largest variance
-    ``wid`` and a mark per cell.
+    The same fields, cell by cell of the lattice and to the last bit, as :func:`smooth_field`,
+    :func:`surface_field` and :func:`~mapping.estimation.correlative.field_pyramid` give for the same
+    points (see the note above :data:`BLUR_BAND`), on a grid holding theirs (the points' extent plus
+    the margin) with room around it (:data:`GRID_ROOM`), where every field is zero. The grid is
+    built once, when first asked for; when the points outgrow it, a larger one is made (room past
+    the side they grew to) and the old cells are copied into it. A search or a refinement reads the
+    zeros as it reads cells off a grid (a term ``w * 0`` leaves a sum unchanged, a cell without
+    points is skipped); only the grid's corner, from which the search and the refinement place
+    their points, differs from a rebuild's, which moves a match by a last bit. Kept besides the
+    fields: the raw splat ``n``, the occupancy ``o``, the raw moments ``Kr, Gr``, each cell's largest
+    variance ``wid`` and a mark per cell.
     """
 
     _KEYS = ("ln", "lo", "lM", "lKr", "lGr", "lK", "lG", "lwid", "lmark")
