@@ -1071,9 +1071,8 @@ def _regrown(pool: BufferPool, key: str, old: NDArray, shape: tuple[int, ...], d
     return new
 
 
-GRID_ROOM = (
-    64  # cells; an active submap's grid reaches at least this far (or an eighth of its side) past the points' grid
-)
+# cells; an active submap's grid reaches at least this far (or an eighth of its side) past the points' grid
+GRID_ROOM = 64
 
 
 def _room(cells: int, part: int = 8) -> int:
