@@ -154,6 +154,42 @@ def test_pose_graph_loop_edge_pulls_a_drifted_chain_back_and_the_kernel_resists_
     assert np.hypot(*moved[4, :2]) < 0.5
 
 
+def test_submap_graph_keeps_consistent_poses_and_a_closure_to_a_submap_moves_the_scans_after_it():
+    # eight scans along a bend whose front end over-turns by 1 deg a step; submaps of four scans
+    # started every two (as the front end makes them), each with an edge to every scan inserted in it
+    step = np.array([1.0, 0.0, math.radians(12.0)])
+    drift = np.array([1.0, 0.0, math.radians(13.0)])
+    truth, local = [np.zeros(3)], [np.zeros(3)]
+    for _ in range(7):
+        truth.append(compose(truth[-1], step))
+        local.append(compose(local[-1], drift))
+    g = PoseGraph()
+    cov = np.diag([0.05**2, 0.05**2, math.radians(2.0) ** 2])
+    members: dict[int, list[int]] = {}
+    for k, p in enumerate(local):
+        g.add_node(p)
+        if k % 2 == 0:
+            members[g.add_submap(p)] = []
+        for m in [m for m in members if len(members[m]) < 4]:
+            members[m].append(k)
+            g.add_submap_edge(m, k, relative(local[m * 2], p), cov)
+    assert len(g.submap_edges) == 1 + 2 * 7 - 1  # scan 0 in submap 0 only; the last submap holds scan 6 and 7
+    assert not g.odometry
+    same = g.optimize()  # the edges agree with each other: the optimum is the front end's trajectory
+    assert np.abs(same - np.array(local)).max() < 1e-6
+    assert np.abs(np.array(g.submap_poses) - np.array(local)[::2]).max() < 1e-6
+    # a closure of scan 7 on submap 0 at its true pose in the submap's frame (the anchor is scan 0)
+    loop_cov = np.diag([0.05**2, 0.05**2, math.radians(1.0) ** 2])
+    z = relative(truth[0], truth[7])
+    edge = LoopEdge(0, 7, z.copy(), loop_cov, 0.9, submap=0, in_submap=z.copy())
+    g.add_loop(edge)
+    before = np.hypot(*(relative(g.poses[0], g.poses[7])[:2] - z[:2]))
+    after = g.optimize()
+    miss = np.hypot(*(relative(g.submap_poses[0], after[7])[:2] - z[:2]))
+    assert before > 0.3 and miss < 0.03
+    assert g.loop_residuals()[0] < 1.0
+
+
 def _intel_slice(shared_lidar, n=110):
     scans = read_log(shared_lidar / "intel.gfs.log").scans
     return scans.ranges[:n], scans.angles, scans.poses[:n]
@@ -164,6 +200,35 @@ def _slam(ranges, angles, start):
     for k in range(ranges.shape[0]):
         slam.step(ranges[k], angles)
     return slam.finish()
+
+
+@pytest.mark.parametrize("edges", ["inserted", "matched"])
+def test_submap_nodes_join_each_scan_to_its_submaps_and_agree_with_the_front_end(shared_lidar, edges):
+    # 50 Intel scans, loop closure off: the graph with submap nodes holds the front end's poses, each scan
+    # joined to every submap it entered (inserted: two once the second submap starts at scan 15) or to the one
+    # it was matched on (matched, with consecutive submaps linked), and no edge between consecutive scans
+    ranges, angles, ref = _intel_slice(shared_lidar, n=50)
+    cfg = LidarSlamConfig(submap_nodes=True, submap_edges=edges, loop_closure=False)
+    slam = LidarSlam(cfg, ref[0])
+    for k in range(ranges.shape[0]):
+        slam.step(ranges[k], angles)
+    g = slam.graph
+    assert not g.odometry and len(g.submap_poses) == len(slam.submaps) == 4  # started at scans 0, 15, 30, 45
+    per_scan = np.bincount([k for _, k, _, _ in g.submap_edges], minlength=50)
+    if edges == "inserted":
+        assert per_scan[:15].tolist() == [1] * 15 and per_scan[15:].tolist() == [2] * 35
+        assert not g.submap_links
+    else:
+        assert per_scan.tolist() == [1] * 50
+        assert [(m, n) for m, n, _, _ in g.submap_links] == [(0, 1), (1, 2), (2, 3)]
+        # a link's std grows with the 15 steps it spans: above one step's
+        assert all(np.sqrt(cov[2, 2]) > math.radians(cfg.odom_sigma_theta_deg) * 3 for _, _, _, cov in g.submap_links)
+    # the edges agree with each other: from guesses 5 cm and 0.5 deg off, the optimum is the front end's trajectory
+    rng = np.random.default_rng(3)
+    g.poses = g.poses[:1] + [p + rng.normal(0.0, [0.05, 0.05, 0.01]) for p in g.poses[1:]]  # the first holds the frame
+    g.submap_poses = [p + rng.normal(0.0, [0.05, 0.05, 0.01]) for p in g.submap_poses]
+    poses = g.optimize()
+    assert np.abs(poses - np.array(slam.local)).max() < 1e-6
 
 
 @pytest.mark.simd

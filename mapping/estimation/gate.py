@@ -422,6 +422,12 @@ def _predict(
         slope[i] /= da
 
 
+def spans_full_turn(span: float, step: float) -> bool:
+    """Whether beams from the first to the last ``span`` radians apart, ``step`` radians between
+    neighbours, cover a full turn: the last beam's neighbour is then the first, a step further on."""
+    return abs(span + step - 2.0 * math.pi) < 0.5 * step
+
+
 def beam_layout(angles: ArrayLike) -> tuple[float, float, bool]:
     """``(a0, da, full_circle)`` of evenly spaced, increasing beam angles (radians)."""
     angles = np.asarray(angles, dtype=np.float64)
@@ -431,8 +437,7 @@ def beam_layout(angles: ArrayLike) -> tuple[float, float, bool]:
     da = float(angles[1] - angles[0])
     if not da > 0.0 or not np.allclose(np.diff(angles), da, rtol=1e-6, atol=1e-9):
         raise ConfigError("beam angles must be evenly spaced and increasing for the dense gate; resample the scan")
-    full = abs(B * da - 2.0 * np.pi) < 0.5 * da
-    return float(angles[0]), da, bool(full)
+    return float(angles[0]), da, spans_full_turn(float(angles[-1] - angles[0]), da)
 
 
 def predict_scan(
@@ -1315,8 +1320,8 @@ def hold_tracked(
     now: int,
     config: GateConfig,
     layout: tuple[float, float, bool] | None = None,
-    log_odds: NDArray[np.float64] | None = None,
     *,
+    log_odds: NDArray[np.float64],
     range_sigma: float,
 ) -> NDArray[np.int8]:
     """Labels with every standing object that was seen moving within ``hold_scans`` set moving.
@@ -1350,7 +1355,7 @@ def hold_tracked(
         ``hold_scans``, ``hold_reach_m`` and the segment parameters.
     layout : tuple, optional
         :func:`beam_layout` of ``angles``.
-    log_odds : ndarray, shape (H, W), float64, optional
+    log_odds : ndarray, shape (H, W), float64
         The occupancy grid's log odds: cells admitted by persistent evidence are reset to at most 0
         when the admitted object is seen to leave; updated in place.
     range_sigma : float
@@ -1426,7 +1431,7 @@ def hold_tracked(
         float(config.object_extent),
         moved_at,
         flag_at,
-        np.zeros((0, 0)) if log_odds is None else log_odds,
+        log_odds,
         float(now),
         float(config.hold_scans),
         float(config.hold_gap_scans),
