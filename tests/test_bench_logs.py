@@ -95,7 +95,7 @@ def test_variants_make_the_logs_of_other_robots():
     assert np.array_equal(held.poses[19:30], np.tile([19.0, 0.0, 0.0], (11, 1)))
     d = held.ranges[20:30] - held.ranges[19]
     assert np.all(np.abs(d) > 0.0) and 0.003 < float(np.std(d)) < 0.03  # fresh 1 cm noise on each held scan
-    assert held.times[19] == 19.0 and held.times[30] == 20.0
+    assert held.times[19:30].tolist() == [19.0] * 11 and held.times[30] == 20.0
     assert set(SLAM_VARIANTS) == {"every-2nd-scan", "range-10m", "noise-2cm", "stops"}
 
 

@@ -230,7 +230,7 @@ SLAM_VARIANTS = {
     "every-2nd-scan": "every second scan only: half the scan rate, twice the motion between scans",
     "range-10m": "returns beyond 10 m dropped: a shorter-range lidar",
     "noise-2cm": "2 cm std of Gaussian noise added to every range (seeded): a noisier lidar",
-    "stops": "every 20th scan held for 10 more scans, each with 1 cm of fresh range noise (seeded): a robot that stops",
+    "stops": "every 20th scan held for 10 more scans, each with 1 cm of fresh range noise (seeded), at its time: a robot that stops",
 }
 VARIANT_SEED = 0  # numpy Generator seed of the noise-2cm and stops variants
 STOP_EVERY, STOP_SCANS = 20, 10  # stops: every STOP_EVERY-th scan is held for STOP_SCANS more scans
@@ -268,10 +268,11 @@ def variant_scans(scans, variant: str | None):
         rep = np.arange(keep.shape[0]) - first[keep]  # 0: the scan as logged, 1..STOP_SCANS: held
         ranges = scans.ranges[keep].copy()
         ranges[rep > 0] += rng.normal(0.0, 0.01, ranges[rep > 0].shape)
-        gap = np.diff(scans.times, append=scans.times[-1])  # the held scans share the time to the next one
+        # the held scans keep the time of the scan they hold: a metric that looks poses up by time (the
+        # relations, GMapping's particles) then scores the scan as logged, not a stop the robot never made
         return dataclasses.replace(
             scans,
-            times=scans.times[keep] + rep * gap[keep] / held[keep],
+            times=scans.times[keep],
             ranges=np.where(ranges > 0.0, ranges, np.nan),
             poses=scans.poses[keep],
             odom_poses=scans.odom_poses[keep],
