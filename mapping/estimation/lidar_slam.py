@@ -119,8 +119,8 @@ class LidarSlamConfig:
     surface_jump_m: float = 0.10  # m; neighbours whose ranges differ by less than this
     surface_jump_rel: float = 0.10  # plus this fraction of the range are one surface
     scans_per_submap: int = 30  # scans in a finished submap (two active submaps, offset by half)
-    insert_min_step_m: float = 0.2  # m; a scan enters the submaps (and searches for loops) only after this
-    insert_min_turn_deg: float = 1.0  # much motion or this much turn since the last scan that did (0, 0: every scan)
+    insert_min_step_m: float = 0.1  # m; a scan enters the submaps (and searches for loops) only after this
+    insert_min_turn_deg: float = 0.5  # much motion or this much turn since the last scan that did (0, 0: every scan)
     refine_half_scans: float = 5.0  # scans; the refinement field is one half on a surface seen by this many
     # gate
     gate: str = "none"  # "euclidean" (the paper's test against the previous scan) or "none"
@@ -463,7 +463,7 @@ class LidarSlam:
         if moved and len(self.active[0]) >= cfg.scans_per_submap:
             self.active[0].finish()
             self.active.pop(0)
-        search_loops = moved and self._n_inserted % cfg.loop_every == 0
+        search_loops = moved and k % cfg.loop_every == 0
         anchor = self._last_inserted  # (scan, front-end pose) of the last scan that entered the submaps
         if moved:
             self._n_inserted += 1
@@ -506,7 +506,12 @@ class LidarSlam:
         This is Cartographer's motion filter (its 2D defaults are 0.2 m and 1 deg, ``trajectory_builder_2d``):
         a robot that stands still, or a log recorded at the sensor's full rate, would fill a submap with
         copies of one view and search the same loops again and again. Every scan is still matched and is a
-        node of the graph, its front-end edge from the last scan that entered the submaps.
+        node of the graph, its front-end edge from the last scan that entered the submaps. The bounds are
+        half Cartographer's: a standing robot's matches move by their noise (millimetres, a tenth of a
+        degree), and a log kept at a SLAM run's updates has a scan closer than that to the one before only
+        by that run's own noise (the slowest of the shared logs' steps: 0.94 deg on Intel, 0.14 m on
+        acapulco). Loop searches keep their schedule by scan number (every ``loop_every``-th scan, when it
+        enters the submaps), so a scan the filter passes by changes no other scan's search.
         """
         if self._last_inserted is None:
             return True
