@@ -345,6 +345,22 @@ def _bilinear_corner(x, y, io, jo, res):  # pragma: no cover - compiled
     return gi - io, gj - jo, gx - gi, gy - gj
 
 
+@njit(cache=True, inline="always")
+def _add_moments(K, G, j, i, b, dx, dy):  # pragma: no cover - compiled
+    """Add weight ``b`` at offset ``(dx, dy)`` from cell ``(i, j)``'s centre to the cell's weight ``K`` and its first
+    and second moments ``G``. ``G`` is not zeroed beforehand (only ``K`` is): a cell's moments start at its first
+    point with weight (while ``K`` is 0, every earlier term was 0 too, so this is the same sum)."""
+    if K[j, i] == 0.0:
+        for c in range(5):
+            G[j, i, c] = 0.0
+    K[j, i] += b
+    G[j, i, 0] += b * dx
+    G[j, i, 1] += b * dy
+    G[j, i, 2] += b * dx * dx
+    G[j, i, 3] += b * dx * dy
+    G[j, i, 4] += b * dy * dy
+
+
 @njit(cache=True)
 def _bin_moments(px, py, w, io, jo, res, K, G):  # pragma: no cover - compiled
     """Accumulate per cell the bilinear weight (``K``, zeroed) and its first and second moments about the cell's
@@ -358,19 +374,7 @@ def _bin_moments(px, py, w, io, jo, res, K, G):  # pragma: no cover - compiled
                 j = j0 + dj
                 if 0 <= i < W and 0 <= j < H:
                     b = w[p] * (ax if di else 1.0 - ax) * (ay if dj else 1.0 - ay)
-                    dx = px[p] - ((i + io) + 0.5) * res
-                    dy = py[p] - ((j + jo) + 0.5) * res
-                    if K[j, i] == 0.0:
-                        # G is not zeroed beforehand (only K is): a cell's moments start at its first point with
-                        # weight (while K is 0, every earlier term was 0 too, so this is the same sum)
-                        for c in range(5):
-                            G[j, i, c] = 0.0
-                    K[j, i] += b
-                    G[j, i, 0] += b * dx
-                    G[j, i, 1] += b * dy
-                    G[j, i, 2] += b * dx * dx
-                    G[j, i, 3] += b * dx * dy
-                    G[j, i, 4] += b * dy * dy
+                    _add_moments(K, G, j, i, b, px[p] - ((i + io) + 0.5) * res, py[p] - ((j + jo) + 0.5) * res)
 
 
 @njit(cache=True)
@@ -382,24 +386,8 @@ def _cell_gaussians(K, G, io, jo, res, sigma):  # pragma: no cover - compiled
     line = math.sqrt(2.0 * math.pi) * sigma  # a line's peak, times this, is its weight per metre
     for j in range(H):
         for i in range(W):
-            S0 = K[j, i]
-            if S0 <= 0.0:
-                K[j, i] = 0.0
-                continue
-            mx = G[j, i, 0] / S0
-            my = G[j, i, 1] / S0
-            sxx = max(G[j, i, 2] / S0 - mx * mx, 0.0) + s2
-            syy = max(G[j, i, 4] / S0 - my * my, 0.0) + s2
-            sxy = G[j, i, 3] / S0 - mx * my
-            det = sxx * syy - sxy * sxy
-            half_tr = 0.5 * (sxx + syy)
-            widest = max(widest, half_tr + math.sqrt(max(half_tr * half_tr - det, 0.0)))
-            K[j, i] = S0 * line / (2.0 * math.pi * math.sqrt(det))
-            G[j, i, 0] = ((i + io) + 0.5) * res + mx
-            G[j, i, 1] = ((j + jo) + 0.5) * res + my
-            G[j, i, 2] = syy / det
-            G[j, i, 3] = -sxy / det
-            G[j, i, 4] = sxx / det
+            # in place: _cell_gaussian reads the cell's moments before it writes the cell
+            widest = max(widest, _cell_gaussian(K, G, K, G, j, i, io, jo, res, s2, line))
     return widest
 
 
@@ -937,17 +925,7 @@ def _insert_points(px, py, w, io, jo, res, n, K, G, mark, tick, ti, tj):  # prag
                 if 0 <= i < W and 0 <= j < H:
                     b = w[p] * (ax if di else 1.0 - ax) * (ay if dj else 1.0 - ay)
                     n[j, i] += b
-                    dx = px[p] - ((i + io) + 0.5) * res
-                    dy = py[p] - ((j + jo) + 0.5) * res
-                    if K[j, i] == 0.0:
-                        for c in range(5):
-                            G[j, i, c] = 0.0
-                    K[j, i] += b
-                    G[j, i, 0] += b * dx
-                    G[j, i, 1] += b * dy
-                    G[j, i, 2] += b * dx * dx
-                    G[j, i, 3] += b * dx * dy
-                    G[j, i, 4] += b * dy * dy
+                    _add_moments(K, G, j, i, b, px[p] - ((i + io) + 0.5) * res, py[p] - ((j + jo) + 0.5) * res)
                     if mark[j, i] != tick:
                         mark[j, i] = tick
                         ti[m] = i
