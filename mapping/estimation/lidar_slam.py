@@ -17,10 +17,14 @@ Front end (local SLAM), per scan:
    stay out of the submaps. Off by default: with a metre between scans, parallax makes the
    previous scan a poor prediction of the next, and the gate would keep most new surfaces out.
 4. Insertion into the two active submaps. A submap holds ``scans_per_submap`` scans; a new one
-   starts every half of that, so a scan is always matched against a submap that covers it.
+   starts every half of that, so a scan is always matched against a submap that covers it. A scan
+   that moved less than ``insert_min_step_m`` and turned less than ``insert_min_turn_deg`` since the
+   last inserted one is not inserted (a motion filter, as Cartographer's): a standing robot does
+   not fill its submaps with copies of one view.
 
 Back end: every scan is a node of the pose graph (:class:`mapping.estimation.pose_graph.PoseGraph`);
-consecutive nodes are joined by the front end's motion. With ``submap_nodes`` (off by default: tried
+consecutive nodes are joined by the front end's motion (a scan the motion filter passed by, and the
+scan after it, from the last inserted scan). With ``submap_nodes`` (off by default: tried
 and not kept, docs/real_logs.md, "Scan-to-submap constraints") each submap is a node too, joined to
 each scan inserted in it by the scan's pose in the submap's frame (Hess et al. 2016, Sec. V), and a
 closure joins the matched scan to the node of the submap it matched. Scans are matched against the finished
