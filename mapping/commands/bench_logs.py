@@ -14,6 +14,7 @@ same paths, docs/cluster.md).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 from typing import Any
@@ -242,21 +243,13 @@ def variant_scans(scans, variant: str | None):
     The reference poses stay the log's own at the scans kept, so every variant is scored the way
     the log as read is.
     """
-    import dataclasses
-
     import numpy as np
 
     if variant is None:
         return scans
     if variant == "every-2nd-scan":
         keep = np.arange(0, len(scans), 2)
-        return dataclasses.replace(
-            scans,
-            times=scans.times[keep],
-            ranges=scans.ranges[keep],
-            poses=scans.poses[keep],
-            odom_poses=scans.odom_poses[keep],
-        )
+        return _scans_at(scans, keep, scans.ranges[keep])
     if variant == "range-10m":
         ranges = np.where(scans.ranges > 10.0, np.nan, scans.ranges)
         return dataclasses.replace(scans, ranges=ranges, max_range=min(scans.max_range, 10.0))
@@ -270,18 +263,19 @@ def variant_scans(scans, variant: str | None):
         ranges[rep > 0] += rng.normal(0.0, 0.01, ranges[rep > 0].shape)
         # the held scans keep the time of the scan they hold: a metric that looks poses up by time (the
         # relations, GMapping's particles) then scores the scan as logged, not a stop the robot never made
-        return dataclasses.replace(
-            scans,
-            times=scans.times[keep],
-            ranges=np.where(ranges > 0.0, ranges, np.nan),
-            poses=scans.poses[keep],
-            odom_poses=scans.odom_poses[keep],
-        )
+        return _scans_at(scans, keep, np.where(ranges > 0.0, ranges, np.nan))
     if variant == "noise-2cm":
         rng = np.random.default_rng(VARIANT_SEED)
         noisy = scans.ranges + rng.normal(0.0, 0.02, scans.ranges.shape)
         return dataclasses.replace(scans, ranges=np.where(noisy > 0.0, noisy, np.nan))
     raise ConfigError(f"--variant {variant!r}: use one of {', '.join(sorted(SLAM_VARIANTS))}")
+
+
+def _scans_at(scans, keep, ranges):
+    """Scans ``keep`` (indices, in order, repeats allowed) of ``scans``, with ``ranges`` for them."""
+    return dataclasses.replace(
+        scans, times=scans.times[keep], ranges=ranges, poses=scans.poses[keep], odom_poses=scans.odom_poses[keep]
+    )
 
 
 def slam_log_row(

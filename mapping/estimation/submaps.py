@@ -262,11 +262,16 @@ def _blurred(
 
     The factor makes a straight line of cells holding ``lambda`` each peak at ``lambda`` across it.
     """
-    s = sigma / resolution
-    k = 2 * math.ceil(4.0 * s) + 1
+    s, k, scale = _blur_kernel(resolution, sigma)
     out = cv2.GaussianBlur(grid, (k, k), s, dst=out, borderType=cv2.BORDER_CONSTANT)
-    out *= math.sqrt(2.0 * math.pi) * s
+    out *= scale
     return out
+
+
+def _blur_kernel(resolution: float, sigma: float) -> tuple[float, int, float]:
+    """The blur of :func:`_blurred`: its std in cells, its kernel's side (to 4 std) and its width factor."""
+    s = sigma / resolution
+    return s, 2 * math.ceil(4.0 * s) + 1, math.sqrt(2.0 * math.pi) * s
 
 
 SURFACE_SUPPORT = 9.0  # squared Mahalanobis radius (3 std) where a cell's Gaussian is tapered to zero
@@ -1091,9 +1096,7 @@ class _LiveFields:
         self.tick = 0
         self.pyramid: FieldPyramid | None = None
         self.builds = self.grows = self.adds = 0  # how each sync went (whole builds, grown grids, added scans)
-        s = self.sigma / self.res  # the blur of _blurred
-        self.ksize = 2 * math.ceil(4.0 * s) + 1
-        self.scale = math.sqrt(2.0 * math.pi) * s
+        self.blur_std, self.ksize, self.scale = _blur_kernel(self.res, self.sigma)  # in cells
 
     def release(self) -> None:
         """Every array back to the pool."""
@@ -1237,13 +1240,14 @@ class _LiveFields:
         cc = np.empty(total, dtype=np.int64)
         k = 0
         fell = False
-        s = self.sigma / self.res
         for r0, r1, c0, c1 in regions:
             # the blur's input: the region plus its reach in rows and a whole chunk in columns (the row filter's
             # lanes start where a whole grid's do; a cell a chunk from the call's end is never in its tail)
             a0, a1 = max(r0 - reach, 0), min(r1 + reach, H)
             b0, b1 = max(c0 - BLUR_CHUNK, 0), min(c1 + BLUR_CHUNK, W)
-            B = cv2.GaussianBlur(o[a0:a1, b0:b1], (self.ksize, self.ksize), s, borderType=cv2.BORDER_CONSTANT)
+            B = cv2.GaussianBlur(
+                o[a0:a1, b0:b1], (self.ksize, self.ksize), self.blur_std, borderType=cv2.BORDER_CONSTANT
+            )
             k = _field_region(B, a0, b0, r0, r1, c0, c1, self.scale, FIELD_CEILING, M, P0, pad, cr, cc, k)
             if k < 0:  # every region is still written into M; the list is of no use any more
                 fell, k = True, 0
