@@ -444,9 +444,6 @@ class LidarSlam:
         motion = relative(self.local[-1], pose) if k else np.zeros(3)
         labels = self._gate(r, a, motion)
         self._prev = (r, labels)
-        keep = np.isin(labels, self._inserted) & (r >= cfg.min_range_m) & (r <= cfg.max_range_m)
-        surf, weights = surface_points(r, a, keep, cfg.surface_spacing_m, cfg.surface_jump_m, cfg.surface_jump_rel)
-        static_pts = self._world(pose, surf)
         moved = self._moved(pose)
         created = moved and self._n_inserted % max(1, cfg.scans_per_submap // 2) == 0
         if created:
@@ -462,8 +459,12 @@ class LidarSlam:
                     self.graph.add_submap_link(prev.index, sm.index, relative(prev.anchor_pose, pose), link_cov)
                     self._chain_cov = np.zeros((3, 3))
         inserted = list(self.active) if moved else []
-        for sm in inserted:
-            sm.insert(k, static_pts, weights)
+        if moved:  # the scan's surface points, in the front end's frame, into every active submap
+            keep = np.isin(labels, self._inserted) & (r >= cfg.min_range_m) & (r <= cfg.max_range_m)
+            surf, weights = surface_points(r, a, keep, cfg.surface_spacing_m, cfg.surface_jump_m, cfg.surface_jump_rel)
+            static_pts = self._world(pose, surf)
+            for sm in inserted:
+                sm.insert(k, static_pts, weights)
         if moved and len(self.active[0]) >= cfg.scans_per_submap:
             self.active[0].finish()
             self.active.pop(0)
