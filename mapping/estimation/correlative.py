@@ -30,7 +30,9 @@ from mapping.core.jit_cache import drop_stale_kernels
 __all__ = [
     "CorrelativeConfig",
     "FieldPyramid",
+    "FreeSpace",
     "LikelihoodField",
+    "cast_free_space",
     "correlative_match",
     "field_pyramid",
     "likelihood_field",
@@ -469,6 +471,8 @@ def pyramid_match(
     weights: NDArray[np.float64] | None = None,
     across_sigma_m: float | None = None,
     arc: tuple[float, float, float, float, float] | None = None,
+    free: FreeSpace | None = None,
+    free_weight: float = 0.0,
 ) -> tuple[NDArray[np.float64], float]:
     """The same search as :func:`correlative_match` (same score, window and prior), by best-first branch and bound on every level.
 
@@ -478,6 +482,14 @@ def pyramid_match(
     of its turn (the direction at half the turn: a wheeled robot moves along an arc, and a turn on
     the spot moves it little) and ``s = sigma0 + sigma_per_m |a|`` with ``a`` its length along the
     chord. The factor is at most 1, so the blocks' bounds stay bounds.
+
+    With ``free`` (the map's observed free space, :func:`cast_free_space`) and ``free_weight > 0``
+    each return (a positive point) also costs ``free_weight * w_i * E(x_i) (1 - L(x_i))``, ``E``
+    the evidence that its cell is free (the map's beams crossed it) and ``L`` the field: a return
+    where the map has seen free space, away from its surfaces, contradicts the map, and one in
+    space the map has not seen costs nothing (Thrun, Burgard and Fox, *Probabilistic Robotics*,
+    2005, Sec. 9.2, the misses of an occupancy grid). The cost only lowers a pose's score, so it
+    is applied at the leaves, as the negative weights are, and the bounds stay bounds.
 
     With ``across_sigma_m`` the prior on the translation is anisotropic: ``cfg.prior_sigma_m``
     along the predicted heading and ``across_sigma_m`` (at most that) across it, i.e.
@@ -534,10 +546,141 @@ def pyramid_match(
         math.cos(pose[2]),
         math.sin(pose[2]),
         np.zeros(5) if arc is None else np.asarray(arc, dtype=np.float64),
+        *_free_lookup(pyramid, free, free_weight),
     )
     if score < cfg.min_score:
         return pose, float(score)
     return _window_pose(pose, res, n, thetas, k, i, j), float(score)
+
+
+@dataclass
+class FreeSpace:
+    """The evidence that each cell is free, from the beams of a map's scans (:func:`cast_free_space`).
+
+    ``E[r, c] = 1 - exp(-n)`` for a cell crossed by ``n`` beams' free stretches (each beam one
+    independent observation); 0 where no beam passed (unknown). Cell ``(r, c)`` is the lattice
+    cell ``(cell0[0] + c, cell0[1] + r)`` of the grids every field shares (corner at ``cell * res``).
+    """
+
+    E: NDArray[np.float32]  # (H, W) in [0, 1)
+    cell0: tuple[int, int]  # lattice (column, row) of cell (0, 0)
+    resolution: float  # m per cell
+
+
+def cast_free_space(
+    free: FreeSpace | None,
+    pose: NDArray[np.float64],
+    points_xy: NDArray[np.float64],
+    clearance_m: float,
+    resolution: float,
+) -> FreeSpace:
+    """``free`` (or a new grid) with the free stretches of one scan's beams added: the sensor at ``pose``, the
+    returns ``points_xy`` (robot frame).
+
+    A return is the first surface along its beam, so the beam's stretch from the sensor to
+    ``clearance_m`` short of the return is free (the clearance keeps the range noise and the
+    field's blur out of it). Each cell the stretch crosses (sampled every half cell) gets one more
+    observation: ``E <- 1 - (1 - E) exp(-1)``.
+    The grid grows, by whole cells of the lattice, to hold every stretch.
+    """
+    pts = np.asarray(points_xy, dtype=np.float64)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    res = float(resolution)
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    pts = pts[r > clearance_m]
+    if free is None:
+        free = FreeSpace(np.zeros((1, 1), np.float32), (math.floor(pose[0] / res), math.floor(pose[1] / res)), res)
+    if pts.shape[0] == 0:
+        return free
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    ex = np.concatenate([[pose[0]], pose[0] + c * pts[:, 0] - s * pts[:, 1]])
+    ey = np.concatenate([[pose[1]], pose[1] + s * pts[:, 0] + c * pts[:, 1]])
+    i0, j0 = math.floor(ex.min() / res) - 1, math.floor(ey.min() / res) - 1
+    i1, j1 = math.floor(ex.max() / res) + 2, math.floor(ey.max() / res) + 2
+    H, W = free.E.shape
+    fi, fj = free.cell0
+    if i0 < fi or j0 < fj or i1 > fi + W or j1 > fj + H:
+        # grown with room on every side it grew to (a submap's scans move on): as much again as the scan's extent
+        mi, mj = i1 - i0, j1 - j0
+        ni0 = min(fi, i0 - mi) if i0 < fi else fi
+        nj0 = min(fj, j0 - mj) if j0 < fj else fj
+        ni1 = max(fi + W, i1 + mi) if i1 > fi + W else fi + W
+        nj1 = max(fj + H, j1 + mj) if j1 > fj + H else fj + H
+        E = np.zeros((nj1 - nj0, ni1 - ni0), np.float32)
+        E[fj - nj0 : fj - nj0 + H, fi - ni0 : fi - ni0 + W] = free.E
+        free = FreeSpace(E, (ni0, nj0), res)
+    _cast_free(
+        free.E,
+        np.ascontiguousarray(pts[:, 0]),
+        np.ascontiguousarray(pts[:, 1]),
+        float(pose[0]),
+        float(pose[1]),
+        float(pose[2]),
+        res,
+        free.cell0[0],
+        free.cell0[1],
+        float(clearance_m),
+        0.5 * res,
+    )
+    return free
+
+
+@njit(cache=True)
+def _cast_free(E, px, py, x0, y0, theta, res, ci, cj, clearance, dt):  # pragma: no cover - compiled
+    # one more observation in every cell each beam's free stretch crosses (once per beam and cell)
+    H, W = E.shape
+    keep = math.exp(-1.0)
+    c, s = math.cos(theta), math.sin(theta)
+    for b in range(px.shape[0]):
+        r = math.sqrt(px[b] * px[b] + py[b] * py[b])
+        dx = (c * px[b] - s * py[b]) / r
+        dy = (s * px[b] + c * py[b]) / r
+        steps = math.floor((r - clearance) / dt)
+        last_r, last_c = -1, -1
+        for q in range(steps + 1):
+            t = q * dt
+            col = math.floor((x0 + t * dx) / res) - ci
+            row = math.floor((y0 + t * dy) / res) - cj
+            if row == last_r and col == last_c:
+                continue
+            last_r, last_c = row, col
+            if 0 <= row < H and 0 <= col < W:
+                E[row, col] = 1.0 - (1.0 - E[row, col]) * keep
+
+
+_NO_FREE = np.zeros((1, 1), dtype=np.float32)  # the unused free-space grid of _best_first
+
+
+def _free_lookup(
+    pyramid: FieldPyramid, free: FreeSpace | None, weight: float
+) -> tuple[NDArray[np.float32], int, int, float]:
+    """The free-space grid for :func:`_best_first`, the offset of its cells from the pyramid's level 0 (columns,
+    rows) and its weight; weight 0 without one."""
+    if free is None or weight <= 0.0:
+        return _NO_FREE, 0, 0, 0.0
+    if abs(free.resolution - pyramid.resolution) > 1e-12 * pyramid.resolution:
+        raise ValueError("pyramid_match: the free-space grid and the pyramid have different cells")
+    pi = round(pyramid.origin[0] / pyramid.resolution)  # the lattice cell of level 0's cell (0, 0)
+    pj = round(pyramid.origin[1] / pyramid.resolution)
+    return free.E, pi - free.cell0[0], pj - free.cell0[1], float(weight)
+
+
+@njit(cache=True)
+def _free_sum(L, E, ix, iy, w, n_pos, i, j, di, dj):  # pragma: no cover - compiled
+    # the weighted sum over the positive points, shifted by (i, j) cells, of E (1 - L): their free-space evidence
+    H, W = L.shape
+    HE, WE = E.shape
+    total = 0.0
+    for p in range(n_pos):
+        r = iy[p] + j
+        c = ix[p] + i
+        re, ce = r + dj, c + di
+        if 0 <= re < HE and 0 <= ce < WE:
+            e = E[re, ce]
+            if e > 0.0:
+                v = L[r, c] if (0 <= r < H and 0 <= c < W) else 0.0
+                total += w[p] * e * (1.0 - min(v, 1.0))
+    return total
 
 
 @njit(cache=True)
@@ -694,7 +837,7 @@ def _box_prior_q(x0, x1, y0, y1, wt, wc, ch, sh, use_arc, arc, cph, sph, cv, sv)
 
 @njit(cache=True)
 def _best_first(
-    P, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, wt, wr, wc, ch, sh0, arc
+    P, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, wt, wr, wc, ch, sh0, arc, E, di, dj, fw
 ):  # pragma: no cover - compiled
     depth = P.shape[0] - 1
     N = px.shape[0]
@@ -778,6 +921,9 @@ def _best_first(
                             _cells_range(px, py, thetas[k], base_x, base_y, res, ix_all[k], iy_all[k], n_pos, N)
                             whole[k] = True
                         total = _continue_sum(P[0], ix_all[k], iy_all[k], w, n_pos, N, i, j, total)
+                        if fw > 0.0 and total * prior > best:
+                            # returns where the map saw free space: only lowers the score (the bounds stay bounds)
+                            total -= fw * _free_sum(P[0], E, ix_all[k], iy_all[k], w, n_pos, i, j, di, dj)
                         if total * prior > best:
                             best, bk, bi, bj = total * prior, k, i, j
                     continue

@@ -110,7 +110,10 @@ class LidarSlamConfig:
     range_weight_power: float = 1.0  # points weigh range^this (1: each beam counts the surface it spans)
     free_space_weight: float = 0.5  # weight of the beam samples that must not lie on a wall (0: off)
     free_space_fractions: tuple[float, ...] = (0.25, 0.5, 0.75)  # where along each beam they are sampled
-    free_space_clearance_m: float = 0.3  # m; samples nearer their return than this are left out
+    free_space_clearance_m: float = 0.3  # m; samples nearer their return than this are left out (and the submap's free stretches end this short of their returns)
+    observed_free_weight: float = (
+        0.5  # weight of a return where the submap's beams saw free space, against one on a surface (0: off)
+    )
     max_points: int = 400  # the scan is subsampled in beam order to at most this many points for the search
     # front end: refinement
     translation_weight: float = 0.02  # 1/m; pull of the refinement towards the prediction (per unit misfit)
@@ -222,6 +225,7 @@ class LidarSlamConfig:
             "odometry_kernel_scale",
             "free_space_weight",
             "free_space_clearance_m",
+            "observed_free_weight",
             "range_weight_power",
             "surface_jump_m",
             "surface_jump_rel",
@@ -434,7 +438,10 @@ class LidarSlam:
             if cfg.arc_sigma_m > 0.0:
                 v = relative(self.local[-1], pred)
                 arc = (float(v[0]), float(v[1]), float(v[2]), cfg.arc_sigma_m, cfg.arc_sigma_per_m)
-            coarse, _ = pyramid_match(pyr, pred, sp, self._search, sw, cfg.prior_sigma_across_m, arc)
+            free = target.free_space() if cfg.observed_free_weight > 0.0 else None
+            coarse, _ = pyramid_match(
+                pyr, pred, sp, self._search, sw, cfg.prior_sigma_across_m, arc, free, cfg.observed_free_weight
+            )
             pose, score, H = refine_pose(
                 target.surface_field(), coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
             )
@@ -463,8 +470,9 @@ class LidarSlam:
             keep = np.isin(labels, self._inserted) & (r >= cfg.min_range_m) & (r <= cfg.max_range_m)
             surf, weights = surface_points(r, a, keep, cfg.surface_spacing_m, cfg.surface_jump_m, cfg.surface_jump_rel)
             static_pts = self._world(pose, surf)
+            sensor = (pose, pts, cfg.free_space_clearance_m) if cfg.observed_free_weight > 0.0 else None
             for sm in inserted:
-                sm.insert(k, static_pts, weights)
+                sm.insert(k, static_pts, weights, sensor)
         if moved and len(self.active[0]) >= cfg.scans_per_submap:
             self.active[0].finish()
             self.active.pop(0)

@@ -33,7 +33,15 @@ from numba import njit
 from numpy.typing import NDArray
 
 from mapping.core.jit_cache import drop_stale_kernels
-from mapping.estimation.correlative import FieldPyramid, LikelihoodField, _block_max, field_pyramid, raise_pyramid
+from mapping.estimation.correlative import (
+    FieldPyramid,
+    FreeSpace,
+    LikelihoodField,
+    _block_max,
+    cast_free_space,
+    field_pyramid,
+    raise_pyramid,
+)
 
 FIELD_CEILING = 1.0  # the field is linear in the blurred occupancy up to one wall's worth, then flat
 
@@ -1315,13 +1323,24 @@ class Submap:
         self._centre: NDArray[np.float64] | None = None
         self._pool = BufferPool() if pool is None else pool  # arrays the fields are built into
         self._live: _LiveFields | None = None  # the fields while the submap takes scans, once asked for
+        self._free: FreeSpace | None = None  # the free space its scans' beams crossed (while active)
         self.finished = False
 
     def __len__(self) -> int:
         return len(self.scans)
 
-    def insert(self, scan: int, points_world: NDArray[np.float64], weights: NDArray[np.float64]) -> None:
-        """Add scan ``scan``'s points (front end's frame) with their splat weights."""
+    def insert(
+        self,
+        scan: int,
+        points_world: NDArray[np.float64],
+        weights: NDArray[np.float64],
+        sensor: tuple[NDArray[np.float64], NDArray[np.float64], float] | None = None,
+    ) -> None:
+        """Add scan ``scan``'s points (front end's frame) with their splat weights. ``sensor``: the scan's pose,
+        its returns (robot frame) and a clearance (m), whose beams' free stretches go into :meth:`free_space`."""
+        if sensor is not None and not self.finished:
+            pose, returns, clearance = sensor
+            self._free = cast_free_space(self._free, pose, returns, clearance, self.resolution)
         pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 2)
         w = np.asarray(weights, dtype=np.float64).reshape(-1)
         self.scans.append(int(scan))
@@ -1383,6 +1402,7 @@ class Submap:
         submaps and of the few that loop searches keep, whatever its length.
         """
         self.finished = True
+        self._free = None  # only the front end, which matches against active submaps, reads it
         self._release_fields()
         self._xy = self._xy[: self._count].copy()  # no spare capacity
         self._w = self._w[: self._count].copy()
@@ -1452,6 +1472,10 @@ class Submap:
             out = self._pool.take("P", shape, np.float32)
             self._pyramid = field_pyramid(f.M, f.origin, f.resolution, int(depth), out)
         return self._pyramid
+
+    def free_space(self) -> FreeSpace | None:
+        """The free space the beams of the scans inserted with a ``sensor`` crossed (None before any; dropped when finished)."""
+        return self._free
 
     def centre(self) -> NDArray[np.float64]:
         """The mean position of the submap's scans' points, front end's frame (``(2,)``; cached until the next insertion)."""
