@@ -48,29 +48,30 @@ def test_free_space_marks_a_beams_free_stretch_and_neither_the_surface_nor_what_
     np.testing.assert_allclose(grown.E[row + dj, (lcol > -4.65) & (lcol < 0.95)], one, rtol=1e-6)
 
 
-def test_a_return_costs_its_free_space_evidence_only_away_from_the_surfaces():
-    # the free space of a beam along y = 2.5 m; a surface across it at x = 3 m (seen later, a door that
-    # closed): a return on the surface costs nothing, one in the free stretch costs the evidence, one in
-    # space no beam crossed costs nothing
+def test_the_score_keeps_the_share_of_returns_the_free_space_does_not_contradict():
+    # a beam's free stretch along y = 2.5 m, and a surface across it at x = 3 m (seen later: a door that
+    # closed); three returns on the surface and a fourth: on the surface it costs nothing (a surface's cells
+    # carry no evidence), in the free stretch it costs its evidence, in space no beam crossed nothing
     res = 0.05
     L = np.zeros((100, 160), np.float32)
-    L[:, 60] = 1.0  # x = 3.0 m
+    L[40:61, 60] = 1.0  # x = 3.0 m, y = 2.0-3.05 m
     pyr = field_pyramid(L, (0.0, 0.0), res, 3)
     free = cast_free_space(None, np.array([1.0, 2.5, 0.0]), np.array([[6.0, 0.0]]), 0.3, res)
-    cfg = CorrelativeConfig(enabled=True, linear_window_m=0.05, angular_window_deg=0.0, resolution_m=res)
-    cfg.min_score = 0.0
+    cfg = CorrelativeConfig(
+        enabled=True, linear_window_m=0.05, angular_window_deg=0.0, resolution_m=res, max_points=10, min_score=0.0
+    )
     one = 1.0 - math.exp(-1.0)
-    for x, expect in ((3.02, 1.0), (4.02, -0.5 * one), (4.02 - 3.0, 0.0)):
-        # three returns at one spot (the search needs three points); the window holds only the prediction's cell
-        pts = np.array([[x, 2.52 if x > 2.0 else 0.52]] * 3)
-        _, score = pyramid_match(pyr, np.zeros(3), pts, cfg, free=free, free_weight=0.5)
-        best = max(score, 0.0)  # a search keeps the prediction's cell with 0 when nothing scores above 0
-        assert best == pytest.approx(max(expect, 0.0), abs=1e-6)
+    wall = [[3.02, 2.02], [3.02, 2.52], [3.02, 3.02]]
+    for fourth, expect in (([3.02, 2.62], 1.0), ([4.02, 2.52], 0.75 * (1.0 - 0.5 * one / 4)), ([4.02, 0.52], 0.75)):
+        pts = np.array([*wall, fourth])
+        got, score = pyramid_match(pyr, np.zeros(3), pts, cfg, free=free, free_weight=0.5)
+        assert np.array_equal(got, np.zeros(3))  # every other cell of the window moves the three off the surface
+        assert score == pytest.approx(expect, rel=1e-6)
 
 
 def _brute_force_free(L, F, fw, res, pose, pts, w, window_m, deg, step_deg, sigma_m, sigma_deg):
-    """Every rotation and cell of the window: (sum of the weighted field - fw * the positive points' free
-    evidence) times the isotropic prior, the best of them."""
+    """Every rotation and cell of the window: the sum of the weighted field times (1 - fw * the mean free-space
+    evidence of the positive points) times the isotropic prior, the best of them."""
     n = math.ceil(window_m / res)
     wn = w / w[w > 0].sum()
     best = -np.inf
@@ -83,7 +84,7 @@ def _brute_force_free(L, F, fw, res, pose, pts, w, window_m, deg, step_deg, sigm
                 r, cc = by + j, bx + i
                 ok = (r >= 0) & (r < L.shape[0]) & (cc >= 0) & (cc < L.shape[1])
                 v = float(np.sum(wn[ok] * L[r[ok], cc[ok]]))
-                v -= fw * float(np.sum((wn * (w > 0))[ok] * F[r[ok], cc[ok]]))
+                v *= 1.0 - fw * float(np.sum(F[r[ok & (w > 0)], cc[ok & (w > 0)]])) / np.count_nonzero(w > 0)
                 ox, oy = (i - n) * res, (j - n) * res
                 rot = 0.5 * (th - pose[2]) ** 2 / math.radians(sigma_deg) ** 2
                 v *= math.exp(-0.5 * (ox * ox + oy * oy) / sigma_m**2 - rot)
@@ -91,7 +92,7 @@ def _brute_force_free(L, F, fw, res, pose, pts, w, window_m, deg, step_deg, sigm
     return best
 
 
-@pytest.mark.parametrize("free_weight", [0.2, 0.5])
+@pytest.mark.parametrize("free_weight", [0.3, 1.0])
 def test_pyramid_search_with_observed_free_space_finds_the_exhaustive_best_pose(rng, free_weight):
     # a random field and a random free-space grid: the penalty, applied at the leaves only, must leave
     # the search exact (the bounds of the positive points stay bounds of the lowered score)
@@ -119,7 +120,20 @@ def test_pyramid_search_with_observed_free_space_finds_the_exhaustive_best_pose(
     free = FreeSpace(E, (-3, -7), res)
     _, plain = pyramid_match(pyr, pose, pts, cfg, w)
     _, score = pyramid_match(pyr, pose, pts, cfg, w, free=free, free_weight=free_weight)
-    expect = _brute_force_free(L, Er * (1.0 - L), free_weight, res, pose, pts, w, 0.5, 6.0, 2.0, 1.5, 20.0)
+    expect = _brute_force_free(
+        L,
+        Er.astype(np.float64) * (1.0 - L.astype(np.float64)),
+        free_weight,
+        res,
+        pose,
+        pts,
+        w,
+        0.5,
+        6.0,
+        2.0,
+        1.5,
+        20.0,
+    )
     assert expect > 0.0 and score == pytest.approx(expect, rel=1e-9)
     assert score < plain  # the evidence is positive wherever the points fall: the penalty is felt
     _, off = pyramid_match(pyr, pose, pts, cfg, w, free=free, free_weight=0.0)
