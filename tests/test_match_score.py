@@ -70,8 +70,8 @@ def test_the_score_keeps_the_share_of_returns_the_free_space_does_not_contradict
 
 
 def _brute_force_free(L, F, fw, res, pose, pts, w, window_m, deg, step_deg, sigma_m, sigma_deg):
-    """Every rotation and cell of the window: the sum of the weighted field times (1 - fw * the mean free-space
-    evidence of the positive points) times the isotropic prior, the best of them."""
+    """Every rotation and cell of the window: the sum of the weighted field times (1 - fw * the weighted mean
+    free-space evidence of the positive points) times the isotropic prior, the best of them."""
     n = math.ceil(window_m / res)
     wn = w / w[w > 0].sum()
     best = -np.inf
@@ -84,7 +84,8 @@ def _brute_force_free(L, F, fw, res, pose, pts, w, window_m, deg, step_deg, sigm
                 r, cc = by + j, bx + i
                 ok = (r >= 0) & (r < L.shape[0]) & (cc >= 0) & (cc < L.shape[1])
                 v = float(np.sum(wn[ok] * L[r[ok], cc[ok]]))
-                v *= 1.0 - fw * float(np.sum(F[r[ok & (w > 0)], cc[ok & (w > 0)]])) / np.count_nonzero(w > 0)
+                pos = ok & (w > 0)
+                v *= 1.0 - fw * float(np.sum(wn[pos] * F[r[pos], cc[pos]]))
                 ox, oy = (i - n) * res, (j - n) * res
                 rot = 0.5 * (th - pose[2]) ** 2 / math.radians(sigma_deg) ** 2
                 v *= math.exp(-0.5 * (ox * ox + oy * oy) / sigma_m**2 - rot)
@@ -100,7 +101,7 @@ def test_pyramid_search_with_observed_free_space_finds_the_exhaustive_best_pose(
     L = rng.random((100, 110)).astype(np.float32) ** 3
     Er = rng.random((100, 110)).astype(np.float32)
     pts = rng.uniform(-1.5, 1.5, (70, 2))
-    w = np.where(np.arange(70) % 3 == 0, -0.4, 1.0)
+    w = np.where(np.arange(70) % 3 == 0, -0.4, rng.uniform(0.5, 2.0, 70))  # the returns weighted unequally
     cfg = CorrelativeConfig(
         enabled=True,
         linear_window_m=0.5,

@@ -484,17 +484,17 @@ def pyramid_match(
     chord. The factor is at most 1, so the blocks' bounds stay bounds.
 
     With ``free`` (the map's observed free space, :func:`cast_free_space`) and ``free_weight > 0``
-    the score is multiplied by ``1 - free_weight * f``, ``f`` the mean over the returns (the
-    positive points) of ``E(x_i) (1 - L(x_i))``: ``E`` the evidence that the return's cell is free
-    (the map's beams crossed it) and ``L`` the field. A return where the map has seen free space,
-    away from its surfaces, contradicts the map; one in space the map has not seen costs nothing
-    (Thrun, Burgard and Fox, *Probabilistic Robotics*, 2005, Sec. 9.2, the misses of an occupancy
-    grid). ``1 - f`` is the share of the scan the map's free space does not contradict, so the
-    factor scales with the fit instead of competing with it: a pose that fits well and has a few
-    returns on a door that closed since the map saw through it keeps most of its score. Each
-    return counts as one observation of its cell, whatever its range (the range weights of the
-    field's term stand for the surface a beam spans; they would let a few far returns on such a
-    door outweigh the rest of the scan). The factor lies in [0, 1] and only lowers a pose's score
+    the score is multiplied by ``1 - free_weight * f``, ``f`` the weighted mean over the returns
+    (the positive points, their weights as in the field's term) of ``E(x_i) (1 - L(x_i))``: ``E``
+    the evidence that the return's cell is free (the map's beams crossed it) and ``L`` the field.
+    A return where the map has seen free space, away from its surfaces, contradicts the map; one
+    in space the map has not seen costs nothing (Thrun, Burgard and Fox, *Probabilistic
+    Robotics*, 2005, Sec. 9.2, the misses of an occupancy grid). ``1 - f`` is the share of the
+    scan the map's free space does not contradict, so the factor scales with the fit instead of
+    competing with it: a pose that fits well and has some returns on a door that closed since the
+    map saw through it keeps most of its score, where a subtracted term of the same weight would
+    drop it below a poorer fit (docs/real_logs.md, "Match score under range noise (session 12,
+    score)"). The factor lies in [0, 1] for ``free_weight <= 1`` and only lowers a pose's score
     (a negative score is never the best), so it is applied at the leaves, as the negative weights
     are, and the bounds stay bounds.
 
@@ -673,8 +673,9 @@ def _free_lookup(
 
 
 @njit(cache=True)
-def _free_sum(L, E, ix, iy, n_pos, i, j, di, dj):  # pragma: no cover - compiled
-    # the mean over the positive points, shifted by (i, j) cells, of E (1 - L): their free-space evidence
+def _free_sum(L, E, ix, iy, w, n_pos, i, j, di, dj):  # pragma: no cover - compiled
+    # the weighted mean over the positive points (their weights sum to 1), shifted by (i, j) cells, of E (1 - L):
+    # their free-space evidence
     H, W = L.shape
     HE, WE = E.shape
     total = 0.0
@@ -686,8 +687,8 @@ def _free_sum(L, E, ix, iy, n_pos, i, j, di, dj):  # pragma: no cover - compiled
             e = E[re, ce]
             if e > 0.0:
                 v = L[r, c] if (0 <= r < H and 0 <= c < W) else 0.0
-                total += e * (1.0 - min(v, 1.0))
-    return total / n_pos
+                total += w[p] * e * (1.0 - min(v, 1.0))
+    return total
 
 
 @njit(cache=True)
@@ -930,7 +931,7 @@ def _best_first(
                         total = _continue_sum(P[0], ix_all[k], iy_all[k], w, n_pos, N, i, j, total)
                         if fw > 0.0 and total * prior > best:
                             # the share of returns the map's free space contradicts: only lowers the score (the bounds stay bounds)
-                            total *= 1.0 - fw * _free_sum(P[0], E, ix_all[k], iy_all[k], n_pos, i, j, di, dj)
+                            total *= 1.0 - fw * _free_sum(P[0], E, ix_all[k], iy_all[k], w, n_pos, i, j, di, dj)
                         if total * prior > best:
                             best, bk, bi, bj = total * prior, k, i, j
                     continue

@@ -111,9 +111,9 @@ class LidarSlamConfig:
     free_space_weight: float = 0.5  # weight of the beam samples that must not lie on a wall (0: off)
     free_space_fractions: tuple[float, ...] = (0.25, 0.5, 0.75)  # where along each beam they are sampled
     free_space_clearance_m: float = 0.3  # m; samples nearer their return than this are left out (and the submap's free stretches end this short of their returns)
-    observed_free_weight: float = (
-        0.5  # weight of a return where the submap's beams saw free space, against one on a surface (0: off)
-    )
+    # the search's score times 1 - this * the (range-weighted) share of the returns that lie where the submap's beams
+    # saw free space (0: off, 1: a scan wholly in such space scores 0); docs/real_logs.md, "Match score under range noise"
+    observed_free_weight: float = 1.0
     max_points: int = 400  # the scan is subsampled in beam order to at most this many points for the search
     # front end: refinement
     translation_weight: float = 0.02  # 1/m; pull of the refinement towards the prediction (per unit misfit)
@@ -225,7 +225,6 @@ class LidarSlamConfig:
             "odometry_kernel_scale",
             "free_space_weight",
             "free_space_clearance_m",
-            "observed_free_weight",
             "range_weight_power",
             "surface_jump_m",
             "surface_jump_rel",
@@ -252,6 +251,8 @@ class LidarSlamConfig:
         for name in ("loop_every", "loop_max_candidates", "optimize_every", "max_points", "loop_confirm_scans"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"slam.{name}={getattr(self, name)}: use at least 1")
+        if not 0.0 <= self.observed_free_weight <= 1.0:
+            raise ConfigError(f"slam.observed_free_weight={self.observed_free_weight!r}: use a weight in [0, 1]")
         if not 0.0 <= self.loop_min_score < 1.0:
             raise ConfigError(f"slam.loop_min_score={self.loop_min_score}: use a mean field value in [0, 1)")
 
