@@ -7,7 +7,10 @@ Front end (local SLAM), per scan:
    heading when there is none (``predict_turn``).
 2. The correlative branch-and-bound search of a window around it on the active submap's field
    (:func:`mapping.estimation.correlative.pyramid_match`, exact on a pyramid of block maxima),
-   under a prior wider along the predicted heading than across it, then the refinement of the
+   under a prior wider along the predicted heading than across it, its score times the share of
+   the scan's returns that do not lie where the submap's own beams saw free space
+   (``observed_free_weight``; the submap casts each inserted scan's beams into
+   :class:`mapping.estimation.correlative.FreeSpace`), then the refinement of the
    best pose to convergence with a weak pull to the prediction
    (:func:`mapping.estimation.submaps.refine_pose`) on the submap's surface field, whose ridge
    lies on the surfaces (:func:`mapping.estimation.submaps.surface_field`; the search field's
