@@ -225,6 +225,40 @@ def test_motion_filter_inserts_a_standing_robot_once(shared_lidar):
     assert len(every.submaps) == 4 and max(k for sm in every.submaps for k in sm.scans) == 59
 
 
+def test_loop_searches_count_inserted_scans_so_a_stop_moves_none(shared_lidar, monkeypatch):
+    # 130 Intel scans, and the same with scan 50 held for 41 more (fresh 1 cm noise): the loop searches, the
+    # submaps they search and the closures they find are the same scans' (by their place in the log), because
+    # the schedule (every 2nd), the separation (60) and the confirmation horizon count inserted scans only
+    import mapping.estimation.lidar_slam as lidar_slam
+
+    ranges, angles, ref = _intel_slice(shared_lidar, n=130)
+    rng = np.random.default_rng(1)
+    held = ranges[50] + rng.normal(0.0, 0.01, (41, ranges.shape[1]))
+    runs = {}
+    real = lidar_slam.match_against_submap
+    for name, log, orig in (
+        ("plain", ranges, np.arange(130)),
+        ("stop", np.vstack([ranges[:51], held, ranges[51:]]), np.r_[np.arange(51), [-1] * 41, np.arange(51, 130)]),
+    ):
+        searched: list[tuple[int, int]] = []
+        current = [0]
+
+        def spy(sm, *args, _orig=orig, _searched=searched, _current=current, **kwargs):
+            _searched.append((int(_orig[_current[0]]), sm.index))
+            return real(sm, *args, **kwargs)
+
+        monkeypatch.setattr(lidar_slam, "match_against_submap", spy)
+        slam = LidarSlam(LidarSlamConfig(), ref[0])
+        for k in range(log.shape[0]):
+            current[0] = k
+            slam.step(log[k], angles)
+        res = slam.finish()
+        runs[name] = (searched, sorted((int(orig[e.i]), int(orig[e.j])) for e in res.loops))
+    assert len(runs["plain"][0]) > 20 and len(runs["plain"][1]) > 0  # the slice closes loops
+    assert all(k >= 0 for k, _ in runs["stop"][0])  # no held scan searched
+    assert runs["stop"] == runs["plain"]
+
+
 @pytest.mark.parametrize("edges", ["inserted", "matched"])
 def test_submap_nodes_join_each_scan_to_its_submaps_and_agree_with_the_front_end(shared_lidar, edges):
     # 50 Intel scans, loop closure off: the graph with submap nodes holds the front end's poses, each scan

@@ -267,3 +267,19 @@ def test_cli_auto_waypoints_fit_a_small_plan(tmp_path, capsys) -> None:
     err = capsys.readouterr().err.strip()
     assert "TrajectoryConfig.waypoints=20" in err and "\n" not in err
     assert not (tmp_path / "x.npz").exists()
+
+
+def test_ate_scores_an_estimate_against_a_simulated_runs_true_poses(run: SimulatedRun, tmp_path, capsys) -> None:
+    from mapping.outputs.export import write_tum
+
+    path = tmp_path / "run.npz"
+    run.save(path)
+    est = run.poses.copy()
+    est[:, 1] += 0.3  # a shift that the alignment removes, and a bump that it cannot
+    est[60, 0] += 0.5
+    write_tum(tmp_path / "est.tum", run.times, est)
+    assert main(["ate", str(tmp_path / "est.tum"), str(path), "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got["count"] == len(run.poses)
+    assert 0.5 * 0.5 / np.sqrt(len(run.poses)) < got["rmse_m"] < 0.5 / np.sqrt(len(run.poses)) + 1e-6
+    assert got["max_m"] == pytest.approx(0.5, abs=0.02)

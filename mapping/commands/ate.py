@@ -1,7 +1,8 @@
 """``euclid-slam ate EST REF``: the SE(2)-aligned absolute trajectory error of an estimate.
 
 The estimate is a TUM file; the reference a TUM file or a log, whose own poses are used (the
-corrected Radish logs carry a SLAM-corrected trajectory; a ``.gfs`` log its GMapping reference).
+corrected Radish logs carry a SLAM-corrected trajectory; a ``.gfs`` log its GMapping reference),
+or a simulated run (``euclid-slam simulate`` ``.npz``), whose true poses are ground truth.
 Poses are paired by time within ``--tolerance``; when the times cannot pair them (logs whose
 time stamps are all equal) and both have the same number of poses, they are paired in order.
 The estimate is moved onto the reference by the rigid motion that minimises the squared
@@ -26,7 +27,9 @@ from mapping.outputs.export import read_tum
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``euclid-slam ate``."""
     parser.add_argument("estimate", metavar="EST", type=Path, help="estimated trajectory (TUM)")
-    parser.add_argument("reference", metavar="REF", type=Path, help="reference trajectory: a TUM file or a log")
+    parser.add_argument(
+        "reference", metavar="REF", type=Path, help="reference trajectory: a TUM file, a log or a simulated run (.npz)"
+    )
     parser.add_argument("--tolerance", type=float, default=1e-3, help="s; largest time difference of a pair")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON (rmse_m, max_m, count)")
 
@@ -34,6 +37,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _reference(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     if path.suffix == ".tum":
         return read_tum(path)
+    if path.suffix == ".npz":  # a simulated run: its true poses score the estimate (the mapping never read them)
+        from sim_lidar.run import SimulatedRun
+
+        run = SimulatedRun.load(path)
+        return np.asarray(run.times, dtype=np.float64), np.asarray(run.poses, dtype=np.float64)
     from mapping.sources.logreader import read_log
 
     lidar_log = read_log(path)

@@ -153,8 +153,10 @@ class LidarSlamConfig:
     loop_to_submap: bool = True  # with submap nodes, a closure joins the submap's node (False: its nearest scan's)
     # loop closure
     loop_closure: bool = True
-    loop_every: int = 2  # scans between loop searches
-    loop_min_separation: int = 60  # scans; a submap is searched only when its last scan is this many scans back
+    # loop closure: the counts of scans below are of scans the motion filter let into the submaps, so a robot that
+    # stands adds none to them (its scans search no loop and move no search of the scans that follow)
+    loop_every: int = 2  # inserted scans between loop searches
+    loop_min_separation: int = 60  # inserted scans; a submap is searched only when its last scan is this many back
     loop_max_distance_m: float = 15.0  # m; submaps whose centre lies farther from the scan are not searched
     loop_max_candidates: int = 3  # nearest finished submaps searched per scan
     loop_window_m: float = 1.0  # m; the search's half window right after a closure
@@ -169,7 +171,7 @@ class LidarSlamConfig:
     loop_sigma_theta_deg: float = 1.0  # deg; and heading std
     loop_effective_points: float = 3.0  # independent points a match counts as: its covariance is mse / this * H^-1
     loop_confirm_scans: int = (
-        40  # scans; a closure enters the graph only once another one within this many scans agrees with it
+        40  # inserted scans; a closure enters the graph only once another one within this many agrees with it
     )
     loop_agree_m: float = 0.15  # m; two closures agree when they place each other's scans within this
     loop_agree_deg: float = 2.0  # deg; and this of heading (through the front end's short motion between them)
@@ -340,6 +342,7 @@ class LidarSlam:
         self._chain_cov = np.zeros((3, 3))  # front-end motion since the last submap's anchor ("matched" edges)
         self._n_inserted = 0  # scans inserted into the submaps so far (the motion filter passes the others by)
         self._last_inserted: tuple[int, NDArray[np.float64]] | None = None  # the last of them: scan, front-end pose
+        self._rank: list[int] = []  # per scan, the scans inserted before it (its own place among them if inserted)
 
     # ------------------------------------------------------------------ helpers
     def _points(self, ranges: NDArray[np.float64], angles: NDArray[np.float64], mask=None) -> NDArray[np.float64]:
@@ -468,7 +471,8 @@ class LidarSlam:
         if moved and len(self.active[0]) >= cfg.scans_per_submap:
             self.active[0].finish()
             self.active.pop(0)
-        search_loops = moved and k % cfg.loop_every == 0
+        search_loops = moved and self._n_inserted % cfg.loop_every == 0
+        self._rank.append(self._n_inserted)
         anchor = self._last_inserted  # (scan, front-end pose) of the last scan that entered the submaps
         if moved:
             self._n_inserted += 1
@@ -515,8 +519,10 @@ class LidarSlam:
         half Cartographer's: a standing robot's matches move by their noise (millimetres, a tenth of a
         degree), and a log kept at a SLAM run's updates has a scan closer than that to the one before only
         by that run's own noise (the slowest of the shared logs' steps: 0.94 deg on Intel, 0.14 m on
-        acapulco). Loop searches keep their schedule by scan number (every ``loop_every``-th scan, when it
-        enters the submaps), so a scan the filter passes by changes no other scan's search.
+        acapulco). Submaps, the loop searches' schedule, the submaps' separation from the scan and the
+        closures' confirmation horizon count the scans that entered (``_rank``), so a stop moves none of
+        the searches after it: counted by scan number, a stop of an odd number of scans would flip which
+        scans search, and its scans would count towards the separation.
         """
         if self._last_inserted is None:
             return True
@@ -545,7 +551,7 @@ class LidarSlam:
         g = compose(self.correction, self.local[k])
         cands = []
         for sm in self.submaps:
-            if not sm.finished or k - sm.scans[-1] < cfg.loop_min_separation:
+            if not sm.finished or self._rank[k] - self._rank[sm.scans[-1]] < cfg.loop_min_separation:
                 continue
             placed = self._placed.get(sm.index)
             if placed is None:  # the anchor's (submap's) graph pose changes only in a solve, which clears these
@@ -588,9 +594,10 @@ class LidarSlam:
             if cfg.submap_nodes and cfg.loop_to_submap:  # the closure joins the node of the submap the scan matched
                 edge.in_submap = edge.relative.copy()
             accepted |= self._confirm(self._nearest_anchor(edge, sm))
-        horizon = k - cfg.loop_confirm_scans
-        self.unconfirmed += sum(1 for e in self._candidates if e.j < horizon and not e.confirmed)
-        self._candidates = [e for e in self._candidates if e.j >= horizon]
+        horizon = self._rank[k] - cfg.loop_confirm_scans
+        rank = self._rank
+        self.unconfirmed += sum(1 for e in self._candidates if rank[e.j] < horizon and not e.confirmed)
+        self._candidates = [e for e in self._candidates if rank[e.j] >= horizon]
         if accepted:
             self.travelled = 0.0
         if self._pending >= cfg.optimize_every:
@@ -648,7 +655,7 @@ class LidarSlam:
         span = 2 * self.config.scans_per_submap  # anchors this close: the front end's motion between them is short
         added = False
         for other in self._candidates:
-            if abs(other.i - edge.i) > span or not self._agree(other, edge):
+            if abs(self._rank[other.i] - self._rank[edge.i]) > span or not self._agree(other, edge):
                 continue
             if self.config.loop_confirm_other_scan and other.j == edge.j:
                 continue
