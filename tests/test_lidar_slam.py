@@ -412,6 +412,7 @@ def test_one_scan_matched_on_two_overlapping_submaps_does_not_confirm_itself():
     # agrees puts them into the graph
     slam = LidarSlam(LidarSlamConfig(loop_closure=False), np.zeros(3))
     slam.local = [np.array([0.1 * k, 0.0, 0.0]) for k in range(130)]
+    slam._rank = list(range(130))  # every scan inserted
     truth = np.array([0.5, 2.0, 0.1])  # the matched scans' true pose, in the frame of scan 0
 
     def closure(i: int, j: int, submap: int) -> LoopEdge:

@@ -146,6 +146,7 @@ def test_two_closures_agree_only_when_they_fit_the_front_ends_motion_between_the
     slam = LidarSlam(LidarSlamConfig(), np.zeros(3))
     # a front end's poses: a straight line, 1 m a scan, with a turn
     slam.local = [np.array([float(k), 0.0, 0.02 * k]) for k in range(80)]
+    slam._rank = list(range(80))  # every scan inserted
     truth = slam.local
 
     def edge(i, j, shift=(0.0, 0.0, 0.0)):
