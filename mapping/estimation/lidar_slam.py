@@ -111,7 +111,8 @@ class LidarSlamConfig:
     free_space_weight: float = 0.5  # weight of the beam samples that must not lie on a wall (0: off)
     free_space_fractions: tuple[float, ...] = (0.25, 0.5, 0.75)  # where along each beam they are sampled
     free_space_clearance_m: float = 0.3  # m; samples nearer their return than this are left out
-    max_points: int = 400  # the scan is subsampled in beam order to at most this many points for the search
+    max_points: int = 250  # the scan is subsampled in beam order to at most this many points for the search (the
+    # refinement takes every point: 200-400 give the same figures on five shared logs, 250 the best on CSAIL and belgioioso)
     # front end: refinement
     translation_weight: float = 0.02  # 1/m; pull of the refinement towards the prediction (per unit misfit)
     rotation_weight: float = 0.02  # 1/rad; and of the heading
