@@ -117,7 +117,8 @@ class LidarSlamConfig:
     # the search's score times 1 - this * the (range-weighted) share of the returns that lie where the submap's beams
     # saw free space (0: off, 1: a scan wholly in such space scores 0); docs/real_logs.md, "Match score under range noise"
     observed_free_weight: float = 1.0
-    max_points: int = 400  # the scan is subsampled in beam order to at most this many points for the search
+    max_points: int = 250  # the scan is subsampled in beam order to at most this many points for the search (the
+    # refinement takes every point: 200-400 give the same figures on five shared logs, 250 the best on CSAIL and belgioioso)
     # front end: refinement
     translation_weight: float = 0.02  # 1/m; pull of the refinement towards the prediction (per unit misfit)
     rotation_weight: float = 0.02  # 1/rad; and of the heading
