@@ -18,7 +18,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -162,21 +162,114 @@ def _simulate(
     meanwhile: Callable[[], None] = lambda: None,
     worker: bool = True,
 ):
-    """The run to map: ``dataset`` read, or a simulation of ``plan``.
+    """The run to map: ``dataset`` read, or a simulation of ``plan`` (:func:`_simulate_and_score`,
+    its scorer closed)."""
+    run, scorer = _simulate_and_score(plan, config, dataset, meanwhile, worker)
+    scorer.close()
+    return run
+
+
+class TruthScorer:
+    """The scoring that reads the simulator's truth: the observable walls and the map comparison
+    against the final layout (:func:`mapping.evaluation.dynamics.final_layout`).
+
+    With a worker process (``pool``: the one that simulated the run, which keeps it, see
+    :func:`_simulate_kept`) the scoring runs there, on the other core, while this process maps
+    and records, and this process never loads what only the scoring needs (``scipy.spatial``'s
+    k-d tree, about 10 MB); without one it runs here, when asked. The results are the same bits.
+    """
+
+    def __init__(self, plan: Floorplan, run, tolerance_cells: int, pool: ProcessPoolExecutor | None = None) -> None:
+        self.plan, self.run, self.tolerance = plan, run, tolerance_cells
+        self._pool = pool
+        self._observed = pool.submit(_observable_walls_kept) if pool is not None else None
+
+    def observed(self) -> NDArray[np.bool_]:
+        """:func:`observable_walls` of the run."""
+        if self._observed is None:
+            self._observed = Future()
+            self._observed.set_result(observable_walls(self.plan, self.run))
+        return self._observed.result()
+
+    def submit_comparison(self, constructed: Floorplan) -> Callable[[], tuple[Any, NDArray[np.uint8]]]:
+        """Start scoring ``constructed``; the returned call gives (the map comparison, the comparison image)."""
+        if self._pool is None:
+            observed = self.observed()
+            return lambda: _score_map(self.plan, self.run, constructed, observed, self.tolerance)
+        pending = self._pool.submit(_score_map_kept, constructed, self.tolerance)
+        return pending.result
+
+    def close(self) -> None:
+        """End the worker process (if any)."""
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+
+# The run a simulation worker process made (its plan, run and observable walls), kept for the
+# scoring it is asked for next (TruthScorer); set in the worker process only, by _simulate_kept.
+_WORKER_RUN: dict[str, Any] = {}
+
+
+def _simulate_kept(plan: Floorplan, config):
+    """In the worker process: simulate and keep the run for the scoring (:class:`TruthScorer`)."""
+    from sim_lidar.run import simulate
+
+    run = simulate(plan, config)
+    _WORKER_RUN.update(plan=plan, run=run)
+    return run
+
+
+def _observable_walls_kept() -> NDArray[np.bool_]:
+    """In the worker process: :func:`observable_walls` of the kept run (and keep them)."""
+    observed = _WORKER_RUN.get("observed")
+    if observed is None:
+        observed = _WORKER_RUN["observed"] = observable_walls(_WORKER_RUN["plan"], _WORKER_RUN["run"])
+    return observed
+
+
+def _score_map_kept(constructed: Floorplan, tolerance: int) -> tuple[Any, NDArray[np.uint8]]:
+    """In the worker process: :func:`_score_map` of the kept run."""
+    return _score_map(_WORKER_RUN["plan"], _WORKER_RUN["run"], constructed, _observable_walls_kept(), tolerance)
+
+
+def _score_map(
+    plan: Floorplan, run, constructed: Floorplan, observed: NDArray[np.bool_], tolerance: int
+) -> tuple[Any, NDArray[np.uint8]]:
+    """The comparison of ``constructed`` with the run's final layout (F1 on the observable walls),
+    and the comparison picture against the plan."""
+    from mapping.evaluation.dynamics import final_layout
+    from mapping.evaluation.map_compare import compare_maps, comparison_image
+
+    cmp_ = compare_maps(constructed, final_layout(plan, run), tolerance_cells=tolerance, observed=observed)
+    return cmp_, comparison_image(constructed, plan, tolerance_cells=tolerance)
+
+
+def _simulate_and_score(
+    plan: Floorplan,
+    config,
+    dataset: Path | None,
+    meanwhile: Callable[[], None] = lambda: None,
+    worker: bool = True,
+):
+    """The run to map (``dataset`` read, or a simulation of ``plan``) and its :class:`TruthScorer`.
 
     With ``worker`` and where the system can fork, the simulation runs in a worker process while
     ``meanwhile`` runs here (the recorder's start-up, about half a second, on the other core); the
     run is the same bits as in this process (the same code and seeds, the arrays sent back whole).
+    The worker stays, keeps the run and does the scoring (:class:`TruthScorer`).
     """
     from sim_lidar.run import SimulatedRun, simulate
     from sim_lidar.trajectory import AUTO_WAYPOINTS
 
+    tolerance = config.comparison.tolerance_cells
     if dataset is not None:
         run = SimulatedRun.load(dataset)
         if run.plan_name and run.plan_name != plan.name:
             log.warning("the dataset was simulated on plan %r, mapping it on %r", run.plan_name, plan.name)
         meanwhile()
-        return run
+        return run, TruthScorer(plan, run, tolerance)
+    pool = None
     if worker and _fork_is_safe():
         # numba's code generator set up once, before the fork, for both processes; the objects of
         # the imports frozen, so that the worker's garbage collector neither walks nor copies them.
@@ -186,11 +279,15 @@ def _simulate(
         _load_code_generator()
         gc.freeze()
         # the worker's errors (a plan the movers do not fit, ...) are raised here by result()
-        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork")) as pool:
-            pending = pool.submit(simulate, plan, config.simulation)
+        pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork"))
+        try:
+            pending = pool.submit(_simulate_kept, plan, config.simulation)
             meanwhile()
             gc.freeze()
             run = pending.result()
+        except BaseException:
+            pool.shutdown(cancel_futures=True)
+            raise
     else:
         run = simulate(plan, config.simulation)
         meanwhile()
@@ -198,7 +295,7 @@ def _simulate(
     if config.simulation.trajectory.waypoints == "auto" and used != AUTO_WAYPOINTS:
         # A small plan does not hold the default number of waypoints: the simulator took fewer; say so.
         print(f"note: {AUTO_WAYPOINTS} waypoints do not fit in plan '{plan.name}'; using {used}")
-    return run
+    return run, TruthScorer(plan, run, tolerance, pool)
 
 
 def _fork_is_safe() -> bool:
@@ -217,11 +314,33 @@ def _fork_is_safe() -> bool:
 
 
 def _load_code_generator() -> None:
-    """numba's one-off set-up before its first compiled call (0.5 s: its numpy implementations and
-    scipy's BLAS bindings are registered); later calls return at once."""
-    from numba.core.registry import cpu_target
+    """numba's one-off set-up before its first compiled call (0.5 s: its numpy implementations are
+    registered); later calls return at once.
 
-    cpu_target.target_context.refresh()
+    numba's array functions check at registration that scipy's BLAS bindings import, and so import
+    all of ``scipy.linalg`` (27 MB and about 180 modules with scipy's array-API layer) into a
+    process whose kernels make no BLAS or LAPACK call (the scan step's 3 x 3 algebra is written out,
+    :mod:`mapping.estimation.compiled_step`). The check is answered here from the installed
+    packages instead; a kernel that does call BLAS or LAPACK still imports scipy's bindings when it
+    is first called (numba's helper library takes the functions from ``scipy.linalg.cython_blas``
+    and ``cython_lapack`` then), and compiling one checks them as before.
+    """
+    import importlib.util
+
+    from numba.core.registry import cpu_target
+    from numba.np import linalg as numba_linalg
+
+    check = numba_linalg.ensure_blas
+
+    def blas_installed() -> None:
+        if importlib.util.find_spec("scipy.linalg") is None:
+            check()  # the same ImportError as numba's own check
+
+    numba_linalg.ensure_blas = blas_installed
+    try:
+        cpu_target.target_context.refresh()
+    finally:
+        numba_linalg.ensure_blas = check
 
 
 def _start_up(record: bool) -> None:
@@ -285,23 +404,26 @@ def gate_scores(gate_labels: NDArray[np.int8], truth_classes: NDArray[np.int8]) 
 
 
 def _evaluate(
-    plan: Floorplan, run, result: ScanRunResult, observed: NDArray[np.bool_], tolerance: int
-) -> dict[str, Any]:
-    from mapping.evaluation.dynamics import final_layout
-    from mapping.evaluation.map_compare import compare_maps
+    plan: Floorplan, run, result: ScanRunResult, observed: NDArray[np.bool_], scorer: TruthScorer
+) -> tuple[dict[str, Any], NDArray[np.uint8]]:
+    """The run's metrics, and the picture comparing its map with the plan (:meth:`TruthScorer.submit_comparison`:
+    in the worker process while the trajectory is scored here)."""
     from mapping.evaluation.trajectory_metrics import aligned_ate, ate_rmse, final_error, iae
 
-    constructed = result.mapper.occupancy_grid().to_floorplan(f"{plan.name}_constructed")
-    cmp_ = compare_maps(constructed, final_layout(plan, run), tolerance_cells=tolerance, observed=observed)
+    scored = scorer.submit_comparison(result.mapper.occupancy_grid().to_floorplan(f"{plan.name}_constructed"))
     steps = np.linalg.norm(np.diff(run.poses[:, :2], axis=0), axis=1)
     aligned = aligned_ate(result.poses, run.poses)
-    return {
+    trajectory = {
         "ate_rmse_m": ate_rmse(result.poses, run.poses),
         "ate_aligned": False,  # ate_rmse_m compares the poses as estimated, both starting at the known first pose
         "ate_rmse_aligned_m": aligned["rmse_m"],  # after the best SE(2) motion (evo_ape -a)
         "iae_m_s": iae(run.times, result.poses, run.poses),
         "final_error_m": final_error(result.poses, run.poses),
         "gate": {"name": result.mapper.config.gate.name, **gate_scores(result.gate_labels, run.classes)},
+    }
+    cmp_, image = scored()
+    return {
+        **trajectory,
         "map": {
             "precision": cmp_.precision,
             "recall": cmp_.recall,
@@ -324,7 +446,7 @@ def _evaluate(
         "distance_m": float(steps.sum()),
         "duration_s": float(run.times[-1] - run.times[0]),
         "seed": int(run.config.get("seed", 0)) if isinstance(run.config, dict) else None,
-    }
+    }, image
 
 
 def _write_outputs(
@@ -334,10 +456,9 @@ def _write_outputs(
     result: ScanRunResult,
     metrics: dict,
     config,
-    tolerance: int,
+    comparison: NDArray[np.uint8],
     observed: NDArray[np.bool_],
 ) -> list[Path]:
-    from mapping.evaluation.map_compare import comparison_image
     from mapping.outputs.export import write_map, write_map_png, write_png, write_point_cloud, write_tum
 
     grid = result.mapper.occupancy_grid()
@@ -347,8 +468,7 @@ def _write_outputs(
     written.append(write_point_cloud(out / "points.ply", result.mapper.static_points()))
     written.append(write_tum(out / "estimate.tum", run.times, result.poses))
     written.append(write_tum(out / "groundtruth.tum", run.times, run.poses))
-    image = comparison_image(grid.to_floorplan("constructed"), plan, tolerance_cells=tolerance)
-    written.append(write_png(out / "comparison.png", image))
+    written.append(write_png(out / "comparison.png", comparison))
     # the cells the F1 was scored on, on the plan's grid (top row first): compare --observed reads it
     written.append(write_png(out / "observed.png", np.where(observed[::-1], 255, 0).astype(np.uint8)))
     write_json(out / "metrics.json", metrics)
@@ -444,24 +564,12 @@ def _fmt(v: Any, fmt: str = ".3f") -> str:
     return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, fmt)
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run the whole pipeline; returns the exit code."""
-    from mapping.outputs.recorder import NullRecorder
+def _map_and_score(
+    plan: Floorplan, sim, scorer: TruthScorer, config, args: argparse.Namespace, record: bool, sim_s: float, out: Path
+) -> tuple[list[Path], dict[str, dict], list[ScanRunResult]]:
+    """Map the run with each gate (the chosen one recorded), score each and write the chosen one's outputs."""
+    from mapping.outputs.recorder import BackgroundRecorder, NullRecorder
 
-    t_start = time.perf_counter()
-    plan = load_floorplan(args.plan, resolution=args.resolution)
-    user = user_config(args)
-    config = build_config(args, user)
-    out = ensure_dir(args.out if args.out is not None else Path("out") / plan.name)
-    print(f"{plan}")
-    record = config.recording.enabled and not args.no_record
-    t0 = time.perf_counter()
-    sim = _simulate(plan, config, args.dataset, lambda: _start_up(record))
-    sim_s = time.perf_counter() - t0
-    if sim.ranges.ndim != 2 or sim.ranges.shape[0] < 2:
-        raise DataFormatError(f"{args.dataset or 'simulation'}: the run has fewer than 2 scans; simulate more steps")
-    print(f"simulated {sim.ranges.shape[0]} scans of {sim.ranges.shape[1]} beams in {sim_s:.1f} s")
-    observed = observable_walls(plan, sim)
     tolerance = config.comparison.tolerance_cells
     gates = list(gate_mod.GATES) if args.compare_gates else [config.mapper.gate.name]
     if record:  # rerun (and pyarrow) cost about 1 s and 60 MB to import; a run without a recording never loads them
@@ -474,14 +582,18 @@ def run(args: argparse.Namespace) -> int:
     main_gate = config.mapper.gate.name
     for name in gates:
         # Only the run with the chosen gate is recorded; the others are for the side-by-side table.
+        # The recording runs on its own thread (BackgroundRecorder): the mapper's compiled steps
+        # release the GIL, so the recorder's Python work overlaps them on the second core.
         recorder = (
-            RerunRecorder(
-                out / "recording.rrd",
-                recording_name=f"{plan.name} ({name})",
-                occupancy_every=every,
-                spawn=args.spawn,
-                full_detail_scans=config.recording.full_detail_scans,
-                thin_every=config.recording.thin_every,
+            BackgroundRecorder(
+                RerunRecorder(
+                    out / "recording.rrd",
+                    recording_name=f"{plan.name} ({name})",
+                    occupancy_every=every,
+                    spawn=args.spawn,
+                    full_detail_scans=config.recording.full_detail_scans,
+                    thin_every=config.recording.thin_every,
+                )
             )
             if record and name == main_gate
             else NullRecorder()
@@ -489,10 +601,10 @@ def run(args: argparse.Namespace) -> int:
         with recorder:
             recorder.log_plan(plan)
             result, forget = _run_mapper(plan, sim, config.mapper, recorder, args, name)
-            metrics = _evaluate(plan, sim, result, observed, tolerance)
+            observed = scorer.observed()
+            metrics, comparison = _evaluate(plan, sim, result, observed, scorer)
             metrics["forget"] = forget
             if name == main_gate:
-                from mapping.evaluation.map_compare import comparison_image
                 from mapping.outputs.export import map_image
 
                 grid = result.mapper.occupancy_grid()
@@ -501,15 +613,41 @@ def run(args: argparse.Namespace) -> int:
                     grid.resolution,
                     grid.origin,
                     result.mapper.static_points(),
-                    comparison_image(grid.to_floorplan("constructed"), plan, tolerance_cells=tolerance),
+                    comparison,
                 )
         if name == main_gate:
             metrics["simulation_s"] = sim_s
-            written += _write_outputs(out, plan, sim, result, metrics, config, tolerance, observed)
+            written += _write_outputs(out, plan, sim, result, metrics, config, comparison, observed)
             if record:
                 written.append(out / "recording.rrd")
         all_metrics[name] = metrics
         results.append(result)
+    return written, all_metrics, results
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the whole pipeline; returns the exit code."""
+    t_start = time.perf_counter()
+    plan = load_floorplan(args.plan, resolution=args.resolution)
+    user = user_config(args)
+    config = build_config(args, user)
+    out = ensure_dir(args.out if args.out is not None else Path("out") / plan.name)
+    print(f"{plan}")
+    record = config.recording.enabled and not args.no_record
+    t0 = time.perf_counter()
+    sim, scorer = _simulate_and_score(plan, config, args.dataset, lambda: _start_up(record))
+    try:
+        sim_s = time.perf_counter() - t0
+        if sim.ranges.ndim != 2 or sim.ranges.shape[0] < 2:
+            raise DataFormatError(
+                f"{args.dataset or 'simulation'}: the run has fewer than 2 scans; simulate more steps"
+            )
+        print(f"simulated {sim.ranges.shape[0]} scans of {sim.ranges.shape[1]} beams in {sim_s:.1f} s")
+        written, all_metrics, results = _map_and_score(plan, sim, scorer, config, args, record, sim_s, out)
+    finally:
+        scorer.close()
+    main_gate = config.mapper.gate.name
+    tolerance = config.comparison.tolerance_cells
     if args.compare_gates:
         written += _compare_gates_outputs(out, plan, sim, results, all_metrics, tolerance)
         print("gate comparison (same simulated run):")

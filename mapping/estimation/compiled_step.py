@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import time
+from fractions import Fraction
 from typing import NamedTuple
 
 import numpy as np
@@ -52,7 +53,6 @@ from mapping.estimation.scan_filter import (
     _iterated_update,
     _odometry_q,
     _predict_fast,
-    _sigmas_fast,
 )
 
 __all__ = [
@@ -112,6 +112,82 @@ else:
             return builder.add(builder.mul(sec, ir.Constant(i64, 1_000_000_000)), nsec)
 
         return types.int64(), codegen
+
+
+# ------------------------------------------------------------------------- 3 x 3 linear algebra
+# The step's 3 x 3 products and Cholesky factor in plain arithmetic, the same operations in the
+# same order as the BLAS and LAPACK calls numba makes for ``@`` and ``np.linalg.cholesky``
+# (OpenBLAS's dgemm and dpotf2: fused multiply-adds along k, scaling by the reciprocal of the
+# pivot). The results are those of the library calls bit for bit (1.2 million random covariances
+# of 1e-14 to 1 compared on this machine, BENCHMARKS "Demo time and memory (session 12, demo)"), and
+# a run that makes no BLAS or LAPACK call never loads scipy.linalg, which numba takes them from
+# (27 MB and 180 modules in the demo's process).
+if numba_config.DISABLE_JIT:
+
+    def fma(a: float, b: float, c: float) -> float:
+        """``a * b + c`` rounded once, as compiled (exact rational arithmetic, then one rounding)."""
+        if not (math.isfinite(a) and math.isfinite(b) and math.isfinite(c)):
+            return a * b + c
+        return float(Fraction(a) * Fraction(b) + Fraction(c))
+
+else:
+
+    @intrinsic
+    def fma(typingctx, a, b, c):  # pragma: no cover - compiled
+        """``a * b + c`` rounded once (LLVM's ``llvm.fma.f64``; a libm call where the CPU has no FMA)."""
+        from llvmlite import ir
+
+        def codegen(context, builder, signature, args):
+            f64 = ir.DoubleType()
+            fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(f64, [f64, f64, f64]), "llvm.fma.f64")
+            return builder.call(fn, args)
+
+        return types.float64(types.float64, types.float64, types.float64), codegen
+
+
+@njit(cache=True, nogil=True)
+def _matmul3(A, B):  # pragma: no cover - compiled
+    """``A @ B`` of two 3 x 3 matrices, as dgemm sums it: ``fma(a2, b2, fma(a1, b1, a0 b0))``."""
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = fma(A[i, 2], B[2, j], fma(A[i, 1], B[1, j], A[i, 0] * B[0, j]))
+    return C
+
+
+@njit(cache=True, nogil=True)
+def _cholesky3(A, L):  # pragma: no cover - compiled
+    """Lower Cholesky factor of the 3 x 3 ``A`` into ``L``; False where ``A`` is not positive definite.
+
+    Golub and Van Loan (2013), algorithm 4.2.1 (column by column), in the operations of LAPACK's
+    unblocked dpotf2 as OpenBLAS runs it for ``np.linalg.cholesky``: each column scaled by the
+    reciprocal of its pivot, a pivot that is not above zero fails (NaN passes through, as there).
+    """
+    l00 = A[0, 0]
+    if l00 <= 0.0:
+        return False
+    l00 = math.sqrt(l00)
+    r = 1.0 / l00
+    l10 = A[1, 0] * r
+    l20 = A[2, 0] * r
+    l11 = A[1, 1] - l10 * l10
+    if l11 <= 0.0:
+        return False
+    l11 = math.sqrt(l11)
+    l21 = fma(-l20, l10, A[2, 1]) * (1.0 / l11)
+    l22 = A[2, 2] - (l20 * l20 + l21 * l21)
+    if l22 <= 0.0:
+        return False
+    L[0, 0] = l00
+    L[0, 1] = 0.0
+    L[0, 2] = 0.0
+    L[1, 0] = l10
+    L[1, 1] = l11
+    L[1, 2] = 0.0
+    L[2, 0] = l20
+    L[2, 1] = l21
+    L[2, 2] = math.sqrt(l22)
+    return True
 
 
 # ---------------------------------------------------------------------------------- inputs
@@ -489,11 +565,20 @@ def mixed_pixel_beams(r, ca, sa, tol, full, out):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def _try_sigmas(x, P, scale):  # pragma: no cover - compiled
-    """:func:`_sigmas_fast`, or ``(False, zeros)`` where the Cholesky factor fails."""
-    try:
-        return True, _sigmas_fast(x, P, scale)
-    except Exception:
-        return False, np.zeros((2 * x.shape[0] + 1, x.shape[0]))
+    """:func:`_sigmas_fast` of the 3-state pose (its Cholesky factor by :func:`_cholesky3`), or
+    ``(False, zeros)`` where the factor fails."""
+    n = x.shape[0]
+    out = np.zeros((2 * n + 1, n))
+    L = np.empty((3, 3))
+    if n != 3 or not _cholesky3(scale * P, L):
+        return False, out
+    for q in range(n):
+        out[0, q] = x[q]
+    for i in range(n):
+        for q in range(n):
+            out[1 + i, q] = x[q] + L[q, i]
+            out[1 + n + i, q] = x[q] - L[q, i]
+    return True, out
 
 
 @njit(cache=True, nogil=True)
@@ -808,7 +893,7 @@ def mapper_step(
             cr = math.cos(-x_prev[2])
             sr = math.sin(-x_prev[2])
             Rm = np.array([[cr, -sr, 0.0], [sr, cr, 0.0], [0.0, 0.0, 1.0]])
-            Q_rel = Rm @ Q @ Rm.T
+            Q_rel = _matmul3(_matmul3(Rm, Q), Rm.T)
             _threshold(r, ca, sa, slope, Q_rel, threshold_var0, chi2, thr)
             map_evidence(
                 x,

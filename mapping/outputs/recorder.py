@@ -9,6 +9,8 @@ defined here, once, for the recorder, the blueprint and the tests.
 
 from __future__ import annotations
 
+import queue
+import threading
 from collections.abc import Callable, Mapping
 from types import TracebackType
 from typing import Any, Protocol
@@ -95,6 +97,7 @@ __all__ = [
     "TRAJECTORY_ENTITIES",
     "VIEWER_FLUSH_TIMEOUT_S",
     "WALL_QUANTILE",
+    "BackgroundRecorder",
     "ForgetRecorder",
     "NullRecorder",
     "Recorder",
@@ -396,3 +399,116 @@ class ForgetRecorder:
             self._tracker.step_probability(step, p, self._thresh)
         if shown:
             self._inner.log_occupancy(step, time, p, resolution, origin)
+
+
+class BackgroundRecorder:
+    """Wraps a recorder: its calls run in order on one background thread, so that the recording's
+    Python work (arrays, images, rerun's columns) overlaps the scan loop's compiled steps, which
+    release the GIL.
+
+    Every call is queued as it is made and carried out in the same order; an occupancy callable is
+    evaluated at once, in the caller's thread, because it reads the grid as it is at that scan.
+    :meth:`wants_occupancy` is answered at once too (the wrapped recorder's answer depends on the
+    step only). The arrays handed over must not be changed by the caller afterwards (the scan loop
+    hands over new arrays each scan). An error raised on the thread is raised again by the next
+    call and by :meth:`close`; the queue holds at most ``max_pending`` calls, so a slow recorder
+    holds the loop back instead of filling memory.
+    """
+
+    def __init__(self, inner: Any, max_pending: int = 256) -> None:
+        self._inner = inner
+        self.draws_scans = bool(getattr(inner, "draws_scans", True))
+        self._calls: queue.Queue[tuple[str, tuple[Any, ...]] | None] = queue.Queue(maxsize=max_pending)
+        self._error: BaseException | None = None
+        self._thread: threading.Thread | None = threading.Thread(target=self._work, name="recorder", daemon=True)
+        self._thread.start()
+
+    def _work(self) -> None:
+        while True:
+            call = self._calls.get()
+            if call is None:
+                return
+            if self._error is not None:
+                continue  # after an error the rest is dropped; the caller sees the error
+            name, args = call
+            try:
+                getattr(self._inner, name)(*args)
+            except BaseException as exc:  # handed to the caller's thread by _raise
+                self._error = exc
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+    def _put(self, name: str, *args: Any) -> None:
+        self._raise()
+        if self._thread is None:
+            raise RuntimeError(f"BackgroundRecorder.{name}: the recorder is closed")
+        self._calls.put((name, args))
+
+    def _stop(self) -> None:
+        """Carry out every queued call and end the thread."""
+        if self._thread is not None:
+            self._calls.put(None)
+            self._thread.join()
+            self._thread = None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)  # counters such as n_scans (read after close)
+
+    def __enter__(self) -> BackgroundRecorder:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self._stop()
+        if exc_type is None and self._error is not None:
+            self._inner.__exit__(type(self._error), self._error, self._error.__traceback__)
+            self._raise()
+        return self._inner.__exit__(exc_type, exc, tb)
+
+    def close(self) -> None:
+        self._stop()
+        self._raise()
+        self._inner.close()
+
+    def log_plan(self, plan: Floorplan) -> None:
+        self._put("log_plan", plan)
+
+    def log_scan(self, *args: Any) -> None:
+        self._put("log_scan", *args)
+
+    def wants_occupancy(self, step: int) -> bool:
+        return self._inner.wants_occupancy(step)
+
+    def log_occupancy(
+        self,
+        step: int,
+        time: float,
+        probability: ArrayLike | Callable[[], ArrayLike],
+        resolution: float,
+        origin: ArrayLike,
+    ) -> None:
+        if not self._inner.wants_occupancy(step):
+            return
+        p = probability() if callable(probability) else probability
+        self._put("log_occupancy", step, time, p, resolution, origin)
+
+    def log_rebuilt_map(
+        self,
+        step: int,
+        time: float,
+        probability: ArrayLike | Callable[[], ArrayLike],
+        resolution: float,
+        origin: ArrayLike,
+    ) -> None:
+        p = probability() if callable(probability) else probability
+        self._put("log_rebuilt_map", step, time, p, resolution, origin)
+
+    def log_pose_graph(self, *args: Any) -> None:
+        self._put("log_pose_graph", *args)
+
+    def log_final(self, *args: Any) -> None:
+        self._put("log_final", *args)
