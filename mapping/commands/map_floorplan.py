@@ -170,19 +170,22 @@ def _simulate(
 
 
 class TruthScorer:
-    """The scoring that reads the simulator's truth: the observable walls and the map comparison
-    against the final layout (:func:`mapping.evaluation.dynamics.final_layout`).
+    """The observable walls of the run (:func:`observable_walls`, scoring only: the true poses), and
+    the map comparison against the run's final layout.
 
-    With a worker process (``pool``: the one that simulated the run, which keeps it, see
-    :func:`_simulate_kept`) the scoring runs there, on the other core, while this process maps
-    and records, and this process never loads what only the scoring needs (``scipy.spatial``'s
-    k-d tree, about 10 MB); without one it runs here, when asked. The results are the same bits.
+    With a worker process (``pool``: the one that simulated the run and keeps it, see
+    :func:`_simulate_kept`) the walls are computed there while this process maps; the worker then
+    ends, so that the run's memory is this process's alone while it maps. Without one they are
+    computed here, when first asked for. The walls are the same bits either way.
     """
 
     def __init__(self, plan: Floorplan, run, tolerance_cells: int, pool: ProcessPoolExecutor | None = None) -> None:
         self.plan, self.run, self.tolerance = plan, run, tolerance_cells
+        self._observed: Future | None = None
+        if pool is not None:
+            self._observed = pool.submit(_observable_walls_kept)
+            pool.shutdown(wait=False)  # the worker ends once the walls are sent
         self._pool = pool
-        self._observed = pool.submit(_observable_walls_kept) if pool is not None else None
 
     def observed(self) -> NDArray[np.bool_]:
         """:func:`observable_walls` of the run."""
@@ -191,23 +194,25 @@ class TruthScorer:
             self._observed.set_result(observable_walls(self.plan, self.run))
         return self._observed.result()
 
-    def submit_comparison(self, constructed: Floorplan) -> Callable[[], tuple[Any, NDArray[np.uint8]]]:
-        """Start scoring ``constructed``; the returned call gives (the map comparison, the comparison image)."""
-        if self._pool is None:
-            observed = self.observed()
-            return lambda: _score_map(self.plan, self.run, constructed, observed, self.tolerance)
-        pending = self._pool.submit(_score_map_kept, constructed, self.tolerance)
-        return pending.result
+    def score_map(self, constructed: Floorplan) -> tuple[Any, NDArray[np.uint8]]:
+        """The comparison of ``constructed`` with the run's final layout (F1 on the observable walls),
+        and the comparison picture against the plan."""
+        from mapping.evaluation.dynamics import final_layout
+        from mapping.evaluation.map_compare import compare_maps, comparison_image
+
+        layout = final_layout(self.plan, self.run)
+        cmp_ = compare_maps(constructed, layout, tolerance_cells=self.tolerance, observed=self.observed())
+        return cmp_, comparison_image(constructed, self.plan, tolerance_cells=self.tolerance)
 
     def close(self) -> None:
-        """End the worker process (if any)."""
+        """Wait for the worker process (if any) to end."""
         if self._pool is not None:
             self._pool.shutdown()
             self._pool = None
 
 
-# The run a simulation worker process made (its plan, run and observable walls), kept for the
-# scoring it is asked for next (TruthScorer); set in the worker process only, by _simulate_kept.
+# The run a simulation worker process made (its plan and run), kept for the observable walls it is
+# asked for next (TruthScorer); set in the worker process only, by _simulate_kept.
 _WORKER_RUN: dict[str, Any] = {}
 
 
@@ -221,28 +226,8 @@ def _simulate_kept(plan: Floorplan, config):
 
 
 def _observable_walls_kept() -> NDArray[np.bool_]:
-    """In the worker process: :func:`observable_walls` of the kept run (and keep them)."""
-    observed = _WORKER_RUN.get("observed")
-    if observed is None:
-        observed = _WORKER_RUN["observed"] = observable_walls(_WORKER_RUN["plan"], _WORKER_RUN["run"])
-    return observed
-
-
-def _score_map_kept(constructed: Floorplan, tolerance: int) -> tuple[Any, NDArray[np.uint8]]:
-    """In the worker process: :func:`_score_map` of the kept run."""
-    return _score_map(_WORKER_RUN["plan"], _WORKER_RUN["run"], constructed, _observable_walls_kept(), tolerance)
-
-
-def _score_map(
-    plan: Floorplan, run, constructed: Floorplan, observed: NDArray[np.bool_], tolerance: int
-) -> tuple[Any, NDArray[np.uint8]]:
-    """The comparison of ``constructed`` with the run's final layout (F1 on the observable walls),
-    and the comparison picture against the plan."""
-    from mapping.evaluation.dynamics import final_layout
-    from mapping.evaluation.map_compare import compare_maps, comparison_image
-
-    cmp_ = compare_maps(constructed, final_layout(plan, run), tolerance_cells=tolerance, observed=observed)
-    return cmp_, comparison_image(constructed, plan, tolerance_cells=tolerance)
+    """In the worker process: :func:`observable_walls` of the kept run."""
+    return observable_walls(_WORKER_RUN["plan"], _WORKER_RUN["run"])
 
 
 def _simulate_and_score(
@@ -257,7 +242,7 @@ def _simulate_and_score(
     With ``worker`` and where the system can fork, the simulation runs in a worker process while
     ``meanwhile`` runs here (the recorder's start-up, about half a second, on the other core); the
     run is the same bits as in this process (the same code and seeds, the arrays sent back whole).
-    The worker stays, keeps the run and does the scoring (:class:`TruthScorer`).
+    The worker stays for the observable walls (:class:`TruthScorer`).
     """
     from sim_lidar.run import SimulatedRun, simulate
     from sim_lidar.trajectory import AUTO_WAYPOINTS
@@ -406,24 +391,19 @@ def gate_scores(gate_labels: NDArray[np.int8], truth_classes: NDArray[np.int8]) 
 def _evaluate(
     plan: Floorplan, run, result: ScanRunResult, observed: NDArray[np.bool_], scorer: TruthScorer
 ) -> tuple[dict[str, Any], NDArray[np.uint8]]:
-    """The run's metrics, and the picture comparing its map with the plan (:meth:`TruthScorer.submit_comparison`:
-    in the worker process while the trajectory is scored here)."""
+    """The run's metrics, and the picture comparing its map with the plan (:meth:`TruthScorer.score_map`)."""
     from mapping.evaluation.trajectory_metrics import aligned_ate, ate_rmse, final_error, iae
 
-    scored = scorer.submit_comparison(result.mapper.occupancy_grid().to_floorplan(f"{plan.name}_constructed"))
+    cmp_, image = scorer.score_map(result.mapper.occupancy_grid().to_floorplan(f"{plan.name}_constructed"))
     steps = np.linalg.norm(np.diff(run.poses[:, :2], axis=0), axis=1)
     aligned = aligned_ate(result.poses, run.poses)
-    trajectory = {
+    return {
         "ate_rmse_m": ate_rmse(result.poses, run.poses),
         "ate_aligned": False,  # ate_rmse_m compares the poses as estimated, both starting at the known first pose
         "ate_rmse_aligned_m": aligned["rmse_m"],  # after the best SE(2) motion (evo_ape -a)
         "iae_m_s": iae(run.times, result.poses, run.poses),
         "final_error_m": final_error(result.poses, run.poses),
         "gate": {"name": result.mapper.config.gate.name, **gate_scores(result.gate_labels, run.classes)},
-    }
-    cmp_, image = scored()
-    return {
-        **trajectory,
         "map": {
             "precision": cmp_.precision,
             "recall": cmp_.recall,
@@ -570,7 +550,6 @@ def _map_and_score(
     """Map the run with each gate (the chosen one recorded), score each and write the chosen one's outputs."""
     from mapping.outputs.recorder import BackgroundRecorder, NullRecorder
 
-    tolerance = config.comparison.tolerance_cells
     gates = list(gate_mod.GATES) if args.compare_gates else [config.mapper.gate.name]
     if record:  # rerun (and pyarrow) cost about 1 s and 60 MB to import; a run without a recording never loads them
         from mapping.outputs.recording import RerunRecorder

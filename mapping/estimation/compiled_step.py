@@ -644,6 +644,7 @@ def mapper_step(
     a,
     u,
     compass,
+    first,
     prev_r,
     prev_labels,
     step_index,
@@ -671,7 +672,8 @@ def mapper_step(
     times,
     info,
 ):  # pragma: no cover - compiled
-    """One scan after the first: predict, gate, update, insert, prune, occupancy (in place).
+    """One scan: predict, gate, update, insert, prune, occupancy (in place); the first scan
+    (``first``) only inserts and integrates, at the known start pose (``Mapper._first``).
 
     Parameters
     ----------
@@ -686,6 +688,9 @@ def mapper_step(
         Odometry increment.
     compass : float
         Measured heading, NaN for none.
+    first : bool
+        The run's first scan: no prediction, gate or update; every return is static and enters both
+        maps (``prev_r``, ``prev_labels``, ``x_prev`` and ``u`` are not read).
     prev_r, prev_labels : (B,)
         The previous scan's ranges and gate labels.
     step_index : int
@@ -830,23 +835,24 @@ def mapper_step(
         return NEED_CAPACITY
 
     # ---- prediction (ScanPoseFilter.predict) and compass (update_compass)
-    Qn = _odometry_q(x[2], u[0], u[1], u[2], alpha1, alpha2, alpha3, alpha4, rot_var0, trans_var0)
-    ok, sig = _try_sigmas(x, P, sigma_scale)
-    if not ok:
-        return FALLBACK_PREDICT
-    xn, Pn = _predict_fast(sig, u, Qn, Wm, Wc)
-    xn[2] = wrap_angle_jit(xn[2])
-    if use_compass and math.isfinite(compass):
-        xn, Pn = _compass_update(xn, Pn, compass, compass_var)
-    for q in range(3):
-        x[q] = xn[q]
-        for s in range(3):
-            P[q, s] = Pn[q, s]
-            Q[q, s] = Qn[q, s]
+    if not first:
+        Qn = _odometry_q(x[2], u[0], u[1], u[2], alpha1, alpha2, alpha3, alpha4, rot_var0, trans_var0)
+        ok, sig = _try_sigmas(x, P, sigma_scale)
+        if not ok:
+            return FALLBACK_PREDICT
+        xn, Pn = _predict_fast(sig, u, Qn, Wm, Wc)
+        xn[2] = wrap_angle_jit(xn[2])
+        if use_compass and math.isfinite(compass):
+            xn, Pn = _compass_update(xn, Pn, compass, compass_var)
+        for q in range(3):
+            x[q] = xn[q]
+            for s in range(3):
+                P[q, s] = Pn[q, s]
+                Q[q, s] = Qn[q, s]
     times[1] = clock_ns()
 
-    # ---- gate (Mapper._gate)
-    if gate == 0:
+    # ---- gate (Mapper._gate); the first scan's returns are all static
+    if gate == 0 or first:
         for j in range(B):
             labels[j] = STATIC if math.isfinite(r[j]) else NO_RETURN
     else:
@@ -1000,7 +1006,7 @@ def mapper_step(
             sel[num - 1] = sel[m - 1]
         m = num
     info[0] = m
-    if m > 0 and nl[1] > 0:
+    if m > 0 and nl[1] > 0 and not first:
         for t in range(m):
             rj = r[sel[t]]
             r_sel[t] = rj
@@ -1082,7 +1088,7 @@ def mapper_step(
     )
     nl[0] = n1
     nl[1] += n1 - n0
-    if prune_every > 0 and step_index % prune_every == 0:
+    if prune_every > 0 and step_index % prune_every == 0 and not first:
         for j in range(nl[0]):
             if counts[j] > 0 and free_at(
                 L, (means[j, 0] - g_ox) / g_res, (means[j, 1] - g_oy) / g_res, 1, free_logodds

@@ -331,7 +331,10 @@ class Mapper:
         return res
 
     def _first(self, r: NDArray[np.float64], a: NDArray[np.float64], t0: float) -> StepResult:
-        """The first scan, at the known start pose: every return initialises both maps."""
+        """The first scan, at the known start pose: every return initialises both maps (compiled: the
+        same kernel as every later scan, so that no other kernel is loaded for it)."""
+        if self.compiled:
+            return self._step_compiled(r, a, np.zeros(3), None, t0, first=True)
         flt = self.filter
         finite = np.isfinite(r)
         labels = np.where(finite, STATIC, NO_RETURN).astype(np.int8)
@@ -449,8 +452,10 @@ class Mapper:
         odometry_increment: ArrayLike,
         compass: float | None,
         t0: float,
+        first: bool = False,
     ) -> StepResult:
-        """A scan after the first in one compiled call (:func:`~mapping.estimation.compiled_step.mapper_step`)."""
+        """A scan in one compiled call (:func:`~mapping.estimation.compiled_step.mapper_step`); ``first``:
+        the run's first scan (:meth:`_first`)."""
         if self._buf is None:
             self._new_layout(a)
         B = r.shape[0]
@@ -463,8 +468,9 @@ class Mapper:
             flt.Q = flt.Q.copy()
         u = np.ascontiguousarray(odometry_increment, dtype=np.float64).reshape(3)
         heading = math.nan if compass is None else float(compass)
-        prev_r, prev_labels, _ = self._prev
         labels = np.empty(B, dtype=np.int8)
+        prev_r, prev_labels, _ = (r, labels, a) if first else self._prev
+        x_prev = flt.x if first else self._x_prev
         times = self._times
         info = self._info
         nl = self._nl
@@ -478,11 +484,12 @@ class Mapper:
                 flt.x,
                 flt.P,
                 flt.Q,
-                self._x_prev,
+                x_prev,
                 r,
                 a,
                 u,
                 heading,
+                first,
                 prev_r,
                 prev_labels,
                 self.steps,
@@ -549,7 +556,10 @@ class Mapper:
         """Buffers and constants of the compiled step for the beam angles ``a`` (checked against the
         previous scan's for the dense gates)."""
         if self.gate.name != "none":
-            self._check_layout(a)
+            if self._prev is not None:
+                self._check_layout(a)
+            elif self._layout is None:  # the first scan: the layout the next scans are checked against
+                self._layout = beam_layout(a)
         self._buf = StepBuffers(a)
         self._buf_angles = self._buf.angles
         self._params = pack_params(self._step_params())

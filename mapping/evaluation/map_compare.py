@@ -26,10 +26,12 @@ from dataclasses import asdict, dataclass, field
 
 import cv2
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from floorplans.floorplan import OCCUPIED, UNKNOWN, Floorplan
 from mapping.core.errors import ConfigError, DataFormatError
+from mapping.core.jit_cache import drop_stale_kernels
 
 # Colours of comparison_image (RGB), in drawing order (later entries win).
 LEGEND: dict[str, tuple[int, int, int]] = {
@@ -384,14 +386,59 @@ def _directed_distances(a: NDArray[np.float64], b: NDArray[np.float64]) -> tuple
 def nearest_distances(queries: NDArray[np.float64], points: NDArray[np.float64]) -> NDArray[np.float64]:
     """Euclidean distance from each of ``queries`` ``(Q, 2)`` to the nearest of ``points`` ``(P, 2)``, P >= 1.
 
-    Exact nearest neighbours from a k-d tree (``scipy.spatial.cKDTree``, imported here: a run that
-    compares no map does not load ``scipy.spatial``).
+    Exact nearest neighbours by a sweep over the points sorted by x (:func:`_sweep_nearest`): each
+    query looks outward in x from its place among them until the x gap alone exceeds the best
+    distance found. The distance is ``sqrt(dx^2 + dy^2)`` summed as ``scipy.spatial.cKDTree.query``
+    sums it, so the values are that search's, bit for bit, without loading ``scipy.spatial`` (with
+    the ``scipy.linalg``, ``sparse`` and ``special`` it imports, 23 MB in the demo's process).
     """
-    from scipy.spatial import cKDTree
-
-    q = np.asarray(queries, dtype=np.float64).reshape(-1, 2)
+    q = np.ascontiguousarray(np.asarray(queries, dtype=np.float64).reshape(-1, 2))
     p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    return cKDTree(p).query(q)[0]
+    order = np.argsort(p[:, 0], kind="stable")
+    px = np.ascontiguousarray(p[order, 0])
+    py = np.ascontiguousarray(p[order, 1])
+    out = np.empty(q.shape[0])
+    _sweep_nearest(q[:, 0].copy(), q[:, 1].copy(), px, py, out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _sweep_nearest(qx, qy, px, py, out):  # pragma: no cover - compiled
+    """For each query ``(qx, qy)`` the distance to the nearest point of ``(px, py)`` (sorted by x).
+
+    The squared distance of a candidate is ``dx * dx + dy * dy`` and a candidate is given up once
+    ``dx * dx`` alone is above the best squared distance (it cannot be nearer: ``dy * dy >= 0``); the
+    result is the square root of the smallest squared distance, as ``cKDTree.query`` returns it.
+    """
+    n = px.shape[0]
+    for i in range(qx.shape[0]):
+        x = qx[i]
+        y = qy[i]
+        best = np.inf
+        right = np.searchsorted(px, x)
+        j = right - 1
+        while j >= 0:
+            dx = x - px[j]
+            d2x = dx * dx
+            if d2x > best:
+                break
+            dy = y - py[j]
+            d2 = d2x + dy * dy
+            if d2 < best:
+                best = d2
+            j -= 1
+        j = right
+        while j < n:
+            dx = x - px[j]
+            d2x = dx * dx
+            if d2x > best:
+                break
+            dy = y - py[j]
+            d2 = d2x + dy * dy
+            if d2 < best:
+                best = d2
+            j += 1
+        out[i] = math.sqrt(best)
 
 
 def _coarse_alignment(src: NDArray[np.float64], true: Floorplan) -> tuple[float, float, float]:
@@ -458,3 +505,6 @@ def bordering_walls(plan: Floorplan) -> NDArray[np.bool_]:
     free = (plan.occupancy == 0).astype(np.uint8)
     near_free = cv2.dilate(free, np.ones((3, 3), np.uint8)).astype(bool)
     return near_free & (plan.occupancy == OCCUPIED)
+
+
+drop_stale_kernels(__name__)  # cached kernels compile in other modules' kernels: mapping.core.jit_cache

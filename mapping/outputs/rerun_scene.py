@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 from numpy.typing import NDArray
 
@@ -85,6 +86,32 @@ from mapping.outputs.recorder import (
 from mapping.outputs.rerun_columns import image_transform
 
 
+def annotation_context_array(infos: Sequence[rr.AnnotationInfo]) -> pa.Array:
+    """The arrow array of ``rr.AnnotationContext(infos)`` (one class per info, no keypoints), built
+    with its list types given, as rerun's own conversion builds it and then casts it: the cast is
+    pyarrow's compute module, which nothing else in a recording loads (10 MB of the demo's process).
+    ``tests/test_recording.py`` checks the array against rerun's conversion."""
+    from rerun.components import AnnotationContextBatch
+    from rerun.encodings import AnnotationInfoBatch, ClassIdBatch, KeypointPairBatch
+
+    context_t = AnnotationContextBatch._ARROW_DATATYPE  # list<struct<class_id, class_description>>
+    elem_t = context_t.value_type
+    desc_t = elem_t.field("class_description").type
+    n = len(infos)
+    none = pa.array([0] * (n + 1), type=pa.int32())  # every class without keypoint annotations or connections
+    annotations = pa.ListArray.from_arrays(
+        none, AnnotationInfoBatch([]).as_arrow_array(), type=desc_t.field("keypoint_annotations").type
+    )
+    connections = pa.ListArray.from_arrays(
+        none, KeypointPairBatch([]).as_arrow_array(), type=desc_t.field("keypoint_connections").type
+    )
+    desc = pa.StructArray.from_arrays(
+        [AnnotationInfoBatch(infos).as_arrow_array(), annotations, connections], fields=list(desc_t)
+    )
+    elem = pa.StructArray.from_arrays([ClassIdBatch([i.id for i in infos]).as_arrow_array(), desc], fields=list(elem_t))
+    return pa.ListArray.from_arrays(pa.array([0, n], type=pa.int32()), elem, type=context_t)
+
+
 def log_static_styles(rec: rr.RecordingStream) -> None:
     """The world frame (y up), the gate labels' annotation context and every entity's static style."""
     rec.log(ENTITY_WORLD, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
@@ -92,10 +119,12 @@ def log_static_styles(rec: rr.RecordingStream) -> None:
     rec.log(
         ENTITY_WORLD,
         rr.AnnotationContext(
-            [
-                rr.AnnotationInfo(id=label, label=LABEL_NAMES[label], color=LABEL_COLORS[label])
-                for label in (STATIC, MOVING, UNCONFIRMED, NO_RETURN)
-            ]
+            annotation_context_array(
+                [
+                    rr.AnnotationInfo(id=label, label=LABEL_NAMES[label], color=LABEL_COLORS[label])
+                    for label in (STATIC, MOVING, UNCONFIRMED, NO_RETURN)
+                ]
+            )
         ),
         static=True,
     )
