@@ -24,6 +24,7 @@ from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
 __all__ = [
     "APPLICATION_ID",
     "ARROW_LENGTH_M",
+    "BATCH_FLUSH_BYTES",
     "COLOR_CLOUD",
     "COLOR_COVARIANCE",
     "COLOR_EST",
@@ -199,6 +200,10 @@ MAP_MARGIN = 0.03  # fraction of the extent added around the map in its view
 LEGEND_BAND = 0.13  # fraction of the extent's height below the map holding the legend row
 REPLAY_SECONDS = 3.0  # the blueprint's frame rate plays the whole run through in about this long
 VIEWER_FLUSH_TIMEOUT_S = 10.0  # how long close() waits for a spawned viewer before giving up on it
+# rerun's batcher sends its rows on once they hold this many bytes (rerun's default: 1 MiB). The
+# occupancy images (about 130 kB each in the lab) then queue in smaller batches: 5 MB less at the
+# lab demo's peak, a file 1 % larger. RERUN_FLUSH_NUM_BYTES, when set, wins.
+BATCH_FLUSH_BYTES = 256 * 1024
 ELLIPSE_POINTS = 49
 ELLIPSE_SHOWN_M = 0.25  # an automatic covariance_scale draws the typical 2-sigma semi-major axis near this
 

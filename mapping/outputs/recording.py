@@ -109,6 +109,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time as _time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -139,6 +140,7 @@ from mapping.outputs.recorder import (
     _HEADING,
     APPLICATION_ID,
     ARROW_LENGTH_M,
+    BATCH_FLUSH_BYTES,
     DRAW_OCCUPANCY,
     ELLIPSE_SHOWN_M,
     ENTITY_COUNTS,
@@ -288,7 +290,10 @@ class RerunRecorder:
         self.n_recorded = 0  # scans written (fewer than n_scans when thinned)
         self.seconds_logging = 0.0  # wall time spent inside log_scan, for the caller's summary
         try:
-            self.rec = rr.RecordingStream(application_id)
+            batching = None if "RERUN_FLUSH_NUM_BYTES" in os.environ else BATCH_FLUSH_BYTES
+            self.rec = rr.RecordingStream(
+                application_id, batcher_config=rr.ChunkBatcherConfig(flush_num_bytes=batching)
+            )
             self.rec.set_log_time_enabled(False)
             if spawn:
                 self.rec.spawn(connect=False)
