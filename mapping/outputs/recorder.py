@@ -420,7 +420,7 @@ class BackgroundRecorder:
     holds the loop back instead of filling memory.
     """
 
-    def __init__(self, inner: Any, max_pending: int = 256) -> None:
+    def __init__(self, inner: Any, max_pending: int = 32) -> None:
         self._inner = inner
         self.draws_scans = bool(getattr(inner, "draws_scans", True))
         self._calls: queue.Queue[tuple[str, tuple[Any, ...]] | None] = queue.Queue(maxsize=max_pending)
