@@ -594,11 +594,11 @@ def _map_and_score(
                     result.mapper.static_points(),
                     comparison,
                 )
-        if name == main_gate:
-            metrics["simulation_s"] = sim_s
-            written += _write_outputs(out, plan, sim, result, metrics, config, comparison, observed)
-            if record:
-                written.append(out / "recording.rrd")
+                recorder.close()  # a BackgroundRecorder finishes the file while the outputs are written
+                metrics["simulation_s"] = sim_s
+                written += _write_outputs(out, plan, sim, result, metrics, config, comparison, observed)
+        if name == main_gate and record:
+            written.append(out / "recording.rrd")
         all_metrics[name] = metrics
         results.append(result)
     return written, all_metrics, results

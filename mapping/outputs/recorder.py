@@ -468,16 +468,16 @@ class BackgroundRecorder:
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
-        self._stop()
+        self._stop()  # every queued call carried out (the close too, when it was queued)
         if exc_type is None and self._error is not None:
             self._inner.__exit__(type(self._error), self._error, self._error.__traceback__)
             self._raise()
         return self._inner.__exit__(exc_type, exc, tb)
 
     def close(self) -> None:
-        self._stop()
-        self._raise()
-        self._inner.close()
+        """Queue the wrapped recorder's close: the file is finished on the thread while the caller
+        goes on (writing its other outputs); leaving the ``with`` block waits for it."""
+        self._put("close")
 
     def log_plan(self, plan: Floorplan) -> None:
         self._put("log_plan", plan)
