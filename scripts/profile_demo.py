@@ -85,8 +85,9 @@ def main(argv: list[str]) -> int:
     wrap(run_mod, "simulate_movers", "sim: movers")
     wrap(run_mod.Raycaster, "cast", "sim: ray casting")
     # the simulation in this process (not in map_floorplan's worker process), so that its stages are timed
-    serial = {"worker": False} if "worker" in inspect.signature(command._simulate).parameters else {}
-    wrap(command, "_simulate", "simulation (all)", **serial)
+    simulate = "_simulate_and_score" if hasattr(command, "_simulate_and_score") else "_simulate"
+    serial = {"worker": False} if "worker" in inspect.signature(getattr(command, simulate)).parameters else {}
+    wrap(command, simulate, "simulation (all)", **serial)
     wrap(command, "observable_walls", "observable walls")
     wrap(mapper_mod.Mapper, "step", "mapper steps")
     wrap(command, "_run_mapper", "mapper loop (all)")

@@ -336,6 +336,18 @@ def _start_up(record: bool) -> None:
         os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")  # read when pyarrow is first imported
         import mapping.outputs.recording  # noqa: F401
     _load_code_generator()
+    _load_scan_step()
+
+
+def _load_scan_step() -> None:
+    """Load the scan step's compiled kernel from numba's cache (0.1 s) while the worker simulates:
+    two steps of a mapper on a small empty grid, which nothing reads."""
+    from mapping.estimation.mapper import GridSpec, Mapper, MapperConfig
+
+    mapper = Mapper(MapperConfig(), GridSpec(shape=(40, 40), resolution=0.05, origin=(0.0, 0.0, 0.0)), np.ones(3))
+    angles = np.linspace(-np.pi, np.pi, 8, endpoint=False)
+    for u in (np.zeros(3), np.array([0.01, 0.0, 0.0])):
+        mapper.step(np.full(8, 0.5), angles, u)
 
 
 def _run_mapper(
