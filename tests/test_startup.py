@@ -39,6 +39,7 @@ print(*sorted(m for m in ("scipy.sparse", "scipy.ndimage", "scipy.spatial") if m
 
 def test_the_demo_modules_import_no_scipy_graph_image_or_spatial_modules():
     # path planning is the project's compiled Dijkstra and the distance transform OpenCV's
-    # (sim_lidar.grid_search); scipy.spatial loads only when a map comparison runs (map_compare.nearest_distances)
+    # (sim_lidar.grid_search); the map comparison's nearest distances need no scipy.spatial either
+    # (map_compare.nearest_distances; tests/test_demo_memory.py runs the demo and checks its process)
     out = subprocess.run([sys.executable, "-c", SCIPY_PROBE], capture_output=True, text=True, check=True).stdout
     assert out.split() == [], out
