@@ -118,7 +118,7 @@ else:
 # The step's 3 x 3 products and Cholesky factor in plain arithmetic, the same operations in the
 # same order as the BLAS and LAPACK calls numba makes for ``@`` and ``np.linalg.cholesky``
 # (OpenBLAS's dgemm and dpotf2: fused multiply-adds along k, scaling by the reciprocal of the
-# pivot). The results are those of the library calls bit for bit (1.2 million random covariances
+# pivot). The results are those of the library calls bit for bit (320 000 random covariances
 # of 1e-14 to 1 compared on this machine, BENCHMARKS "Demo time and memory (session 12, demo)"), and
 # a run that makes no BLAS or LAPACK call never loads scipy.linalg, which numba takes them from
 # (27 MB and 180 modules in the demo's process).
