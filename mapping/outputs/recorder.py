@@ -9,6 +9,8 @@ defined here, once, for the recorder, the blueprint and the tests.
 
 from __future__ import annotations
 
+import queue
+import threading
 from collections.abc import Callable, Mapping
 from types import TracebackType
 from typing import Any, Protocol
@@ -22,6 +24,7 @@ from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, UNCONFIRMED
 __all__ = [
     "APPLICATION_ID",
     "ARROW_LENGTH_M",
+    "BATCH_FLUSH_BYTES",
     "COLOR_CLOUD",
     "COLOR_COVARIANCE",
     "COLOR_EST",
@@ -95,6 +98,7 @@ __all__ = [
     "TRAJECTORY_ENTITIES",
     "VIEWER_FLUSH_TIMEOUT_S",
     "WALL_QUANTILE",
+    "BackgroundRecorder",
     "ForgetRecorder",
     "NullRecorder",
     "Recorder",
@@ -196,6 +200,10 @@ MAP_MARGIN = 0.03  # fraction of the extent added around the map in its view
 LEGEND_BAND = 0.13  # fraction of the extent's height below the map holding the legend row
 REPLAY_SECONDS = 3.0  # the blueprint's frame rate plays the whole run through in about this long
 VIEWER_FLUSH_TIMEOUT_S = 10.0  # how long close() waits for a spawned viewer before giving up on it
+# rerun's batcher sends its rows on once they hold this many bytes (rerun's default: 1 MiB). The
+# occupancy images (about 130 kB each in the lab) then queue in smaller batches: 5 MB less at the
+# lab demo's peak, a file 1 % larger. RERUN_FLUSH_NUM_BYTES, when set, wins.
+BATCH_FLUSH_BYTES = 256 * 1024
 ELLIPSE_POINTS = 49
 ELLIPSE_SHOWN_M = 0.25  # an automatic covariance_scale draws the typical 2-sigma semi-major axis near this
 
@@ -396,3 +404,116 @@ class ForgetRecorder:
             self._tracker.step_probability(step, p, self._thresh)
         if shown:
             self._inner.log_occupancy(step, time, p, resolution, origin)
+
+
+class BackgroundRecorder:
+    """Wraps a recorder: its calls run in order on one background thread, so that the recording's
+    Python work (arrays, images, rerun's columns) overlaps the scan loop's compiled steps, which
+    release the GIL.
+
+    Every call is queued as it is made and carried out in the same order; an occupancy callable is
+    evaluated at once, in the caller's thread, because it reads the grid as it is at that scan.
+    :meth:`wants_occupancy` is answered at once too (the wrapped recorder's answer depends on the
+    step only). The arrays handed over must not be changed by the caller afterwards (the scan loop
+    hands over new arrays each scan). An error raised on the thread is raised again by the next
+    call and by :meth:`close`; the queue holds at most ``max_pending`` calls, so a slow recorder
+    holds the loop back instead of filling memory.
+    """
+
+    def __init__(self, inner: Any, max_pending: int = 32) -> None:
+        self._inner = inner
+        self.draws_scans = bool(getattr(inner, "draws_scans", True))
+        self._calls: queue.Queue[tuple[str, tuple[Any, ...]] | None] = queue.Queue(maxsize=max_pending)
+        self._error: BaseException | None = None
+        self._thread: threading.Thread | None = threading.Thread(target=self._work, name="recorder", daemon=True)
+        self._thread.start()
+
+    def _work(self) -> None:
+        while True:
+            call = self._calls.get()
+            if call is None:
+                return
+            if self._error is not None:
+                continue  # after an error the rest is dropped; the caller sees the error
+            name, args = call
+            try:
+                getattr(self._inner, name)(*args)
+            except BaseException as exc:  # handed to the caller's thread by _raise
+                self._error = exc
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+    def _put(self, name: str, *args: Any) -> None:
+        self._raise()
+        if self._thread is None:
+            raise RuntimeError(f"BackgroundRecorder.{name}: the recorder is closed")
+        self._calls.put((name, args))
+
+    def _stop(self) -> None:
+        """Carry out every queued call and end the thread."""
+        if self._thread is not None:
+            self._calls.put(None)
+            self._thread.join()
+            self._thread = None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)  # counters such as n_scans (read after close)
+
+    def __enter__(self) -> BackgroundRecorder:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self._stop()  # every queued call carried out (the close too, when it was queued)
+        if exc_type is None and self._error is not None:
+            self._inner.__exit__(type(self._error), self._error, self._error.__traceback__)
+            self._raise()
+        return self._inner.__exit__(exc_type, exc, tb)
+
+    def close(self) -> None:
+        """Queue the wrapped recorder's close: the file is finished on the thread while the caller
+        goes on (writing its other outputs); leaving the ``with`` block waits for it."""
+        self._put("close")
+
+    def log_plan(self, plan: Floorplan) -> None:
+        self._put("log_plan", plan)
+
+    def log_scan(self, *args: Any) -> None:
+        self._put("log_scan", *args)
+
+    def wants_occupancy(self, step: int) -> bool:
+        return self._inner.wants_occupancy(step)
+
+    def log_occupancy(
+        self,
+        step: int,
+        time: float,
+        probability: ArrayLike | Callable[[], ArrayLike],
+        resolution: float,
+        origin: ArrayLike,
+    ) -> None:
+        if not self._inner.wants_occupancy(step):
+            return
+        p = probability() if callable(probability) else probability
+        self._put("log_occupancy", step, time, p, resolution, origin)
+
+    def log_rebuilt_map(
+        self,
+        step: int,
+        time: float,
+        probability: ArrayLike | Callable[[], ArrayLike],
+        resolution: float,
+        origin: ArrayLike,
+    ) -> None:
+        p = probability() if callable(probability) else probability
+        self._put("log_rebuilt_map", step, time, p, resolution, origin)
+
+    def log_pose_graph(self, *args: Any) -> None:
+        self._put("log_pose_graph", *args)
+
+    def log_final(self, *args: Any) -> None:
+        self._put("log_final", *args)
