@@ -48,6 +48,7 @@ Every knob is in :class:`LidarSlamConfig`. No input/output happens here.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -104,6 +105,7 @@ class LidarSlamConfig:
     coarse_factor: int = 8  # cells per side of the branch-and-bound blocks
     prior_sigma_m: float = 6.0  # m; the search's Gaussian prior on the distance from the prediction, along its heading
     prior_sigma_across_m: float = 1.0  # m; and across it (sideways only by turning while driving: <= 1.2 m on the logs)
+    prior_sigma_across_per_m: float = 0.0  # m per m of predicted step: the across std is at least this times the step
     prior_sigma_deg: float = 180.0  # deg; and on the turn from it (180: next to none; the free-space test decides)
     arc_sigma_m: float = 0.3  # m; std of the prior across the chord of the turn at no step (a turn on the spot); 0: off
     arc_sigma_per_m: float = 0.5  # m per m of step along the chord, added to it (3 m steps with dropped scans: 1.8 m)
@@ -112,6 +114,16 @@ class LidarSlamConfig:
     free_space_fractions: tuple[float, ...] = (0.25, 0.5, 0.75)  # where along each beam they are sampled
     free_space_clearance_m: float = 0.3  # m; samples nearer their return than this are left out
     max_points: int = 400  # the scan is subsampled in beam order to at most this many points for the search
+    # front end: the second, wider search of a poor match
+    wide_trigger_ratio: float = 0.5  # a refined score below this times the recent median searches again (0: off)
+    wide_trigger_scans: int = 10  # scans; the recent median is over this many scans before
+    wide_angular_window_deg: float = 180.0  # deg; +- around the prediction, the second search
+    wide_prior_sigma_deg: float = 180.0  # deg; its prior on the turn from the prediction
+    wide_linear_window_m: float = 3.0  # m; +- on each axis around the prediction, the second search
+    wide_across_sigma_m: float = 1.0  # m; its prior across the predicted heading
+    wide_across_per_m: float = 0.0  # m per m of predicted step, and at least this times the step
+    wide_accept_ratio: float = 1.2  # its refined match is kept when it scores this many times the first one's
+    wide_accept_median: float = 1.0  # and at least this times the recent median (an ordinary match, not an alias)
     # front end: refinement
     translation_weight: float = 0.02  # 1/m; pull of the refinement towards the prediction (per unit misfit)
     rotation_weight: float = 0.02  # 1/rad; and of the heading
@@ -251,6 +263,15 @@ class LidarSlamConfig:
         if not 0.0 <= self.loop_min_score < 1.0:
             raise ConfigError(f"slam.loop_min_score={self.loop_min_score}: use a mean field value in [0, 1)")
 
+    def wide_search(self) -> CorrelativeConfig:
+        """The second search of a poor match: the front end's, over the wide window and with its heading prior."""
+        return dataclasses.replace(
+            self.search(),
+            angular_window_deg=self.wide_angular_window_deg,
+            linear_window_m=self.wide_linear_window_m,
+            prior_sigma_deg=self.wide_prior_sigma_deg,
+        )
+
     def search(self) -> CorrelativeConfig:
         """The front end's correlative search."""
         return CorrelativeConfig(
@@ -313,6 +334,9 @@ class LidarSlam:
     def __init__(self, config: LidarSlamConfig, start_pose: NDArray[np.float64]) -> None:
         self.config = config
         self._search = config.search()
+        self._wide = config.wide_search()
+        self.wide_searches = 0  # poor matches searched again over the wide window
+        self.wide_taken = 0  # and those where the wide search's match was kept
         self.start = np.array(start_pose, dtype=np.float64)
         self.local: list[NDArray[np.float64]] = []  # front-end poses
         self.scores: list[float] = []
@@ -434,10 +458,16 @@ class LidarSlam:
             if cfg.arc_sigma_m > 0.0:
                 v = relative(self.local[-1], pred)
                 arc = (float(v[0]), float(v[1]), float(v[2]), cfg.arc_sigma_m, cfg.arc_sigma_per_m)
-            coarse, _ = pyramid_match(pyr, pred, sp, self._search, sw, cfg.prior_sigma_across_m, arc)
+            v = relative(self.local[-1], pred)
+            step_len = math.hypot(v[0], v[1])
+            across = max(cfg.prior_sigma_across_m, cfg.prior_sigma_across_per_m * step_len)
+            coarse, _ = pyramid_match(pyr, pred, sp, self._search, sw, across, arc)
             pose, score, H = refine_pose(
                 target.surface_field(), coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
             )
+            if self._poor(score):
+                wide_across = max(cfg.wide_across_sigma_m, cfg.wide_across_per_m * step_len, across)
+                pose, score, H = self._wide_search(target, pyr, pred, pts, w, sp, sw, arc, pose, score, H, wide_across)
             if cfg.submap_nodes and cfg.submap_effective_points > 0.0:
                 n_eff = cfg.submap_effective_points
                 match_cov = match_covariance(target.surface_field(), pose, pts, w, H, n_eff, np.zeros((3, 3)))
@@ -503,6 +533,30 @@ class LidarSlam:
         self.front_ms.append(1e3 * (t1 - t0))
         self.back_ms.append(1e3 * (t2 - t1))
         return pose
+
+    def _poor(self, score: float) -> bool:
+        """Whether a match of refined score ``score`` is poor: below ``wide_trigger_ratio`` times the median
+        score of the last ``wide_trigger_scans`` scans (their own matches on the same kind of submap)."""
+        cfg = self.config
+        if cfg.wide_trigger_ratio <= 0.0 or len(self.scores) < 2:
+            return False
+        recent = self.scores[max(1, len(self.scores) - cfg.wide_trigger_scans) :]
+        return score < cfg.wide_trigger_ratio * float(np.median(recent))
+
+    def _wide_search(self, target, pyr, pred, pts, w, sp, sw, arc, pose, score, H, across):
+        """The second, wider search of a poor match (``_poor``): the whole turn, and the refined pose it
+        finds kept only when it scores ``wide_accept_ratio`` times the first match's (see LidarSlamConfig)."""
+        cfg = self.config
+        self.wide_searches += 1
+        coarse, _ = pyramid_match(pyr, pred, sp, self._wide, sw, across, arc)
+        pose2, score2, H2 = refine_pose(
+            target.surface_field(), coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
+        )
+        recent = self.scores[max(1, len(self.scores) - cfg.wide_trigger_scans) :]
+        if score2 > cfg.wide_accept_ratio * score and score2 >= cfg.wide_accept_median * float(np.median(recent)):
+            self.wide_taken += 1
+            return pose2, score2, H2
+        return pose, score, H
 
     def _moved(self, pose: NDArray[np.float64]) -> bool:
         """Whether the scan at front-end pose ``pose`` enters the submaps: the first one does, and then one
