@@ -463,3 +463,59 @@ def test_finished_submap_rebuilds_the_same_search_field_and_pyramid(rng):
     sm.drop_fields()
     assert np.array_equal(sm.field().M, M) and np.array_equal(sm.pyramid(5).levels, P)
     assert sm.points().shape == (6 * 300, 2)
+
+
+# an irregular room (m): an L with a pillar and a notch, so that no turn but the true one fits a scan of it
+_ROOM_WALLS = [
+    ((0.0, 0.0), (9.0, 0.0)),
+    ((9.0, 0.0), (9.0, 5.0)),
+    ((9.0, 5.0), (5.0, 5.0)),
+    ((5.0, 5.0), (5.0, 8.0)),
+    ((5.0, 8.0), (0.0, 8.0)),
+    ((0.0, 8.0), (0.0, 0.0)),
+    ((6.5, 1.5), (7.3, 1.5)),
+    ((7.3, 1.5), (7.3, 2.1)),
+    ((7.3, 2.1), (6.5, 2.1)),
+    ((6.5, 2.1), (6.5, 1.5)),
+    ((1.5, 6.0), (2.7, 6.0)),
+    ((2.7, 6.0), (2.7, 6.4)),
+]
+
+
+def _ray_cast(pose, angles):
+    """The range of each beam of a lidar at ``pose`` to the nearest of ``_ROOM_WALLS`` (inf: no wall)."""
+    th = pose[2] + angles
+    dx, dy = np.cos(th), np.sin(th)
+    out = np.full(angles.shape, np.inf)
+    for (ax, ay), (bx, by) in _ROOM_WALLS:
+        ex, ey = bx - ax, by - ay
+        den = dx * ey - dy * ex
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = ((ax - pose[0]) * ey - (ay - pose[1]) * ex) / den
+            u = ((ax - pose[0]) * dy - (ay - pose[1]) * dx) / den
+        hit = (np.abs(den) > 1e-12) & (t > 0.0) & (u >= 0.0) & (u <= 1.0)
+        out = np.where(hit & (t < out), t, out)
+    return out
+
+
+def _run_front_end(poses, config):
+    angles = np.radians(np.arange(-180.0, 180.0, 0.5))
+    slam = LidarSlam(config, poses[0])
+    for p in poses:
+        slam.step(_ray_cast(p, angles), angles)
+    return np.array(slam.local), slam
+
+
+@pytest.mark.parametrize("turn_deg", [120.0, -135.0])
+def test_front_end_matches_a_turn_on_the_spot_beyond_its_window(turn_deg):
+    # five scans 0.3 m apart, then a turn on the spot of more than the first search's +-90 deg (a robot
+    # that logs less often than the shared logs' ones, whose largest turn between scans is 81 deg): the
+    # second search over the whole turn matches it, to half a degree; without it the front end is lost
+    poses = [np.array([2.0 + 0.3 * k, 3.0, 0.0]) for k in range(5)]
+    poses.append(np.array([3.2, 3.0, math.radians(turn_deg)]))
+    got, slam = _run_front_end(poses, LidarSlamConfig(loop_closure=False))
+    step = relative(got[4], got[5])
+    assert abs(math.degrees(step[2]) - turn_deg) < 0.5 and math.hypot(step[0], step[1]) < 0.05
+    assert slam.wide_taken == 1
+    off, _ = _run_front_end(poses, LidarSlamConfig(loop_closure=False, wide_trigger_ratio=0.0))
+    assert abs(math.degrees(relative(off[4], off[5])[2]) - turn_deg) > 20.0

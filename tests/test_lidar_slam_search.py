@@ -114,9 +114,10 @@ def test_pyramid_search_keeps_the_prediction_when_no_pose_scores_above_zero(rng)
     assert np.array_equal(got, pose)
 
 
-def _brute_force(L, res, pose, pts, w, window_m, along, across, arc=None):
+def _brute_force(L, res, pose, pts, w, window_m, along, across, arc=None, behind=None):
     """The best prior-weighted score over every rotation and cell of the window: the Gaussian prior
-    ``along`` and ``across`` the heading (m), and with ``arc`` the arc term of :func:`_prior_q`."""
+    ``along`` and ``across`` the heading (m), ``behind`` (m) along it behind the prediction when given,
+    and with ``arc`` the arc term of :func:`_prior_q`."""
     n = math.ceil(window_m / res)
     wn = w / w[w > 0].sum()
     ch, sh = math.cos(pose[2]), math.sin(pose[2])
@@ -134,7 +135,8 @@ def _brute_force(L, res, pose, pts, w, window_m, along, across, arc=None):
                 rot = 0.5 * (th - pose[2]) ** 2 / math.radians(20.0) ** 2
                 if arc is None:
                     a, b = ch * ox + sh * oy, -sh * ox + ch * oy
-                    v *= math.exp(-0.5 * (a / along) ** 2 - 0.5 * (b / across) ** 2 - rot)
+                    sa = along if behind is None or a >= 0.0 else behind
+                    v *= math.exp(-0.5 * (a / sa) ** 2 - 0.5 * (b / across) ** 2 - rot)
                 else:
                     q = _prior_q(ox, oy, 1 / along**2, 1 / across**2, ch, sh, np.asarray(arc), th - pose[2])
                     v *= math.exp(-q - rot)
@@ -246,3 +248,49 @@ def test_pyramid_search_with_the_arc_prior_finds_the_exhaustive_best_pose(rng):
     )
     best = _brute_force(L, res, pose, pts, w, window_m, 1.5, 0.4, arc)
     assert score == pytest.approx(best, rel=1e-9)
+
+
+@pytest.mark.parametrize("behind", [0.3, 0.8])
+def test_pyramid_search_with_a_tighter_prior_behind_the_prediction_finds_the_exhaustive_best_pose(rng, behind):
+    # the split prior (behind_sigma_m along the heading behind the prediction, prior_sigma_m ahead): the
+    # blocks' bounds take the smaller weight, and the search still returns the window's brute-force best
+    window_m = 1.0
+    L, res, pts, w, cfg, pose = _random_search(rng, window_m)
+    pyramid = field_pyramid(L, (0.0, 0.0), res, pyramid_depth(window_m, res))
+    _, score = pyramid_match(pyramid, pose, pts, cfg, w, 0.6, None, behind)
+    assert score == pytest.approx(_brute_force(L, res, pose, pts, w, window_m, 1.5, 0.6, None, behind), rel=1e-9)
+    _, symmetric = pyramid_match(pyramid, pose, pts, cfg, w, 0.6)
+    assert score <= symmetric  # the prior is nowhere larger than the symmetric one
+
+
+def test_prior_behind_the_prediction_takes_the_step_ahead_over_a_better_fit_behind(rng):
+    # the scene twice along the heading: 1.8 m behind the prediction at full strength, 0.2 m ahead of it
+    # at 0.92 of that (a scan whose true pose sees beyond the submap's surfaces fits there less). With the
+    # 6 m prior on both sides the copy behind wins; with 3.5 m behind (1.5 m + 1 m per m of a 2 m step,
+    # LidarSlamConfig's default) the one ahead: exp(-0.5 (1.8 / 3.5)^2) = 0.88 < 0.92
+    res = 0.05
+    scan = rng.uniform(-2.0, 2.0, (80, 2))
+    centres_x = -6.0 + res * (np.arange(240) + 0.5)
+    centres_y = -4.0 + res * (np.arange(160) + 0.5)
+    gy, gx = np.meshgrid(centres_y, centres_x, indexing="ij")
+    L = np.zeros(gx.shape, np.float32)
+    for shift, height in ((-1.8, 1.0), (0.2, 0.92)):
+        d2 = np.min((gx[..., None] - scan[:, 0] - shift) ** 2 + (gy[..., None] - scan[:, 1]) ** 2, axis=2)
+        L = np.maximum(L, (height * np.exp(-0.5 * d2 / 0.04**2)).astype(np.float32))
+    cfg = CorrelativeConfig(
+        enabled=True,
+        linear_window_m=3.0,
+        angular_window_deg=4.0,
+        angular_step_deg=1.0,
+        resolution_m=res,
+        prior_sigma_m=6.0,
+        prior_sigma_deg=180.0,
+        max_points=1000,
+        min_score=0.0,
+    )
+    pyr = field_pyramid(L, (-6.0, -4.0), res, pyramid_depth(3.0, res))
+    pred = np.zeros(3)
+    flat, _ = pyramid_match(pyr, pred, scan, cfg, None, 1.0)
+    split, _ = pyramid_match(pyr, pred, scan, cfg, None, 1.0, None, 1.5 + 1.0 * 2.0)
+    assert abs(flat[0] + 1.8) < 0.05 and abs(split[0] - 0.2) < 0.05
+    assert abs(flat[1]) < 0.05 and abs(split[1]) < 0.05

@@ -469,8 +469,13 @@ def pyramid_match(
     weights: NDArray[np.float64] | None = None,
     across_sigma_m: float | None = None,
     arc: tuple[float, float, float, float, float] | None = None,
+    behind_sigma_m: float | None = None,
 ) -> tuple[NDArray[np.float64], float]:
     """The same search as :func:`correlative_match` (same score, window and prior), by best-first branch and bound on every level.
+
+    With ``behind_sigma_m`` the prior along the predicted heading has that std for offsets behind
+    the prediction (a step shorter than predicted) and ``cfg.prior_sigma_m`` ahead of it (a
+    split Gaussian); the blocks' bounds use the smaller of the two weights, so they stay bounds.
 
     With ``arc = (vx, vy, vtheta, sigma0, sigma_per_m)`` (``pose`` being the last pose composed
     with the predicted step ``(vx, vy, vtheta)``) each translation's prior also has the factor
@@ -513,6 +518,7 @@ def pyramid_match(
     if pyramid.levels.shape[0] < 2:
         raise ValueError("pyramid_match: the pyramid needs at least one level above the field")
     across = cfg.prior_sigma_m if across_sigma_m is None else min(float(across_sigma_m), cfg.prior_sigma_m)
+    behind = cfg.prior_sigma_m if behind_sigma_m is None else float(behind_sigma_m)
     res = pyramid.resolution
     n, m, step, thetas, base_x, base_y = _window(pose, cfg, res, pyramid.origin)
     score, k, i, j = _best_first(
@@ -534,6 +540,7 @@ def pyramid_match(
         math.cos(pose[2]),
         math.sin(pose[2]),
         np.zeros(5) if arc is None else np.asarray(arc, dtype=np.float64),
+        1.0 / behind**2,
     )
     if score < cfg.min_score:
         return pose, float(score)
@@ -694,7 +701,7 @@ def _box_prior_q(x0, x1, y0, y1, wt, wc, ch, sh, use_arc, arc, cph, sph, cv, sv)
 
 @njit(cache=True)
 def _best_first(
-    P, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, wt, wr, wc, ch, sh0, arc
+    P, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, wt, wr, wc, ch, sh0, arc, wb
 ):  # pragma: no cover - compiled
     depth = P.shape[0] - 1
     N = px.shape[0]
@@ -721,7 +728,9 @@ def _best_first(
     cv, sv = math.cos(arc[2]), math.sin(arc[2])
     # the blocks' prior bound: the isotropic one at the nearest translation (exact for an isotropic prior and
     # no arc), or the tighter box bound of the anisotropic prior and the arc (_box_prior_q); either is exact
-    tight = use_arc or wc != wt
+    # behind the prediction the along weight is wb (a split Gaussian); the bounds take the smaller weight
+    tight = use_arc or wc != wt or wb != wt
+    wlo = min(wt, wb)
     # the bounds read only the positive points' cells; the others' are found when a rotation first reaches a leaf
     whole = np.zeros(K, dtype=np.bool_)
     size = 0
@@ -734,7 +743,7 @@ def _best_first(
             for b in range(nb):
                 lo2, up2 = b * top, min(b * top + top - 1, span - 1)
                 prior = _block_prior(
-                    lo, up, lo2, up2, n, res, rp, tight, wt, wc, ch, sh0, use_arc, arc, cph[k], sph[k], cv, sv
+                    lo, up, lo2, up2, n, res, rp, tight, wlo, wc, ch, sh0, use_arc, arc, cph[k], sph[k], cv, sv
                 )
                 bnd = _block_bound(P[depth], ix_all[k], iy_all[k], w, n_pos, a * top, b * top) * prior
                 size = _heap_push(hb, hk, hh, hi, hj, size, bnd, k, depth, a * top, b * top)
@@ -760,7 +769,7 @@ def _best_first(
                     ox, oy = (i - n) * res, (j - n) * res
                     al = ch * ox + sh0 * oy
                     ac = -sh0 * ox + ch * oy
-                    q = rp + 0.5 * (wt * al * al + wc * ac * ac)
+                    q = rp + 0.5 * ((wt if al >= 0.0 else wb) * al * al + wc * ac * ac)
                     if use_arc:
                         # the motion from the last pose (its frame), split along and across the chord
                         tx = arc[0] + cv * al - sv * ac
@@ -783,7 +792,7 @@ def _best_first(
                     continue
                 uj = min(j + half - 1, span - 1)
                 prior = _block_prior(
-                    i, up, j, uj, n, res, rp, tight, wt, wc, ch, sh0, use_arc, arc, cph[k], sph[k], cv, sv
+                    i, up, j, uj, n, res, rp, tight, wlo, wc, ch, sh0, use_arc, arc, cph[k], sph[k], cv, sv
                 )
                 bnd = _block_bound(P[h - 1], ix_all[k], iy_all[k], w, n_pos, i, j) * prior
                 if bnd > best:

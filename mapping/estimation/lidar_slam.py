@@ -11,7 +11,9 @@ Front end (local SLAM), per scan:
    best pose to convergence with a weak pull to the prediction
    (:func:`mapping.estimation.submaps.refine_pose`) on the submap's surface field, whose ridge
    lies on the surfaces (:func:`mapping.estimation.submaps.surface_field`; the search field's
-   saturation biases a converged match by millimetres, which add up scan after scan).
+   saturation biases a converged match by millimetres, which add up scan after scan). The prior's
+   widths follow the predicted step (across it, and behind the prediction), and a match scoring
+   below the recent scans' median is searched again over the whole turn (:meth:`LidarSlam._wide_search`).
 3. Optionally (``gate="euclidean"``) the moving-object gate (the paper's Euclidean test against
    the previous scan, :func:`mapping.estimation.gate.euclidean_labels`): then its moving returns
    stay out of the submaps. Off by default: with a metre between scans, parallax makes the
@@ -58,7 +60,7 @@ from numpy.typing import NDArray
 
 from mapping.core.errors import ConfigError
 from mapping.core.se2 import compose, relative
-from mapping.estimation.correlative import CorrelativeConfig, pyramid_depth, pyramid_match
+from mapping.estimation.correlative import CorrelativeConfig, FieldPyramid, pyramid_depth, pyramid_match
 from mapping.estimation.gate import (
     NO_RETURN,
     STATIC,
@@ -91,6 +93,27 @@ class LidarSlamConfig:
     chord of the candidate's own turn: a wheeled robot moves along an arc, and a turn on the spot
     moves it little (fhw's scan 203 had slid 0.58 m in a 38 deg turn). See docs/real_logs.md,
     "Lidar SLAM" and "Accuracy (session 7)".
+
+    Larger motion between scans (a robot that logs less often than the shared logs' robots; checked
+    with ``bench-logs --variant every-2nd-scan``, docs/real_logs.md, "Front end for larger motion
+    (session 12, wide)"), three parts whose width follows the motion, not the seven files:
+
+    - Across the heading the prior's std is at least the predicted step (1 m per m): a step of
+      length L that turns ends up to about L to the side of its start's heading, and the 1 m floor
+      penalised long turning steps the arc prior already explains (acapulco at half rate, a 47 deg
+      turn over 1.9 m: 1.6 m across).
+    - Behind the prediction (a step shorter than the last one) the prior along the heading has the
+      std 1.5 m + 1 m per m of predicted step, against 6 m ahead: a robot that moved L in the last
+      interval can stop within the next (an offset of -L: a prior of 0.92 at L = 1 m, 0.85 at L = 2 m),
+      and the looser 6 m stays ahead, where a dropped scan makes the step longer than predicted
+      (orebro's 2.9 m). A scan whose true pose lies beyond the submap's surfaces scores lower there
+      than placed short of them, and with 6 m behind too, steps of 1.6-2.3 m were taken as 0-1 m.
+    - A match that scores below the median of the last 10 scans' is searched again over the whole
+      turn (+-180 deg): a turn on the spot may exceed the +-90 deg window (111-119 deg at half the
+      shared logs' rate). The wider match replaces the first only when it scores 1.2 times as much
+      and at least the recent median: an ordinary match, where a robot that turned on the spot sees
+      the same room, while the 90 and 180 deg aliases of a room or corridor score below it (seattle,
+      belgioioso at half rate). On the shared logs as read it never replaces a match.
     """
 
     # scan points
@@ -105,7 +128,9 @@ class LidarSlamConfig:
     coarse_factor: int = 8  # cells per side of the branch-and-bound blocks
     prior_sigma_m: float = 6.0  # m; the search's Gaussian prior on the distance from the prediction, along its heading
     prior_sigma_across_m: float = 1.0  # m; and across it (sideways only by turning while driving: <= 1.2 m on the logs)
-    prior_sigma_across_per_m: float = 0.0  # m per m of predicted step: the across std is at least this times the step
+    prior_sigma_across_per_m: float = 1.0  # m per m of predicted step: the across std is at least this times the step
+    prior_sigma_behind_m: float = 1.5  # m; the along std behind the prediction (a shorter step); 0: prior_sigma_m
+    prior_sigma_behind_per_m: float = 1.0  # m per m of predicted step, added to it (a robot stops within a step)
     prior_sigma_deg: float = 180.0  # deg; and on the turn from it (180: next to none; the free-space test decides)
     arc_sigma_m: float = 0.3  # m; std of the prior across the chord of the turn at no step (a turn on the spot); 0: off
     arc_sigma_per_m: float = 0.5  # m per m of step along the chord, added to it (3 m steps with dropped scans: 1.8 m)
@@ -115,13 +140,10 @@ class LidarSlamConfig:
     free_space_clearance_m: float = 0.3  # m; samples nearer their return than this are left out
     max_points: int = 400  # the scan is subsampled in beam order to at most this many points for the search
     # front end: the second, wider search of a poor match
-    wide_trigger_ratio: float = 0.5  # a refined score below this times the recent median searches again (0: off)
-    wide_trigger_scans: int = 10  # scans; the recent median is over this many scans before
-    wide_angular_window_deg: float = 180.0  # deg; +- around the prediction, the second search
-    wide_prior_sigma_deg: float = 180.0  # deg; its prior on the turn from the prediction
-    wide_linear_window_m: float = 3.0  # m; +- on each axis around the prediction, the second search
-    wide_across_sigma_m: float = 1.0  # m; its prior across the predicted heading
-    wide_across_per_m: float = 0.0  # m per m of predicted step, and at least this times the step
+    wide_trigger_ratio: float = 1.0  # a refined score below this times the recent median searches again (0: off)
+    wide_trigger_scans: int = 10  # scans; the recent median is over this many scans before (their refined scores)
+    wide_angular_window_deg: float = 180.0  # deg; +- around the prediction, the second search (a turn on the spot)
+    wide_prior_sigma_deg: float = 180.0  # deg; its prior on the turn from the prediction (as the first search's)
     wide_accept_ratio: float = 1.2  # its refined match is kept when it scores this many times the first one's
     wide_accept_median: float = 1.0  # and at least this times the recent median (an ordinary match, not an alias)
     # front end: refinement
@@ -244,6 +266,12 @@ class LidarSlamConfig:
             "arc_sigma_m",
             "arc_sigma_per_m",
             "submap_sigma_xy_per_m",
+            "prior_sigma_across_per_m",
+            "prior_sigma_behind_m",
+            "prior_sigma_behind_per_m",
+            "wide_trigger_ratio",
+            "wide_accept_ratio",
+            "wide_accept_median",
             "submap_effective_points",
             "insert_min_step_m",
             "insert_min_turn_deg",
@@ -257,7 +285,20 @@ class LidarSlamConfig:
             raise ConfigError(f"slam.gate={self.gate!r}: choose euclidean or none")
         if int(self.scans_per_submap) < 2:
             raise ConfigError(f"slam.scans_per_submap={self.scans_per_submap}: use at least 2 scans")
-        for name in ("loop_every", "loop_max_candidates", "optimize_every", "max_points", "loop_confirm_scans"):
+        if not 0.0 < float(self.wide_angular_window_deg) <= 180.0:
+            raise ConfigError(f"slam.wide_angular_window_deg={self.wide_angular_window_deg!r}: give (0, 180] deg")
+        if not (math.isfinite(float(self.wide_prior_sigma_deg)) and self.wide_prior_sigma_deg > 0.0):
+            raise ConfigError(
+                f"slam.wide_prior_sigma_deg={self.wide_prior_sigma_deg!r}: must be a positive finite number"
+            )
+        for name in (
+            "loop_every",
+            "loop_max_candidates",
+            "optimize_every",
+            "max_points",
+            "loop_confirm_scans",
+            "wide_trigger_scans",
+        ):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"slam.{name}={getattr(self, name)}: use at least 1")
         if not 0.0 <= self.loop_min_score < 1.0:
@@ -268,7 +309,6 @@ class LidarSlamConfig:
         return dataclasses.replace(
             self.search(),
             angular_window_deg=self.wide_angular_window_deg,
-            linear_window_m=self.wide_linear_window_m,
             prior_sigma_deg=self.wide_prior_sigma_deg,
         )
 
@@ -454,20 +494,23 @@ class LidarSlam:
             w = self._weights(pts)
             sp, sw = self._search_points(pts, w)
             pyr = target.pyramid(pyramid_depth(cfg.linear_window_m, fld.resolution))
+            v = relative(self.local[-1], pred)  # the predicted step
+            step_len = math.hypot(v[0], v[1])
             arc = None
             if cfg.arc_sigma_m > 0.0:
-                v = relative(self.local[-1], pred)
                 arc = (float(v[0]), float(v[1]), float(v[2]), cfg.arc_sigma_m, cfg.arc_sigma_per_m)
-            v = relative(self.local[-1], pred)
-            step_len = math.hypot(v[0], v[1])
             across = max(cfg.prior_sigma_across_m, cfg.prior_sigma_across_per_m * step_len)
-            coarse, _ = pyramid_match(pyr, pred, sp, self._search, sw, across, arc)
+            behind = None
+            if cfg.prior_sigma_behind_m > 0.0:
+                behind = cfg.prior_sigma_behind_m + cfg.prior_sigma_behind_per_m * step_len
+            coarse, _ = pyramid_match(pyr, pred, sp, self._search, sw, across, arc, behind)
             pose, score, H = refine_pose(
                 target.surface_field(), coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
             )
             if self._poor(score):
-                wide_across = max(cfg.wide_across_sigma_m, cfg.wide_across_per_m * step_len, across)
-                pose, score, H = self._wide_search(target, pyr, pred, pts, w, sp, sw, arc, pose, score, H, wide_across)
+                pose, score, H = self._wide_search(
+                    target, pyr, pred, pts, w, sp, sw, arc, pose, score, H, across, behind
+                )
             if cfg.submap_nodes and cfg.submap_effective_points > 0.0:
                 n_eff = cfg.submap_effective_points
                 match_cov = match_covariance(target.surface_field(), pose, pts, w, H, n_eff, np.zeros((3, 3)))
@@ -534,26 +577,48 @@ class LidarSlam:
         self.back_ms.append(1e3 * (t2 - t1))
         return pose
 
+    def _recent_median(self) -> float:
+        """The median refined score of the last ``wide_trigger_scans`` scans (scan 0, placed, has none)."""
+        recent = self.scores[max(1, len(self.scores) - self.config.wide_trigger_scans) :]
+        return float(np.median(recent))
+
     def _poor(self, score: float) -> bool:
         """Whether a match of refined score ``score`` is poor: below ``wide_trigger_ratio`` times the median
-        score of the last ``wide_trigger_scans`` scans (their own matches on the same kind of submap)."""
+        score of the last ``wide_trigger_scans`` scans (their own matches on submaps of the same run)."""
         cfg = self.config
         if cfg.wide_trigger_ratio <= 0.0 or len(self.scores) < 2:
             return False
-        recent = self.scores[max(1, len(self.scores) - cfg.wide_trigger_scans) :]
-        return score < cfg.wide_trigger_ratio * float(np.median(recent))
+        return score < cfg.wide_trigger_ratio * self._recent_median()
 
-    def _wide_search(self, target, pyr, pred, pts, w, sp, sw, arc, pose, score, H, across):
-        """The second, wider search of a poor match (``_poor``): the whole turn, and the refined pose it
-        finds kept only when it scores ``wide_accept_ratio`` times the first match's (see LidarSlamConfig)."""
+    def _wide_search(
+        self,
+        target: Submap,
+        pyr: FieldPyramid,
+        pred: NDArray[np.float64],
+        pts: NDArray[np.float64],
+        w: NDArray[np.float64],
+        sp: NDArray[np.float64],
+        sw: NDArray[np.float64],
+        arc: tuple[float, float, float, float, float] | None,
+        pose: NDArray[np.float64],
+        score: float,
+        H: NDArray[np.float64],
+        across: float,
+        behind: float | None,
+    ) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
+        """The second search of a poor match (:meth:`_poor`): the first one's, over the whole turn
+        (``wide_angular_window_deg``), refined as it is. Its match replaces ``(pose, score, H)`` only when
+        it scores ``wide_accept_ratio`` times ``score`` and at least ``wide_accept_median`` times the recent
+        median: a robot that turned on the spot sees the room it saw, so the true turn scores as an ordinary
+        match does, while a room's or corridor's 90 and 180 deg aliases, which a wider window lets in, fit
+        only in part (LidarSlamConfig; docs/real_logs.md, "Front end for larger motion (session 12, wide)")."""
         cfg = self.config
         self.wide_searches += 1
-        coarse, _ = pyramid_match(pyr, pred, sp, self._wide, sw, across, arc)
+        coarse, _ = pyramid_match(pyr, pred, sp, self._wide, sw, across, arc, behind)
         pose2, score2, H2 = refine_pose(
             target.surface_field(), coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
         )
-        recent = self.scores[max(1, len(self.scores) - cfg.wide_trigger_scans) :]
-        if score2 > cfg.wide_accept_ratio * score and score2 >= cfg.wide_accept_median * float(np.median(recent)):
+        if score2 > cfg.wide_accept_ratio * score and score2 >= cfg.wide_accept_median * self._recent_median():
             self.wide_taken += 1
             return pose2, score2, H2
         return pose, score, H
