@@ -18,7 +18,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -162,21 +162,99 @@ def _simulate(
     meanwhile: Callable[[], None] = lambda: None,
     worker: bool = True,
 ):
-    """The run to map: ``dataset`` read, or a simulation of ``plan``.
+    """The run to map: ``dataset`` read, or a simulation of ``plan`` (:func:`_simulate_and_score`,
+    its scorer closed)."""
+    run, scorer = _simulate_and_score(plan, config, dataset, meanwhile, worker)
+    scorer.close()
+    return run
+
+
+class TruthScorer:
+    """The observable walls of the run (:func:`observable_walls`, scoring only: the true poses), and
+    the map comparison against the run's final layout.
+
+    With a worker process (``pool``: the one that simulated the run and keeps it, see
+    :func:`_simulate_kept`) the walls are computed there while this process maps; the worker then
+    ends, so that the run's memory is this process's alone while it maps. Without one they are
+    computed here, when first asked for. The walls are the same bits either way.
+    """
+
+    def __init__(self, plan: Floorplan, run, tolerance_cells: int, pool: ProcessPoolExecutor | None = None) -> None:
+        self.plan, self.run, self.tolerance = plan, run, tolerance_cells
+        self._observed: Future | None = None
+        if pool is not None:
+            self._observed = pool.submit(_observable_walls_kept)
+            pool.shutdown(wait=False)  # the worker ends once the walls are sent
+        self._pool = pool
+
+    def observed(self) -> NDArray[np.bool_]:
+        """:func:`observable_walls` of the run."""
+        if self._observed is None:
+            self._observed = Future()
+            self._observed.set_result(observable_walls(self.plan, self.run))
+        return self._observed.result()
+
+    def score_map(self, constructed: Floorplan) -> tuple[Any, NDArray[np.uint8]]:
+        """The comparison of ``constructed`` with the run's final layout (F1 on the observable walls),
+        and the comparison picture against the plan."""
+        from mapping.evaluation.dynamics import final_layout
+        from mapping.evaluation.map_compare import compare_maps, comparison_image
+
+        layout = final_layout(self.plan, self.run)
+        cmp_ = compare_maps(constructed, layout, tolerance_cells=self.tolerance, observed=self.observed())
+        return cmp_, comparison_image(constructed, self.plan, tolerance_cells=self.tolerance)
+
+    def close(self) -> None:
+        """Wait for the worker process (if any) to end."""
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+
+# The run a simulation worker process made (its plan and run), kept for the observable walls it is
+# asked for next (TruthScorer); set in the worker process only, by _simulate_kept.
+_WORKER_RUN: dict[str, Any] = {}
+
+
+def _simulate_kept(plan: Floorplan, config):
+    """In the worker process: simulate and keep the run for the scoring (:class:`TruthScorer`)."""
+    from sim_lidar.run import simulate
+
+    run = simulate(plan, config)
+    _WORKER_RUN.update(plan=plan, run=run)
+    return run
+
+
+def _observable_walls_kept() -> NDArray[np.bool_]:
+    """In the worker process: :func:`observable_walls` of the kept run."""
+    return observable_walls(_WORKER_RUN["plan"], _WORKER_RUN["run"])
+
+
+def _simulate_and_score(
+    plan: Floorplan,
+    config,
+    dataset: Path | None,
+    meanwhile: Callable[[], None] = lambda: None,
+    worker: bool = True,
+):
+    """The run to map (``dataset`` read, or a simulation of ``plan``) and its :class:`TruthScorer`.
 
     With ``worker`` and where the system can fork, the simulation runs in a worker process while
     ``meanwhile`` runs here (the recorder's start-up, about half a second, on the other core); the
     run is the same bits as in this process (the same code and seeds, the arrays sent back whole).
+    The worker stays for the observable walls (:class:`TruthScorer`).
     """
     from sim_lidar.run import SimulatedRun, simulate
     from sim_lidar.trajectory import AUTO_WAYPOINTS
 
+    tolerance = config.comparison.tolerance_cells
     if dataset is not None:
         run = SimulatedRun.load(dataset)
         if run.plan_name and run.plan_name != plan.name:
             log.warning("the dataset was simulated on plan %r, mapping it on %r", run.plan_name, plan.name)
         meanwhile()
-        return run
+        return run, TruthScorer(plan, run, tolerance)
+    pool = None
     if worker and _fork_is_safe():
         # numba's code generator set up once, before the fork, for both processes; the objects of
         # the imports frozen, so that the worker's garbage collector neither walks nor copies them.
@@ -186,11 +264,15 @@ def _simulate(
         _load_code_generator()
         gc.freeze()
         # the worker's errors (a plan the movers do not fit, ...) are raised here by result()
-        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork")) as pool:
-            pending = pool.submit(simulate, plan, config.simulation)
+        pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork"))
+        try:
+            pending = pool.submit(_simulate_kept, plan, config.simulation)
             meanwhile()
             gc.freeze()
             run = pending.result()
+        except BaseException:
+            pool.shutdown(cancel_futures=True)
+            raise
     else:
         run = simulate(plan, config.simulation)
         meanwhile()
@@ -198,7 +280,7 @@ def _simulate(
     if config.simulation.trajectory.waypoints == "auto" and used != AUTO_WAYPOINTS:
         # A small plan does not hold the default number of waypoints: the simulator took fewer; say so.
         print(f"note: {AUTO_WAYPOINTS} waypoints do not fit in plan '{plan.name}'; using {used}")
-    return run
+    return run, TruthScorer(plan, run, tolerance, pool)
 
 
 def _fork_is_safe() -> bool:
@@ -217,11 +299,33 @@ def _fork_is_safe() -> bool:
 
 
 def _load_code_generator() -> None:
-    """numba's one-off set-up before its first compiled call (0.5 s: its numpy implementations and
-    scipy's BLAS bindings are registered); later calls return at once."""
-    from numba.core.registry import cpu_target
+    """numba's one-off set-up before its first compiled call (0.5 s: its numpy implementations are
+    registered); later calls return at once.
 
-    cpu_target.target_context.refresh()
+    numba's array functions check at registration that scipy's BLAS bindings import, and so import
+    all of ``scipy.linalg`` (27 MB and about 180 modules with scipy's array-API layer) into a
+    process whose kernels make no BLAS or LAPACK call (the scan step's 3 x 3 algebra is written out,
+    :mod:`mapping.estimation.compiled_step`). The check is answered here from the installed
+    packages instead; a kernel that does call BLAS or LAPACK still imports scipy's bindings when it
+    is first called (numba's helper library takes the functions from ``scipy.linalg.cython_blas``
+    and ``cython_lapack`` then), and compiling one checks them as before.
+    """
+    import importlib.util
+
+    from numba.core.registry import cpu_target
+    from numba.np import linalg as numba_linalg
+
+    check = numba_linalg.ensure_blas
+
+    def blas_installed() -> None:
+        if importlib.util.find_spec("scipy.linalg") is None:
+            check()  # the same ImportError as numba's own check
+
+    numba_linalg.ensure_blas = blas_installed
+    try:
+        cpu_target.target_context.refresh()
+    finally:
+        numba_linalg.ensure_blas = check
 
 
 def _start_up(record: bool) -> None:
@@ -232,6 +336,18 @@ def _start_up(record: bool) -> None:
         os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")  # read when pyarrow is first imported
         import mapping.outputs.recording  # noqa: F401
     _load_code_generator()
+    _load_scan_step()
+
+
+def _load_scan_step() -> None:
+    """Load the scan step's compiled kernel from numba's cache (0.1 s) while the worker simulates:
+    two steps of a mapper on a small empty grid, which nothing reads."""
+    from mapping.estimation.mapper import GridSpec, Mapper, MapperConfig
+
+    mapper = Mapper(MapperConfig(), GridSpec(shape=(40, 40), resolution=0.05, origin=(0.0, 0.0, 0.0)), np.ones(3))
+    angles = np.linspace(-np.pi, np.pi, 8, endpoint=False)
+    for u in (np.zeros(3), np.array([0.01, 0.0, 0.0])):
+        mapper.step(np.full(8, 0.5), angles, u)
 
 
 def _run_mapper(
@@ -285,14 +401,12 @@ def gate_scores(gate_labels: NDArray[np.int8], truth_classes: NDArray[np.int8]) 
 
 
 def _evaluate(
-    plan: Floorplan, run, result: ScanRunResult, observed: NDArray[np.bool_], tolerance: int
-) -> dict[str, Any]:
-    from mapping.evaluation.dynamics import final_layout
-    from mapping.evaluation.map_compare import compare_maps
+    plan: Floorplan, run, result: ScanRunResult, observed: NDArray[np.bool_], scorer: TruthScorer
+) -> tuple[dict[str, Any], NDArray[np.uint8]]:
+    """The run's metrics, and the picture comparing its map with the plan (:meth:`TruthScorer.score_map`)."""
     from mapping.evaluation.trajectory_metrics import aligned_ate, ate_rmse, final_error, iae
 
-    constructed = result.mapper.occupancy_grid().to_floorplan(f"{plan.name}_constructed")
-    cmp_ = compare_maps(constructed, final_layout(plan, run), tolerance_cells=tolerance, observed=observed)
+    cmp_, image = scorer.score_map(result.mapper.occupancy_grid().to_floorplan(f"{plan.name}_constructed"))
     steps = np.linalg.norm(np.diff(run.poses[:, :2], axis=0), axis=1)
     aligned = aligned_ate(result.poses, run.poses)
     return {
@@ -324,7 +438,7 @@ def _evaluate(
         "distance_m": float(steps.sum()),
         "duration_s": float(run.times[-1] - run.times[0]),
         "seed": int(run.config.get("seed", 0)) if isinstance(run.config, dict) else None,
-    }
+    }, image
 
 
 def _write_outputs(
@@ -334,10 +448,9 @@ def _write_outputs(
     result: ScanRunResult,
     metrics: dict,
     config,
-    tolerance: int,
+    comparison: NDArray[np.uint8],
     observed: NDArray[np.bool_],
 ) -> list[Path]:
-    from mapping.evaluation.map_compare import comparison_image
     from mapping.outputs.export import write_map, write_map_png, write_png, write_point_cloud, write_tum
 
     grid = result.mapper.occupancy_grid()
@@ -347,8 +460,7 @@ def _write_outputs(
     written.append(write_point_cloud(out / "points.ply", result.mapper.static_points()))
     written.append(write_tum(out / "estimate.tum", run.times, result.poses))
     written.append(write_tum(out / "groundtruth.tum", run.times, run.poses))
-    image = comparison_image(grid.to_floorplan("constructed"), plan, tolerance_cells=tolerance)
-    written.append(write_png(out / "comparison.png", image))
+    written.append(write_png(out / "comparison.png", comparison))
     # the cells the F1 was scored on, on the plan's grid (top row first): compare --observed reads it
     written.append(write_png(out / "observed.png", np.where(observed[::-1], 255, 0).astype(np.uint8)))
     write_json(out / "metrics.json", metrics)
@@ -444,25 +556,12 @@ def _fmt(v: Any, fmt: str = ".3f") -> str:
     return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, fmt)
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run the whole pipeline; returns the exit code."""
-    from mapping.outputs.recorder import NullRecorder
+def _map_and_score(
+    plan: Floorplan, sim, scorer: TruthScorer, config, args: argparse.Namespace, record: bool, sim_s: float, out: Path
+) -> tuple[list[Path], dict[str, dict], list[ScanRunResult]]:
+    """Map the run with each gate (the chosen one recorded), score each and write the chosen one's outputs."""
+    from mapping.outputs.recorder import BackgroundRecorder, NullRecorder
 
-    t_start = time.perf_counter()
-    plan = load_floorplan(args.plan, resolution=args.resolution)
-    user = user_config(args)
-    config = build_config(args, user)
-    out = ensure_dir(args.out if args.out is not None else Path("out") / plan.name)
-    print(f"{plan}")
-    record = config.recording.enabled and not args.no_record
-    t0 = time.perf_counter()
-    sim = _simulate(plan, config, args.dataset, lambda: _start_up(record))
-    sim_s = time.perf_counter() - t0
-    if sim.ranges.ndim != 2 or sim.ranges.shape[0] < 2:
-        raise DataFormatError(f"{args.dataset or 'simulation'}: the run has fewer than 2 scans; simulate more steps")
-    print(f"simulated {sim.ranges.shape[0]} scans of {sim.ranges.shape[1]} beams in {sim_s:.1f} s")
-    observed = observable_walls(plan, sim)
-    tolerance = config.comparison.tolerance_cells
     gates = list(gate_mod.GATES) if args.compare_gates else [config.mapper.gate.name]
     if record:  # rerun (and pyarrow) cost about 1 s and 60 MB to import; a run without a recording never loads them
         from mapping.outputs.recording import RerunRecorder
@@ -474,14 +573,18 @@ def run(args: argparse.Namespace) -> int:
     main_gate = config.mapper.gate.name
     for name in gates:
         # Only the run with the chosen gate is recorded; the others are for the side-by-side table.
+        # The recording runs on its own thread (BackgroundRecorder): the mapper's compiled steps
+        # release the GIL, so the recorder's Python work overlaps them on the second core.
         recorder = (
-            RerunRecorder(
-                out / "recording.rrd",
-                recording_name=f"{plan.name} ({name})",
-                occupancy_every=every,
-                spawn=args.spawn,
-                full_detail_scans=config.recording.full_detail_scans,
-                thin_every=config.recording.thin_every,
+            BackgroundRecorder(
+                RerunRecorder(
+                    out / "recording.rrd",
+                    recording_name=f"{plan.name} ({name})",
+                    occupancy_every=every,
+                    spawn=args.spawn,
+                    full_detail_scans=config.recording.full_detail_scans,
+                    thin_every=config.recording.thin_every,
+                )
             )
             if record and name == main_gate
             else NullRecorder()
@@ -489,10 +592,10 @@ def run(args: argparse.Namespace) -> int:
         with recorder:
             recorder.log_plan(plan)
             result, forget = _run_mapper(plan, sim, config.mapper, recorder, args, name)
-            metrics = _evaluate(plan, sim, result, observed, tolerance)
+            observed = scorer.observed()
+            metrics, comparison = _evaluate(plan, sim, result, observed, scorer)
             metrics["forget"] = forget
             if name == main_gate:
-                from mapping.evaluation.map_compare import comparison_image
                 from mapping.outputs.export import map_image
 
                 grid = result.mapper.occupancy_grid()
@@ -501,15 +604,41 @@ def run(args: argparse.Namespace) -> int:
                     grid.resolution,
                     grid.origin,
                     result.mapper.static_points(),
-                    comparison_image(grid.to_floorplan("constructed"), plan, tolerance_cells=tolerance),
+                    comparison,
                 )
-        if name == main_gate:
-            metrics["simulation_s"] = sim_s
-            written += _write_outputs(out, plan, sim, result, metrics, config, tolerance, observed)
-            if record:
-                written.append(out / "recording.rrd")
+                recorder.close()  # a BackgroundRecorder finishes the file while the outputs are written
+                metrics["simulation_s"] = sim_s
+                written += _write_outputs(out, plan, sim, result, metrics, config, comparison, observed)
+        if name == main_gate and record:
+            written.append(out / "recording.rrd")
         all_metrics[name] = metrics
         results.append(result)
+    return written, all_metrics, results
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the whole pipeline; returns the exit code."""
+    t_start = time.perf_counter()
+    plan = load_floorplan(args.plan, resolution=args.resolution)
+    user = user_config(args)
+    config = build_config(args, user)
+    out = ensure_dir(args.out if args.out is not None else Path("out") / plan.name)
+    print(f"{plan}")
+    record = config.recording.enabled and not args.no_record
+    t0 = time.perf_counter()
+    sim, scorer = _simulate_and_score(plan, config, args.dataset, lambda: _start_up(record))
+    try:
+        sim_s = time.perf_counter() - t0
+        if sim.ranges.ndim != 2 or sim.ranges.shape[0] < 2:
+            raise DataFormatError(
+                f"{args.dataset or 'simulation'}: the run has fewer than 2 scans; simulate more steps"
+            )
+        print(f"simulated {sim.ranges.shape[0]} scans of {sim.ranges.shape[1]} beams in {sim_s:.1f} s")
+        written, all_metrics, results = _map_and_score(plan, sim, scorer, config, args, record, sim_s, out)
+    finally:
+        scorer.close()
+    main_gate = config.mapper.gate.name
+    tolerance = config.comparison.tolerance_cells
     if args.compare_gates:
         written += _compare_gates_outputs(out, plan, sim, results, all_metrics, tolerance)
         print("gate comparison (same simulated run):")

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import time
+from fractions import Fraction
 from typing import NamedTuple
 
 import numpy as np
@@ -52,7 +53,6 @@ from mapping.estimation.scan_filter import (
     _iterated_update,
     _odometry_q,
     _predict_fast,
-    _sigmas_fast,
 )
 
 __all__ = [
@@ -112,6 +112,82 @@ else:
             return builder.add(builder.mul(sec, ir.Constant(i64, 1_000_000_000)), nsec)
 
         return types.int64(), codegen
+
+
+# ------------------------------------------------------------------------- 3 x 3 linear algebra
+# The step's 3 x 3 products and Cholesky factor in plain arithmetic, the same operations in the
+# same order as the BLAS and LAPACK calls numba makes for ``@`` and ``np.linalg.cholesky``
+# (OpenBLAS's dgemm and dpotf2: fused multiply-adds along k, scaling by the reciprocal of the
+# pivot). The results are those of the library calls bit for bit (320 000 random covariances
+# of 1e-14 to 1 compared on this machine, BENCHMARKS "Demo time and memory (session 12, demo)"), and
+# a run that makes no BLAS or LAPACK call never loads scipy.linalg, which numba takes them from
+# (27 MB and 180 modules in the demo's process).
+if numba_config.DISABLE_JIT:
+
+    def fma(a: float, b: float, c: float) -> float:
+        """``a * b + c`` rounded once, as compiled (exact rational arithmetic, then one rounding)."""
+        if not (math.isfinite(a) and math.isfinite(b) and math.isfinite(c)):
+            return a * b + c
+        return float(Fraction(a) * Fraction(b) + Fraction(c))
+
+else:
+
+    @intrinsic
+    def fma(typingctx, a, b, c):  # pragma: no cover - compiled
+        """``a * b + c`` rounded once (LLVM's ``llvm.fma.f64``; a libm call where the CPU has no FMA)."""
+        from llvmlite import ir
+
+        def codegen(context, builder, signature, args):
+            f64 = ir.DoubleType()
+            fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(f64, [f64, f64, f64]), "llvm.fma.f64")
+            return builder.call(fn, args)
+
+        return types.float64(types.float64, types.float64, types.float64), codegen
+
+
+@njit(cache=True, nogil=True)
+def _matmul3(A, B):  # pragma: no cover - compiled
+    """``A @ B`` of two 3 x 3 matrices, as dgemm sums it: ``fma(a2, b2, fma(a1, b1, a0 b0))``."""
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = fma(A[i, 2], B[2, j], fma(A[i, 1], B[1, j], A[i, 0] * B[0, j]))
+    return C
+
+
+@njit(cache=True, nogil=True)
+def _cholesky3(A, L):  # pragma: no cover - compiled
+    """Lower Cholesky factor of the 3 x 3 ``A`` into ``L``; False where ``A`` is not positive definite.
+
+    Golub and Van Loan (2013), algorithm 4.2.1 (column by column), in the operations of LAPACK's
+    unblocked dpotf2 as OpenBLAS runs it for ``np.linalg.cholesky``: each column scaled by the
+    reciprocal of its pivot, a pivot that is not above zero fails (NaN passes through, as there).
+    """
+    l00 = A[0, 0]
+    if l00 <= 0.0:
+        return False
+    l00 = math.sqrt(l00)
+    r = 1.0 / l00
+    l10 = A[1, 0] * r
+    l20 = A[2, 0] * r
+    l11 = A[1, 1] - l10 * l10
+    if l11 <= 0.0:
+        return False
+    l11 = math.sqrt(l11)
+    l21 = fma(-l20, l10, A[2, 1]) * (1.0 / l11)
+    l22 = A[2, 2] - (l20 * l20 + l21 * l21)
+    if l22 <= 0.0:
+        return False
+    L[0, 0] = l00
+    L[0, 1] = 0.0
+    L[0, 2] = 0.0
+    L[1, 0] = l10
+    L[1, 1] = l11
+    L[1, 2] = 0.0
+    L[2, 0] = l20
+    L[2, 1] = l21
+    L[2, 2] = math.sqrt(l22)
+    return True
 
 
 # ---------------------------------------------------------------------------------- inputs
@@ -489,11 +565,20 @@ def mixed_pixel_beams(r, ca, sa, tol, full, out):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def _try_sigmas(x, P, scale):  # pragma: no cover - compiled
-    """:func:`_sigmas_fast`, or ``(False, zeros)`` where the Cholesky factor fails."""
-    try:
-        return True, _sigmas_fast(x, P, scale)
-    except Exception:
-        return False, np.zeros((2 * x.shape[0] + 1, x.shape[0]))
+    """:func:`_sigmas_fast` of the 3-state pose (its Cholesky factor by :func:`_cholesky3`), or
+    ``(False, zeros)`` where the factor fails."""
+    n = x.shape[0]
+    out = np.zeros((2 * n + 1, n))
+    L = np.empty((3, 3))
+    if n != 3 or not _cholesky3(scale * P, L):
+        return False, out
+    for q in range(n):
+        out[0, q] = x[q]
+    for i in range(n):
+        for q in range(n):
+            out[1 + i, q] = x[q] + L[q, i]
+            out[1 + n + i, q] = x[q] - L[q, i]
+    return True, out
 
 
 @njit(cache=True, nogil=True)
@@ -559,6 +644,7 @@ def mapper_step(
     a,
     u,
     compass,
+    first,
     prev_r,
     prev_labels,
     step_index,
@@ -586,7 +672,8 @@ def mapper_step(
     times,
     info,
 ):  # pragma: no cover - compiled
-    """One scan after the first: predict, gate, update, insert, prune, occupancy (in place).
+    """One scan: predict, gate, update, insert, prune, occupancy (in place); the first scan
+    (``first``) only inserts and integrates, at the known start pose (``Mapper._first``).
 
     Parameters
     ----------
@@ -601,6 +688,9 @@ def mapper_step(
         Odometry increment.
     compass : float
         Measured heading, NaN for none.
+    first : bool
+        The run's first scan: no prediction, gate or update; every return is static and enters both
+        maps (``prev_r``, ``prev_labels``, ``x_prev`` and ``u`` are not read).
     prev_r, prev_labels : (B,)
         The previous scan's ranges and gate labels.
     step_index : int
@@ -745,23 +835,24 @@ def mapper_step(
         return NEED_CAPACITY
 
     # ---- prediction (ScanPoseFilter.predict) and compass (update_compass)
-    Qn = _odometry_q(x[2], u[0], u[1], u[2], alpha1, alpha2, alpha3, alpha4, rot_var0, trans_var0)
-    ok, sig = _try_sigmas(x, P, sigma_scale)
-    if not ok:
-        return FALLBACK_PREDICT
-    xn, Pn = _predict_fast(sig, u, Qn, Wm, Wc)
-    xn[2] = wrap_angle_jit(xn[2])
-    if use_compass and math.isfinite(compass):
-        xn, Pn = _compass_update(xn, Pn, compass, compass_var)
-    for q in range(3):
-        x[q] = xn[q]
-        for s in range(3):
-            P[q, s] = Pn[q, s]
-            Q[q, s] = Qn[q, s]
+    if not first:
+        Qn = _odometry_q(x[2], u[0], u[1], u[2], alpha1, alpha2, alpha3, alpha4, rot_var0, trans_var0)
+        ok, sig = _try_sigmas(x, P, sigma_scale)
+        if not ok:
+            return FALLBACK_PREDICT
+        xn, Pn = _predict_fast(sig, u, Qn, Wm, Wc)
+        xn[2] = wrap_angle_jit(xn[2])
+        if use_compass and math.isfinite(compass):
+            xn, Pn = _compass_update(xn, Pn, compass, compass_var)
+        for q in range(3):
+            x[q] = xn[q]
+            for s in range(3):
+                P[q, s] = Pn[q, s]
+                Q[q, s] = Qn[q, s]
     times[1] = clock_ns()
 
-    # ---- gate (Mapper._gate)
-    if gate == 0:
+    # ---- gate (Mapper._gate); the first scan's returns are all static
+    if gate == 0 or first:
         for j in range(B):
             labels[j] = STATIC if math.isfinite(r[j]) else NO_RETURN
     else:
@@ -808,7 +899,7 @@ def mapper_step(
             cr = math.cos(-x_prev[2])
             sr = math.sin(-x_prev[2])
             Rm = np.array([[cr, -sr, 0.0], [sr, cr, 0.0], [0.0, 0.0, 1.0]])
-            Q_rel = Rm @ Q @ Rm.T
+            Q_rel = _matmul3(_matmul3(Rm, Q), Rm.T)
             _threshold(r, ca, sa, slope, Q_rel, threshold_var0, chi2, thr)
             map_evidence(
                 x,
@@ -915,7 +1006,7 @@ def mapper_step(
             sel[num - 1] = sel[m - 1]
         m = num
     info[0] = m
-    if m > 0 and nl[1] > 0:
+    if m > 0 and nl[1] > 0 and not first:
         for t in range(m):
             rj = r[sel[t]]
             r_sel[t] = rj
@@ -997,7 +1088,7 @@ def mapper_step(
     )
     nl[0] = n1
     nl[1] += n1 - n0
-    if prune_every > 0 and step_index % prune_every == 0:
+    if prune_every > 0 and step_index % prune_every == 0 and not first:
         for j in range(nl[0]):
             if counts[j] > 0 and free_at(
                 L, (means[j, 0] - g_ox) / g_res, (means[j, 1] - g_oy) / g_res, 1, free_logodds
