@@ -159,7 +159,7 @@ def test_orebro_with_range_noise_takes_scan_216_the_reference_way_only_with_the_
 
     scans = variant_scans(read_log(shared_lidar / "orebro-corrected.log.gz").scans, "noise-2cm")
     off = {"loop_closure": False}
-    got, ref = _front_end_to(scans, 216, LidarSlamConfig(**off))
+    got, ref = _front_end_to(scans, 216, LidarSlamConfig(observed_free_weight=1.0, **off))
     e = relative(ref, got)
     assert math.hypot(e[0], e[1]) < 0.1 and abs(math.degrees(e[2])) < 1.0
     got, ref = _front_end_to(scans, 216, LidarSlamConfig(observed_free_weight=0.0, **off))

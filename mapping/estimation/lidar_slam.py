@@ -7,9 +7,9 @@ Front end (local SLAM), per scan:
    heading when there is none (``predict_turn``).
 2. The correlative branch-and-bound search of a window around it on the active submap's field
    (:func:`mapping.estimation.correlative.pyramid_match`, exact on a pyramid of block maxima),
-   under a prior wider along the predicted heading than across it, its score times the share of
-   the scan's returns that do not lie where the submap's own beams saw free space
-   (``observed_free_weight``; the submap casts each inserted scan's beams into
+   under a prior wider along the predicted heading than across it (optionally, ``observed_free_weight``
+   > 0, off by default, its score times the share of the scan's returns that do not lie where the
+   submap's own beams saw free space: the submap then casts each inserted scan's beams into
    :class:`mapping.estimation.correlative.FreeSpace`), then the refinement of the
    best pose to convergence with a weak pull to the prediction
    (:func:`mapping.estimation.submaps.refine_pose`) on the submap's surface field, whose ridge
@@ -142,8 +142,10 @@ class LidarSlamConfig:
     free_space_fractions: tuple[float, ...] = (0.25, 0.5, 0.75)  # where along each beam they are sampled
     free_space_clearance_m: float = 0.3  # m; samples nearer their return than this are left out (and the submap's free stretches end this short of their returns)
     # the search's score times 1 - this * the (range-weighted) share of the returns that lie where the submap's beams
-    # saw free space (0: off, 1: a scan wholly in such space scores 0); docs/real_logs.md, "Match score under range noise"
-    observed_free_weight: float = 1.0
+    # saw free space (0: off, 1: a scan wholly in such space scores 0). Off: with the front end for larger motion, 1.0
+    # holds orebro with 2 cm noise (0.72 -> 0.17 m) but costs orebro as read, acapulco noisy and belgioioso with
+    # stops 1-2 cm (docs/real_logs.md, "Match score under range noise"), so it is an option, not the default
+    observed_free_weight: float = 0.0
     max_points: int = 250  # the scan is subsampled in beam order to at most this many points for the search (the
     # refinement takes every point: 200-400 give the same figures on five shared logs, 250 the best on CSAIL and belgioioso)
     # front end: the second, wider search of a poor match
