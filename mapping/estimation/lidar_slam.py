@@ -526,7 +526,7 @@ class LidarSlam:
             )
             if self._poor(score):
                 pose, score, H = self._wide_search(
-                    target, pyr, pred, pts, w, sp, sw, arc, pose, score, H, across, behind
+                    target, pyr, pred, pts, w, sp, sw, arc, pose, score, H, across, behind, coarse
                 )
             if cfg.submap_nodes and cfg.submap_effective_points > 0.0:
                 n_eff = cfg.submap_effective_points
@@ -624,6 +624,7 @@ class LidarSlam:
         H: NDArray[np.float64],
         across: float,
         behind: float | None,
+        first: NDArray[np.float64],
     ) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
         """The second search of a poor match (:meth:`_poor`): the first one's, over the whole turn
         (``wide_angular_window_deg``), refined as it is. Its match replaces ``(pose, score, H)`` only when
@@ -635,6 +636,8 @@ class LidarSlam:
         self.wide_searches += 1
         free = target.free_space() if cfg.observed_free_weight > 0.0 else None  # the same score as the first search's
         coarse, _ = pyramid_match(pyr, pred, sp, self._wide, sw, across, arc, behind, free, cfg.observed_free_weight)
+        if np.array_equal(coarse, first):  # the first search's pose (``first``): its refinement is the first match's
+            return pose, score, H
         pose2, score2, H2 = refine_pose(
             target.surface_field(), coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
         )
