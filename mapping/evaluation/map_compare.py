@@ -410,35 +410,31 @@ def _sweep_nearest(qx, qy, px, py, out):  # pragma: no cover - compiled
     ``dx * dx`` alone is above the best squared distance (it cannot be nearer: ``dy * dy >= 0``); the
     result is the square root of the smallest squared distance, as ``cKDTree.query`` returns it.
     """
-    n = px.shape[0]
     for i in range(qx.shape[0]):
         x = qx[i]
         y = qy[i]
-        best = np.inf
         right = np.searchsorted(px, x)
-        j = right - 1
-        while j >= 0:
-            dx = x - px[j]
-            d2x = dx * dx
-            if d2x > best:
-                break
-            dy = y - py[j]
-            d2 = d2x + dy * dy
-            if d2 < best:
-                best = d2
-            j -= 1
-        j = right
-        while j < n:
-            dx = x - px[j]
-            d2x = dx * dx
-            if d2x > best:
-                break
-            dy = y - py[j]
-            d2 = d2x + dy * dy
-            if d2 < best:
-                best = d2
-            j += 1
+        best = _sweep_side(x, y, px, py, right - 1, -1, np.inf)  # leftwards, then rightwards from the same best
+        best = _sweep_side(x, y, px, py, right, 1, best)
         out[i] = math.sqrt(best)
+
+
+@njit(cache=True, nogil=True)
+def _sweep_side(x, y, px, py, j, step, best):  # pragma: no cover - compiled
+    """The smallest of ``best`` and the squared distances from ``(x, y)`` to the points ``j, j + step, ...``
+    of ``(px, py)`` (sorted by x), stopping at the first whose ``dx * dx`` alone is above it."""
+    n = px.shape[0]
+    while 0 <= j < n:
+        dx = x - px[j]
+        d2x = dx * dx
+        if d2x > best:
+            break
+        dy = y - py[j]
+        d2 = d2x + dy * dy
+        if d2 < best:
+            best = d2
+        j += step
+    return best
 
 
 def _coarse_alignment(src: NDArray[np.float64], true: Floorplan) -> tuple[float, float, float]:
