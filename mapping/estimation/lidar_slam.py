@@ -732,8 +732,8 @@ class LidarSlam:
             if cfg.submap_nodes and cfg.loop_to_submap:  # the closure joins the node of the submap the scan matched
                 edge.in_submap = edge.relative.copy()
             accepted |= self._confirm(self._nearest_anchor(edge, sm))
-        horizon = self._rank[k] - cfg.loop_confirm_scans
         rank = self._rank
+        horizon = rank[k] - cfg.loop_confirm_scans
         self.unconfirmed += sum(1 for e in self._candidates if rank[e.j] < horizon and not e.confirmed)
         self._candidates = [e for e in self._candidates if rank[e.j] >= horizon]
         if accepted:
