@@ -155,6 +155,16 @@ class LidarSlamConfig:
     wide_prior_sigma_deg: float = 180.0  # deg; its prior on the turn from the prediction (as the first search's)
     wide_accept_ratio: float = 1.2  # its refined match is kept when it scores this many times the first one's
     wide_accept_median: float = 1.0  # and at least this times the recent median (an ordinary match, not an alias)
+    # front end: a window that follows the motion (docs/real_logs.md, "Front-end window that follows the motion
+    # (session 13, window)"); the recent steps are the front end's own last motion_recent_scans steps
+    motion_recent_scans: int = 10  # scans; the recent steps (lengths and turns) are over this many steps before
+    window_per_step: float = 1.5  # the translation window is at least this times the largest recent step (0: off)
+    linear_window_max_m: float = 10.0  # m; and at most this (the field's margin: a longer step is a lost robot)
+    clip_follows_steps: bool = True  # the prediction's clip is at least the largest recent step before the last one
+    narrow_per_step: float = 3.0  # a first search +- this times the largest recent step plus the margin (0: off)
+    narrow_margin_m: float = 0.25  # m; added to it: a start from standing still within one scan interval
+    narrow_per_turn: float = 3.0  # and over +- this times the largest recent turn plus the turn margin
+    narrow_turn_margin_deg: float = 10.0  # deg; a turn that starts within one scan interval
     # front end: refinement
     translation_weight: float = 0.02  # 1/m; pull of the refinement towards the prediction (per unit misfit)
     rotation_weight: float = 0.02  # 1/rad; and of the heading
@@ -284,6 +294,11 @@ class LidarSlamConfig:
             "wide_accept_ratio",
             "wide_accept_median",
             "submap_effective_points",
+            "window_per_step",
+            "narrow_per_step",
+            "narrow_margin_m",
+            "narrow_per_turn",
+            "narrow_turn_margin_deg",
             "insert_min_step_m",
             "insert_min_turn_deg",
         ):
@@ -309,9 +324,12 @@ class LidarSlamConfig:
             "max_points",
             "loop_confirm_scans",
             "wide_trigger_scans",
+            "motion_recent_scans",
         ):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"slam.{name}={getattr(self, name)}: use at least 1")
+        if not self.linear_window_m <= self.linear_window_max_m <= 20.0:
+            raise ConfigError(f"slam.linear_window_max_m={self.linear_window_max_m!r}: give linear_window_m..20 m")
         if not 0.0 <= self.observed_free_weight <= 1.0:
             raise ConfigError(f"slam.observed_free_weight={self.observed_free_weight!r}: use a weight in [0, 1]")
         if not 0.0 <= self.loop_min_score < 1.0:
@@ -390,6 +408,9 @@ class LidarSlam:
         self._wide = config.wide_search()
         self.wide_searches = 0  # poor matches searched again over the wide window
         self.wide_taken = 0  # and those where the wide search's match was kept
+        self.narrow_searches = 0  # scans searched first over the narrow window (small recent motion)
+        self.narrow_fallbacks = 0  # and those whose narrow match was poor, searched again over the full window
+        self._steps: list[tuple[float, float]] = []  # per scan after the first, its front-end step: (m, |rad|)
         self.start = np.array(start_pose, dtype=np.float64)
         self.local: list[NDArray[np.float64]] = []  # front-end poses
         self.scores: list[float] = []
@@ -459,6 +480,54 @@ class LidarSlam:
         c, s = math.cos(pose[2]), math.sin(pose[2])
         return np.column_stack([pose[0] + c * pts[:, 0] - s * pts[:, 1], pose[1] + s * pts[:, 0] + c * pts[:, 1]])
 
+    def _largest_recent(self, skip_last: bool = False) -> tuple[float, float]:
+        """The largest step (m) and turn (rad) of the front end's last ``motion_recent_scans`` steps (of
+        those before the last one with ``skip_last``); ``(0, 0)`` before any."""
+        n = self.config.motion_recent_scans
+        recent = self._steps[-n - 1 : -1] if skip_last else self._steps[-n:]
+        if not recent:
+            return 0.0, 0.0
+        return max(d for d, _ in recent), max(t for _, t in recent)
+
+    def _clip(self) -> float:
+        """The constant-velocity prediction's largest step (m): ``max_step_m``, or with ``clip_follows_steps``
+        the largest recent step before the last one if that is longer. A robot that has been logged moving
+        L per scan can move L again (a log kept every 4-5 m); the last step itself is left out, so one step
+        that a dropped scan made long (orebro's 2.9 m) or a wrong match is not carried into the next
+        prediction unless the steps before it were as long."""
+        cfg = self.config
+        if not cfg.clip_follows_steps:
+            return cfg.max_step_m
+        return max(cfg.max_step_m, self._largest_recent(skip_last=True)[0])
+
+    def _windows(self) -> tuple[float, tuple[float, float] | None]:
+        """The search windows of the next scan: the full translation window (m, +- on each axis) and the
+        narrow first window ``(m, deg)``, or None when it would not be narrower than the full one.
+
+        Full: ``linear_window_m``, or ``window_per_step`` times the largest recent step if larger (at most
+        ``linear_window_max_m``). The next step lies between a stop and a step a little longer than the
+        longest recent one, around a prediction that is itself at most that long, so it misses the
+        prediction by up to about 1.5 times that step (orebro at half rate: 0.05 m, then 5.03 m).
+
+        Narrow: ``narrow_per_step`` times the largest recent step plus ``narrow_margin_m``, and
+        ``narrow_per_turn`` times the largest recent turn plus ``narrow_turn_margin_deg`` (at most the
+        full turn window): the full window's own ratio (+-3 m for steps of 1 m), scaled to the recent
+        motion, so a log at the sensor's rate (centimetres per scan) searches decimetres. Only once
+        ``motion_recent_scans`` steps are known, and only while its translation window is narrower than
+        the full one (the shared logs' 0.45-1.05 m steps make it +-1.6-3.4 m, so they rarely use it)."""
+        cfg = self.config
+        step, turn = self._largest_recent()
+        full = cfg.linear_window_m
+        if cfg.window_per_step > 0.0:
+            full = min(max(full, cfg.window_per_step * step), cfg.linear_window_max_m)
+        if cfg.narrow_per_step <= 0.0 or len(self._steps) < cfg.motion_recent_scans:
+            return full, None
+        lin = cfg.narrow_per_step * step + cfg.narrow_margin_m
+        if lin >= full:
+            return full, None
+        ang = min(cfg.narrow_per_turn * math.degrees(turn) + cfg.narrow_turn_margin_deg, cfg.angular_window_deg)
+        return full, (lin, ang)
+
     def _prediction(self, u: NDArray[np.float64] | None) -> NDArray[np.float64]:
         k = len(self.local)
         if u is not None:
@@ -466,8 +535,9 @@ class LidarSlam:
         if k >= 2:
             v = relative(self.local[-2], self.local[-1])
             d = math.hypot(v[0], v[1])
-            if d > self.config.max_step_m:
-                v[:2] *= self.config.max_step_m / d
+            clip = self._clip()
+            if d > clip:
+                v[:2] *= clip / d
             lim = math.radians(self.config.max_turn_deg)
             v[2] = min(max(v[2], -lim), lim) if self.config.predict_turn else 0.0
             return compose(self.local[-1], v)
@@ -518,16 +588,38 @@ class LidarSlam:
             if cfg.prior_sigma_behind_m > 0.0:
                 behind = cfg.prior_sigma_behind_m + cfg.prior_sigma_behind_per_m * step_len
             free = target.free_space() if cfg.observed_free_weight > 0.0 else None
-            coarse, _ = pyramid_match(
-                pyr, pred, sp, self._search, sw, across, arc, behind, free, cfg.observed_free_weight
+            lin, narrow = self._windows()
+            search = (
+                self._search if lin == cfg.linear_window_m else dataclasses.replace(self._search, linear_window_m=lin)
             )
-            pose, score, H = refine_pose(
-                target.surface_field(), coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
-            )
-            if self._poor(score):
-                pose, score, H = self._wide_search(
-                    target, pyr, pred, pts, w, sp, sw, arc, pose, score, H, across, behind, coarse
+
+            def match(
+                sc: CorrelativeConfig,
+            ) -> tuple[NDArray[np.float64], NDArray[np.float64], float, NDArray[np.float64]]:
+                c, _ = pyramid_match(pyr, pred, sp, sc, sw, across, arc, behind, free, cfg.observed_free_weight)
+                return c, *refine_pose(
+                    target.surface_field(), c, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
                 )
+
+            poor = True
+            if narrow is not None:  # small recent motion: a small window first, the full one only if it fits poorly
+                self.narrow_searches += 1
+                coarse, pose, score, H = match(
+                    dataclasses.replace(self._search, linear_window_m=narrow[0], angular_window_deg=narrow[1])
+                )
+                poor = self._poor(score)
+                self.narrow_fallbacks += poor
+            if poor:
+                coarse, pose, score, H = match(search)
+                if self._poor(score):
+                    wide = (
+                        self._wide
+                        if lin == cfg.linear_window_m
+                        else dataclasses.replace(self._wide, linear_window_m=lin)
+                    )
+                    pose, score, H = self._wide_search(
+                        target, pyr, pred, pts, w, sp, sw, arc, pose, score, H, across, behind, coarse, wide
+                    )
             if cfg.submap_nodes and cfg.submap_effective_points > 0.0:
                 n_eff = cfg.submap_effective_points
                 match_cov = match_covariance(target.surface_field(), pose, pts, w, H, n_eff, np.zeros((3, 3)))
@@ -570,6 +662,7 @@ class LidarSlam:
         self.labels.append(labels)
         node = self.graph.add_node(compose(self.correction, pose))
         if k:
+            self._steps.append((math.hypot(motion[0], motion[1]), abs(float(motion[2]))))
             self.travelled += math.hypot(motion[0], motion[1])
             if not cfg.submap_nodes or cfg.submap_scan_edges:
                 # the front-end edge comes from the last scan that entered the submaps: the scans the motion
@@ -625,6 +718,7 @@ class LidarSlam:
         across: float,
         behind: float | None,
         first: NDArray[np.float64],
+        wide: CorrelativeConfig,
     ) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
         """The second search of a poor match (:meth:`_poor`): the first one's, over the whole turn
         (``wide_angular_window_deg``), refined as it is. Its match replaces ``(pose, score, H)`` only when
@@ -635,7 +729,7 @@ class LidarSlam:
         cfg = self.config
         self.wide_searches += 1
         free = target.free_space() if cfg.observed_free_weight > 0.0 else None  # the same score as the first search's
-        coarse, _ = pyramid_match(pyr, pred, sp, self._wide, sw, across, arc, behind, free, cfg.observed_free_weight)
+        coarse, _ = pyramid_match(pyr, pred, sp, wide, sw, across, arc, behind, free, cfg.observed_free_weight)
         if np.array_equal(coarse, first):  # the first search's pose (``first``): its refinement is the first match's
             return pose, score, H
         pose2, score2, H2 = refine_pose(
