@@ -165,6 +165,9 @@ class LidarSlamConfig:
     narrow_margin_m: float = 0.25  # m; added to it: a start from standing still within one scan interval
     narrow_per_turn: float = 3.0  # and over +- this times the largest recent turn plus the turn margin
     narrow_turn_margin_deg: float = 10.0  # deg; a turn that starts within one scan interval
+    # a poor narrow match: "wide", the second search over the whole turn and the full translation window, kept
+    # under its own test (wide_accept_*); "full": the first search over the full window (kept), then as without
+    narrow_fallback: str = "wide"
     # front end: refinement
     translation_weight: float = 0.02  # 1/m; pull of the refinement towards the prediction (per unit misfit)
     rotation_weight: float = 0.02  # 1/rad; and of the heading
@@ -307,6 +310,8 @@ class LidarSlamConfig:
                 raise ConfigError(f"slam.{name}={value!r}: must be a finite number >= 0")
         if self.submap_edges not in ("inserted", "matched"):
             raise ConfigError(f"slam.submap_edges={self.submap_edges!r}: choose inserted or matched")
+        if self.narrow_fallback not in ("wide", "full"):
+            raise ConfigError(f"slam.narrow_fallback={self.narrow_fallback!r}: choose wide or full")
         if self.gate not in ("euclidean", "none"):
             raise ConfigError(f"slam.gate={self.gate!r}: choose euclidean or none")
         if int(self.scans_per_submap) < 2:
@@ -510,11 +515,12 @@ class LidarSlam:
         prediction by up to about 1.5 times that step (orebro at half rate: 0.05 m, then 5.03 m).
 
         Narrow: ``narrow_per_step`` times the largest recent step plus ``narrow_margin_m``, and
-        ``narrow_per_turn`` times the largest recent turn plus ``narrow_turn_margin_deg`` (at most the
-        full turn window): the full window's own ratio (+-3 m for steps of 1 m), scaled to the recent
-        motion, so a log at the sensor's rate (centimetres per scan) searches decimetres. Only once
-        ``motion_recent_scans`` steps are known, and only while its translation window is narrower than
-        the full one (the shared logs' 0.45-1.05 m steps make it +-1.6-3.4 m, so they rarely use it)."""
+        ``narrow_per_turn`` times the largest recent turn plus ``narrow_turn_margin_deg``: the full
+        window's own ratio (+-3 m for steps of 1 m), scaled to the recent motion, so a log at the
+        sensor's rate (centimetres and a degree or two per scan) searches decimetres and tens of degrees. Only once ``motion_recent_scans`` steps are known, and only while
+        both windows are narrower than the full ones: scans close in time have small steps *and* small
+        turns, while a log kept at a SLAM run's updates (a scan per metre or per tens of degrees) turns
+        on the spot in steps of centimetres and 30 deg (Intel 98-108), and a step of a metre follows."""
         cfg = self.config
         step, turn = self._largest_recent()
         full = cfg.linear_window_m
@@ -523,9 +529,9 @@ class LidarSlam:
         if cfg.narrow_per_step <= 0.0 or len(self._steps) < cfg.motion_recent_scans:
             return full, None
         lin = cfg.narrow_per_step * step + cfg.narrow_margin_m
-        if lin >= full:
+        ang = cfg.narrow_per_turn * math.degrees(turn) + cfg.narrow_turn_margin_deg
+        if lin >= full or ang >= cfg.angular_window_deg:
             return full, None
-        ang = min(cfg.narrow_per_turn * math.degrees(turn) + cfg.narrow_turn_margin_deg, cfg.angular_window_deg)
         return full, (lin, ang)
 
     def _prediction(self, u: NDArray[np.float64] | None) -> NDArray[np.float64]:
@@ -601,22 +607,24 @@ class LidarSlam:
                     target.surface_field(), c, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
                 )
 
-            poor = True
-            if narrow is not None:  # small recent motion: a small window first, the full one only if it fits poorly
+            wide = self._wide if lin == cfg.linear_window_m else dataclasses.replace(self._wide, linear_window_m=lin)
+            if narrow is not None:  # small recent motion: a small window first, the whole one only if it fits poorly
                 self.narrow_searches += 1
                 coarse, pose, score, H = match(
                     dataclasses.replace(self._search, linear_window_m=narrow[0], angular_window_deg=narrow[1])
                 )
-                poor = self._poor(score)
-                self.narrow_fallbacks += poor
-            if poor:
-                coarse, pose, score, H = match(search)
                 if self._poor(score):
-                    wide = (
-                        self._wide
-                        if lin == cfg.linear_window_m
-                        else dataclasses.replace(self._wide, linear_window_m=lin)
-                    )
+                    self.narrow_fallbacks += 1
+                    if cfg.narrow_fallback == "full":
+                        coarse, pose, score, H = match(search)
+                    else:  # the wide search, which holds the full window and keeps only an ordinary, better match
+                        pose, score, H = self._wide_search(
+                            target, pyr, pred, pts, w, sp, sw, arc, pose, score, H, across, behind, coarse, wide
+                        )
+            if narrow is None or (cfg.narrow_fallback == "full" and self._poor(score)):
+                if narrow is None:
+                    coarse, pose, score, H = match(search)
+                if self._poor(score):
                     pose, score, H = self._wide_search(
                         target, pyr, pred, pts, w, sp, sw, arc, pose, score, H, across, behind, coarse, wide
                     )
