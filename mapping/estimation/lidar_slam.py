@@ -160,7 +160,8 @@ class LidarSlamConfig:
     motion_recent_scans: int = 10  # scans; the recent steps (lengths and turns) are over this many steps before
     window_per_step: float = 1.5  # the translation window is at least this times the largest recent step (0: off)
     linear_window_max_m: float = 10.0  # m; and at most this (the field's margin: a longer step is a lost robot)
-    clip_follows_steps: bool = True  # the prediction's clip is at least the largest recent step before the last one
+    clip_follows_steps: bool = True  # the prediction's clip is at least a recent step (of those before the last one):
+    clip_quantile: float = 0.5  # this quantile of them (0.5: the median, the robot's usual step; 1: the largest)
     narrow_per_step: float = 3.0  # a first search +- this times the largest recent step plus the margin (0: off)
     narrow_margin_m: float = 0.25  # m; added to it: a start from standing still within one scan interval
     narrow_per_turn: float = 3.0  # and over +- this times the largest recent turn plus the turn margin
@@ -333,6 +334,8 @@ class LidarSlamConfig:
         ):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"slam.{name}={getattr(self, name)}: use at least 1")
+        if not 0.0 <= self.clip_quantile <= 1.0:
+            raise ConfigError(f"slam.clip_quantile={self.clip_quantile!r}: give a quantile in [0, 1]")
         if not self.linear_window_m <= self.linear_window_max_m <= 20.0:
             raise ConfigError(f"slam.linear_window_max_m={self.linear_window_max_m!r}: give linear_window_m..20 m")
         if not 0.0 <= self.observed_free_weight <= 1.0:
@@ -503,7 +506,11 @@ class LidarSlam:
         cfg = self.config
         if not cfg.clip_follows_steps:
             return cfg.max_step_m
-        return max(cfg.max_step_m, self._largest_recent(skip_last=True)[0])
+        n = cfg.motion_recent_scans
+        recent = [d for d, _ in self._steps[-n - 1 : -1]]
+        if not recent:
+            return cfg.max_step_m
+        return max(cfg.max_step_m, float(np.quantile(recent, cfg.clip_quantile)))
 
     def _windows(self) -> tuple[float, tuple[float, float] | None]:
         """The search windows of the next scan: the full translation window (m, +- on each axis) and the
