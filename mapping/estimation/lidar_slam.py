@@ -17,6 +17,8 @@ Front end (local SLAM), per scan:
    saturation biases a converged match by millimetres, which add up scan after scan). The prior's
    widths follow the predicted step (across it, and behind the prediction), and a match scoring
    below the recent scans' median is searched again over the whole turn (:meth:`LidarSlam._wide_search`).
+   The window follows the recent steps (:meth:`LidarSlam._windows`): it grows with them, and while they
+   are small a narrow window is searched first.
 3. Optionally (``gate="euclidean"``) the moving-object gate (the paper's Euclidean test against
    the previous scan, :func:`mapping.estimation.gate.euclidean_labels`): then its moving returns
    stay out of the submaps. Off by default: with a metre between scans, parallax makes the
@@ -117,6 +119,18 @@ class LidarSlamConfig:
       and at least the recent median: an ordinary match, where a robot that turned on the spot sees
       the same room, while the 90 and 180 deg aliases of a room or corridor score below it (seattle,
       belgioioso at half rate). On the shared logs as read it never replaces a match.
+
+    A window that follows the motion (docs/real_logs.md, "Front-end window that follows the motion
+    (session 13, window)"), from the front end's own last ``motion_recent_scans`` steps:
+
+    - The prediction's clip is at least the median of the recent steps before the last one: a robot
+      logged every 2.2 m (acapulco at half rate) moves 2.2 m again, while one long step (a dropped scan,
+      a wrong match) is not carried on. The translation window is at least 1.5 times the largest recent
+      step: the next step lies between a stop and a step a little longer than the longest recent one.
+    - While the recent steps and turns are both small (scans close in time: a log at the sensor's rate),
+      the first search covers 3 times the largest recent step plus 0.25 m and 3 times the largest recent
+      turn plus 10 deg (the full window's own ratio at 1 m steps), and a match that fits poorly there (the
+      wide search's test) goes to the wide search, which holds the full window.
     """
 
     # scan points
@@ -166,9 +180,11 @@ class LidarSlamConfig:
     narrow_margin_m: float = 0.25  # m; added to it: a start from standing still within one scan interval
     narrow_per_turn: float = 3.0  # and over +- this times the largest recent turn plus the turn margin
     narrow_turn_margin_deg: float = 10.0  # deg; a turn that starts within one scan interval
-    # a poor narrow match: "wide", the second search over the whole turn and the full translation window, kept
-    # under its own test (wide_accept_*); "full": the first search over the full window (kept), then as without
-    narrow_fallback: str = "wide"
+    # a narrow match scoring below this times the recent median (as wide_trigger_ratio) is searched again: with
+    # "full", over the full window (that match kept, and searched over the whole turn if poor, as without the
+    # narrow window); with "wide", over the whole turn and the full window, kept under wide_accept_*
+    narrow_trigger_ratio: float = 0.5
+    narrow_fallback: str = "full"
     # front end: refinement
     translation_weight: float = 0.02  # 1/m; pull of the refinement towards the prediction (per unit misfit)
     rotation_weight: float = 0.02  # 1/rad; and of the heading
@@ -303,6 +319,7 @@ class LidarSlamConfig:
             "narrow_margin_m",
             "narrow_per_turn",
             "narrow_turn_margin_deg",
+            "narrow_trigger_ratio",
             "insert_min_step_m",
             "insert_min_turn_deg",
         ):
@@ -615,22 +632,22 @@ class LidarSlam:
                 )
 
             wide = self._wide if lin == cfg.linear_window_m else dataclasses.replace(self._wide, linear_window_m=lin)
-            if narrow is not None:  # small recent motion: a small window first, the whole one only if it fits poorly
+            done = False  # whether the narrow window's match (or its wide search) stands
+            if narrow is not None:  # small recent motion: a small window first, the full one only if it fits poorly
                 self.narrow_searches += 1
                 coarse, pose, score, H = match(
                     dataclasses.replace(self._search, linear_window_m=narrow[0], angular_window_deg=narrow[1])
                 )
-                if self._poor(score):
+                done = not self._poor(score, cfg.narrow_trigger_ratio)
+                if not done:
                     self.narrow_fallbacks += 1
-                    if cfg.narrow_fallback == "full":
-                        coarse, pose, score, H = match(search)
-                    else:  # the wide search, which holds the full window and keeps only an ordinary, better match
+                    if cfg.narrow_fallback == "wide":  # holds the full window; keeps only an ordinary, better match
                         pose, score, H = self._wide_search(
                             target, pyr, pred, pts, w, sp, sw, arc, pose, score, H, across, behind, coarse, wide
                         )
-            if narrow is None or (cfg.narrow_fallback == "full" and self._poor(score)):
-                if narrow is None:
-                    coarse, pose, score, H = match(search)
+                        done = True
+            if not done:  # the full window, and a poor match of it over the whole turn
+                coarse, pose, score, H = match(search)
                 if self._poor(score):
                     pose, score, H = self._wide_search(
                         target, pyr, pred, pts, w, sp, sw, arc, pose, score, H, across, behind, coarse, wide
@@ -709,13 +726,15 @@ class LidarSlam:
         recent = self.scores[max(1, len(self.scores) - self.config.wide_trigger_scans) :]
         return float(np.median(recent))
 
-    def _poor(self, score: float) -> bool:
-        """Whether a match of refined score ``score`` is poor: below ``wide_trigger_ratio`` times the median
-        score of the last ``wide_trigger_scans`` scans (their own matches on submaps of the same run)."""
+    def _poor(self, score: float, ratio: float | None = None) -> bool:
+        """Whether a match of refined score ``score`` is poor: below ``ratio`` (``wide_trigger_ratio`` if None)
+        times the median score of the last ``wide_trigger_scans`` scans (their own matches on submaps of the
+        same run)."""
         cfg = self.config
-        if cfg.wide_trigger_ratio <= 0.0 or len(self.scores) < 2:
+        ratio = cfg.wide_trigger_ratio if ratio is None else ratio
+        if ratio <= 0.0 or len(self.scores) < 2:
             return False
-        return score < cfg.wide_trigger_ratio * self._recent_median()
+        return score < ratio * self._recent_median()
 
     def _wide_search(
         self,
