@@ -132,3 +132,31 @@ def test_small_motion_searches_a_narrow_window_and_falls_back_on_a_sudden_turn()
     assert slam.narrow_searches == 5 and slam.narrow_fallbacks == 1  # scans 11-15, once ten steps are known
     full, slam_full = _run(_ROOM, poses, LidarSlamConfig(loop_closure=False, narrow_per_step=0.0))
     assert slam_full.narrow_searches == 0 and np.array_equal(got, full)
+
+
+def _run_held(config, rng):
+    """11 steps of 1 m along the corridor, 10 scans standing (1 cm range noise each), then 1 m twice."""
+    xs = [1.0 + k for k in range(12)] + [12.0] * 10 + [13.0, 14.0]
+    poses = [np.array([x, 1.0, 0.0]) for x in xs]
+    angles = np.radians(np.arange(-180.0, 180.0, 0.5))
+    slam = LidarSlam(config, poses[0])
+    walls = _corridor_walls()
+    for k, p in enumerate(poses):
+        r = _ray_cast(walls, p, angles)
+        if 12 <= k < 22:
+            r = r + rng.normal(0.0, 0.01, r.shape)
+        slam.step(r, angles)
+    return _step_errors(np.array(slam.local), poses), slam
+
+
+def test_a_stop_in_a_log_of_metre_steps_keeps_the_full_window():
+    # the standing scans' steps (their match's noise: millimetres) are left out of the recent steps, so the
+    # window after the stop still follows the 1 m steps (no narrow window of centimetres, which could hold the
+    # robot where it stood: CSAIL with stops) and every step is matched; counted, they open the narrow window
+    err, slam = _run_held(LidarSlamConfig(loop_closure=False), np.random.default_rng(0))
+    assert slam.narrow_searches == 0 and len(slam._steps) == 13  # the 11 + 2 steps that moved
+    assert err.max() < 0.05
+    _, counted = _run_held(
+        LidarSlamConfig(loop_closure=False, standing_step_m=1e-9, standing_turn_deg=1e-9), np.random.default_rng(0)
+    )
+    assert counted.narrow_searches >= 1

@@ -171,7 +171,9 @@ class LidarSlamConfig:
     wide_accept_median: float = 1.0  # and at least this times the recent median (an ordinary match, not an alias)
     # front end: a window that follows the motion (docs/real_logs.md, "Front-end window that follows the motion
     # (session 13, window)"); the recent steps are the front end's own last motion_recent_scans steps
-    motion_recent_scans: int = 10  # scans; the recent steps (lengths and turns) are over this many steps before
+    motion_recent_scans: int = 10  # the recent steps (lengths and turns) are the last this many in which it moved:
+    standing_step_m: float = 0.02  # m; a step shorter than this that turned less than standing_turn_deg is a
+    standing_turn_deg: float = 0.2  # deg; standing robot's (its match's noise: mm, a tenth of a degree), left out
     window_per_step: float = 1.5  # the translation window is at least this times the largest recent step (0: off)
     linear_window_max_m: float = 10.0  # m; and at most this (the field's margin: a longer step is a lost robot)
     clip_follows_steps: bool = True  # the prediction's clip is at least a recent step (of those before the last one):
@@ -320,6 +322,8 @@ class LidarSlamConfig:
             "narrow_per_turn",
             "narrow_turn_margin_deg",
             "narrow_trigger_ratio",
+            "standing_step_m",
+            "standing_turn_deg",
             "insert_min_step_m",
             "insert_min_turn_deg",
         ):
@@ -506,8 +510,8 @@ class LidarSlam:
         return np.column_stack([pose[0] + c * pts[:, 0] - s * pts[:, 1], pose[1] + s * pts[:, 0] + c * pts[:, 1]])
 
     def _largest_recent(self, skip_last: bool = False) -> tuple[float, float]:
-        """The largest step (m) and turn (rad) of the front end's last ``motion_recent_scans`` steps (of
-        those before the last one with ``skip_last``); ``(0, 0)`` before any."""
+        """The largest step (m) and turn (rad) of the front end's last ``motion_recent_scans`` steps that
+        moved (of those before the last one with ``skip_last``); ``(0, 0)`` before any."""
         n = self.config.motion_recent_scans
         recent = self._steps[-n - 1 : -1] if skip_last else self._steps[-n:]
         if not recent:
@@ -557,6 +561,23 @@ class LidarSlam:
         if lin >= full or ang >= cfg.angular_window_deg:
             return full, None
         return full, (lin, ang)
+
+    def _inside(
+        self, pose: NDArray[np.float64], pred: NDArray[np.float64], window: tuple[float, float], ring: float
+    ) -> bool:
+        """Whether ``pose`` lies inside the search window ``window = (m, deg)`` around ``pred`` less ``ring``
+        cells and rotation steps at its edge (the window's lattice: ``pyramid_match``'s cells on each axis)."""
+        cfg = self.config
+        n = math.ceil(window[0] / cfg.resolution_m)
+        step = math.radians(cfg.angular_step_deg)
+        m = math.floor(math.radians(window[1]) / step + 1e-9)
+        dth = abs(math.atan2(math.sin(pose[2] - pred[2]), math.cos(pose[2] - pred[2])))
+        lim = (n - ring + 0.5) * cfg.resolution_m if ring else n * cfg.resolution_m
+        return (
+            abs(pose[0] - pred[0]) < lim
+            and abs(pose[1] - pred[1]) < lim
+            and dth < ((m - ring + 0.5) * step if ring else m * step)
+        )
 
     def _prediction(self, u: NDArray[np.float64] | None) -> NDArray[np.float64]:
         k = len(self.local)
@@ -638,7 +659,14 @@ class LidarSlam:
                 coarse, pose, score, H = match(
                     dataclasses.replace(self._search, linear_window_m=narrow[0], angular_window_deg=narrow[1])
                 )
-                done = not self._poor(score, cfg.narrow_trigger_ratio)
+                # it stands when it scores as an ordinary match and lies inside the window (its search's best off
+                # the outermost ring of cells and rotations, its refinement within the window): a best on the
+                # edge may be cut off by it (a robot that starts after a stop moves a whole step at once)
+                done = (
+                    not self._poor(score, cfg.narrow_trigger_ratio)
+                    and self._inside(coarse, pred, narrow, 1.0)
+                    and self._inside(pose, pred, narrow, 0.0)
+                )
                 if not done:
                     self.narrow_fallbacks += 1
                     if cfg.narrow_fallback == "wide":  # holds the full window; keeps only an ordinary, better match
@@ -694,7 +722,11 @@ class LidarSlam:
         self.labels.append(labels)
         node = self.graph.add_node(compose(self.correction, pose))
         if k:
-            self._steps.append((math.hypot(motion[0], motion[1]), abs(float(motion[2]))))
+            d, turn = math.hypot(motion[0], motion[1]), abs(float(motion[2]))
+            if d >= cfg.standing_step_m or turn >= math.radians(cfg.standing_turn_deg):
+                # a robot that stood moves on at the speed it had, so the windows follow the steps that moved
+                # (after a stop in a log of metre steps the narrow window would be centimetres: CSAIL with stops)
+                self._steps.append((d, turn))
             self.travelled += math.hypot(motion[0], motion[1])
             if not cfg.submap_nodes or cfg.submap_scan_edges:
                 # the front-end edge comes from the last scan that entered the submaps: the scans the motion
