@@ -341,3 +341,25 @@ def test_float32_scans_move_the_intel_estimate_by_under_a_centimetre(shared_lida
     ]
     assert np.max(np.abs(as_bag.angles - s.angles)) > 1e-8  # the layout did change
     assert np.max(np.hypot(*(poses[0][:, :2] - poses[1][:, :2]).T)) < 0.01
+
+
+MAP_LOG_PROBE = """
+import sys
+from mapping.cli import main
+code = main(["map-log", sys.argv[1], "--out", sys.argv[2], "--odometry", "none", "--no-record", "-q"])
+print(code, *sorted(m for m in ("scipy.linalg", "scipy.spatial") if m in sys.modules))
+"""
+
+
+def test_map_log_runs_lidar_slam_without_scipy_linalg(tmp_path, synthetic):
+    # numba's BLAS probe is answered from the installed packages (mapping.core.numba_setup): no kernel of
+    # the run calls BLAS or LAPACK, so the 27 MB of scipy.linalg stay out of the process
+    import subprocess
+    import sys
+
+    path, _, _ = synthetic
+    run = subprocess.run(
+        [sys.executable, "-c", MAP_LOG_PROBE, str(path), str(tmp_path / "out")], capture_output=True, text=True
+    )
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split()[-1:] == ["0"], run.stdout

@@ -32,6 +32,7 @@ from mapping.config import RunConfig
 from mapping.core.cpu import usable_cores
 from mapping.core.errors import ConfigError, DataFormatError
 from mapping.core.fileio import atomic_write, ensure_dir
+from mapping.core.numba_setup import load_code_generator
 from mapping.estimation import gate as gate_mod
 from mapping.estimation.gate import GateConfig
 from mapping.outputs.configio import from_dict, merge, read_yaml_config, to_dict, write_yaml_config
@@ -261,7 +262,7 @@ def _simulate_and_score(
         # They stay frozen in this process too (and so do those of ``meanwhile``'s imports): they
         # live as long as the command, and the mapper loop's full collections would walk them
         # again and again (0.2-0.5 s of a lab run).
-        _load_code_generator()
+        load_code_generator()
         gc.freeze()
         # the worker's errors (a plan the movers do not fit, ...) are raised here by result()
         pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork"))
@@ -298,36 +299,6 @@ def _fork_is_safe() -> bool:
     return not parallel._is_initialized
 
 
-def _load_code_generator() -> None:
-    """numba's one-off set-up before its first compiled call (0.5 s: its numpy implementations are
-    registered); later calls return at once.
-
-    numba's array functions check at registration that scipy's BLAS bindings import, and so import
-    all of ``scipy.linalg`` (27 MB and about 180 modules with scipy's array-API layer) into a
-    process whose kernels make no BLAS or LAPACK call (the scan step's 3 x 3 algebra is written out,
-    :mod:`mapping.estimation.compiled_step`). The check is answered here from the installed
-    packages instead; a kernel that does call BLAS or LAPACK still imports scipy's bindings when it
-    is first called (numba's helper library takes the functions from ``scipy.linalg.cython_blas``
-    and ``cython_lapack`` then), and compiling one checks them as before.
-    """
-    import importlib.util
-
-    from numba.core.registry import cpu_target
-    from numba.np import linalg as numba_linalg
-
-    check = numba_linalg.ensure_blas
-
-    def blas_installed() -> None:
-        if importlib.util.find_spec("scipy.linalg") is None:
-            check()  # the same ImportError as numba's own check
-
-    numba_linalg.ensure_blas = blas_installed
-    try:
-        cpu_target.target_context.refresh()
-    finally:
-        numba_linalg.ensure_blas = check
-
-
 def _start_up(record: bool) -> None:
     """What the mapper and the recorder load on first use: rerun and pyarrow (0.5 s) and numba's
     code generator. The recording's arrow buffers come from the system allocator, which hands freed
@@ -335,7 +306,7 @@ def _start_up(record: bool) -> None:
     if record:
         os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")  # read when pyarrow is first imported
         import mapping.outputs.recording  # noqa: F401
-    _load_code_generator()
+    load_code_generator()
     _load_scan_step()
 
 

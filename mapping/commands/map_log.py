@@ -55,6 +55,7 @@ from mapping.config import (
     sparse_log,
 )
 from mapping.core.fileio import ensure_dir
+from mapping.core.numba_setup import load_code_generator
 from mapping.estimation import gate as gate_mod
 from mapping.estimation.gate import GateConfig
 from mapping.log_mapping import map_log, read_lidar_log, write_log_outputs
@@ -166,6 +167,7 @@ def run(args: argparse.Namespace) -> int:
 
     t_start = time.perf_counter()
     config = build_config(args)
+    load_code_generator()  # numba's set-up without importing scipy.linalg, which no kernel of the run calls
     lidar_log = read_lidar_log(args.log, config, args.lenient, args.scan_topic, args.odom_topic, args.odom_frame)
     scans = lidar_log.scans
     config = sparse_log(config, scans.times)
