@@ -6,7 +6,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
+from mapping.core.errors import ConfigError
 from mapping.core.se2 import relative
 from mapping.estimation.lidar_slam import LidarSlam, LidarSlamConfig
 
@@ -160,3 +162,19 @@ def test_a_stop_in_a_log_of_metre_steps_keeps_the_full_window():
         LidarSlamConfig(loop_closure=False, standing_step_m=1e-9, standing_turn_deg=1e-9), np.random.default_rng(0)
     )
     assert counted.narrow_searches >= 1
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"narrow_fallback": "none"},
+        {"clip_quantile": 1.5},
+        {"linear_window_max_m": 2.0},
+        {"motion_recent_scans": 0},
+        {"standing_step_m": -0.01},
+        {"narrow_margin_m": -0.1},
+    ],
+)
+def test_window_settings_out_of_range_are_config_errors(change):
+    with pytest.raises(ConfigError):
+        LidarSlamConfig(**change)
