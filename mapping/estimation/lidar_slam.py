@@ -129,8 +129,9 @@ class LidarSlamConfig:
       step: the next step lies between a stop and a step a little longer than the longest recent one.
     - While the recent steps and turns are both small (scans close in time: a log at the sensor's rate),
       the first search covers 3 times the largest recent step plus 0.25 m and 3 times the largest recent
-      turn plus 10 deg (the full window's own ratio at 1 m steps), and a match that fits poorly there (the
-      wide search's test) goes to the wide search, which holds the full window.
+      turn plus 10 deg (the full window's own ratio at 1 m steps). Its match stands when it scores at least
+      half the recent median and lies inside the window; otherwise the scan is searched as without it.
+    - The recent steps are those in which the robot moved: a standing robot moves on at the speed it had.
     """
 
     # scan points
@@ -438,8 +439,8 @@ class LidarSlam:
         self.wide_searches = 0  # poor matches searched again over the wide window
         self.wide_taken = 0  # and those where the wide search's match was kept
         self.narrow_searches = 0  # scans searched first over the narrow window (small recent motion)
-        self.narrow_fallbacks = 0  # and those whose narrow match was poor, searched again over the full window
-        self._steps: list[tuple[float, float]] = []  # per scan after the first, its front-end step: (m, |rad|)
+        self.narrow_fallbacks = 0  # and those whose narrow match did not stand, searched again as without it
+        self._steps: list[tuple[float, float]] = []  # the front end's steps that moved (not standing): (m, |rad|)
         self.start = np.array(start_pose, dtype=np.float64)
         self.local: list[NDArray[np.float64]] = []  # front-end poses
         self.scores: list[float] = []
@@ -520,10 +521,10 @@ class LidarSlam:
 
     def _clip(self) -> float:
         """The constant-velocity prediction's largest step (m): ``max_step_m``, or with ``clip_follows_steps``
-        the largest recent step before the last one if that is longer. A robot that has been logged moving
-        L per scan can move L again (a log kept every 4-5 m); the last step itself is left out, so one step
-        that a dropped scan made long (orebro's 2.9 m) or a wrong match is not carried into the next
-        prediction unless the steps before it were as long."""
+        the ``clip_quantile`` (the median) of the recent steps before the last one if that is longer. A robot
+        that has been logged moving L per scan moves about L again (acapulco at half rate: 2.0-2.3 m); the
+        last step itself is left out, and the median taken, so that one step that a dropped scan made long
+        (orebro's 2.9 m) or a wrong match is not carried into the next prediction."""
         cfg = self.config
         if not cfg.clip_follows_steps:
             return cfg.max_step_m
@@ -545,10 +546,11 @@ class LidarSlam:
         Narrow: ``narrow_per_step`` times the largest recent step plus ``narrow_margin_m``, and
         ``narrow_per_turn`` times the largest recent turn plus ``narrow_turn_margin_deg``: the full
         window's own ratio (+-3 m for steps of 1 m), scaled to the recent motion, so a log at the
-        sensor's rate (centimetres and a degree or two per scan) searches decimetres and tens of degrees. Only once ``motion_recent_scans`` steps are known, and only while
-        both windows are narrower than the full ones: scans close in time have small steps *and* small
-        turns, while a log kept at a SLAM run's updates (a scan per metre or per tens of degrees) turns
-        on the spot in steps of centimetres and 30 deg (Intel 98-108), and a step of a metre follows."""
+        sensor's rate (centimetres and a degree or two per scan) searches decimetres and tens of degrees.
+        Only once ``motion_recent_scans`` steps that moved are known, and only while both windows are
+        narrower than the full ones: scans close in time have small steps *and* small turns, while a log
+        kept at a SLAM run's updates (a scan per metre or per tens of degrees) turns on the spot in steps
+        of centimetres and 30 deg (Intel 98-108), and a step of a metre follows."""
         cfg = self.config
         step, turn = self._largest_recent()
         full = cfg.linear_window_m
