@@ -47,7 +47,7 @@ from mapping.estimation.gate import (
     _threshold,
 )
 from mapping.estimation.occupancy import _integrate_scan
-from mapping.estimation.point_map import _densified_points, _insert, _nearest_one
+from mapping.estimation.point_map import _densify, _insert, _nearest_one, _surface_gaps
 from mapping.estimation.scan_filter import (
     _compass_update,
     _iterated_update,
@@ -259,6 +259,7 @@ class StepParams(NamedTuple):
     densify_jump_rel: float
     prune_every: int
     # occupancy grid
+    ray_stride: int  # the free space of every ray_stride-th beam (MapperConfig.free_space_stride)
     g_ox: float
     g_oy: float
     g_inv: float  # cells per metre
@@ -361,6 +362,7 @@ INT_PARAMS: tuple[str, ...] = (
     "hold_reach",
     "hold_coast_reach",
     "person_points",
+    "ray_stride",
 )
 
 
@@ -375,13 +377,13 @@ class StepBuffers:
     """Per-beam work arrays of :func:`mapper_step`, allocated once for a beam layout.
 
     ``fb`` rows: d_hat, slope, d_front, thr, dist, r_sel, b_sel, cb_sel, sb_sel, var_r_sel, var_b_sel, ca, sa,
-    r_grid, seg_stamp, the beam angles the buffers were made for; ``bb`` rows: moving_prev, src_moving,
+    r_grid, seg_stamp, the beam angles the buffers were made for, the scan's surface gaps; ``bb`` rows: moving_prev, src_moving,
     established, free, keep, veiled, motion; ``ib`` rows: stale, sel, seg, seg_start, seg_len.
     """
 
     def __init__(self, angles: NDArray[np.float64]) -> None:
         B = int(angles.shape[0])
-        self.fb = np.zeros((16, B))
+        self.fb = np.zeros((17, B))
         self.fb[15] = angles
         self.bb = np.zeros((7, B), dtype=np.bool_)
         self.ib = np.zeros((5, B), dtype=np.int64)
@@ -582,21 +584,16 @@ def _try_sigmas(x, P, scale):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _densify_bound(r, ca, sa, spacing, jump_abs, jump_rel):  # pragma: no cover - compiled
-    """Most points :func:`_densified_points` can return for any subset of this scan's returns."""
+def _densify_bound(r, gaps, spacing):  # pragma: no cover - compiled
+    """Most points :func:`~mapping.estimation.point_map._densify` can return for any subset of this
+    scan's returns (``gaps``: the scan's :func:`~mapping.estimation.point_map._surface_gaps`)."""
     B = r.shape[0]
     total = 0
     for i in range(B):
         if math.isfinite(r[i]):
             total += 1
-    for i in range(B - 1):
-        if (
-            math.isfinite(r[i])
-            and math.isfinite(r[i + 1])
-            and abs(r[i] - r[i + 1]) <= jump_abs + jump_rel * min(r[i], r[i + 1])
-        ):
-            gap = math.hypot(r[i + 1] * ca[i + 1] - r[i] * ca[i], r[i + 1] * sa[i + 1] - r[i] * sa[i])
-            total += max(int(gap / spacing), 0)
+        if gaps[i] >= 0.0:
+            total += max(int(gaps[i] / spacing), 0)
     return total
 
 
@@ -796,6 +793,7 @@ def mapper_step(
     hold_reach = pi[13]
     hold_coast_reach = pi[14]
     person_points = pi[15]
+    ray_stride = pi[16]
     d_hat = fb[0]
     slope = fb[1]
     d_front = fb[2]
@@ -829,7 +827,9 @@ def mapper_step(
     for j in range(B):  # the same angles as the buffers' (NaN equal to NaN)
         if not (a[j] == fb[15, j] or (a[j] != a[j] and fb[15, j] != fb[15, j])):
             return NEW_LAYOUT
-    need = _densify_bound(r, ca, sa, densify_spacing, densify_jump_abs, densify_jump_rel)
+    gaps = fb[16]
+    _surface_gaps(r, ca, sa, densify_jump_abs, densify_jump_rel, gaps)
+    need = _densify_bound(r, gaps, densify_spacing)
     if nl[0] + need > counts.shape[0]:
         info[3] = need
         return NEED_CAPACITY
@@ -1069,7 +1069,7 @@ def mapper_step(
     # ---- insertion of the static points (ScanPoseFilter.insert) and pruning (Mapper._prune)
     for j in range(B):
         keep[j] = labels[j] == STATIC and math.isfinite(r[j]) and not veiled[j]
-    pts = _densified_points(x[0], x[1], x[2], r, ca, sa, keep, densify_spacing, densify_jump_abs, densify_jump_rel)
+    pts = _densify(x[0], x[1], x[2], r, ca, sa, keep, gaps, densify_spacing)
     n0 = nl[0]
     n1 = _insert(
         np.ascontiguousarray(pts[:, 0]),
@@ -1110,7 +1110,9 @@ def mapper_step(
         (x[1] - g_oy) * g_inv,
         x[2],
         r_grid,
-        a,
+        ca,
+        sa,
+        True,
         keep,
         g_inv,
         clear,
@@ -1122,6 +1124,8 @@ def mapper_step(
         surface_jump_rel,
         l_miss_far,
         miss_near,
+        1 if first else ray_stride,  # the first scan traces every ray, as Mapper._first
+        0 if first else step_index % ray_stride,
     )
     times[4] = clock_ns()
     return OK

@@ -78,7 +78,9 @@ class MapperConfig:
     """The mapper's stages and the noise levels its filter assumes."""
 
     gate: GateConfig = field(default_factory=GateConfig)
-    filter: ScanFilterConfig = field(default_factory=ScanFilterConfig)
+    # the scan update's points and passes: 90 points of the gated scan, evenly spread in beam order, and one
+    # coarse pass (30 points) before the final one; MapperConfig says why (BENCHMARKS.md, session 13, mapper)
+    filter: ScanFilterConfig = field(default_factory=lambda: ScanFilterConfig(max_points=90, iterations=2))
     occupancy: OccupancyConfig = field(default_factory=OccupancyConfig)
     noise: FilterNoise = field(default_factory=FilterNoise)
     use_unconfirmed: bool = False  # let unconfirmed points (no counterpart yet) into the pose update
@@ -86,8 +88,13 @@ class MapperConfig:
     veil_angle_deg: float = 0.0  # degrees; drop veiled points (see veiled_points) from the maps and update (0: keep)
     mixed_pixel_sigmas: float = 6.0  # drop mixed pixels (see mixed_pixels) off their neighbours' surfaces by
     # more than this many noise.range_sigma (0: keep)
+    # rays whose free space a scan traces in the occupancy grid: every free_space_stride-th beam, starting at
+    # the scan number modulo the stride (1: every ray; every scan still marks all its endpoints)
+    free_space_stride: int = 3
 
     def __post_init__(self) -> None:
+        if int(self.free_space_stride) < 1:
+            raise ConfigError(f"MapperConfig.free_space_stride={self.free_space_stride}: use 1 (every ray) or more")
         if int(self.prune_every) < 0:
             raise ConfigError(f"MapperConfig.prune_every={self.prune_every}: use 0 (never) or a positive scan count")
         if not 0.0 <= float(self.veil_angle_deg) < 90.0:
@@ -342,7 +349,10 @@ class Mapper:
         veiled = self._dropped(r, a)
         flt.insert(r, a, finite & ~veiled, self.steps)
         t2 = time.perf_counter()
-        self.grid.update(flt.x, np.where(veiled, 0.0, r), a, finite & ~veiled)
+        # every ray, the beam directions rotated by the heading as in the compiled step
+        self.grid._integrate(
+            flt.x, np.where(veiled, 0.0, r), a, finite & ~veiled, self.grid._begin_scan(), 1, 0, cos_sin(a)
+        )
         t3 = time.perf_counter()
         self._remember(r, labels, a)
         return StepResult(
@@ -417,12 +427,19 @@ class Mapper:
             used = self._update_insert_prune(r, a, np.where(veiled, NO_RETURN, labels).astype(np.int8))
             t2 = time.perf_counter()
             keep = np.isfinite(r) & (labels != MOVING) & ~veiled
-            self.grid._integrate(self.filter.x, np.where(veiled, 0.0, r), a, keep, slot)
+            self.grid._integrate(self.filter.x, np.where(veiled, 0.0, r), a, keep, slot, *self._rays(), cos_sin(a))
         else:
             used = self._update_insert_prune(r, a, labels)
             t2 = time.perf_counter()
-            self.grid._integrate(self.filter.x, r, a, np.isfinite(r) & (labels != MOVING), slot)
+            self.grid._integrate(
+                self.filter.x, r, a, np.isfinite(r) & (labels != MOVING), slot, *self._rays(), cos_sin(a)
+            )
         return used, t2
+
+    def _rays(self) -> tuple[int, int]:
+        """The stride and phase of the rays this scan traces in the occupancy grid (``free_space_stride``)."""
+        stride = int(self.config.free_space_stride)
+        return stride, self.steps % stride
 
     def _update_insert_prune(self, r: NDArray[np.float64], a: NDArray[np.float64], labels: NDArray[np.int8]) -> int:
         """The scan update with the gated points, their insertion and the periodic prune; points used."""
@@ -517,7 +534,7 @@ class Mapper:
                 times,
                 info,
             )
-            pm._n, pm._live = int(nl[0]), int(nl[1])
+            pm._n, pm._live = nl.tolist()
             if status == NEED_CAPACITY:
                 pm.reserve(int(info[3]))
             elif status == NEW_LAYOUT:  # the kernel checks the angles against the buffers' on every scan
@@ -528,18 +545,19 @@ class Mapper:
             return self._step_staged(r, a, u, compass, t0, slot)
         if status == DIVERGED:
             self._check_finite()
+        tk = times.tolist()  # Python ints: numpy scalar arithmetic would cost microseconds a scan
         if status == FALLBACK_UPDATE:
             tu = time.perf_counter()
             used, t2 = self._update_and_integrate(r, a, labels, slot)
             t3 = time.perf_counter()
-            gate_ms = 1e-6 * (times[2] - times[1])
-            update_ms = 1e-6 * (times[1] - times[0]) + 1e3 * (t2 - tu)
+            gate_ms = 1e-6 * (tk[2] - tk[1])
+            update_ms = 1e-6 * (tk[1] - tk[0]) + 1e3 * (t2 - tu)
             occupancy_ms = 1e3 * (t3 - t2)
         else:
-            used = int(info[1])
-            gate_ms = 1e-6 * (times[2] - times[1])
-            update_ms = 1e-6 * ((times[1] - times[0]) + (times[3] - times[2]))
-            occupancy_ms = 1e-6 * (times[4] - times[3])
+            used = info.item(1)
+            gate_ms = 1e-6 * (tk[2] - tk[1])
+            update_ms = 1e-6 * ((tk[1] - tk[0]) + (tk[3] - tk[2]))
+            occupancy_ms = 1e-6 * (tk[4] - tk[3])
         self._remember(r, labels, a)
         return StepResult(
             pose=flt.x.copy(),
@@ -631,6 +649,7 @@ class Mapper:
             densify_jump_abs=float(fc.densify_jump_abs),
             densify_jump_rel=float(fc.densify_jump_rel),
             prune_every=int(cfg.prune_every),
+            ray_stride=int(cfg.free_space_stride),
             g_ox=float(grid.origin[0]),
             g_oy=float(grid.origin[1]),
             g_inv=float(1.0 / grid.resolution),

@@ -29,6 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 from floorplans.floorplan import FREE, OCCUPIED, UNKNOWN, Floorplan
 from mapping.core.errors import ConfigError, DataFormatError
 from mapping.core.jit_cache import drop_stale_kernels
+from mapping.core.se2 import cos_sin
 
 
 def logit(p: float) -> float:
@@ -316,9 +317,20 @@ class OccupancyGrid:
         return self._slot
 
     def _integrate(
-        self, x: NDArray[np.float64], r: NDArray[np.float64], a: NDArray[np.float64], hit: NDArray[np.bool_], slot: int
+        self,
+        x: NDArray[np.float64],
+        r: NDArray[np.float64],
+        a: NDArray[np.float64],
+        hit: NDArray[np.bool_],
+        slot: int,
+        stride: int = 1,
+        phase: int = 0,
+        beam_cs: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
     ) -> None:
-        """The compiled update of :meth:`update` for checked, contiguous inputs and the scan's ``slot``."""
+        """The compiled update of :meth:`update` for checked, contiguous inputs and the scan's ``slot``;
+        the free space of beams ``phase, phase + stride, ...`` only. ``beam_cs``: the cosines and
+        sines of the beam angles ``a``, rotated by the heading in the kernel (the mapper's form);
+        None: the directions ``cos(theta + a), sin(theta + a)`` (:func:`_integrate_scan`)."""
         inv_res = 1.0 / self.resolution
         _integrate_scan(
             self._L,
@@ -330,10 +342,13 @@ class OccupancyGrid:
             (float(x[1]) - self.origin[1]) * inv_res,
             float(x[2]),
             np.ascontiguousarray(r, dtype=np.float64),
-            np.ascontiguousarray(a, dtype=np.float64),
+            *(cos_sin(float(x[2]) + np.ascontiguousarray(a, dtype=np.float64)) if beam_cs is None else beam_cs),
+            beam_cs is not None,
             np.ascontiguousarray(hit, dtype=np.bool_),
             inv_res,
             *self._model,
+            stride,
+            phase,
         )
 
     # ------------------------------------------------------------------ read-out
@@ -521,7 +536,9 @@ def _integrate_scan(
     sy,
     theta,
     ranges,
-    angles,
+    ca,
+    sa,
+    rotate,
     hit,
     inv_res,
     clear,
@@ -533,10 +550,17 @@ def _integrate_scan(
     jump_rel,
     l_far,
     near,
+    stride=1,
+    phase=0,
 ):  # pragma: no cover - compiled
     """Apply one scan to the log odds ``L`` in place.
 
-    Coordinates are continuous cell units: ``sx, sy`` the sensor, ``clear`` the no-return
+    With ``rotate``, ``ca, sa`` are the cosines and sines of the beam angles ``a`` in the robot frame
+    (:func:`mapping.core.se2.cos_sin`, computed once per beam layout) and a beam's direction in the
+    grid frame is theirs rotated by ``theta``: ``cos(theta + a) = cos theta cos a - sin theta sin a``,
+    ``sin(theta + a) = sin theta cos a + cos theta sin a`` (two products a beam instead of a cosine
+    and a sine; equal to them within a few units in the last place). Without, they are the
+    directions in the grid frame, ``cos(theta + a)`` and ``sin(theta + a)``. Coordinates are continuous cell units: ``sx, sy`` the sensor, ``clear`` the no-return
     clearing distance and ``jump_abs`` the surface jump; ``ranges`` are metres, scaled by
     ``inv_res`` (cells per metre). Pass 1 adds ``l_hit`` to the endpoint cell of every ``hit``
     beam; pass 1b marks the cells between the endpoints of neighbouring ``hit`` beams on one
@@ -558,13 +582,18 @@ def _integrate_scan(
     B = ranges.shape[0]
     hit_mark = 2 * k + 1
     miss_mark = 2 * k
-    # pass 1: beam directions in the grid frame (one sin/cos per beam) and endpoint hits
+    # pass 1: beam directions in the grid frame (the beam's cosine and sine rotated by theta) and endpoint hits
     ux = np.empty(B)
     uy = np.empty(B)
+    ct = math.cos(theta)
+    st = math.sin(theta)
     for b in range(B):
-        phi = theta + angles[b]
-        ux[b] = np.cos(phi)
-        uy[b] = np.sin(phi)
+        if rotate:
+            ux[b] = ct * ca[b] - st * sa[b]
+            uy[b] = st * ca[b] + ct * sa[b]
+        else:
+            ux[b] = ca[b]
+            uy[b] = sa[b]
         rb = ranges[b] * inv_res
         if not hit[b] or not np.isfinite(rb) or rb <= 0.0:
             continue
@@ -599,8 +628,8 @@ def _integrate_scan(
                 if cx >= 0 and cy >= 0 and cx < W and cy < H and mark[cy, cx] < miss_mark:
                     mark[cy, cx] = miss_mark
                     miss[cy, cx] = np.nan
-    # pass 2: free space along each ray
-    for b in range(B):
+    # pass 2: free space along each ray (of this scan's phase)
+    for b in range(phase, B, stride):
         rb = ranges[b] * inv_res
         include_end = False
         returned = True

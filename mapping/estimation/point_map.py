@@ -348,17 +348,45 @@ class PointMap:
 
 
 @njit(cache=True, nogil=True)
+def _surface_gaps(r, ca, sa, jump_abs, jump_rel, gaps):  # pragma: no cover - compiled
+    """``gaps[i]``: the distance between the points of beams ``i`` and ``i + 1`` where both returned and
+    their ranges differ by at most ``jump_abs + jump_rel * min`` (one surface, densified); -1 elsewhere.
+
+    ``ca, sa`` are the cosines and sines of the beam angles. Computed once a scan: the capacity bound
+    (:func:`mapping.estimation.compiled_step._densify_bound`) and the densified insertion read it.
+    """
+    B = r.shape[0]
+    for i in range(B - 1):
+        gaps[i] = -1.0
+        if (
+            math.isfinite(r[i])
+            and math.isfinite(r[i + 1])
+            and abs(r[i] - r[i + 1]) <= jump_abs + jump_rel * min(r[i], r[i + 1])
+        ):
+            gaps[i] = math.hypot(r[i + 1] * ca[i + 1] - r[i] * ca[i], r[i + 1] * sa[i + 1] - r[i] * sa[i])
+    if B > 0:
+        gaps[B - 1] = -1.0
+
+
+@njit(cache=True, nogil=True)
 def _densified_points(x, y, th, r, ca, sa, keep, spacing, jump_abs, jump_rel):  # pragma: no cover - compiled
     """World points of the kept returns plus points every ``spacing`` between surface neighbours.
 
     ``ca, sa`` are the cosines and sines of the beam angles (:func:`mapping.core.se2.cos_sin`).
     """
+    gaps = np.empty(r.shape[0])
+    _surface_gaps(r, ca, sa, jump_abs, jump_rel, gaps)
+    return _densify(x, y, th, r, ca, sa, keep, gaps, spacing)
+
+
+@njit(cache=True, nogil=True)
+def _densify(x, y, th, r, ca, sa, keep, gaps, spacing):  # pragma: no cover - compiled
+    """:func:`_densified_points` with the scan's :func:`_surface_gaps` given (``keep`` implies a return)."""
     B = r.shape[0]
     n_extra = 0
     for i in range(B - 1):
-        if keep[i] and keep[i + 1] and abs(r[i] - r[i + 1]) <= jump_abs + jump_rel * min(r[i], r[i + 1]):
-            gap = math.hypot(r[i + 1] * ca[i + 1] - r[i] * ca[i], r[i + 1] * sa[i + 1] - r[i] * sa[i])
-            n_extra += max(int(gap / spacing), 0)
+        if keep[i] and keep[i + 1] and gaps[i] >= 0.0:
+            n_extra += max(int(gaps[i] / spacing), 0)
     out = np.empty((B + n_extra, 2))
     c = math.cos(th)
     s = math.sin(th)
@@ -371,11 +399,10 @@ def _densified_points(x, y, th, r, ca, sa, keep, spacing, jump_abs, jump_rel):  
         out[m, 0] = x + c * px - s * py
         out[m, 1] = y + s * px + c * py
         m += 1
-        if i + 1 < B and keep[i + 1] and abs(r[i] - r[i + 1]) <= jump_abs + jump_rel * min(r[i], r[i + 1]):
+        if i + 1 < B and keep[i + 1] and gaps[i] >= 0.0:
             qx = r[i + 1] * ca[i + 1]
             qy = r[i + 1] * sa[i + 1]
-            gap = math.hypot(qx - px, qy - py)
-            k = max(int(gap / spacing), 0)
+            k = max(int(gaps[i] / spacing), 0)
             for t in range(1, k + 1):
                 f = t / (k + 1.0)
                 ux = px + f * (qx - px)

@@ -239,6 +239,13 @@ def _predict_fast(sigmas, u, Q, Wm, Wc):  # pragma: no cover - compiled
 
 
 # ---------------------------------------------------------------------------------- odometry bias
+def _floats(v: ArrayLike, size: int) -> list[float]:
+    """The ``size`` numbers of ``v`` (any shape) as Python floats, in C order; a float64 array without a copy."""
+    if isinstance(v, np.ndarray) and v.dtype == np.float64 and v.size == size:
+        return v.ravel().tolist()
+    return np.asarray(v, dtype=np.float64).reshape(size).tolist()
+
+
 class OdometryBias:
     """The odometry's systematic errors, estimated beside the pose filter from its own posteriors.
 
@@ -264,13 +271,26 @@ class OdometryBias:
 
     def __init__(self, noise: FilterNoise) -> None:
         self.noise = noise
-        self.b = np.array([1.0, 0.0])  # (scale factor, heading drift rad/m)
-        self.P = np.diag([noise.scale_sigma**2, noise.drift_sigma**2])  # covariance of b
+        # b and the diagonal of its covariance as Python floats (a scan's update is a few scalar
+        # operations, which numpy scalars would make several times slower)
+        self._b = [1.0, 0.0]  # (scale factor, heading drift rad/m)
+        self._p = [noise.scale_sigma**2, noise.drift_sigma**2]
+        self._walk = (noise.scale_walk**2, noise.drift_walk**2)
+
+    @property
+    def b(self) -> Array:
+        """``(2,)`` the estimate: scale factor, heading drift (rad/m)."""
+        return np.array(self._b)
+
+    @property
+    def P(self) -> Array:
+        """``(2, 2)`` its covariance (diagonal)."""
+        return np.diag(self._p)
 
     def correct(self, u: ArrayLike) -> Array:
         """The odometry increment ``u = (dx, dy, dtheta)`` without the estimated bias."""
-        u0, u1, u2 = np.asarray(u, dtype=np.float64).reshape(3).tolist()
-        c, d = self.b.tolist()
+        u0, u1, u2 = _floats(u, 3)
+        c, d = self._b
         t = math.hypot(u0, u1)
         return np.array([c * u0, c * u1, u2 - d * t])
 
@@ -281,36 +301,33 @@ class OdometryBias:
         update is two scalar Kalman updates.
         """
         # Python floats throughout (the same IEEE operations as on numpy scalars, at a fraction of the cost)
-        u0, u1, u2 = np.asarray(u, dtype=np.float64).reshape(3).tolist()
+        u0, u1, u2 = _floats(u, 3)
         t = math.hypot(u0, u1)
         if not t > 0.0:
             return
-        x0 = np.asarray(x0, dtype=np.float64).reshape(3).tolist()
-        x1 = np.asarray(x1, dtype=np.float64).reshape(3).tolist()
-        P0 = np.asarray(P0, dtype=np.float64).reshape(3, 3).tolist()
-        P1 = np.asarray(P1, dtype=np.float64).reshape(3, 3).tolist()
-        n = self.noise
-        c0, s0 = math.cos(x0[2]), math.sin(x0[2])
-        dx, dy = x1[0] - x0[0], x1[1] - x0[1]
+        x00, x01, x02 = _floats(x0, 3)
+        x10, x11, x12 = _floats(x1, 3)
+        d0 = _floats(P0, 9)[::4]  # the diagonals
+        d1 = _floats(P1, 9)[::4]
+        c0, s0 = math.cos(x02), math.sin(x02)
+        dx, dy = x10 - x00, x11 - x01
         vx, vy = c0 * dx + s0 * dy, -s0 * dx + c0 * dy  # posterior increment in the frame of x0
         z = (
             (vx * u0 + vy * u1) / t,
-            wrap_angle_float(u2 - wrap_angle_float(x1[2] - x0[2])),
+            wrap_angle_float(u2 - wrap_angle_float(x12 - x02)),
         )
         R = (
-            max(0.5 * (P0[0][0] + P0[1][1] + P1[0][0] + P1[1][1]), 1e-12),
-            max(P0[2][2] + P1[2][2], 1e-12),
+            max(0.5 * (d0[0] + d0[1] + d1[0] + d1[1]), 1e-12),
+            max(d0[2] + d1[2], 1e-12),
         )
-        walk = (n.scale_walk**2 * t, n.drift_walk**2 * t)
-        b_now = self.b.tolist()
-        P_now = (self.P[0, 0].item(), self.P[1, 1].item())
+        b_now, P_now = self._b, self._p
         for i in range(2):
-            p = P_now[i] + walk[i]  # predicted variance
+            p = P_now[i] + self._walk[i] * t  # predicted variance
             S = t * t * p + R[i]  # innovation variance
             K = p * t / S  # gain
             b = b_now[i]
-            self.b[i] = b + K * (z[i] - t * b)
-            self.P[i, i] = p - K * S * K
+            b_now[i] = b + K * (z[i] - t * b)
+            P_now[i] = p - K * S * K
 
 
 # ---------------------------------------------------------------------------------- Woodbury update
