@@ -271,10 +271,18 @@ def mode_defaults(odometry: str, perturbation: PerturbationConfig | None = None)
     else:
         raise ConfigError(f"odometry={odometry!r}: choose one of {', '.join(ODOMETRY_MODES)}")
     # not measured on the real logs yet: the filter there runs as before (no odometry bias
-    # estimate, no mixed-pixel test); a --config YAML turns them on (mapper.filter.odometry_bias,
-    # mapper.mixed_pixel_sigmas)
+    # estimate, no mixed-pixel test, the free space of every ray each scan: scans a second or more
+    # apart do not repeat each other's rays as 10 Hz scans do); a --config YAML turns them on
+    # (mapper.filter.odometry_bias, mapper.mixed_pixel_sigmas, mapper.free_space_stride)
     flt = replace(flt, odometry_bias=False)
-    return MapperConfig(gate=GateConfig(), filter=flt, occupancy=OccupancyConfig(), noise=noise, mixed_pixel_sigmas=0.0)
+    return MapperConfig(
+        gate=GateConfig(),
+        filter=flt,
+        occupancy=OccupancyConfig(),
+        noise=noise,
+        mixed_pixel_sigmas=0.0,
+        free_space_stride=1,
+    )
 
 
 def sparse_log(config: LogRunConfig, times: NDArray[np.float64]) -> LogRunConfig:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -12,6 +13,7 @@ from floorplans.loader import load_floorplan
 from mapping.core.errors import ConfigError, DataFormatError
 from mapping.estimation.gate import MOVING, NO_RETURN, STATIC, GateConfig
 from mapping.estimation.mapper import GridSpec, Mapper, MapperConfig
+from mapping.estimation.scan_filter import ScanFilterConfig
 from mapping.evaluation.trajectory_metrics import ate_rmse
 from sim_lidar.run import SimulationConfig, simulate
 
@@ -68,7 +70,14 @@ def test_gate_none_uses_every_point_and_first_scan_is_the_start(lab_run):
     res1 = mapper.step(run.ranges[1], run.angles, run.odometry[1], run.compass[1])
     assert not np.any(res1.labels == MOVING)
     assert res1.total_ms >= res1.gate_ms + res1.update_ms + res1.occupancy_ms - 1e-9
-    assert res1.points_used > 300
+    # the update is offered max_points of them (MapperConfig), evenly spread, and nearly all have a
+    # positive weight (points_used); with max_points 0 it is offered all
+    assert 0.9 * 90 < res1.points_used <= MapperConfig().filter.max_points == 90
+    every = Mapper(
+        MapperConfig(gate=GateConfig(name="none"), filter=ScanFilterConfig(max_points=0)), plan, run.poses[0]
+    )
+    every.step(run.ranges[0], run.angles, run.odometry[0], run.compass[0])
+    assert every.step(run.ranges[1], run.angles, run.odometry[1], run.compass[1]).points_used > 300
 
 
 def test_grid_spec_and_input_errors():
@@ -80,6 +89,19 @@ def test_grid_spec_and_input_errors():
         Mapper(MapperConfig(), "lab", [0, 0, 0])
     with pytest.raises(ConfigError):
         MapperConfig(prune_every=-1)
+    with pytest.raises(ConfigError):
+        MapperConfig(free_space_stride=0)
+
+
+def test_last_bit_and_float32_ranges_move_the_estimate_by_less_than_its_error(lab_run):
+    """1e-9 m on every range moves the poses by about as much (no step function flips: fixed passes,
+    smooth weights); float32 ranges (errors up to 4e-7 m) by less than a tenth of the ATE."""
+    plan, cfg, run = lab_run
+    _, est, _ = _map(plan, cfg, run, "adaptive")
+    ate = ate_rmse(est, run.poses)
+    for ranges, bound in ((run.ranges + 1e-9, 1e-7), (run.ranges.astype(np.float32).astype(np.float64), 0.1 * ate)):
+        _, other, _ = _map(plan, cfg, dataclasses.replace(run, ranges=ranges), "adaptive")
+        assert np.hypot(*(other[:, :2] - est[:, :2]).T).max() < bound
 
 
 def test_evaluate_gates_summary_on_a_short_run(tmp_path):

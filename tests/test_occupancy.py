@@ -50,6 +50,29 @@ def test_hit_cell_occupied_ray_free_and_cells_behind_unknown():
     assert obs[ROW, 20:41].all() and not obs[ROW, 41:].any() and obs.sum() == 21
 
 
+def test_a_ray_stride_traces_the_free_space_of_its_phase_and_marks_every_endpoint():
+    """Stride 2 (the mapper's free_space_stride): phase 0 traces beam 0's ray, phase 1 beam 1's, and
+    both mark both endpoints; each traced ray's cells take the misses a full scan gives them, and the
+    two phases change the cells one full scan changes."""
+    angles = np.array([0.0, math.pi / 2])  # along +x (endpoint cell (40, ROW)) and +y (cell (20, ROW + 20))
+    r = np.array([1.0, 1.0])
+    hit = np.ones(2, dtype=bool)
+    full = make_grid()
+    full.update(SENSOR, r, angles, hit)
+    rays = ((slice(ROW, ROW + 1), slice(21, 40)), (slice(ROW + 1, ROW + 20), slice(20, 21)))  # past the sensor's cell
+    changed = np.zeros((100, 100), dtype=bool)
+    for phase in (0, 1):
+        grid = make_grid()
+        grid._integrate(SENSOR, r, angles, hit, grid._begin_scan(), 2, phase)
+        L = grid.log_odds
+        assert L[ROW, 40] == L[ROW + 20, 20] == pytest.approx(logit(0.7))
+        assert (L[rays[phase]] < 0.0).all()
+        np.testing.assert_array_equal(L[rays[phase]], full.log_odds[rays[phase]])
+        assert not L[rays[1 - phase]].any()
+        changed |= L != 0.0
+    np.testing.assert_array_equal(changed, full.log_odds != 0.0)
+
+
 def test_moving_endpoint_clears_free_space_but_is_not_marked():
     grid = make_grid()
     one_beam(grid, 1.0, occupied=False)

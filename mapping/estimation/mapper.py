@@ -75,7 +75,32 @@ __all__ = ["GridSpec", "Mapper", "MapperConfig", "StepResult"]
 
 @dataclass
 class MapperConfig:
-    """The mapper's stages and the noise levels its filter assumes."""
+    """The mapper's stages and the noise levels its filter assumes.
+
+    Notes
+    -----
+    Two defaults trade a little accuracy for half the cost of a scan (BENCHMARKS.md, "The mapper's
+    step against KISS-ICP (session 13, mapper)", has the measurements).
+
+    *The scan update's points* (``filter.max_points`` 90, ``filter.iterations`` 2). The update is
+    the UKF's ``x = x_pred + K (z - z_hat)`` (Woodbury form, :func:`~mapping.estimation.scan_filter._iterated_update`)
+    over the gated points, 90 of them evenly spread in beam order (``numpy.linspace`` over the
+    selected returns), after one coarse pass with every third of them (30) that only moves the
+    point where the map is searched. The pose has 3 degrees of freedom; the information of
+    ``N`` points grows as ``N`` only while their errors are independent, and neighbouring returns
+    on one wall share the error of the map's voxel means and of the pose, so most of what 360
+    points add is repeated: on the lab run the ATE grows from 2.1 to 3.2 mm (KISS-ICP at its best
+    voxel: 24 mm), less than the ``sqrt(360 / 90) = 2`` of independent errors. The passes are a
+    fixed number (no early stop), so the estimate stays a continuous function of the input.
+
+    *The free space of every third ray* (``free_space_stride`` 3). Scan ``k`` traces the free
+    space of beams ``j = k (mod 3)`` and marks every endpoint. At 10 Hz the robot moves about
+    4 cm between scans (a 5 cm cell), so consecutive scans' rays cross nearly the same cells; a
+    cell takes at most one miss a scan, and the far miss ``logit(p_miss_far)`` = -2.0 is the free
+    clamp, so one traversal clears it: each direction traced once in three scans (0.3 s) clears the
+    same free space, and a ray over clamped cells costs almost nothing (the block counts of
+    :mod:`~mapping.estimation.occupancy`).
+    """
 
     gate: GateConfig = field(default_factory=GateConfig)
     # the scan update's points and passes: 90 points of the gated scan, evenly spread in beam order, and one
