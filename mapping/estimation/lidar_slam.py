@@ -17,6 +17,8 @@ Front end (local SLAM), per scan:
    saturation biases a converged match by millimetres, which add up scan after scan). The prior's
    widths follow the predicted step (across it, and behind the prediction), and a match scoring
    below the recent scans' median is searched again over the whole turn (:meth:`LidarSlam._wide_search`).
+   The window follows the recent steps (:meth:`LidarSlam._windows`): it grows with them, and while they
+   are small a narrow window is searched first.
 3. Optionally (``gate="euclidean"``) the moving-object gate (the paper's Euclidean test against
    the previous scan, :func:`mapping.estimation.gate.euclidean_labels`): then its moving returns
    stay out of the submaps. Off by default: with a metre between scans, parallax makes the
@@ -117,6 +119,19 @@ class LidarSlamConfig:
       and at least the recent median: an ordinary match, where a robot that turned on the spot sees
       the same room, while the 90 and 180 deg aliases of a room or corridor score below it (seattle,
       belgioioso at half rate). On the shared logs as read it never replaces a match.
+
+    A window that follows the motion (docs/real_logs.md, "Front-end window that follows the motion
+    (session 13, window)"), from the front end's own last ``motion_recent_scans`` steps:
+
+    - The prediction's clip is at least the median of the recent steps before the last one: a robot
+      logged every 2.2 m (acapulco at half rate) moves 2.2 m again, while one long step (a dropped scan,
+      a wrong match) is not carried on. The translation window is at least 1.5 times the largest recent
+      step: the next step lies between a stop and a step a little longer than the longest recent one.
+    - While the recent steps and turns are both small (scans close in time: a log at the sensor's rate),
+      the first search covers 3 times the largest recent step plus 0.25 m and 3 times the largest recent
+      turn plus 10 deg (the full window's own ratio at 1 m steps). Its match stands when it scores at least
+      half the recent median and lies inside the window; otherwise the scan is searched as without it.
+    - The recent steps are those in which the robot moved: a standing robot moves on at the speed it had.
     """
 
     # scan points
@@ -155,6 +170,24 @@ class LidarSlamConfig:
     wide_prior_sigma_deg: float = 180.0  # deg; its prior on the turn from the prediction (as the first search's)
     wide_accept_ratio: float = 1.2  # its refined match is kept when it scores this many times the first one's
     wide_accept_median: float = 1.0  # and at least this times the recent median (an ordinary match, not an alias)
+    # front end: a window that follows the motion (docs/real_logs.md, "Front-end window that follows the motion
+    # (session 13, window)"); the recent steps are the front end's own last motion_recent_scans steps
+    motion_recent_scans: int = 10  # the recent steps (lengths and turns) are the last this many in which it moved:
+    standing_step_m: float = 0.02  # m; a step shorter than this that turned less than standing_turn_deg is a
+    standing_turn_deg: float = 0.2  # deg; standing robot's (its match's noise: mm, a tenth of a degree), left out
+    window_per_step: float = 1.5  # the translation window is at least this times the largest recent step (0: off)
+    linear_window_max_m: float = 10.0  # m; and at most this (the field's margin: a longer step is a lost robot)
+    clip_follows_steps: bool = True  # the prediction's clip is at least a recent step (of those before the last one):
+    clip_quantile: float = 0.5  # this quantile of them (0.5: the median, the robot's usual step; 1: the largest)
+    narrow_per_step: float = 3.0  # a first search +- this times the largest recent step plus the margin (0: off)
+    narrow_margin_m: float = 0.25  # m; added to it: a start from standing still within one scan interval
+    narrow_per_turn: float = 3.0  # and over +- this times the largest recent turn plus the turn margin
+    narrow_turn_margin_deg: float = 10.0  # deg; a turn that starts within one scan interval
+    # a narrow match scoring below this times the recent median (as wide_trigger_ratio) is searched again: with
+    # "full", over the full window (that match kept, and searched over the whole turn if poor, as without the
+    # narrow window); with "wide", over the whole turn and the full window, kept under wide_accept_*
+    narrow_trigger_ratio: float = 0.5
+    narrow_fallback: str = "full"
     # front end: refinement
     translation_weight: float = 0.02  # 1/m; pull of the refinement towards the prediction (per unit misfit)
     rotation_weight: float = 0.02  # 1/rad; and of the heading
@@ -284,6 +317,14 @@ class LidarSlamConfig:
             "wide_accept_ratio",
             "wide_accept_median",
             "submap_effective_points",
+            "window_per_step",
+            "narrow_per_step",
+            "narrow_margin_m",
+            "narrow_per_turn",
+            "narrow_turn_margin_deg",
+            "narrow_trigger_ratio",
+            "standing_step_m",
+            "standing_turn_deg",
             "insert_min_step_m",
             "insert_min_turn_deg",
         ):
@@ -292,6 +333,8 @@ class LidarSlamConfig:
                 raise ConfigError(f"slam.{name}={value!r}: must be a finite number >= 0")
         if self.submap_edges not in ("inserted", "matched"):
             raise ConfigError(f"slam.submap_edges={self.submap_edges!r}: choose inserted or matched")
+        if self.narrow_fallback not in ("wide", "full"):
+            raise ConfigError(f"slam.narrow_fallback={self.narrow_fallback!r}: choose wide or full")
         if self.gate not in ("euclidean", "none"):
             raise ConfigError(f"slam.gate={self.gate!r}: choose euclidean or none")
         if int(self.scans_per_submap) < 2:
@@ -309,9 +352,14 @@ class LidarSlamConfig:
             "max_points",
             "loop_confirm_scans",
             "wide_trigger_scans",
+            "motion_recent_scans",
         ):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"slam.{name}={getattr(self, name)}: use at least 1")
+        if not 0.0 <= self.clip_quantile <= 1.0:
+            raise ConfigError(f"slam.clip_quantile={self.clip_quantile!r}: give a quantile in [0, 1]")
+        if not self.linear_window_m <= self.linear_window_max_m <= 20.0:
+            raise ConfigError(f"slam.linear_window_max_m={self.linear_window_max_m!r}: give linear_window_m..20 m")
         if not 0.0 <= self.observed_free_weight <= 1.0:
             raise ConfigError(f"slam.observed_free_weight={self.observed_free_weight!r}: use a weight in [0, 1]")
         if not 0.0 <= self.loop_min_score < 1.0:
@@ -390,6 +438,9 @@ class LidarSlam:
         self._wide = config.wide_search()
         self.wide_searches = 0  # poor matches searched again over the wide window
         self.wide_taken = 0  # and those where the wide search's match was kept
+        self.narrow_searches = 0  # scans searched first over the narrow window (small recent motion)
+        self.narrow_fallbacks = 0  # and those whose narrow match did not stand, searched again as without it
+        self._steps: list[tuple[float, float]] = []  # the front end's steps that moved (not standing): (m, |rad|)
         self.start = np.array(start_pose, dtype=np.float64)
         self.local: list[NDArray[np.float64]] = []  # front-end poses
         self.scores: list[float] = []
@@ -459,6 +510,77 @@ class LidarSlam:
         c, s = math.cos(pose[2]), math.sin(pose[2])
         return np.column_stack([pose[0] + c * pts[:, 0] - s * pts[:, 1], pose[1] + s * pts[:, 0] + c * pts[:, 1]])
 
+    def _largest_recent(self, skip_last: bool = False) -> tuple[float, float]:
+        """The largest step (m) and turn (rad) of the front end's last ``motion_recent_scans`` steps that
+        moved (of those before the last one with ``skip_last``); ``(0, 0)`` before any."""
+        n = self.config.motion_recent_scans
+        recent = self._steps[-n - 1 : -1] if skip_last else self._steps[-n:]
+        if not recent:
+            return 0.0, 0.0
+        return max(d for d, _ in recent), max(t for _, t in recent)
+
+    def _clip(self) -> float:
+        """The constant-velocity prediction's largest step (m): ``max_step_m``, or with ``clip_follows_steps``
+        the ``clip_quantile`` (the median) of the recent steps before the last one if that is longer. A robot
+        that has been logged moving L per scan moves about L again (acapulco at half rate: 2.0-2.3 m); the
+        last step itself is left out, and the median taken, so that one step that a dropped scan made long
+        (orebro's 2.9 m) or a wrong match is not carried into the next prediction."""
+        cfg = self.config
+        if not cfg.clip_follows_steps:
+            return cfg.max_step_m
+        n = cfg.motion_recent_scans
+        recent = [d for d, _ in self._steps[-n - 1 : -1]]
+        if not recent:
+            return cfg.max_step_m
+        return max(cfg.max_step_m, float(np.quantile(recent, cfg.clip_quantile)))
+
+    def _windows(self) -> tuple[float, tuple[float, float] | None]:
+        """The search windows of the next scan: the full translation window (m, +- on each axis) and the
+        narrow first window ``(m, deg)``, or None when it would not be narrower than the full one.
+
+        Full: ``linear_window_m``, or ``window_per_step`` times the largest recent step if larger (at most
+        ``linear_window_max_m``). The next step lies between a stop and a step a little longer than the
+        longest recent one, around a prediction that is itself at most that long, so it misses the
+        prediction by up to about 1.5 times that step (orebro at half rate: 0.05 m, then 5.03 m).
+
+        Narrow: ``narrow_per_step`` times the largest recent step plus ``narrow_margin_m``, and
+        ``narrow_per_turn`` times the largest recent turn plus ``narrow_turn_margin_deg``: the full
+        window's own ratio (+-3 m for steps of 1 m), scaled to the recent motion, so a log at the
+        sensor's rate (centimetres and a degree or two per scan) searches decimetres and tens of degrees.
+        Only once ``motion_recent_scans`` steps that moved are known, and only while both windows are
+        narrower than the full ones: scans close in time have small steps *and* small turns, while a log
+        kept at a SLAM run's updates (a scan per metre or per tens of degrees) turns on the spot in steps
+        of centimetres and 30 deg (Intel 98-108), and a step of a metre follows."""
+        cfg = self.config
+        step, turn = self._largest_recent()
+        full = cfg.linear_window_m
+        if cfg.window_per_step > 0.0:
+            full = min(max(full, cfg.window_per_step * step), cfg.linear_window_max_m)
+        if cfg.narrow_per_step <= 0.0 or len(self._steps) < cfg.motion_recent_scans:
+            return full, None
+        lin = cfg.narrow_per_step * step + cfg.narrow_margin_m
+        ang = cfg.narrow_per_turn * math.degrees(turn) + cfg.narrow_turn_margin_deg
+        if lin >= full or ang >= cfg.angular_window_deg:
+            return full, None
+        return full, (lin, ang)
+
+    def _inside(
+        self, pose: NDArray[np.float64], pred: NDArray[np.float64], window: tuple[float, float], ring: float
+    ) -> bool:
+        """Whether ``pose`` lies inside the search window ``window = (m, deg)`` around ``pred`` less ``ring``
+        cells and rotation steps at its edge (the window's lattice: ``pyramid_match``'s cells on each axis)."""
+        cfg = self.config
+        n = math.ceil(window[0] / cfg.resolution_m)
+        step = math.radians(cfg.angular_step_deg)
+        m = math.floor(math.radians(window[1]) / step + 1e-9)
+        dth = abs(math.atan2(math.sin(pose[2] - pred[2]), math.cos(pose[2] - pred[2])))
+        lim = (n - ring + 0.5) * cfg.resolution_m if ring else n * cfg.resolution_m
+        return (
+            abs(pose[0] - pred[0]) < lim
+            and abs(pose[1] - pred[1]) < lim
+            and dth < ((m - ring + 0.5) * step if ring else m * step)
+        )
+
     def _prediction(self, u: NDArray[np.float64] | None) -> NDArray[np.float64]:
         k = len(self.local)
         if u is not None:
@@ -466,8 +588,9 @@ class LidarSlam:
         if k >= 2:
             v = relative(self.local[-2], self.local[-1])
             d = math.hypot(v[0], v[1])
-            if d > self.config.max_step_m:
-                v[:2] *= self.config.max_step_m / d
+            clip = self._clip()
+            if d > clip:
+                v[:2] *= clip / d
             lim = math.radians(self.config.max_turn_deg)
             v[2] = min(max(v[2], -lim), lim) if self.config.predict_turn else 0.0
             return compose(self.local[-1], v)
@@ -518,16 +641,47 @@ class LidarSlam:
             if cfg.prior_sigma_behind_m > 0.0:
                 behind = cfg.prior_sigma_behind_m + cfg.prior_sigma_behind_per_m * step_len
             free = target.free_space() if cfg.observed_free_weight > 0.0 else None
-            coarse, _ = pyramid_match(
-                pyr, pred, sp, self._search, sw, across, arc, behind, free, cfg.observed_free_weight
+            lin, narrow = self._windows()
+            search = (
+                self._search if lin == cfg.linear_window_m else dataclasses.replace(self._search, linear_window_m=lin)
             )
-            pose, score, H = refine_pose(
-                target.surface_field(), coarse, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
-            )
-            if self._poor(score):
-                pose, score, H = self._wide_search(
-                    target, pyr, pred, pts, w, sp, sw, arc, pose, score, H, across, behind, coarse
+
+            def match(
+                sc: CorrelativeConfig,
+            ) -> tuple[NDArray[np.float64], NDArray[np.float64], float, NDArray[np.float64]]:
+                c, _ = pyramid_match(pyr, pred, sp, sc, sw, across, arc, behind, free, cfg.observed_free_weight)
+                return c, *refine_pose(
+                    target.surface_field(), c, pts, pred, cfg.translation_weight, cfg.rotation_weight, weights=w
                 )
+
+            wide = self._wide if lin == cfg.linear_window_m else dataclasses.replace(self._wide, linear_window_m=lin)
+            done = False  # whether the narrow window's match (or its wide search) stands
+            if narrow is not None:  # small recent motion: a small window first, the full one only if it fits poorly
+                self.narrow_searches += 1
+                coarse, pose, score, H = match(
+                    dataclasses.replace(self._search, linear_window_m=narrow[0], angular_window_deg=narrow[1])
+                )
+                # it stands when it scores as an ordinary match and lies inside the window (its search's best off
+                # the outermost ring of cells and rotations, its refinement within the window): a best on the
+                # edge may be cut off by it (a robot that starts after a stop moves a whole step at once)
+                done = (
+                    not self._poor(score, cfg.narrow_trigger_ratio)
+                    and self._inside(coarse, pred, narrow, 1.0)
+                    and self._inside(pose, pred, narrow, 0.0)
+                )
+                if not done:
+                    self.narrow_fallbacks += 1
+                    if cfg.narrow_fallback == "wide":  # holds the full window; keeps only an ordinary, better match
+                        pose, score, H = self._wide_search(
+                            target, pyr, pred, pts, w, sp, sw, arc, pose, score, H, across, behind, coarse, wide
+                        )
+                        done = True
+            if not done:  # the full window, and a poor match of it over the whole turn
+                coarse, pose, score, H = match(search)
+                if self._poor(score):
+                    pose, score, H = self._wide_search(
+                        target, pyr, pred, pts, w, sp, sw, arc, pose, score, H, across, behind, coarse, wide
+                    )
             if cfg.submap_nodes and cfg.submap_effective_points > 0.0:
                 n_eff = cfg.submap_effective_points
                 match_cov = match_covariance(target.surface_field(), pose, pts, w, H, n_eff, np.zeros((3, 3)))
@@ -570,6 +724,11 @@ class LidarSlam:
         self.labels.append(labels)
         node = self.graph.add_node(compose(self.correction, pose))
         if k:
+            d, turn = math.hypot(motion[0], motion[1]), abs(float(motion[2]))
+            if d >= cfg.standing_step_m or turn >= math.radians(cfg.standing_turn_deg):
+                # a robot that stood moves on at the speed it had, so the windows follow the steps that moved
+                # (after a stop in a log of metre steps the narrow window would be centimetres: CSAIL with stops)
+                self._steps.append((d, turn))
             self.travelled += math.hypot(motion[0], motion[1])
             if not cfg.submap_nodes or cfg.submap_scan_edges:
                 # the front-end edge comes from the last scan that entered the submaps: the scans the motion
@@ -601,13 +760,15 @@ class LidarSlam:
         recent = self.scores[max(1, len(self.scores) - self.config.wide_trigger_scans) :]
         return float(np.median(recent))
 
-    def _poor(self, score: float) -> bool:
-        """Whether a match of refined score ``score`` is poor: below ``wide_trigger_ratio`` times the median
-        score of the last ``wide_trigger_scans`` scans (their own matches on submaps of the same run)."""
+    def _poor(self, score: float, ratio: float | None = None) -> bool:
+        """Whether a match of refined score ``score`` is poor: below ``ratio`` (``wide_trigger_ratio`` if None)
+        times the median score of the last ``wide_trigger_scans`` scans (their own matches on submaps of the
+        same run)."""
         cfg = self.config
-        if cfg.wide_trigger_ratio <= 0.0 or len(self.scores) < 2:
+        ratio = cfg.wide_trigger_ratio if ratio is None else ratio
+        if ratio <= 0.0 or len(self.scores) < 2:
             return False
-        return score < cfg.wide_trigger_ratio * self._recent_median()
+        return score < ratio * self._recent_median()
 
     def _wide_search(
         self,
@@ -625,6 +786,7 @@ class LidarSlam:
         across: float,
         behind: float | None,
         first: NDArray[np.float64],
+        wide: CorrelativeConfig,
     ) -> tuple[NDArray[np.float64], float, NDArray[np.float64]]:
         """The second search of a poor match (:meth:`_poor`): the first one's, over the whole turn
         (``wide_angular_window_deg``), refined as it is. Its match replaces ``(pose, score, H)`` only when
@@ -635,7 +797,7 @@ class LidarSlam:
         cfg = self.config
         self.wide_searches += 1
         free = target.free_space() if cfg.observed_free_weight > 0.0 else None  # the same score as the first search's
-        coarse, _ = pyramid_match(pyr, pred, sp, self._wide, sw, across, arc, behind, free, cfg.observed_free_weight)
+        coarse, _ = pyramid_match(pyr, pred, sp, wide, sw, across, arc, behind, free, cfg.observed_free_weight)
         if np.array_equal(coarse, first):  # the first search's pose (``first``): its refinement is the first match's
             return pose, score, H
         pose2, score2, H2 = refine_pose(
