@@ -457,6 +457,21 @@ def _raise_levels(P, cr, cc, m):  # pragma: no cover - compiled
             break
 
 
+# the rotation groups of _best_first: the range (a quantile of the positive points') whose displacement over a group
+# sets the groups' widths, and that displacement as a share of half a block at the start and when a group is split
+GROUP_RANGE_QUANTILE = 0.5
+GROUP_REACH_START = 1.0
+GROUP_REACH_SPLIT = 1.0
+GROUP_WHOLE = 8
+GROUP_LOWEST_LEVEL = 3
+
+
+def _group_range(pts: NDArray[np.float64], w: NDArray[np.float64]) -> float:
+    """The range (m) of the positive points at :data:`GROUP_RANGE_QUANTILE` (the groups' widths are set for it)."""
+    r = np.hypot(pts[:, 0], pts[:, 1])[w > 0.0]
+    return float(np.quantile(r, GROUP_RANGE_QUANTILE)) if r.size else 0.0
+
+
 def pyramid_depth(linear_window_m: float, resolution_m: float) -> int:
     """The number of levels above the field that make one block cover the whole translation window."""
     span = 2 * math.ceil(linear_window_m / resolution_m) + 1
@@ -561,6 +576,11 @@ def pyramid_match(
         np.zeros(5) if arc is None else np.asarray(arc, dtype=np.float64),
         1.0 / behind**2,
         *_free_lookup(pyramid, free, free_weight),
+        _group_range(pts, w),
+        GROUP_REACH_START,
+        GROUP_REACH_SPLIT,
+        GROUP_WHOLE,
+        GROUP_LOWEST_LEVEL,
     )
     if score < cfg.min_score:
         return pose, float(score)
@@ -718,24 +738,29 @@ def _continue_sum(G, ix, iy, w, lo, hi, i, j, total):  # pragma: no cover - comp
 
 
 @njit(cache=True)
-def _heap_push(hb, hk, hh, hi, hj, size, b, k, h, i, j):  # pragma: no cover - compiled
-    # a binary max-heap on hb (the bound) of nodes (rotation k, level h, block corner i, j); returns the new size
+def _heap_push(hb, hn, size, b, k0, k1, h, i, j):  # pragma: no cover - compiled
+    # a binary max-heap on hb (the bound) of nodes hn = (first rotation k0, last rotation k1, level h, block corner
+    # i, j); returns the new size
     p = size
     while p > 0:
         q = (p - 1) >> 1
         if hb[q] >= b:
             break
-        hb[p], hk[p], hh[p], hi[p], hj[p] = hb[q], hk[q], hh[q], hi[q], hj[q]
+        hb[p] = hb[q]
+        for c in range(5):
+            hn[p, c] = hn[q, c]
         p = q
-    hb[p], hk[p], hh[p], hi[p], hj[p] = b, k, h, i, j
+    hb[p] = b
+    hn[p, 0], hn[p, 1], hn[p, 2], hn[p, 3], hn[p, 4] = k0, k1, h, i, j
     return size + 1
 
 
 @njit(cache=True)
-def _heap_pop(hb, hk, hh, hi, hj, size):  # pragma: no cover - compiled
+def _heap_pop(hb, hn, size):  # pragma: no cover - compiled
     # removes the root (read by the caller); returns the new size
     size -= 1
-    b, k, h, i, j = hb[size], hk[size], hh[size], hi[size], hj[size]
+    b = hb[size]
+    k0, k1, h, i, j = hn[size, 0], hn[size, 1], hn[size, 2], hn[size, 3], hn[size, 4]
     p = 0
     while True:
         c = 2 * p + 1
@@ -745,23 +770,146 @@ def _heap_pop(hb, hk, hh, hi, hj, size):  # pragma: no cover - compiled
             c += 1
         if hb[c] <= b:
             break
-        hb[p], hk[p], hh[p], hi[p], hj[p] = hb[c], hk[c], hh[c], hi[c], hj[c]
+        hb[p] = hb[c]
+        for q in range(5):
+            hn[p, q] = hn[c, q]
         p = c
-    hb[p], hk[p], hh[p], hi[p], hj[p] = b, k, h, i, j
+    hb[p] = b
+    hn[p, 0], hn[p, 1], hn[p, 2], hn[p, 3], hn[p, 4] = k0, k1, h, i, j
     return size
 
 
 @njit(cache=True)
-def _grow(hb, hk, hh, hi, hj):  # pragma: no cover - compiled
+def _grow(hb, hn):  # pragma: no cover - compiled
     # the heap's arrays at twice their length
     n = hb.shape[0]
-    return (
-        np.concatenate((hb, np.empty(n))),
-        np.concatenate((hk, np.empty(n, dtype=np.int64))),
-        np.concatenate((hh, np.empty(n, dtype=np.int64))),
-        np.concatenate((hi, np.empty(n, dtype=np.int64))),
-        np.concatenate((hj, np.empty(n, dtype=np.int64))),
-    )
+    return np.concatenate((hb, np.empty(n))), np.concatenate((hn, np.empty((n, 5), dtype=np.int64)))
+
+
+@njit(cache=True)
+def _reach(r, scale):  # pragma: no cover - compiled
+    # cells a point at range r can move over a group's rotations: at most r * delta (the chord), scale = delta / res;
+    # a floor of a coordinate that moves by d < s cells moves by at most s (1e-6 cells: the rounding of the poses)
+    return math.floor(r * scale + 1e-6) + 1
+
+
+@njit(cache=True)
+def _group_bound(P, ix, iy, w, rr, n_pos, h, i, j, scale):  # pragma: no cover - compiled
+    """An upper bound of the weighted sum of level 0 over the first ``n_pos`` points at every rotation of a group
+    and every translation of the ``2^h`` block from ``(i, j)``; ``ix, iy`` the points' cells at the group's centre
+    rotation, ``rr`` their ranges, ``scale`` the group's largest turn from its centre over the cell.
+
+    At a rotation of the group a point at range ``r`` moves by at most ``d = r delta`` (the chord; ``d`` in cells),
+    so its cell on each axis by at most ``s`` when ``d < s`` (a floor moves by at most ``floor(d) + 1``): over
+    the group and the block it stays in the ``2^h + 2s`` cells from ``s`` before the block's, which a block of
+    level ``g > h`` shifted by ``s = (2^g - 2^h) / 2`` holds. Each point takes the finest such level, or, past
+    the top, the top level's blocks that tile them (a maximum over a larger set bounds one over a subset:
+    Hess et al. 2016, Sec. V-C's precomputation grids)."""
+    depth = P.shape[0] - 1
+    H, W = P.shape[1], P.shape[2]
+    side = 1 << h
+    top = 1 << depth
+    s1 = side >> 1
+    lim = s1 - 1e-6  # the reach below which a point takes the next level (1e-6 cells: the rounding of the poses)
+    G1 = P[h + 1]
+    total = 0.0
+    for p in range(n_pos):
+        d = rr[p] * scale
+        if d < lim:
+            r = iy[p] + j - s1
+            c = ix[p] + i - s1
+            if 0 <= r < H and 0 <= c < W:
+                total += w[p] * G1[r, c]
+            continue
+        g = h + 1
+        s = s1
+        while d >= s - 1e-6 and g < depth:
+            g += 1
+            s = ((1 << g) - side) >> 1
+        if d < s - 1e-6:
+            r = iy[p] + j - s
+            c = ix[p] + i - s
+            if 0 <= r < H and 0 <= c < W:
+                total += w[p] * P[g, r, c]
+        else:
+            # the top level's blocks over the 2^h + 2e cells from (i - e, j - e), e = floor(d) + 1; a block from
+            # before the grid's first cell lies in its padding (zeros)
+            e = math.floor(d + 1e-6) + 1
+            n_t = (side + 2 * e + top - 1) // top
+            v = 0.0
+            for a in range(n_t):
+                r = iy[p] + j - e + a * top
+                if r < 0 or r >= H:
+                    continue
+                for b in range(n_t):
+                    c = ix[p] + i - e + b * top
+                    if 0 <= c < W:
+                        v = max(v, P[depth, r, c])
+            total += w[p] * v
+    return total
+
+
+@njit(cache=True)
+def _group_prior(
+    lo, up, lo2, up2, n, res, k0, k1, m, step, wr, tight, wt, wc, ch, sh, use_arc, arc, cv, sv
+):  # pragma: no cover - compiled
+    """An upper bound of the prior over the block of translation cells ``[lo, up] x [lo2, up2]`` and the rotations
+    ``k0..k1`` (the prediction at cell ``n`` and rotation ``m``): :func:`_block_prior`'s at the group's rotation
+    nearest the prediction's, and with the arc its bound over the chord directions of the group's turns.
+
+    The arc term's chord direction is at half the turn, so over the group it lies within ``dphi``, a quarter of
+    the group's turn, of the one at the group's middle. Rotating the chord by ``dphi`` moves the motion's
+    offsets across and along it by at most ``|t| dphi``, ``|t|`` the motion's length (largest at a corner of
+    the block: a norm is convex), so the term is at least the one of ``|across| - |t| dphi`` over
+    ``|along| + |t| dphi`` at the middle (:func:`_arc_q_min`)."""
+    dk = 0 if k0 <= m <= k1 else min(abs(k0 - m), abs(k1 - m))
+    dr = dk * step
+    rp = 0.5 * wr * dr * dr
+    q = 0.0
+    if tight:
+        x0, x1, y0, y1 = (lo - n) * res, (up - n) * res, (lo2 - n) * res, (up2 - n) * res
+        q = _box_prior_q(x0, x1, y0, y1, wt, wc, ch, sh, False, arc, 1.0, 0.0, cv, sv)
+        if use_arc:
+            phi = 0.5 * (arc[2] + (0.5 * (k0 + k1) - m) * step)
+            dphi = 0.25 * (k1 - k0) * step * (1.0 + 1e-9) + 1e-12
+            q += _arc_q_min(x0, x1, y0, y1, ch, sh, arc, math.cos(phi), math.sin(phi), cv, sv, dphi) * (1.0 - 1e-9)
+        return math.exp(-rp - q)
+    ex = 0.0 if lo <= n <= up else min(abs(lo - n), abs(up - n)) * res
+    ey = 0.0 if lo2 <= n <= up2 else min(abs(lo2 - n), abs(up2 - n)) * res
+    return math.exp(-rp - 0.5 * wt * (ex * ex + ey * ey))
+
+
+@njit(cache=True)
+def _arc_q_min(x0, x1, y0, y1, ch, sh, arc, cph, sph, cv, sv, dphi):  # pragma: no cover - compiled
+    # a lower bound of the arc term 0.5 c^2 / (s0 + s1 |a|)^2 over the offsets [x0, x1] x [y0, y1] and the chord
+    # directions within dphi of (cph, sph): the corners' extremes (c and a are affine in the offset, as in
+    # _box_prior_q), each moved by |t| dphi
+    cmin = np.inf
+    amax = 0.0
+    tmax = 0.0
+    pos = False
+    neg = False
+    for corner in range(4):
+        ox = x0 if corner & 1 == 0 else x1
+        oy = y0 if corner & 2 == 0 else y1
+        al = ch * ox + sh * oy
+        ac = -sh * ox + ch * oy
+        tx = arc[0] + cv * al - sv * ac
+        ty = arc[1] + sv * al + cv * ac
+        along = cph * tx + sph * ty
+        across = -sph * tx + cph * ty
+        pos |= across >= 0.0
+        neg |= across <= 0.0
+        cmin = min(cmin, abs(across))
+        amax = max(amax, abs(along))
+        tmax = max(tmax, math.sqrt(tx * tx + ty * ty))
+    if pos and neg:
+        return 0.0
+    c = cmin - tmax * dphi
+    if c <= 0.0:
+        return 0.0
+    sc = arc[3] + arc[4] * (amax + tmax * dphi)
+    return 0.5 * c * c / (sc * sc)
 
 
 @njit(cache=True)
@@ -852,22 +1000,44 @@ def _box_prior_q(x0, x1, y0, y1, wt, wc, ch, sh, use_arc, arc, cph, sph, cv, sv)
 
 @njit(cache=True)
 def _best_first(
-    P, px, py, w, n_pos, thetas, base_x, base_y, res, n, m, step, wt, wr, wc, ch, sh0, arc, wb, E, di, dj, fw
+    P,
+    px,
+    py,
+    w,
+    n_pos,
+    thetas,
+    base_x,
+    base_y,
+    res,
+    n,
+    m,
+    step,
+    wt,
+    wr,
+    wc,
+    ch,
+    sh0,
+    arc,
+    wb,
+    E,
+    di,
+    dj,
+    fw,
+    rref,
+    c_init,
+    c_split,
+    c_full,
+    h_low,
 ):  # pragma: no cover - compiled
     depth = P.shape[0] - 1
     N = px.shape[0]
     K = thetas.shape[0]
     span = 2 * n + 1
-    top = 1 << depth
-    nb = (span + top - 1) // top
     ix_all = np.empty((K, N), dtype=np.int32)  # 32 bits: half the memory traffic of the look-ups
     iy_all = np.empty((K, N), dtype=np.int32)
-    cap = 4 * K * nb * nb + 64
-    hb = np.empty(cap)
-    hk = np.empty(cap, dtype=np.int64)
-    hh = np.empty(cap, dtype=np.int64)
-    hi = np.empty(cap, dtype=np.int64)
-    hj = np.empty(cap, dtype=np.int64)
+    rr = np.empty(n_pos)
+    for p in range(n_pos):
+        rr[p] = math.sqrt(px[p] * px[p] + py[p] * py[p])
     # the arc prior (arc[3] > 0): per rotation, the direction of the chord of the turn from the last pose
     use_arc = arc[3] > 0.0
     cph = np.empty(K)
@@ -877,33 +1047,103 @@ def _best_first(
         cph[k] = math.cos(phi)
         sph[k] = math.sin(phi)
     cv, sv = math.cos(arc[2]), math.sin(arc[2])
-    # the blocks' prior bound: the isotropic one at the nearest translation (exact for an isotropic prior and
-    # no arc), or the tighter box bound of the anisotropic prior and the arc (_box_prior_q); either is exact
-    # behind the prediction the along weight is wb (a split Gaussian); the bounds take the smaller weight
     tight = use_arc or wc != wt or wb != wt
     wlo = min(wt, wb)
-    # the bounds read only the positive points' cells; the others' are found when a rotation first reaches a leaf
+    # a rotation's points are placed when it is first reached: the positive ones (the bounds), the rest at a leaf
+    placed = np.zeros(K, dtype=np.bool_)
     whole = np.zeros(K, dtype=np.bool_)
+    # the start: groups of rotations on blocks of level h0, one below the top (whose blocks bound the groups)
+    h0 = depth - 1 if depth >= 2 else depth
+    side0 = 1 << h0
+    nb = (span + side0 - 1) // side0
+    half_g = 0
+    if h0 < depth:
+        # the widest group whose turn moves a point at range rref by at most c_init times half a block
+        while half_g < K and _reach(rref, (half_g + 1) * step * (1.0 + 1e-12) / res) <= c_init * (side0 >> 1):
+            half_g += 1
+    G = 2 * half_g + 1
+    n_groups = (K + G - 1) // G
+    cap = 4 * n_groups * nb * nb + 64
+    hb = np.empty(cap)
+    hn = np.empty((cap, 5), dtype=np.int64)
     size = 0
-    for k in range(K):
-        _cells_range(px, py, thetas[k], base_x, base_y, res, ix_all[k], iy_all[k], 0, n_pos)
-        dr = (k - m) * step
-        rp = 0.5 * wr * dr * dr
+    for g in range(n_groups):
+        k0, k1 = g * G, min(g * G + G - 1, K - 1)
+        kc = (k0 + k1) >> 1
+        if not placed[kc]:
+            _cells_range(px, py, thetas[kc], base_x, base_y, res, ix_all[kc], iy_all[kc], 0, n_pos)
+            placed[kc] = True
+        scale = max(kc - k0, k1 - kc) * step * (1.0 + 1e-12) / res + 1e-12
         for a in range(nb):
-            lo, up = a * top, min(a * top + top - 1, span - 1)
+            lo, up = a * side0, min(a * side0 + side0 - 1, span - 1)
             for b in range(nb):
-                lo2, up2 = b * top, min(b * top + top - 1, span - 1)
-                prior = _block_prior(
-                    lo, up, lo2, up2, n, res, rp, tight, wlo, wc, ch, sh0, use_arc, arc, cph[k], sph[k], cv, sv
+                lo2, up2 = b * side0, min(b * side0 + side0 - 1, span - 1)
+                prior = _group_prior(
+                    lo, up, lo2, up2, n, res, k0, k1, m, step, wr, tight, wlo, wc, ch, sh0, use_arc, arc, cv, sv
                 )
-                bnd = _block_bound(P[depth], ix_all[k], iy_all[k], w, n_pos, a * top, b * top) * prior
-                size = _heap_push(hb, hk, hh, hi, hj, size, bnd, k, depth, a * top, b * top)
+                if k0 == k1:
+                    bnd = _block_bound(P[h0], ix_all[kc], iy_all[kc], w, n_pos, lo, lo2) * prior
+                else:
+                    bnd = _group_bound(P, ix_all[kc], iy_all[kc], w, rr, n_pos, h0, lo, lo2, scale) * prior
+                size = _heap_push(hb, hn, size, bnd, k0, k1, h0, lo, lo2)
     # nothing scoring above 0: the prediction's cell
     best = 0.0
     bk, bi, bj = m, n, n
     while size > 0 and hb[0] > best:
-        k, h, i0, j0 = hk[0], hh[0], hi[0], hj[0]
-        size = _heap_pop(hb, hk, hh, hi, hj, size)
+        k0, k1, h, i0, j0 = hn[0, 0], hn[0, 1], hn[0, 2], hn[0, 3], hn[0, 4]
+        size = _heap_pop(hb, hn, size)
+        up0, uj0 = min(i0 + (1 << h) - 1, span - 1), min(j0 + (1 << h) - 1, span - 1)
+        if k0 != k1:
+            kc = (k0 + k1) >> 1
+            scale = max(kc - k0, k1 - kc) * step * (1.0 + 1e-12) / res + 1e-12
+            if h - 1 >= h_low and _reach(rref, scale) <= c_split * (1 << (h - 2)):
+                # the group still bounds tightly on the blocks below: split the translations, keep the group
+                half = 1 << (h - 1)
+                for da in range(2):
+                    i = i0 + da * half
+                    if i >= span:
+                        continue
+                    up = min(i + half - 1, span - 1)
+                    for db in range(2):
+                        j = j0 + db * half
+                        if j >= span:
+                            continue
+                        uj = min(j + half - 1, span - 1)
+                        prior = _group_prior(
+                            i, up, j, uj, n, res, k0, k1, m, step, wr, tight, wlo, wc, ch, sh0, use_arc, arc, cv, sv
+                        )
+                        bnd = _group_bound(P, ix_all[kc], iy_all[kc], w, rr, n_pos, h - 1, i, j, scale) * prior
+                        if bnd > best:
+                            if size == hb.shape[0]:
+                                hb, hn = _grow(hb, hn)
+                            size = _heap_push(hb, hn, size, bnd, k0, k1, h - 1, i, j)
+                continue
+            # split the rotations: in two halves, each on the same block, or a small group into its rotations
+            mid = (k0 + k1) >> 1
+            parts = 2 if k1 - k0 + 1 > c_full else k1 - k0 + 1
+            for part in range(parts):
+                if parts == 2:
+                    g0, g1 = (k0, mid) if part == 0 else (mid + 1, k1)
+                else:
+                    g0 = g1 = k0 + part
+                gc = (g0 + g1) >> 1
+                if not placed[gc]:
+                    _cells_range(px, py, thetas[gc], base_x, base_y, res, ix_all[gc], iy_all[gc], 0, n_pos)
+                    placed[gc] = True
+                prior = _group_prior(
+                    i0, up0, j0, uj0, n, res, g0, g1, m, step, wr, tight, wlo, wc, ch, sh0, use_arc, arc, cv, sv
+                )
+                if g0 == g1:
+                    bnd = _block_bound(P[h], ix_all[gc], iy_all[gc], w, n_pos, i0, j0) * prior
+                else:
+                    sc = max(gc - g0, g1 - gc) * step * (1.0 + 1e-12) / res + 1e-12
+                    bnd = _group_bound(P, ix_all[gc], iy_all[gc], w, rr, n_pos, h, i0, j0, sc) * prior
+                if bnd > best:
+                    if size == hb.shape[0]:
+                        hb, hn = _grow(hb, hn)
+                    size = _heap_push(hb, hn, size, bnd, g0, g1, h, i0, j0)
+            continue
+        k = k0
         dr = (k - m) * step
         rp = 0.5 * wr * dr * dr
         half = 1 << (h - 1)
@@ -951,8 +1191,8 @@ def _best_first(
                 bnd = _block_bound(P[h - 1], ix_all[k], iy_all[k], w, n_pos, i, j) * prior
                 if bnd > best:
                     if size == hb.shape[0]:
-                        hb, hk, hh, hi, hj = _grow(hb, hk, hh, hi, hj)
-                    size = _heap_push(hb, hk, hh, hi, hj, size, bnd, k, h - 1, i, j)
+                        hb, hn = _grow(hb, hn)
+                    size = _heap_push(hb, hn, size, bnd, k, k, h - 1, i, j)
     return best, bk, bi, bj
 
 
