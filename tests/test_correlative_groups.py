@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
+from mapping.estimation import correlative
 from mapping.estimation.correlative import (
     CorrelativeConfig,
     FreeSpace,
@@ -91,8 +92,12 @@ def _scene(rng, size_m: float, res: float):
     return L
 
 
+@pytest.mark.parametrize("group_min", [1, None])
 @pytest.mark.parametrize("seed", range(8))
-def test_grouped_search_returns_the_exhaustive_best_pose(seed):
+def test_grouped_search_returns_the_exhaustive_best_pose(seed, group_min, monkeypatch):
+    # group_min 1: every window's rotations in groups (by default only windows of GROUP_MIN_ROTATIONS or more)
+    if group_min is not None:
+        monkeypatch.setattr(correlative, "GROUP_MIN_ROTATIONS", group_min)
     rng = np.random.default_rng(1000 + seed)
     res = 0.05
     size = 24.0
@@ -106,7 +111,7 @@ def test_grouped_search_returns_the_exhaustive_best_pose(seed):
     pts = np.c_[rng_m * np.cos(ang), rng_m * np.sin(ang)]
     w = np.where(rng.random(npts) < 0.25, -rng.uniform(0.1, 1.0, npts), rng.uniform(0.5, 1.5, npts))
     window = [0.3, 0.6, 1.0][seed % 3]
-    deg, step_deg = [(30.0, 1.0), (180.0, 3.0), (12.0, 0.5), (60.0, 2.0)][seed % 4]
+    deg, step_deg = [(30.0, 1.0), (180.0, 1.0), (12.0, 0.5), (60.0, 2.0)][seed % 4]
     cfg = CorrelativeConfig(
         enabled=True,
         linear_window_m=window,

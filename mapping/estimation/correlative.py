@@ -459,11 +459,12 @@ def _raise_levels(P, cr, cc, m):  # pragma: no cover - compiled
 
 # the rotation groups of _best_first: the range (a quantile of the positive points') whose displacement over a group
 # sets the groups' widths, and that displacement as a share of half a block at the start and when a group is split
-GROUP_RANGE_QUANTILE = 0.5
+GROUP_RANGE_QUANTILE = 0.75
 GROUP_REACH_START = 1.0
 GROUP_REACH_SPLIT = 1.0
 GROUP_WHOLE = 8
 GROUP_LOWEST_LEVEL = 3
+GROUP_MIN_ROTATIONS = 181
 
 
 def _group_range(pts: NDArray[np.float64], w: NDArray[np.float64]) -> float:
@@ -581,6 +582,7 @@ def pyramid_match(
         GROUP_REACH_SPLIT,
         GROUP_WHOLE,
         GROUP_LOWEST_LEVEL,
+        GROUP_MIN_ROTATIONS,
     )
     if score < cfg.min_score:
         return pose, float(score)
@@ -1028,6 +1030,7 @@ def _best_first(
     c_split,
     c_full,
     h_low,
+    g_min,
 ):  # pragma: no cover - compiled
     depth = P.shape[0] - 1
     N = px.shape[0]
@@ -1057,7 +1060,7 @@ def _best_first(
     side0 = 1 << h0
     nb = (span + side0 - 1) // side0
     half_g = 0
-    if h0 < depth:
+    if h0 < depth and K >= g_min:
         # the widest group whose turn moves a point at range rref by at most c_init times half a block
         while half_g < K and _reach(rref, (half_g + 1) * step * (1.0 + 1e-12) / res) <= c_init * (side0 >> 1):
             half_g += 1
