@@ -457,8 +457,10 @@ def _raise_levels(P, cr, cc, m):  # pragma: no cover - compiled
             break
 
 
-# the rotation groups of _best_first: the range (a quantile of the positive points') whose displacement over a group
-# sets the groups' widths, and that displacement as a share of half a block at the start and when a group is split
+# the rotation groups of _best_first (speed only: the result is the same with any of these): the range (a quantile of
+# the positive points') whose displacement over a group sets the groups' widths; that displacement as a share of half
+# a block at the start and when a group is split; the groups split into their rotations at once; the finest level of
+# a group; the fewest rotations of a window with groups (narrower loop searches are faster one rotation at a time)
 GROUP_RANGE_QUANTILE = 0.75
 GROUP_REACH_START = 1.0
 GROUP_REACH_SPLIT = 1.0
@@ -539,6 +541,20 @@ def pyramid_match(
     exact ties); the prediction's cell, with score 0, when no pose scores above 0. Its cost grows
     with the window far less than the two-level search's, which is what lets the window cover a
     whole step of a log whose scans are a metre or more apart.
+
+    In a window of :data:`GROUP_MIN_ROTATIONS` rotations or more the coarse blocks are bounded for groups of
+    adjacent rotations at once (docs/real_logs.md, "Branch and bound over rotation groups (session 13, bnb)"):
+    over the rotations within ``delta`` of a group's middle one a point at range ``r`` moves by at most the chord
+    ``r delta``, so the block maxima of a coarser level, shifted to centre the block's footprint, at the middle
+    rotation's points bound every rotation of the group (:func:`_group_bound`), and the prior's bound is taken
+    over the group's rotations (:func:`_group_prior`). A popped group is split into its translations while the
+    groups' reach stays within the smaller blocks' margin, else into two halves (into its rotations once it has
+    :data:`GROUP_WHOLE` or fewer); a rotation's points are placed only when a group centred on it, or a leaf, is
+    first reached. Windows of 361 rotations open about a third of the nodes they open one rotation at a time,
+    and the best pose is the same: each bound is an upper bound of every pose below it. Only between two poses of
+    exactly the same score can the other order of the pops take the other one; on every search of the Intel and
+    acapulco logs the pose and score are those of the search one rotation at a time, and the SLAM poses of all
+    seven shared logs are the same.
 
     Returns
     -------
