@@ -460,13 +460,15 @@ def _raise_levels(P, cr, cc, m):  # pragma: no cover - compiled
 # the rotation groups of _best_first (speed only: the result is the same with any of these): the range (a quantile of
 # the positive points') whose displacement over a group sets the groups' widths; that displacement as a share of half
 # a block at the start and when a group is split; the groups split into their rotations at once; the finest level of
-# a group; the fewest rotations of a window with groups (narrower loop searches are faster one rotation at a time)
+# a group; the fewest rotations of a window with groups (narrower loop searches are faster one rotation at a time);
+# the levels below the top where the groups start
 GROUP_RANGE_QUANTILE = 0.75
 GROUP_REACH_START = 1.0
 GROUP_REACH_SPLIT = 1.0
 GROUP_WHOLE = 8
 GROUP_LOWEST_LEVEL = 3
 GROUP_MIN_ROTATIONS = 181
+GROUP_START_BELOW_TOP = 2
 
 
 def _group_range(pts: NDArray[np.float64], w: NDArray[np.float64]) -> float:
@@ -599,6 +601,7 @@ def pyramid_match(
         GROUP_WHOLE,
         GROUP_LOWEST_LEVEL,
         GROUP_MIN_ROTATIONS,
+        GROUP_START_BELOW_TOP,
     )
     if score < cfg.min_score:
         return pose, float(score)
@@ -1047,6 +1050,7 @@ def _best_first(
     c_full,
     h_low,
     g_min,
+    g_start,
 ):  # pragma: no cover - compiled
     depth = P.shape[0] - 1
     N = px.shape[0]
@@ -1073,10 +1077,13 @@ def _best_first(
     whole = np.zeros(K, dtype=np.bool_)
     # the start: groups of rotations on blocks of level h0, one below the top (whose blocks bound the groups)
     h0 = depth - 1 if depth >= 2 else depth
+    grouped = h0 < depth and K >= g_min
+    if grouped:
+        h0 = max(depth - g_start, 1)  # the top blocks of 3.2 and 6.4 m bound almost every point by a value near 1
     side0 = 1 << h0
     nb = (span + side0 - 1) // side0
     half_g = 0
-    if h0 < depth and K >= g_min:
+    if grouped:
         # the widest group whose turn moves a point at range rref by at most c_init times half a block
         while half_g < K and _reach(rref, (half_g + 1) * step * (1.0 + 1e-12) / res) <= c_init * (side0 >> 1):
             half_g += 1
