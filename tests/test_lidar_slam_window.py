@@ -11,6 +11,7 @@ import pytest
 from mapping.core.errors import ConfigError
 from mapping.core.se2 import relative
 from mapping.estimation.lidar_slam import LidarSlam, LidarSlamConfig
+from tests.test_lidar_slam import _ROOM_WALLS
 
 
 def _corridor_walls() -> list[tuple[tuple[float, float], tuple[float, float]]]:
@@ -32,20 +33,7 @@ def _corridor_walls() -> list[tuple[tuple[float, float], tuple[float, float]]]:
     return walls
 
 
-_ROOM = [
-    ((0.0, 0.0), (9.0, 0.0)),
-    ((9.0, 0.0), (9.0, 5.0)),
-    ((9.0, 5.0), (5.0, 5.0)),
-    ((5.0, 5.0), (5.0, 8.0)),
-    ((5.0, 8.0), (0.0, 8.0)),
-    ((0.0, 8.0), (0.0, 0.0)),
-    ((6.5, 1.5), (7.3, 1.5)),
-    ((7.3, 1.5), (7.3, 2.1)),
-    ((7.3, 2.1), (6.5, 2.1)),
-    ((6.5, 2.1), (6.5, 1.5)),
-    ((1.5, 6.0), (2.7, 6.0)),
-    ((2.7, 6.0), (2.7, 6.4)),
-]
+_ROOM = _ROOM_WALLS  # the irregular room of the lidar SLAM tests: no turn but the true one fits a scan of it
 
 
 def _ray_cast(walls, pose, angles):

@@ -995,27 +995,8 @@ def _box_prior_q(x0, x1, y0, y1, wt, wc, ch, sh, use_arc, arc, cph, sph, cv, sv)
         m = min(m, _edge_min(A, B * y0, C * y0 * y0, x0, x1))  # the edge oy = y0, over ox
         m = min(m, _edge_min(A, B * y1, C * y1 * y1, x0, x1))
         q = 0.5 * max(m, 0.0)
-    if use_arc:
-        cmin = np.inf
-        amax = 0.0
-        pos = False
-        neg = False
-        for corner in range(4):
-            ox = x0 if corner & 1 == 0 else x1
-            oy = y0 if corner & 2 == 0 else y1
-            al = ch * ox + sh * oy
-            ac = -sh * ox + ch * oy
-            tx = arc[0] + cv * al - sv * ac
-            ty = arc[1] + sv * al + cv * ac
-            along = cph * tx + sph * ty
-            across = -sph * tx + cph * ty
-            pos |= across >= 0.0
-            neg |= across <= 0.0
-            cmin = min(cmin, abs(across))
-            amax = max(amax, abs(along))
-        if not (pos and neg):
-            sc = arc[3] + arc[4] * amax
-            q += 0.5 * cmin * cmin / (sc * sc)
+    if use_arc:  # the one chord direction (cph, sph): no spread of directions
+        q += _arc_q_min(x0, x1, y0, y1, ch, sh, arc, cph, sph, cv, sv, 0.0)
     return q * (1.0 - 1e-9)
 
 
