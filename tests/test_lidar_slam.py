@@ -517,12 +517,12 @@ _ROOM_WALLS = [
 ]
 
 
-def _ray_cast(pose, angles):
-    """The range of each beam of a lidar at ``pose`` to the nearest of ``_ROOM_WALLS`` (inf: no wall)."""
+def _ray_cast(pose, angles, walls=_ROOM_WALLS):
+    """The range of each beam of a lidar at ``pose`` to the nearest of ``walls`` (segments; inf: no wall)."""
     th = pose[2] + angles
     dx, dy = np.cos(th), np.sin(th)
     out = np.full(angles.shape, np.inf)
-    for (ax, ay), (bx, by) in _ROOM_WALLS:
+    for (ax, ay), (bx, by) in walls:
         ex, ey = bx - ax, by - ay
         den = dx * ey - dy * ex
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -533,11 +533,11 @@ def _ray_cast(pose, angles):
     return out
 
 
-def _run_front_end(poses, config):
+def _run_front_end(poses, config, walls=_ROOM_WALLS):
     angles = np.radians(np.arange(-180.0, 180.0, 0.5))
     slam = LidarSlam(config, poses[0])
     for p in poses:
-        slam.step(_ray_cast(p, angles), angles)
+        slam.step(_ray_cast(p, angles, walls), angles)
     return np.array(slam.local), slam
 
 

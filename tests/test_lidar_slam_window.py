@@ -11,7 +11,7 @@ import pytest
 from mapping.core.errors import ConfigError
 from mapping.core.se2 import relative
 from mapping.estimation.lidar_slam import LidarSlam, LidarSlamConfig
-from tests.test_lidar_slam import _ROOM_WALLS
+from tests.test_lidar_slam import _ROOM_WALLS, _ray_cast, _run_front_end
 
 
 def _corridor_walls() -> list[tuple[tuple[float, float], tuple[float, float]]]:
@@ -36,28 +36,8 @@ def _corridor_walls() -> list[tuple[tuple[float, float], tuple[float, float]]]:
 _ROOM = _ROOM_WALLS  # the irregular room of the lidar SLAM tests: no turn but the true one fits a scan of it
 
 
-def _ray_cast(walls, pose, angles):
-    """The range of each beam of a lidar at ``pose`` to the nearest of ``walls`` (inf: no wall)."""
-    th = pose[2] + angles
-    dx, dy = np.cos(th), np.sin(th)
-    out = np.full(angles.shape, np.inf)
-    for (ax, ay), (bx, by) in walls:
-        ex, ey = bx - ax, by - ay
-        den = dx * ey - dy * ex
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = ((ax - pose[0]) * ey - (ay - pose[1]) * ex) / den
-            u = ((ax - pose[0]) * dy - (ay - pose[1]) * dx) / den
-        hit = (np.abs(den) > 1e-12) & (t > 0.0) & (u >= 0.0) & (u <= 1.0)
-        out = np.where(hit & (t < out), t, out)
-    return out
-
-
 def _run(walls, poses, config):
-    angles = np.radians(np.arange(-180.0, 180.0, 0.5))
-    slam = LidarSlam(config, poses[0])
-    for p in poses:
-        slam.step(_ray_cast(walls, p, angles), angles)
-    return np.array(slam.local), slam
+    return _run_front_end(poses, config, walls)
 
 
 def _step_errors(got, poses):
@@ -132,7 +112,7 @@ def _run_held(config, rng):
     slam = LidarSlam(config, poses[0])
     walls = _corridor_walls()
     for k, p in enumerate(poses):
-        r = _ray_cast(walls, p, angles)
+        r = _ray_cast(p, angles, walls)
         if 12 <= k < 22:
             r = r + rng.normal(0.0, 0.01, r.shape)
         slam.step(r, angles)
