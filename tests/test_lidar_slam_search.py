@@ -20,6 +20,7 @@ from mapping.estimation.correlative import (
 )
 from mapping.estimation.lidar_slam import LidarSlam, LidarSlamConfig
 from mapping.estimation.pose_graph import LoopEdge
+from tests.search_oracle import exhaustive_match
 
 pytestmark = pytest.mark.simd
 
@@ -70,8 +71,8 @@ def test_pyramid_search_finds_the_exhaustive_best_pose(rng, window_m):
     # with the anisotropic one (0.4 m across the heading)
     pyramid = field_pyramid(L, (0.0, 0.0), res, pyramid_depth(window_m, res))
     _, aniso = pyramid_match(pyramid, pose, pts, cfg, w, across_sigma_m=0.4)
-    assert score == pytest.approx(_brute_force(L, res, pose, pts, w, window_m, 1.5, 1.5), rel=1e-9)
-    assert aniso == pytest.approx(_brute_force(L, res, pose, pts, w, window_m, 1.5, 0.4), rel=1e-9)
+    assert score == pytest.approx(exhaustive_match(L, None, 0.0, res, pose, pts, w, cfg, 1.5)[0], rel=1e-9)
+    assert aniso == pytest.approx(exhaustive_match(L, None, 0.0, res, pose, pts, w, cfg, 0.4)[0], rel=1e-9)
 
 
 @pytest.mark.parametrize("negative", [-0.2, -1.0])
@@ -96,7 +97,7 @@ def test_pyramid_search_with_many_free_space_samples_finds_the_exhaustive_best_p
     pose = np.array([2.5, 2.4, -0.2])
     pyramid = field_pyramid(L, (0.0, 0.0), res, pyramid_depth(0.5, res))
     got, score = pyramid_match(pyramid, pose, pts, cfg, w, across_sigma_m=0.6)
-    assert score == pytest.approx(_brute_force(L, res, pose, pts, w, 0.5, 1.5, 0.6), rel=1e-12)
+    assert score == pytest.approx(exhaustive_match(L, None, 0.0, res, pose, pts, w, cfg, 0.6)[0], rel=1e-12)
     # the pose returned scores what the search says it does
     n = math.ceil(0.5 / res)
     i, j = round((got[0] - pose[0]) / res) + n, round((got[1] - pose[1]) / res) + n
@@ -112,36 +113,6 @@ def test_pyramid_search_keeps_the_prediction_when_no_pose_scores_above_zero(rng)
     got, score = pyramid_match(pyramid, pose, rng.uniform(-1.0, 1.0, (40, 2)), cfg)
     assert score == 0.0
     assert np.array_equal(got, pose)
-
-
-def _brute_force(L, res, pose, pts, w, window_m, along, across, arc=None, behind=None):
-    """The best prior-weighted score over every rotation and cell of the window: the Gaussian prior
-    ``along`` and ``across`` the heading (m), ``behind`` (m) along it behind the prediction when given,
-    and with ``arc`` the arc term of :func:`_prior_q`."""
-    n = math.ceil(window_m / res)
-    wn = w / w[w > 0].sum()
-    ch, sh = math.cos(pose[2]), math.sin(pose[2])
-    best = -np.inf
-    for th in pose[2] + np.radians(np.arange(-6.0, 6.0 + 1e-9, 2.0)):
-        c, s = math.cos(th), math.sin(th)
-        bx = np.floor((pose[0] - n * res + c * pts[:, 0] - s * pts[:, 1]) / res).astype(int)
-        by = np.floor((pose[1] - n * res + s * pts[:, 0] + c * pts[:, 1]) / res).astype(int)
-        for i in range(2 * n + 1):
-            for j in range(2 * n + 1):
-                r, cc = by + j, bx + i
-                ok = (r >= 0) & (r < L.shape[0]) & (cc >= 0) & (cc < L.shape[1])
-                v = float(np.sum(wn[ok] * L[r[ok], cc[ok]]))
-                ox, oy = (i - n) * res, (j - n) * res
-                rot = 0.5 * (th - pose[2]) ** 2 / math.radians(20.0) ** 2
-                if arc is None:
-                    a, b = ch * ox + sh * oy, -sh * ox + ch * oy
-                    sa = along if behind is None or a >= 0.0 else behind
-                    v *= math.exp(-0.5 * (a / sa) ** 2 - 0.5 * (b / across) ** 2 - rot)
-                else:
-                    q = _prior_q(ox, oy, 1 / along**2, 1 / across**2, ch, sh, np.asarray(arc), th - pose[2])
-                    v *= math.exp(-q - rot)
-                best = max(best, v)
-    return best
 
 
 def test_two_closures_agree_only_when_they_fit_the_front_ends_motion_between_them():
@@ -247,7 +218,7 @@ def test_pyramid_search_with_the_arc_prior_finds_the_exhaustive_best_pose(rng):
     _, score = pyramid_match(
         field_pyramid(L, (0.0, 0.0), res, pyramid_depth(window_m, res)), pose, pts, cfg, w, 0.4, arc
     )
-    best = _brute_force(L, res, pose, pts, w, window_m, 1.5, 0.4, arc)
+    best = exhaustive_match(L, None, 0.0, res, pose, pts, w, cfg, 0.4, arc)[0]
     assert score == pytest.approx(best, rel=1e-9)
 
 
@@ -259,7 +230,9 @@ def test_pyramid_search_with_a_tighter_prior_behind_the_prediction_finds_the_exh
     L, res, pts, w, cfg, pose = _random_search(rng, window_m)
     pyramid = field_pyramid(L, (0.0, 0.0), res, pyramid_depth(window_m, res))
     _, score = pyramid_match(pyramid, pose, pts, cfg, w, 0.6, None, behind)
-    assert score == pytest.approx(_brute_force(L, res, pose, pts, w, window_m, 1.5, 0.6, None, behind), rel=1e-9)
+    assert score == pytest.approx(
+        exhaustive_match(L, None, 0.0, res, pose, pts, w, cfg, 0.6, None, behind)[0], rel=1e-9
+    )
     _, symmetric = pyramid_match(pyramid, pose, pts, cfg, w, 0.6)
     assert score <= symmetric  # the prior is nowhere larger than the symmetric one
 

@@ -17,6 +17,7 @@ from mapping.estimation.correlative import (
     pyramid_match,
 )
 from mapping.estimation.lidar_slam import LidarSlam, LidarSlamConfig
+from tests.search_oracle import exhaustive_match
 
 pytestmark = pytest.mark.simd
 
@@ -69,30 +70,6 @@ def test_the_score_keeps_the_share_of_returns_the_free_space_does_not_contradict
         assert score == pytest.approx(expect, rel=1e-6)
 
 
-def _brute_force_free(L, F, fw, res, pose, pts, w, window_m, deg, step_deg, sigma_m, sigma_deg):
-    """Every rotation and cell of the window: the sum of the weighted field times (1 - fw * the weighted mean
-    free-space evidence of the positive points) times the isotropic prior, the best of them."""
-    n = math.ceil(window_m / res)
-    wn = w / w[w > 0].sum()
-    best = -np.inf
-    for th in pose[2] + np.radians(np.arange(-deg, deg + 1e-9, step_deg)):
-        c, s = math.cos(th), math.sin(th)
-        bx = np.floor((pose[0] - n * res + c * pts[:, 0] - s * pts[:, 1]) / res).astype(int)
-        by = np.floor((pose[1] - n * res + s * pts[:, 0] + c * pts[:, 1]) / res).astype(int)
-        for i in range(2 * n + 1):
-            for j in range(2 * n + 1):
-                r, cc = by + j, bx + i
-                ok = (r >= 0) & (r < L.shape[0]) & (cc >= 0) & (cc < L.shape[1])
-                v = float(np.sum(wn[ok] * L[r[ok], cc[ok]]))
-                pos = ok & (w > 0)
-                v *= 1.0 - fw * float(np.sum(wn[pos] * F[r[pos], cc[pos]]))
-                ox, oy = (i - n) * res, (j - n) * res
-                rot = 0.5 * (th - pose[2]) ** 2 / math.radians(sigma_deg) ** 2
-                v *= math.exp(-0.5 * (ox * ox + oy * oy) / sigma_m**2 - rot)
-                best = max(best, v)
-    return best
-
-
 @pytest.mark.parametrize("free_weight", [0.3, 1.0])
 def test_pyramid_search_with_observed_free_space_finds_the_exhaustive_best_pose(rng, free_weight):
     # a random field and a random free-space grid: the penalty, applied at the leaves only, must leave
@@ -121,20 +98,7 @@ def test_pyramid_search_with_observed_free_space_finds_the_exhaustive_best_pose(
     free = FreeSpace(E, (-3, -7), res)
     _, plain = pyramid_match(pyr, pose, pts, cfg, w)
     _, score = pyramid_match(pyr, pose, pts, cfg, w, free=free, free_weight=free_weight)
-    expect = _brute_force_free(
-        L,
-        Er.astype(np.float64) * (1.0 - L.astype(np.float64)),
-        free_weight,
-        res,
-        pose,
-        pts,
-        w,
-        0.5,
-        6.0,
-        2.0,
-        1.5,
-        20.0,
-    )
+    expect, _ = exhaustive_match(L, Er, free_weight, res, pose, pts, w, cfg, cfg.prior_sigma_m)
     assert expect > 0.0 and score == pytest.approx(expect, rel=1e-9)
     assert score < plain  # the evidence is positive wherever the points fall: the penalty is felt
     _, off = pyramid_match(pyr, pose, pts, cfg, w, free=free, free_weight=0.0)
